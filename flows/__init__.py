@@ -1,0 +1,1 @@
+"""Orchestration: the `actloc` CLI now; Prefect flows and deployments (the only place that knows Prefect)."""

@@ -1,0 +1,148 @@
+"""The `actloc` command line. Every subcommand prints a one-line JSON summary on stdout with --json; logs go to stderr.
+
+Exit codes: 0 ok, 2 bad input (the message names the input and the fix), 3 a stage failed its quality gate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+log = logging.getLogger("actloc")
+
+
+def _emit(args, summary: dict, human: str) -> None:
+    if args.json:
+        print(json.dumps(summary, default=float))
+    else:
+        print(human)
+
+
+def _progress(desc: str):
+    from tqdm import tqdm
+
+    return lambda it: tqdm(it, desc=desc, unit="img", file=sys.stderr, leave=False, disable=None)
+
+
+def cmd_scene_generate(args) -> int:
+    from pipeline.scenegen import SceneConfig, main
+
+    info = main(SceneConfig(seed=args.seed, rooms=args.rooms), args.out)
+    d = asdict(info)
+    _emit(args, d, f"wrote {info.path}: {info.rooms} rooms, {info.triangles} triangles")
+    return 0
+
+
+def cmd_render(args) -> int:
+    import cv2
+
+    from pipeline.geometry import Intrinsics
+    from pipeline.meshes import load_scene
+    from pipeline.render import Renderer
+
+    K = Intrinsics.from_fov(args.width, args.height, args.hfov) if (args.width, args.height, args.hfov) != (320, 320, 60.0) else Intrinsics()
+    scene = load_scene(args.scene, up=args.up, unit_scale=args.unit_scale)
+    with Renderer(scene, K) as r:
+        rgb, depth = r.render_view(args.position, args.yaw, args.pitch, args.roll, depth=args.depth is not None)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    d = {"path": str(args.out), "width": K.width, "height": K.height}
+    if args.depth is not None:
+        import numpy as np
+
+        np.save(args.depth, depth)
+        d["depth"] = str(args.depth)
+    _emit(args, d, f"wrote {args.out}")
+    return 0
+
+
+def cmd_map_build(args) -> int:
+    from pipeline.capture import CaptureConfig
+    from pipeline.freespace import MAPPING
+    from pipeline.mapping import MapConfig, main
+    from pipeline.sfm import SfMConfig
+
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 1 if args.verbose else 2
+    fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
+    cfg = MapConfig(up=args.up, unit_scale=args.unit_scale, capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs), sfm=SfMConfig(pairing=args.pairing, seed=args.seed))
+    t0 = time.perf_counter()
+    s = main(args.scene, args.out, cfg, progress=_progress("render"))
+    d = asdict(s)
+    d["seconds"] = round(time.perf_counter() - t0, 2)
+    d["map"] = str(args.out)
+    _emit(args, d, f"map {args.out}: {s.registered}/{s.images} registered, {s.landmarks} landmarks, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def common(p, scene=True):
+        p.add_argument("--json", action="store_true", help="print a one-line JSON summary on stdout")
+        if scene:
+            p.add_argument("--up", default="auto", help="up axis of the mesh: auto (y for glb/gltf, else z), x, y, z, -y, ...")
+            p.add_argument("--unit-scale", type=float, default=1.0, help="multiply coordinates into metres (0.01 for cm)")
+
+    scene = sub.add_parser("scene", help="procedural indoor scenes").add_subparsers(dest="scene_cmd", required=True)
+    g = scene.add_parser("generate", help="generate a procedural scene as GLB")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--rooms", type=int, default=4)
+    g.add_argument("--out", type=Path, required=True)
+    common(g, scene=False)
+    g.set_defaults(fn=cmd_scene_generate)
+
+    r = sub.add_parser("render", help="render one view of a scene")
+    r.add_argument("--scene", type=Path, required=True)
+    r.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
+    r.add_argument("--yaw", type=float, default=0.0, help="degrees about +z, 0 looks along +x")
+    r.add_argument("--pitch", type=float, default=0.0, help="degrees, positive looks up")
+    r.add_argument("--roll", type=float, default=0.0)
+    r.add_argument("--width", type=int, default=320)
+    r.add_argument("--height", type=int, default=320)
+    r.add_argument("--hfov", type=float, default=60.0)
+    r.add_argument("--depth", type=Path, default=None, help="also write metric depth as .npy")
+    r.add_argument("--out", type=Path, required=True)
+    common(r)
+    r.set_defaults(fn=cmd_render)
+
+    m = sub.add_parser("map", help="SfM maps").add_subparsers(dest="map_cmd", required=True)
+    b = m.add_parser("build", help="capture mapping images and build an SfM map aligned to the ground truth")
+    b.add_argument("--scene", type=Path, required=True)
+    b.add_argument("--out", type=Path, required=True)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--points", type=int, default=32, help="mapping points (10 images each)")
+    b.add_argument("--pairing", default="covisibility", choices=["covisibility", "spatial", "sequential", "exhaustive"])
+    b.add_argument("--clearance", type=float, default=None, help="metres from geometry for mapping points (default 0.5)")
+    common(b)
+    b.set_defaults(fn=cmd_map_build)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.errors import InputError, StageFailed
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.fn(args)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except StageFailed as e:
+        print(f"error: {e}", file=sys.stderr)
+        if getattr(args, "json", False):
+            print(json.dumps({"passed": False, "stage": e.stage, "reason": e.reason}))
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

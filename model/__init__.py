@@ -1,0 +1,1 @@
+"""Training and evaluation stage (torch): the ActLoc model, baselines, planning, metrics. Consumes storage versions only."""

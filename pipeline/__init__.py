@@ -1,0 +1,1 @@
+"""Pure pipeline stages (no Prefect): scenes, sampling, rendering, SfM."""

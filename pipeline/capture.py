@@ -1,0 +1,84 @@
+"""Mapping capture (paper): free-space points at 1.5-2.0 m, a 360 deg sweep in 36 deg yaw steps,
+each view with an integer pitch drawn from [-15, 15). Writes images and their ground-truth poses."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .freespace import MAPPING, FreeSpace, FreeSpaceConfig
+from .geometry import Intrinsics, pose_from_view, quat_from_rotation
+from .meshes import SceneMesh
+from .render import Renderer
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    points: int = 24
+    yaw_steps: int = 10  # 36 deg apart
+    pitch_range: tuple[int, int] = (-15, 15)  # integer pitch in [lo, hi)
+    min_spacing: float = 0.6  # metres between mapping points
+    seed: int = 0
+    intrinsics: Intrinsics = Intrinsics()
+    free_space: FreeSpaceConfig = MAPPING
+    depth_stride: int = 4  # keep every k-th depth pixel for co-visibility pairing
+
+
+@dataclass
+class CapturedImage:
+    name: str
+    position: list[float]
+    yaw_deg: float
+    pitch_deg: float
+    qvec: list[float]  # cam_from_world rotation, (w, x, y, z)
+    tvec: list[float]
+
+
+def plan_views(points: np.ndarray, cfg: CaptureConfig) -> list[CapturedImage]:
+    """Views for each mapping point; the sweep starts at a random yaw per point."""
+    rng = np.random.default_rng([cfg.seed, 1])
+    views = []
+    for i, p in enumerate(points):
+        yaw0 = rng.uniform(-180, 180)
+        for k in range(cfg.yaw_steps):
+            yaw = (yaw0 + k * 360.0 / cfg.yaw_steps + 180) % 360 - 180
+            pitch = float(rng.integers(*cfg.pitch_range))
+            R, t = pose_from_view(p, yaw, pitch)
+            views.append(CapturedImage(f"p{i:04d}_y{k:02d}.png", [float(x) for x in p], float(yaw), pitch, quat_from_rotation(R).tolist(), t.tolist()))
+    return views
+
+
+def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), free_space: FreeSpace | None = None, progress=None) -> list[CapturedImage]:
+    """Render the mapping images into ``out/images`` and write ``out/capture.json``."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    fs = free_space or FreeSpace(scene)
+    fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
+    points = fs.sample(cfg.points, fs_cfg, seed=cfg.seed)
+    views = plan_views(points, cfg)
+    s = cfg.depth_stride
+    depths = np.zeros((len(views), cfg.intrinsics.height // s, cfg.intrinsics.width // s), np.float16)
+    with Renderer(scene, cfg.intrinsics) as r:
+        for k, v in enumerate(views if progress is None else progress(views)):
+            rgb, depth = r.render_view(v.position, v.yaw_deg, v.pitch_deg, depth=True)
+            cv2.imwrite(str(out / "images" / v.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            depths[k] = np.minimum(depth[s // 2 :: s, s // 2 :: s], 6e4)[: depths.shape[1], : depths.shape[2]]
+    np.save(out / "depths.npy", depths)
+    meta = {"intrinsics": cfg.intrinsics.to_dict(), "depth_stride": s, "points": points.tolist(), "images": [asdict(v) for v in views]}
+    (out / "capture.json").write_text(json.dumps(meta))
+    return views
+
+
+def load_capture(out: Path) -> tuple[Intrinsics, list[CapturedImage]]:
+    meta = json.loads((Path(out) / "capture.json").read_text())
+    return Intrinsics(**meta["intrinsics"]), [CapturedImage(**v) for v in meta["images"]]
+
+
+def load_depths(out: Path) -> tuple[np.ndarray, int]:
+    """Subsampled ground-truth depth of every mapping image, and the stride it was taken with."""
+    meta = json.loads((Path(out) / "capture.json").read_text())
+    return np.load(Path(out) / "depths.npy").astype(np.float32), int(meta["depth_stride"])

@@ -1,0 +1,21 @@
+"""Errors that name what was wrong and what to do, so a failed scene explains itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class InputError(ValueError):
+    """Bad user input (a file, a parameter): names the input, the problem and the fix."""
+
+    def __init__(self, what: str | Path, problem: str, fix: str):
+        self.what, self.problem, self.fix = str(what), problem, fix
+        super().__init__(f"{what}: {problem}. {fix}")
+
+
+class StageFailed(RuntimeError):
+    """A scene failed a pipeline stage (e.g. SfM below its quality gate); the scene is failed, not the build."""
+
+    def __init__(self, stage: str, reason: str):
+        self.stage, self.reason = stage, reason
+        super().__init__(f"stage {stage!r} failed: {reason}")

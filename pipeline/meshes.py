@@ -1,0 +1,133 @@
+"""Scene meshes: load any trimesh-readable file into one z-up, metric, renderable representation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from .errors import InputError
+from .geometry import up_axis_to_z
+
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
+
+
+@dataclass
+class Part:
+    """One draw call: triangles with either a texture (uv), per-vertex colours, or a flat colour."""
+
+    vertices: np.ndarray  # (N, 3) float32, world z-up metres
+    faces: np.ndarray  # (M, 3) uint32
+    uv: np.ndarray | None = None  # (N, 2) float32, v up (glTF/OBJ convention after trimesh)
+    texture: np.ndarray | None = None  # (h, w, 3) uint8
+    colors: np.ndarray | None = None  # (N, 3) uint8
+    base_color: tuple[float, float, float] = (0.8, 0.8, 0.8)
+
+
+@dataclass
+class SceneMesh:
+    parts: list[Part]
+    source: str = ""
+    _geometry: trimesh.Trimesh | None = field(default=None, repr=False)
+
+    @property
+    def geometry(self) -> trimesh.Trimesh:
+        """All triangles as one mesh, for sampling and ray casts (built once)."""
+        if self._geometry is None:
+            verts, faces, off = [], [], 0
+            for p in self.parts:
+                verts.append(p.vertices)
+                faces.append(p.faces.astype(np.int64) + off)
+                off += len(p.vertices)
+            self._geometry = trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=False)
+        return self._geometry
+
+    @property
+    def num_triangles(self) -> int:
+        return int(sum(len(p.faces) for p in self.parts))
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return self.geometry.bounds
+
+
+def _image_rgb(img) -> np.ndarray | None:
+    if img is None:
+        return None
+    return np.asarray(img.convert("RGB"), dtype=np.uint8)
+
+
+def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
+    v = np.asarray(m.vertices, dtype=np.float32)
+    f = np.asarray(m.faces, dtype=np.uint32)
+    vis = m.visual
+    if isinstance(vis, trimesh.visual.TextureVisuals):
+        mat = vis.material
+        tex, factor = None, None
+        if isinstance(mat, trimesh.visual.material.PBRMaterial):
+            tex = _image_rgb(mat.baseColorTexture)
+            factor = mat.baseColorFactor
+        elif mat is not None:
+            tex = _image_rgb(getattr(mat, "image", None))
+            factor = getattr(mat, "diffuse", None)
+        base = (0.8, 0.8, 0.8) if factor is None else tuple(float(c) / (255.0 if np.max(factor) > 1 else 1.0) for c in np.asarray(factor)[:3])
+        if tex is not None and vis.uv is not None and len(vis.uv) == len(v):
+            return Part(v, f, uv=np.asarray(vis.uv, dtype=np.float32), texture=tex, base_color=base)
+        return Part(v, f, base_color=base)
+    if isinstance(vis, trimesh.visual.ColorVisuals) and vis.kind is not None:
+        if vis.kind == "face":
+            m = m.copy()
+            m.unmerge_vertices()
+            v, f = np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32)
+            cols = np.repeat(np.asarray(vis.face_colors)[:, :3], 3, axis=0)
+            order = np.asarray(m.faces).reshape(-1)
+            colors = np.zeros((len(v), 3), np.uint8)
+            colors[order] = cols
+            return Part(v, f, colors=colors)
+        return Part(v, f, colors=np.asarray(vis.vertex_colors, dtype=np.uint8)[:, :3])
+    return Part(v, f)
+
+
+def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> SceneMesh:
+    """Load a mesh file (glb/gltf/obj/ply/...) as a z-up, metric SceneMesh.
+
+    ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise.
+    ``unit_scale`` multiplies coordinates into metres (e.g. 0.01 for centimetres).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "file not found", "Check the path, or generate a scene with `actloc scene generate`.")
+    if path.is_dir():
+        raise InputError(path, "is a folder, not a mesh file", f"Pass one file ending in {', '.join(MESH_SUFFIXES)}.")
+    if path.stat().st_size == 0:
+        raise InputError(path, "file is empty", "Re-export or re-download the mesh.")
+    if not np.isfinite(unit_scale) or unit_scale <= 0:
+        raise InputError("--unit-scale", f"must be a positive number, got {unit_scale}", "Use e.g. 1 for metres, 0.01 for centimetres.")
+    if up == "auto":
+        up = "y" if path.suffix.lower() in (".glb", ".gltf") else "z"
+    try:
+        transform = up_axis_to_z(up)
+    except ValueError as e:
+        raise InputError("--up", str(e), "Pass x, y, z (optionally with a leading '-') or auto.") from None
+    try:
+        loaded = trimesh.load(str(path), force="scene", process=False)
+    except Exception as e:  # trimesh raises many types for corrupt input
+        raise InputError(path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated.") from None
+    meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else []
+    meshes = [m for m in meshes if len(m.faces) > 0]
+    if not meshes:
+        raise InputError(path, "contains no triangles (a point cloud or empty scene)", "Pass a triangle mesh of the scene, not a point cloud.")
+    T = transform.copy()
+    T[:3, :3] *= unit_scale
+    parts = []
+    for m in meshes:
+        m = m.copy()
+        m.apply_transform(T)
+        parts.append(_part_from_trimesh(m))
+    scene = SceneMesh(parts, source=str(path))
+    ext = scene.bounds[1] - scene.bounds[0]
+    if not np.all(np.isfinite(ext)) or ext.max() <= 0:
+        raise InputError(path, "has degenerate geometry (zero or non-finite extent)", "Check the mesh in a viewer.")
+    return scene

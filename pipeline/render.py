@@ -1,0 +1,166 @@
+"""Offscreen rendering with moderngl on EGL: RGB uint8 and metric depth in OpenCV camera conventions.
+
+One GL context is created per Renderer and reused across frames; textures are mipmapped,
+colour is multisampled, depth is rendered in a single-sample pass so edges never blend depths.
+Shading is unlit (albedo only), like Habitat's textured-mesh renders: textureless walls stay textureless.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import Intrinsics, pose_from_view
+from .meshes import SceneMesh
+
+EGL_APT_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
+
+_VERT = """
+#version 330
+uniform mat3 R; uniform vec3 t; uniform vec4 K; uniform vec2 size; uniform vec2 nearfar;
+in vec3 in_pos; in vec2 in_uv; in vec3 in_color;
+out vec2 v_uv; out vec3 v_color; out float v_depth;
+void main() {
+    vec3 p = R * in_pos + t;                      // OpenCV camera frame
+    float n = nearfar.x, f = nearfar.y;
+    // pixel centre (u, v) = (fx x/z + cx, fy y/z + cy), NDC x = 2(u+0.5)/W - 1, y flipped (v down)
+    float cx = 2.0 * (K.x * p.x + (K.z + 0.5) * p.z) / size.x - p.z;
+    float cy = p.z - 2.0 * (K.y * p.y + (K.w + 0.5) * p.z) / size.y;
+    float cz = (f + n) / (f - n) * p.z - 2.0 * f * n / (f - n);
+    gl_Position = vec4(cx, cy, cz, p.z);
+    v_uv = in_uv; v_color = in_color; v_depth = p.z;
+}
+"""
+_FRAG_RGB = """
+#version 330
+uniform sampler2D tex; uniform bool use_tex;
+in vec2 v_uv; in vec3 v_color; in float v_depth;
+out vec4 color;
+void main() {
+    vec3 c = v_color;
+    if (use_tex) c *= texture(tex, v_uv).rgb;
+    color = vec4(c, 1.0);
+}
+"""
+_FRAG_DEPTH = """
+#version 330
+in vec2 v_uv; in vec3 v_color; in float v_depth;
+out float depth;
+void main() { depth = v_depth; }
+"""
+
+
+class EGLUnavailable(RuntimeError):
+    pass
+
+
+def create_context():
+    """A headless OpenGL 3.3 context on EGL (Mesa llvmpipe on CPU machines, the vendor driver on GPUs)."""
+    import moderngl
+
+    try:
+        return moderngl.create_standalone_context(backend="egl", require=330)
+    except Exception as e:
+        raise EGLUnavailable(
+            f"cannot create a headless OpenGL context on EGL ({e}). Install the EGL/Mesa packages: "
+            f"`apt-get install -y {EGL_APT_PACKAGES}` (make setup does this)."
+        ) from None
+
+
+@dataclass
+class _Draw:
+    vao_rgb: object
+    vao_depth: object
+    texture: object | None
+
+
+class Renderer:
+    """Renders one scene from many viewpoints with one context; use as a context manager or call release()."""
+
+    def __init__(self, scene: SceneMesh, intrinsics: Intrinsics = Intrinsics(), samples: int = 4, anisotropy: float = 1.0, near: float = 0.02, far: float = 100.0):
+        """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU."""
+        import moderngl
+
+        self.K, self.near, self.far = intrinsics, near, far
+        self.ctx = create_context()
+        ctx = self.ctx
+        self.samples = min(samples, ctx.max_samples)
+        self.prog_rgb = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG_RGB)
+        self.prog_depth = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG_DEPTH)
+        self._buffers: list = []
+        self.draws: list[_Draw] = []
+        for part in scene.parts:
+            n = len(part.vertices)
+            uv = part.uv if part.uv is not None else np.zeros((n, 2), np.float32)
+            col = (part.colors.astype(np.float32) / 255.0) if part.colors is not None else np.tile(np.asarray(part.base_color, np.float32), (n, 1))
+            data = np.hstack([part.vertices.astype(np.float32), uv.astype(np.float32), col.astype(np.float32)])
+            vbo = ctx.buffer(np.ascontiguousarray(data, dtype="f4").tobytes())
+            ibo = ctx.buffer(np.ascontiguousarray(part.faces, dtype="u4").tobytes())
+            self._buffers += [vbo, ibo]
+            fmt = [(vbo, "3f 2f 3f", "in_pos", "in_uv", "in_color")]
+            vao_rgb = ctx.vertex_array(self.prog_rgb, fmt, index_buffer=ibo, index_element_size=4)
+            vao_depth = ctx.vertex_array(self.prog_depth, [(vbo, "3f 8x 12x", "in_pos")], index_buffer=ibo, index_element_size=4)
+            tex = None
+            if part.texture is not None and part.uv is not None:
+                img = np.ascontiguousarray(part.texture[::-1])  # GL rows start at the bottom; uv v is up
+                tex = ctx.texture((img.shape[1], img.shape[0]), 3, img.tobytes())
+                tex.build_mipmaps()
+                tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+                tex.anisotropy = anisotropy
+            self.draws.append(_Draw(vao_rgb, vao_depth, tex))
+        W, H = intrinsics.width, intrinsics.height
+        self.fbo_ms = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, samples=self.samples)], depth_attachment=ctx.depth_renderbuffer((W, H), samples=self.samples))
+        self.fbo_rgb = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4)])
+        self.fbo_depth = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer((W, H)))
+        for prog in (self.prog_rgb, self.prog_depth):
+            prog["K"].value = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+            prog["size"].value = (float(W), float(H))
+            prog["nearfar"].value = (near, far)
+
+    def _set_pose(self, R: np.ndarray, t: np.ndarray) -> None:
+        for prog in (self.prog_rgb, self.prog_depth):
+            prog["R"].write(np.asarray(R, dtype="f4").T.tobytes())  # GLSL mat3 is column-major
+            prog["t"].value = tuple(float(x) for x in t)
+
+    def render(self, R: np.ndarray, t: np.ndarray, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """RGB (H, W, 3) uint8 and, if asked, metric depth along the optical axis (H, W) float32, inf where empty."""
+        import moderngl
+
+        ctx = self.ctx
+        W, H = self.K.width, self.K.height
+        self._set_pose(R, t)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        self.fbo_ms.use()
+        self.fbo_ms.clear(0.0, 0.0, 0.0, 1.0)
+        for d in self.draws:
+            self.prog_rgb["use_tex"].value = d.texture is not None
+            if d.texture is not None:
+                d.texture.use(0)
+                self.prog_rgb["tex"].value = 0
+            d.vao_rgb.render(moderngl.TRIANGLES)
+        ctx.copy_framebuffer(self.fbo_rgb, self.fbo_ms)
+        rgb = np.frombuffer(self.fbo_rgb.read(components=3, alignment=1), np.uint8).reshape(H, W, 3)[::-1].copy()
+        dep = None
+        if depth:
+            self.fbo_depth.use()
+            self.fbo_depth.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            for d in self.draws:
+                d.vao_depth.render(moderngl.TRIANGLES)
+            dep = np.frombuffer(self.fbo_depth.read(components=1, dtype="f4", alignment=1), np.float32).reshape(H, W)[::-1].copy()
+            dep[dep <= 0] = np.inf
+        return rgb, dep
+
+    def render_view(self, position, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0, depth: bool = False):
+        R, t = pose_from_view(position, yaw_deg, pitch_deg, roll_deg)
+        return self.render(R, t, depth=depth)
+
+    def release(self) -> None:
+        self.ctx.release()
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

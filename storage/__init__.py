@@ -1,0 +1,1 @@
+"""Dataset root: scene shards, immutable versions, verification, readers (the pipeline -> model contract)."""
