@@ -1,0 +1,67 @@
+"""Shared fixtures: small real scenes written to disk (procedural GLB and hand-built meshes)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.geometry import up_axis_to_z
+from pipeline.scenegen import SceneConfig
+from pipeline.scenegen import main as generate_scene
+
+
+def box_room(size=(6.0, 6.0, 3.0), thickness=0.1) -> trimesh.Trimesh:
+    """A closed room (floor, ceiling, 4 walls) as outward-facing boxes, z-up, floor top at z=0."""
+    sx, sy, sz = size
+    t = thickness
+    parts = [
+        trimesh.creation.box(extents=(sx + 2 * t, sy + 2 * t, t), transform=trimesh.transformations.translation_matrix((0, 0, -t / 2))),
+        trimesh.creation.box(extents=(sx + 2 * t, sy + 2 * t, t), transform=trimesh.transformations.translation_matrix((0, 0, sz + t / 2))),
+        trimesh.creation.box(extents=(t, sy, sz), transform=trimesh.transformations.translation_matrix((sx / 2 + t / 2, 0, sz / 2))),
+        trimesh.creation.box(extents=(t, sy, sz), transform=trimesh.transformations.translation_matrix((-sx / 2 - t / 2, 0, sz / 2))),
+        trimesh.creation.box(extents=(sx, t, sz), transform=trimesh.transformations.translation_matrix((0, sy / 2 + t / 2, sz / 2))),
+        trimesh.creation.box(extents=(sx, t, sz), transform=trimesh.transformations.translation_matrix((0, -sy / 2 - t / 2, sz / 2))),
+    ]
+    return trimesh.util.concatenate(parts)
+
+
+def colored(mesh: trimesh.Trimesh, rgb) -> trimesh.Trimesh:
+    mesh = mesh.copy()
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile([*rgb, 255], (len(mesh.vertices), 1)).astype(np.uint8))
+    return mesh
+
+
+def marker(center, size=0.3) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=(size, size, size), transform=trimesh.transformations.translation_matrix(center))
+
+
+def export_z_up(mesh_or_scene, path: Path) -> Path:
+    """Write a z-up mesh; glTF files get converted to y-up as the format requires."""
+    obj = mesh_or_scene.copy()
+    if path.suffix in (".glb", ".gltf"):
+        obj.apply_transform(np.linalg.inv(up_axis_to_z("y")))
+    data = obj.export(file_type=path.suffix[1:])
+    path.write_bytes(data.encode() if isinstance(data, str) else data)
+    return path
+
+
+@pytest.fixture(scope="session")
+def procedural_scene(tmp_path_factory) -> Path:
+    """A default-size procedural scene (4 rooms), generated once per session."""
+    out = tmp_path_factory.mktemp("scene") / "scene.glb"
+    generate_scene(SceneConfig(seed=0), out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def marker_room(tmp_path_factory) -> Path:
+    """A grey 6x6x3 m room with a red cube on +x, a green cube on +y and a blue cube above +x, eye height 1.5 m."""
+    room = colored(box_room(), (128, 128, 128))
+    red = colored(marker((2.5, 0, 1.5)), (255, 0, 0))
+    green = colored(marker((0, 2.5, 1.5)), (0, 255, 0))
+    blue = colored(marker((2.5, 0, 2.5)), (0, 0, 255))
+    scene = trimesh.Scene([room, red, green, blue])
+    return export_z_up(scene, tmp_path_factory.mktemp("marker") / "room.glb")

@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from pipeline.geometry import (
+    Grid,
+    Intrinsics,
+    camera_center,
+    pose_from_view,
+    quat_from_rotation,
+    rotation_error_deg,
+    rotation_from_quat,
+    threshold_key,
+    up_axis_to_z,
+    world_from_cam_rotation,
+)
+
+
+def test_yaw_zero_looks_along_x_opencv_axes():
+    R = world_from_cam_rotation(0, 0)
+    np.testing.assert_allclose(R[:, 2], [1, 0, 0], atol=1e-12)  # forward
+    np.testing.assert_allclose(R[:, 0], [0, -1, 0], atol=1e-12)  # right
+    np.testing.assert_allclose(R[:, 1], [0, 0, -1], atol=1e-12)  # down
+    assert np.isclose(np.linalg.det(R), 1)
+
+
+@pytest.mark.parametrize("yaw,pitch,forward", [(90, 0, (0, 1, 0)), (-90, 0, (0, -1, 0)), (180, 0, (-1, 0, 0)), (0, 90, (0, 0, 1)), (0, -30, (np.cos(np.pi / 6), 0, -0.5))])
+def test_yaw_counter_clockwise_pitch_up(yaw, pitch, forward):
+    np.testing.assert_allclose(world_from_cam_rotation(yaw, pitch)[:, 2], forward, atol=1e-12)
+
+
+def test_roll_turns_about_the_optical_axis():
+    R0, R90 = world_from_cam_rotation(30, 10), world_from_cam_rotation(30, 10, 90)
+    np.testing.assert_allclose(R0[:, 2], R90[:, 2], atol=1e-12)
+    assert rotation_error_deg(R0.T, R90.T) == pytest.approx(90)
+
+
+def test_cam_from_world_and_centre():
+    C = np.array([1.0, -2.0, 1.5])
+    R, t = pose_from_view(C, 40, -10)
+    np.testing.assert_allclose(camera_center(R, t), C, atol=1e-12)
+    p = C + 2.0 * world_from_cam_rotation(40, -10)[:, 2]  # two metres ahead
+    np.testing.assert_allclose(R @ p + t, [0, 0, 2], atol=1e-12)
+
+
+def test_quaternion_wxyz_roundtrip():
+    R, _ = pose_from_view([0, 0, 0], 123, 17, 5)
+    q = quat_from_rotation(R)
+    assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
+    np.testing.assert_allclose(rotation_from_quat(q), R, atol=1e-12)
+    np.testing.assert_allclose(quat_from_rotation(np.eye(3)), [1, 0, 0, 0])
+
+
+def test_locmap_grid_convention():
+    g = Grid()
+    np.testing.assert_allclose(g.pitches(), [60, 40, 20, 0, -20, -40])
+    assert g.yaws()[0] == -180 and g.yaws()[9] == 0 and len(g.yaws()) == 18
+    fine = Grid(24, 72)
+    assert fine.pitches()[0] == 60 and fine.pitch_step_deg == 5 and fine.yaw_step_deg == 5
+    assert len(g.cells()) == 108 and g.cells()[9] == (0, 9, 0.0, 60.0)
+
+
+def test_default_intrinsics_are_the_benchmark_camera():
+    K = Intrinsics()
+    assert (K.width, K.height, K.fx, K.cx) == (320, 320, 277.13, 159.5)
+    assert Intrinsics.from_fov(320, 320, 60).fx == pytest.approx(277.13, abs=0.01)
+    assert K.colmap_params()[2] == 160.0  # COLMAP puts pixel centres at +0.5
+
+
+def test_up_axis_conversion():
+    np.testing.assert_allclose(up_axis_to_z("y")[:3, :3] @ [0, 1, 0], [0, 0, 1])
+    np.testing.assert_allclose(up_axis_to_z("-y")[:3, :3] @ [0, -1, 0], [0, 0, 1])
+    for up in ("x", "y", "z", "-x", "-y", "-z"):
+        assert np.isclose(np.linalg.det(up_axis_to_z(up)[:3, :3]), 1)
+    with pytest.raises(ValueError):
+        up_axis_to_z("w")
+
+
+def test_threshold_keys():
+    assert threshold_key(0.25, 2) == "0.25m/2deg" and threshold_key(5, 10) == "5m/10deg"

@@ -1,0 +1,81 @@
+"""User meshes: formats, up axis and units, and an error that names the file for every bad input."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.errors import InputError
+from pipeline.freespace import MAPPING, FreeSpace
+from pipeline.meshes import load_scene
+
+from .conftest import box_room, colored, export_z_up
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(InputError, match="not found") as e:
+        load_scene(tmp_path / "nope.glb")
+    assert "nope.glb" in str(e.value)
+
+
+def test_empty_file(tmp_path):
+    p = tmp_path / "empty.obj"
+    p.write_bytes(b"")
+    with pytest.raises(InputError, match="empty") as e:
+        load_scene(p)
+    assert str(p) in str(e.value)
+
+
+def test_unreadable_file(tmp_path):
+    p = tmp_path / "garbage.glb"
+    p.write_bytes(b"glTF\x02\x00\x00\x00" + bytes(range(256)) * 4)
+    with pytest.raises(InputError, match="cannot be read") as e:
+        load_scene(p)
+    assert "garbage.glb" in str(e.value) and "valid" in e.value.fix
+
+
+def test_point_cloud_has_no_faces(tmp_path):
+    p = tmp_path / "cloud.ply"
+    p.write_bytes(trimesh.PointCloud(np.random.default_rng(0).random((100, 3))).export(file_type="ply"))
+    with pytest.raises(InputError, match="no triangles") as e:
+        load_scene(p)
+    assert "cloud.ply" in str(e.value)
+
+
+def test_folder_and_bad_options(tmp_path):
+    with pytest.raises(InputError, match="folder"):
+        load_scene(tmp_path)
+    p = export_z_up(box_room(), tmp_path / "room.ply")
+    with pytest.raises(InputError, match="up"):
+        load_scene(p, up="w")
+    with pytest.raises(InputError, match="unit-scale"):
+        load_scene(p, unit_scale=0)
+
+
+def test_no_free_space_names_the_file(tmp_path):
+    p = export_z_up(trimesh.creation.box(extents=(1, 1, 1)), tmp_path / "solid.obj")
+    with pytest.raises(InputError, match="no free space") as e:
+        FreeSpace(load_scene(p)).sample(10, MAPPING)
+    assert "solid.obj" in str(e.value) and "--up" in str(e.value)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_formats_vertex_coloured_and_plain(tmp_path, suffix):
+    room = colored(box_room(), (10, 200, 30))
+    p = export_z_up(room, tmp_path / f"room{suffix}")
+    scene = load_scene(p)
+    np.testing.assert_allclose(scene.bounds, room.bounds, atol=1e-5)
+    part = scene.parts[0]
+    if part.colors is not None:
+        assert tuple(part.colors[0]) == (10, 200, 30)
+    plain = export_z_up(box_room(), tmp_path / f"plain{suffix}")
+    assert load_scene(plain).num_triangles == len(box_room().faces)
+
+
+def test_units_and_y_up(tmp_path):
+    room_cm = box_room()
+    room_cm.apply_scale(100.0)
+    p = export_z_up(room_cm, tmp_path / "cm.glb")  # written y-up, in centimetres
+    scene = load_scene(p, unit_scale=0.01)
+    np.testing.assert_allclose(scene.bounds, box_room().bounds, atol=1e-4)
+    # the same file read with an explicit up axis agrees with auto
+    np.testing.assert_allclose(load_scene(p, up="y", unit_scale=0.01).bounds, scene.bounds)
