@@ -94,7 +94,7 @@ def plaster(rng: np.random.Generator, h: int, w: int, ppm: float = 160) -> np.nd
     base = rng.uniform(150, 235, 3)
     n = value_noise(rng, (h, w), _octaves(h, w, ppm, (1.0, 0.4, 0.15, 0.06, 0.025)))
     img = _tint(n, base * 0.78, base * 1.08).astype(np.float32)
-    for _ in range(int(rng.integers(12, 25) * h * w / ppm**2)):
+    for _ in range(int(rng.integers(40, 80) * h * w / ppm**2)):
         c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         cv2.circle(img, c, int(rng.integers(2, 7)), (base * rng.uniform(0.55, 0.85)).tolist(), -1, cv2.LINE_AA)
     return img.clip(0, 255).astype(np.uint8)
