@@ -62,22 +62,31 @@ def cmd_render(args) -> int:
 
 
 def cmd_map_build(args) -> int:
+    import pycolmap
+
     from pipeline.capture import CaptureConfig
     from pipeline.freespace import MAPPING
     from pipeline.mapping import MapConfig, main
     from pipeline.sfm import SfMConfig
 
-    import pycolmap
-
     pycolmap.logging.minloglevel = 1 if args.verbose else 2
     fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
-    cfg = MapConfig(up=args.up, unit_scale=args.unit_scale, capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs), sfm=SfMConfig(pairing=args.pairing, seed=args.seed))
+    cfg = MapConfig(
+        up=args.up,
+        unit_scale=args.unit_scale,
+        capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs),
+        sfm=SfMConfig(pairing=args.pairing, seed=args.seed),
+    )
     t0 = time.perf_counter()
     s = main(args.scene, args.out, cfg, progress=_progress("render"))
     d = asdict(s)
     d["seconds"] = round(time.perf_counter() - t0, 2)
     d["map"] = str(args.out)
-    _emit(args, d, f"map {args.out}: {s.registered}/{s.images} registered, {s.landmarks} landmarks, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s")
+    _emit(
+        args,
+        d,
+        f"map {args.out}: {s.registered}/{s.images} registered, {s.landmarks} landmarks, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s",
+    )
     return 0
 
 
@@ -131,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import InputError, StageFailed
 
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("pipeline").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     try:
         return args.fn(args)
     except InputError as e:

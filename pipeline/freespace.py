@@ -82,9 +82,9 @@ class FreeSpace:
 
     def _inside(self, pts: np.ndarray, cfg: FreeSpaceConfig) -> np.ndarray:
         dirs = _sphere_directions(cfg.rays)
-        O = np.repeat(pts, len(dirs), axis=0)
+        origins = np.repeat(pts, len(dirs), axis=0)
         D = np.tile(dirs, (len(pts), 1))
-        dist, face = self._first_hits(O, D)
+        dist, face = self._first_hits(origins, D)
         hit = np.isfinite(dist)
         front = np.zeros_like(hit)
         front[hit] = np.einsum("ij,ij->i", self.normals[face[hit]], D[hit]) < 0
@@ -126,7 +126,6 @@ class FreeSpace:
         lo, hi = self.mesh.bounds
         floor = self.floor_level()
         tree = self._surface_tree(cfg.clearance / 4)
-        accepted: list[np.ndarray] = []
         kept = np.zeros((0, 3))
         for _ in range(cfg.max_batches):
             if len(kept) >= n:
@@ -148,14 +147,12 @@ class FreeSpace:
                 if cfg.min_spacing > 0 and len(kept) and np.min(np.linalg.norm(kept - p, axis=1)) < cfg.min_spacing:
                     continue
                 kept = np.vstack([kept, p])
-            accepted = [kept]
         if len(kept) == 0:
             raise InputError(
                 self.scene.source or "scene",
                 f"has no free space (no point {cfg.clearance} m clear of all geometry, {cfg.height[0]}-{cfg.height[1]} m above a floor, with a ceiling above)",
                 "Check the up axis (--up) and units (--unit-scale), or lower the clearance.",
             )
-        del accepted
         return kept
 
 

@@ -114,7 +114,9 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as e:  # trimesh raises many types for corrupt input
-        raise InputError(path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated.") from None
+        raise InputError(
+            path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated."
+        ) from None
     meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else []
     meshes = [m for m in meshes if len(m.faces) > 0]
     if not meshes:

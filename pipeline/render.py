@@ -78,7 +78,9 @@ class _Draw:
 class Renderer:
     """Renders one scene from many viewpoints with one context; use as a context manager or call release()."""
 
-    def __init__(self, scene: SceneMesh, intrinsics: Intrinsics = Intrinsics(), samples: int = 4, anisotropy: float = 1.0, near: float = 0.02, far: float = 100.0):
+    def __init__(
+        self, scene: SceneMesh, intrinsics: Intrinsics = Intrinsics(), samples: int = 4, anisotropy: float = 1.0, near: float = 0.02, far: float = 100.0
+    ):
         """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU."""
         import moderngl
 
@@ -110,7 +112,9 @@ class Renderer:
                 tex.anisotropy = anisotropy
             self.draws.append(_Draw(vao_rgb, vao_depth, tex))
         W, H = intrinsics.width, intrinsics.height
-        self.fbo_ms = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4, samples=self.samples)], depth_attachment=ctx.depth_renderbuffer((W, H), samples=self.samples))
+        self.fbo_ms = ctx.framebuffer(
+            color_attachments=[ctx.renderbuffer((W, H), 4, samples=self.samples)], depth_attachment=ctx.depth_renderbuffer((W, H), samples=self.samples)
+        )
         self.fbo_rgb = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4)])
         self.fbo_depth = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer((W, H)))
         for prog in (self.prog_rgb, self.prog_depth):

@@ -136,7 +136,7 @@ def _shelf(b: _Builder, rng, R, o, w, d, h):
     levels = np.linspace(0.05, h - 0.03, int(rng.integers(3, 6)))
     for z in levels:
         b.box(wood, (-w / 2, 0, z), (w / 2, d, z + 0.025), R, o)
-    for k, (z0, z1) in enumerate(zip(levels[:-1], levels[1:])):
+    for z0, z1 in zip(levels[:-1], levels[1:], strict=True):
         if rng.random() < 0.85:
             mat = b.material(f"books_{len(b.chunks)}", textures.book_spines(rng), tile_m=1.0)
             fill = rng.uniform(0.5, 0.95) * (w - 0.06)

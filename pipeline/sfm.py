@@ -12,6 +12,7 @@ Outputs in the map folder (the contract with later stages):
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -23,6 +24,8 @@ import pycolmap
 from .capture import CapturedImage
 from .errors import StageFailed
 from .geometry import Intrinsics, camera_center, quat_from_rotation, rotation_from_quat
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -134,7 +137,15 @@ def extract(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cf
     opts.num_threads = cfg.num_threads
     opts.sift.max_num_features = cfg.max_features
     opts.sift.peak_threshold = cfg.peak_threshold
-    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=_camera_options(K), extraction_options=opts, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        database,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=_camera_options(K),
+        extraction_options=opts,
+        device=pycolmap.Device.cpu,
+    )
 
 
 def match(database: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig, covis: tuple[np.ndarray, int, Intrinsics] | None = None) -> int:
@@ -245,7 +256,9 @@ def camera_arrays(rec: pycolmap.Reconstruction, views: list[CapturedImage]) -> d
     }
 
 
-def build_map(image_dir: Path, views: list[CapturedImage], K: Intrinsics, out: Path, cfg: SfMConfig = SfMConfig(), depths: tuple[np.ndarray, int] | None = None) -> SfMSummary:
+def build_map(
+    image_dir: Path, views: list[CapturedImage], K: Intrinsics, out: Path, cfg: SfMConfig = SfMConfig(), depths: tuple[np.ndarray, int] | None = None
+) -> SfMSummary:
     """Run the whole SfM stage into ``out``; writes summary.json even when a quality gate fails (then raises StageFailed)."""
     out = Path(out)
     work = out / "sfm_work"
@@ -256,12 +269,16 @@ def build_map(image_dir: Path, views: list[CapturedImage], K: Intrinsics, out: P
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     names = [v.name for v in views]
+    log.info("SIFT extraction: %d images", len(names))
     extract(database, image_dir, names, K, cfg)
     times["extract"] = time.perf_counter() - t0
+    log.info("matching (%s pairing)", cfg.pairing)
     n_pairs = match(database, work, views, cfg, None if depths is None else (*depths, K))
     times["match"] = time.perf_counter() - t0 - sum(times.values())
+    log.info("incremental mapping over %d pairs", n_pairs)
     rec, n_models = reconstruct(database, image_dir, work, cfg)
     times["map"] = time.perf_counter() - t0 - sum(times.values())
+    log.info("aligning %d registered images to the ground truth", rec.num_reg_images())
     residual = align_to_ground_truth(rec, views)
     (out / "colmap").mkdir(exist_ok=True)
     rec.write(out / "colmap")
@@ -302,5 +319,5 @@ def load_cameras(map_dir: Path) -> dict[str, np.ndarray]:
     """Registered map cameras; adds 'center' (world) computed from the stored cam_from_world."""
     with np.load(Path(map_dir) / "cameras.npz") as z:
         d = {k: z[k] for k in z.files}
-    d["center"] = np.array([camera_center(rotation_from_quat(q), t) for q, t in zip(d["qvec"], d["tvec"])]).reshape(-1, 3)
+    d["center"] = np.array([camera_center(rotation_from_quat(q), t) for q, t in zip(d["qvec"], d["tvec"], strict=True)]).reshape(-1, 3)
     return d

@@ -158,7 +158,16 @@ def poster(rng: np.random.Generator, size: int = 384) -> np.ndarray:
     for _ in range(rng.integers(2, 5)):
         col = tuple(int(c) for c in rng.integers(0, 255, 3))
         org = (int(rng.integers(0, size // 2)), int(rng.integers(20, size)))
-        cv2.putText(img, _random_text(rng, int(rng.integers(3, 8))), org, cv2.FONT_HERSHEY_SIMPLEX, float(rng.uniform(0.6, 1.6)), col, int(rng.integers(1, 4)), cv2.LINE_AA)
+        cv2.putText(
+            img,
+            _random_text(rng, int(rng.integers(3, 8))),
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            float(rng.uniform(0.6, 1.6)),
+            col,
+            int(rng.integers(1, 4)),
+            cv2.LINE_AA,
+        )
     return img
 
 
@@ -196,4 +205,3 @@ def rug(rng: np.random.Generator, size: int = 256) -> np.ndarray:
     col = tuple(int(c) for c in rng.integers(0, 255, 3))
     cv2.rectangle(img, (b, b), (size - b, size - b), col, b // 2)
     return img
-

@@ -23,7 +23,9 @@ def test_yaw_zero_looks_along_x_opencv_axes():
     assert np.isclose(np.linalg.det(R), 1)
 
 
-@pytest.mark.parametrize("yaw,pitch,forward", [(90, 0, (0, 1, 0)), (-90, 0, (0, -1, 0)), (180, 0, (-1, 0, 0)), (0, 90, (0, 0, 1)), (0, -30, (np.cos(np.pi / 6), 0, -0.5))])
+@pytest.mark.parametrize(
+    "yaw,pitch,forward", [(90, 0, (0, 1, 0)), (-90, 0, (0, -1, 0)), (180, 0, (-1, 0, 0)), (0, 90, (0, 0, 1)), (0, -30, (np.cos(np.pi / 6), 0, -0.5))]
+)
 def test_yaw_counter_clockwise_pitch_up(yaw, pitch, forward):
     np.testing.assert_allclose(world_from_cam_rotation(yaw, pitch)[:, 2], forward, atol=1e-12)
 

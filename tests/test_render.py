@@ -93,7 +93,14 @@ def test_textures_are_not_mirrored(tmp_path):
     tex[:32, :32] = (255, 0, 0)
     v = np.array([[2, 0.5, 1.0], [2, -0.5, 1.0], [2, -0.5, 2.0], [2, 0.5, 2.0]])  # bottom-left, bottom-right, top-right, top-left as seen
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
-    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], visual=trimesh.visual.TextureVisuals(uv=uv, material=trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(tex), baseColorFactor=[255, 255, 255, 255])), process=False)
+    mesh = trimesh.Trimesh(
+        v,
+        [[0, 1, 2], [0, 2, 3]],
+        visual=trimesh.visual.TextureVisuals(
+            uv=uv, material=trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(tex), baseColorFactor=[255, 255, 255, 255])
+        ),
+        process=False,
+    )
     path = export_z_up(trimesh.Scene(mesh), tmp_path / "quad.glb")
     with Renderer(load_scene(path)) as r:
         rgb, _ = r.render_view([0, 0, 1.5], 0, 0)

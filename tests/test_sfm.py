@@ -18,8 +18,6 @@ from pipeline.mapping import MapConfig
 from pipeline.mapping import main as build_map
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
-from pipeline.scenegen import SceneConfig
-from pipeline.scenegen import main as generate_scene
 from pipeline.sfm import SfMConfig, covisibility_pairs, load_cameras, load_landmarks, spatial_pairs
 
 from .conftest import box_room, colored, export_z_up
@@ -33,9 +31,16 @@ def small_map(tmp_path_factory):
     """Two rooms, 14 mapping points (140 images), built through the CLI exactly as a user would."""
     d = tmp_path_factory.mktemp("map")
     scene = d / "scene.glb"
-    out = subprocess.run([*ACTLOC, "scene", "generate", "--seed", "11", "--rooms", "2", "--out", str(scene), "--json"], capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run(
+        [*ACTLOC, "scene", "generate", "--seed", "11", "--rooms", "2", "--out", str(scene), "--json"], capture_output=True, text=True, cwd=ROOT
+    )
     assert out.returncode == 0, out.stderr
-    res = subprocess.run([*ACTLOC, "map", "build", "--scene", str(scene), "--out", str(d / "map"), "--points", "14", "--seed", "0", "--json"], capture_output=True, text=True, cwd=ROOT)
+    res = subprocess.run(
+        [*ACTLOC, "map", "build", "--scene", str(scene), "--out", str(d / "map"), "--points", "14", "--seed", "0", "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return d / "map", json.loads(res.stdout.strip().splitlines()[-1])
 

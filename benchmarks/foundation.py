@@ -1,0 +1,89 @@
+"""Foundation figures, measured side by side in one run: render ms/frame, SIFT ms/image, SfM s per 100 images.
+
+    .venv/bin/python benchmarks/foundation.py [--points 10] [--frames 50]
+
+The machine is shared and noisy: read the ratios, not the absolute numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from pipeline.capture import CaptureConfig, capture, load_depths
+from pipeline.freespace import WAYPOINTS, FreeSpace
+from pipeline.geometry import Intrinsics
+from pipeline.meshes import load_scene
+from pipeline.render import Renderer
+from pipeline.scenegen import SceneConfig
+from pipeline.scenegen import main as generate_scene
+from pipeline.sfm import SfMConfig, build_map
+
+
+def _time_frames(scene, K, views, depth: bool) -> tuple[float, list[np.ndarray]]:
+    with Renderer(scene, K) as r:
+        r.render_view(*views[0], depth=depth)  # warm-up (shader compile, texture upload)
+        t = time.perf_counter()
+        imgs = [r.render_view(*v, depth=depth)[0] for v in views]
+        return (time.perf_counter() - t) / len(views) * 1e3, imgs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=10, help="mapping points for the SfM figure (10 images each)")
+    ap.add_argument("--frames", type=int, default=50)
+    a = ap.parse_args()
+    pycolmap.logging.minloglevel = 2
+    rows: list[tuple[str, float, str]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        generate_scene(SceneConfig(seed=0), tmp / "scene.glb")
+        scene = load_scene(tmp / "scene.glb")
+        pts = FreeSpace(scene).sample(a.frames, WAYPOINTS, seed=0)
+        rng = np.random.default_rng(0)
+        views = [(p, float(rng.uniform(-180, 180)), float(rng.uniform(-40, 60))) for p in pts]
+        base = None
+        imgs = {}
+        for name, K in (("320x320", Intrinsics()), ("640x480", Intrinsics.from_fov(640, 480, 60))):
+            for depth in (False, True):
+                ms, frames = _time_frames(scene, K, views, depth)
+                base = base or ms
+                rows.append((f"render {name}{' +depth' if depth else ''} (ms/frame)", ms, f"{ms / base:.2f}x"))
+                imgs.setdefault(name, frames)
+        sift = pycolmap.Sift(pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
+        sift_base = None
+        for name, frames in imgs.items():
+            gray = [np.ascontiguousarray(f.mean(-1).astype(np.float32) / 255) for f in frames]
+            sift.extract(gray[0])
+            t = time.perf_counter()
+            n = [len(sift.extract(g)[0]) for g in gray]
+            ms = (time.perf_counter() - t) / len(gray) * 1e3
+            sift_base = sift_base or ms
+            rows.append((f"SIFT {name} (ms/image, {np.mean(n):.0f} kp)", ms, f"{ms / sift_base:.2f}x"))
+        render_ms = rows[0][1]
+        rows.append(("SIFT / render at 320x320", rows[4][1] / render_ms, "ratio"))
+
+        cap = tmp / "map" / "capture"
+        cfg = CaptureConfig(points=a.points)
+        t = time.perf_counter()
+        views_cap = capture(scene, cap, cfg)
+        cap_s = time.perf_counter() - t
+        s = build_map(cap / "images", views_cap, cfg.intrinsics, tmp / "map", SfMConfig(), depths=load_depths(cap))
+        per100 = 100.0 / s.images
+        rows.append((f"capture (s/100 images, {s.images} images)", cap_s * per100, ""))
+        for k, v in (s.stage_seconds or {}).items():
+            rows.append((f"SfM {k} (s/100 images)", v * per100, f"{v / s.seconds:.0%} of SfM"))
+        rows.append((f"SfM total (s/100 images; {s.registered}/{s.images} reg, {s.align_median_m * 100:.1f} cm)", s.seconds * per100, ""))
+    w = max(len(r[0]) for r in rows)
+    print(f"{'figure':<{w}}  {'value':>9}  relative")
+    for name, v, rel in rows:
+        print(f"{name:<{w}}  {v:9.2f}  {rel}")
+
+
+if __name__ == "__main__":
+    main()
