@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ def _time_frames(scene, K, views, depth: bool) -> tuple[float, list[np.ndarray]]
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--points", type=int, default=10, help="mapping points for the SfM figure (10 images each)")
+    ap.add_argument("--points", type=int, default=14, help="mapping points for the SfM figure (10 images each, 2-room scene)")
     ap.add_argument("--frames", type=int, default=50)
     a = ap.parse_args()
     pycolmap.logging.minloglevel = 2
@@ -55,7 +56,12 @@ def main() -> None:
                 base = base or ms
                 rows.append((f"render {name}{' +depth' if depth else ''} (ms/frame)", ms, f"{ms / base:.2f}x"))
                 imgs.setdefault(name, frames)
-        sift = pycolmap.Sift(pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
+        with warnings.catch_warnings():  # Sift returns numpy arrays directly; its successor returns Python lists
+            warnings.simplefilter("ignore", DeprecationWarning)
+            opts = pycolmap.FeatureExtractionOptions()
+            opts.sift.peak_threshold = SfMConfig().peak_threshold  # as the map is built
+            opts.sift.max_num_features = SfMConfig().max_features
+            sift = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
         sift_base = None
         for name, frames in imgs.items():
             gray = [np.ascontiguousarray(f.mean(-1).astype(np.float32) / 255) for f in frames]
@@ -68,10 +74,11 @@ def main() -> None:
         render_ms = rows[0][1]
         rows.append(("SIFT / render at 320x320", rows[4][1] / render_ms, "ratio"))
 
+        generate_scene(SceneConfig(seed=11, rooms=2), tmp / "small.glb")  # the scene of the SfM test
         cap = tmp / "map" / "capture"
         cfg = CaptureConfig(points=a.points)
         t = time.perf_counter()
-        views_cap = capture(scene, cap, cfg)
+        views_cap = capture(load_scene(tmp / "small.glb"), cap, cfg)
         cap_s = time.perf_counter() - t
         s = build_map(cap / "images", views_cap, cfg.intrinsics, tmp / "map", SfMConfig(), depths=load_depths(cap))
         per100 = 100.0 / s.images
