@@ -90,6 +90,49 @@ def cmd_map_build(args) -> int:
     return 0
 
 
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,30,60, got {text!r}") from None
+
+
+def cmd_label(args) -> int:
+    from tqdm import tqdm
+
+    from pipeline.geometry import Grid
+    from pipeline.labels import LabelConfig, main
+
+    rows, cols = args.grid
+    cfg = LabelConfig(
+        waypoints=args.waypoints,
+        seed=args.seed,
+        grid=Grid(rows, cols),
+        rolls=tuple(args.rolls),
+        sparsity=args.sparsity,
+        workers=args.workers,
+        up=args.up,
+        unit_scale=args.unit_scale,
+    )
+    s = main(args.scene, args.map, args.out, cfg, progress=lambda it, n: tqdm(it, total=n, desc="label", unit="chunk", file=sys.stderr, disable=None))
+    key = "0.25m/2deg"
+    _emit(
+        args,
+        s,
+        f"labels {args.out}: {s['waypoints']} waypoints, {s['viewpoints']} viewpoints, success {s['success_rate'][key]:.1%} at {key}, "
+        f"upper bound {s['upper_bound'][key]:.1%}, mixed {s['mixed_waypoints_fraction']:.1%}, {s['seconds_per_waypoint']} s/waypoint",
+    )
+    return 0
+
+
+def cmd_map_sparsify(args) -> int:
+    from pipeline.sparsify import main
+
+    s = main(args.map, args.level, args.out, seed=args.seed)
+    _emit(args, {**s, "map": str(args.out)}, f"map {args.out}: {s['registered']}/{s['source_registered']} cameras kept, {s['landmarks']} landmarks")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
     ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
@@ -133,6 +176,27 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--clearance", type=float, default=None, help="metres from geometry for mapping points (default 0.5)")
     common(b)
     b.set_defaults(fn=cmd_map_build)
+
+    sp = m.add_parser("sparsify", help="remove a share of the mapping cameras and the landmarks they alone supported")
+    sp.add_argument("--map", type=Path, required=True)
+    sp.add_argument("--level", type=int, required=True, help="percent of mapping cameras to remove")
+    sp.add_argument("--out", type=Path, required=True)
+    sp.add_argument("--seed", type=int, default=0)
+    common(sp, scene=False)
+    sp.set_defaults(fn=cmd_map_sparsify)
+
+    lb = sub.add_parser("label", help="localize every LocMap viewpoint at sampled waypoints against a map")
+    lb.add_argument("--scene", type=Path, required=True)
+    lb.add_argument("--map", type=Path, required=True)
+    lb.add_argument("--out", type=Path, required=True)
+    lb.add_argument("--waypoints", type=int, default=40)
+    lb.add_argument("--seed", type=int, default=0)
+    lb.add_argument("--sparsity", type=_int_list, default=(0,), help="comma-separated sparsity levels in percent, e.g. 0,30,60")
+    lb.add_argument("--grid", type=int, nargs=2, default=(6, 18), metavar=("ROWS", "COLS"), help="LocMap grid: 6 18, 12 36 or 24 72")
+    lb.add_argument("--rolls", type=float, nargs="+", default=[0.0], help="roll variants in degrees, e.g. 0 90 -90 180")
+    lb.add_argument("--workers", type=int, default=2, help="processes (each with its own EGL context)")
+    common(lb)
+    lb.set_defaults(fn=cmd_label)
     return ap
 
 

@@ -1,0 +1,218 @@
+"""Stage: per-viewpoint localization labels. Waypoints in free space (0.4-2.0 m), every cell of the
+LocMap grid (optionally with roll variants) rendered and localized against the map at each sparsity
+level. Continuous errors are stored; binary labels are derived at read time for any threshold.
+
+Work is split into chunks of waypoints, each written to its own Parquet file (atomically), so memory
+stays flat, both cores work (a process pool, one EGL context and map index per worker) and a killed
+run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .capture import load_capture
+from .errors import InputError
+from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
+from .geometry import THRESHOLDS, Grid, pose_from_view, threshold_key
+from .localize import STATUS_OK, LocalizeConfig, MapIndex, extract, make_extractor, pose_errors, solve_pnp
+from .meshes import load_scene
+from .sparsify import check_map
+from .sparsify import main as sparsify_map
+
+SCHEMA = pa.schema(
+    [
+        ("waypoint", pa.int32()),
+        ("row", pa.int16()),
+        ("col", pa.int16()),
+        ("yaw_deg", pa.float32()),
+        ("pitch_deg", pa.float32()),
+        ("roll_deg", pa.float32()),
+        ("sparsity", pa.int16()),
+        ("status", pa.string()),
+        ("n_features", pa.int32()),
+        ("n_matches", pa.int32()),
+        ("n_inliers", pa.int32()),
+        ("t_err_m", pa.float32()),
+        ("r_err_deg", pa.float32()),
+    ]
+)
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    waypoints: int = 40
+    seed: int = 0
+    min_spacing: float = 0.3  # metres between waypoints
+    grid: Grid = Grid()
+    rolls: tuple[float, ...] = (0.0,)  # (0, 90, -90, 180) for the paper's roll experiment
+    sparsity: tuple[int, ...] = (0,)
+    workers: int = 2
+    chunk: int = 2  # waypoints per task and per Parquet file
+    render_samples: int = 0  # MSAA for label views: 4x costs 2x per frame on llvmpipe and moves no label
+    up: str = "auto"
+    unit_scale: float = 1.0
+    free_space: FreeSpaceConfig = WAYPOINTS
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+
+
+# ------------------------------------------------------------------------------------------- worker side
+_W: dict = {}
+
+
+def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
+    import torch
+
+    from .render import Renderer
+
+    torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
+    K, _ = load_capture(Path(map_dirs[0]) / "capture")
+    _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
+    _W["sift"] = make_extractor(cfg.localize)
+    _W["index"] = {lvl: MapIndex.load(Path(d), K, cfg.localize.device) for lvl, d in map_dirs.items()}
+    _W["cfg"] = cfg
+
+
+def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
+    """Label the waypoints of one chunk; writes chunk-XXXXX.parquet and returns its timings."""
+    cfg: LabelConfig = _W["cfg"]
+    r, sift, indexes = _W["renderer"], _W["sift"], _W["index"]
+    t = dict(render=0.0, extract=0.0, match=0.0, pnp=0.0)
+    cols: dict[str, list] = {f.name: [] for f in SCHEMA}
+    t_start = time.perf_counter()
+    for w, p in enumerate(points, start=first):
+        for roll in cfg.rolls:
+            for i, j, yaw, pitch in cfg.grid.cells():
+                t0 = time.perf_counter()
+                R, tt = pose_from_view(p, yaw, pitch, roll)
+                rgb, _ = r.render(R, tt)
+                t1 = time.perf_counter()
+                kp, desc = extract(sift, rgb)
+                t2 = time.perf_counter()
+                t["render"] += t1 - t0
+                t["extract"] += t2 - t1
+                for lvl, index in indexes.items():
+                    t3 = time.perf_counter()
+                    qi, li = index.match(desc, cfg.localize.ratio, cfg.localize.probes)
+                    t4 = time.perf_counter()
+                    res = solve_pnp(index, kp, qi, li, cfg.localize)
+                    t["match"] += t4 - t3
+                    t["pnp"] += time.perf_counter() - t4
+                    dt, dr = pose_errors(res, R, tt)
+                    for k, v in (
+                        ("waypoint", w), ("row", i), ("col", j), ("yaw_deg", yaw), ("pitch_deg", pitch), ("roll_deg", roll), ("sparsity", lvl),
+                        ("status", res.status), ("n_features", res.n_features), ("n_matches", res.n_matches), ("n_inliers", res.n_inliers),
+                        ("t_err_m", dt), ("r_err_deg", dr),
+                    ):  # fmt: skip
+                        cols[k].append(v)
+    t["total"] = time.perf_counter() - t_start
+    path = Path(out_dir) / f"chunk-{chunk_id:05d}.parquet"
+    tmp = path.with_suffix(".tmp")
+    pq.write_table(pa.table(cols, schema=SCHEMA), tmp)
+    os.replace(tmp, path)
+    (Path(out_dir).parent / "timing" / f"chunk-{chunk_id:05d}.json").write_text(json.dumps(t))
+    return t
+
+
+# ------------------------------------------------------------------------------------------ driver side
+def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> np.ndarray:
+    """Binary labels derived from the stored errors (NaN = failed = not a success)."""
+    with np.errstate(invalid="ignore"):
+        return (t_err <= t_m) & (r_err <= r_deg)
+
+
+def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
+    """Success rate, upper bound and mixed fraction per threshold and sparsity level, read back from disk."""
+    tab = pq.read_table(sorted((Path(out) / "viewpoints").glob("chunk-*.parquet")), columns=["waypoint", "sparsity", "roll_deg", "t_err_m", "r_err_deg", "status"])
+    d = {c: tab.column(c).to_numpy(zero_copy_only=False) for c in tab.column_names}
+    per_level = {}
+    for lvl in levels:
+        m = (d["sparsity"] == lvl) & (d["roll_deg"] == 0)
+        w = d["waypoint"][m]
+        stats = {"success_rate": {}, "upper_bound": {}, "mixed_waypoints_fraction": {}}
+        for t_m, r_deg in THRESHOLDS:
+            s = success(d["t_err_m"][m], d["r_err_deg"][m], t_m, r_deg)
+            per_wp = np.bincount(w, weights=s, minlength=n_waypoints)
+            count = np.bincount(w, minlength=n_waypoints)
+            frac = per_wp[count > 0] / count[count > 0]
+            key = threshold_key(t_m, r_deg)
+            stats["success_rate"][key] = float(s.mean()) if len(s) else float("nan")
+            stats["upper_bound"][key] = float((frac > 0).mean()) if len(frac) else float("nan")
+            stats["mixed_waypoints_fraction"][key] = float(((frac > 0) & (frac < 1)).mean()) if len(frac) else float("nan")
+        stats["status"] = {k: int(v) for k, v in zip(*np.unique(d["status"][m], return_counts=True), strict=True)}
+        per_level[lvl] = stats
+    return per_level
+
+
+def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
+    """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
+    scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
+    check_map(map_dir)
+    if cfg.waypoints < 1:
+        raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "viewpoints").mkdir(exist_ok=True)
+    (out / "timing").mkdir(exist_ok=True)
+    scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
+    fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
+    points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
+    pq.write_table(pa.table({"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}), out / "waypoints.parquet")
+    map_dirs = {0: str(map_dir)}
+    for lvl in cfg.sparsity:
+        if lvl:
+            d = out / "maps" / f"sparsity-{lvl:02d}"
+            if not (d / "summary.json").exists():
+                sparsify_map(map_dir, lvl, d, seed=cfg.seed)
+            map_dirs[lvl] = str(d)
+    if 0 not in cfg.sparsity:
+        map_dirs = {k: v for k, v in map_dirs.items() if k != 0} | {0: str(map_dir)}
+    chunks = [(c, s, points[s : s + cfg.chunk]) for c, s in enumerate(range(0, len(points), cfg.chunk))]
+    todo = [c for c in chunks if not (out / "viewpoints" / f"chunk-{c[0]:05d}.parquet").exists()]  # resume
+    args = (str(scene_path), map_dirs, cfg)
+    if cfg.workers <= 1:
+        _init_worker(*args)
+        results = (_label_chunk(c, s, p, str(out / "viewpoints")) for c, s, p in todo)
+        for _ in progress(results, len(todo)) if progress else results:
+            pass
+    else:
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=args) as ex:
+            futs = [ex.submit(_label_chunk, c, s, p, str(out / "viewpoints")) for c, s, p in todo]
+            for f in progress(futs, len(todo)) if progress else futs:
+                f.result()
+    timing = {k: 0.0 for k in ("render", "extract", "match", "pnp", "total")}
+    for c, _, _ in chunks:
+        for k, v in json.loads((out / "timing" / f"chunk-{c:05d}.json").read_text()).items():
+            timing[k] += v
+    levels = tuple(sorted(map_dirs))
+    per_level = summarize(out, len(points), levels)
+    base = per_level[min(levels)]
+    wall = time.perf_counter() - t0
+    summary = {
+        "waypoints": len(points),
+        "viewpoints": len(points) * len(cfg.rolls) * cfg.grid.rows * cfg.grid.cols,
+        "grid": [cfg.grid.rows, cfg.grid.cols],
+        "sparsity_levels": list(levels),
+        "success_rate": base["success_rate"],
+        "upper_bound": base["upper_bound"],
+        "mixed_waypoints_fraction": base["mixed_waypoints_fraction"][threshold_key(0.25, 2.0)],
+        "status": base["status"],
+        "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
+        "seconds": round(wall, 2),
+        "seconds_per_waypoint": round(wall / max(len(todo) * cfg.chunk, 1), 3) if todo else 0.0,
+        "worker_seconds_per_waypoint": {k: round(v / len(points), 4) for k, v in timing.items()},
+        "workers": cfg.workers,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "config.json").write_text(json.dumps({"scene": str(scene_path), "map": str(map_dir), **asdict(cfg)}, indent=1, default=str))
+    return summary

@@ -1,0 +1,83 @@
+"""Sparsified maps (paper appendix): remove x % of the mapping cameras (seeded) and every landmark
+then observed by fewer than 2 remaining cameras. The result is a map folder like any other."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .capture import load_capture
+from .errors import InputError
+from .sfm import camera_arrays, landmark_arrays
+
+DEFAULT_LEVELS = tuple(range(0, 100, 10))
+
+
+def check_map(map_dir: Path) -> dict:
+    """The map's summary; InputError when the folder is no map or the map failed its quality gate."""
+    map_dir = Path(map_dir)
+    summary = map_dir / "summary.json"
+    if not summary.exists() or not (map_dir / "landmarks.npz").exists():
+        raise InputError(map_dir, "is not a map folder (no summary.json / landmarks.npz)", "Build one with `actloc map build --scene SCENE --out DIR`.")
+    s = json.loads(summary.read_text())
+    if not s.get("passed", False):
+        raise InputError(map_dir, f"map failed its quality gate ({s.get('reason', 'unknown')})", "Rebuild it with more mapping points (--points) or use another scene.")
+    return s
+
+
+def _source_files(map_dir: Path) -> tuple[Path, Path]:
+    """The SfM database and capture folder of the original (unsparsified) map behind map_dir."""
+    src = map_dir
+    cfg = map_dir / "sparsify.json"
+    if cfg.exists():
+        src = Path(json.loads(cfg.read_text())["source"])
+    return src / "sfm_work" / "database.db", src / "capture"
+
+
+def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
+    """Write the map at ``level`` % sparsity into ``out``; returns its summary."""
+    map_dir, out = Path(map_dir), Path(out)
+    check_map(map_dir)
+    if not 0 <= level < 100:
+        raise InputError("--level", f"must be a percentage in [0, 100), got {level}", "Use e.g. 30 to remove 30 % of the mapping cameras.")
+    database, capture = _source_files(map_dir)
+    if not database.exists():
+        raise InputError(map_dir, "has no SfM database (sfm_work/database.db) to take landmark descriptors from", "Rebuild the map with `actloc map build`.")
+    rec = pycolmap.Reconstruction(map_dir / "colmap")
+    reg = sorted(rec.reg_image_ids())
+    rng = np.random.default_rng([seed, level])
+    remove = rng.choice(reg, size=int(round(level / 100 * len(reg))), replace=False)
+    for image_id in remove.tolist():
+        rec.deregister_frame(rec.images[image_id].frame_id)
+    for pid in [pid for pid, p in rec.points3D.items() if p.track.length() < 2]:
+        rec.delete_point3D(pid)
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "colmap").mkdir(parents=True)
+    rec.write(tmp / "colmap")
+    _, views = load_capture(capture)
+    np.savez(tmp / "landmarks.npz", **landmark_arrays(rec, database))
+    np.savez(tmp / "cameras.npz", **camera_arrays(rec, views))
+    (tmp / "capture").mkdir()
+    shutil.copy(capture / "capture.json", tmp / "capture" / "capture.json")
+    source = json.loads((map_dir / "sparsify.json").read_text())["source"] if (map_dir / "sparsify.json").exists() else str(map_dir.resolve())
+    (tmp / "sparsify.json").write_text(json.dumps({"source": source, "level": level, "seed": seed, "removed_images": len(remove)}))
+    summary = {
+        "images": len(views),
+        "registered": rec.num_reg_images(),
+        "landmarks": rec.num_points3D(),
+        "mean_reproj_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan"),
+        "sparsity": level,
+        "source_registered": len(reg),
+        "passed": True,
+        "reason": "",
+    }
+    (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return summary
