@@ -25,7 +25,7 @@ from .capture import load_capture
 from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import THRESHOLDS, Grid, pose_from_view, threshold_key
-from .localize import STATUS_OK, LocalizeConfig, MapIndex, extract, make_extractor, pose_errors, solve_pnp
+from .localize import LocalizeConfig, MapIndex, extract, make_extractor, pose_errors, solve_pnp
 from .meshes import load_scene
 from .sparsify import check_map
 from .sparsify import main as sparsify_map
@@ -133,7 +133,8 @@ def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> n
 
 def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
     """Success rate, upper bound and mixed fraction per threshold and sparsity level, read back from disk."""
-    tab = pq.read_table(sorted((Path(out) / "viewpoints").glob("chunk-*.parquet")), columns=["waypoint", "sparsity", "roll_deg", "t_err_m", "r_err_deg", "status"])
+    files = sorted((Path(out) / "viewpoints").glob("chunk-*.parquet"))
+    tab = pq.read_table(files, columns=["waypoint", "sparsity", "roll_deg", "t_err_m", "r_err_deg", "status"])
     d = {c: tab.column(c).to_numpy(zero_copy_only=False) for c in tab.column_names}
     per_level = {}
     for lvl in levels:
@@ -167,7 +168,8 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
     points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
-    pq.write_table(pa.table({"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}), out / "waypoints.parquet")
+    wp = {"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+    pq.write_table(pa.table(wp), out / "waypoints.parquet")
     map_dirs = {0: str(map_dir)}
     for lvl in cfg.sparsity:
         if lvl:

@@ -25,7 +25,8 @@ def check_map(map_dir: Path) -> dict:
         raise InputError(map_dir, "is not a map folder (no summary.json / landmarks.npz)", "Build one with `actloc map build --scene SCENE --out DIR`.")
     s = json.loads(summary.read_text())
     if not s.get("passed", False):
-        raise InputError(map_dir, f"map failed its quality gate ({s.get('reason', 'unknown')})", "Rebuild it with more mapping points (--points) or use another scene.")
+        reason = s.get("reason", "unknown")
+        raise InputError(map_dir, f"map failed its quality gate ({reason})", "Rebuild it with more mapping points (--points) or use another scene.")
     return s
 
 

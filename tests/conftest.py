@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +14,14 @@ import trimesh
 from pipeline.geometry import up_axis_to_z
 from pipeline.scenegen import SceneConfig
 from pipeline.scenegen import main as generate_scene
+
+ACTLOC = [sys.executable, "-m", "flows.cli"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def actloc(*args: str) -> subprocess.CompletedProcess:
+    """Run the CLI as a user would (python -m flows.cli, the console script's module)."""
+    return subprocess.run([*ACTLOC, *map(str, args)], capture_output=True, text=True, cwd=ROOT)
 
 
 def box_room(size=(6.0, 6.0, 3.0), thickness=0.1) -> trimesh.Trimesh:
@@ -65,3 +76,22 @@ def marker_room(tmp_path_factory) -> Path:
     blue = colored(marker((2.5, 0, 2.5)), (0, 0, 255))
     scene = trimesh.Scene([room, red, green, blue])
     return export_z_up(scene, tmp_path_factory.mktemp("marker") / "room.glb")
+
+
+@pytest.fixture(scope="session")
+def small_map(tmp_path_factory):
+    """Two rooms, 14 mapping points (140 images), built through the CLI exactly as a user would."""
+    d = tmp_path_factory.mktemp("map")
+    scene = d / "scene.glb"
+    out = subprocess.run(
+        [*ACTLOC, "scene", "generate", "--seed", "11", "--rooms", "2", "--out", str(scene), "--json"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stderr
+    res = subprocess.run(
+        [*ACTLOC, "map", "build", "--scene", str(scene), "--out", str(d / "map"), "--points", "14", "--seed", "0", "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    return d / "map", json.loads(res.stdout.strip().splitlines()[-1])

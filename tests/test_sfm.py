@@ -1,10 +1,7 @@
 """A real SfM run (capture -> pycolmap -> Sim3 to ground truth), its outputs, its quality gate, and pairing."""
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -21,28 +18,6 @@ from pipeline.render import Renderer
 from pipeline.sfm import SfMConfig, covisibility_pairs, load_cameras, load_landmarks, spatial_pairs
 
 from .conftest import box_room, colored, export_z_up
-
-ACTLOC = [sys.executable, "-m", "flows.cli"]
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def small_map(tmp_path_factory):
-    """Two rooms, 14 mapping points (140 images), built through the CLI exactly as a user would."""
-    d = tmp_path_factory.mktemp("map")
-    scene = d / "scene.glb"
-    out = subprocess.run(
-        [*ACTLOC, "scene", "generate", "--seed", "11", "--rooms", "2", "--out", str(scene), "--json"], capture_output=True, text=True, cwd=ROOT
-    )
-    assert out.returncode == 0, out.stderr
-    res = subprocess.run(
-        [*ACTLOC, "map", "build", "--scene", str(scene), "--out", str(d / "map"), "--points", "14", "--seed", "0", "--json"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    return d / "map", json.loads(res.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.slow

@@ -1,0 +1,148 @@
+"""Per-viewpoint localization labels and sparsified maps, on the real 2-room map of the session."""
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pycolmap
+import pytest
+
+from pipeline.capture import load_capture
+from pipeline.errors import InputError
+from pipeline.geometry import Grid, rotation_from_quat
+from pipeline.labels import SCHEMA, LabelConfig, success, summarize
+from pipeline.labels import main as label
+from pipeline.localize import STATUS_FEW_MATCHES, STATUS_OK, LocalizeConfig, MapIndex, extract, localize, make_extractor, pose_errors
+from pipeline.meshes import load_scene
+from pipeline.render import Renderer
+from pipeline.sparsify import check_map
+from pipeline.sparsify import main as sparsify
+
+from .conftest import actloc
+
+pytestmark = pytest.mark.slow
+SMALL = LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1)
+
+
+@pytest.fixture(scope="module")
+def located(small_map):
+    out, _ = small_map
+    K, views = load_capture(out / "capture")
+    return out, K, {v.name: v for v in views}, MapIndex.load(out, K), make_extractor(LocalizeConfig())
+
+
+def test_feature_rich_view_localizes_within_centimetres(located):
+    out, K, views, index, sift = located
+    rec = pycolmap.Reconstruction(out / "colmap")
+    best = max(rec.images.values(), key=lambda im: im.num_points3D)  # the mapping view that sees most landmarks
+    v = views[best.name]
+    R, t = rotation_from_quat(v.qvec), np.array(v.tvec)
+    with Renderer(load_scene(out.parent / "scene.glb"), K, samples=0) as r:
+        rgb, _ = r.render(R, t)
+    res = localize(index, *extract(sift, rgb), LocalizeConfig())
+    dt, dr = pose_errors(res, R, t)
+    assert res.status == STATUS_OK and res.n_inliers > 50
+    assert dt < 0.05 and dr < 0.5
+
+
+def test_ceiling_and_blank_views_fail_with_a_status(located):
+    out, K, views, index, sift = located
+    v = next(iter(views.values()))
+    with Renderer(load_scene(out.parent / "scene.glb"), K, samples=0) as r:
+        rgb, _ = r.render_view(v.position, 0, 89)  # straight at the flat ceiling
+    res = localize(index, *extract(sift, rgb), LocalizeConfig())
+    assert res.status != STATUS_OK and all(np.isnan(pose_errors(res, np.eye(3), np.zeros(3))))
+    blank = np.full((K.height, K.width, 3), 200, np.uint8)  # a blank wall filling the view
+    res = localize(index, *extract(sift, blank), LocalizeConfig())
+    assert res.status == STATUS_FEW_MATCHES and res.n_matches < 12
+
+
+def test_sparsified_map_at_50_percent(small_map, tmp_path):
+    out, s = small_map
+    sp = sparsify(out, 50, tmp_path / "sp50", seed=0)
+    assert sp["registered"] == round(0.5 * s["registered"]) or abs(sp["registered"] - 0.5 * s["registered"]) <= 1
+    assert sp["landmarks"] < s["landmarks"]
+    rec = pycolmap.Reconstruction(tmp_path / "sp50" / "colmap")
+    assert rec.num_reg_images() == sp["registered"]
+    assert min(p.track.length() for p in rec.points3D.values()) >= 2
+    check_map(tmp_path / "sp50")  # a first-class map: same files, same checks
+    lm = np.load(tmp_path / "sp50" / "landmarks.npz")
+    assert len(lm["xyz"]) == sp["landmarks"] and lm["track_len"].min() >= 2
+    assert len(np.load(tmp_path / "sp50" / "cameras.npz")["name"]) == sp["registered"]
+    # seeded: the same level and seed removes the same cameras
+    again = sparsify(out, 50, tmp_path / "again", seed=0)
+    assert again == sp
+
+
+def _table(d):
+    t = pq.read_table(sorted((d / "viewpoints").glob("chunk-*.parquet")))
+    return t.sort_by([("waypoint", "ascending"), ("sparsity", "ascending"), ("row", "ascending"), ("col", "ascending")])
+
+
+def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
+    out, _ = small_map
+    scene = out.parent / "scene.glb"
+    a = label(scene, out, tmp_path / "a", SMALL)
+    b = label(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "workers": 2}))
+    ta, tb = _table(tmp_path / "a"), _table(tmp_path / "b")
+    assert ta.num_rows == 2 * 18 and ta.schema == SCHEMA
+    assert ta.column("status").to_pylist() == tb.column("status").to_pylist()
+    np.testing.assert_allclose(ta.column("t_err_m").to_numpy(), tb.column("t_err_m").to_numpy(), equal_nan=True)
+    assert a["success_rate"] == b["success_rate"]
+    # failures are rows with NaN errors, never dropped
+    st = np.array(ta.column("status").to_pylist())
+    assert np.all(np.isnan(ta.column("t_err_m").to_numpy()[st != STATUS_OK]))
+    # resume: a lost chunk is recomputed, the finished one is kept as it was
+    kept = tmp_path / "b" / "viewpoints" / "chunk-00000.parquet"
+    mtime = kept.stat().st_mtime_ns
+    (tmp_path / "b" / "viewpoints" / "chunk-00001.parquet").unlink()
+    c = label(scene, out, tmp_path / "b", SMALL)
+    assert kept.stat().st_mtime_ns == mtime and c["success_rate"] == a["success_rate"]
+    other = label(scene, out, tmp_path / "c", LabelConfig(**{**SMALL.__dict__, "seed": 1}))
+    assert pq.read_table(tmp_path / "c" / "waypoints.parquet")["x"] != pq.read_table(tmp_path / "a" / "waypoints.parquet")["x"]
+    assert other["waypoints"] == 2
+
+
+def test_summary_on_known_errors(tmp_path):
+    (tmp_path / "viewpoints").mkdir()
+    # waypoint 0: one success, one failure (mixed); waypoint 1: both fail
+    rows = {
+        "waypoint": [0, 0, 1, 1], "row": [0, 0, 0, 0], "col": [0, 1, 0, 1], "yaw_deg": [0.0] * 4, "pitch_deg": [0.0] * 4, "roll_deg": [0.0] * 4,
+        "sparsity": [0] * 4, "status": ["ok", "ok", "pnp_failed", "ok"], "n_features": [1] * 4, "n_matches": [1] * 4, "n_inliers": [1] * 4,
+        "t_err_m": [0.01, 0.3, np.nan, 1.0], "r_err_deg": [0.1, 1.0, np.nan, 20.0],
+    }  # fmt: skip
+    pq.write_table(pa.table(rows, schema=SCHEMA), tmp_path / "viewpoints" / "chunk-00000.parquet")
+    s = summarize(tmp_path, 2, (0,))[0]
+    assert s["success_rate"]["0.25m/2deg"] == 0.25 and s["success_rate"]["0.5m/5deg"] == 0.5
+    assert s["upper_bound"]["0.25m/2deg"] == 0.5 and s["mixed_waypoints_fraction"]["0.25m/2deg"] == 0.5
+    assert s["success_rate"]["0.05m/0.4deg"] == 0.25 and s["status"] == {"ok": 3, "pnp_failed": 1}
+    assert not success(np.array([np.nan]), np.array([np.nan]), 5, 10)[0]
+
+
+def test_failed_map_is_a_clear_error(tmp_path, small_map):
+    bad = tmp_path / "badmap"
+    bad.mkdir()
+    with pytest.raises(InputError, match="not a map folder"):
+        check_map(bad)
+    (bad / "landmarks.npz").write_bytes(b"")
+    (bad / "summary.json").write_text(json.dumps({"passed": False, "reason": "only 10/100 mapping images registered"}))
+    with pytest.raises(InputError, match="quality gate") as e:
+        label(small_map[0].parent / "scene.glb", bad, tmp_path / "out", SMALL)
+    assert "10/100" in str(e.value) and "badmap" in str(e.value)
+
+
+def test_cli_label_and_sparsify_json(small_map, tmp_path):
+    out, _ = small_map
+    scene = out.parent / "scene.glb"
+    r = actloc("label", "--scene", scene, "--map", out, "--waypoints", 1, "--grid", 3, 6, "--workers", 1, "--out", tmp_path / "l", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in ("waypoints", "viewpoints", "success_rate", "upper_bound", "mixed_waypoints_fraction", "seconds_per_waypoint"):
+        assert key in d
+    assert d["waypoints"] == 1 and d["viewpoints"] == 18 and "0.25m/2deg" in d["success_rate"] and "0.25m/2deg" in d["upper_bound"]
+    r = actloc("map", "sparsify", "--map", out, "--level", 30, "--out", tmp_path / "s30", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout)["sparsity"] == 30
+    r = actloc("map", "sparsify", "--map", out, "--level", 100, "--out", tmp_path / "s100")
+    assert r.returncode == 2 and "--level" in r.stderr
