@@ -4,16 +4,18 @@ BIN := $(VENV)/bin
 DATA ?= data/default
 SEED ?= 0
 POINTS ?= 32
+WAYPOINTS ?= 12
 
 .PHONY: setup run test test-fast lint format bench clean
 
 setup:
 	@bash scripts/setup.sh
 
-# Main job (for now): generate the default procedural scene and build its SfM map, printing the summary.
+# Main job (for now): generate the default procedural scene, build its SfM map and label waypoints, printing the summaries.
 run: setup
 	$(BIN)/actloc scene generate --seed $(SEED) --out $(DATA)/scene.glb --json
 	$(BIN)/actloc map build --scene $(DATA)/scene.glb --out $(DATA)/map --seed $(SEED) --points $(POINTS) --json
+	$(BIN)/actloc label --scene $(DATA)/scene.glb --map $(DATA)/map --out $(DATA)/labels --waypoints $(WAYPOINTS) --seed $(SEED) --json
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -29,6 +31,7 @@ format: setup
 
 bench: setup
 	$(BIN)/python benchmarks/foundation.py
+	$(BIN)/python benchmarks/labels.py
 
 clean:
 	rm -rf data/default
