@@ -9,8 +9,11 @@ run resumes where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -29,6 +32,8 @@ from .localize import LocalizeConfig, MapIndex, extract, make_extractor, pose_er
 from .meshes import load_scene
 from .sparsify import check_map
 from .sparsify import main as sparsify_map
+
+log = logging.getLogger(__name__)
 
 SCHEMA = pa.schema(
     [
@@ -140,7 +145,7 @@ def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
     for lvl in levels:
         m = (d["sparsity"] == lvl) & (d["roll_deg"] == 0)
         w = d["waypoint"][m]
-        stats = {"success_rate": {}, "upper_bound": {}, "mixed_waypoints_fraction": {}}
+        stats = {"success_rate": {}, "upper_bound": {}, "mixed_waypoints_fraction": {}, "per_waypoint_success": {}}
         for t_m, r_deg in THRESHOLDS:
             s = success(d["t_err_m"][m], d["r_err_deg"][m], t_m, r_deg)
             per_wp = np.bincount(w, weights=s, minlength=n_waypoints)
@@ -150,9 +155,25 @@ def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
             stats["success_rate"][key] = float(s.mean()) if len(s) else float("nan")
             stats["upper_bound"][key] = float((frac > 0).mean()) if len(frac) else float("nan")
             stats["mixed_waypoints_fraction"][key] = float(((frac > 0) & (frac < 1)).mean()) if len(frac) else float("nan")
+            stats["per_waypoint_success"][key] = frac.tolist()
         stats["status"] = {k: int(v) for k, v in zip(*np.unique(d["status"][m], return_counts=True), strict=True)}
         per_level[lvl] = stats
     return per_level
+
+
+def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
+    """Resume only over identical inputs: chunks labelled with another scene, map or config are discarded."""
+    h = hashlib.sha256(scene_path.read_bytes())
+    h.update((map_dir / "summary.json").read_bytes())
+    h.update(hashlib.sha256((map_dir / "landmarks.npz").read_bytes()).digest())
+    h.update(json.dumps(asdict(cfg) | {"workers": 0, "chunk": cfg.chunk}, sort_keys=True, default=str).encode())
+    key = h.hexdigest()
+    stamp = out / "inputs.sha256"
+    if stamp.exists() and stamp.read_text() != key:
+        log.warning("%s holds labels of other inputs; starting afresh", out)
+        for d in ("viewpoints", "timing", "maps"):
+            shutil.rmtree(out / d, ignore_errors=True)
+    stamp.write_text(key)
 
 
 def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
@@ -163,6 +184,7 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    _reset_if_inputs_changed(out, scene_path, map_dir, cfg)
     (out / "viewpoints").mkdir(exist_ok=True)
     (out / "timing").mkdir(exist_ok=True)
     scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
@@ -199,6 +221,9 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     levels = tuple(sorted(map_dirs))
     per_level = summarize(out, len(points), levels)
     base = per_level[min(levels)]
+    fractions = {f"success_{k}": np.asarray(v, np.float32) for k, v in base["per_waypoint_success"].items()}
+    pq.write_table(pa.table({"waypoint": np.arange(len(points), dtype=np.int32), **fractions}), out / "waypoint_success.parquet")
+    frac = np.asarray(base["per_waypoint_success"][threshold_key(0.25, 2.0)])
     wall = time.perf_counter() - t0
     summary = {
         "waypoints": len(points),
@@ -209,6 +234,7 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         "upper_bound": base["upper_bound"],
         "mixed_waypoints_fraction": base["mixed_waypoints_fraction"][threshold_key(0.25, 2.0)],
         "status": base["status"],
+        "per_waypoint_success_0.25m/2deg": {"mean": float(frac.mean()), "median": float(np.median(frac)), "min": float(frac.min()), "max": float(frac.max())},
         "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
         "seconds": round(wall, 2),
         "seconds_per_waypoint": round(wall / max(len(todo) * cfg.chunk, 1), 3) if todo else 0.0,

@@ -99,6 +99,9 @@ def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
     (tmp_path / "b" / "viewpoints" / "chunk-00001.parquet").unlink()
     c = label(scene, out, tmp_path / "b", SMALL)
     assert kept.stat().st_mtime_ns == mtime and c["success_rate"] == a["success_rate"]
+    # other inputs in the same folder: the old chunks are discarded, not mixed in
+    finer = label(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "grid": Grid(3, 9)}))
+    assert finer["viewpoints"] == 2 * 27 and _table(tmp_path / "b").num_rows == 2 * 27
     other = label(scene, out, tmp_path / "c", LabelConfig(**{**SMALL.__dict__, "seed": 1}))
     assert pq.read_table(tmp_path / "c" / "waypoints.parquet")["x"] != pq.read_table(tmp_path / "a" / "waypoints.parquet")["x"]
     assert other["waypoints"] == 2
@@ -117,6 +120,7 @@ def test_summary_on_known_errors(tmp_path):
     assert s["success_rate"]["0.25m/2deg"] == 0.25 and s["success_rate"]["0.5m/5deg"] == 0.5
     assert s["upper_bound"]["0.25m/2deg"] == 0.5 and s["mixed_waypoints_fraction"]["0.25m/2deg"] == 0.5
     assert s["success_rate"]["0.05m/0.4deg"] == 0.25 and s["status"] == {"ok": 3, "pnp_failed": 1}
+    assert s["per_waypoint_success"]["0.25m/2deg"] == [0.5, 0.0]
     assert not success(np.array([np.nan]), np.array([np.nan]), 5, 10)[0]
 
 
