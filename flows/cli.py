@@ -126,10 +126,18 @@ def cmd_label(args) -> int:
 
 
 def cmd_map_sparsify(args) -> int:
-    from pipeline.sparsify import main
+    from pipeline.sparsify import DEFAULT_LEVELS, main
 
-    s = main(args.map, args.level, args.out, seed=args.seed)
-    _emit(args, {**s, "map": str(args.out)}, f"map {args.out}: {s['registered']}/{s['source_registered']} cameras kept, {s['landmarks']} landmarks")
+    if args.level is not None:
+        s = main(args.map, args.level, args.out, seed=args.seed)
+        _emit(args, {**s, "map": str(args.out)}, f"map {args.out}: {s['registered']}/{s['source_registered']} cameras kept, {s['landmarks']} landmarks")
+        return 0
+    levels = {}
+    for lvl in DEFAULT_LEVELS[1:]:  # level 0 is the map itself
+        s = main(args.map, lvl, args.out / f"sparsity-{lvl:02d}", seed=args.seed)
+        levels[str(lvl)] = {k: s[k] for k in ("registered", "landmarks")} | {"map": str(args.out / f"sparsity-{lvl:02d}")}
+    lines = [f"sparsity {k} %: {v['registered']} cameras, {v['landmarks']} landmarks -> {v['map']}" for k, v in levels.items()]
+    _emit(args, {"levels": levels}, "\n".join(lines))
     return 0
 
 
@@ -179,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = m.add_parser("sparsify", help="remove a share of the mapping cameras and the landmarks they alone supported")
     sp.add_argument("--map", type=Path, required=True)
-    sp.add_argument("--level", type=int, required=True, help="percent of mapping cameras to remove")
+    sp.add_argument("--level", type=int, default=None, help="percent of mapping cameras to remove; omitted: 10..90 into OUT/sparsity-XX")
     sp.add_argument("--out", type=Path, required=True)
     sp.add_argument("--seed", type=int, default=0)
     common(sp, scene=False)
