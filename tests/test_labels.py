@@ -148,5 +148,10 @@ def test_cli_label_and_sparsify_json(small_map, tmp_path):
     r = actloc("map", "sparsify", "--map", out, "--level", 30, "--out", tmp_path / "s30", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(r.stdout)["sparsity"] == 30
+    r = actloc("map", "sparsify", "--map", out, "--out", tmp_path / "all", "--json")  # the default levels 10..90
+    levels = json.loads(r.stdout)["levels"]
+    assert r.returncode == 0 and list(levels) == [str(k) for k in range(10, 100, 10)]
+    kept = [v["registered"] for v in levels.values()]
+    assert kept == sorted(kept, reverse=True) and (tmp_path / "all" / "sparsity-90" / "landmarks.npz").exists()
     r = actloc("map", "sparsify", "--map", out, "--level", 100, "--out", tmp_path / "s100")
     assert r.returncode == 2 and "--level" in r.stderr
