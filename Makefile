@@ -30,8 +30,8 @@ format: setup
 	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
 
 bench: setup
-	$(BIN)/python benchmarks/foundation.py
-	$(BIN)/python benchmarks/labels.py
+	$(BIN)/python -m benchmarks.foundation
+	$(BIN)/python -m benchmarks.labels
 
 clean:
 	rm -rf data/default

@@ -1,6 +1,6 @@
 """Foundation figures, measured side by side in one run: render ms/frame, SIFT ms/image, SfM s per 100 images.
 
-    .venv/bin/python benchmarks/foundation.py [--points 10] [--frames 50]
+    .venv/bin/python -m benchmarks.foundation [--points 14] [--frames 50]
 
 The machine is shared and noisy: read the ratios, not the absolute numbers.
 """
@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from benchmarks.table import print_table
 from pipeline.capture import CaptureConfig, capture, load_depths
 from pipeline.freespace import WAYPOINTS, FreeSpace
 from pipeline.geometry import Intrinsics
@@ -86,10 +87,7 @@ def main() -> None:
         for k, v in (s.stage_seconds or {}).items():
             rows.append((f"SfM {k} (s/100 images)", v * per100, f"{v / s.seconds:.0%} of SfM"))
         rows.append((f"SfM total (s/100 images; {s.registered}/{s.images} reg, {s.align_median_m * 100:.1f} cm)", s.seconds * per100, ""))
-    w = max(len(r[0]) for r in rows)
-    print(f"{'figure':<{w}}  {'value':>9}  relative")
-    for name, v, rel in rows:
-        print(f"{name:<{w}}  {v:9.2f}  {rel}")
+    print_table(rows)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 (render / extract / match / PnP / other), the share of everything that is not feature extraction,
 the throughput of 2 workers against 1, and peak memory for a small and a 4x larger run.
 
-    .venv/bin/python benchmarks/labels.py [--scene S --map M] [--waypoints 6]
+    .venv/bin/python -m benchmarks.labels [--scene S --map M] [--waypoints 6]
 
 Without --scene/--map it builds the 2-room map of the test suite first (about a minute).
 """
@@ -16,6 +16,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from benchmarks.table import print_table
 
 RUN = """
 import json, sys
@@ -73,10 +75,7 @@ def main() -> None:
         (f"peak RSS MiB, {4 * n} waypoints (2 workers)", peak_large, f"{peak_large / peak_small:.2f}x of the small run"),
         ("success at 0.25m/2deg (1 worker run)", one["success_rate"]["0.25m/2deg"], ""),
     ]
-    w = max(len(r[0]) for r in rows)
-    print(f"{'figure (6x18 grid)':<{w}}  {'value':>8}  note")
-    for name, v, note in rows:
-        print(f"{name:<{w}}  {v:8.3f}  {note}")
+    print_table(rows, "figure (6x18 grid)", digits=3)
 
 
 if __name__ == "__main__":
