@@ -141,6 +141,38 @@ def cmd_map_sparsify(args) -> int:
     return 0
 
 
+def cmd_dataset(args) -> int:
+    from storage import versions
+    from storage.shards import list_shards, write_shard
+
+    root = args.root
+    op = args.dataset_cmd
+    if op == "write":
+        d = write_shard(root, args.scene, args.map, args.labels, json.loads(args.config))
+        _emit(args, {"shard": str(d)}, f"shard {d}")
+    elif op == "publish":
+        m = versions.publish(root, args.name, seed=args.seed, notes=args.notes)
+        d = {"name": m["name"], "scenes": len(m["shards"]), "splits": {k: len(v) for k, v in m["splits"].items()}}
+        _emit(args, d, f"published {m['name']}: {len(m['shards'])} scenes")
+    elif op == "ls":
+        names = versions.list_versions(root)
+        _emit(args, {"versions": names, "shards": len(list_shards(root))}, "\n".join(names) or "(no versions)")
+    elif op == "show":
+        d = versions.show(root, args.name)
+        _emit(args, d, json.dumps(d, indent=1))
+    elif op == "diff":
+        d = versions.diff(root, args.a, args.b)
+        _emit(args, d, json.dumps(d, indent=1))
+    elif op == "verify":
+        problems = versions.verify(root, args.name)
+        _emit(args, {"name": args.name, "ok": not problems, "problems": problems}, "\n".join(problems) or f"{args.name}: all checksums match")
+        return 1 if problems else 0
+    elif op == "gc":
+        removed = versions.gc(root, grace_s=args.grace, dry_run=args.dry_run)
+        _emit(args, {"removed": removed, "dry_run": args.dry_run}, "\n".join(removed) or "nothing to remove")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
     ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
@@ -205,6 +237,34 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--workers", type=int, default=2, help="processes (each with its own EGL context)")
     common(lb)
     lb.set_defaults(fn=cmd_label)
+
+    ds = sub.add_parser("dataset", help="dataset root: shards and immutable versions").add_subparsers(dest="dataset_cmd", required=True)
+
+    def ds_cmd(name, help_):
+        p = ds.add_parser(name, help=help_)
+        p.add_argument("--root", type=Path, required=True, help="dataset root folder")
+        common(p, scene=False)
+        p.set_defaults(fn=cmd_dataset)
+        return p
+
+    w = ds_cmd("write", "write the shard of one labelled scene (idempotent)")
+    w.add_argument("--scene", type=Path, required=True)
+    w.add_argument("--map", type=Path, required=True)
+    w.add_argument("--labels", type=Path, required=True)
+    w.add_argument("--config", default="{}", help="JSON of the pipeline config that made the data (part of the shard id)")
+    p = ds_cmd("publish", "publish a version over all complete shards")
+    p.add_argument("--name", required=True)
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene split")
+    p.add_argument("--notes", default="")
+    ds_cmd("ls", "list versions")
+    ds_cmd("show", "summary of a version").add_argument("name")
+    d = ds_cmd("diff", "scenes added/removed/changed between two versions, label statistics side by side")
+    d.add_argument("a")
+    d.add_argument("b")
+    ds_cmd("verify", "check every checksum of a version (exit 1 on problems)").add_argument("name")
+    g = ds_cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
+    g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")
+    g.add_argument("--dry-run", action="store_true")
     return ap
 
 

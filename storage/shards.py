@@ -1,0 +1,200 @@
+"""Scene shards: one immutable folder per (scene content, full pipeline config, schema version).
+
+A shard is written in a temporary folder next to its final place, ``_SUCCESS.json`` (counts, sha256
+of every file, config, code version) is written last, and the folder is renamed into place. A
+folder without ``_SUCCESS.json`` does not exist for readers; ``gc`` removes leftovers of crashed writers.
+
+    <root>/scenes/<scene_id>/<shard_id>/
+        arrays.zarr/      landmarks/{xyz,rgb,error,track_len,point3D_id}, cameras/{qvec,tvec,center},
+                          waypoints/xyz, viewpoints/{t_err_m,r_err_deg,n_inliers,status} shaped
+                          (level, waypoint, roll, row, col), sparsity/<level>/{landmark_index,camera_index}
+        scenes.parquet  map_images.parquet  waypoints.parquet  viewpoints.parquet
+        colmap/           the SfM model (COLMAP binary)
+        _SUCCESS.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+
+from pipeline.capture import load_capture
+from pipeline.errors import InputError
+from pipeline.geometry import THRESHOLDS, threshold_key
+from pipeline.labels import success
+from pipeline.localize import STATUSES
+from pipeline.sfm import load_cameras, load_landmarks
+from pipeline.sparsify import check_map
+
+from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, check_schema, code_version, content_id, scenes_dir, sha256_file
+
+
+def scene_id_of(scene_path: Path) -> str:
+    """Content address of a scene: the sha256 of its file (first 16 hex digits)."""
+    return sha256_file(Path(scene_path))[:16]
+
+
+def shard_id_of(scene_id: str, config: dict) -> str:
+    return content_id({"scene": scene_id, "config": config, "schema": SCHEMA_VERSION})
+
+
+def shard_path(root: Path, scene_id: str, shard_id: str) -> Path:
+    return scenes_dir(root) / scene_id / shard_id
+
+
+def _array(g: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 65536) -> None:
+    data = np.ascontiguousarray(data)
+    chunks = (min(max(len(data), 1), chunk_rows), *data.shape[1:]) if data.ndim else ()
+    g.create_array(name, data=data, chunks=chunks)
+
+
+def _viewpoint_arrays(vp: pa.Table, n_wp: int, levels: list[int], rolls: list[float], rows: int, cols: int) -> dict[str, np.ndarray]:
+    shape = (len(levels), n_wp, len(rolls), rows, cols)
+    out = {
+        "t_err_m": np.full(shape, np.nan, np.float32),
+        "r_err_deg": np.full(shape, np.nan, np.float32),
+        "n_inliers": np.zeros(shape, np.int32),
+        "status": np.full(shape, -1, np.int8),
+    }
+    names = ("sparsity", "waypoint", "roll_deg", "row", "col", "t_err_m", "r_err_deg", "n_inliers", "status")
+    c = {k: vp.column(k).to_numpy(zero_copy_only=False) for k in names}
+    idx = (
+        np.searchsorted(levels, c["sparsity"]),
+        c["waypoint"],
+        np.searchsorted(rolls, c["roll_deg"]),
+        c["row"].astype(int),
+        c["col"].astype(int),
+    )
+    out["t_err_m"][idx], out["r_err_deg"][idx], out["n_inliers"][idx] = c["t_err_m"], c["r_err_deg"], c["n_inliers"]
+    out["status"][idx] = np.array([STATUSES.index(s) for s in c["status"]], np.int8)
+    return out
+
+
+def _label_stats(vp: pa.Table, base_level: int) -> dict:
+    """Success counts per threshold at the base level: exact to aggregate across shards."""
+    m = (vp.column("sparsity").to_numpy() == base_level) & (vp.column("roll_deg").to_numpy() == 0)
+    t, r = vp.column("t_err_m").to_numpy()[m], vp.column("r_err_deg").to_numpy()[m]
+    return {"viewpoints": int(m.sum()), "successes": {threshold_key(*th): int(success(t, r, *th).sum()) for th in THRESHOLDS}}
+
+
+def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict) -> Path:
+    """Write (or find) the shard of one labelled scene; returns its folder. Idempotent and crash-safe."""
+    scene_path, map_dir, labels_dir = Path(scene_path), Path(map_dir), Path(labels_dir)
+    check_map(map_dir)
+    if not (labels_dir / "summary.json").exists():
+        raise InputError(labels_dir, "is not a finished label folder (no summary.json)", "Run `actloc label` to completion first.")
+    scene_id = scene_id_of(scene_path)
+    shard_id = shard_id_of(scene_id, config)
+    final = shard_path(root, scene_id, shard_id)
+    if (final / SUCCESS).exists():
+        return final
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f"{TMP_PREFIX}{shard_id}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        _write_contents(tmp, scene_id, shard_id, scene_path, map_dir, labels_dir, config)
+        try:
+            os.rename(tmp, final)
+        except OSError:  # another writer finished the same shard first: same content by construction
+            if not (final / SUCCESS).exists():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict) -> None:
+    label_summary = json.loads((labels_dir / "summary.json").read_text())
+    label_cfg = json.loads((labels_dir / "config.json").read_text())
+    K, views = load_capture(map_dir / "capture")
+    lm, cams = load_landmarks(map_dir), load_cameras(map_dir)
+    wp = pq.read_table(labels_dir / "waypoints.parquet")
+    vp = pq.read_table(sorted((labels_dir / "viewpoints").glob("chunk-*.parquet")))
+    levels = sorted(int(x) for x in label_summary["sparsity_levels"])
+    rolls = sorted(float(x) for x in label_cfg["rolls"])
+    rows, cols = label_summary["grid"]
+    grid = label_cfg["grid"]
+
+    g = zarr.open_group(tmp / "arrays.zarr", mode="w", zarr_format=3)
+    attrs = {"schema_version": SCHEMA_VERSION, "scene_id": scene_id, "shard_id": shard_id, "grid": grid, "intrinsics": K.to_dict()}
+    g.attrs.update(attrs | {"levels": levels, "rolls": rolls, "config": config})
+    L = g.create_group("landmarks")
+    for k in ("xyz", "rgb", "error", "track_len", "point3D_id"):
+        _array(L, k, lm[k])
+    C = g.create_group("cameras")
+    for k in ("qvec", "tvec", "center"):
+        _array(C, k, cams[k])
+    xyz = np.column_stack([wp.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32)
+    _array(g.create_group("waypoints"), "xyz", xyz)
+    V = g.create_group("viewpoints")
+    for k, a in _viewpoint_arrays(vp, len(xyz), levels, rolls, rows, cols).items():
+        V.create_array(k, data=a, chunks=(1, min(len(xyz), 64), *a.shape[2:]))
+    S = g.create_group("sparsity")
+    pid_index = {int(p): i for i, p in enumerate(lm["point3D_id"])}
+    name_index = {str(n): i for i, n in enumerate(cams["name"])}
+    for lvl in levels:
+        sub = map_dir if lvl == 0 else labels_dir / "maps" / f"sparsity-{lvl:02d}"
+        G = S.create_group(str(lvl))
+        _array(G, "landmark_index", np.array([pid_index[int(p)] for p in load_landmarks(sub)["point3D_id"]], np.int64))
+        _array(G, "camera_index", np.array([name_index[str(n)] for n in load_cameras(sub)["name"]], np.int64))
+
+    pq.write_table(vp.append_column("scene_id", pa.array([scene_id] * vp.num_rows)), tmp / "viewpoints.parquet")
+    pq.write_table(wp.append_column("scene_id", pa.array([scene_id] * wp.num_rows)), tmp / "waypoints.parquet")
+    registered = set(cams["name"].tolist())
+    pq.write_table(
+        pa.table({
+            "scene_id": [scene_id] * len(views), "name": [v.name for v in views], "registered": [v.name in registered for v in views],
+            "x": [v.position[0] for v in views], "y": [v.position[1] for v in views], "z": [v.position[2] for v in views],
+            "yaw_deg": [v.yaw_deg for v in views], "pitch_deg": [v.pitch_deg for v in views],
+        }),
+        tmp / "map_images.parquet",
+    )  # fmt: skip
+    counts = {"landmarks": len(lm["xyz"]), "cameras": len(cams["name"]), "map_images": len(views), "waypoints": len(xyz), "viewpoints_rows": vp.num_rows}
+    scene_row = {"scene_id": [scene_id], "shard_id": [shard_id], "source": [str(scene_path)], **{k: [v] for k, v in counts.items()}}
+    pq.write_table(pa.table(scene_row), tmp / "scenes.parquet")
+    shutil.copytree(map_dir / "colmap", tmp / "colmap")
+
+    files = sorted(p for p in tmp.rglob("*") if p.is_file())
+    success_doc = {
+        "schema_version": SCHEMA_VERSION,
+        "scene_id": scene_id,
+        "shard_id": shard_id,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "code_version": code_version(),
+        "config": config,
+        "counts": counts,
+        "labels": _label_stats(vp, levels[0]),
+        "files": {str(p.relative_to(tmp)): sha256_file(p) for p in files},
+    }
+    (tmp / SUCCESS).write_text(json.dumps(success_doc, indent=1))  # last: the shard exists from here on
+
+
+def read_success(shard: Path) -> dict:
+    """The shard's _SUCCESS.json; InputError when the shard is incomplete or from a newer schema."""
+    p = Path(shard) / SUCCESS
+    if not p.exists():
+        raise InputError(shard, "is not a complete shard (no _SUCCESS.json)", "Rebuild the scene; `actloc dataset gc` removes leftovers.")
+    doc = json.loads(p.read_text())
+    check_schema(int(doc.get("schema_version", 0)), shard)
+    return doc
+
+
+def list_shards(root: Path) -> list[Path]:
+    """Complete shards only (a folder without _SUCCESS.json is invisible)."""
+    return sorted(p.parent for p in scenes_dir(root).glob(f"*/*/{SUCCESS}") if not p.parent.name.startswith(TMP_PREFIX))
+
+
+def open_arrays(shard: Path) -> zarr.Group:
+    read_success(shard)
+    return zarr.open_group(Path(shard) / "arrays.zarr", mode="r")
