@@ -1,0 +1,134 @@
+"""Training reader: a torch Dataset over one version and split, yielding model-ready samples.
+
+Per sample (one waypoint at one sparsity level), as DESIGN.md's model inputs: landmarks with
+reprojection error < 0.5 px, shifted by -x (translation only), cropped to |dx|,|dy| <= 4 m,
+|dz| <= 2 m, features [xyz, rgb/255]; all map cameras of that level, features [C - x, qw, qx, qy, qz];
+the error grids and the binary labels at the chosen threshold. Scenes are read lazily and cached.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+
+from pipeline.labels import success
+
+from .shards import open_arrays
+from .versions import load_version, shard_dirs
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    threshold: tuple[float, float] = (0.25, 2.0)
+    levels: tuple[int, ...] = (0,)  # sparsity levels to draw samples from (sparsified maps as augmentation)
+    max_reproj_error_px: float = 0.5
+    crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
+    max_landmarks: int | None = None  # cap per sample (random subset, seeded per sample)
+    seed: int = 0
+
+
+def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None):
+    """Landmark (n, 6) and camera (m, 7) features for waypoint x, float32."""
+    d = np.asarray(xyz, np.float32) - np.asarray(x, np.float32)
+    keep = (np.asarray(err) < cfg.max_reproj_error_px) & np.all(np.abs(d) <= np.asarray(cfg.crop_half_extent_m, np.float32), axis=1)
+    idx = np.flatnonzero(keep)
+    if cfg.max_landmarks is not None and len(idx) > cfg.max_landmarks:
+        idx = np.sort((rng or np.random.default_rng(0)).choice(idx, cfg.max_landmarks, replace=False))
+    lm = np.concatenate([d[idx], np.asarray(rgb, np.float32)[idx] / 255.0], axis=1)
+    cams = np.concatenate([np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)], axis=1)
+    return lm.astype(np.float32), cams.astype(np.float32)
+
+
+class _Scene:
+    """The arrays of one shard that samples need, read once."""
+
+    def __init__(self, shard: Path):
+        g: zarr.Group = open_arrays(shard)
+        self.scene_id = g.attrs["scene_id"]
+        self.levels = list(g.attrs["levels"])
+        self.xyz, self.rgb, self.err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
+        self.center, self.q = g["cameras/center"][:], g["cameras/qvec"][:]
+        self.waypoints = g["waypoints/xyz"][:]
+        self.t_err, self.r_err, self.status = g["viewpoints/t_err_m"], g["viewpoints/r_err_deg"], g["viewpoints/status"]
+        self.index = {lvl: (g[f"sparsity/{lvl}/landmark_index"][:], g[f"sparsity/{lvl}/camera_index"][:]) for lvl in self.levels}
+
+
+class VersionDataset(torch.utils.data.Dataset):
+    """Samples of one split of a published version: (scene, waypoint, level) triples."""
+
+    def __init__(self, root: Path, version: str, split: str = "train", cfg: SampleConfig = SampleConfig(), cache_scenes: int = 8):
+        self.root, self.cfg, self.cache_scenes = Path(root), cfg, cache_scenes
+        manifest = load_version(root, version)
+        if split not in manifest["splits"]:
+            raise KeyError(f"split {split!r} not in version {version!r}: {sorted(manifest['splits'])}")
+        self.shards = shard_dirs(root, manifest, split)
+        self.items: list[tuple[int, int, int]] = []
+        for k, d in enumerate(self.shards):
+            g = open_arrays(d)
+            missing = set(cfg.levels) - set(g.attrs["levels"])
+            if missing:
+                raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {g.attrs['levels']})")
+            n = g["waypoints/xyz"].shape[0]
+            self.items += [(k, w, lvl) for w in range(n) for lvl in cfg.levels]
+        self._cache: OrderedDict[int, _Scene] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _scene(self, k: int) -> _Scene:
+        if k in self._cache:
+            self._cache.move_to_end(k)
+        else:
+            self._cache[k] = _Scene(self.shards[k])
+            while len(self._cache) > self.cache_scenes:
+                self._cache.popitem(last=False)
+        return self._cache[k]
+
+    def __getitem__(self, i: int) -> dict:
+        k, w, lvl = self.items[i]
+        s = self._scene(k)
+        li, ci = s.index[lvl]
+        x = s.waypoints[w]
+        rng = np.random.default_rng([self.cfg.seed, k, w, lvl])
+        lm, cams = model_inputs(s.xyz[li], s.rgb[li], s.err[li], s.center[ci], s.q[ci], x, self.cfg, rng)
+        li_level = s.levels.index(lvl)
+        t, r = s.t_err[li_level, w, 0], s.r_err[li_level, w, 0]  # roll 0: the LocMap
+        return {
+            "landmarks": torch.from_numpy(lm),
+            "cameras": torch.from_numpy(cams),
+            "waypoint": torch.from_numpy(x.astype(np.float32)),
+            "t_err": torch.from_numpy(t),
+            "r_err": torch.from_numpy(r),
+            "label": torch.from_numpy(success(t, r, *self.cfg.threshold)),
+            "status": torch.from_numpy(s.status[li_level, w, 0].astype(np.int64)),
+            "scene_id": s.scene_id,
+            "waypoint_index": w,
+            "level": lvl,
+        }
+
+
+def _pad(seqs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(max(len(s) for s in seqs), 1)
+    out = torch.zeros(len(seqs), n, seqs[0].shape[1])
+    mask = torch.zeros(len(seqs), n, dtype=torch.bool)
+    for b, s in enumerate(seqs):
+        out[b, : len(s)] = s
+        mask[b, : len(s)] = True
+    return out, mask
+
+
+def collate(batch: list[dict]) -> dict:
+    """Pad landmarks and cameras to the longest in the batch; masks are True on real entries."""
+    lm, lm_mask = _pad([b["landmarks"] for b in batch])
+    cams, cam_mask = _pad([b["cameras"] for b in batch])
+    out = {"landmarks": lm, "landmark_mask": lm_mask, "cameras": cams, "camera_mask": cam_mask}
+    for k in ("waypoint", "t_err", "r_err", "label", "status"):
+        out[k] = torch.stack([b[k] for b in batch])
+    for k in ("scene_id", "waypoint_index", "level"):
+        out[k] = [b[k] for b in batch]
+    return out
