@@ -95,3 +95,15 @@ def small_map(tmp_path_factory):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     return d / "map", json.loads(res.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="session")
+def small_labels(small_map, tmp_path_factory):
+    """Labels of 2 waypoints on a 3x6 grid at sparsity 0 and 50 against the session's small map."""
+    from pipeline.geometry import Grid
+    from pipeline.labels import LabelConfig
+    from pipeline.labels import main as label
+
+    out = tmp_path_factory.mktemp("labels") / "labels"
+    label(small_map[0].parent / "scene.glb", small_map[0], out, LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
+    return out

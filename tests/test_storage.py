@@ -1,0 +1,196 @@
+"""Dataset store: shards, versions, verification, crash safety, concurrency, and the training reader."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from pipeline.errors import InputError
+from pipeline.labels import success
+from pipeline.sfm import load_landmarks
+from storage import versions
+from storage.dataset import SampleConfig, VersionDataset, collate, model_inputs
+from storage.layout import SUCCESS, TMP_PREFIX
+from storage.shards import list_shards, open_arrays, read_success, write_shard
+
+from .conftest import ROOT, actloc
+
+pytestmark = pytest.mark.slow
+CFG = {"grid": [3, 6], "waypoints": 2}
+
+
+def _inputs(small_map, small_labels):
+    return small_map[0].parent / "scene.glb", small_map[0], small_labels
+
+
+def _other_scene(scene, tmp_path, k):
+    """A different scene file (different content address) with the same labelled data."""
+    p = tmp_path / f"scene{k}.glb"
+    p.write_bytes(scene.read_bytes() + bytes([k]) * 4)
+    return p
+
+
+def test_shard_arrays_match_their_sources(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    d = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    doc = read_success(d)
+    assert doc["counts"]["waypoints"] == 2 and doc["labels"]["viewpoints"] == 2 * 18
+    g = open_arrays(d)
+    np.testing.assert_array_equal(g["landmarks/xyz"][:], load_landmarks(map_dir)["xyz"])
+    table = pq.read_table(sorted((labels / "viewpoints").glob("*.parquet")))
+    vp = {k: table.column(k).to_numpy() for k in ("sparsity", "waypoint", "row", "col", "t_err_m")}
+    k = np.flatnonzero((vp["sparsity"] == 50) & (vp["waypoint"] == 1) & (vp["row"] == 2) & (vp["col"] == 4))[0]
+    assert g.attrs["levels"] == [0, 50]
+    np.testing.assert_equal(g["viewpoints/t_err_m"][1, 1, 0, 2, 4], np.float32(vp["t_err_m"][k]))
+    # the sparsified level indexes a subset of the full landmarks, exactly the sparsified map's
+    sub = load_landmarks(labels / "maps" / "sparsity-50")
+    np.testing.assert_array_equal(g["landmarks/xyz"][:][g["sparsity/50/landmark_index"][:]], sub["xyz"])
+    # Parquet tables are queryable as they are
+    assert pq.read_table(d / "viewpoints.parquet").num_rows == 2 * 18 * 2 and (d / "colmap" / "points3D.bin").exists()
+
+
+def test_same_scene_twice_is_one_shard_and_config_changes_the_id(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    a = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    b = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    assert a == b and list_shards(tmp_path) == [a]
+    c = write_shard(tmp_path, scene, map_dir, labels, {**CFG, "waypoints": 3})
+    assert c != a and c.parent == a.parent
+
+
+KILL = """
+import os, shutil, signal, sys
+from storage import shards
+real = shutil.copytree
+def die(*a, **k):  # the writer dies mid-shard, after the arrays and tables, before the COLMAP copy
+    os.kill(os.getpid(), signal.SIGKILL)
+shards.shutil.copytree = die
+shards.write_shard(*sys.argv[1:5], {"grid": [3, 6], "waypoints": 2})
+"""
+
+
+def test_killed_writer_leaves_no_visible_shard_and_rerun_completes(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    r = subprocess.run([sys.executable, "-c", KILL, str(tmp_path), str(scene), str(map_dir), str(labels)], cwd=ROOT)
+    assert r.returncode == -signal.SIGKILL
+    leftovers = list(tmp_path.glob(f"scenes/*/{TMP_PREFIX}*"))
+    assert len(leftovers) == 1 and list_shards(tmp_path) == []
+    d = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    assert list_shards(tmp_path) == [d]
+    versions.publish(tmp_path, "v1")
+    removed = versions.gc(tmp_path, grace_s=0)
+    assert removed == [str(leftovers[0])] and list_shards(tmp_path) == [d]
+
+
+WRITE = """
+import sys
+from storage.shards import write_shard
+print(write_shard(*sys.argv[1:5], {"grid": [3, 6], "waypoints": 2}))
+"""
+
+
+def test_two_writers_at_once(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    scenes = [_other_scene(scene, tmp_path, k) for k in (1, 2)]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", WRITE, str(tmp_path / "root"), str(s), str(map_dir), str(labels)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        for s in scenes
+    ]
+    outs = [p.communicate()[0].strip() for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    assert sorted(str(p) for p in list_shards(tmp_path / "root")) == sorted(outs) and len(set(outs)) == 2
+
+
+def test_versions_publish_show_diff_verify(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG) for k in range(4)]
+    m = versions.publish(tmp_path, "v1", shards[:3], seed=3, notes="three scenes")
+    assert sorted(sum(m["splits"].values(), [])) == sorted(e["scene_id"] for e in m["shards"])
+    assert all(len(v) >= 1 for v in m["splits"].values())
+    with pytest.raises(InputError, match="immutable"):
+        versions.publish(tmp_path, "v1", shards)
+    versions.publish(tmp_path, "v2", shards)
+    s = versions.show(tmp_path, "v1")
+    assert s["scenes"] == 3 and s["waypoints"] == 6 and s["viewpoints"] == 3 * 36 and "0.25m/2deg" in s["success_rate"]
+    d = versions.diff(tmp_path, "v1", "v2")
+    assert len(d["added"]) == 1 and d["removed"] == [] and d["changed"] == []
+    assert versions.verify(tmp_path, "v1") == []
+    # a flipped byte and a truncated file are named
+    chunk = next(p for p in sorted((shards[0] / "arrays.zarr" / "landmarks" / "xyz").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    table = shards[1] / "viewpoints.parquet"
+    table.write_bytes(table.read_bytes()[:-100])
+    problems = versions.verify(tmp_path, "v1")
+    assert any(str(chunk) in p for p in problems) and any(str(table) in p for p in problems) and len(problems) == 2
+    # readers notice a shard whose _SUCCESS.json no longer matches the manifest
+    success_file = shards[2] / SUCCESS
+    success_file.write_text(success_file.read_text().replace('"viewpoints"', '"viewpoints" ', 1))
+    sid = read_success(shards[2])["scene_id"]
+    split = next(k for k, v in m["splits"].items() if sid in v)
+    with pytest.raises(InputError, match="does not match version"):
+        VersionDataset(tmp_path, "v1", split)
+
+
+def test_newer_schema_is_refused(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    d = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    versions.publish(tmp_path, "v1")
+    path = tmp_path / "versions" / "v1.json"
+    m = json.loads(path.read_text())
+    m["schema_version"] = 99
+    os.chmod(path, 0o644)
+    path.write_text(json.dumps(m))
+    with pytest.raises(InputError, match="newer than this reader"):
+        versions.load_version(tmp_path, "v1")
+    doc = json.loads((d / SUCCESS).read_text())
+    (d / SUCCESS).write_text(json.dumps({**doc, "schema_version": 99}))
+    with pytest.raises(InputError, match="Upgrade actloc"):
+        read_success(d)
+
+
+def test_reader_sample_matches_the_arrays(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    d = write_shard(tmp_path, scene, map_dir, labels, CFG)
+    versions.publish(tmp_path, "v1", split=(1.0, 0.0, 0.0))
+    ds = VersionDataset(tmp_path, "v1", "train", SampleConfig(levels=(0, 50)))
+    assert len(ds) == 2 * 2
+    g = open_arrays(d)
+    s = ds[3]  # waypoint 1 at level 50
+    assert s["waypoint_index"] == 1 and s["level"] == 50
+    li, ci = g["sparsity/50/landmark_index"][:], g["sparsity/50/camera_index"][:]
+    x = g["waypoints/xyz"][1]
+    lm, cams = model_inputs(
+        g["landmarks/xyz"][:][li], g["landmarks/rgb"][:][li], g["landmarks/error"][:][li], g["cameras/center"][:][ci], g["cameras/qvec"][:][ci], x
+    )
+    np.testing.assert_array_equal(s["landmarks"].numpy(), lm)
+    assert cams.shape == (len(ci), 7) and np.all(np.abs(s["landmarks"][:, :3].numpy()) <= [4, 4, 2])
+    t, r = g["viewpoints/t_err_m"][1, 1, 0], g["viewpoints/r_err_deg"][1, 1, 0]
+    np.testing.assert_array_equal(s["label"].numpy(), success(t, r, 0.25, 2.0))
+    b = collate([ds[0], ds[3]])
+    assert b["landmarks"].shape[0] == 2 and b["landmark_mask"].sum(1).tolist() == [len(ds[0]["landmarks"]), len(s["landmarks"])]
+    assert b["label"].shape == (2, 3, 6) and b["label"].dtype == torch.bool
+    dl = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate, num_workers=2)
+    assert sum(len(x["scene_id"]) for x in dl) == len(ds)
+
+
+def test_dataset_cli(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    root = tmp_path / "root"
+    assert actloc("dataset", "write", "--root", root, "--scene", scene, "--map", map_dir, "--labels", labels, "--json").returncode == 0
+    assert actloc("dataset", "publish", "--root", root, "--name", "v1", "--json").returncode == 0
+    r = actloc("dataset", "show", "--root", root, "v1", "--json")
+    d = json.loads(r.stdout)
+    for key in ("name", "scenes", "waypoints", "viewpoints", "splits", "success_rate"):
+        assert key in d
+    assert json.loads(actloc("dataset", "ls", "--root", root, "--json").stdout)["versions"] == ["v1"]
+    assert actloc("dataset", "verify", "--root", root, "v1").returncode == 0
+    r = actloc("dataset", "publish", "--root", root, "--name", "v1")
+    assert r.returncode == 2 and "immutable" in r.stderr
