@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", type=Path, required=True)
     lb.add_argument("--waypoints", type=int, default=40)
     lb.add_argument("--seed", type=int, default=0)
-    lb.add_argument("--sparsity", type=_int_list, default=(0,), help="comma-separated sparsity levels in percent, e.g. 0,30,60")
+    lb.add_argument("--sparsity", type=_int_list, default=(0,), help="sparsity levels in percent, e.g. 0,30,60 (0, the map itself, is always in)")
     lb.add_argument("--grid", type=int, nargs=2, default=(6, 18), metavar=("ROWS", "COLS"), help="LocMap grid: 6 18, 12 36 or 24 72")
     lb.add_argument("--rolls", type=float, nargs="+", default=[0.0], help="roll variants in degrees, e.g. 0 90 -90 180")
     lb.add_argument("--workers", type=int, default=2, help="processes (each with its own EGL context)")

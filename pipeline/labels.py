@@ -81,6 +81,8 @@ def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) ->
     from .render import Renderer
 
     torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
+    if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
+        _W.pop("renderer").release()
     K, _ = load_capture(Path(map_dirs[0]) / "capture")
     _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
     _W["sift"] = make_extractor(cfg.localize)
@@ -192,15 +194,13 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
     wp = {"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     pq.write_table(pa.table(wp), out / "waypoints.parquet")
-    map_dirs = {0: str(map_dir)}
+    map_dirs = {0: str(map_dir)}  # level 0, the map itself, is always labelled
     for lvl in cfg.sparsity:
         if lvl:
             d = out / "maps" / f"sparsity-{lvl:02d}"
             if not (d / "summary.json").exists():
                 sparsify_map(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
-    if 0 not in cfg.sparsity:
-        map_dirs = {k: v for k, v in map_dirs.items() if k != 0} | {0: str(map_dir)}
     chunks = [(c, s, points[s : s + cfg.chunk]) for c, s in enumerate(range(0, len(points), cfg.chunk))]
     todo = [c for c in chunks if not (out / "viewpoints" / f"chunk-{c[0]:05d}.parquet").exists()]  # resume
     args = (str(scene_path), map_dirs, cfg)
