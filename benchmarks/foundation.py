@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from benchmarks.table import print_table
 from pipeline.capture import CaptureConfig, capture, load_depths
 from pipeline.freespace import WAYPOINTS, FreeSpace
 from pipeline.geometry import Intrinsics
+from pipeline.localize import LocalizeConfig, extract, make_extractor
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.scenegen import SceneConfig
@@ -57,19 +57,13 @@ def main() -> None:
                 base = base or ms
                 rows.append((f"render {name}{' +depth' if depth else ''} (ms/frame)", ms, f"{ms / base:.2f}x"))
                 imgs.setdefault(name, frames)
-        with warnings.catch_warnings():  # Sift returns numpy arrays directly; its successor returns Python lists
-            warnings.simplefilter("ignore", DeprecationWarning)
-            opts = pycolmap.FeatureExtractionOptions()
-            opts.sift.peak_threshold = SfMConfig().peak_threshold  # as the map is built
-            opts.sift.max_num_features = SfMConfig().max_features
-            sift = pycolmap.Sift(opts, device=pycolmap.Device.cpu)
+        sift = make_extractor(LocalizeConfig())  # the map's SIFT options
         sift_base = None
         for name, frames in imgs.items():
-            gray = [np.ascontiguousarray(f.mean(-1).astype(np.float32) / 255) for f in frames]
-            sift.extract(gray[0])
+            extract(sift, frames[0])
             t = time.perf_counter()
-            n = [len(sift.extract(g)[0]) for g in gray]
-            ms = (time.perf_counter() - t) / len(gray) * 1e3
+            n = [len(extract(sift, f)[0]) for f in frames]
+            ms = (time.perf_counter() - t) / len(frames) * 1e3
             sift_base = sift_base or ms
             rows.append((f"SIFT {name} (ms/image, {np.mean(n):.0f} kp)", ms, f"{ms / sift_base:.2f}x"))
         render_ms = rows[0][1]

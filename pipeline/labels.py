@@ -237,7 +237,7 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         "per_waypoint_success_0.25m/2deg": {"mean": float(frac.mean()), "median": float(np.median(frac)), "min": float(frac.min()), "max": float(frac.max())},
         "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
         "seconds": round(wall, 2),
-        "seconds_per_waypoint": round(wall / max(len(todo) * cfg.chunk, 1), 3) if todo else 0.0,
+        "seconds_per_waypoint": round(wall / sum(len(p) for _, _, p in todo), 3) if todo else 0.0,  # last chunk may be short
         "worker_seconds_per_waypoint": {k: round(v / len(points), 4) for k, v in timing.items()},
         "workers": cfg.workers,
     }

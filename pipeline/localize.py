@@ -16,7 +16,7 @@ import pycolmap
 import torch
 
 from .geometry import Intrinsics, camera_center, rotation_error_deg
-from .sfm import SfMConfig, load_landmarks
+from .sfm import SfMConfig, load_landmarks, sift_options
 
 STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED = "ok", "too_few_matches", "pnp_failed"
 STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)
@@ -49,9 +49,7 @@ class Result:
 
 def make_extractor(cfg: LocalizeConfig) -> pycolmap.Sift:
     """The same SIFT as the map (pycolmap.Sift returns numpy arrays; its successor returns lists)."""
-    opts = pycolmap.FeatureExtractionOptions()
-    opts.sift.max_num_features = cfg.max_features
-    opts.sift.peak_threshold = cfg.peak_threshold
+    opts = sift_options(cfg.max_features, cfg.peak_threshold)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return pycolmap.Sift(opts, device=pycolmap.Device.cpu)

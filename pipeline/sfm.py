@@ -132,11 +132,17 @@ def _camera_options(K: Intrinsics) -> pycolmap.ImageReaderOptions:
     return o
 
 
-def extract(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
+def sift_options(max_features: int, peak_threshold: float, num_threads: int = -1) -> pycolmap.FeatureExtractionOptions:
+    """The SIFT of the map; localization uses the same so query and map features agree."""
     opts = pycolmap.FeatureExtractionOptions()
-    opts.num_threads = cfg.num_threads
-    opts.sift.max_num_features = cfg.max_features
-    opts.sift.peak_threshold = cfg.peak_threshold
+    opts.num_threads = num_threads
+    opts.sift.max_num_features = max_features
+    opts.sift.peak_threshold = peak_threshold
+    return opts
+
+
+def extract(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
+    opts = sift_options(cfg.max_features, cfg.peak_threshold, cfg.num_threads)
     pycolmap.extract_features(
         database,
         image_dir,

@@ -30,13 +30,10 @@ def check_map(map_dir: Path) -> dict:
     return s
 
 
-def _source_files(map_dir: Path) -> tuple[Path, Path]:
-    """The SfM database and capture folder of the original (unsparsified) map behind map_dir."""
-    src = map_dir
+def _source(map_dir: Path) -> Path:
+    """The original (unsparsified) map behind map_dir: it holds the SfM database and the capture."""
     cfg = map_dir / "sparsify.json"
-    if cfg.exists():
-        src = Path(json.loads(cfg.read_text())["source"])
-    return src / "sfm_work" / "database.db", src / "capture"
+    return Path(json.loads(cfg.read_text())["source"]) if cfg.exists() else map_dir.resolve()
 
 
 def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
@@ -45,7 +42,8 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
     check_map(map_dir)
     if not 0 <= level < 100:
         raise InputError("--level", f"must be a percentage in [0, 100), got {level}", "Use e.g. 30 to remove 30 % of the mapping cameras.")
-    database, capture = _source_files(map_dir)
+    source = _source(map_dir)
+    database, capture = source / "sfm_work" / "database.db", source / "capture"
     if not database.exists():
         raise InputError(map_dir, "has no SfM database (sfm_work/database.db) to take landmark descriptors from", "Rebuild the map with `actloc map build`.")
     rec = pycolmap.Reconstruction(map_dir / "colmap")
@@ -65,8 +63,7 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
     np.savez(tmp / "cameras.npz", **camera_arrays(rec, views))
     (tmp / "capture").mkdir()
     shutil.copy(capture / "capture.json", tmp / "capture" / "capture.json")
-    source = json.loads((map_dir / "sparsify.json").read_text())["source"] if (map_dir / "sparsify.json").exists() else str(map_dir.resolve())
-    (tmp / "sparsify.json").write_text(json.dumps({"source": source, "level": level, "seed": seed, "removed_images": len(remove)}))
+    (tmp / "sparsify.json").write_text(json.dumps({"source": str(source), "level": level, "seed": seed, "removed_images": len(remove)}))
     summary = {
         "images": len(views),
         "registered": rec.num_reg_images(),
