@@ -12,6 +12,9 @@ class InputError(ValueError):
         self.what, self.problem, self.fix = str(what), problem, fix
         super().__init__(f"{what}: {problem}. {fix}")
 
+    def __reduce__(self):  # picklable across processes (Dask workers, Prefect results)
+        return type(self), (self.what, self.problem, self.fix)
+
 
 class StageFailed(RuntimeError):
     """A scene failed a pipeline stage (e.g. SfM below its quality gate); the scene is failed, not the build."""
@@ -19,3 +22,6 @@ class StageFailed(RuntimeError):
     def __init__(self, stage: str, reason: str):
         self.stage, self.reason = stage, reason
         super().__init__(f"stage {stage!r} failed: {reason}")
+
+    def __reduce__(self):
+        return type(self), (self.stage, self.reason)

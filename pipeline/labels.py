@@ -178,13 +178,15 @@ def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: La
     stamp.write_text(key)
 
 
-def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
-    """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
+def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
+    """Sample the waypoints and build the sparsified maps into ``out``; returns {level: map folder}.
+
+    Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
+    """
     scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
     check_map(map_dir)
     if cfg.waypoints < 1:
         raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
-    t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     _reset_if_inputs_changed(out, scene_path, map_dir, cfg)
     (out / "viewpoints").mkdir(exist_ok=True)
@@ -201,33 +203,59 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
             if not (d / "summary.json").exists():
                 sparsify_map(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
-    chunks = [(c, s, points[s : s + cfg.chunk]) for c, s in enumerate(range(0, len(points), cfg.chunk))]
-    todo = [c for c in chunks if not (out / "viewpoints" / f"chunk-{c[0]:05d}.parquet").exists()]  # resume
-    args = (str(scene_path), map_dirs, cfg)
-    if cfg.workers <= 1:
-        _init_worker(*args)
-        results = (_label_chunk(c, s, p, str(out / "viewpoints")) for c, s, p in todo)
-        for _ in progress(results, len(todo)) if progress else results:
-            pass
-    else:
-        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=args) as ex:
-            futs = [ex.submit(_label_chunk, c, s, p, str(out / "viewpoints")) for c, s, p in todo]
-            for f in progress(futs, len(todo)) if progress else futs:
-                f.result()
+    return map_dirs
+
+
+def _waypoints(out: Path) -> np.ndarray:
+    t = pq.read_table(Path(out) / "waypoints.parquet")
+    return np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
+
+
+def _chunk_file(out: Path, chunk_id: int) -> Path:
+    return Path(out) / "viewpoints" / f"chunk-{chunk_id:05d}.parquet"
+
+
+def chunk_ids(out: Path, cfg: LabelConfig, pending_only: bool = False) -> list[int]:
+    """The chunks of a planned label folder (only those without a file with ``pending_only``)."""
+    n = -(-len(_waypoints(out)) // cfg.chunk)
+    return [c for c in range(n) if not (pending_only and _chunk_file(out, c).exists())]
+
+
+def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id: int, cfg: LabelConfig = LabelConfig()) -> dict:
+    """Label one chunk of a planned folder in this process (its own GL context, released after); skips a finished chunk."""
+    out = Path(out)
+    timing = out / "timing" / f"chunk-{chunk_id:05d}.json"
+    if _chunk_file(out, chunk_id).exists() and timing.exists():
+        return json.loads(timing.read_text())
+    first = chunk_id * cfg.chunk
+    _init_worker(str(scene_path), {int(k): str(v) for k, v in map_dirs.items()}, cfg)
+    try:
+        return _label_chunk(chunk_id, first, _waypoints(out)[first : first + cfg.chunk], str(out / "viewpoints"))
+    finally:
+        _W.pop("renderer").release()
+        _W.clear()
+
+
+def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConfig = LabelConfig()) -> dict:
+    """Summarize a folder whose chunks are all labelled: waypoint_success.parquet, summary.json, config.json."""
+    out = Path(out)
+    missing = chunk_ids(out, cfg, pending_only=True)
+    if missing:
+        raise InputError(out, f"has {len(missing)} unlabelled chunks", "Label every chunk (label_chunk) before finishing.")
+    n = len(_waypoints(out))
     timing = {k: 0.0 for k in ("render", "extract", "match", "pnp", "total")}
-    for c, _, _ in chunks:
+    for c in chunk_ids(out, cfg):
         for k, v in json.loads((out / "timing" / f"chunk-{c:05d}.json").read_text()).items():
             timing[k] += v
-    levels = tuple(sorted(map_dirs))
-    per_level = summarize(out, len(points), levels)
+    levels = tuple(sorted(int(k) for k in map_dirs))
+    per_level = summarize(out, n, levels)
     base = per_level[min(levels)]
     fractions = {f"success_{k}": np.asarray(v, np.float32) for k, v in base["per_waypoint_success"].items()}
-    pq.write_table(pa.table({"waypoint": np.arange(len(points), dtype=np.int32), **fractions}), out / "waypoint_success.parquet")
+    pq.write_table(pa.table({"waypoint": np.arange(n, dtype=np.int32), **fractions}), out / "waypoint_success.parquet")
     frac = np.asarray(base["per_waypoint_success"][threshold_key(0.25, 2.0)])
-    wall = time.perf_counter() - t0
     summary = {
-        "waypoints": len(points),
-        "viewpoints": len(points) * len(cfg.rolls) * cfg.grid.rows * cfg.grid.cols,
+        "waypoints": n,
+        "viewpoints": n * len(cfg.rolls) * cfg.grid.rows * cfg.grid.cols,
         "grid": [cfg.grid.rows, cfg.grid.cols],
         "sparsity_levels": list(levels),
         "success_rate": base["success_rate"],
@@ -236,11 +264,33 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         "status": base["status"],
         "per_waypoint_success_0.25m/2deg": {"mean": float(frac.mean()), "median": float(np.median(frac)), "min": float(frac.min()), "max": float(frac.max())},
         "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
-        "seconds": round(wall, 2),
-        "seconds_per_waypoint": round(wall / sum(len(p) for _, _, p in todo), 3) if todo else 0.0,  # last chunk may be short
-        "worker_seconds_per_waypoint": {k: round(v / len(points), 4) for k, v in timing.items()},
-        "workers": cfg.workers,
+        "worker_seconds_per_waypoint": {k: round(v / n, 4) for k, v in timing.items()},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "config.json").write_text(json.dumps({"scene": str(scene_path), "map": str(map_dir), **asdict(cfg)}, indent=1, default=str))
+    (out / "config.json").write_text(json.dumps({"scene": str(scene_path), "map": str(map_dirs[0]), **asdict(cfg)}, indent=1, default=str))
+    return summary
+
+
+def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
+    """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
+    t0 = time.perf_counter()
+    map_dirs = plan(scene_path, map_dir, out, cfg)
+    todo = chunk_ids(out, cfg, pending_only=True)  # resume
+    n_todo = sum(len(_waypoints(out)[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
+    args = (str(scene_path), map_dirs, cfg)
+    if cfg.workers <= 1:
+        results = (label_chunk(scene_path, map_dirs, out, c, cfg) for c in todo)
+        for _ in progress(results, len(todo)) if progress else results:
+            pass
+    else:
+        points = _waypoints(out)
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=args) as ex:
+            futs = [ex.submit(_label_chunk, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], str(Path(out) / "viewpoints")) for c in todo]
+            for f in progress(futs, len(todo)) if progress else futs:
+                f.result()
+    summary = finish(scene_path, map_dirs, out, cfg)
+    wall = time.perf_counter() - t0
+    per_wp = round(wall / n_todo, 3) if n_todo else 0.0  # counts waypoints, not chunks: the last chunk may be short
+    summary |= {"seconds": round(wall, 2), "seconds_per_waypoint": per_wp, "workers": cfg.workers}
+    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary

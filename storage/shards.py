@@ -51,6 +51,12 @@ def shard_path(root: Path, scene_id: str, shard_id: str) -> Path:
     return scenes_dir(root) / scene_id / shard_id
 
 
+def existing_shard(root: Path, scene_id: str, config: dict) -> Path | None:
+    """The complete shard of this scene and config if one was written (the build skips the scene)."""
+    d = shard_path(root, scene_id, shard_id_of(scene_id, config))
+    return d if (d / SUCCESS).exists() else None
+
+
 def _array(g: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 65536) -> None:
     data = np.ascontiguousarray(data)
     chunks = (min(max(len(data), 1), chunk_rows), *data.shape[1:]) if data.ndim else ()
@@ -82,8 +88,14 @@ def _viewpoint_arrays(vp: pa.Table, n_wp: int, levels: list[int], rolls: list[fl
 def _label_stats(vp: pa.Table, base_level: int) -> dict:
     """Success counts per threshold at the base level: exact to aggregate across shards."""
     m = (vp.column("sparsity").to_numpy() == base_level) & (vp.column("roll_deg").to_numpy() == 0)
-    t, r = vp.column("t_err_m").to_numpy()[m], vp.column("r_err_deg").to_numpy()[m]
-    return {"viewpoints": int(m.sum()), "successes": {threshold_key(*th): int(success(t, r, *th).sum()) for th in THRESHOLDS}}
+    t, r, w = vp.column("t_err_m").to_numpy()[m], vp.column("r_err_deg").to_numpy()[m], vp.column("waypoint").to_numpy()[m]
+    ok = {threshold_key(*th): success(t, r, *th) for th in THRESHOLDS}
+    return {
+        "viewpoints": int(m.sum()),
+        "successes": {k: int(s.sum()) for k, s in ok.items()},
+        "waypoints": len(np.unique(w)),
+        "waypoints_any_success": {k: len(np.unique(w[s])) for k, s in ok.items()},  # -> the upper bound
+    }
 
 
 def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict) -> Path:

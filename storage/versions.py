@@ -108,13 +108,21 @@ def _stats(root: Path, manifest: dict) -> dict:
 
     wp = vp = 0
     succ = {threshold_key(*t): 0 for t in THRESHOLDS}
+    anyw = dict.fromkeys(succ, 0)
     for d in shard_dirs(root, manifest):
         doc = read_success(d)
         wp += doc["counts"]["waypoints"]
         vp += doc["labels"]["viewpoints"]
         for k, v in doc["labels"]["successes"].items():
             succ[k] = succ.get(k, 0) + v
-    return {"waypoints": wp, "viewpoints": vp, "success_rate": {k: (v / vp if vp else float("nan")) for k, v in succ.items()}}
+        for k, v in doc["labels"].get("waypoints_any_success", {}).items():
+            anyw[k] = anyw.get(k, 0) + v
+    return {
+        "waypoints": wp,
+        "viewpoints": vp,
+        "success_rate": {k: (v / vp if vp else float("nan")) for k, v in succ.items()},
+        "upper_bound": {k: (v / wp if wp else float("nan")) for k, v in anyw.items()},  # waypoints where any viewpoint succeeds
+    }
 
 
 def show(root: Path, name: str) -> dict:

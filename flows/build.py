@@ -1,0 +1,361 @@
+"""Flow `build-dataset`: scenes -> maps -> labels -> shards -> a published version.
+
+Thin by design: every task calls one `pipeline`/`storage` function and passes paths, never arrays.
+Resumable in two layers: a scene whose shard exists is skipped by its content address; inside an
+unfinished scene every stage and localization chunk is a cached task (key = hashed inputs + code
+version, results under <root>/.prefect-cache), so a killed build, run again, does only what is left.
+Scenes fan out over Dask (a LocalCluster, or the scheduler at `scheduler`), one core per task.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact, create_progress_artifact, update_progress_artifact
+from prefect.futures import as_completed
+from prefect.settings import PREFECT_API_URL, temporary_settings
+from prefect_dask import DaskTaskRunner
+
+from pipeline.errors import InputError, StageFailed
+from storage.layout import code_version
+
+from .config import find_meshes, jsonable, scene_configs, shard_config
+from .report import build_markdown
+
+FAIL_POLICIES = ("all-failed", "any-failed", "never")
+CACHE_DIR = ".prefect-cache"
+
+
+class BuildFailed(RuntimeError):
+    """The build as a whole failed by its failure policy; ``report`` says which scenes and why."""
+
+    def __init__(self, message: str, report: dict):
+        super().__init__(message)
+        self.report = report
+
+    def __reduce__(self):
+        return type(self), (str(self), self.report)
+
+
+# ------------------------------------------------------------------------------------------------ tasks
+_CODE: list[str] = []
+
+
+def _cache_key(context, parameters: dict) -> str:
+    """Hashed (a '/' in a key breaks result storage): the task, its inputs except the run label, the code version."""
+    if not _CODE:
+        _CODE.append(code_version())
+    inputs = {k: v for k, v in parameters.items() if k != "label"}
+    blob = json.dumps([context.task.name, inputs, _CODE[0]], sort_keys=True, default=jsonable)
+    return f"{context.task.name}-{hashlib.sha256(blob.encode()).hexdigest()[:32]}"
+
+
+def _transient(task, task_run, state) -> bool:
+    """Retry only what may pass on a second try: bad input and failed quality gates are final."""
+    return not isinstance(state.data, (InputError, StageFailed))
+
+
+_cached = dict(cache_key_fn=_cache_key, persist_result=True, retries=1, retry_delay_seconds=2, retry_condition_fn=_transient)
+
+
+@task(name="prepare-scene", task_run_name="prepare-{label}", retries=1, retry_condition_fn=_transient)
+def prepare_scene(label: str, source: dict, root: str) -> dict:
+    """A procedural scene is generated into <root>/sources (deterministic bytes); a mesh is used where it is."""
+    from storage.shards import scene_id_of
+
+    if source["kind"] == "procedural":
+        from pipeline.scenegen import SceneConfig
+        from pipeline.scenegen import main as generate
+
+        path = Path(root) / "sources" / "procedural" / f"rooms{source['rooms']}-seed{source['seed']:04d}.glb"
+        if not path.exists():
+            tmp = path.with_suffix(".tmp.glb")
+            generate(SceneConfig(seed=source["seed"], rooms=source["rooms"]), tmp)
+            tmp.replace(path)
+            tmp.with_suffix(".json").replace(path.with_suffix(".json"))
+    else:
+        path = Path(source["path"])
+        if not path.is_file():
+            raise InputError(path, "is not a readable file", "Check the mesh path or glob.")
+    return {"path": str(path), "scene_id": scene_id_of(path)}
+
+
+@task(name="build-map", task_run_name="map-{label}", **_cached)
+def build_map(label: str, scene_path: str, scene_id: str, out: str, cfg) -> dict:
+    import pycolmap
+
+    from pipeline.mapping import main
+
+    pycolmap.logging.minloglevel = 2
+    s = main(Path(scene_path), Path(out), cfg)
+    get_run_logger().info("%s: %d/%d registered, align median %.1f mm, %.0f s", label, s.registered, s.images, 1000 * s.align_median_m, s.seconds)
+    return {"registered": s.registered, "images": s.images, "landmarks": s.landmarks, "align_median_m": s.align_median_m, "seconds": s.seconds}
+
+
+@task(name="plan-labels", task_run_name="plan-{label}", **_cached)
+def plan_labels(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dict:
+    from pipeline.labels import chunk_ids, plan
+
+    t0 = time.perf_counter()
+    map_dirs = plan(Path(scene_path), Path(map_dir), Path(out), cfg)
+    return {"map_dirs": map_dirs, "chunks": chunk_ids(Path(out), cfg), "seconds": time.perf_counter() - t0}
+
+
+@task(name="label-chunk", task_run_name="label-{label}", **_cached)
+def label_chunk(label: str, scene_path: str, map_dirs: dict, out: str, chunk_id: int, cfg) -> dict:
+    from pipeline.labels import label_chunk as run
+
+    return run(Path(scene_path), map_dirs, Path(out), chunk_id, cfg)
+
+
+@task(name="finish-labels", task_run_name="finish-{label}", **_cached)
+def finish_labels(label: str, scene_path: str, map_dirs: dict, out: str, cfg) -> dict:
+    from pipeline.labels import finish
+
+    s = finish(Path(scene_path), map_dirs, Path(out), cfg)
+    get_run_logger().info("%s: %d waypoints, success %.1f %% at 0.25m/2deg", label, s["waypoints"], 100 * s["success_rate"]["0.25m/2deg"])
+    return s
+
+
+@task(name="write-shard", task_run_name="shard-{label}", retries=1, retry_condition_fn=_transient)
+def write_shard(label: str, root: str, scene_path: str, map_dir: str, labels_dir: str, config: dict) -> str:
+    from storage.shards import write_shard as write
+
+    return str(write(Path(root), Path(scene_path), Path(map_dir), Path(labels_dir), config))
+
+
+# ------------------------------------------------------------------------------------------ the driver
+@dataclass
+class _Scene:
+    label: str
+    source: dict
+    path: str = ""
+    scene_id: str = ""
+    config: dict = field(default_factory=dict)
+    map_cfg: object = None
+    label_cfg: object = None
+    work: Path | None = None
+    status: str = "pending"  # pending | ok | skipped | failed
+    stage: str = ""
+    reason: str = ""
+    shard: str = ""
+    plan: dict = field(default_factory=dict)
+    chunks_left: int = 0
+    ran: set = field(default_factory=set)  # stages that ran (not cached): what follows them must not reuse a cache
+    units: int = 0  # progress units done
+    cached: int = 0
+    tasks: int = 0
+    seconds: dict = field(default_factory=dict)
+    labels: dict = field(default_factory=dict)
+
+
+def _sources(scenes: int, first_seed: int, rooms: int, meshes: str | None) -> list[tuple[str, dict]]:
+    if meshes:
+        return [(f"{p.stem}", {"kind": "mesh", "path": str(p)}) for p in find_meshes(meshes)]
+    if scenes < 1:
+        raise InputError("scenes", f"must be >= 1, got {scenes}", "Ask for at least one procedural scene.")
+    return [(f"seed{s}", {"kind": "procedural", "seed": s, "rooms": rooms}) for s in range(first_seed, first_seed + scenes)]
+
+
+def _api_url() -> str:
+    """The API this flow reports to, also when it is Prefect's temporary server (Dask workers must report there too)."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    if not url:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        server = SubprocessASGIServer()  # the singleton this process already started
+        server.start()
+        url = server.api_url
+    return url
+
+
+def _runner(workers: int, scheduler: str | None) -> DaskTaskRunner:
+    if scheduler:
+        return DaskTaskRunner(address=scheduler)
+    if workers < 1:
+        raise InputError("workers", f"must be >= 1, got {workers}", "Use 1 or more Dask workers.")
+    return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None})
+
+
+def _version_name(version: str | None, shards: list[str]) -> str:
+    return version or "build-" + hashlib.sha256("\n".join(sorted(shards)).encode()).hexdigest()[:10]
+
+
+def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split_seed: int) -> dict:
+    """Publish, or find the same version already published (a rerun after a crash past this point)."""
+    from storage.versions import list_versions, load_version, publish
+
+    if name in list_versions(root):
+        m = load_version(root, name)
+        have = sorted(str((root / e["path"]).resolve()) for e in m["shards"])
+        if have == sorted(str(Path(s).resolve()) for s in shards):
+            return m
+        raise InputError(name, "is already published with other shards; versions are immutable", "Pass a new `version` name.")
+    return publish(root, name, [Path(s) for s in shards], seed=split_seed, notes=notes, config=config)
+
+
+@flow(name="build-dataset", log_prints=True)
+def build_dataset(
+    root: str = "data/dataset",
+    version: str | None = None,
+    scenes: int = 3,
+    first_seed: int = 0,
+    rooms: int = 2,
+    meshes: str | None = None,
+    up: str = "auto",
+    unit_scale: float = 1.0,
+    waypoints: int = 8,
+    mapping_points: int = 12,
+    sparsity: tuple[int, ...] = (0, 50),
+    grid: tuple[int, int] = (6, 18),
+    overrides: dict | None = None,
+    workers: int = 2,
+    scheduler: str | None = None,
+    fail_if: str = "all-failed",
+    keep_work: bool = False,
+    split_seed: int = 0,
+) -> dict:
+    """Build shards for procedural scenes (`scenes` seeds from `first_seed`) or user `meshes` (folder or glob), publish `version`.
+
+    `overrides` = {"map": {...}, "labels": {...}} over pipeline.mapping.MapConfig / pipeline.labels.LabelConfig.
+    `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
+    """
+    log = get_run_logger()
+    t0 = time.perf_counter()
+    if fail_if not in FAIL_POLICIES:
+        raise InputError("fail_if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
+    rootp = Path(root).resolve()
+    params = {k: v for k, v in locals().items() if k in build_dataset.parameters.properties}
+    todo = [_Scene(label, src) for label, src in _sources(scenes, first_seed, rooms, meshes)]
+    for i, s in enumerate(todo):
+        seed = s.source.get("seed", 0)
+        s.map_cfg, s.label_cfg = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides)
+        s.config = shard_config(s.map_cfg, s.label_cfg)
+        s.label = f"{i:03d}-{s.label}"
+    cache = rootp / CACHE_DIR
+    log.info("building %d scenes into %s (%s)", len(todo), rootp, f"scheduler {scheduler}" if scheduler else f"{workers} local Dask workers")
+
+    per_scene = 5 + -(-waypoints // todo[0].label_cfg.chunk)  # prepare, map, plan, chunks, finish, shard
+    progress_id = create_progress_artifact(0.0, key="build-progress", description=f"build-dataset: {len(todo)} scenes")
+
+    def tick(s: _Scene, last: bool = False) -> None:
+        s.units = per_scene if last else min(s.units + 1, per_scene - 1)
+        update_progress_artifact(progress_id, 100.0 * sum(x.units for x in todo) / (per_scene * len(todo)))
+
+    with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(workers, scheduler) as runner:
+        jobs: dict = {}
+
+        def submit(s: _Scene, stage: str, t, **kw) -> None:
+            out_missing = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "finish": "labels/summary.json"}
+            refresh = bool(s.ran) or (stage in out_missing and not (s.work / out_missing[stage]).exists())
+            if stage == "chunk":
+                refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / "viewpoints" / f"chunk-{kw['chunk_id']:05d}.parquet").exists()
+            if t is not prepare_scene and t is not write_shard:
+                t = t.with_options(result_storage=cache, refresh_cache=refresh)
+            jobs[runner.submit(t, parameters=kw)] = (s, stage)
+            s.tasks += 1
+
+        for s in todo:
+            submit(s, "prepare", prepare_scene, label=s.label, source=s.source, root=str(rootp))
+        while jobs:
+            fut = next(as_completed(list(jobs)))
+            s, stage = jobs.pop(fut)
+            fut.wait()
+            state = fut.state
+            if not state.is_completed():
+                err = fut.result(raise_on_failure=False)
+                if s.status != "failed":
+                    s.status, s.stage, s.reason = "failed", stage, str(err) if isinstance(err, Exception) else state.message
+                    log.error("scene %s failed at %s: %s", s.label, stage, s.reason)
+                    tick(s, last=True)
+                continue
+            if s.status == "failed":  # a sibling chunk failed already
+                continue
+            res = fut.result()
+            if state.name == "Cached":
+                s.cached += 1
+            elif stage not in ("prepare", "shard"):
+                s.ran.add(stage)
+            tick(s, last=stage == "shard")
+            if stage == "prepare":
+                from storage.shards import existing_shard
+
+                s.path, s.scene_id = res["path"], res["scene_id"]
+                s.work = rootp / "work" / f"{s.scene_id}-{hashlib.sha256(json.dumps(s.config, sort_keys=True).encode()).hexdigest()[:12]}"
+                found = existing_shard(rootp, s.scene_id, s.config)
+                if found:
+                    s.status, s.shard = "skipped", str(found)
+                    log.info("scene %s: shard exists (%s), skipped", s.label, found.name)
+                    tick(s, last=True)
+                    continue
+                submit(s, "map", build_map, label=s.label, scene_path=s.path, scene_id=s.scene_id, out=str(s.work / "map"), cfg=s.map_cfg)
+            elif stage == "map":
+                s.seconds["map"] = res["seconds"]
+                submit(s, "plan", plan_labels, label=s.label, scene_path=s.path, map_dir=str(s.work / "map"), out=str(s.work / "labels"), cfg=s.label_cfg)
+            elif stage == "plan":
+                s.plan, s.chunks_left = res, len(res["chunks"])
+                s.seconds["plan"] = res["seconds"]
+                for c in res["chunks"]:
+                    args = dict(scene_path=s.path, map_dirs=res["map_dirs"], out=str(s.work / "labels"), chunk_id=c, cfg=s.label_cfg)
+                    submit(s, "chunk", label_chunk, label=f"{s.label}-{c}", **args)
+            elif stage == "chunk":
+                s.chunks_left -= 1
+                for k in ("render", "extract", "match", "pnp"):
+                    s.seconds[k] = s.seconds.get(k, 0.0) + res.get(k, 0.0)
+                if s.chunks_left == 0:
+                    submit(s, "finish", finish_labels, label=s.label, scene_path=s.path, map_dirs=s.plan["map_dirs"], out=str(s.work / "labels"), cfg=s.label_cfg)
+            elif stage == "finish":
+                s.labels = res
+                args = dict(root=str(rootp), scene_path=s.path, map_dir=str(s.work / "map"), labels_dir=str(s.work / "labels"), config=s.config)
+                submit(s, "shard", write_shard, label=s.label, **args)
+            elif stage == "shard":
+                s.status, s.shard = "ok", res
+                if not keep_work:
+                    shutil.rmtree(s.work, ignore_errors=True)
+                log.info("scene %s: shard %s written", s.label, Path(res).name)
+
+    ok = [s for s in todo if s.status in ("ok", "skipped")]
+    failed = [s for s in todo if s.status == "failed"]
+    report = {
+        "root": str(rootp),
+        "version": None,
+        "scenes": len(todo),
+        "ok": sum(s.status == "ok" for s in todo),
+        "skipped": sum(s.status == "skipped" for s in todo),
+        "failed": [{"scene": s.label, "source": s.source.get("path", s.source), "stage": s.stage, "reason": s.reason} for s in failed],
+        "tasks": sum(s.tasks for s in todo),
+        "cached_tasks": sum(s.cached for s in todo),
+        "stage_seconds": {k: round(sum(s.seconds.get(k, 0.0) for s in todo), 2) for k in ("map", "plan", "render", "extract", "match", "pnp")},
+        "per_scene": [
+            {"scene": s.label, "status": s.status, "scene_id": s.scene_id, "shard": s.shard, "stage": s.stage, "reason": s.reason,
+             "success_rate": s.labels.get("success_rate"), "upper_bound": s.labels.get("upper_bound")}
+            for s in todo
+        ],  # fmt: skip
+        "seconds": 0.0,
+        "code_version": code_version(),
+    }
+    if ok and not (fail_if == "any-failed" and failed):
+        notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in report["failed"])
+        from storage.versions import show
+
+        name = _version_name(version, [s.shard for s in ok])
+        _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), split_seed)
+        report["version"] = name
+        report["dataset"] = show(rootp, name)
+        log.info("published version %s: %d scenes", name, len(ok))
+    report["seconds"] = round(time.perf_counter() - t0, 1)
+    create_markdown_artifact(build_markdown(report), key="build-summary", description="build-dataset summary")
+    update_progress_artifact(progress_id, 100.0)
+    (rootp / "builds").mkdir(parents=True, exist_ok=True)
+    (rootp / "builds" / f"{time.strftime('%Y%m%dT%H%M%S')}-{report['version'] or 'unpublished'}.json").write_text(json.dumps(report, indent=1, default=str))
+    if (not ok and fail_if != "never") or (failed and fail_if == "any-failed"):
+        raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: " + "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in report["failed"]), report)
+    return report

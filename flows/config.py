@@ -1,0 +1,91 @@
+"""Build parameters -> the typed pipeline configs of one scene; nested overrides with errors that name the key."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields, is_dataclass, replace
+from pathlib import Path
+
+from pipeline.capture import CaptureConfig
+from pipeline.errors import InputError
+from pipeline.geometry import Grid
+from pipeline.labels import LabelConfig
+from pipeline.mapping import MapConfig
+from pipeline.sfm import SfMConfig
+
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+RUNTIME_ONLY = {"workers", "chunk", "num_threads"}  # change speed, not data: left out of the shard address
+
+
+def apply_overrides(cfg, overrides: dict, where: str = "overrides"):
+    """``replace`` on nested frozen dataclasses from a nested dict; lists become tuples where the field is a tuple."""
+    if not overrides:
+        return cfg
+    if not isinstance(overrides, dict):
+        raise InputError(where, f"must be a mapping of field names, got {overrides!r}", "Pass e.g. {'capture': {'points': 20}}.")
+    names = {f.name: f for f in fields(cfg)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise InputError(f"{where}.{key}", "is not a setting", f"Use one of: {', '.join(sorted(names))}.")
+        cur = getattr(cfg, key)
+        if is_dataclass(cur) and isinstance(value, dict):
+            changes[key] = apply_overrides(cur, value, f"{where}.{key}")
+        elif isinstance(cur, tuple) and isinstance(value, list):
+            changes[key] = tuple(value)
+        else:
+            changes[key] = value
+    try:
+        return replace(cfg, **changes)
+    except (TypeError, ValueError) as e:
+        raise InputError(where, f"could not be applied ({e})", "Check the names and types of the overridden settings.") from None
+
+
+def scene_configs(
+    seed: int, mapping_points: int, waypoints: int, sparsity: list[int], grid: list[int], up: str, unit_scale: float, overrides: dict | None
+) -> tuple[MapConfig, LabelConfig]:
+    """The map and label configs of one scene: one core per task (the scheduler supplies the parallelism)."""
+    overrides = overrides or {}
+    unknown = set(overrides) - {"map", "labels"}
+    if unknown:
+        raise InputError(f"overrides.{sorted(unknown)[0]}", "is not a stage", "Override 'map' or 'labels' settings.")
+    m = MapConfig(up=up, unit_scale=unit_scale, capture=CaptureConfig(points=mapping_points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed))
+    lab = LabelConfig(
+        waypoints=waypoints, seed=seed, grid=Grid(*grid), sparsity=tuple(sorted({0, *sparsity})), workers=1, up=up, unit_scale=unit_scale
+    )
+    return apply_overrides(m, overrides.get("map"), "overrides.map"), apply_overrides(lab, overrides.get("labels"), "overrides.labels")
+
+
+def _strip(d):
+    if isinstance(d, dict):
+        return {k: _strip(v) for k, v in d.items() if k not in RUNTIME_ONLY}
+    return d
+
+
+def shard_config(map_cfg: MapConfig, label_cfg: LabelConfig) -> dict:
+    """What addresses a shard: every setting that changes its data."""
+    return _strip({"map": asdict(map_cfg), "labels": asdict(label_cfg)})
+
+
+def find_meshes(spec: str) -> list[Path]:
+    """A folder (searched recursively) or a glob pattern -> the mesh files, sorted."""
+    p = Path(spec).expanduser()
+    if p.is_dir():
+        found = [f for f in p.rglob("*") if f.suffix.lower() in MESH_SUFFIXES]
+    elif p.is_file():
+        found = [p]
+    else:
+        anchor = Path(p.anchor) if p.is_absolute() else Path(".")
+        found = [f for f in anchor.glob(str(p.relative_to(anchor)) if p.is_absolute() else str(p)) if f.is_file()]
+    if not found:
+        raise InputError(spec, f"matches no mesh files ({', '.join(MESH_SUFFIXES)})", "Pass a folder of meshes or a glob like 'meshes/**/*.glb'.")
+    return sorted(found)
+
+
+def jsonable(obj):
+    """Dataclasses as dicts, tuples as lists: for cache keys and reports."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return asdict(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(type(obj).__name__)
+
