@@ -25,8 +25,8 @@ from prefect_dask import DaskTaskRunner
 from pipeline.errors import InputError, StageFailed
 from storage.layout import code_version
 
-from .config import find_meshes, jsonable, scene_configs, shard_config
-from .report import build_markdown
+from flows.config import find_meshes, jsonable, scene_configs, shard_config
+from flows.report import build_markdown
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 CACHE_DIR = ".prefect-cache"
@@ -311,7 +311,8 @@ def build_dataset(
                 for k in ("render", "extract", "match", "pnp"):
                     s.seconds[k] = s.seconds.get(k, 0.0) + res.get(k, 0.0)
                 if s.chunks_left == 0:
-                    submit(s, "finish", finish_labels, label=s.label, scene_path=s.path, map_dirs=s.plan["map_dirs"], out=str(s.work / "labels"), cfg=s.label_cfg)
+                    args = dict(scene_path=s.path, map_dirs=s.plan["map_dirs"], out=str(s.work / "labels"), cfg=s.label_cfg)
+                    submit(s, "finish", finish_labels, label=s.label, **args)
             elif stage == "finish":
                 s.labels = res
                 args = dict(root=str(rootp), scene_path=s.path, map_dir=str(s.work / "map"), labels_dir=str(s.work / "labels"), config=s.config)
@@ -335,8 +336,16 @@ def build_dataset(
         "cached_tasks": sum(s.cached for s in todo),
         "stage_seconds": {k: round(sum(s.seconds.get(k, 0.0) for s in todo), 2) for k in ("map", "plan", "render", "extract", "match", "pnp")},
         "per_scene": [
-            {"scene": s.label, "status": s.status, "scene_id": s.scene_id, "shard": s.shard, "stage": s.stage, "reason": s.reason,
-             "success_rate": s.labels.get("success_rate"), "upper_bound": s.labels.get("upper_bound")}
+            {
+                "scene": s.label,
+                "status": s.status,
+                "scene_id": s.scene_id,
+                "shard": s.shard,
+                "stage": s.stage,
+                "reason": s.reason,
+                "success_rate": s.labels.get("success_rate"),
+                "upper_bound": s.labels.get("upper_bound"),
+            }
             for s in todo
         ],  # fmt: skip
         "seconds": 0.0,
@@ -357,5 +366,6 @@ def build_dataset(
     (rootp / "builds").mkdir(parents=True, exist_ok=True)
     (rootp / "builds" / f"{time.strftime('%Y%m%dT%H%M%S')}-{report['version'] or 'unpublished'}.json").write_text(json.dumps(report, indent=1, default=str))
     if (not ok and fail_if != "never") or (failed and fail_if == "any-failed"):
-        raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: " + "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in report["failed"]), report)
+        why = "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in report["failed"])
+        raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: {why}", report)
     return report

@@ -173,6 +173,69 @@ def cmd_dataset(args) -> int:
     return 0
 
 
+def _overrides(pairs: list[str]) -> dict:
+    """--set map.capture.points=20 --set labels.localize.ratio=0.8 -> nested dict (values parsed as JSON when they are)."""
+    out: dict = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE such as map.capture.points=20, got {pair!r}")
+        try:
+            v = json.loads(value)
+        except json.JSONDecodeError:
+            v = value
+        d = out
+        *parents, leaf = key.split(".")
+        for k in parents:
+            d = d.setdefault(k, {})
+        d[leaf] = v
+    return out
+
+
+def _local_prefect_env() -> None:
+    """No server configured: Prefect runs a temporary one; keep it quiet and offline."""
+    import os
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+
+
+def cmd_build(args) -> int:
+    _local_prefect_env()
+    from flows.build import BuildFailed, build_dataset
+    from flows.report import build_markdown
+
+    names = ("root", "version", "scenes", "first_seed", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points", "sparsity", "grid")
+    params = {k: getattr(args, k) for k in names + ("workers", "scheduler", "fail_if", "keep_work", "split_seed") if getattr(args, k) is not None}
+    if args.set:
+        params["overrides"] = _overrides(args.set)
+    try:
+        report = build_dataset(**params)
+        code = 0
+    except BuildFailed as e:
+        report, code = e.report, 3
+        print(f"error: {e}", file=sys.stderr)
+    _emit(args, report, build_markdown(report))
+    return code
+
+
+def cmd_server(args) -> int:
+    from flows import server
+
+    if args.server_cmd == "start":
+        s = server.start(args.home, port=args.port, worker=not args.no_worker, deploy=not args.no_deploy)
+        human = f"Prefect server at {s['api_url']} (pid {s['server_pid']}), worker pid {s['worker_pid']} on pool {s['pool']}.\n"
+        human += f"Point the prefect CLI at it:  source {Path(s['home']) / 'prefect.env'}"
+    elif args.server_cmd == "stop":
+        s = server.stop(args.home)
+        human = f"stopped: {', '.join(s['stopped']) or 'nothing was running'}"
+    else:
+        s = server.status(args.home)
+        human = json.dumps(s, indent=1)
+    _emit(args, s, human)
+    return 0 if args.server_cmd != "status" or s["running"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
     ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
@@ -237,6 +300,39 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--workers", type=int, default=2, help="processes (each with its own EGL context)")
     common(lb)
     lb.set_defaults(fn=cmd_label)
+
+    bd = sub.add_parser("build", help="build a dataset version with the Prefect flow (local; defaults: the flow's)")
+    bd.add_argument("--root", help="dataset root (default data/dataset)")
+    bd.add_argument("--version", help="version name to publish (default: build-<hash of its shards>)")
+    bd.add_argument("--scenes", type=int, help="procedural scenes (default 3)")
+    bd.add_argument("--first-seed", type=int, help="seed of the first procedural scene (default 0)")
+    bd.add_argument("--rooms", type=int, help="rooms per procedural scene (default 2)")
+    bd.add_argument("--meshes", help="your meshes instead: a folder or a glob such as 'hm3d/**/*.glb'")
+    bd.add_argument("--up", help="up axis of the meshes (auto, y, z, ...)")
+    bd.add_argument("--unit-scale", type=float, help="multiply mesh coordinates into metres")
+    bd.add_argument("--waypoints", type=int, help="waypoints per scene (default 8)")
+    bd.add_argument("--mapping-points", type=int, help="mapping points per scene, 10 images each (default 12)")
+    bd.add_argument("--sparsity", type=_int_list, help="sparsity levels, e.g. 0,30,60 (default 0,50)")
+    bd.add_argument("--grid", type=int, nargs=2, metavar=("ROWS", "COLS"), help="LocMap grid (default 6 18)")
+    bd.add_argument("--set", action="append", metavar="KEY=VALUE", help="pipeline override, e.g. map.sfm.max_features=2048 (repeatable)")
+    bd.add_argument("--workers", type=int, help="local Dask workers, one core each (default 2)")
+    bd.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
+    bd.add_argument("--fail-if", choices=["all-failed", "any-failed", "never"], help="when the build as a whole fails (default all-failed)")
+    bd.add_argument("--keep-work", action="store_const", const=True, help="keep per-scene map/label folders after their shard is written")
+    bd.add_argument("--split-seed", type=int, help="seed of the train/val/test scene split")
+    common(bd, scene=False)
+    bd.set_defaults(fn=cmd_build, up=None, unit_scale=None)
+
+    sv = sub.add_parser("server", help="local Prefect server + worker in the background").add_subparsers(dest="server_cmd", required=True)
+    for name, help_ in (("start", "start server, deploy prefect.yaml, start a worker"), ("stop", "stop them by their pids"), ("status", "are they up?")):
+        p = sv.add_parser(name, help=help_)
+        p.add_argument("--home", type=Path, default=Path(".actloc"), help="state folder (default .actloc)")
+        if name == "start":
+            p.add_argument("--port", type=int, default=4200, help="loopback port (0: any free port)")
+            p.add_argument("--no-worker", action="store_true")
+            p.add_argument("--no-deploy", action="store_true")
+        common(p, scene=False)
+        p.set_defaults(fn=cmd_server)
 
     ds = sub.add_parser("dataset", help="dataset root: shards and immutable versions").add_subparsers(dest="dataset_cmd", required=True)
 

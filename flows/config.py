@@ -49,9 +49,7 @@ def scene_configs(
     if unknown:
         raise InputError(f"overrides.{sorted(unknown)[0]}", "is not a stage", "Override 'map' or 'labels' settings.")
     m = MapConfig(up=up, unit_scale=unit_scale, capture=CaptureConfig(points=mapping_points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed))
-    lab = LabelConfig(
-        waypoints=waypoints, seed=seed, grid=Grid(*grid), sparsity=tuple(sorted({0, *sparsity})), workers=1, up=up, unit_scale=unit_scale
-    )
+    lab = LabelConfig(waypoints=waypoints, seed=seed, grid=Grid(*grid), sparsity=tuple(sorted({0, *sparsity})), workers=1, up=up, unit_scale=unit_scale)
     return apply_overrides(m, overrides.get("map"), "overrides.map"), apply_overrides(lab, overrides.get("labels"), "overrides.labels")
 
 
@@ -88,4 +86,3 @@ def jsonable(obj):
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(type(obj).__name__)
-

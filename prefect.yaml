@@ -1,0 +1,31 @@
+# Prefect deployments of this project. `actloc server start` (or `make up`) creates the process work pool,
+# runs `prefect deploy --all` from this folder and starts a worker. Without a pull section, `prefect deploy`
+# records this folder as the working directory, so flow runs execute here and the default dataset root
+# `data/dataset` lands here.
+name: actloc
+prefect-version: 3.9.4
+
+build: null
+push: null
+
+deployments:
+  - name: default
+    description: >-
+      Build a dataset version from the embedded procedural scenes (3 two-room scenes, 8 waypoints each).
+      Bigger: --param scenes=40 --param waypoints=40 --param mapping_points=32 --param rooms=4.
+    entrypoint: flows.build.build_dataset
+    tags: [dataset]
+    parameters: {}
+    work_pool:
+      name: actloc-process
+
+  - name: from-meshes
+    description: >-
+      Build a dataset version from your meshes (glb/gltf/obj/ply): --param meshes='data/meshes/**/*.glb'
+      (a folder or a glob), with up (auto|y|z|...) and unit_scale (0.01 for cm) for the files' conventions.
+    entrypoint: flows.build.build_dataset
+    tags: [dataset]
+    parameters:
+      meshes: data/meshes
+    work_pool:
+      name: actloc-process
