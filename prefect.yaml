@@ -11,7 +11,7 @@ push: null
 deployments:
   - name: default
     description: >-
-      Build a dataset version from the embedded procedural scenes (3 two-room scenes, 8 waypoints each).
+      Build a dataset version from the embedded procedural scenes (4 one-room scenes, 6 waypoints each).
       Bigger: --param scenes=40 --param waypoints=40 --param mapping_points=32 --param rooms=4.
     entrypoint: flows.build.build_dataset
     tags: [dataset]

@@ -22,11 +22,10 @@ from prefect.futures import as_completed
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from pipeline.errors import InputError, StageFailed
-from storage.layout import code_version
-
 from flows.config import find_meshes, jsonable, scene_configs, shard_config
 from flows.report import build_markdown
+from pipeline.errors import InputError, StageFailed
+from storage.layout import code_version
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 CACHE_DIR = ".prefect-cache"
@@ -163,6 +162,10 @@ def _sources(scenes: int, first_seed: int, rooms: int, meshes: str | None) -> li
     return [(f"seed{s}", {"kind": "procedural", "seed": s, "rooms": rooms}) for s in range(first_seed, first_seed + scenes)]
 
 
+def _describe(source: dict) -> str:
+    return source["path"] if source["kind"] == "mesh" else f"procedural seed {source['seed']}, {source['rooms']} rooms"
+
+
 def _api_url() -> str:
     """The API this flow reports to, also when it is Prefect's temporary server (Dask workers must report there too)."""
     from prefect.settings import PREFECT_API_URL
@@ -206,14 +209,14 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
 def build_dataset(
     root: str = "data/dataset",
     version: str | None = None,
-    scenes: int = 3,
+    scenes: int = 4,
     first_seed: int = 0,
-    rooms: int = 2,
+    rooms: int = 1,
     meshes: str | None = None,
     up: str = "auto",
     unit_scale: float = 1.0,
-    waypoints: int = 8,
-    mapping_points: int = 12,
+    waypoints: int = 6,
+    mapping_points: int = 8,
     sparsity: tuple[int, ...] = (0, 50),
     grid: tuple[int, int] = (6, 18),
     overrides: dict | None = None,
@@ -331,7 +334,7 @@ def build_dataset(
         "scenes": len(todo),
         "ok": sum(s.status == "ok" for s in todo),
         "skipped": sum(s.status == "skipped" for s in todo),
-        "failed": [{"scene": s.label, "source": s.source.get("path", s.source), "stage": s.stage, "reason": s.reason} for s in failed],
+        "failed": [{"scene": s.label, "source": _describe(s.source), "stage": s.stage, "reason": s.reason} for s in failed],
         "tasks": sum(s.tasks for s in todo),
         "cached_tasks": sum(s.cached for s in todo),
         "stage_seconds": {k: round(sum(s.seconds.get(k, 0.0) for s in todo), 2) for k in ("map", "plan", "render", "extract", "match", "pnp")},

@@ -1,0 +1,261 @@
+"""The build-dataset flow with real components: Prefect (test harness and a real server + worker), Dask
+LocalClusters, real renders, real pycolmap maps and real shards, on 1-room procedural scenes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from flows.config import apply_overrides, find_meshes, scene_configs, shard_config
+from pipeline.errors import InputError
+from pipeline.mapping import MapConfig
+from storage.shards import open_arrays
+from storage.versions import load_version, show
+
+from .conftest import ACTLOC, ROOT
+
+TINY = dict(waypoints=4, mapping_points=8, grid=(3, 6), sparsity=(0, 50))  # 2 label chunks per scene
+TINY_ARGS = ["--waypoints", "4", "--mapping-points", "8", "--grid", "3", "6", "--sparsity", "0,50"]
+
+
+@pytest.fixture(scope="session")
+def mesh_dir(tmp_path_factory) -> Path:
+    """Two good 1-room scenes and one corrupt mesh."""
+    from pipeline.scenegen import SceneConfig
+    from pipeline.scenegen import main as generate
+
+    d = tmp_path_factory.mktemp("meshes")
+    for seed in (0, 1):
+        generate(SceneConfig(seed=seed, rooms=1), d / f"room{seed}.glb")
+    (d / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + os.urandom(200))
+    return d
+
+
+@pytest.fixture(scope="session")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+@pytest.fixture(scope="session")
+def clean_build(tmp_path_factory, mesh_dir, harness):
+    """One uninterrupted build of the mesh folder, on an existing Dask scheduler (a LocalCluster of 2 workers)."""
+    from distributed import Client, LocalCluster, get_task_stream
+
+    from flows.build import build_dataset
+
+    root = tmp_path_factory.mktemp("clean")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, Client(cluster) as client:
+        with get_task_stream(client) as ts:
+            report = build_dataset(root=str(root), meshes=str(mesh_dir), version="v1", scheduler=cluster.scheduler_address, **TINY)
+        workers = {t["worker"] for t in ts.data}
+    return root, report, workers
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory):
+    """A real Prefect server on a free loopback port, deployments from prefect.yaml, a process worker."""
+    from flows import server as srv
+
+    home = tmp_path_factory.mktemp("prefect-home")
+    state = srv.start(home, port=0)
+    env = os.environ | srv.prefect_env(home, state["api_url"])
+    yield state, env
+    srv.stop(home)
+
+
+def _shard_data(shard: Path) -> dict:
+    g = open_arrays(shard)
+    out = {f"viewpoints/{k}": np.asarray(g["viewpoints"][k][...]) for k in ("t_err_m", "r_err_deg", "status", "n_inliers")}
+    out["landmarks/xyz"] = np.asarray(g["landmarks"]["xyz"][...])
+    out["waypoints/xyz"] = np.asarray(g["waypoints"]["xyz"][...])
+    vp = pq.read_table(shard / "viewpoints.parquet")
+    out["parquet"] = np.column_stack([np.nan_to_num(vp.column(c).to_numpy()) for c in ("waypoint", "row", "col", "sparsity", "t_err_m", "r_err_deg")])
+    return out
+
+
+def _assert_same_version(root_a: Path, root_b: Path, name: str) -> None:
+    a, b = load_version(root_a, name), load_version(root_b, name)
+    assert [(e["scene_id"], e["shard_id"]) for e in a["shards"]] == [(e["scene_id"], e["shard_id"]) for e in b["shards"]]
+    for ea, eb in zip(a["shards"], b["shards"], strict=True):
+        da, db = _shard_data(root_a / ea["path"]), _shard_data(root_b / eb["path"])
+        for k in da:
+            np.testing.assert_array_equal(da[k], db[k], err_msg=k)
+
+
+# --------------------------------------------------------------------------------------------- fast unit
+def test_overrides_apply_and_name_bad_keys():
+    cfg = apply_overrides(MapConfig(), {"capture": {"points": 5}, "sfm": {"max_features": 1024}})
+    assert cfg.capture.points == 5 and cfg.sfm.max_features == 1024 and cfg.capture.yaw_steps == MapConfig().capture.yaw_steps
+    with pytest.raises(InputError, match=r"overrides\.capture\.pointz.*Use one of: .*points"):
+        apply_overrides(MapConfig(), {"capture": {"pointz": 5}}, "overrides")
+    with pytest.raises(InputError, match="overrides.sfmm"):
+        scene_configs(0, 8, 4, [0], [3, 6], "auto", 1.0, {"sfmm": {}})
+
+
+def test_shard_address_ignores_runtime_settings_only():
+    base = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, None))
+    more_workers = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, {"labels": {"workers": 7, "chunk": 3}}))
+    more_waypoints = shard_config(*scene_configs(0, 8, 5, [0, 50], [3, 6], "auto", 1.0, None))
+    assert base == more_workers
+    assert base != more_waypoints
+    assert "num_threads" not in json.dumps(base)
+
+
+def test_find_meshes(tmp_path):
+    (tmp_path / "a").mkdir()
+    for name in ("a/x.glb", "a/y.OBJ", "z.ply", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    assert [p.name for p in find_meshes(str(tmp_path))] == ["x.glb", "y.OBJ", "z.ply"]
+    assert [p.name for p in find_meshes(str(tmp_path / "a" / "*.glb"))] == ["x.glb"]
+    with pytest.raises(InputError, match="matches no mesh files"):
+        find_meshes(str(tmp_path / "nothing-*.glb"))
+
+
+def test_cli_set_parses_nested_overrides():
+    from flows.cli import _overrides
+
+    assert _overrides(["map.capture.points=20", "labels.localize.device=cpu", "labels.rolls=[0, 90]"]) == {
+        "map": {"capture": {"points": 20}},
+        "labels": {"localize": {"device": "cpu"}, "rolls": [0, 90]},
+    }
+
+
+def test_prefect_yaml_declares_the_build_deployments():
+    doc = yaml.safe_load((ROOT / "prefect.yaml").read_text())
+    deps = {d["name"]: d for d in doc["deployments"]}
+    assert {"default", "from-meshes"} <= set(deps)
+    for name in ("default", "from-meshes"):
+        assert deps[name]["entrypoint"] == "flows.build.build_dataset"
+        assert deps[name]["work_pool"]["name"] == "actloc-process"
+    assert "meshes" in deps["from-meshes"]["parameters"]
+
+
+# ------------------------------------------------------------------------------------- flows (slow, real)
+@pytest.mark.slow
+def test_build_isolates_a_corrupt_mesh_and_fans_out_over_dask(clean_build, mesh_dir):
+    root, report, workers = clean_build
+    assert report["ok"] == 2 and report["skipped"] == 0
+    [bad] = report["failed"]
+    assert bad["source"].endswith("broken.glb") and bad["stage"] == "map" and "broken.glb" in bad["reason"]
+    assert len(workers) == 2, "the scenes' tasks should run on both Dask workers"
+    m = load_version(root, "v1")
+    assert len(m["shards"]) == 2 and "broken.glb" in m["notes"]
+    s = show(root, "v1")
+    assert s["waypoints"] == 8 and s["viewpoints"] == 8 * 18
+    assert 0.0 < s["success_rate"]["0.25m/2deg"] < 1.0 and s["upper_bound"]["0.25m/2deg"] > 0
+    assert not (root / "work").exists() or not any((root / "work").iterdir()), "work folders are removed once their shard is written"
+    assert list((root / "builds").glob("*-v1.json"))
+
+
+@pytest.mark.slow
+def test_build_writes_progress_and_summary_artifacts(clean_build):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["build-summary", "build-progress"])))
+    by_key = {a.key: a for a in arts}
+    assert {"build-summary", "build-progress"} <= set(by_key)
+    md = by_key["build-summary"].data
+    assert "Failed scenes" in md and "broken.glb" in md and "| 0.25m/2deg |" in md
+    assert float(by_key["build-progress"].data) == 100.0
+
+
+@pytest.mark.slow
+def test_rerun_of_a_finished_build_skips_every_scene(clean_build, mesh_dir):
+    from flows.build import build_dataset
+
+    root, first, _ = clean_build
+    again = build_dataset(root=str(root), meshes=str(mesh_dir), version="v1", workers=1, **TINY)
+    assert again["skipped"] == 2 and again["ok"] == 0 and len(again["failed"]) == 1
+    assert again["version"] == "v1"  # the same version, found rather than refused
+
+
+@pytest.mark.slow
+def test_failure_policy(tmp_path, harness):
+    from flows.build import BuildFailed, build_dataset
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "broken.obj").write_text("v 0 0 0\nf 1 2 3\n")
+    with pytest.raises(BuildFailed, match="1 of 1 scenes failed") as e:
+        build_dataset(root=str(tmp_path / "r"), meshes=str(bad), workers=1, **TINY)
+    assert e.value.report["version"] is None and e.value.report["failed"][0]["stage"] == "map"
+    r = build_dataset(root=str(tmp_path / "r"), meshes=str(bad), workers=1, fail_if="never", **TINY)
+    assert r["version"] is None and len(r["failed"]) == 1
+    with pytest.raises(InputError, match="fail_if"):
+        build_dataset(root=str(tmp_path / "r"), meshes=str(bad), fail_if="sometimes", **TINY)
+
+
+@pytest.mark.slow
+def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_dir, clean_build):
+    _, env = server
+    root = tmp_path / "root"
+    cmd = [str(ACTLOC), "build", "--root", str(root), "--meshes", str(mesh_dir), "--version", "v1", *TINY_ARGS, "--keep-work", "--json"]
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 400
+    while not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
+        assert p.poll() is None, "the build ended before it could be killed"
+        assert time.monotonic() < deadline, "no label chunk appeared in time"
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGKILL)  # the flow process and its Dask workers
+    p.wait()
+    done = {f: f.stat().st_mtime_ns for f in root.glob("work/*/labels/viewpoints/chunk-*.parquet")}
+    maps = {f: f.stat().st_mtime_ns for f in root.glob("work/*/map/summary.json")}
+    assert len(maps) == 2 and done
+    assert len(list(root.glob("scenes/*/*/_SUCCESS.json"))) < 2, "killed too late: both scenes were finished"
+
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["ok"] + report["skipped"] == 2
+    assert report["cached_tasks"] >= 4, "maps and label plans of the killed build are reused from Prefect's cache"
+    assert {f: f.stat().st_mtime_ns for f in maps} == maps, "a finished map was rebuilt"
+    assert {f: f.stat().st_mtime_ns for f in done} == done, "a finished label chunk was redone"
+    _assert_same_version(clean_build[0], root, "v1")
+
+
+@pytest.mark.slow
+def test_deployment_run_on_a_real_server_and_worker(tmp_path, server):
+    _, env = server
+    root = tmp_path / "ds"
+    prefect = str(Path(sys.executable).with_name("prefect"))
+    params = {"root": str(root), "scenes": 1, "rooms": 1, "first_seed": 5, "waypoints": 2, "mapping_points": 8, "grid": [3, 6], "version": "e2e"}
+    args = [prefect, "deployment", "run", "build-dataset/default", "--watch", "--watch-timeout", "500"]
+    for k, v in params.items():
+        args += ["--param", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
+    out = subprocess.run(args, env=env, cwd=ROOT, capture_output=True, text=True, timeout=560)
+    assert out.returncode == 0 and "Completed" in out.stdout, out.stdout[-3000:] + out.stderr[-2000:]
+    shown = json.loads(subprocess.run([str(ACTLOC), "dataset", "show", "--root", str(root), "e2e", "--json"], capture_output=True, text=True).stdout)
+    assert shown["scenes"] == 1 and shown["viewpoints"] == 2 * 18
+    listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True).stdout
+    assert "build-dataset/default" in listed and "build-dataset/from-meshes" in listed
+
+
+@pytest.mark.slow
+def test_server_stop_kills_what_start_started(tmp_path):
+    from flows import server as srv
+
+    state = srv.start(tmp_path / "home", port=0, deploy=False)
+    assert srv.status(tmp_path / "home")["running"]
+    with pytest.raises(InputError, match="already runs a Prefect server"):
+        srv.start(tmp_path / "home", port=0, deploy=False)
+    assert set(srv.stop(tmp_path / "home")["stopped"]) == {"server", "worker"}
+    for pid in (state["server_pid"], state["worker_pid"]):
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert not srv.status(tmp_path / "home")["running"]
