@@ -236,6 +236,43 @@ def cmd_server(args) -> int:
     return 0 if args.server_cmd != "status" or s["running"] else 1
 
 
+def cmd_train(args) -> int:
+    from tqdm import tqdm
+
+    from flows.train import train_config
+    from model.train import main
+
+    names = ("root", "version", "split", "val_split", "threshold", "levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "seed")
+    params = {k: getattr(args, k) for k in names + ("device", "registry", "name", "workers") if getattr(args, k) is not None}
+    if args.max_landmarks is not None:
+        params["max_landmarks"] = args.max_landmarks or None  # 0: no cap
+    cfg = train_config(**params)
+
+    def bar(loader, epoch):
+        return tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", file=sys.stderr, leave=False, disable=None)
+
+    def on_epoch(r):
+        print(
+            f"epoch {r['epoch'] + 1}: loss {r['train_loss']:.4f}/{r['val_loss']:.4f} (train/val), val acc {r['val_accuracy']:.3f}, "
+            f"val selection {r['val_selection_success']:.3f} (random {r['val_random']:.3f}, upper bound {r['val_upper_bound']:.3f})",
+            file=sys.stderr,
+        )
+
+    meta = main(cfg, resume=args.resume, progress=bar, on_epoch=on_epoch)
+    d = {k: meta[k] for k in ("checkpoint", "best_epoch", "best_val_selection_success", "parameters", "dataset_version", "epochs_done", "device")}
+    d["last"] = meta["metrics"][-1] if meta["metrics"] else {}
+    _emit(args, d, f"best checkpoint {d['checkpoint']} (epoch {d['best_epoch']}): val selection success {d['best_val_selection_success']:.1%}")
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from model.predict import main
+
+    s = main(args.model, args.map, args.waypoints, args.out, batch_size=args.batch_size, pngs=not args.no_png, device=args.device)
+    _emit(args, s, f"LocMaps of {s['waypoints']} waypoints ({s['grid'][0]}x{s['grid'][1]}) in {s['out']}, {s['ms_per_waypoint']} ms/waypoint")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
     ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
@@ -333,6 +370,40 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--no-deploy", action="store_true")
         common(p, scene=False)
         p.set_defaults(fn=cmd_server)
+
+    tr = sub.add_parser("train", help="train ActLoc on a dataset version into the model registry (defaults: model/train.py)")
+    tr.add_argument("--root", help="dataset root (default data/dataset)")
+    tr.add_argument("--version", help="dataset version (default 'default')")
+    tr.add_argument("--split")
+    tr.add_argument("--val-split")
+    tr.add_argument("--threshold", type=float, nargs=2, metavar=("M", "DEG"), help="label threshold (default 0.25 2)")
+    tr.add_argument("--levels", type=_int_list, help="sparsity levels to sample from, e.g. 0,50")
+    tr.add_argument("--size", choices=["tiny", "small", "full"], help="model size (full = the released architecture)")
+    tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
+    tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
+    tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
+    tr.add_argument("--epochs", type=int)
+    tr.add_argument("--batch-size", type=int)
+    tr.add_argument("--lr", type=float)
+    tr.add_argument("--seed", type=int)
+    tr.add_argument("--device", help="auto (CUDA if present, bf16 autocast there), cpu, cuda")
+    tr.add_argument("--workers", type=int, help="DataLoader workers")
+    tr.add_argument("--registry", help="model registry folder (default models)")
+    tr.add_argument("--name", help="run folder under the registry")
+    tr.add_argument("--resume", action="store_true", help="continue the run folder's last.pt")
+    common(tr, scene=False)
+    tr.set_defaults(fn=cmd_train)
+
+    pr = sub.add_parser("predict", help="LocMaps for waypoints of a map: probabilities (npy, zarr) and heatmap PNGs")
+    pr.add_argument("--model", type=Path, required=True, help="checkpoint (best.pt of a registry run)")
+    pr.add_argument("--map", type=Path, required=True, help="map folder (actloc map build)")
+    pr.add_argument("--waypoints", type=Path, required=True, help=".npy, .txt/.csv (x y z per row) or .parquet (x, y, z)")
+    pr.add_argument("--out", type=Path, required=True)
+    pr.add_argument("--batch-size", type=int, default=16)
+    pr.add_argument("--device", default="cpu")
+    pr.add_argument("--no-png", action="store_true")
+    common(pr, scene=False)
+    pr.set_defaults(fn=cmd_predict)
 
     ds = sub.add_parser("dataset", help="dataset root: shards and immutable versions").add_subparsers(dest="dataset_cmd", required=True)
 

@@ -123,12 +123,15 @@ def _pad(seqs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def collate(batch: list[dict]) -> dict:
-    """Pad landmarks and cameras to the longest in the batch; masks are True on real entries."""
+    """Pad landmarks and cameras to the longest in the batch; masks are True on real entries. Other keys are stacked
+    (tensors) or listed, when present (inference batches carry only the inputs)."""
     lm, lm_mask = _pad([b["landmarks"] for b in batch])
     cams, cam_mask = _pad([b["cameras"] for b in batch])
     out = {"landmarks": lm, "landmark_mask": lm_mask, "cameras": cams, "camera_mask": cam_mask}
     for k in ("waypoint", "t_err", "r_err", "label", "status"):
-        out[k] = torch.stack([b[k] for b in batch])
+        if k in batch[0]:
+            out[k] = torch.stack([b[k] for b in batch])
     for k in ("scene_id", "waypoint_index", "level"):
-        out[k] = [b[k] for b in batch]
+        if k in batch[0]:
+            out[k] = [b[k] for b in batch]
     return out

@@ -107,3 +107,23 @@ def small_labels(small_map, tmp_path_factory):
     out = tmp_path_factory.mktemp("labels") / "labels"
     label(small_map[0].parent / "scene.glb", small_map[0], out, LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
     return out
+
+
+def other_scene(scene: Path, folder: Path, k: int) -> Path:
+    """A different scene file (different content address) with the same labelled data."""
+    p = Path(folder) / f"scene{k}.glb"
+    p.write_bytes(Path(scene).read_bytes() + bytes([k]) * 4)
+    return p
+
+
+@pytest.fixture(scope="session")
+def small_version(small_map, small_labels, tmp_path_factory):
+    """A published version of 4 shards (the small labels under 4 scene addresses): train 2, val 1, test 1."""
+    from storage.shards import write_shard
+    from storage.versions import publish
+
+    root = tmp_path_factory.mktemp("store")
+    scene = small_map[0].parent / "scene.glb"
+    shards = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}) for k in range(4)]
+    publish(root, "v1", shards, split=(0.5, 0.25, 0.25))
+    return root, "v1"

@@ -205,14 +205,14 @@ def test_failure_policy(tmp_path, harness):
 def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_dir, clean_build):
     _, env = server
     root = tmp_path / "root"
-    cmd = [str(ACTLOC), "build", "--root", str(root), "--meshes", str(mesh_dir), "--version", "v1", *TINY_ARGS, "--keep-work", "--json"]
+    cmd = [*ACTLOC, "build", "--root", str(root), "--meshes", str(mesh_dir), "--version", "v1", *TINY_ARGS, "--keep-work", "--json"]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 400
-    while not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
+    while len(list(root.glob("work/*/map/summary.json"))) < 2 or not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
         assert p.poll() is None, "the build ended before it could be killed"
         assert time.monotonic() < deadline, "no label chunk appeared in time"
         time.sleep(0.2)
-    os.killpg(p.pid, signal.SIGKILL)  # the flow process and its Dask workers
+    os.killpg(p.pid, signal.SIGKILL)  # mid-labels: the flow process and its Dask workers
     p.wait()
     done = {f: f.stat().st_mtime_ns for f in root.glob("work/*/labels/viewpoints/chunk-*.parquet")}
     maps = {f: f.stat().st_mtime_ns for f in root.glob("work/*/map/summary.json")}
@@ -240,7 +240,7 @@ def test_deployment_run_on_a_real_server_and_worker(tmp_path, server):
         args += ["--param", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
     out = subprocess.run(args, env=env, cwd=ROOT, capture_output=True, text=True, timeout=560)
     assert out.returncode == 0 and "Completed" in out.stdout, out.stdout[-3000:] + out.stderr[-2000:]
-    shown = json.loads(subprocess.run([str(ACTLOC), "dataset", "show", "--root", str(root), "e2e", "--json"], capture_output=True, text=True).stdout)
+    shown = json.loads(subprocess.run([*ACTLOC, "dataset", "show", "--root", str(root), "e2e", "--json"], capture_output=True, text=True).stdout)
     assert shown["scenes"] == 1 and shown["viewpoints"] == 2 * 18
     listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True).stdout
     assert "build-dataset/default" in listed and "build-dataset/from-meshes" in listed

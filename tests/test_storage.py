@@ -20,6 +20,7 @@ from storage.layout import SUCCESS, TMP_PREFIX
 from storage.shards import list_shards, open_arrays, read_success, write_shard
 
 from .conftest import ROOT, actloc
+from .conftest import other_scene as _other_scene
 
 pytestmark = pytest.mark.slow
 CFG = {"grid": [3, 6], "waypoints": 2}
@@ -27,13 +28,6 @@ CFG = {"grid": [3, 6], "waypoints": 2}
 
 def _inputs(small_map, small_labels):
     return small_map[0].parent / "scene.glb", small_map[0], small_labels
-
-
-def _other_scene(scene, tmp_path, k):
-    """A different scene file (different content address) with the same labelled data."""
-    p = tmp_path / f"scene{k}.glb"
-    p.write_bytes(scene.read_bytes() + bytes([k]) * 4)
-    return p
 
 
 def test_shard_arrays_match_their_sources(small_map, small_labels, tmp_path):

@@ -1,0 +1,151 @@
+"""The ActLoc network in one file (DESIGN.md: the released inference architecture).
+
+Two token streams per waypoint: map landmarks [xyz - x, rgb/255] (6-D) and map cameras [C - x, qwxyz]
+(7-D). Each stream: linear embedding, a post-norm Transformer encoder without positional encoding
+(the inputs are sets); then bidirectional cross-attention layers let each stream read the other;
+masked mean pooling of each stream, concatenation and an MLP head give logits over the LocMap
+grid: (B, classes, H, W). classes = 2 (localizes well / not) or 4 (error levels, the paper's appendix).
+All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
+tokens change nothing. Variants: full, cameras (cameras only), landmarks (landmarks only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+VARIANTS = ("full", "cameras", "landmarks")
+
+
+@dataclass(frozen=True)
+class ActLocConfig:
+    rows: int = 6
+    cols: int = 18
+    classes: int = 2
+    variant: str = "full"
+    dim: int = 256
+    heads: int = 8
+    ffn: int = 1024
+    self_layers: int = 6
+    cross_layers: int = 4
+    head_hidden: int = 256
+    dropout: float = 0.1
+    landmark_features: int = 6
+    camera_features: int = 7
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r}: use one of {VARIANTS}")
+        if self.dim % self.heads:
+            raise ValueError(f"dim {self.dim} is not divisible by heads {self.heads}")
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int, dropout: float):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        h = self.heads
+        q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
+        k, v = self.kv(ctx).view(b, ctx.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx_mask[:, None, None, :], dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
+class Block(nn.Module):
+    """Post-norm attention + feed-forward; self-attention when ctx is x, cross-attention otherwise."""
+
+    def __init__(self, cfg: ActLocConfig):
+        super().__init__()
+        self.attn = Attention(cfg.dim, cfg.heads, cfg.dropout)
+        self.ff = nn.Sequential(nn.Linear(cfg.dim, cfg.ffn), nn.ReLU(), nn.Dropout(cfg.dropout), nn.Linear(cfg.ffn, cfg.dim))
+        self.n1, self.n2 = nn.LayerNorm(cfg.dim), nn.LayerNorm(cfg.dim)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
+        x = self.n1(x + self.drop(self.attn(x, ctx, ctx_mask)))
+        return self.n2(x + self.drop(self.ff(x)))
+
+
+class Stream(nn.Module):
+    def __init__(self, features: int, cfg: ActLocConfig):
+        super().__init__()
+        self.embed = nn.Linear(features, cfg.dim)
+        self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.self_layers))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        x = self.embed(x)
+        for layer in self.layers:
+            x = layer(x, x, mask)
+        return x
+
+
+def _attendable(mask: torch.Tensor) -> torch.Tensor:
+    """A sample with no token at all attends to its (zero) first slot instead of producing NaNs."""
+    empty = ~mask.any(dim=1)
+    if empty.any():
+        mask = mask.clone()
+        mask[empty, 0] = True
+    return mask
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    w = mask.unsqueeze(-1).to(x.dtype)
+    return (x * w).sum(1) / w.sum(1).clamp(min=1.0)
+
+
+class ActLoc(nn.Module):
+    def __init__(self, cfg: ActLocConfig = ActLocConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.use_landmarks, self.use_cameras = cfg.variant in ("full", "landmarks"), cfg.variant in ("full", "cameras")
+        if self.use_landmarks:
+            self.landmarks = Stream(cfg.landmark_features, cfg)
+        if self.use_cameras:
+            self.cameras = Stream(cfg.camera_features, cfg)
+        if cfg.variant == "full":
+            self.l_from_c = nn.ModuleList(Block(cfg) for _ in range(cfg.cross_layers))
+            self.c_from_l = nn.ModuleList(Block(cfg) for _ in range(cfg.cross_layers))
+        streams = int(self.use_landmarks) + int(self.use_cameras)
+        self.head = nn.Sequential(
+            nn.Linear(streams * cfg.dim, cfg.head_hidden),
+            nn.ReLU(),
+            nn.LayerNorm(cfg.head_hidden),
+            nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
+        )
+
+    def forward(self, landmarks: torch.Tensor, landmark_mask: torch.Tensor, cameras: torch.Tensor, camera_mask: torch.Tensor) -> torch.Tensor:
+        """(B, N, 6), (B, N) bool, (B, M, 7), (B, M) bool -> logits (B, classes, rows, cols). Masks are True on real tokens."""
+        pooled = []
+        lm_mask, cam_mask = _attendable(landmark_mask), _attendable(camera_mask)
+        lm = self.landmarks(landmarks, lm_mask) if self.use_landmarks else None
+        cam = self.cameras(cameras, cam_mask) if self.use_cameras else None
+        if self.cfg.variant == "full":
+            for a, b in zip(self.l_from_c, self.c_from_l, strict=True):
+                lm, cam = a(lm, cam, cam_mask), b(cam, lm, lm_mask)  # both read the other's previous state
+        if lm is not None:
+            pooled.append(masked_mean(lm, landmark_mask))
+        if cam is not None:
+            pooled.append(masked_mean(cam, camera_mask))
+        logits = self.head(torch.cat(pooled, dim=-1))
+        return logits.view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
+
+    @torch.no_grad()
+    def locmap(self, batch: dict, good_classes: int = 1) -> torch.Tensor:
+        """P(localizes well) per cell, (B, rows, cols): the last class for binary, the best `good_classes` levels for multi-class."""
+        logits = self(batch["landmarks"], batch["landmark_mask"], batch["cameras"], batch["camera_mask"])
+        p = logits.float().softmax(dim=1)
+        return p[:, 1] if self.cfg.classes == 2 else p[:, :good_classes].sum(1)
+
+    def config_dict(self) -> dict:
+        return asdict(self.cfg)
+
+
+def parameter_count(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())

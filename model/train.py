@@ -1,0 +1,272 @@
+"""Stage: train ActLoc on a dataset version (the authors never released their recipe; this one is ours).
+
+Loss: cross-entropy with inverse-frequency class weights from the training split. Why weights and not
+focal: the imbalance is moderate (about 2:1 good:bad on the default scenes, it flips on sparse maps)
+and uniform within a class, so re-weighting the classes is enough; focal loss down-weights easy cells,
+which here are the many all-fail up-looking cells the selection never picks anyway. AdamW with linear
+warm-up and cosine decay. Validation on held-out scenes every epoch: loss, cell accuracy and the
+selection metric (success of the argmax viewpoint at the training threshold). Checkpoints go to a
+registry folder with metadata; the best by validation selection success is marked.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from storage.dataset import SampleConfig, VersionDataset, collate
+from storage.layout import code_version
+
+from .actloc import ActLoc, ActLocConfig, parameter_count
+
+PRESETS = {  # model sizes; "full" is DESIGN.md's released architecture
+    "tiny": dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0),
+    "small": dict(dim=64, heads=4, ffn=128, self_layers=2, cross_layers=2, head_hidden=128),
+    "full": {},
+}
+LEVEL_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0))  # 4-class labels: within the first, second, third, none
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    root: str = "data/dataset"
+    version: str = "default"
+    split: str = "train"
+    val_split: str = "val"
+    threshold: tuple[float, float] = (0.25, 2.0)
+    levels: tuple[int, ...] = (0, 50)  # sparsified maps as augmentation
+    size: str = "small"
+    variant: str = "full"
+    classes: int = 2
+    max_landmarks: int | None = 1024
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup: float = 0.05  # fraction of steps
+    seed: int = 0
+    device: str = "auto"
+    workers: int = 0
+    registry: str = "models"
+    name: str = ""  # run folder under the registry (default: version-size-variant-seed)
+    model_overrides: dict = field(default_factory=dict)
+
+
+def resolve_device(device: str) -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
+
+
+def model_config(cfg: TrainConfig, rows: int, cols: int) -> ActLocConfig:
+    if cfg.size not in PRESETS:
+        raise ValueError(f"size {cfg.size!r}: use one of {sorted(PRESETS)}")
+    return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**PRESETS[cfg.size], **cfg.model_overrides})
+
+
+def targets(batch: dict, cfg: TrainConfig) -> torch.Tensor:
+    """Per-cell class index: binary (1 = localizes within the threshold) or 4 error levels (0 = best, 3 = failed)."""
+    if cfg.classes == 2:
+        return batch["label"].long()
+    t, r = batch["t_err"], batch["r_err"]
+    level = torch.full(t.shape, len(LEVEL_THRESHOLDS), dtype=torch.long)
+    for k in reversed(range(len(LEVEL_THRESHOLDS))):
+        tm, rd = LEVEL_THRESHOLDS[k]
+        level[(t <= tm) & (r <= rd)] = k  # NaN compares False: failures stay in the last class
+    return level
+
+
+def good_classes(cfg: TrainConfig) -> int:
+    """Classes that count as 'localizes well' at the training threshold (multi-class: the levels within it)."""
+    if cfg.classes == 2:
+        return 1
+    return 1 + max(k for k, th in enumerate(LEVEL_THRESHOLDS) if th[0] <= cfg.threshold[0] and th[1] <= cfg.threshold[1])
+
+
+def class_weights(ds: VersionDataset, cfg: TrainConfig) -> torch.Tensor:
+    counts = torch.zeros(cfg.classes)
+    for i in range(len(ds)):
+        s = ds[i]
+        y = targets({k: s[k][None] for k in ("label", "t_err", "r_err")}, cfg)
+        counts += torch.bincount(y.flatten(), minlength=cfg.classes).float()
+    w = counts.sum() / (cfg.classes * counts.clamp(min=1))
+    return (w / w.mean()).clamp(0.1, 10.0)
+
+
+def p_good(logits: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    p = logits.float().softmax(dim=1)
+    return p[:, 1] if cfg.classes == 2 else p[:, : good_classes(cfg)].sum(1)
+
+
+def selection_success(prob: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """Per waypoint: does the argmax-probability viewpoint localize? (B, H, W) -> (B,) bool."""
+    idx = prob.flatten(1).argmax(dim=1)
+    return label.flatten(1).gather(1, idx[:, None])[:, 0].bool()
+
+
+def _batch_to(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+def evaluate(model: ActLoc, loader: DataLoader, cfg: TrainConfig, weights: torch.Tensor, device: torch.device) -> dict:
+    model.eval()
+    loss = acc = sel = ub = rnd = n = cells = 0.0
+    with torch.no_grad():
+        for batch in loader:
+            b = _batch_to(batch, device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                logits = model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+            y = targets(batch, cfg).to(device)
+            loss += float(torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device), reduction="sum"))
+            acc += float((logits.argmax(1) == y).sum())
+            lab = b["label"]
+            sel += float(selection_success(p_good(logits, cfg), lab).sum())
+            ub += float(lab.flatten(1).any(1).sum())
+            rnd += float(lab.float().flatten(1).mean(1).sum())
+            n += len(lab)
+            cells += y.numel()
+    cells, n = max(cells, 1), max(n, 1)
+    return {"loss": loss / cells, "accuracy": acc / cells, "selection_success": sel / n, "upper_bound": ub / n, "random": rnd / n}
+
+
+def _lr_lambda(total: int, warmup: float):
+    w = max(1, int(total * warmup))
+    return lambda step: (step + 1) / w if step < w else 0.5 * (1 + math.cos(math.pi * (step - w) / max(1, total - w)))
+
+
+def run_dir(cfg: TrainConfig) -> Path:
+    return Path(cfg.registry) / (cfg.name or f"{cfg.version}-{cfg.size}-{cfg.variant}-c{cfg.classes}-s{cfg.seed}")
+
+
+def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, on_epoch=None) -> dict:
+    """Train into the registry; returns meta.json's content. ``resume`` continues from last.pt of the same run folder."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    device = resolve_device(cfg.device)
+    out = run_dir(cfg)
+    sample = SampleConfig(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, seed=cfg.seed)
+    train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
+    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,)))
+    if not len(train_ds) or not len(val_ds):
+        raise ValueError(f"version {cfg.version!r}: split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}; both must be non-empty")
+    rows, cols = train_ds[0]["label"].shape
+    mcfg = model_config(cfg, rows, cols)
+    model = ActLoc(mcfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, collate_fn=collate, generator=gen, num_workers=cfg.workers, drop_last=False)
+    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate, num_workers=cfg.workers)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.epochs * len(loader), cfg.warmup))
+    weights = class_weights(train_ds, cfg)
+    history: list[dict] = []
+    start, best = 0, -1.0
+    out.mkdir(parents=True, exist_ok=True)
+    if resume and (out / "last.pt").exists():
+        ck = torch.load(out / "last.pt", map_location=device, weights_only=False)
+        if ck["train_config"] != _jsonable(cfg):
+            raise ValueError(f"{out}: last.pt was trained with another config; resume with the same settings or another --name")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        gen.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        start, best, history = ck["epoch"] + 1, ck["best"], ck["history"]
+    meta = {
+        "dataset_version": cfg.version,
+        "root": str(Path(cfg.root).resolve()),
+        "train_config": _jsonable(cfg),
+        "model_config": asdict(mcfg),
+        "code_version": code_version(),
+        "parameters": parameter_count(model),
+        "class_weights": weights.tolist(),
+        "device": str(device),
+    }
+    for epoch in range(start, cfg.epochs):
+        model.train()
+        t0, seen, total, correct, cells = time.perf_counter(), 0, 0.0, 0.0, 0
+        batches = progress(loader, epoch) if progress else loader
+        for batch in batches:
+            b = _batch_to(batch, device)
+            y = targets(batch, cfg).to(device)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                logits = model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+            loss = torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            seen += len(y)
+            total += float(loss) * y.numel()
+            correct += float((logits.argmax(1) == y).sum())
+            cells += y.numel()
+        train_s = time.perf_counter() - t0
+        val = evaluate(model, val_loader, cfg, weights, device)
+        row = {"epoch": epoch, "train_loss": total / cells, "train_accuracy": correct / cells, "samples_per_s": seen / train_s, "lr": sched.get_last_lr()[0]}
+        row |= {f"val_{k}": v for k, v in val.items()}
+        history.append(row)
+        state = {
+            "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
+            "torch_rng": torch.get_rng_state(), "epoch": epoch, "best": best, "history": history,
+            "train_config": _jsonable(cfg), "model_config": asdict(mcfg), "meta": meta,
+        }  # fmt: skip
+        if val["selection_success"] > best:
+            best = state["best"] = val["selection_success"]
+            meta["best_epoch"] = epoch
+            _save(state, out / "best.pt")
+        _save(state, out / "last.pt")
+        meta |= {"epochs_done": epoch + 1, "best_val_selection_success": best, "metrics": history}
+        (out / "meta.json").write_text(json.dumps(meta, indent=1))
+        if on_epoch:
+            on_epoch(row)
+    meta["checkpoint"] = str(out / "best.pt")
+    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+    plot_curves(history, out / "curves.png")
+    return meta
+
+
+def _save(state: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def plot_curves(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax[0].plot(ep, [h["train_loss"] for h in history], label="train")
+    ax[0].plot(ep, [h["val_loss"] for h in history], label="val")
+    ax[0].set(xlabel="epoch", ylabel="weighted CE", title="loss")
+    ax[1].plot(ep, [h["val_selection_success"] for h in history], label="argmax viewpoint")
+    ax[1].plot(ep, [h["val_random"] for h in history], "--", label="random viewpoint")
+    ax[1].plot(ep, [h["val_upper_bound"] for h in history], ":", label="upper bound")
+    ax[1].set(xlabel="epoch", ylabel="success", title="validation selection", ylim=(0, 1.02))
+    for a in ax:
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_checkpoint(path: Path, device: str = "cpu") -> tuple[ActLoc, dict]:
+    ck = torch.load(path, map_location=device, weights_only=False)
+    model = ActLoc(ActLocConfig(**ck["model_config"])).to(device)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck

@@ -1,0 +1,104 @@
+"""The ActLoc network: shapes, invariances the architecture promises, preprocessing, a tiny overfit, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.actloc import ActLoc, ActLocConfig, masked_mean
+from storage.dataset import SampleConfig, model_inputs
+
+TINY = dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0)
+
+
+def _batch(b=3, n=40, m=12, seed=0, pad_lm=0, pad_cam=0):
+    g = torch.Generator().manual_seed(seed)
+    lm, cam = torch.randn(b, n + pad_lm, 6, generator=g), torch.randn(b, m + pad_cam, 7, generator=g)
+    lm_mask = torch.zeros(b, n + pad_lm, dtype=torch.bool)
+    lm_mask[:, :n] = True
+    cam_mask = torch.zeros(b, m + pad_cam, dtype=torch.bool)
+    cam_mask[:, :m] = True
+    return lm, lm_mask, cam, cam_mask
+
+
+@pytest.mark.parametrize("variant", ["full", "cameras", "landmarks"])
+@pytest.mark.parametrize("grid", [(6, 18), (12, 36), (24, 72)])
+@pytest.mark.parametrize("classes", [2, 4])
+def test_output_shape_for_every_variant_and_grid(variant, grid, classes):
+    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], classes=classes, variant=variant, **TINY)).eval()
+    out = m(*_batch())
+    assert out.shape == (3, classes, *grid) and torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("variant", ["full", "cameras", "landmarks"])
+def test_padding_changes_nothing(variant):
+    m = ActLoc(ActLocConfig(variant=variant, **TINY)).eval()
+    lm, lmm, cam, camm = _batch()
+    ref = m(lm, lmm, cam, camm)
+    lm2, lmm2, cam2, camm2 = _batch(pad_lm=17, pad_cam=5)
+    lm2[:, :40], cam2[:, :12] = lm, cam
+    lm2[:, 40:] = 1e3 * torch.randn_like(lm2[:, 40:])  # garbage in the padded slots
+    torch.testing.assert_close(m(lm2, lmm2, cam2, camm2), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_token_order_changes_nothing():
+    m = ActLoc(ActLocConfig(**TINY)).eval()
+    lm, lmm, cam, camm = _batch()
+    ref = m(lm, lmm, cam, camm)
+    out = m(lm[:, torch.randperm(40)], lmm, cam[:, torch.randperm(12)], camm)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_a_sample_without_landmarks_is_finite_and_mean_pool_ignores_padding():
+    m = ActLoc(ActLocConfig(**TINY)).eval()
+    lm, lmm, cam, camm = _batch()
+    lmm[1] = False
+    assert torch.isfinite(m(lm, lmm, cam, camm)).all()
+    x = torch.tensor([[[1.0], [3.0], [100.0]]])
+    assert masked_mean(x, torch.tensor([[True, True, False]])).item() == 2.0
+
+
+def test_shifting_scene_and_waypoint_together_changes_nothing():
+    rng = np.random.default_rng(0)
+    xyz, rgb, err = rng.uniform(-6, 6, (500, 3)), rng.integers(0, 255, (500, 3)), rng.uniform(0, 1, 500)
+    center, q = rng.uniform(-6, 6, (30, 3)), rng.normal(size=(30, 4))
+    x, shift = np.array([0.5, -1.0, 1.2]), np.array([103.0, -55.5, 7.25])
+    a = model_inputs(xyz, rgb, err, center, q, x)
+    b = model_inputs(xyz + shift, rgb, err, center + shift, q, x + shift)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, atol=2e-4)
+    m = ActLoc(ActLocConfig(**TINY)).eval()
+
+    def run(lm, cam):
+        return m(torch.from_numpy(lm)[None], torch.ones(1, len(lm), dtype=torch.bool), torch.from_numpy(cam)[None], torch.ones(1, len(cam), dtype=torch.bool))
+
+    torch.testing.assert_close(run(*a), run(*b), rtol=1e-4, atol=1e-4)
+
+
+def test_crop_and_error_filter():
+    xyz = np.array([[0, 0, 0], [3.9, -3.9, 1.9], [4.1, 0, 0], [0, 0, 2.1], [1, 1, 1]], np.float32)
+    err = np.array([0.1, 0.4, 0.1, 0.1, 0.6])
+    rgb = np.full((5, 3), 255)
+    lm, cams = model_inputs(xyz + 10, rgb, err, np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1)), np.array([10.0, 10.0, 10.0]))
+    np.testing.assert_allclose(lm[:, :3], xyz[[0, 1]], atol=1e-5)  # outside the 8x8x4 m box and err >= 0.5 px are dropped
+    np.testing.assert_allclose(lm[:, 3:], 1.0)
+    np.testing.assert_allclose(cams[:, :3], -10.0)
+    capped, _ = model_inputs(xyz, rgb, np.zeros(5), np.zeros((1, 3)), np.ones((1, 4)), np.zeros(3), SampleConfig(max_landmarks=2))
+    assert len(capped) == 2
+
+
+def test_tiny_model_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    m = ActLoc(ActLocConfig(rows=6, cols=18, **{**TINY, "dim": 64, "ffn": 128}))
+    lm, lmm, cam, camm = _batch(b=4, n=30, m=8, seed=1)
+    y = (torch.rand(4, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss = torch.nn.functional.cross_entropy(m(lm, lmm, cam, camm), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    m.eval()
+    acc = (m(lm, lmm, cam, camm).argmax(1) == y).float().mean().item()
+    assert acc >= 0.95, acc
