@@ -29,3 +29,13 @@ deployments:
       meshes: data/meshes
     work_pool:
       name: actloc-process
+
+  - name: default
+    description: >-
+      Train ActLoc on a dataset version into the model registry (models/): --param version=default
+      --param size=small|tiny|full --param epochs=10; resume an interrupted run with --param resume=true.
+    entrypoint: flows.train.train_model
+    tags: [model]
+    parameters: {}
+    work_pool:
+      name: actloc-process

@@ -45,29 +45,26 @@ def main() -> None:
     from flows.build import build_dataset
 
     small = dict(scenes=args.scenes, rooms=1, waypoints=args.waypoints, mapping_points=8, grid=(6, 18), sparsity=(0, 50))
-    rows, reports = [], {}
+    walls, reports = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
             t0 = time.perf_counter()
             reports[workers] = build_dataset(root=f"{tmp}/w{workers}", version="bench", workers=workers, **small)
-            wall = time.perf_counter() - t0
-            rows.append([f"{workers} worker(s)", f"{wall:.1f} s", f"{reports[workers]['ok']}/{args.scenes} scenes"])
-    t1, t2 = (float(r[1].split()[0]) for r in rows)
-    rows.append(["speed-up 2 vs 1", f"{t1 / t2:.2f}x", "target >= 1.6x"])
-    print_table(["build of small scenes", "wall", ""], rows)
-
+            walls[workers] = time.perf_counter() - t0
     r = reports[1]
     work = sum(r["stage_seconds"].values())
     per_task = work / r["tasks"]
     noop = _noop_latency(args.noop)
-    print_table(
-        ["Prefect per task", "seconds", ""],
-        [
-            ["work per task (mean over the build's tasks)", f"{per_task:.2f}", f"{r['tasks']} tasks, {work:.0f} s of stage work"],
-            ["overhead per task (no-op task round trip)", f"{noop:.3f}", f"{100 * noop / per_task:.1f} % of the mean task"],
-            ["build wall - stage work (1 worker)", f"{float(rows[0][1].split()[0]) - work:.1f}", "start-up, prepare, shards, publish, Prefect"],
-        ],
-    )
+    rows = [
+        (f"build, {args.scenes} small scenes, 1 worker", walls[1], f"s ({r['ok']} scenes ok)"),
+        (f"build, {args.scenes} small scenes, 2 workers", walls[2], f"s ({reports[2]['ok']} scenes ok)"),
+        ("speed-up 2 vs 1 workers", walls[1] / walls[2], "x (target >= 1.6)"),
+        ("stage work per task (mean)", per_task, f"s over {r['tasks']} tasks, {work:.0f} s in all"),
+        ("Prefect + Dask round trip of a no-op task", 1000 * noop, "ms"),
+        ("overhead / mean task", 100 * noop / per_task, "%"),
+        ("1-worker wall - stage work", walls[1] - work, "s (start-up, prepare, shards, publish, orchestration)"),
+    ]
+    print_table(rows, "build-dataset scaling", digits=2)
 
 
 if __name__ == "__main__":

@@ -46,12 +46,22 @@ class BuildFailed(RuntimeError):
 _CODE: list[str] = []
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """Hashed (a '/' in a key breaks result storage): the task, its inputs except the run label, the code version."""
+def stage_code_hash() -> str:
+    """The code a cached result depends on: the stage packages' sources (a commit that touches only docs,
+    tests or flows keeps the cache; a change to pipeline/ or storage/ invalidates it)."""
     if not _CODE:
-        _CODE.append(code_version())
+        h = hashlib.sha256()
+        for pkg in ("pipeline", "storage"):
+            for f in sorted((Path(__file__).resolve().parent.parent / pkg).glob("*.py")):
+                h.update(f.name.encode() + f.read_bytes())
+        _CODE.append(h.hexdigest()[:16])
+    return _CODE[0]
+
+
+def _cache_key(context, parameters: dict) -> str:
+    """Hashed (a '/' in a key breaks result storage): the task, its inputs except the run label, the stage code."""
     inputs = {k: v for k, v in parameters.items() if k != "label"}
-    blob = json.dumps([context.task.name, inputs, _CODE[0]], sort_keys=True, default=jsonable)
+    blob = json.dumps([context.task.name, inputs, stage_code_hash()], sort_keys=True, default=jsonable)
     return f"{context.task.name}-{hashlib.sha256(blob.encode()).hexdigest()[:32]}"
 
 

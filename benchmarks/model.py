@@ -1,0 +1,117 @@
+"""ActLoc inference and training speed on this machine, side by side in one run (paper: 108 ms per waypoint on
+an RTX 4090, preprocessing included).
+
+    .venv/bin/python -m benchmarks.model [--cap 1024] [--size full] [--model CKPT --root ROOT --version NAME]
+
+Synthetic scenes (landmarks uniform in a 30 x 30 x 3 m floor, 300 map cameras) stand in for scene size; with
+--model/--root/--version the landmark cap's effect on validation selection success is measured on real data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from benchmarks.table import print_table
+from model.actloc import ActLoc, ActLocConfig, parameter_count
+from model.train import PRESETS
+from storage.dataset import SampleConfig, collate, model_inputs
+
+
+def _scene(n: int, m: int = 300, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform([0, 0, 0], [30, 30, 3], (n, 3)).astype(np.float32)
+    return xyz, rng.integers(0, 255, (n, 3)), rng.uniform(0, 0.6, n), rng.uniform([0, 0, 1.5], [30, 30, 2], (m, 3)), rng.normal(size=(m, 4))
+
+
+def _time(fn, repeat: int) -> float:
+    fn()  # warm
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t0) / repeat
+
+
+def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int = 10) -> float:
+    """Seconds for preprocessing + forward of `batch` waypoints."""
+    xyz, rgb, err, c, q = scene
+    cfg = SampleConfig(max_landmarks=cap)
+    xs = np.random.default_rng(1).uniform([8, 8, 0.5], [22, 22, 2.0], (batch, 3))
+
+    def run():
+        items = []
+        for x in xs:
+            lm, cams = model_inputs(xyz, rgb, err, c, q, x, cfg)
+            items.append({"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)})
+        b = collate(items)
+        with torch.inference_mode():
+            model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+
+    return _time(run, repeat)
+
+
+def train_speed(size: str, grid=(6, 18), batch: int = 8, n: int = 1024, steps: int = 5) -> float:
+    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[size]))
+    opt = torch.optim.AdamW(m.parameters(), 1e-4)
+    lm, cam = torch.randn(batch, n, 6), torch.randn(batch, 300, 7)
+    lmm, camm = torch.ones(batch, n, dtype=torch.bool), torch.ones(batch, 300, dtype=torch.bool)
+    y = torch.randint(0, 2, (batch, *grid))
+
+    def step():
+        loss = torch.nn.functional.cross_entropy(m(lm, lmm, cam, camm), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return batch / _time(step, steps)
+
+
+def cap_effect(ckpt: str, root: str, version: str, caps: list[int | None]) -> list[tuple[str, float, str]]:
+    from model.train import TrainConfig, evaluate, load_checkpoint
+    from storage.dataset import VersionDataset
+
+    model, ck = load_checkpoint(ckpt)
+    tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
+    rows = []
+    for cap in caps:
+        ds = VersionDataset(root, version, tc.val_split, SampleConfig(threshold=tc.threshold, max_landmarks=cap, seed=tc.seed))
+        loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
+        r = evaluate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))
+        rows.append((f"val selection success, cap {cap or 'none'}", 100 * r["selection_success"], f"% ({len(ds)} samples, cell acc {r['accuracy']:.3f})"))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cap", type=int, default=1024, help="landmark cap per waypoint (0: none)")
+    ap.add_argument("--size", default="full", choices=sorted(PRESETS))
+    ap.add_argument("--model")
+    ap.add_argument("--root")
+    ap.add_argument("--version")
+    args = ap.parse_args()
+    cap = args.cap or None
+    torch.set_num_threads(2)
+    rows = []
+    base = _scene(50_000)
+    for grid in ((6, 18), (12, 36), (24, 72)):
+        m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[args.size])).eval()
+        note = f"ms ({parameter_count(m) / 1e6:.2f} M params, cap {cap})"
+        rows.append((f"1 waypoint, {grid[0]}x{grid[1]}, 50k landmarks", 1000 * latency(m, base, cap), note))
+    m = ActLoc(ActLocConfig(**PRESETS[args.size])).eval()
+    for n in (10_000, 50_000, 150_000):
+        rows.append((f"1 waypoint, 6x18, {n // 1000}k landmarks", 1000 * latency(m, _scene(n), cap), "ms"))
+    rows.append(("1 waypoint, 6x18, 50k landmarks, no cap", 1000 * latency(m, base, None, repeat=3), "ms (for the cap's cost)"))
+    for b in (8, 32):
+        rows.append((f"batched {b}, 6x18, 50k landmarks", b / latency(m, base, cap, batch=b, repeat=3), "waypoints/s"))
+    for size in ("small", "full"):
+        rows.append((f"training, {size}, batch 8, 1024 landmarks", train_speed(size), "samples/s"))
+    if args.model and args.root and args.version:
+        rows += cap_effect(args.model, args.root, args.version, [256, 512, 1024, None])
+    print_table(rows, "ActLoc on this CPU (2 threads)", digits=1)
+
+
+if __name__ == "__main__":
+    main()

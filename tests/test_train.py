@@ -1,0 +1,85 @@
+"""Training stage on a real (small) dataset version: registry contents, resume, the CLI, predict, the flow."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from model.train import TrainConfig, load_checkpoint, main, selection_success, targets
+
+from .conftest import actloc
+
+pytestmark = pytest.mark.slow
+
+
+def _cfg(small_version, tmp_path, **kw) -> TrainConfig:
+    root, name = small_version
+    return TrainConfig(root=str(root), version=name, size="tiny", epochs=2, batch_size=4, registry=str(tmp_path / "models"), **kw)
+
+
+def test_selection_metric_and_multiclass_targets():
+    prob = torch.tensor([[[0.1, 0.9], [0.2, 0.3]], [[0.8, 0.1], [0.1, 0.1]]])
+    label = torch.tensor([[[0, 1], [0, 0]], [[0, 1], [1, 1]]], dtype=torch.bool)
+    assert selection_success(prob, label).tolist() == [True, False]
+    t = torch.tensor([[0.05, 0.2, 0.4, 3.0, float("nan")]])
+    r = torch.tensor([[0.5, 1.5, 4.0, 1.0, float("nan")]])
+    batch = {"t_err": t, "r_err": r, "label": torch.zeros_like(t, dtype=torch.bool)}
+    assert targets(batch, TrainConfig(classes=4)).tolist() == [[0, 1, 2, 3, 3]]
+
+
+def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
+    cfg = _cfg(small_version, tmp_path)
+    meta = main(cfg)
+    run = tmp_path / "models" / "v1-tiny-full-c2-s0"
+    assert {"best.pt", "last.pt", "meta.json", "curves.png"} <= {p.name for p in run.iterdir()}
+    saved = json.loads((run / "meta.json").read_text())
+    assert saved["dataset_version"] == "v1" and saved["parameters"] > 0 and saved["epochs_done"] == 2 and saved["code_version"]
+    assert len(saved["metrics"]) == 2 and 0.0 <= saved["best_val_selection_success"] <= 1.0
+    assert meta["checkpoint"].endswith("best.pt")
+
+    model, ck = load_checkpoint(run / "last.pt")  # round trip: same outputs as the state dict it came from
+    ref = torch.load(run / "last.pt", weights_only=False)
+    assert all(torch.equal(v, ref["model"][k]) for k, v in model.state_dict().items())
+
+    longer = TrainConfig(**{**cfg.__dict__, "epochs": 3})
+    with pytest.raises(ValueError, match="another config"):
+        main(longer, resume=True)  # a different config never resumes silently
+
+
+def test_resume_equals_an_uninterrupted_run(small_version, tmp_path):
+    full = main(_cfg(small_version, tmp_path / "a", epochs=3))
+    half = _cfg(small_version, tmp_path / "b", epochs=3)
+    stop = {"n": 0}
+
+    def interrupt(row):
+        stop["n"] += 1
+        if stop["n"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        main(half, on_epoch=interrupt)
+    resumed = main(half, resume=True)
+    assert resumed["epochs_done"] == 3
+    a = [m["train_loss"] for m in full["metrics"]]
+    b = [m["train_loss"] for m in resumed["metrics"]]
+    np.testing.assert_allclose(b, a, rtol=1e-5)
+
+
+def test_train_and_predict_cli(small_version, small_map, tmp_path):
+    root, name = small_version
+    out = actloc("train", "--root", root, "--version", name, "--size", "tiny", "--epochs", "1", "--registry", tmp_path / "m", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    d = json.loads(out.stdout.strip().splitlines()[-1])
+    wp = tmp_path / "wp.txt"
+    np.savetxt(wp, [[1.0, 1.0, 1.2], [2.0, 1.5, 0.8], [0.5, 2.5, 1.6]])
+    out = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", wp, "--out", tmp_path / "pred", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    s = json.loads(out.stdout.strip().splitlines()[-1])
+    prob = np.load(tmp_path / "pred" / "locmaps.npy")
+    assert prob.shape == (3, 3, 6) and ((prob >= 0) & (prob <= 1)).all() and s["waypoints"] == 3
+    assert len(list((tmp_path / "pred" / "png").glob("*.png"))) == 3
+    bad = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", tmp_path / "none.npy", "--out", tmp_path / "p2")
+    assert bad.returncode == 2 and "none.npy" in bad.stderr
