@@ -44,6 +44,7 @@ bench: setup
 	$(BIN)/python -m benchmarks.foundation
 	$(BIN)/python -m benchmarks.labels
 	$(BIN)/python -m benchmarks.build
+	$(BIN)/python -m benchmarks.model
 
 clean:
 	rm -rf data/default data/dataset

@@ -202,7 +202,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
             opt.step()
             sched.step()
             seen += len(y)
-            total += float(loss) * y.numel()
+            total += float(loss.detach()) * y.numel()
             correct += float((logits.argmax(1) == y).sum())
             cells += y.numel()
         train_s = time.perf_counter() - t0

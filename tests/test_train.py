@@ -17,7 +17,7 @@ pytestmark = pytest.mark.slow
 
 def _cfg(small_version, tmp_path, **kw) -> TrainConfig:
     root, name = small_version
-    return TrainConfig(root=str(root), version=name, size="tiny", epochs=2, batch_size=4, registry=str(tmp_path / "models"), **kw)
+    return TrainConfig(**{"root": str(root), "version": name, "size": "tiny", "epochs": 2, "batch_size": 4, "registry": str(tmp_path / "models"), **kw})
 
 
 def test_selection_metric_and_multiclass_targets():
