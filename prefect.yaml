@@ -39,3 +39,20 @@ deployments:
     parameters: {}
     work_pool:
       name: actloc-process
+
+  - name: nightly
+    description: >-
+      Evaluate the newest model of the registry on the newest dataset version against LWL, FIF,
+      max-visibility and random; writes reports/<version>/<time>/ and flags regressions against the
+      previous report of that version. Parameters model and version also take a checkpoint / a name.
+    entrypoint: flows.evaluate.evaluate_model
+    tags: [evaluation]
+    parameters:
+      model: latest
+      version: latest
+    schedules:
+      - cron: "0 3 * * *"
+        timezone: UTC
+        active: true
+    work_pool:
+      name: actloc-process

@@ -69,18 +69,19 @@ def train_speed(size: str, grid=(6, 18), batch: int = 8, n: int = 1024, steps: i
     return batch / _time(step, steps)
 
 
-def cap_effect(ckpt: str, root: str, version: str, caps: list[int | None]) -> list[tuple[str, float, str]]:
+def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
     from model.train import TrainConfig, evaluate, load_checkpoint
     from storage.dataset import VersionDataset
 
     model, ck = load_checkpoint(ckpt)
     tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
     rows = []
-    for cap in caps:
-        ds = VersionDataset(root, version, tc.val_split, SampleConfig(threshold=tc.threshold, max_landmarks=cap, seed=tc.seed))
+    for cap, how in caps:
+        ds = VersionDataset(root, version, tc.val_split, SampleConfig(threshold=tc.threshold, max_landmarks=cap, subsample=how, seed=tc.seed))
         loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
         r = evaluate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))
-        rows.append((f"val selection success, cap {cap or 'none'}", 100 * r["selection_success"], f"% ({len(ds)} samples, cell acc {r['accuracy']:.3f})"))
+        label = f"cap {cap} ({how})" if cap else "no cap"
+        rows.append((f"val selection success, {label}", 100 * r["selection_success"], f"% ({len(ds)} samples, cell acc {r['accuracy']:.3f})"))
     return rows
 
 
@@ -109,7 +110,8 @@ def main() -> None:
     for size in ("small", "full"):
         rows.append((f"training, {size}, batch 8, 1024 landmarks", train_speed(size), "samples/s"))
     if args.model and args.root and args.version:
-        rows += cap_effect(args.model, args.root, args.version, [256, 512, 1024, None])
+        caps = [(256, "voxel"), (256, "random"), (512, "voxel"), (1024, "voxel"), (1024, "random"), (None, "voxel")]
+        rows += cap_effect(args.model, args.root, args.version, caps)
     print_table(rows, "ActLoc on this CPU (2 threads)", digits=1)
 
 

@@ -273,6 +273,28 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from tqdm import tqdm
+
+    from flows.evaluate import resolve
+    from model.evaluate import EvalConfig, evaluate
+    from model.report import write
+
+    ckpts, version = resolve(str(args.root), str(args.registry), args.model, args.version)
+    cfg = EvalConfig(split=args.split, levels=args.levels, lwl_epochs=args.lwl_epochs)
+    res = evaluate(args.root, version, ckpts, cfg, progress=lambda it: tqdm(it, desc="evaluate", unit="scene-level", file=sys.stderr, disable=None))
+    out = write(res, args.out, cfg.regression_tolerance)
+    key = "0.25m/2deg"
+    human = [f"report {out / 'report.md'}"]
+    human += [
+        f"  {m:<16} {100 * v.get(key, float('nan')):5.1f} % at {key}, {res['ms_per_waypoint'].get(m, 0):8.1f} ms/waypoint" for m, v in res["methods"].items()
+    ]
+    human += [f"  {'upper bound':<16} {100 * res['upper_bound'][key]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
+    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report")
+    _emit(args, {k: res[k] for k in keys} | {"by_sparsity": {lv: v["methods"] for lv, v in res["levels"].items()}}, "\n".join(human))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="actloc", description="ActLoc: active viewpoint selection for visual localization.")
     ap.add_argument("-v", "--verbose", action="store_true", help="log more (to stderr)")
@@ -404,6 +426,18 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-png", action="store_true")
     common(pr, scene=False)
     pr.set_defaults(fn=cmd_predict)
+
+    ev = sub.add_parser("evaluate", help="ActLoc vs LWL, FIF, max-visibility and random on a version's test split; writes a report")
+    ev.add_argument("--model", default="latest", help="checkpoint (best.pt), several comma-separated (ablations), or latest (newest in --registry)")
+    ev.add_argument("--version", default="latest", help="dataset version, or latest")
+    ev.add_argument("--root", type=Path, default=Path("data/dataset"))
+    ev.add_argument("--registry", type=Path, default=Path("models"))
+    ev.add_argument("--out", type=Path, default=Path("reports"), help="reports folder: the report goes to OUT/<version>/<UTC time>/")
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--levels", type=_int_list, default=(0, 50), help="sparsity levels for the robustness table")
+    ev.add_argument("--lwl-epochs", type=int, default=30)
+    common(ev, scene=False)
+    ev.set_defaults(fn=cmd_evaluate)
 
     ds = sub.add_parser("dataset", help="dataset root: shards and immutable versions").add_subparsers(dest="dataset_cmd", required=True)
 

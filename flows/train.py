@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 from dataclasses import fields
 from pathlib import Path
@@ -60,6 +61,9 @@ def train_markdown(meta: dict) -> str:
         f"| {r['samples_per_s']:.1f} |"
         for r in m
     ]
+    curves = Path(meta["checkpoint"]).with_name("curves.png")
+    if curves.exists():  # inline, so the artifact shows the curves without access to the run folder
+        lines += ["", f"![training curves](data:image/png;base64,{base64.b64encode(curves.read_bytes()).decode()})"]
     return "\n".join(lines) + "\n"
 
 

@@ -48,7 +48,7 @@ class Predictor:
         tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
         self.train_cfg = tc
         cap = tc.max_landmarks if max_landmarks is None else max_landmarks
-        self.sample = SampleConfig(threshold=tc.threshold, max_landmarks=cap, seed=tc.seed)
+        self.sample = SampleConfig(threshold=tc.threshold, max_landmarks=cap, subsample=tc.subsample, seed=tc.seed)
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
         self.xyz, self.rgb, self.err = lm["xyz"], lm["rgb"], lm["error"]
         self.center, self.q = cams["center"], cams["qvec"]

@@ -46,6 +46,7 @@ class TrainConfig:
     variant: str = "full"
     classes: int = 2
     max_landmarks: int | None = 1024
+    subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
     epochs: int = 10
     batch_size: int = 8
     lr: float = 3e-4
@@ -149,7 +150,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     np.random.seed(cfg.seed)
     device = resolve_device(cfg.device)
     out = run_dir(cfg)
-    sample = SampleConfig(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, seed=cfg.seed)
+    sample = SampleConfig(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
     train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
     val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,)))
     if not len(train_ds) or not len(val_ds):

@@ -28,8 +28,25 @@ class SampleConfig:
     levels: tuple[int, ...] = (0,)  # sparsity levels to draw samples from (sparsified maps as augmentation)
     max_reproj_error_px: float = 0.5
     crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
-    max_landmarks: int | None = None  # cap per sample (random subset, seeded per sample)
+    max_landmarks: int | None = None  # cap per sample, seeded per sample
+    subsample: str = "voxel"  # voxel: one landmark per occupied voxel, the voxel as small as the cap allows; random: a subset
     seed: int = 0
+
+
+def voxel_subsample(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25) -> np.ndarray:
+    """Indices of at most ``cap`` landmarks spread over space: a random one per voxel of the finest grid that fits."""
+    if len(xyz) <= cap:
+        return np.arange(len(xyz))
+    perm = rng.permutation(len(xyz))
+    p = xyz[perm] - xyz.min(axis=0)
+    size = start_m
+    while True:
+        k = np.floor(p / size).astype(np.int64)
+        key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # < 2^21 voxels per axis for any crop of 8 m
+        _, first = np.unique(key, return_index=True)
+        if len(first) <= cap:
+            return np.sort(perm[first])
+        size *= grow
 
 
 def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None):
@@ -38,7 +55,11 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
     keep = (np.asarray(err) < cfg.max_reproj_error_px) & np.all(np.abs(d) <= np.asarray(cfg.crop_half_extent_m, np.float32), axis=1)
     idx = np.flatnonzero(keep)
     if cfg.max_landmarks is not None and len(idx) > cfg.max_landmarks:
-        idx = np.sort((rng or np.random.default_rng(0)).choice(idx, cfg.max_landmarks, replace=False))
+        rng = rng or np.random.default_rng(0)
+        if cfg.subsample == "voxel":
+            idx = idx[voxel_subsample(d[idx], cfg.max_landmarks, rng)]
+        else:
+            idx = np.sort(rng.choice(idx, cfg.max_landmarks, replace=False))
     lm = np.concatenate([d[idx], np.asarray(rgb, np.float32)[idx] / 255.0], axis=1)
     cams = np.concatenate([np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)], axis=1)
     return lm.astype(np.float32), cams.astype(np.float32)

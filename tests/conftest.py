@@ -127,3 +127,15 @@ def small_version(small_map, small_labels, tmp_path_factory):
     shards = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}) for k in range(4)]
     publish(root, "v1", shards, split=(0.5, 0.25, 0.25))
     return root, "v1"
+
+
+@pytest.fixture(scope="session")
+def harness():
+    """Prefect's test harness: a temporary server for flows run in this process."""
+    import os
+
+    from prefect.testing.utilities import prefect_test_harness
+
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    with prefect_test_harness(server_startup_timeout=120):
+        yield

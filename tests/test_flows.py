@@ -42,15 +42,6 @@ def mesh_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
-
-
-@pytest.fixture(scope="session")
 def clean_build(tmp_path_factory, mesh_dir, harness):
     """One uninterrupted build of the mesh folder, on an existing Dask scheduler (a LocalCluster of 2 workers)."""
     from distributed import Client, LocalCluster, get_task_stream
@@ -115,6 +106,17 @@ def test_shard_address_ignores_runtime_settings_only():
     assert "num_threads" not in json.dumps(base)
 
 
+def test_only_unexpected_errors_are_retried():
+    from prefect.states import Failed
+
+    from flows.build import _transient
+    from pipeline.errors import StageFailed
+
+    assert not _transient(None, None, Failed(data=InputError("x.glb", "cannot be read", "Fix it.")))
+    assert not _transient(None, None, Failed(data=StageFailed("sfm", "below the gate")))
+    assert _transient(None, None, Failed(data=OSError("EGL context lost")))
+
+
 def test_find_meshes(tmp_path):
     (tmp_path / "a").mkdir()
     for name in ("a/x.glb", "a/y.OBJ", "z.ply", "notes.txt"):
@@ -134,14 +136,16 @@ def test_cli_set_parses_nested_overrides():
     }
 
 
-def test_prefect_yaml_declares_the_build_deployments():
+def test_prefect_yaml_declares_the_deployments():
     doc = yaml.safe_load((ROOT / "prefect.yaml").read_text())
-    deps = {d["name"]: d for d in doc["deployments"]}
-    assert {"default", "from-meshes"} <= set(deps)
-    for name in ("default", "from-meshes"):
-        assert deps[name]["entrypoint"] == "flows.build.build_dataset"
-        assert deps[name]["work_pool"]["name"] == "actloc-process"
-    assert "meshes" in deps["from-meshes"]["parameters"]
+    deps = {(d["entrypoint"], d["name"]): d for d in doc["deployments"]}
+    assert {("flows.build.build_dataset", "default"), ("flows.build.build_dataset", "from-meshes"), ("flows.train.train_model", "default")} <= set(deps)
+    assert all(d["work_pool"]["name"] == "actloc-process" for d in deps.values())
+    assert "meshes" in deps[("flows.build.build_dataset", "from-meshes")]["parameters"]
+    from flows.build import build_dataset
+    from flows.train import train_model
+
+    assert build_dataset.name == "build-dataset" and train_model.name == "train"  # deployment names are flow/deployment
 
 
 # ------------------------------------------------------------------------------------- flows (slow, real)
@@ -243,7 +247,7 @@ def test_deployment_run_on_a_real_server_and_worker(tmp_path, server):
     shown = json.loads(subprocess.run([*ACTLOC, "dataset", "show", "--root", str(root), "e2e", "--json"], capture_output=True, text=True).stdout)
     assert shown["scenes"] == 1 and shown["viewpoints"] == 2 * 18
     listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True).stdout
-    assert "build-dataset/default" in listed and "build-dataset/from-meshes" in listed
+    assert "build-dataset/default" in listed and "build-dataset/from-meshes" in listed and "train/default" in listed
 
 
 @pytest.mark.slow

@@ -84,8 +84,22 @@ def test_crop_and_error_filter():
     np.testing.assert_allclose(lm[:, :3], xyz[[0, 1]], atol=1e-5)  # outside the 8x8x4 m box and err >= 0.5 px are dropped
     np.testing.assert_allclose(lm[:, 3:], 1.0)
     np.testing.assert_allclose(cams[:, :3], -10.0)
-    capped, _ = model_inputs(xyz, rgb, np.zeros(5), np.zeros((1, 3)), np.ones((1, 4)), np.zeros(3), SampleConfig(max_landmarks=2))
-    assert len(capped) == 2
+    for how in ("voxel", "random"):
+        capped, _ = model_inputs(xyz, rgb, np.zeros(5), np.zeros((1, 3)), np.ones((1, 4)), np.zeros(3), SampleConfig(max_landmarks=2, subsample=how))
+        assert 1 <= len(capped) <= 2
+
+
+def test_voxel_cap_spreads_landmarks_over_space():
+    from storage.dataset import voxel_subsample
+
+    rng = np.random.default_rng(0)
+    dense = rng.normal([0, 0, 0], 0.05, (5000, 3))  # a dense blob (a textured poster) ...
+    sparse = rng.uniform(-4, 4, (200, 3))  # ... and landmarks spread over the room
+    xyz = np.concatenate([dense, sparse])
+    idx = voxel_subsample(xyz, 300, np.random.default_rng(1))
+    assert len(idx) <= 300 and len(np.unique(idx)) == len(idx)
+    assert (idx >= 5000).sum() > 100, "a random subset would keep ~11 of the 200 spread landmarks"
+    np.testing.assert_array_equal(voxel_subsample(xyz, 300, np.random.default_rng(1)), idx)
 
 
 def test_tiny_model_overfits_a_tiny_batch():

@@ -83,3 +83,19 @@ def test_train_and_predict_cli(small_version, small_map, tmp_path):
     assert len(list((tmp_path / "pred" / "png").glob("*.png"))) == 3
     bad = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", tmp_path / "none.npy", "--out", tmp_path / "p2")
     assert bad.returncode == 2 and "none.npy" in bad.stderr
+
+
+def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harness):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    from flows.train import train_model
+
+    root, name = small_version
+    meta = train_model(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg"), name="flow")
+    assert (tmp_path / "reg" / "flow" / "best.pt").exists() and meta["epochs_done"] == 1
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["train-summary", "train-metrics"])))
+    assert {"train-summary", "train-metrics"} <= {a.key for a in arts}
+    md = next(a for a in arts if a.key == "train-summary").data
+    assert "validation selection success" in md and "flow" in md

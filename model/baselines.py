@@ -1,0 +1,132 @@
+"""The paper's baselines, each scoring every LocMap cell of a waypoint from the same map inputs.
+
+- max_visibility: landmarks inside the candidate view's frustum within range;
+- FIF: Fisher information of the landmarks' bearing vectors about the camera position (min eigenvalue,
+  determinant or trace of the 3x3 information matrix);
+- LWL: per view, the image in 30 x 30 bins, per bin the mean pixel position and the mean camera-frame
+  point of the landmarks projecting there (5 x 900 = 4500-D), an MLP 4500 -> 300 -> 300 -> 1 trained
+  with BCE (label: success at 0.05 m / 0.4 deg) on the training split, applied one viewpoint at a time.
+Random is scored exactly as an expectation in model.metrics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from pipeline.geometry import Grid, Intrinsics, pose_from_view
+
+MAX_RANGE_M = 8.0
+MIN_DEPTH_M = 0.1
+
+
+@dataclass
+class View:
+    """Landmarks seen by one candidate view: pixels (n, 2) and camera-frame points (n, 3)."""
+
+    uv: np.ndarray
+    pc: np.ndarray
+
+
+def project(xyz: np.ndarray, x: np.ndarray, yaw: float, pitch: float, K: Intrinsics, max_range: float = MAX_RANGE_M) -> View:
+    R, t = pose_from_view(x, yaw, pitch)
+    pc = xyz @ R.T + t
+    z = pc[:, 2]
+    ok = (z > MIN_DEPTH_M) & (np.linalg.norm(pc, axis=1) <= max_range)
+    pc = pc[ok]
+    uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5)
+    return View(uv[inside], pc[inside])
+
+
+def views(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics):
+    for i, j, yaw, pitch in grid.cells():
+        yield i, j, project(xyz, x, yaw, pitch, K)
+
+
+def max_visibility(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
+    out = np.zeros((grid.rows, grid.cols), np.float32)
+    for i, j, v in views(xyz, x, grid, K):
+        out[i, j] = len(v.uv)
+    return out
+
+
+def fisher_information(pc: np.ndarray) -> np.ndarray:
+    """3x3 information about the camera position from unit-bearing observations: sum (I - b bT) / d^2."""
+    d = np.linalg.norm(pc, axis=1, keepdims=True)
+    b = pc / np.maximum(d, 1e-9)
+    w = 1.0 / np.maximum(d[:, 0], 1e-9) ** 2
+    return (w[:, None, None] * (np.eye(3)[None] - b[:, :, None] * b[:, None, :])).sum(0) if len(pc) else np.zeros((3, 3))
+
+
+FIF_SCORES = {
+    "min_eig": lambda F: float(np.linalg.eigvalsh(F)[0]),
+    "det": lambda F: float(np.linalg.det(F)),
+    "trace": lambda F: float(np.trace(F)),
+}
+
+
+def fif(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> dict[str, np.ndarray]:
+    """All three FIF scores at once (one projection per cell); the evaluation reports the best, as the paper does."""
+    out = {k: np.zeros((grid.rows, grid.cols), np.float64) for k in FIF_SCORES}
+    for i, j, v in views(xyz, x, grid, K):
+        F = fisher_information(v.pc)
+        for k, f in FIF_SCORES.items():
+            out[k][i, j] = f(F)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- LWL
+LWL_BINS = 30
+LWL_THRESHOLD = (0.05, 0.4)
+
+
+def lwl_features(v: View, K: Intrinsics, bins: int = LWL_BINS) -> np.ndarray:
+    """(5 * bins * bins,) per bin: mean u, v (normalised to [0, 1]) and mean camera-frame x, y, z; empty bins are 0."""
+    f = np.zeros((bins * bins, 5), np.float32)
+    if len(v.uv):
+        bu = np.clip((v.uv[:, 0] + 0.5) * bins // K.width, 0, bins - 1).astype(int)
+        bv = np.clip((v.uv[:, 1] + 0.5) * bins // K.height, 0, bins - 1).astype(int)
+        b = bv * bins + bu
+        count = np.bincount(b, minlength=bins * bins).astype(np.float32)
+        vals = np.column_stack([v.uv[:, 0] / K.width, v.uv[:, 1] / K.height, v.pc])
+        for c in range(5):
+            f[:, c] = np.bincount(b, weights=vals[:, c], minlength=bins * bins) / np.maximum(count, 1)
+    return f.T.reshape(-1)  # channel-major: 900 u, 900 v, 900 x, 900 y, 900 z
+
+
+class LWL(nn.Module):
+    def __init__(self, inputs: int = 5 * LWL_BINS * LWL_BINS, hidden: int = 300):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)[:, 0]
+
+
+def train_lwl(features: np.ndarray, labels: np.ndarray, epochs: int = 30, lr: float = 1e-4, batch: int = 256, seed: int = 0) -> LWL:
+    """BCE + Adam 1e-4 as LWL; features (n, 4500), labels (n,) bool."""
+    torch.manual_seed(seed)
+    m = LWL(features.shape[1])
+    opt = torch.optim.Adam(m.parameters(), lr=lr)
+    X, y = torch.from_numpy(features), torch.from_numpy(labels.astype(np.float32))
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(epochs):
+        for idx in torch.randperm(len(X), generator=g).split(batch):
+            loss = nn.functional.binary_cross_entropy_with_logits(m(X[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return m.eval()
+
+
+def lwl_scores(m: LWL, xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
+    """One viewpoint at a time, as LWL is used: project, bin, run the MLP."""
+    out = np.zeros((grid.rows, grid.cols), np.float32)
+    with torch.inference_mode():
+        for i, j, v in views(xyz, x, grid, K):
+            out[i, j] = float(m(torch.from_numpy(lwl_features(v, K))[None])[0])
+    return out

@@ -1,0 +1,211 @@
+"""Stage: evaluate ActLoc and the paper's baselines on a version's test split (paper Table 1 protocol),
+selection success against sparsity, ms per waypoint and against grid size; writes a report folder.
+
+Every method scores the same H x W grid from the same map (the landmarks and cameras of that sparsity
+level); the argmax cell's stored error decides success at every threshold.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.geometry import THRESHOLDS, Grid, Intrinsics, threshold_key
+from pipeline.labels import success
+from storage.dataset import SampleConfig, collate, model_inputs
+from storage.shards import open_arrays
+from storage.versions import load_version, shard_dirs
+
+from . import baselines as B
+from .metrics import random_expectation, selection_success, upper_bound
+
+METHODS = ("actloc", "lwl", "fif", "max_visibility", "random")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    split: str = "test"
+    train_split: str = "train"  # LWL is trained here
+    levels: tuple[int, ...] = (0, 50)  # selection success against sparsity
+    lwl_epochs: int = 30
+    latency_grids: tuple[tuple[int, int], ...] = ((6, 18), (12, 36), (24, 72))
+    heatmaps: int = 2  # sample waypoints with prediction vs ground truth
+    regression_tolerance: float = 0.02  # absolute drop in success that is flagged
+    seed: int = 0
+    thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))
+
+
+@dataclass
+class _Level:
+    """One shard at one sparsity level: what every method needs."""
+
+    scene_id: str
+    level: int
+    xyz: np.ndarray
+    rgb: np.ndarray
+    err: np.ndarray
+    center: np.ndarray
+    q: np.ndarray
+    waypoints: np.ndarray
+    t_err: np.ndarray  # (n, H, W), roll 0
+    r_err: np.ndarray
+    grid: Grid
+    K: Intrinsics
+
+
+def _levels(shard: Path, levels: tuple[int, ...]):
+    g = open_arrays(shard)
+    grid, K = Grid(**g.attrs["grid"]), Intrinsics(**g.attrs["intrinsics"])
+    have = list(g.attrs["levels"])
+    xyz, rgb, err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
+    center, q, wp = g["cameras/center"][:], g["cameras/qvec"][:], g["waypoints/xyz"][:]
+    for lvl in levels:
+        if lvl not in have:
+            continue
+        li, ci = g[f"sparsity/{lvl}/landmark_index"][:], g[f"sparsity/{lvl}/camera_index"][:]
+        k = have.index(lvl)
+        t, r = g["viewpoints/t_err_m"][k, :, 0], g["viewpoints/r_err_deg"][k, :, 0]
+        yield _Level(g.attrs["scene_id"], lvl, xyz[li], rgb[li], err[li], center[ci], q[ci], wp, t, r, grid, K)
+
+
+class ActLocScorer:
+    def __init__(self, checkpoint: Path):
+        from .train import TrainConfig, load_checkpoint
+
+        self.model, ck = load_checkpoint(Path(checkpoint))
+        tc = ck["train_config"]
+        self.cfg = TrainConfig(**{**tc, "threshold": tuple(tc["threshold"]), "levels": tuple(tc["levels"])})
+        self.sample = SampleConfig(threshold=self.cfg.threshold, max_landmarks=self.cfg.max_landmarks, subsample=self.cfg.subsample, seed=self.cfg.seed)
+        self.variant = self.model.cfg.variant
+
+    def __call__(self, L: _Level, w: int) -> np.ndarray:
+        from .train import p_good
+
+        lm, cams = model_inputs(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, np.random.default_rng([self.sample.seed, w]))
+        b = collate([{"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}])
+        with torch.inference_mode():
+            return p_good(self.model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"]), self.cfg)[0].numpy()
+
+
+def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
+    feats, labels = [], []
+    t0 = time.perf_counter()
+    for shard in shard_dirs(root, manifest, cfg.train_split):
+        for L in _levels(shard, (0,)):
+            for w in range(len(L.waypoints)):
+                for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
+                    feats.append(B.lwl_features(v, L.K))
+                    labels.append(bool(success(L.t_err[w, i, j], L.r_err[w, i, j], *B.LWL_THRESHOLD)))
+    if not feats:
+        raise ValueError(f"split {cfg.train_split!r} of version {manifest['name']!r} is empty: LWL has nothing to train on")
+    m = B.train_lwl(np.stack(feats), np.array(labels), epochs=cfg.lwl_epochs, seed=cfg.seed)
+    return m, {"views": len(feats), "positives": float(np.mean(labels)), "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _score_all(L: _Level, w: int, scorers: dict) -> tuple[dict, dict]:
+    """Scores per method for one waypoint, and the seconds each took."""
+    scores, secs = {}, {}
+    x = L.waypoints[w]
+    for name, fn in scorers.items():
+        t0 = time.perf_counter()
+        if name == "fif":
+            for k, s in B.fif(L.xyz, x, L.grid, L.K).items():
+                scores[f"fif_{k}"] = s
+        elif name == "max_visibility":
+            scores[name] = B.max_visibility(L.xyz, x, L.grid, L.K)
+        elif name == "lwl":
+            scores[name] = B.lwl_scores(fn, L.xyz, x, L.grid, L.K)
+        else:
+            scores[name] = fn(L, w)
+        secs[name] = time.perf_counter() - t0
+    return scores, secs
+
+
+def latency_vs_grid(L: _Level, scorers: dict, grids) -> dict[str, dict[str, float]]:
+    """ms per waypoint of each method at each grid size, on one real scene (ActLoc: same architecture, that grid)."""
+    from .actloc import ActLoc
+
+    out: dict[str, dict[str, float]] = {}
+    for rows, cols in grids:
+        G = Grid(rows, cols)
+        LG = _Level(**{**L.__dict__, "grid": G})
+        local = dict(scorers)
+        for name, fn in scorers.items():
+            if isinstance(fn, ActLocScorer):
+                s = ActLocScorer.__new__(ActLocScorer)
+                s.__dict__.update(fn.__dict__)
+                s.model = ActLoc(type(fn.model.cfg)(**{**fn.model.cfg.__dict__, "rows": rows, "cols": cols})).eval()
+                local[name] = s
+        _score_all(LG, 0, local)  # warm
+        _, secs = _score_all(LG, 0, local)
+        out[f"{rows}x{cols}"] = {k: round(1000 * v, 2) for k, v in secs.items()}
+    return out
+
+
+def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
+    root = Path(root)
+    manifest = load_version(root, version)
+    test = shard_dirs(root, manifest, cfg.split)
+    if not test:
+        raise ValueError(f"version {version!r} has no scenes in split {cfg.split!r}")
+    scorers: dict = {}
+    names = []
+    for ck in checkpoints:
+        s = ActLocScorer(ck)
+        name = "actloc" if not names else f"actloc_{s.variant}" if f"actloc_{s.variant}" not in names else f"actloc_{len(names)}"
+        names.append(name)
+        scorers[name] = s
+    lwl, lwl_info = train_lwl_on(root, manifest, cfg)
+    scorers |= {"lwl": lwl, "fif": None, "max_visibility": None}
+    ths = cfg.thresholds
+    per: dict[int, dict] = {}  # level -> {"scores": {method: [grids]}, "t": [...], "r": [...], "scene": [...]}
+    secs: dict[str, list[float]] = {}
+    sample_maps = []
+    levels = [lvl for lvl in cfg.levels]
+    todo = [L for shard in test for L in _levels(shard, tuple(levels))]
+    it = progress(todo) if progress else todo
+    first_level = None
+    for L in it:
+        first_level = first_level or L
+        acc = per.setdefault(L.level, {"scores": {}, "t": [], "r": [], "scene": []})
+        for w in range(len(L.waypoints)):
+            scores, s = _score_all(L, w, scorers)
+            if L.level == levels[0]:
+                for k, v in s.items():
+                    secs.setdefault(k, []).append(v)
+            for k, v in scores.items():
+                acc["scores"].setdefault(k, []).append(v)
+            acc["t"].append(L.t_err[w])
+            acc["r"].append(L.r_err[w])
+            acc["scene"].append(L.scene_id)
+            if L.level == levels[0] and "actloc" in scores and len(sample_maps) < cfg.heatmaps:
+                sample_maps.append({"scene": L.scene_id, "waypoint": w, "pred": scores["actloc"].tolist(),
+                                    "truth": success(L.t_err[w], L.r_err[w], *cfg.thresholds[1] if len(ths) > 1 else ths[0]).tolist()})  # fmt: skip
+    results: dict = {"version": version, "split": cfg.split, "checkpoints": [str(c) for c in checkpoints], "levels": {}, "lwl": lwl_info}
+    for lvl, acc in per.items():
+        t, r = np.stack(acc["t"]), np.stack(acc["r"])
+        methods = {k: selection_success(np.stack(v), t, r, ths) for k, v in acc["scores"].items()}
+        fif_keys = [k for k in methods if k.startswith("fif_")]
+        if fif_keys:  # the paper reports FIF's best score function
+            best = max(fif_keys, key=lambda k: np.mean(list(methods[k].values())))
+            methods["fif"] = dict(methods[best]) | {"_variant": best.removeprefix("fif_")}
+        methods["random"] = random_expectation(t, r, ths)
+        scenes = sorted(set(acc["scene"]))
+        per_scene = {}
+        for sc in scenes:
+            m = np.array([s == sc for s in acc["scene"]])
+            per_scene[sc] = {k: selection_success(np.stack(v)[m], t[m], r[m], ths) for k, v in acc["scores"].items() if not k.startswith("fif_")}
+            per_scene[sc]["upper_bound"] = upper_bound(t[m], r[m], ths)
+        results["levels"][str(lvl)] = {"waypoints": len(t), "methods": methods, "upper_bound": upper_bound(t, r, ths), "per_scene": per_scene}
+    base = results["levels"][str(levels[0])] if str(levels[0]) in results["levels"] else next(iter(results["levels"].values()))
+    results["methods"] = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in base["methods"].items() if not k.startswith("fif_")}
+    results["upper_bound"] = base["upper_bound"]
+    results["ms_per_waypoint"] = {k: round(1000 * float(np.mean(v)), 2) for k, v in secs.items()} | {"random": 0.0}
+    results["latency_vs_grid"] = latency_vs_grid(first_level, scorers, cfg.latency_grids) if first_level is not None else {}
+    results["sample_locmaps"] = sample_maps
+    results["thresholds"] = [threshold_key(*th) for th in ths]
+    return results

@@ -1,0 +1,178 @@
+"""Evaluation reports: a folder with report.md, results.json and PNG charts; regressions against the previous
+report of the same dataset version. The paper's numbers are shown beside ours, labelled, never mixed in."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+# The paper's HM3D test results (SuperPoint features, RTX 4090): reference only.
+PAPER = {
+    "success": {
+        "actloc": {"0.1m/1deg": 0.9211, "0.25m/2deg": 0.9248, "0.5m/5deg": 0.9286, "5m/10deg": 0.9323},
+        "lwl": {"0.1m/1deg": 0.9004, "0.25m/2deg": 0.9098, "0.5m/5deg": 0.9117, "5m/10deg": 0.9192},
+        "fif": {"0.1m/1deg": 0.6071, "0.25m/2deg": 0.6241, "0.5m/5deg": 0.6353, "5m/10deg": 0.6466},
+        "upper_bound": {"0.1m/1deg": 0.9774, "0.25m/2deg": 0.9774, "0.5m/5deg": 0.9793, "5m/10deg": 0.9850},
+    },
+    "ms_per_waypoint": {"actloc": {"6x18": 108, "12x36": 108, "24x72": 108}, "lwl": {"6x18": 8300, "12x36": 27500, "24x72": 104000}},
+}
+
+
+def _pct(x) -> str:
+    return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}"
+
+
+def regressions(previous: dict, current: dict, tolerance: float) -> list[str]:
+    """Methods whose success at a threshold dropped by more than ``tolerance`` (absolute) since the previous report."""
+    out = []
+    for m, cur in current["methods"].items():
+        prev = previous.get("methods", {}).get(m)
+        if not prev or m == "random":
+            continue
+        for k, v in cur.items():
+            if k in prev and v < prev[k] - tolerance:
+                out.append(f"{m} at {k}: {100 * prev[k]:.1f} % -> {100 * v:.1f} %")
+    return out
+
+
+def previous_report(reports: Path, version: str, before: str | None = None) -> dict | None:
+    """The newest earlier results.json for the same version under the reports folder."""
+    found = []
+    for f in Path(reports).glob(f"{version}/*/results.json"):
+        if before and f.parent.name >= before:
+            continue
+        found.append(f)
+    return json.loads(max(found, key=lambda f: f.parent.name).read_text()) if found else None
+
+
+def _charts(res: dict, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    ths = res["thresholds"]
+    methods = list(res["methods"])
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    w = 0.8 / (len(methods) + 1)
+    for k, m in enumerate(methods + ["upper_bound"]):
+        vals = [(res["upper_bound"] if m == "upper_bound" else res["methods"][m]).get(t, np.nan) for t in ths]
+        ax.bar(np.arange(len(ths)) + k * w, vals, w, label=m)
+    ax.set_xticks(np.arange(len(ths)) + 0.4 - w / 2, ths)
+    ax.set(ylabel="selection success", ylim=(0, 1.05), title=f"{res['version']} / {res['split']}: success per threshold (ours)")
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(out / "success_per_threshold.png", dpi=100)
+    plt.close(fig)
+    made.append("success_per_threshold.png")
+
+    levels = sorted(res["levels"], key=int)
+    if len(levels) > 1:
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        key = "0.25m/2deg" if "0.25m/2deg" in ths else ths[0]
+        for m in methods:
+            ax.plot([int(lv) for lv in levels], [res["levels"][lv]["methods"].get(m, {}).get(key, np.nan) for lv in levels], "o-", label=m)
+        ax.plot([int(lv) for lv in levels], [res["levels"][lv]["upper_bound"][key] for lv in levels], "k:", label="upper bound")
+        ax.set(xlabel="sparsity (% of mapping cameras removed)", ylabel=f"success at {key}", ylim=(0, 1.05), title="success vs sparsity")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "success_vs_sparsity.png", dpi=100)
+        plt.close(fig)
+        made.append("success_vs_sparsity.png")
+
+    lat = res.get("latency_vs_grid") or {}
+    if lat:
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        grids = list(lat)
+        for m in next(iter(lat.values())):
+            ax.plot(grids, [lat[g][m] for g in grids], "o-", label=m)
+        ax.set(yscale="log", xlabel="LocMap grid", ylabel="ms per waypoint (this CPU)", title="latency vs grid size")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "latency_vs_grid.png", dpi=100)
+        plt.close(fig)
+        made.append("latency_vs_grid.png")
+
+    for k, s in enumerate(res.get("sample_locmaps", [])):
+        fig, ax = plt.subplots(1, 2, figsize=(9, 2.6))
+        ax[0].imshow(np.array(s["pred"]), vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        ax[0].set_title("ActLoc P(localizes well)")
+        ax[1].imshow(np.array(s["truth"], float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        ax[1].set_title("ground truth success")
+        for a in ax:
+            a.set(xlabel="yaw cell", ylabel="pitch cell")
+        fig.suptitle(f"scene {s['scene']}, waypoint {s['waypoint']}", fontsize=9)
+        fig.tight_layout()
+        name = f"locmap_{k}.png"
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        made.append(name)
+    return made
+
+
+def markdown(res: dict) -> str:
+    ths = res["thresholds"]
+    head = "| method | " + " | ".join(ths) + " | ms/waypoint |"
+    sep = "|---" * (len(ths) + 2) + "|"
+    lines = [
+        f"# Evaluation of {', '.join(Path(c).parent.name for c in res['checkpoints']) or '(no ActLoc checkpoint)'} on `{res['version']}` / {res['split']}",
+        "",
+    ]
+    if res.get("regressions"):
+        lines += ["**Regressions against the previous report:**", ""] + [f"- {r}" for r in res["regressions"]] + [""]
+    elif res.get("previous"):
+        lines += [f"No regression against the previous report ({res['previous']}).", ""]
+    base = res["levels"][min(res["levels"], key=int)]
+    lines += [f"## Selection success, % (ours: {base['waypoints']} test waypoints, SIFT, this CPU)", "", head, sep]
+    for m, v in res["methods"].items():
+        lines.append(f"| {m} | " + " | ".join(_pct(v.get(t)) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
+    lines.append("| upper bound | " + " | ".join(_pct(res["upper_bound"].get(t)) for t in ths) + " | |")
+    ps = PAPER["success"]
+    pth = [t for t in ths if t in ps["actloc"]]
+    lines += [
+        "",
+        "## For reference: the paper's numbers (HM3D, SuperPoint, RTX 4090) — not ours",
+        "",
+        "| method | " + " | ".join(pth) + " |",
+        "|---" * (len(pth) + 1) + "|",
+    ]
+    lines += [f"| {m} (paper) | " + " | ".join(_pct(v[t]) for t in pth) + " |" for m, v in ps.items()]
+    lines += ["", "Paper latency per waypoint: ActLoc 108 ms at every grid; LWL 8.3 s (6×18), 27.5 s (12×36), 104 s (24×72).", ""]
+    if len(res["levels"]) > 1:
+        key = "0.25m/2deg" if "0.25m/2deg" in ths else ths[0]
+        lvls = sorted(res["levels"], key=int)
+        lines += [f"## Success at {key} vs sparsity, %", "", "| method | " + " | ".join(f"{lv} %" for lv in lvls) + " |", "|---" * (len(lvls) + 1) + "|"]
+        for m in res["methods"]:
+            lines.append(f"| {m} | " + " | ".join(_pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
+        lines.append("| upper bound | " + " | ".join(_pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |")
+        lines.append("")
+    if res.get("latency_vs_grid"):
+        lat = res["latency_vs_grid"]
+        ms = list(next(iter(lat.values())))
+        lines += ["## ms per waypoint vs grid size (this CPU, one scene)", "", "| grid | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
+        lines += [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat]
+        lines.append("")
+    lines += ["## Per scene (success at each threshold, %)", ""]
+    for sc, v in base["per_scene"].items():
+        lines.append(f"- `{sc}`: " + "; ".join(f"{m} " + "/".join(_pct(x.get(t)) for t in ths) for m, x in v.items()))
+    lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
+    return "\n".join(lines) + "\n"
+
+
+def write(res: dict, reports: Path, tolerance: float) -> Path:
+    """reports/<version>/<UTC timestamp>/ with results.json, report.md and the charts; flags regressions."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    out = Path(reports) / res["version"] / stamp
+    out.mkdir(parents=True, exist_ok=True)
+    prev = previous_report(reports, res["version"], before=stamp)
+    res["previous"] = prev.get("report") if prev else None
+    res["regressions"] = regressions(prev, res, tolerance) if prev else []
+    res["report"] = str(out)
+    res["charts"] = _charts(res, out)
+    (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
+    (out / "report.md").write_text(markdown(res))
+    return out

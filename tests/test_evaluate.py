@@ -1,0 +1,131 @@
+"""Evaluation: metrics with known answers, the baselines' geometry, reports and regression flags, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from model import baselines as B
+from model.metrics import random_expectation, selection_success, upper_bound
+from model.report import regressions, write
+from pipeline.geometry import Grid, Intrinsics
+
+from .conftest import ROOT, actloc
+
+K = Intrinsics()
+
+
+def _grids(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(0, 0.6, (n, 6, 18)).astype(np.float32)
+    r = rng.uniform(0, 6, (n, 6, 18)).astype(np.float32)
+    t[rng.random(t.shape) < 0.2] = np.nan  # failed localizations
+    r[np.isnan(t)] = np.nan
+    return t, r
+
+
+def test_oracle_reaches_the_upper_bound_and_random_is_the_mean():
+    t, r = _grids()
+    ok = (t <= 0.25) & (r <= 2.0)
+    oracle = selection_success(ok.astype(float), t, r)
+    assert oracle["0.25m/2deg"] == upper_bound(t, r)["0.25m/2deg"] == ok.reshape(len(t), -1).any(1).mean()
+    assert random_expectation(t, r)["0.25m/2deg"] == pytest.approx(ok.mean())
+    worst = selection_success((~ok).astype(float), t, r)["0.25m/2deg"]
+    assert worst == pytest.approx((ok.reshape(len(t), -1).all(1)).mean())  # picks a failing cell whenever there is one
+    nan_scores = np.where(ok, np.nan, 1.0)
+    assert selection_success(nan_scores, t, r)["0.25m/2deg"] == worst  # NaN scores never win
+
+
+def test_fif_prefers_well_spread_landmarks():
+    rng = np.random.default_rng(0)
+    spread = np.column_stack([rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(2, 6, 200)])
+    line = np.column_stack([np.zeros(200), np.zeros(200), np.linspace(2, 6, 200)])  # all on the optical axis
+    Fs, Fl = B.fisher_information(spread), B.fisher_information(line)
+    for name, f in B.FIF_SCORES.items():
+        if name != "trace":
+            assert f(Fs) > f(Fl) + 1e-6, name
+    assert B.FIF_SCORES["min_eig"](Fl) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_projection_and_max_visibility_count_only_the_frustum():
+    x = np.array([0.0, 0.0, 1.0])
+    pts = np.array([[3.0, 0, 1.0], [3.0, 0.5, 1.2], [-3.0, 0, 1.0], [20.0, 0, 1.0], [3.0, 5.0, 1.0]])  # 2 in view along +x
+    v = B.project(pts, x, 0.0, 0.0, K)
+    assert len(v.uv) == 2
+    np.testing.assert_allclose(v.uv[0], [K.cx, K.cy], atol=1e-6)  # straight ahead hits the principal point
+    counts = B.max_visibility(pts, x, Grid(), K)
+    assert counts[3, 9] == 2 and counts.sum() >= 3  # row 3 is pitch 0, column 9 yaw 0; the one behind shows at yaw 180
+
+
+def test_lwl_features_bin_a_hand_built_projection():
+    uv = np.array([[0.0, 0.0], [5.0, 5.0], [319.0, 319.0]])
+    pc = np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0], [0.5, 0.5, 4.0]])
+    f = B.lwl_features(B.View(uv, pc), K, bins=30).reshape(5, 30, 30)
+    assert f.shape == (5, 30, 30) and np.count_nonzero(f[2]) == 2
+    np.testing.assert_allclose(f[:, 0, 0], [2.5 / 320, 2.5 / 320, 2.0, 2.0, 2.0])  # both first points share bin (0, 0)
+    np.testing.assert_allclose(f[:, 29, 29], [319 / 320, 319 / 320, 0.5, 0.5, 4.0])
+    assert B.lwl_features(B.View(np.zeros((0, 2)), np.zeros((0, 3))), K).shape == (4500,)
+
+
+def _fake(version="v1", actloc=0.8):
+    m = {"actloc": {"0.25m/2deg": actloc, "0.5m/5deg": actloc}, "lwl": {"0.25m/2deg": 0.7, "0.5m/5deg": 0.75}, "random": {"0.25m/2deg": 0.5, "0.5m/5deg": 0.5}}
+    ub = {"0.25m/2deg": 0.95, "0.5m/5deg": 0.97}
+    return {
+        "version": version, "split": "test", "checkpoints": ["models/run/best.pt"], "thresholds": ["0.25m/2deg", "0.5m/5deg"],
+        "methods": m, "upper_bound": ub, "ms_per_waypoint": {"actloc": 20.0, "lwl": 500.0, "random": 0.0},
+        "levels": {
+            "0": {"waypoints": 10, "methods": m, "upper_bound": ub, "per_scene": {"s1": m}},
+            "50": {"waypoints": 10, "methods": m, "upper_bound": ub, "per_scene": {}},
+        },
+        "latency_vs_grid": {"6x18": {"actloc": 20.0, "lwl": 500.0}, "12x36": {"actloc": 21.0, "lwl": 2000.0}},
+        "sample_locmaps": [{"scene": "s1", "waypoint": 0, "pred": np.random.rand(6, 18).tolist(), "truth": np.ones((6, 18), bool).tolist()}],
+    }  # fmt: skip
+
+
+def test_reports_and_regression_flags(tmp_path):
+    import time
+
+    first = write(_fake(actloc=0.8), tmp_path, tolerance=0.02)
+    assert {"report.md", "results.json", "success_per_threshold.png", "success_vs_sparsity.png", "latency_vs_grid.png", "locmap_0.png"} <= {
+        p.name for p in first.iterdir()
+    }
+    md = (first / "report.md").read_text()
+    assert "the paper's numbers (HM3D, SuperPoint" in md and "actloc (paper)" in md and "92.5" in md
+    time.sleep(1.1)  # report folders are named by the second
+    second = write(_fake(actloc=0.7), tmp_path, tolerance=0.02)
+    res = json.loads((second / "results.json").read_text())
+    assert res["previous"] == str(first) and res["regressions"] == ["actloc at 0.25m/2deg: 80.0 % -> 70.0 %", "actloc at 0.5m/5deg: 80.0 % -> 70.0 %"]
+    assert "Regressions against the previous report" in (second / "report.md").read_text()
+    assert regressions(_fake(actloc=0.8), _fake(actloc=0.79), 0.02) == []  # within tolerance
+    other = write(_fake(version="v2", actloc=0.1), tmp_path, tolerance=0.02)  # another version never compares with v1
+    assert json.loads((other / "results.json").read_text())["regressions"] == []
+
+
+def test_nightly_evaluation_is_scheduled():
+    doc = yaml.safe_load((ROOT / "prefect.yaml").read_text())
+    [d] = [d for d in doc["deployments"] if d["entrypoint"] == "flows.evaluate.evaluate_model"]
+    assert d["name"] == "nightly" and d["schedules"][0]["cron"] == "0 3 * * *"
+    assert d["parameters"] == {"model": "latest", "version": "latest"}
+
+
+@pytest.mark.slow
+def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
+    root, name = small_version
+    out = actloc("train", "--root", root, "--version", name, "--size", "tiny", "--epochs", "1", "--registry", tmp_path / "m", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    ckpt = json.loads(out.stdout.strip().splitlines()[-1])["checkpoint"]
+    args = ["evaluate", "--model", ckpt, "--version", name, "--root", root, "--out", tmp_path / "reports", "--lwl-epochs", "2", "--json"]
+    out = actloc(*args)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "random"}
+    for m, s in res["methods"].items():
+        assert set(s) >= {"0.25m/2deg", "0.1m/1deg"} and all(0.0 <= v <= 1.0 for v in s.values()), m
+        assert s["0.25m/2deg"] <= res["upper_bound"]["0.25m/2deg"] + 1e-9, m
+    assert {"actloc", "lwl", "fif", "max_visibility"} <= set(res["ms_per_waypoint"])
+    assert set(res["latency_vs_grid"]) == {"6x18", "12x36", "24x72"}
+    assert (json.loads(actloc(*args).stdout.strip().splitlines()[-1])["regressions"]) == []  # the same model again: nothing regressed
+    assert len(list((tmp_path / "reports" / name).glob("*/report.md"))) == 2
