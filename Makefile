@@ -4,6 +4,10 @@ BIN := $(VENV)/bin
 ROOT ?= data/dataset
 VERSION ?= default
 ARGS ?=
+MODELS ?= models
+REPORTS ?= reports
+EPOCHS ?= 15
+TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
 .PHONY: setup run test test-fast lint format bench up down status clean
@@ -11,12 +15,15 @@ HOME_DIR ?= .actloc
 setup:
 	@bash scripts/setup.sh
 
-# Main job: build and publish a dataset version of the embedded procedural scenes through the build-dataset flow
-# (local Prefect, 2 Dask workers; defaults in flows/build.py), then show it.
-# Bigger: make run VERSION=big ARGS="--scenes 40 --rooms 4 --mapping-points 32 --waypoints 40"
+# Main job, the whole chain on the embedded default: build and publish a dataset version of procedural scenes through
+# the build-dataset flow (local Prefect, 2 Dask workers; defaults in flows/build.py), train a small ActLoc on it,
+# evaluate it against the baselines and print where the report is.
+# Bigger: make run VERSION=big ARGS="--scenes 40 --rooms 4 --mapping-points 32 --waypoints 40" EPOCHS=40 TRAIN_ARGS="--size full"
 run: setup
 	$(BIN)/actloc build --root $(ROOT) --version $(VERSION) $(ARGS)
 	$(BIN)/actloc dataset show --root $(ROOT) $(VERSION)
+	$(BIN)/actloc train --root $(ROOT) --version $(VERSION) --registry $(MODELS) --epochs $(EPOCHS) $(TRAIN_ARGS)
+	$(BIN)/actloc evaluate --root $(ROOT) --version $(VERSION) --registry $(MODELS) --model latest --out $(REPORTS)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup
@@ -47,4 +54,4 @@ bench: setup
 	$(BIN)/python -m benchmarks.model
 
 clean:
-	rm -rf data/default data/dataset
+	rm -rf data/default data/dataset models reports

@@ -47,13 +47,13 @@ _CODE: list[str] = []
 
 
 def stage_code_hash() -> str:
-    """The code a cached result depends on: the stage packages' sources (a commit that touches only docs,
-    tests or flows keeps the cache; a change to pipeline/ or storage/ invalidates it)."""
+    """The code a cached result depends on: the stages' sources, pipeline/ and the shard writer (a commit that
+    touches only docs, tests, flows, the model or the readers keeps the cache)."""
     if not _CODE:
         h = hashlib.sha256()
-        for pkg in ("pipeline", "storage"):
-            for f in sorted((Path(__file__).resolve().parent.parent / pkg).glob("*.py")):
-                h.update(f.name.encode() + f.read_bytes())
+        top = Path(__file__).resolve().parent.parent
+        for f in [*sorted((top / "pipeline").glob("*.py")), top / "storage" / "layout.py", top / "storage" / "shards.py"]:
+            h.update(f.name.encode() + f.read_bytes())
         _CODE.append(h.hexdigest()[:16])
     return _CODE[0]
 

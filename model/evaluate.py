@@ -167,6 +167,8 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     sample_maps = []
     levels = [lvl for lvl in cfg.levels]
     todo = [L for shard in test for L in _levels(shard, tuple(levels))]
+    if todo:
+        _score_all(todo[0], 0, scorers)  # warm-up (lazy inits, caches) so ms per waypoint measures steady state
     it = progress(todo) if progress else todo
     first_level = None
     for L in it:

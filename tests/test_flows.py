@@ -246,8 +246,8 @@ def test_deployment_run_on_a_real_server_and_worker(tmp_path, server):
     assert out.returncode == 0 and "Completed" in out.stdout, out.stdout[-3000:] + out.stderr[-2000:]
     shown = json.loads(subprocess.run([*ACTLOC, "dataset", "show", "--root", str(root), "e2e", "--json"], capture_output=True, text=True).stdout)
     assert shown["scenes"] == 1 and shown["viewpoints"] == 2 * 18
-    listed = subprocess.run([prefect, "deployment", "ls"], env=env, capture_output=True, text=True).stdout
-    assert "build-dataset/default" in listed and "build-dataset/from-meshes" in listed and "train/default" in listed
+    listed = subprocess.run([prefect, "deployment", "ls"], env=env | {"COLUMNS": "200"}, capture_output=True, text=True).stdout
+    assert {"build-dataset/default", "build-dataset/from-meshes", "train/default", "evaluate/nightly"} <= {w for w in listed.split() if "/" in w}
 
 
 @pytest.mark.slow
