@@ -77,7 +77,8 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
     tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
     rows = []
     for cap, how in caps:
-        ds = VersionDataset(root, version, tc.val_split, SampleConfig(threshold=tc.threshold, max_landmarks=cap, subsample=how, seed=tc.seed))
+        sc = SampleConfig(threshold=tc.threshold, levels=tuple(tc.levels), max_landmarks=cap, subsample=how, seed=tc.seed)
+        ds = torch.utils.data.ConcatDataset([VersionDataset(root, version, split, sc) for split in ("val", "test")])  # all held-out scenes
         loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
         r = evaluate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))
         label = f"cap {cap} ({how})" if cap else "no cap"
@@ -87,7 +88,8 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cap", type=int, default=1024, help="landmark cap per waypoint (0: none)")
+    ap.add_argument("--cap", type=int, default=128, help="landmark cap per waypoint (0: none); the training default")
+    ap.add_argument("--cameras", type=int, default=80, help="map cameras (80: a default one-room scene)")
     ap.add_argument("--size", default="full", choices=sorted(PRESETS))
     ap.add_argument("--model")
     ap.add_argument("--root")
@@ -96,21 +98,24 @@ def main() -> None:
     cap = args.cap or None
     torch.set_num_threads(2)
     rows = []
-    base = _scene(50_000)
+    base = _scene(50_000, args.cameras)
     for grid in ((6, 18), (12, 36), (24, 72)):
         m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[args.size])).eval()
         note = f"ms ({parameter_count(m) / 1e6:.2f} M params, cap {cap})"
         rows.append((f"1 waypoint, {grid[0]}x{grid[1]}, 50k landmarks", 1000 * latency(m, base, cap), note))
     m = ActLoc(ActLocConfig(**PRESETS[args.size])).eval()
     for n in (10_000, 50_000, 150_000):
-        rows.append((f"1 waypoint, 6x18, {n // 1000}k landmarks", 1000 * latency(m, _scene(n), cap), "ms"))
+        rows.append((f"1 waypoint, 6x18, {n // 1000}k landmarks", 1000 * latency(m, _scene(n, args.cameras), cap), f"ms ({args.cameras} cameras)"))
+    for c in (256, 512):
+        rows.append((f"1 waypoint, 6x18, 50k landmarks, cap {c}", 1000 * latency(m, base, c), "ms"))
+    rows.append(("1 waypoint, 6x18, 50k landmarks, 300 cameras", 1000 * latency(m, _scene(50_000, 300), cap), "ms (the camera stream grows with the map)"))
     rows.append(("1 waypoint, 6x18, 50k landmarks, no cap", 1000 * latency(m, base, None, repeat=3), "ms (for the cap's cost)"))
     for b in (8, 32):
         rows.append((f"batched {b}, 6x18, 50k landmarks", b / latency(m, base, cap, batch=b, repeat=3), "waypoints/s"))
     for size in ("small", "full"):
         rows.append((f"training, {size}, batch 8, 1024 landmarks", train_speed(size), "samples/s"))
     if args.model and args.root and args.version:
-        caps = [(256, "voxel"), (256, "random"), (512, "voxel"), (1024, "voxel"), (1024, "random"), (None, "voxel")]
+        caps = [(64, "voxel"), (128, "voxel"), (128, "random"), (256, "voxel"), (512, "voxel"), (None, "voxel")]
         rows += cap_effect(args.model, args.root, args.version, caps)
     print_table(rows, "ActLoc on this CPU (2 threads)", digits=1)
 

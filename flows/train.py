@@ -78,7 +78,7 @@ def train_model(
     size: str = "small",
     variant: str = "full",
     classes: int = 2,
-    max_landmarks: int | None = 1024,
+    max_landmarks: int | None = 128,
     epochs: int = 10,
     batch_size: int = 8,
     lr: float = 3e-4,

@@ -32,7 +32,8 @@ class ActLocConfig:
     self_layers: int = 6
     cross_layers: int = 4
     head_hidden: int = 256
-    dropout: float = 0.1
+    dropout: float = 0.1  # residual and feed-forward
+    attention_dropout: float = 0.0  # on attention weights: > 0 forces SDPA's unfused kernel, 4.7x slower per layer on this CPU
     landmark_features: int = 6
     camera_features: int = 7
 
@@ -63,7 +64,7 @@ class Block(nn.Module):
 
     def __init__(self, cfg: ActLocConfig):
         super().__init__()
-        self.attn = Attention(cfg.dim, cfg.heads, cfg.dropout)
+        self.attn = Attention(cfg.dim, cfg.heads, cfg.attention_dropout)
         self.ff = nn.Sequential(nn.Linear(cfg.dim, cfg.ffn), nn.ReLU(), nn.Dropout(cfg.dropout), nn.Linear(cfg.ffn, cfg.dim))
         self.n1, self.n2 = nn.LayerNorm(cfg.dim), nn.LayerNorm(cfg.dim)
         self.drop = nn.Dropout(cfg.dropout)

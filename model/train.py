@@ -45,7 +45,7 @@ class TrainConfig:
     size: str = "small"
     variant: str = "full"
     classes: int = 2
-    max_landmarks: int | None = 1024
+    max_landmarks: int | None = 128  # full model: 66 ms per waypoint here at 128 (112 ms at 256); see benchmarks.model
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
     epochs: int = 10
     batch_size: int = 8
@@ -165,7 +165,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.epochs * len(loader), cfg.warmup))
     weights = class_weights(train_ds, cfg)
     history: list[dict] = []
-    start, best = 0, -1.0
+    start, best, best_key, prev_best_epoch = 0, -1.0, None, None
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "last.pt").exists():
         ck = torch.load(out / "last.pt", map_location=device, weights_only=False)
@@ -177,6 +177,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         gen.set_state(ck["generator"])
         torch.set_rng_state(ck["torch_rng"])
         start, best, history = ck["epoch"] + 1, ck["best"], ck["history"]
+        best_key = tuple(ck["best_key"]) if ck.get("best_key") else None
+        prev_best_epoch = ck["meta"].get("best_epoch")
     meta = {
         "dataset_version": cfg.version,
         "root": str(Path(cfg.root).resolve()),
@@ -187,6 +189,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         "class_weights": weights.tolist(),
         "device": str(device),
     }
+    if prev_best_epoch is not None:
+        meta["best_epoch"] = prev_best_epoch
     for epoch in range(start, cfg.epochs):
         model.train()
         t0, seen, total, correct, cells = time.perf_counter(), 0, 0.0, 0.0, 0
@@ -211,17 +215,20 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         row = {"epoch": epoch, "train_loss": total / cells, "train_accuracy": correct / cells, "samples_per_s": seen / train_s, "lr": sched.get_last_lr()[0]}
         row |= {f"val_{k}": v for k, v in val.items()}
         history.append(row)
+        key = (val["selection_success"], -val["loss"])  # ties (a saturated selection) go to the lower validation loss
+        improved = best_key is None or key > best_key
+        if improved:
+            best_key, best = key, val["selection_success"]
+            meta["best_epoch"] = epoch
+        meta |= {"epochs_done": epoch + 1, "best_val_selection_success": best, "metrics": history}
         state = {
             "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
-            "torch_rng": torch.get_rng_state(), "epoch": epoch, "best": best, "history": history,
-            "train_config": _jsonable(cfg), "model_config": asdict(mcfg), "meta": meta,
+            "torch_rng": torch.get_rng_state(), "epoch": epoch, "best": best, "best_key": best_key, "history": history,
+            "train_config": _jsonable(cfg), "model_config": asdict(mcfg), "meta": dict(meta),
         }  # fmt: skip
-        if val["selection_success"] > best:
-            best = state["best"] = val["selection_success"]
-            meta["best_epoch"] = epoch
+        if improved:
             _save(state, out / "best.pt")
         _save(state, out / "last.pt")
-        meta |= {"epochs_done": epoch + 1, "best_val_selection_success": best, "metrics": history}
         (out / "meta.json").write_text(json.dumps(meta, indent=1))
         if on_epoch:
             on_epoch(row)
