@@ -53,7 +53,7 @@ def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int =
     return _time(run, repeat)
 
 
-def train_speed(size: str, grid=(6, 18), batch: int = 8, n: int = 1024, steps: int = 5) -> float:
+def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5) -> float:
     m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[size]))
     opt = torch.optim.AdamW(m.parameters(), 1e-4)
     lm, cam = torch.randn(batch, n, 6), torch.randn(batch, 300, 7)
@@ -113,7 +113,7 @@ def main() -> None:
     for b in (8, 32):
         rows.append((f"batched {b}, 6x18, 50k landmarks", b / latency(m, base, cap, batch=b, repeat=3), "waypoints/s"))
     for size in ("small", "full"):
-        rows.append((f"training, {size}, batch 8, 1024 landmarks", train_speed(size), "samples/s"))
+        rows.append((f"training, {size}, batch 8, {cap or 1024} landmarks", train_speed(size, cap or 1024), "samples/s (synthetic batch)"))
     if args.model and args.root and args.version:
         caps = [(64, "voxel"), (128, "voxel"), (128, "random"), (256, "voxel"), (512, "voxel"), (None, "voxel")]
         rows += cap_effect(args.model, args.root, args.version, caps)
