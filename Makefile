@@ -52,6 +52,7 @@ bench: setup
 	$(BIN)/python -m benchmarks.labels
 	$(BIN)/python -m benchmarks.build
 	$(BIN)/python -m benchmarks.model
+	$(BIN)/python -m benchmarks.evaluate
 
 clean:
 	rm -rf data/default data/dataset models reports

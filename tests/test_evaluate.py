@@ -11,6 +11,7 @@ import yaml
 from model import baselines as B
 from model.metrics import random_expectation, selection_success, upper_bound
 from model.report import regressions, write
+from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 
 from .conftest import ROOT, actloc
@@ -129,3 +130,24 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert set(res["latency_vs_grid"]) == {"6x18", "12x36", "24x72"}
     assert (json.loads(actloc(*args).stdout.strip().splitlines()[-1])["regressions"]) == []  # the same model again: nothing regressed
     assert len(list((tmp_path / "reports" / name).glob("*/report.md"))) == 2
+
+
+@pytest.mark.slow
+def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tmp_path, harness):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    from flows.evaluate import evaluate_model
+    from model.train import TrainConfig
+    from model.train import main as train
+
+    root, name = small_version
+    train(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
+    res = evaluate_model(root=str(root), registry=str(tmp_path / "reg"), reports=str(tmp_path / "rep"), lwl_epochs=1, levels=(0,))
+    assert res["version"] == name and res["checkpoints"][0].endswith("best.pt")  # "latest" resolved both
+    assert (tmp_path / "rep" / name).is_dir() and set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "random"}
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["evaluation-report", "evaluation-success"])))
+    assert {"evaluation-report", "evaluation-success"} <= {a.key for a in arts}
+    with pytest.raises(InputError, match="no trained model"):
+        evaluate_model(root=str(root), registry=str(tmp_path / "empty"), reports=str(tmp_path / "rep"))

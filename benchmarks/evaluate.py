@@ -1,0 +1,60 @@
+"""ms per waypoint of every evaluated method at 6x18, 12x36, 24x72 and at 10k/50k/150k landmarks, side by side
+in one run (paper: ActLoc 108 ms at every grid on an RTX 4090; LWL 8.3 s -> 27.5 s -> 104 s).
+
+    .venv/bin/python -m benchmarks.evaluate [--size full] [--cap 128]
+
+Synthetic maps (landmarks uniform in a 30 x 30 x 3 m floor, 80 cameras); weights do not change the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from benchmarks.model import _scene
+from benchmarks.table import print_table
+from model import baselines as B
+from model.actloc import ActLoc, ActLocConfig
+from model.evaluate import ActLocScorer, _Level, _score_all
+from model.train import PRESETS, TrainConfig
+from pipeline.geometry import Grid, Intrinsics
+from storage.dataset import SampleConfig
+
+
+def _actloc(rows: int, cols: int, size: str, cap: int) -> ActLocScorer:
+    s = ActLocScorer.__new__(ActLocScorer)
+    s.model = ActLoc(ActLocConfig(rows=rows, cols=cols, **PRESETS[size])).eval()
+    s.cfg = TrainConfig(size=size, max_landmarks=cap)
+    s.sample = SampleConfig(max_landmarks=cap)
+    s.variant = "full"
+    return s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--size", default="full", choices=sorted(PRESETS))
+    ap.add_argument("--cap", type=int, default=128)
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    rows = []
+    lwl = B.LWL().eval()
+    for n, grids in ((50_000, ((6, 18), (12, 36), (24, 72))), (10_000, ((6, 18),)), (150_000, ((6, 18),))):
+        xyz, rgb, err, c, q = _scene(n, 80)
+        for r, k in grids:
+            L = _Level("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
+            scorers = {"actloc": _actloc(r, k, args.size, args.cap), "lwl": lwl, "fif": None, "max_visibility": None}
+            _score_all(L, 0, scorers)  # warm
+            _, secs = _score_all(L, 0, scorers)
+            for m, s in secs.items():
+                rows.append((f"{m}, {r}x{k}, {n // 1000}k landmarks", 1000 * s, "ms per waypoint"))
+    by = {name: v for name, v, _ in rows}
+    rows.append(("lwl / actloc at 6x18, 50k", by["lwl, 6x18, 50k landmarks"] / by["actloc, 6x18, 50k landmarks"], "x"))
+    rows.append(("lwl 24x72 / 6x18 (paper: 12.5x)", by["lwl, 24x72, 50k landmarks"] / by["lwl, 6x18, 50k landmarks"], "x"))
+    rows.append(("actloc 24x72 / 6x18 (paper: 1.0x)", by["actloc, 24x72, 50k landmarks"] / by["actloc, 6x18, 50k landmarks"], "x"))
+    print_table(rows, f"methods on this CPU (ActLoc {args.size}, cap {args.cap})", digits=1)
+
+
+if __name__ == "__main__":
+    main()
