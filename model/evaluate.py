@@ -192,6 +192,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         t, r = np.stack(acc["t"]), np.stack(acc["r"])
         methods = {k: selection_success(np.stack(v), t, r, ths) for k, v in acc["scores"].items()}
         fif_keys = [k for k in methods if k.startswith("fif_")]
+        best = None
         if fif_keys:  # the paper reports FIF's best score function
             best = max(fif_keys, key=lambda k: np.mean(list(methods[k].values())))
             methods["fif"] = dict(methods[best]) | {"_variant": best.removeprefix("fif_")}
@@ -200,7 +201,11 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         per_scene = {}
         for sc in scenes:
             m = np.array([s == sc for s in acc["scene"]])
-            per_scene[sc] = {k: selection_success(np.stack(v)[m], t[m], r[m], ths) for k, v in acc["scores"].items() if not k.startswith("fif_")}
+            per_scene[sc] = {
+                ("fif" if k == best else k): selection_success(np.stack(v)[m], t[m], r[m], ths)
+                for k, v in acc["scores"].items()
+                if not k.startswith("fif_") or k == best
+            }
             per_scene[sc]["upper_bound"] = upper_bound(t[m], r[m], ths)
         results["levels"][str(lvl)] = {"waypoints": len(t), "methods": methods, "upper_bound": upper_bound(t, r, ths), "per_scene": per_scene}
     base = results["levels"][str(levels[0])] if str(levels[0]) in results["levels"] else next(iter(results["levels"].values()))
