@@ -369,10 +369,13 @@ def build_dataset(
         from storage.versions import show
 
         name = _version_name(version, [s.shard for s in ok])
+        from storage.versions import list_versions
+
+        existed = name in list_versions(rootp)
         _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), split_seed)
         report["version"] = name
         report["dataset"] = show(rootp, name)
-        log.info("published version %s: %d scenes", name, len(ok))
+        log.info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
     report["seconds"] = round(time.perf_counter() - t0, 1)
     create_markdown_artifact(build_markdown(report), key="build-summary", description="build-dataset summary")
     update_progress_artifact(progress_id, 100.0)
