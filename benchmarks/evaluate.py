@@ -20,16 +20,6 @@ from model.actloc import ActLoc, ActLocConfig
 from model.evaluate import ActLocScorer, _Level, _score_all
 from model.train import PRESETS, TrainConfig
 from pipeline.geometry import Grid, Intrinsics
-from storage.dataset import SampleConfig
-
-
-def _actloc(rows: int, cols: int, size: str, cap: int) -> ActLocScorer:
-    s = ActLocScorer.__new__(ActLocScorer)
-    s.model = ActLoc(ActLocConfig(rows=rows, cols=cols, **PRESETS[size])).eval()
-    s.cfg = TrainConfig(size=size, max_landmarks=cap)
-    s.sample = SampleConfig(max_landmarks=cap)
-    s.variant = "full"
-    return s
 
 
 def main() -> None:
@@ -44,7 +34,8 @@ def main() -> None:
         xyz, rgb, err, c, q = _scene(n, 80)
         for r, k in grids:
             L = _Level("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
-            scorers = {"actloc": _actloc(r, k, args.size, args.cap), "lwl": lwl, "fif": None, "max_visibility": None}
+            actloc = ActLocScorer(ActLoc(ActLocConfig(rows=r, cols=k, **PRESETS[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
+            scorers = {"actloc": actloc, "lwl": lwl, "fif": None, "max_visibility": None}
             _score_all(L, 0, scorers)  # warm
             _, secs = _score_all(L, 0, scorers)
             for m, s in secs.items():

@@ -70,14 +70,14 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
 
 
 def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
-    from model.train import TrainConfig, evaluate, load_checkpoint
+    from model.train import evaluate, load_checkpoint, sample_config, train_config
     from storage.dataset import VersionDataset
 
     model, ck = load_checkpoint(ckpt)
-    tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
+    tc = train_config(**ck["train_config"])
     rows = []
     for cap, how in caps:
-        sc = SampleConfig(threshold=tc.threshold, levels=tuple(tc.levels), max_landmarks=cap, subsample=how, seed=tc.seed)
+        sc = sample_config(tc, max_landmarks=cap, subsample=how)
         ds = torch.utils.data.ConcatDataset([VersionDataset(root, version, split, sc) for split in ("val", "test")])  # all held-out scenes
         loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
         r = evaluate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))

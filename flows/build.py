@@ -29,6 +29,7 @@ from storage.layout import code_version
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 CACHE_DIR = ".prefect-cache"
+STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "finish": "labels/summary.json"}  # gone -> rerun
 
 
 class BuildFailed(RuntimeError):
@@ -202,17 +203,18 @@ def _version_name(version: str | None, shards: list[str]) -> str:
     return version or "build-" + hashlib.sha256("\n".join(sorted(shards)).encode()).hexdigest()[:10]
 
 
-def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split_seed: int) -> dict:
-    """Publish, or find the same version already published (a rerun after a crash past this point)."""
+def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split_seed: int) -> bool:
+    """Publish, or find the same version already published (a rerun after a crash past this point); True if found."""
     from storage.versions import list_versions, load_version, publish
 
     if name in list_versions(root):
         m = load_version(root, name)
         have = sorted(str((root / e["path"]).resolve()) for e in m["shards"])
         if have == sorted(str(Path(s).resolve()) for s in shards):
-            return m
+            return True
         raise InputError(name, "is already published with other shards; versions are immutable", "Pass a new `version` name.")
-    return publish(root, name, [Path(s) for s in shards], seed=split_seed, notes=notes, config=config)
+    publish(root, name, [Path(s) for s in shards], seed=split_seed, notes=notes, config=config)
+    return False
 
 
 @flow(name="build-dataset", log_prints=True)
@@ -267,8 +269,7 @@ def build_dataset(
         jobs: dict = {}
 
         def submit(s: _Scene, stage: str, t, **kw) -> None:
-            out_missing = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "finish": "labels/summary.json"}
-            refresh = bool(s.ran) or (stage in out_missing and not (s.work / out_missing[stage]).exists())
+            refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
             if stage == "chunk":
                 refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / "viewpoints" / f"chunk-{kw['chunk_id']:05d}.parquet").exists()
             if t is not prepare_scene and t is not write_shard:
@@ -299,10 +300,10 @@ def build_dataset(
                 s.ran.add(stage)
             tick(s, last=stage == "shard")
             if stage == "prepare":
-                from storage.shards import existing_shard
+                from storage.shards import existing_shard, shard_id_of
 
                 s.path, s.scene_id = res["path"], res["scene_id"]
-                s.work = rootp / "work" / f"{s.scene_id}-{hashlib.sha256(json.dumps(s.config, sort_keys=True).encode()).hexdigest()[:12]}"
+                s.work = rootp / "work" / f"{s.scene_id}-{shard_id_of(s.scene_id, s.config)}"  # the shard it becomes
                 found = existing_shard(rootp, s.scene_id, s.config)
                 if found:
                     s.status, s.shard = "skipped", str(found)
@@ -369,10 +370,7 @@ def build_dataset(
         from storage.versions import show
 
         name = _version_name(version, [s.shard for s in ok])
-        from storage.versions import list_versions
-
-        existed = name in list_versions(rootp)
-        _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), split_seed)
+        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), split_seed)
         report["version"] = name
         report["dataset"] = show(rootp, name)
         log.info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))

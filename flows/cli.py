@@ -240,8 +240,7 @@ def cmd_server(args) -> int:
 def cmd_train(args) -> int:
     from tqdm import tqdm
 
-    from flows.train import train_config
-    from model.train import main
+    from model.train import main, train_config
 
     names = ("root", "version", "split", "val_split", "threshold", "levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "seed")
     params = {k: getattr(args, k) for k in names + ("device", "registry", "name", "workers") if getattr(args, k) is not None}

@@ -4,25 +4,12 @@ from __future__ import annotations
 
 import base64
 import json
-from dataclasses import fields
 from pathlib import Path
 
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from model.train import TrainConfig
-
-
-def train_config(**params) -> TrainConfig:
-    """Flow/CLI parameters -> TrainConfig (lists become tuples; unknown names are an error)."""
-    names = {f.name for f in fields(TrainConfig)}
-    unknown = set(params) - names
-    if unknown:
-        raise TypeError(f"unknown training settings {sorted(unknown)}; use {sorted(names)}")
-    for k in ("threshold", "levels"):
-        if k in params and params[k] is not None:
-            params[k] = tuple(params[k])
-    return TrainConfig(**{k: v for k, v in params.items() if v is not None})
+from model.train import TrainConfig, train_config
 
 
 @task(name="train-model")

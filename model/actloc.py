@@ -11,7 +11,7 @@ tokens change nothing. Variants: full, cameras (cameras only), landmarks (landma
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -136,16 +136,6 @@ class ActLoc(nn.Module):
             pooled.append(masked_mean(cam, camera_mask))
         logits = self.head(torch.cat(pooled, dim=-1))
         return logits.view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
-
-    @torch.no_grad()
-    def locmap(self, batch: dict, good_classes: int = 1) -> torch.Tensor:
-        """P(localizes well) per cell, (B, rows, cols): the last class for binary, the best `good_classes` levels for multi-class."""
-        logits = self(batch["landmarks"], batch["landmark_mask"], batch["cameras"], batch["camera_mask"])
-        p = logits.float().softmax(dim=1)
-        return p[:, 1] if self.cfg.classes == 2 else p[:, :good_classes].sum(1)
-
-    def config_dict(self) -> dict:
-        return asdict(self.cfg)
 
 
 def parameter_count(m: nn.Module) -> int:

@@ -16,7 +16,7 @@ import torch
 
 from pipeline.geometry import THRESHOLDS, Grid, Intrinsics, threshold_key
 from pipeline.labels import success
-from storage.dataset import SampleConfig, collate, model_inputs
+from storage.dataset import collate, model_inputs
 from storage.shards import open_arrays
 from storage.versions import load_version, shard_dirs
 
@@ -73,14 +73,29 @@ def _levels(shard: Path, levels: tuple[int, ...]):
 
 
 class ActLocScorer:
-    def __init__(self, checkpoint: Path):
-        from .train import TrainConfig, load_checkpoint
+    """A model with the reader settings it was trained with; scores one waypoint of a level."""
 
-        self.model, ck = load_checkpoint(Path(checkpoint))
-        tc = ck["train_config"]
-        self.cfg = TrainConfig(**{**tc, "threshold": tuple(tc["threshold"]), "levels": tuple(tc["levels"])})
-        self.sample = SampleConfig(threshold=self.cfg.threshold, max_landmarks=self.cfg.max_landmarks, subsample=self.cfg.subsample, seed=self.cfg.seed)
-        self.variant = self.model.cfg.variant
+    def __init__(self, model, cfg):
+        from .train import sample_config
+
+        self.model, self.cfg = model.eval(), cfg
+        self.sample = sample_config(cfg)
+        self.variant = model.cfg.variant
+
+    @classmethod
+    def load(cls, checkpoint: Path) -> ActLocScorer:
+        from .train import load_checkpoint, train_config
+
+        model, ck = load_checkpoint(Path(checkpoint))
+        return cls(model, train_config(**ck["train_config"]))
+
+    def with_grid(self, rows: int, cols: int) -> ActLocScorer:
+        """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
+        from dataclasses import replace
+
+        from .actloc import ActLoc
+
+        return ActLocScorer(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)), self.cfg)
 
     def __call__(self, L: _Level, w: int) -> np.ndarray:
         from .train import p_good
@@ -127,19 +142,10 @@ def _score_all(L: _Level, w: int, scorers: dict) -> tuple[dict, dict]:
 
 def latency_vs_grid(L: _Level, scorers: dict, grids) -> dict[str, dict[str, float]]:
     """ms per waypoint of each method at each grid size, on one real scene (ActLoc: same architecture, that grid)."""
-    from .actloc import ActLoc
-
     out: dict[str, dict[str, float]] = {}
     for rows, cols in grids:
-        G = Grid(rows, cols)
-        LG = _Level(**{**L.__dict__, "grid": G})
-        local = dict(scorers)
-        for name, fn in scorers.items():
-            if isinstance(fn, ActLocScorer):
-                s = ActLocScorer.__new__(ActLocScorer)
-                s.__dict__.update(fn.__dict__)
-                s.model = ActLoc(type(fn.model.cfg)(**{**fn.model.cfg.__dict__, "rows": rows, "cols": cols})).eval()
-                local[name] = s
+        LG = _Level(**{**L.__dict__, "grid": Grid(rows, cols)})
+        local = {name: fn.with_grid(rows, cols) if isinstance(fn, ActLocScorer) else fn for name, fn in scorers.items()}
         _score_all(LG, 0, local)  # warm
         _, secs = _score_all(LG, 0, local)
         out[f"{rows}x{cols}"] = {k: round(1000 * v, 2) for k, v in secs.items()}
@@ -155,7 +161,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     scorers: dict = {}
     names = []
     for ck in checkpoints:
-        s = ActLocScorer(ck)
+        s = ActLocScorer.load(ck)
         name = "actloc" if not names else f"actloc_{s.variant}" if f"actloc_{s.variant}" not in names else f"actloc_{len(names)}"
         names.append(name)
         scorers[name] = s

@@ -12,9 +12,9 @@ import torch
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from pipeline.sfm import load_cameras, load_landmarks
-from storage.dataset import SampleConfig, collate, model_inputs
+from storage.dataset import collate, model_inputs
 
-from .train import load_checkpoint, p_good
+from .train import load_checkpoint, p_good, sample_config, train_config
 
 
 def read_waypoints(path: Path) -> np.ndarray:
@@ -41,14 +41,10 @@ class Predictor:
     """A checkpoint plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
     def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None):
-        from .train import TrainConfig
-
         self.model, ck = load_checkpoint(Path(checkpoint), device)
         self.device = torch.device(device)
-        tc = TrainConfig(**{**ck["train_config"], "threshold": tuple(ck["train_config"]["threshold"]), "levels": tuple(ck["train_config"]["levels"])})
-        self.train_cfg = tc
-        cap = tc.max_landmarks if max_landmarks is None else max_landmarks
-        self.sample = SampleConfig(threshold=tc.threshold, max_landmarks=cap, subsample=tc.subsample, seed=tc.seed)
+        self.train_cfg = tc = train_config(**ck["train_config"])
+        self.sample = sample_config(tc, max_landmarks=tc.max_landmarks if max_landmarks is None else max_landmarks)
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
         self.xyz, self.rgb, self.err = lm["xyz"], lm["rgb"], lm["error"]
         self.center, self.q = cams["center"], cams["qvec"]

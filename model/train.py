@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,25 @@ class TrainConfig:
     registry: str = "models"
     name: str = ""  # run folder under the registry (default: version-size-variant-seed)
     model_overrides: dict = field(default_factory=dict)
+
+
+def train_config(**params) -> TrainConfig:
+    """Parameters (flow, CLI, a checkpoint's saved config) -> TrainConfig: lists become tuples, unknown names are an
+    error. None is a value (max_landmarks=None: no cap); leave a name out to keep its default."""
+    names = {f.name for f in fields(TrainConfig)}
+    unknown = set(params) - names
+    if unknown:
+        raise TypeError(f"unknown training settings {sorted(unknown)}; use {sorted(names)}")
+    for k in ("threshold", "levels"):
+        if params.get(k) is not None:
+            params[k] = tuple(params[k])
+    return TrainConfig(**params)
+
+
+def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
+    """The reader settings a model was trained with (inference uses the same threshold, cap and subsampling)."""
+    base = dict(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
+    return SampleConfig(**(base | overrides))
 
 
 def resolve_device(device: str) -> torch.device:
@@ -150,7 +169,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     np.random.seed(cfg.seed)
     device = resolve_device(cfg.device)
     out = run_dir(cfg)
-    sample = SampleConfig(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
+    sample = sample_config(cfg)
     train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
     val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,)))
     if not len(train_ds) or not len(val_ds):

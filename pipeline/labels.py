@@ -215,10 +215,13 @@ def _chunk_file(out: Path, chunk_id: int) -> Path:
     return Path(out) / "viewpoints" / f"chunk-{chunk_id:05d}.parquet"
 
 
+def _chunk_ids(out: Path, n_waypoints: int, cfg: LabelConfig, pending_only: bool) -> list[int]:
+    return [c for c in range(-(-n_waypoints // cfg.chunk)) if not (pending_only and _chunk_file(out, c).exists())]
+
+
 def chunk_ids(out: Path, cfg: LabelConfig, pending_only: bool = False) -> list[int]:
     """The chunks of a planned label folder (only those without a file with ``pending_only``)."""
-    n = -(-len(_waypoints(out)) // cfg.chunk)
-    return [c for c in range(n) if not (pending_only and _chunk_file(out, c).exists())]
+    return _chunk_ids(out, len(_waypoints(out)), cfg, pending_only)
 
 
 def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id: int, cfg: LabelConfig = LabelConfig()) -> dict:
@@ -239,12 +242,12 @@ def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id:
 def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConfig = LabelConfig()) -> dict:
     """Summarize a folder whose chunks are all labelled: waypoint_success.parquet, summary.json, config.json."""
     out = Path(out)
-    missing = chunk_ids(out, cfg, pending_only=True)
+    n = len(_waypoints(out))
+    missing = _chunk_ids(out, n, cfg, pending_only=True)
     if missing:
         raise InputError(out, f"has {len(missing)} unlabelled chunks", "Label every chunk (label_chunk) before finishing.")
-    n = len(_waypoints(out))
     timing = {k: 0.0 for k in ("render", "extract", "match", "pnp", "total")}
-    for c in chunk_ids(out, cfg):
+    for c in _chunk_ids(out, n, cfg, pending_only=False):
         for k, v in json.loads((out / "timing" / f"chunk-{c:05d}.json").read_text()).items():
             timing[k] += v
     levels = tuple(sorted(int(k) for k in map_dirs))
@@ -275,15 +278,15 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
     t0 = time.perf_counter()
     map_dirs = plan(scene_path, map_dir, out, cfg)
-    todo = chunk_ids(out, cfg, pending_only=True)  # resume
-    n_todo = sum(len(_waypoints(out)[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
+    points = _waypoints(out)
+    todo = _chunk_ids(out, len(points), cfg, pending_only=True)  # resume
+    n_todo = sum(len(points[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
     args = (str(scene_path), map_dirs, cfg)
     if cfg.workers <= 1:
         results = (label_chunk(scene_path, map_dirs, out, c, cfg) for c in todo)
         for _ in progress(results, len(todo)) if progress else results:
             pass
     else:
-        points = _waypoints(out)
         with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=args) as ex:
             futs = [ex.submit(_label_chunk, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], str(Path(out) / "viewpoints")) for c in todo]
             for f in progress(futs, len(todo)) if progress else futs:

@@ -99,3 +99,12 @@ def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harnes
     assert {"train-summary", "train-metrics"} <= {a.key for a in arts}
     md = next(a for a in arts if a.key == "train-summary").data
     assert "validation selection success" in md and "flow" in md
+
+
+def test_train_config_keeps_an_explicit_no_cap():
+    from model.train import train_config
+
+    assert train_config(max_landmarks=None, levels=[0, 30]).max_landmarks is None  # None means no cap, not "the default"
+    assert train_config(levels=[0, 30]).levels == (0, 30) and train_config().max_landmarks == TrainConfig().max_landmarks
+    with pytest.raises(TypeError, match="unknown training settings"):
+        train_config(epoch=3)
