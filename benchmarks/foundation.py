@@ -17,9 +17,9 @@ import pycolmap
 
 from benchmarks.table import print_table
 from pipeline.capture import CaptureConfig, capture, load_depths
+from pipeline.features import Extractor, FeatureConfig
 from pipeline.freespace import WAYPOINTS, FreeSpace
 from pipeline.geometry import Intrinsics
-from pipeline.localize import LocalizeConfig, extract, make_extractor
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.scenegen import SceneConfig
@@ -57,12 +57,12 @@ def main() -> None:
                 base = base or ms
                 rows.append((f"render {name}{' +depth' if depth else ''} (ms/frame)", ms, f"{ms / base:.2f}x"))
                 imgs.setdefault(name, frames)
-        sift = make_extractor(LocalizeConfig())  # the map's SIFT options
+        sift = Extractor(FeatureConfig())  # the maps' default SIFT
         sift_base = None
         for name, frames in imgs.items():
-            extract(sift, frames[0])
+            sift.extract(frames[0])
             t = time.perf_counter()
-            n = [len(extract(sift, f)[0]) for f in frames]
+            n = [len(sift.extract(f)[0]) for f in frames]
             ms = (time.perf_counter() - t) / len(frames) * 1e3
             sift_base = sift_base or ms
             rows.append((f"SIFT {name} (ms/image, {np.mean(n):.0f} kp)", ms, f"{ms / sift_base:.2f}x"))

@@ -1,81 +1,113 @@
-"""Labelling speed, measured side by side in one run: per-waypoint time for a 6x18 grid with a breakdown
-(render / extract / match / PnP / other), the share of everything that is not feature extraction,
-the throughput of 2 workers against 1, and peak memory for a small and a 4x larger run.
+"""Labelling speed and meaning, today's settings beside the previous ones, measured in one run on the same scene,
+the same mapping capture and the same waypoints:
 
-    .venv/bin/python -m benchmarks.labels [--scene S --map M] [--waypoints 6]
+  previous  COLMAP SIFT (map and queries), incremental SfM, inverted file of sqrt(N) clusters
+  now       the defaults: OpenCV SIFT (map and queries), triangulation from the capture's poses, sqrt(N)/2 clusters
 
-Without --scene/--map it builds the 2-room map of the test suite first (about a minute).
+Prints wall seconds per waypoint (6x18 grid = 108 views, roll 0, sparsity 0 and 50, 2 workers) with a
+breakdown, success at 0.25m/2deg on the same waypoints, and map seconds per 100 images.
+
+    .venv/bin/python -m benchmarks.labels [--scene S] [--points 14] [--waypoints 8] [--workers 2]
+
+Without --scene it generates the 2-room scene of the test suite (seed 11).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
+import shutil
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.table import print_table
+from benchmarks.table import print_grid
+
+SETTINGS = {
+    "previous": ({"extractor": "colmap", "mapper": "incremental"}, {"cluster_scale": 1.0}),
+    "now": ({}, {}),
+}
 
 RUN = """
 import json, sys
+from dataclasses import replace
 from pipeline.labels import LabelConfig, main
-s = main(sys.argv[1], sys.argv[2], sys.argv[3], LabelConfig(waypoints=int(sys.argv[4]), workers=int(sys.argv[5]), chunk=1, seed=7))
-print(json.dumps(s))
+a = json.loads(sys.argv[1])
+cfg = LabelConfig(waypoints=a["n"], workers=a["workers"], chunk=1, seed=7, sparsity=(0, 50))
+cfg = replace(cfg, localize=replace(cfg.localize, **a["localize"]))
+print(json.dumps(main(a["scene"], a["map"], a["out"], cfg)))
 """
 
 
-def label(scene: Path, map_dir: Path, out: Path, n: int, workers: int) -> tuple[dict, float]:
-    """Run labelling in a child process; returns its summary and the peak RSS (MiB) of all children so far."""
-    r = subprocess.run([sys.executable, "-c", RUN, str(scene), str(map_dir), str(out), str(n), str(workers)], capture_output=True, text=True, check=True)
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return json.loads(r.stdout.strip().splitlines()[-1]), peak
+def build_map(capture: Path, out: Path, sfm: dict) -> dict:
+    import pycolmap
+
+    from pipeline.capture import load_capture, load_depths
+    from pipeline.sfm import SfMConfig
+    from pipeline.sfm import build_map as sfm_build
+
+    pycolmap.logging.minloglevel = 2
+    shutil.copytree(capture, out / "capture")
+    K, views = load_capture(out / "capture")
+    s = sfm_build(out / "capture" / "images", views, K, out, SfMConfig(**sfm), depths=load_depths(out / "capture"))
+    return {"seconds": s.seconds, "images": s.images, "landmarks": s.landmarks, "mapper": s.mapper}
+
+
+def label(scene: Path, map_dir: Path, out: Path, n: int, workers: int, localize: dict) -> dict:
+    arg = json.dumps({"scene": str(scene), "map": str(map_dir), "out": str(out), "n": n, "workers": workers, "localize": localize})
+    r = subprocess.run([sys.executable, "-c", RUN, arg], capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path)
-    ap.add_argument("--map", type=Path)
-    ap.add_argument("--waypoints", type=int, default=6)
+    ap.add_argument("--points", type=int, default=14, help="mapping points (10 views each)")
+    ap.add_argument("--waypoints", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
+    from pipeline.capture import CaptureConfig, capture
+    from pipeline.meshes import load_scene
+    from pipeline.scenegen import SceneConfig
+    from pipeline.scenegen import main as generate_scene
+
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        scene, map_dir = a.scene, a.map
-        if scene is None or map_dir is None:
-            from pipeline.mapping import MapConfig
-            from pipeline.mapping import main as build_map
-            from pipeline.scenegen import SceneConfig
-            from pipeline.scenegen import main as generate_scene
-
+        scene = a.scene
+        if scene is None:
             scene = tmp / "scene.glb"
             generate_scene(SceneConfig(seed=11, rooms=2), scene)
-            cfg = MapConfig()
-            build_map(scene, tmp / "map", MapConfig(capture=type(cfg.capture)(points=14)))
-            map_dir = tmp / "map"
-        n = a.waypoints
-        one, peak_small = label(scene, map_dir, tmp / "w1", n, 1)
-        two, _ = label(scene, map_dir, tmp / "w2", n, 2)
-        _, peak_large = label(scene, map_dir, tmp / "w2big", 4 * n, 2)
+        capture(load_scene(scene), tmp / "capture", CaptureConfig(points=a.points))
+        res = {}
+        for name, (sfm, loc) in SETTINGS.items():
+            m = build_map(tmp / "capture", tmp / f"map-{name}", sfm)
+            lab = label(scene, tmp / f"map-{name}", tmp / f"labels-{name}", a.waypoints, a.workers, loc)
+            res[name] = (m, lab)
 
-    t = one["worker_seconds_per_waypoint"]
-    other = max(t["total"] - t["render"] - t["extract"] - t["match"] - t["pnp"], 0.0)
+    (mp, lp), (mn, ln) = res["previous"], res["now"]
+    key = "0.25m/2deg"
     rows = [
-        ("1 worker: wall s/waypoint", one["seconds_per_waypoint"], ""),
-        ("  render", t["render"], f"{t['render'] / t['total']:.0%}"),
-        ("  extract (SIFT)", t["extract"], f"{t['extract'] / t['total']:.0%}"),
-        ("  match (2D-3D, torch)", t["match"], f"{t['match'] / t['total']:.0%}"),
-        ("  PnP (pycolmap)", t["pnp"], f"{t['pnp'] / t['total']:.0%}"),
-        ("  other", other, f"{other / t['total']:.0%}"),
-        ("not extraction / total", 1 - t["extract"] / t["total"], "target < 25%"),
-        ("2 workers: wall s/waypoint", two["seconds_per_waypoint"], ""),
-        ("throughput 2 workers / 1 worker", one["seconds_per_waypoint"] / two["seconds_per_waypoint"], "target >= 1.6x"),
-        (f"peak RSS MiB, {n} waypoints (1 worker)", peak_small, ""),
-        (f"peak RSS MiB, {4 * n} waypoints (2 workers)", peak_large, f"{peak_large / peak_small:.2f}x of the small run"),
-        ("success at 0.25m/2deg (1 worker run)", one["success_rate"]["0.25m/2deg"], ""),
+        (
+            f"wall s/waypoint, {a.workers} workers",
+            lp["seconds_per_waypoint"],
+            ln["seconds_per_waypoint"],
+            f"{lp['seconds_per_waypoint'] / ln['seconds_per_waypoint']:.2f}x (target >= 3x)",
+        ),
     ]
-    print_table(rows, "figure (6x18 grid)", digits=3)
+    tp, tn = lp["worker_seconds_per_waypoint"], ln["worker_seconds_per_waypoint"]
+    for k in ("render", "extract", "match", "pnp", "total"):
+        rows.append((f"  worker s/waypoint: {k}", tp[k], tn[k], f"{tp[k] / tn[k]:.2f}x" if tn[k] else ""))
+    for lvl in ("0", "50"):
+        sp, sn = lp["by_sparsity"][lvl]["success_rate"][key], ln["by_sparsity"][lvl]["success_rate"][key]
+        rows.append((f"success {key}, sparsity {lvl} %", 100 * sp, 100 * sn, f"{100 * (sn - sp):+.1f} points (target within +-3)"))
+    per100 = lambda m: 100 * m["seconds"] / m["images"]  # noqa: E731
+    rows += [
+        ("map s/100 images (SfM stage)", per100(mp), per100(mn), f"{per100(mp) / per100(mn):.2f}x (target >= 2x)"),
+        ("map landmarks", mp["landmarks"], mn["landmarks"], f"{mp['mapper']} | {mn['mapper']}"),
+    ]
+    print(f"{a.waypoints} waypoints x 108 views, the same scene, capture and waypoints")
+    print_grid(rows, ("figure", "previous", "now", "ratio / difference"), digits=3)
 
 
 if __name__ == "__main__":

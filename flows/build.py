@@ -18,7 +18,6 @@ from pathlib import Path
 
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, update_progress_artifact
-from prefect.futures import as_completed
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
@@ -28,6 +27,8 @@ from pipeline.errors import InputError, StageFailed
 from storage.layout import code_version
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
+GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the worker cannot interrupt native code
+START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
 CACHE_DIR = ".prefect-cache"
 STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "finish": "labels/summary.json"}  # gone -> rerun
 
@@ -140,6 +141,105 @@ def write_shard(label: str, root: str, scene_path: str, map_dir: str, labels_dir
     return str(write(Path(root), Path(scene_path), Path(map_dir), Path(labels_dir), config))
 
 
+def stage_timeouts(map_cfg, label_cfg) -> dict[str, float]:
+    """Seconds each stage may take, from its expected cost with a wide margin (here: incremental SfM on a tiled
+    240-image home took 1.6 s per image, triangulation 0.1 s; labels ~0.05 s per view and map level)."""
+    images = map_cfg.capture.points * map_cfg.capture.yaw_steps
+    levels = len(label_cfg.sparsity) + (0 not in label_cfg.sparsity)
+    views = label_cfg.chunk * len(label_cfg.rolls) * label_cfg.grid.rows * label_cfg.grid.cols
+    return {
+        "prepare": 600.0,
+        "map": 300.0 + 5.0 * images,
+        "plan": 300.0 + 120.0 * levels,
+        "chunk": 120.0 + 1.0 * views * levels,
+        "finish": 300.0,
+        "shard": 600.0,
+    }
+
+
+def _scheduler_view(dask_scheduler, keys: list) -> dict:
+    """Runs on the Dask scheduler: how many times each task's worker vanished under it, and the threads left."""
+    tasks = dask_scheduler.tasks
+    return {"suspicious": {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}, "nthreads": dask_scheduler.total_nthreads}
+
+
+def _has_started(fut) -> bool:
+    try:
+        return fut.state.name not in ("Pending", "Scheduled")
+    except Exception:  # the engine on the worker has not even created the task run
+        return False
+
+
+class _Watch:
+    """Finds the next job to handle without trusting Prefect states alone.
+
+    A task that a Dask worker cannot even deserialize (say, its module does not import there) kills that
+    worker's connection before Prefect hears of the task: Dask requeues it as "suspicious", its Prefect state
+    stays Pending forever, and with no worker left nothing ever errs. So a job that Dask saw lose its worker,
+    or that waits on a cluster with no worker, and has not started within START_TIMEOUT_S is settled as lost;
+    every job is settled when it runs past its deadline.
+    """
+
+    def __init__(self, runner, start_timeout_s: float):
+        self.client = getattr(runner, "_client", None)
+        self.start_timeout_s = start_timeout_s
+        self.since: dict = {}  # future -> when it was first seen suspicious or workerless
+        self.started: set = set()
+        self.lost: dict = {}  # future -> reason
+        self._checked = 0.0
+
+    def _check_starts(self, jobs: dict) -> None:
+        if self.client is None:
+            return
+        now = time.monotonic()
+        self._checked = now
+        keys = {fut.wrapped_future.key: fut for fut in jobs if fut not in self.started}
+        try:
+            view = self.client.run_on_scheduler(_scheduler_view, keys=list(keys))
+        except Exception:  # the scheduler is gone: the futures will say so
+            return
+        for key, fut in keys.items():
+            susp = view["suspicious"].get(key, 0)
+            if not susp and view["nthreads"] > 0:
+                self.since.pop(fut, None)
+                continue
+            waited = now - self.since.setdefault(fut, now)
+            if waited > self.start_timeout_s:
+                if _has_started(fut):
+                    self.started.add(fut)
+                elif susp:
+                    self.lost[fut] = (
+                        f"task could not start on a Dask worker: the worker it was sent to dropped out ({susp}x) and it never started in"
+                        f" {waited:.0f} s (a worker that cannot deserialize a task, e.g. a module it cannot import, does this; see the worker's log)"
+                    )
+                else:
+                    self.lost[fut] = f"task could not start: no Dask worker left to run it for {waited:.0f} s (see the workers' logs)"
+
+    def next(self, jobs: dict, poll_s: float = 0.2):
+        while True:
+            now = time.monotonic()
+            for fut, job in jobs.items():
+                if fut.wrapped_future.done() or now > job[2] or fut in self.lost:
+                    return fut
+            if now - self._checked > 2.0:
+                self._check_starts(jobs)
+            time.sleep(poll_s)
+
+    def reason(self, fut, stage: str, timeout_s: float) -> str | None:
+        """Why a job ended without a Prefect state to read: it never started, erred in Dask, or ran past its deadline."""
+        w = fut.wrapped_future
+        if fut in self.lost:
+            w.cancel()
+            return f"{stage} {self.lost.pop(fut)}"
+        if not w.done():
+            w.cancel()
+            return f"{stage} ran past its {timeout_s:.0f} s timeout (+{GRACE_S:.0f} s grace); the task was cancelled"
+        if w.status == "error":
+            exc = w.exception()
+            return f"{stage} task failed in Dask before Prefect could record it ({type(exc).__name__}: {exc})"
+        return None
+
+
 # ------------------------------------------------------------------------------------------ the driver
 @dataclass
 class _Scene:
@@ -150,6 +250,7 @@ class _Scene:
     config: dict = field(default_factory=dict)
     map_cfg: object = None
     label_cfg: object = None
+    timeouts: dict = field(default_factory=dict)
     work: Path | None = None
     status: str = "pending"  # pending | ok | skipped | failed
     stage: str = ""
@@ -254,6 +355,7 @@ def build_dataset(
         seed = s.source.get("seed", 0)
         s.map_cfg, s.label_cfg = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides)
         s.config = shard_config(s.map_cfg, s.label_cfg)
+        s.timeouts = stage_timeouts(s.map_cfg, s.label_cfg)
         s.label = f"{i:03d}-{s.label}"
     cache = rootp / CACHE_DIR
     log.info("building %d scenes into %s (%s)", len(todo), rootp, f"scheduler {scheduler}" if scheduler else f"{workers} local Dask workers")
@@ -272,16 +374,27 @@ def build_dataset(
             refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
             if stage == "chunk":
                 refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / "viewpoints" / f"chunk-{kw['chunk_id']:05d}.parquet").exists()
+            limit = s.timeouts[stage]
             if t is not prepare_scene and t is not write_shard:
-                t = t.with_options(result_storage=cache, refresh_cache=refresh)
-            jobs[runner.submit(t, parameters=kw)] = (s, stage)
+                t = t.with_options(result_storage=cache, refresh_cache=refresh, timeout_seconds=limit)
+            else:
+                t = t.with_options(timeout_seconds=limit)
+            jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + limit + GRACE_S)
             s.tasks += 1
 
         for s in todo:
             submit(s, "prepare", prepare_scene, label=s.label, source=s.source, root=str(rootp))
+        watch = _Watch(runner, START_TIMEOUT_S)
         while jobs:
-            fut = next(as_completed(list(jobs)))
-            s, stage = jobs.pop(fut)
+            fut = watch.next(jobs)
+            s, stage, _ = jobs.pop(fut)
+            lost = watch.reason(fut, stage, s.timeouts[stage])
+            if lost:
+                if s.status != "failed":
+                    s.status, s.stage, s.reason = "failed", stage, lost
+                    log.error("scene %s failed at %s: %s", s.label, stage, lost)
+                    tick(s, last=True)
+                continue
             fut.wait()
             state = fut.state
             if not state.is_completed():

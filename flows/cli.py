@@ -32,7 +32,7 @@ def _progress(desc: str):
 def cmd_scene_generate(args) -> int:
     from pipeline.scenegen import SceneConfig, main
 
-    info = main(SceneConfig(seed=args.seed, rooms=args.rooms), args.out)
+    info = main(SceneConfig(seed=args.seed, rooms=args.rooms, tiled_walls=args.tiled_walls), args.out)
     d = asdict(info)
     _emit(args, d, f"wrote {info.path}: {info.rooms} rooms, {info.triangles} triangles")
     return 0
@@ -75,7 +75,7 @@ def cmd_map_build(args) -> int:
         up=args.up,
         unit_scale=args.unit_scale,
         capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs),
-        sfm=SfMConfig(pairing=args.pairing, seed=args.seed),
+        sfm=SfMConfig(pairing=args.pairing, seed=args.seed, **({"mapper": args.mapper} if args.mapper else {})),
     )
     t0 = time.perf_counter()
     s = main(args.scene, args.out, cfg, progress=_progress("render"))
@@ -85,7 +85,8 @@ def cmd_map_build(args) -> int:
     _emit(
         args,
         d,
-        f"map {args.out}: {s.registered}/{s.images} registered, {s.landmarks} landmarks, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s",
+        f"map {args.out} ({s.mapper}: {s.mapper_reason}): {s.registered}/{s.images} images, {s.landmarks} landmarks, "
+        f"track {s.mean_track_length:.1f}, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s",
     )
     return 0
 
@@ -202,6 +203,12 @@ def _local_prefect_env() -> None:
 
 
 def cmd_build(args) -> int:
+    from flows import lifeline
+
+    rc = lifeline.supervise(args.argv)  # the build runs in a child that cannot outlive this command
+    if rc is not None:
+        return rc
+    lifeline.interrupt_on_term()
     _local_prefect_env()
     from flows.build import BuildFailed, build_dataset
     from flows.report import build_markdown
@@ -216,6 +223,9 @@ def cmd_build(args) -> int:
     except BuildFailed as e:
         report, code = e.report, 3
         print(f"error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("interrupted: run the same command again to resume (finished scenes, maps and label chunks are kept)", file=sys.stderr)
+        return 130
     _emit(args, report, build_markdown(report))
     return code
 
@@ -309,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     scene = sub.add_parser("scene", help="procedural indoor scenes").add_subparsers(dest="scene_cmd", required=True)
     g = scene.add_parser("generate", help="generate a procedural scene as GLB")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--rooms", type=int, default=4)
+    g.add_argument("--rooms", type=int, default=4, help=">= 3 adds the hard zones: a corridor, a plain room, a wall of one repeated tile")
+    g.add_argument("--tiled-walls", action="store_true", help="every wall the same repeated tile (folds incremental SfM)")
     g.add_argument("--out", type=Path, required=True)
     common(g, scene=False)
     g.set_defaults(fn=cmd_scene_generate)
@@ -335,6 +346,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--points", type=int, default=32, help="mapping points (10 images each)")
     b.add_argument("--pairing", default="covisibility", choices=["covisibility", "spatial", "sequential", "exhaustive"])
+    b.add_argument(
+        "--mapper",
+        default=None,
+        help="triangulate (from the capture's poses; the default), incremental (SfM), or auto (incremental, then triangulate if it fails its gate)",
+    )
     b.add_argument("--clearance", type=float, default=None, help="metres from geometry for mapping points (default 0.5)")
     common(b)
     b.set_defaults(fn=cmd_map_build)
@@ -473,6 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import InputError, StageFailed
 
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("pipeline").setLevel(logging.DEBUG if args.verbose else logging.INFO)
     try:

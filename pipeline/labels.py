@@ -24,11 +24,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from . import features
 from .capture import load_capture
 from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import THRESHOLDS, Grid, pose_from_view, threshold_key
-from .localize import LocalizeConfig, MapIndex, extract, make_extractor, pose_errors, solve_pnp
+from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .meshes import load_scene
 from .sparsify import check_map
 from .sparsify import main as sparsify_map
@@ -85,8 +86,9 @@ def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) ->
         _W.pop("renderer").release()
     K, _ = load_capture(Path(map_dirs[0]) / "capture")
     _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
-    _W["sift"] = make_extractor(cfg.localize)
-    _W["index"] = {lvl: MapIndex.load(Path(d), K, cfg.localize.device) for lvl, d in map_dirs.items()}
+    _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
+    loc = cfg.localize
+    _W["index"] = {lvl: MapIndex.load(Path(d), K, loc.device, loc.clusters, loc.cluster_scale) for lvl, d in map_dirs.items()}
     _W["cfg"] = cfg
 
 
@@ -104,7 +106,7 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
                 R, tt = pose_from_view(p, yaw, pitch, roll)
                 rgb, _ = r.render(R, tt)
                 t1 = time.perf_counter()
-                kp, desc = extract(sift, rgb)
+                kp, desc = sift.extract(rgb)
                 t2 = time.perf_counter()
                 t["render"] += t1 - t0
                 t["extract"] += t2 - t1

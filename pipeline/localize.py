@@ -1,4 +1,4 @@
-"""Localize one image against a map: SIFT (as the map), direct 2D-3D matching to the landmarks'
+"""Localize one image against a map: SIFT (as the map: features.Extractor over the map's features.json), direct 2D-3D matching to the landmarks'
 descriptors on torch (the same code runs on a GPU), then PnP + LO-RANSAC + refinement in pycolmap.
 
 Global localization: every landmark of the map is a candidate; the ground-truth position is used
@@ -7,7 +7,6 @@ only to compute the error afterwards, never to pre-select landmarks.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import pycolmap
 import torch
 
 from .geometry import Intrinsics, camera_center, rotation_error_deg
-from .sfm import SfMConfig, load_landmarks, sift_options
+from .sfm import load_landmarks
 
 STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED = "ok", "too_few_matches", "pnp_failed"
 STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)
@@ -25,14 +24,13 @@ STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)
 @dataclass(frozen=True)
 class LocalizeConfig:
     ratio: float = 0.85  # Lowe ratio test between the two nearest landmarks
-    clusters: int = 0  # inverted-file coarse clusters over landmark descriptors; 0: about sqrt(N)
+    clusters: int = 0  # inverted-file coarse clusters over landmark descriptors; 0: cluster_scale x sqrt(N)
+    cluster_scale: float = 0.5  # 0.5: recall nearer exact search than 1.0 at less cost (fewer, larger matmuls)
     probes: int = 4  # clusters searched per query descriptor; 0: exact brute force over all landmarks
     min_matches: int = 12  # fewer 2D-3D matches: no PnP attempt
     min_inliers: int = 12  # fewer PnP inliers: a failure
     ransac_max_error_px: float = 8.0
     ransac_max_trials: int = 1000  # failures (few inliers) would otherwise run 10k trials each
-    max_features: int = SfMConfig.max_features
-    peak_threshold: float = SfMConfig.peak_threshold
     device: str = "auto"  # auto: CUDA if present
     seed: int = 0
 
@@ -47,23 +45,6 @@ class Result:
     t: np.ndarray | None = None
 
 
-def make_extractor(cfg: LocalizeConfig) -> pycolmap.Sift:
-    """The same SIFT as the map (pycolmap.Sift returns numpy arrays; its successor returns lists)."""
-    opts = sift_options(cfg.max_features, cfg.peak_threshold)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return pycolmap.Sift(opts, device=pycolmap.Device.cpu)
-
-
-def extract(sift: pycolmap.Sift, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints (m, 2) in COLMAP pixel convention and L2-normalised descriptors (m, 128) float32."""
-    gray = np.ascontiguousarray(rgb.astype(np.float32).mean(-1) / 255.0)
-    kp, desc = sift.extract(gray)
-    desc = np.asarray(desc, np.float32)
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    return np.asarray(kp[:, :2], np.float64), desc
-
-
 class MapIndex:
     """A map's landmarks ready for matching: xyz and descriptors on a torch device, with an inverted file.
 
@@ -72,14 +53,23 @@ class MapIndex:
     descriptors, a few nearest clusters searched per query) cuts that by ~20x at a small loss of recall.
     """
 
-    def __init__(self, xyz: np.ndarray, descriptors: np.ndarray, intrinsics: Intrinsics, device: str = "auto", clusters: int = 0, seed: int = 0):
+    def __init__(
+        self,
+        xyz: np.ndarray,
+        descriptors: np.ndarray,
+        intrinsics: Intrinsics,
+        device: str = "auto",
+        clusters: int = 0,
+        seed: int = 0,
+        cluster_scale: float = LocalizeConfig.cluster_scale,
+    ):
         dev = "cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device)
         self.device = torch.device(dev)
         self.xyz = np.asarray(xyz, np.float64)
         self.desc = torch.as_tensor(np.asarray(descriptors, np.float32), device=self.device)
         self.camera = pycolmap.Camera(model="PINHOLE", width=intrinsics.width, height=intrinsics.height, params=intrinsics.colmap_params())
         n = len(self.xyz)
-        self.n_clusters = min(clusters or max(1, int(np.sqrt(n))), max(n, 1))
+        self.n_clusters = min(clusters or max(1, int(cluster_scale * np.sqrt(n))), max(n, 1))
         self._build_ivf(seed)
 
     def _build_ivf(self, seed: int, iters: int = 8) -> None:
@@ -101,9 +91,11 @@ class MapIndex:
         self.sorted_desc = D[self.order]
 
     @classmethod
-    def load(cls, map_dir: Path, intrinsics: Intrinsics, device: str = "auto", clusters: int = 0) -> MapIndex:
+    def load(
+        cls, map_dir: Path, intrinsics: Intrinsics, device: str = "auto", clusters: int = 0, cluster_scale: float = LocalizeConfig.cluster_scale
+    ) -> MapIndex:
         lm = load_landmarks(map_dir)
-        return cls(lm["xyz"], lm["descriptor"], intrinsics, device, clusters)
+        return cls(lm["xyz"], lm["descriptor"], intrinsics, device, clusters, cluster_scale=cluster_scale)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -125,25 +117,27 @@ class MapIndex:
     def _search_ivf(self, q: torch.Tensor, probes: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Top-2 similarities among the landmarks of each query's ``probes`` nearest clusters.
 
-        The (query, cluster) pairs are sorted by cluster so that each cluster costs one small matmul.
+        The (query, cluster) pairs are sorted by cluster so that each cluster costs one small matmul over a
+        contiguous slice; the loop body is kept to slices, since its per-cluster overhead is the cost.
         """
         m = len(q)
         probe = (q @ self.centroids.T).topk(probes, dim=1).indices.reshape(-1)  # (m * probes,)
         order = torch.argsort(probe)
-        rows = order // probes
+        Q = q[order // probes]  # queries in cluster order
         clusters, counts = torch.unique_consecutive(probe[order], return_counts=True)
         vals = torch.full((m * probes, 2), -2.0, device=self.device)
-        idxs = torch.full((m * probes, 2), -1, dtype=torch.long, device=self.device)
-        start = 0
+        local = torch.zeros((m * probes, 2), dtype=torch.long, device=self.device)
+        start, offsets, lo_of_row = 0, self.offsets, []
         for c, n in zip(clusters.tolist(), counts.tolist(), strict=True):
-            lo, hi = self.offsets[c], self.offsets[c + 1]
-            sel = slice(start, start + n)
-            start += n
-            if hi - lo < 1:
-                continue
+            lo, hi = offsets[c], offsets[c + 1]
+            lo_of_row.append((lo, n))
             k = min(2, hi - lo)
-            v, i = (q[rows[sel]] @ self.sorted_desc[lo:hi].T).topk(k, dim=1)
-            vals[sel, :k], idxs[sel, :k] = v, self.order[lo + i]
+            if k:
+                v, i = (Q[start : start + n] @ self.sorted_desc[lo:hi].T).topk(k, dim=1)
+                vals[start : start + n, :k], local[start : start + n, :k] = v, i
+            start += n
+        base = torch.repeat_interleave(torch.tensor([lo for lo, _ in lo_of_row]), torch.tensor([n for _, n in lo_of_row])).to(self.device)
+        idxs = torch.where(vals > -2.0, self.order[(local + base[:, None]).clamp_max(len(self.order) - 1)], -1)
         # back to query order: each query has probes x 2 candidates
         V = torch.empty_like(vals)
         V[order] = vals

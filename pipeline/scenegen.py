@@ -36,6 +36,13 @@ class SceneConfig:
     posters_per_room: tuple[int, int] = (1, 3)
     plain_wall_prob: float = 0.35  # chance that one wall of a room is flat paint (then it carries a picture)
     wall_band: float = 2.1  # walls above this height are flat paint, like the ceilings
+    # Deliberately hard zones of homes with >= 3 rooms (what real homes have and one-room scenes never show):
+    corridor: bool = True  # a long, narrow, plain-painted corridor (a grid row of open cells) between the rooms
+    corridor_width: tuple[float, float] = (1.4, 1.8)
+    plain_room: bool = True  # one room with every wall flat paint and no pictures (the corridor's walls are paint too)
+    tile_wall: bool = True  # one wall of one exactly repeated tile (identical features every 0.6 m)
+    tiled_walls: bool = False  # every wall of every room the same repeated tile: folds incremental SfM (a test scene)
+    tile_m: float = 0.6
 
 
 @dataclass
@@ -44,6 +51,7 @@ class SceneInfo:
     triangles: int
     rooms: int
     room_rects: list[list[float]] = field(default_factory=list)  # [x0, y0, x1, y1] interior, z-up world
+    room_kinds: list[str] = field(default_factory=list)  # living, bedroom, ..., corridor; "plain" marks the plain room
     wall_height: float = 0.0
     seed: int = 0
 
@@ -210,6 +218,7 @@ ROOM_KINDS = {
     "library": ["shelf", "shelf", "cabinet"],
     "kitchen": ["cabinet", "cabinet"],
     "hall": [],
+    "corridor": [],
 }
 
 
@@ -227,13 +236,24 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
     cols, rows = _grid_shape(cfg.rooms)
     widths = rng.uniform(*cfg.room_size, cols)
     depths = rng.uniform(*cfg.room_size, rows)
+    hard = cfg.rooms >= 3
+    hard_rng = np.random.default_rng([cfg.seed, 3])  # the hard zones draw apart: scenes of < 3 rooms stay as they were
+    cells = [(r, c) for r in range(rows) for c in range(cols)][: cfg.rooms]
+    corridor: list[tuple[int, int]] = []
+    if hard and cfg.corridor:  # a row of open cells between the rows of rooms
+        k = max(1, rows // 2)
+        depths = np.insert(depths, k, hard_rng.uniform(*cfg.corridor_width))
+        cells = [(r + (r >= k), c) for r, c in cells]
+        corridor = [(k, c) for c in range(cols)]
+        rows += 1
+    cells += corridor
     X = np.concatenate([[0], np.cumsum(widths)])
     Y = np.concatenate([[0], np.cumsum(depths)])
     H = float(rng.uniform(*cfg.wall_height))
-    cells = [(r, c) for r in range(rows) for c in range(cols)][: cfg.rooms]
     index = {cell: k for k, cell in enumerate(cells)}
 
-    # Doors: random spanning tree over adjacent rooms, plus maybe one extra edge (a loop).
+    # Doors: the corridor's cells open into each other; a random spanning tree over adjacent rooms, plus maybe one
+    # extra edge (a loop).
     adj = [(index[a], index[(a[0] + dr, a[1] + dc)], a, (dr, dc)) for a in cells for dr, dc in ((0, 1), (1, 0)) if (a[0] + dr, a[1] + dc) in index]
     order = rng.permutation(len(adj))
     parent = list(range(len(cells)))
@@ -245,8 +265,14 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
         return i
 
     doors, spare = [], []
+    opened = {(a, d) for _, _, a, d in adj if a in corridor and (a[0] + d[0], a[1] + d[1]) in corridor}
+    for i, j, a, d in adj:
+        if (a, d) in opened:
+            parent[find(i)] = find(j)
     for k in order:
         i, j, a, d = adj[k]
+        if (a, d) in opened:
+            continue
         if find(i) != find(j):
             parent[find(i)] = find(j)
             doors.append((a, d))
@@ -259,13 +285,26 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
     for a, d in doors:
         length = widths[a[1]] if d == (1, 0) else depths[a[0]]
         dw = float(rng.uniform(*cfg.door_width))
+        dw = min(dw, length - 1.2)  # a corridor's side is short
         door_at[(a, d)] = (float(rng.uniform(0.5 + dw / 2, length - 0.5 - dw / 2)), dw)
+    for a, d in opened:  # no wall at all
+        length = widths[a[1]] if d == (1, 0) else depths[a[0]]
+        door_at[(a, d)] = (length / 2, length + 1.0)
+
+    rooms_only = [k for k, cell in enumerate(cells) if cell not in corridor]
+    plain_k = int(hard_rng.choice(rooms_only)) if hard and cfg.plain_room else -1
+    tile_k = int(hard_rng.choice([k for k in rooms_only if k != plain_k] or rooms_only)) if hard and cfg.tile_wall else -1
+    tile_side = str(hard_rng.choice(["S", "N", "W", "E"]))
+    tile_mat = None
+    if cfg.tiled_walls or tile_k >= 0:
+        px = int(cfg.tile_m * WALL_PPM)
+        tile_mat = b.material("wall_tile", textures.floral(np.random.default_rng([cfg.seed, 4]), px, px, WALL_PPM), tile_m=cfg.tile_m)
 
     t = cfg.wall_thickness / 2
     ceiling = b.material("ceiling_paint", color=(238, 236, 230))
     outside = b.material("exterior", color=(128, 128, 128))
-    kinds = list(ROOM_KINDS)
-    rects = []
+    kinds = [k for k in ROOM_KINDS if k != "corridor"]
+    rects, room_kinds = [], []
     for k, (r, c) in enumerate(cells):
         x0, x1, y0, y1 = X[c], X[c + 1], Y[r], Y[r + 1]
         ix0, ix1, iy0, iy1 = x0 + t, x1 - t, y0 + t, y1 - t
@@ -284,12 +323,18 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
             "E": (90.0, (ix1, (iy0 + iy1) / 2), iy1 - iy0, ((r, c), (0, 1))),
         }
         plain_side = str(rng.choice(list(sides))) if rng.random() < cfg.plain_wall_prob else None
+        plain_all = k == plain_k or (r, c) in corridor
         occupied: dict[str, list[tuple[float, float]]] = {s: [] for s in sides}
+        open_sides: set[str] = set()
         band = min(cfg.wall_band, H)
         for side, (deg, (ox, oy), length, key) in sides.items():
             R = _rot_z(deg)
             o = (ox, oy, 0.0)
             finish = None if side == plain_side else finishes[int(rng.integers(len(finishes)))]
+            if plain_all:
+                finish = None
+            if cfg.tiled_walls or (k == tile_k and side == tile_side):
+                finish = "tile"
             # Wall slab behind the inner face: local y in [-t, 0]; the edge is full length incl. corners.
             half = length / 2 + t
             door = door_at.get(key)
@@ -300,11 +345,16 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
                 if side in ("N", "W"):  # these frames run in the opposite direction along the edge
                     dx = -dx
                 lo_d, hi_d = dx - door[1] / 2, dx + door[1] / 2
-                spans = [(-half, lo_d), (hi_d, half)]
-                b.box(paint, (lo_d, -t, cfg.door_height), (hi_d, 0, H), R, o)
+                spans = [(x0, x1) for x0, x1 in ((-half, lo_d), (hi_d, half)) if x1 - x0 > 1e-3]
+                if door[1] < length + 2 * t:  # a doorway, not an open side: a lintel above it
+                    b.box(paint, (lo_d, -t, cfg.door_height), (hi_d, 0, H), R, o)
+                else:
+                    open_sides.add(side)
                 occupied[side].append((lo_d - 0.25, hi_d + 0.25))
             for n, (x0, x1) in enumerate(spans):
-                if finish is None:
+                if finish == "tile":  # metric UVs: the same tile, exactly repeated
+                    b.box(tile_mat, (x0, -t, 0), (x1, 0, band), R, o)
+                elif finish is None:
                     b.box(paint, (x0, -t, 0), (x1, 0, band), R, o)
                 else:  # one texture per wall span: nothing repeats that the finish does not repeat by design
                     fn, name = finish
@@ -317,8 +367,23 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
                     b.box(outside, (-half - t, -2 * t, 0), (half + t, -t, H + 0.05), R, o)
         rects_placed: list[tuple[float, float, float, float]] = []
         kind = kinds[k % len(kinds)] if k < len(kinds) else str(rng.choice(kinds))
-        _furnish(b, rng, cfg, kind, sides, occupied, rects_placed, (ix0, iy0, ix1, iy1), H, plain_side)
-    info = SceneInfo(path="", triangles=0, rooms=len(cells), room_rects=rects, wall_height=H, seed=cfg.seed)
+        if (r, c) in corridor:
+            kind = "corridor"
+        room_kinds.append("plain" if k == plain_k else kind)
+        _furnish(
+            b,
+            rng,
+            cfg,
+            kind,
+            {q: v for q, v in sides.items() if q not in open_sides},
+            occupied,
+            rects_placed,
+            (ix0, iy0, ix1, iy1),
+            H,
+            plain_side,
+            k != plain_k,
+        )
+    info = SceneInfo(path="", triangles=0, rooms=len(rooms_only), room_rects=rects, room_kinds=room_kinds, wall_height=H, seed=cfg.seed)
     scene = b.scene()
     info.triangles = int(sum(len(g.faces) for g in scene.geometry.values()))
     return scene, info
@@ -341,9 +406,10 @@ def _footprint(R, o, lo, hi) -> tuple[float, float, float, float]:
     return float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max())
 
 
-def _furnish(b, rng, cfg, kind, sides, occupied, placed, interior, H, plain_side=None) -> None:
+def _furnish(b, rng, cfg, kind, sides, occupied, placed, interior, H, plain_side=None, posters: bool = True) -> None:
     """Wall items along free wall stretches, posters above them (one on the plain wall), a table and rug in the middle."""
     ix0, iy0, ix1, iy1 = interior
+    plain_side = plain_side if plain_side in sides else None  # an open side (corridor) carries nothing
     for name in ROOM_KINDS[kind]:
         build, wr, depth, hr = WALL_ITEMS[name]
         for _ in range(20):
@@ -366,7 +432,7 @@ def _furnish(b, rng, cfg, kind, sides, occupied, placed, interior, H, plain_side
             break
     # posters: on walls, anywhere not over a door; size 0.4-1.0 m
     n_posters = int(rng.integers(cfg.posters_per_room[0], cfg.posters_per_room[1] + 1))
-    for p in range(n_posters + (plain_side is not None)):
+    for p in range((n_posters + (plain_side is not None)) * posters):
         for _ in range(20):
             side = plain_side if (plain_side is not None and p == n_posters) else rng.choice(list(sides))
             deg, (ox, oy), length, _ = sides[side]
@@ -384,6 +450,8 @@ def _furnish(b, rng, cfg, kind, sides, occupied, placed, interior, H, plain_side
             break
     # a table (and maybe a rug) in the free middle of the room
     cx, cy = (ix0 + ix1) / 2 + rng.uniform(-0.4, 0.4), (iy0 + iy1) / 2 + rng.uniform(-0.4, 0.4)
+    if kind == "corridor":
+        return
     if kind in ("living", "kitchen", "library") or rng.random() < 0.3:
         w, d = float(rng.uniform(0.8, 1.4)), float(rng.uniform(0.6, 0.9))
         R = _rot_z(float(rng.choice([0.0, 90.0])))

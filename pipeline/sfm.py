@@ -1,12 +1,16 @@
-"""SfM with pycolmap: SIFT, pairing from the capture, incremental mapping with fixed intrinsics,
-Sim3 alignment to the ground-truth frame, and the map arrays later stages localize against.
+"""SfM with pycolmap: SIFT (features.py), pairing from the capture, then one of two mappers to the same contract:
+incremental mapping with fixed intrinsics, Sim3-aligned to the ground-truth frame (misplaced images dropped), or
+triangulation from the capture's ground-truth poses (hloc's way with reference poses; immune to repeated textures
+folding the map). ``auto`` runs incremental and falls back to triangulation when the incremental map fails its gate.
 
 Outputs in the map folder (the contract with later stages):
+  features.json    the extractor and its options; every query localized against this map uses the same
   colmap/          the model, COLMAP binary format
   landmarks.npz    xyz f32, rgb u8, error f32 (px), track_len i32, point3D_id i64,
                    descriptor f16 (L2-normalised mean RootSIFT over the track)
   cameras.npz      registered map cameras: name, qvec (w,x,y,z) and tvec of cam_from_world, gt centre
-  summary.json     images, registered, landmarks, mean_reproj_error_px, align_median_m, align_max_m, seconds
+  summary.json     images, registered, landmarks, mean_reproj_error_px, align_median_m, align_max_m, seconds,
+                   mapper (what made the map), mapper_reason (why), passed, reason
 """
 
 from __future__ import annotations
@@ -21,15 +25,21 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from . import features
 from .capture import CapturedImage
-from .errors import StageFailed
+from .errors import InputError, StageFailed
 from .geometry import Intrinsics, camera_center, quat_from_rotation, rotation_from_quat
 
 log = logging.getLogger(__name__)
 
 
+MAPPERS = ("incremental", "triangulate", "auto")
+
+
 @dataclass(frozen=True)
 class SfMConfig:
+    mapper: str = "triangulate"  # triangulate (known poses) | incremental | auto: incremental, triangulate if its gate fails
+    extractor: str = "opencv"  # opencv | colmap: the SIFT of the map and, through features.json, of every query
     pairing: str = "covisibility"  # covisibility (capture poses + depth) | spatial (poses only) | sequential | exhaustive
     spatial_neighbors: int = 24  # per image, for covisibility and spatial pairing
     spatial_max_distance_m: float = 6.0
@@ -37,13 +47,27 @@ class SfMConfig:
     spatial_max_angle_deg: float = 80.0  # between viewing directions
     sequential_overlap: int = 10
     max_features: int = 4096
-    min_pair_inliers: int = 30  # two-view verification; periodic textures give small wrong inlier sets
+    min_pair_inliers: int = 30  # two-view verification (RANSAC); periodic textures give small wrong inlier sets
+    min_known_pose_inliers: int = 10  # verification against the known geometry: no model to fit, only to check
     min_pose_inliers: int = 30  # registering an image into the model
     peak_threshold: float = 0.004  # SIFT; below COLMAP's 0.0067 to find features on weak texture
     num_threads: int = -1
     seed: int = 0
-    min_registered_fraction: float = 0.9  # quality gate
+    # incremental maps
+    max_image_error_m: float = 0.05  # registered images whose aligned centre is farther off are dropped from the map
+    min_registered_fraction: float = 0.9  # quality gate: kept images / mapping images
     max_align_median_m: float = 0.02  # quality gate
+    # triangulated maps (poses are the ground truth: the gate is on what can still go wrong)
+    min_landmarks: int = 500
+    min_mean_track_length: float = 2.5
+    max_mean_reproj_error_px: float = 1.0
+    min_image_observations: int = 20  # an image "sees the map" with this many triangulated observations
+    min_image_features: int = 100  # images with fewer keypoints look at blank paint: nothing the map could hold
+    min_observed_fraction: float = 0.7  # quality gate: share of the images with features that see the map
+
+    @property
+    def features(self) -> features.FeatureConfig:
+        return features.FeatureConfig(self.extractor, self.max_features, self.peak_threshold)
 
 
 @dataclass
@@ -60,6 +84,13 @@ class SfMSummary:
     stage_seconds: dict | None = None
     passed: bool = True
     reason: str = ""
+    mapper: str = "incremental"  # what made the map
+    mapper_reason: str = ""  # why that mapper (the setting, or the fallback's cause)
+    dropped_images: int = 0  # incremental: registered but farther off than max_image_error_m
+    mean_track_length: float = 0.0
+    observed_fraction: float = 0.0  # share of the mapping images with features that observe >= min_image_observations landmarks
+    textured_images: int = 0  # mapping images with >= min_image_features keypoints
+    incremental: dict | None = None  # auto's failed incremental attempt, when it fell back
 
 
 def spatial_pairs(views: list[CapturedImage], cfg: SfMConfig) -> list[tuple[str, str]]:
@@ -125,41 +156,20 @@ def covisibility_pairs(views: list[CapturedImage], depths: np.ndarray, stride: i
     return [(views[i].name, views[j].name) for i, j in sorted(pairs)]
 
 
-def _camera_options(K: Intrinsics) -> pycolmap.ImageReaderOptions:
-    o = pycolmap.ImageReaderOptions()
-    o.camera_model = "PINHOLE"
-    o.camera_params = ",".join(f"{p:.6f}" for p in K.colmap_params())
-    return o
-
-
-def sift_options(max_features: int, peak_threshold: float, num_threads: int = -1) -> pycolmap.FeatureExtractionOptions:
-    """The SIFT of the map; localization uses the same so query and map features agree."""
-    opts = pycolmap.FeatureExtractionOptions()
-    opts.num_threads = num_threads
-    opts.sift.max_num_features = max_features
-    opts.sift.peak_threshold = peak_threshold
-    return opts
-
-
 def extract(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
-    opts = sift_options(cfg.max_features, cfg.peak_threshold, cfg.num_threads)
-    pycolmap.extract_features(
-        database,
-        image_dir,
-        image_names=names,
-        camera_mode=pycolmap.CameraMode.SINGLE,
-        reader_options=_camera_options(K),
-        extraction_options=opts,
-        device=pycolmap.Device.cpu,
-    )
+    features.extract_to_database(database, image_dir, names, K, cfg.features, cfg.num_threads)
 
 
-def match(database: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig, covis: tuple[np.ndarray, int, Intrinsics] | None = None) -> int:
+def match(
+    database: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig, covis: tuple[np.ndarray, int, Intrinsics] | None = None, verify: bool = True
+) -> int:
+    """Match the pairs of the configured pairing; ``verify=False`` leaves two-view verification to the known poses."""
     mopts = pycolmap.FeatureMatchingOptions()
     mopts.num_threads = cfg.num_threads
+    mopts.skip_geometric_verification = not verify
     vopts = pycolmap.TwoViewGeometryOptions()
     vopts.detect_watermark = False  # renders have no watermarks; the check drops valid rotation-only pairs
-    vopts.min_num_inliers = cfg.min_pair_inliers
+    vopts.min_num_inliers = cfg.min_pair_inliers if verify else cfg.min_known_pose_inliers  # also drops pairs with fewer raw matches
     if cfg.pairing in ("spatial", "covisibility"):
         if cfg.pairing == "covisibility":
             if covis is None:
@@ -262,10 +272,137 @@ def camera_arrays(rec: pycolmap.Reconstruction, views: list[CapturedImage]) -> d
     }
 
 
+def drop_misplaced(rec: pycolmap.Reconstruction, views: list[CapturedImage], max_error_m: float) -> int:
+    """Deregister images whose aligned centre is more than ``max_error_m`` off, and the points only they saw.
+
+    Incremental SfM on repeated textures registers some images onto the wrong wall; keeping them puts
+    landmarks where there is nothing, and every later label would localize against them.
+    """
+    gt = {v.name: np.array(v.position) for v in views}
+    bad = [im for im in rec.images.values() if im.has_pose and np.linalg.norm(im.projection_center() - gt[im.name]) > max_error_m]
+    for im in bad:
+        rec.deregister_frame(im.frame_id)
+    for pid in [pid for pid, p in rec.points3D.items() if p.track.length() < 2]:
+        rec.delete_point3D(pid)
+    return len(bad)
+
+
+def known_pose_model(database: Path, views: list[CapturedImage]) -> pycolmap.Reconstruction:
+    """An empty model holding the database's cameras and images at the capture's ground-truth poses."""
+    gt = {v.name: v for v in views}
+    db = pycolmap.Database.open(database)
+    try:
+        cameras, rigs, frames, images = db.read_all_cameras(), db.read_all_rigs(), db.read_all_frames(), db.read_all_images()
+    finally:
+        db.close()
+    rec = pycolmap.Reconstruction()
+    for c in cameras:
+        rec.add_camera(c)
+    for r in rigs:
+        rec.add_rig(r)
+    name_of_frame = {im.frame_id: im.name for im in images}
+    for f in frames:
+        v = gt[name_of_frame[f.frame_id]]
+        w, x, y, z = v.qvec
+        f.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([x, y, z, w])), np.asarray(v.tvec, float))  # Eigen order xyzw
+        rec.add_frame(f)
+    for im in images:
+        rec.add_image(im)
+    for f in frames:
+        rec.register_frame(f.frame_id)
+    return rec
+
+
+def triangulate(database: Path, image_dir: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig) -> pycolmap.Reconstruction:
+    """hloc's way for data with reference poses: verify the matches against the known two-view geometry, then
+    triangulate and refine the points with the poses held fixed. The map's frame is the world frame exactly."""
+    rec = known_pose_model(database, views)
+    tv = pycolmap.TwoViewGeometryOptions()
+    tv.min_num_inliers = cfg.min_known_pose_inliers
+    tv.detect_watermark = False
+    pycolmap.guided_geometric_verification(rec, database, two_view_geometry_options=tv, num_threads=cfg.num_threads)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = cfg.num_threads
+    opts.random_seed = cfg.seed
+    out = work / "triangulated"
+    out.mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(rec, database, image_dir, out, options=opts)
+
+
+def _stats(rec: pycolmap.Reconstruction, n_images: int, cfg: SfMConfig, database: Path) -> dict:
+    """Model statistics; ``observed_fraction`` is over the images that have features (blank walls have none)."""
+    db = pycolmap.Database.open(database)
+    try:
+        textured = {im.name for im in db.read_all_images() if db.num_keypoints_for_image(im.image_id) >= cfg.min_image_features}
+    finally:
+        db.close()
+    seen = sum(im.num_points3D >= cfg.min_image_observations for im in rec.images.values() if im.has_pose and im.name in textured)
+    return {
+        "registered": rec.num_reg_images(),
+        "landmarks": rec.num_points3D(),
+        "mean_reproj_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan"),
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+        "observed_fraction": seen / max(len(textured), 1),
+        "textured_images": len(textured),
+    }
+
+
+def incremental_gate(s: dict, n_images: int, cfg: SfMConfig) -> list[str]:
+    reasons = []
+    if s["registered"] < cfg.min_registered_fraction * n_images:
+        reasons.append(f"only {s['registered']}/{n_images} mapping images registered within {cfg.max_image_error_m} m (gate {cfg.min_registered_fraction:.0%})")
+    if s["align_median_m"] > cfg.max_align_median_m:
+        reasons.append(f"median camera-centre error {s['align_median_m']:.3f} m after alignment (gate {cfg.max_align_median_m} m)")
+    return reasons
+
+
+def triangulated_gate(s: dict, cfg: SfMConfig) -> list[str]:
+    reasons = []
+    if s["landmarks"] < cfg.min_landmarks:
+        reasons.append(f"only {s['landmarks']} landmarks triangulated (gate {cfg.min_landmarks})")
+    if s["mean_track_length"] < cfg.min_mean_track_length:
+        reasons.append(f"mean track length {s['mean_track_length']:.2f} (gate {cfg.min_mean_track_length})")
+    if not s["mean_reproj_error_px"] <= cfg.max_mean_reproj_error_px:
+        reasons.append(f"mean reprojection error {s['mean_reproj_error_px']:.2f} px (gate {cfg.max_mean_reproj_error_px} px)")
+    if s["observed_fraction"] < cfg.min_observed_fraction:
+        reasons.append(
+            f"only {s['observed_fraction']:.0%} of the {s['textured_images']} mapping images with >= {cfg.min_image_features} features observe"
+            f" >= {cfg.min_image_observations} landmarks (gate {cfg.min_observed_fraction:.0%})"
+        )
+    return reasons
+
+
+def _incremental(database: Path, image_dir: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig) -> tuple[pycolmap.Reconstruction | None, dict]:
+    """Incremental SfM aligned to the ground truth, misplaced images dropped; (model or None, summary with gate reasons)."""
+    try:
+        rec, n_models = reconstruct(database, image_dir, work, cfg)
+        residual = align_to_ground_truth(rec, views)
+    except StageFailed as e:
+        return None, {"registered": 0, "reasons": [e.reason]}
+    dropped = drop_misplaced(rec, views, cfg.max_image_error_m)
+    kept = residual[residual <= cfg.max_image_error_m]
+    s = _stats(rec, len(views), cfg, database) | {
+        "models": n_models,
+        "registered_before_drop": int(len(residual)),
+        "dropped_images": dropped,
+        "align_median_m": float(np.median(residual)),
+        "align_max_m": float(np.max(residual)),
+        "kept_align_max_m": float(kept.max()) if len(kept) else float("nan"),
+    }
+    s["reasons"] = incremental_gate(s, len(views), cfg)
+    return rec, s
+
+
 def build_map(
     image_dir: Path, views: list[CapturedImage], K: Intrinsics, out: Path, cfg: SfMConfig = SfMConfig(), depths: tuple[np.ndarray, int] | None = None
 ) -> SfMSummary:
-    """Run the whole SfM stage into ``out``; writes summary.json even when a quality gate fails (then raises StageFailed)."""
+    """Run the whole SfM stage into ``out``; writes summary.json even when a quality gate fails (then raises StageFailed).
+
+    ``cfg.mapper``: incremental SfM (the paper's way), triangulation from the capture's poses, or auto (incremental,
+    and triangulation when the incremental map fails its gate). The summary says which made the map and why.
+    """
+    if cfg.mapper not in MAPPERS:
+        raise InputError("map.sfm.mapper", f"is {cfg.mapper!r}", f"Use one of {', '.join(MAPPERS)} (--mapper on the command line).")
     out = Path(out)
     work = out / "sfm_work"
     if work.exists():
@@ -274,45 +411,73 @@ def build_map(
     database = work / "database.db"
     times: dict[str, float] = {}
     t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        times[name] = time.perf_counter() - t0 - sum(times.values())
+
     names = [v.name for v in views]
-    log.info("SIFT extraction: %d images", len(names))
+    log.info("SIFT extraction (%s): %d images", cfg.extractor, len(names))
     extract(database, image_dir, names, K, cfg)
-    times["extract"] = time.perf_counter() - t0
+    features.save(out, cfg.features)
+    lap("extract")
     log.info("matching (%s pairing)", cfg.pairing)
-    n_pairs = match(database, work, views, cfg, None if depths is None else (*depths, K))
-    times["match"] = time.perf_counter() - t0 - sum(times.values())
-    log.info("incremental mapping over %d pairs", n_pairs)
-    rec, n_models = reconstruct(database, image_dir, work, cfg)
-    times["map"] = time.perf_counter() - t0 - sum(times.values())
-    log.info("aligning %d registered images to the ground truth", rec.num_reg_images())
-    residual = align_to_ground_truth(rec, views)
+    n_pairs = match(database, work, views, cfg, None if depths is None else (*depths, K), verify=cfg.mapper != "triangulate")
+    lap("match")
+    rec, attempt, mapper = None, None, cfg.mapper
+    why = f"map.sfm.mapper={cfg.mapper}"
+    if cfg.mapper in ("incremental", "auto"):
+        log.info("incremental mapping over %d pairs", n_pairs)
+        rec, attempt = _incremental(database, image_dir, work, views, cfg)
+        lap("map")
+        if cfg.mapper == "auto":
+            if attempt["reasons"]:
+                mapper, rec = "triangulate", None
+                why = f"auto: incremental SfM failed its gate ({'; '.join(attempt['reasons'])}); triangulated from the capture's poses instead"
+                log.warning("%s", why)
+            else:
+                mapper, why = "incremental", "auto: incremental SfM passed its gate"
+    if mapper == "triangulate":
+        log.info("triangulating from the capture's poses over %d pairs", n_pairs)
+        rec = triangulate(database, image_dir, work, views, cfg)
+        lap("triangulate")
+    if rec is None:  # incremental mode, no model at all
+        reason = "; ".join(attempt["reasons"])
+        s = SfMSummary(len(views), 0, 0, float("nan"), float("nan"), float("nan"), round(time.perf_counter() - t0, 2), 0, n_pairs, passed=False, reason=reason)
+        (out / "summary.json").write_text(json.dumps(asdict(s), indent=1))
+        raise StageFailed("sfm", reason)
     (out / "colmap").mkdir(exist_ok=True)
     rec.write(out / "colmap")
     np.savez(out / "landmarks.npz", **landmark_arrays(rec, database))
     np.savez(out / "cameras.npz", **camera_arrays(rec, views))
-    times["export"] = time.perf_counter() - t0 - sum(times.values())
+    lap("export")
+    st = _stats(rec, len(views), cfg, database)
+    inc = mapper == "incremental"
     s = SfMSummary(
         images=len(views),
-        registered=rec.num_reg_images(),
-        landmarks=rec.num_points3D(),
-        mean_reproj_error_px=float(rec.compute_mean_reprojection_error()),
-        align_median_m=float(np.median(residual)),
-        align_max_m=float(np.max(residual)),
+        registered=st["registered"],
+        landmarks=st["landmarks"],
+        mean_reproj_error_px=st["mean_reproj_error_px"],
+        align_median_m=attempt["align_median_m"] if inc else 0.0,
+        align_max_m=attempt["kept_align_max_m"] if inc else 0.0,
         seconds=round(time.perf_counter() - t0, 2),
-        models=n_models,
+        models=attempt["models"] if inc else 1,
         pairs=n_pairs,
         stage_seconds={k: round(v, 2) for k, v in times.items()},
+        mapper=mapper,
+        mapper_reason=why,
+        dropped_images=attempt["dropped_images"] if inc else 0,
+        mean_track_length=st["mean_track_length"],
+        observed_fraction=st["observed_fraction"],
+        textured_images=st["textured_images"],
+        incremental=None if inc or attempt is None else {k: v for k, v in attempt.items() if k != "reasons"} | {"reason": "; ".join(attempt["reasons"])},
     )
-    reasons = []
-    if s.registered < cfg.min_registered_fraction * s.images:
-        reasons.append(f"only {s.registered}/{s.images} mapping images registered in the largest model (gate {cfg.min_registered_fraction:.0%})")
-    if s.align_median_m > cfg.max_align_median_m:
-        reasons.append(f"median camera-centre error {s.align_median_m:.3f} m after alignment (gate {cfg.max_align_median_m} m)")
+    reasons = attempt["reasons"] if inc else triangulated_gate(st, cfg)
     s.passed, s.reason = not reasons, "; ".join(reasons)
     (out / "summary.json").write_text(json.dumps(asdict(s), indent=1))
     shutil.rmtree(work / "models", ignore_errors=True)
+    shutil.rmtree(work / "triangulated", ignore_errors=True)
     if reasons:
-        raise StageFailed("sfm", s.reason)
+        raise StageFailed("sfm", f"{mapper} map: {s.reason}")
     return s
 
 

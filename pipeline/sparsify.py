@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from . import features
 from .capture import load_capture
 from .errors import InputError
 from .sfm import camera_arrays, landmark_arrays
@@ -63,6 +64,7 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
     np.savez(tmp / "cameras.npz", **camera_arrays(rec, views))
     (tmp / "capture").mkdir()
     shutil.copy(capture / "capture.json", tmp / "capture" / "capture.json")
+    features.save(tmp, features.load(source))  # a first-class map: the same SIFT as its source
     (tmp / "sparsify.json").write_text(json.dumps({"source": str(source), "level": level, "seed": seed, "removed_images": len(remove)}))
     summary = {
         "images": len(views),

@@ -263,3 +263,86 @@ def test_server_stop_kills_what_start_started(tmp_path):
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
     assert not srv.status(tmp_path / "home")["running"]
+
+
+# ------------------------------------------------------------------------------------- fail, don't hang
+BLOCK_FLOWS = """
+import sys
+sys.modules["flows.build"] = None  # this worker cannot import the flow's module: its tasks cannot even be unpickled
+"""
+
+
+@pytest.mark.slow
+def test_a_task_no_worker_can_start_fails_its_scene_instead_of_hanging(tmp_path, harness, mesh_dir, monkeypatch):
+    from distributed import LocalCluster
+
+    from flows import build
+    from flows.build import BuildFailed, build_dataset
+
+    monkeypatch.setattr(build, "START_TIMEOUT_S", 10.0)
+    block = tmp_path / "block_flows.py"
+    block.write_text(BLOCK_FLOWS)
+    t0 = time.monotonic()
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None, preload=[str(block)]) as cluster:
+        with pytest.raises(BuildFailed) as e:
+            build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), scheduler=cluster.scheduler_address, **TINY)
+    [f] = e.value.report["failed"]
+    assert f["stage"] == "prepare" and "could not start on a Dask worker" in f["reason"], f
+    assert time.monotonic() - t0 < 120
+
+
+def test_stage_timeouts_grow_with_the_work():
+    from flows.build import stage_timeouts
+
+    small = stage_timeouts(*scene_configs(0, 8, 4, [0], [3, 6], "auto", 1.0, None))
+    big = stage_timeouts(*scene_configs(0, 32, 4, [0, 30, 60], [12, 36], "auto", 1.0, None))
+    assert big["map"] > small["map"] and big["chunk"] > small["chunk"] and all(v > 0 for v in small.values())
+
+
+def _descendants(pid: int) -> set[int]:
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killing_actloc_build_leaves_no_process_behind(tmp_path, mesh_dir, sig):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_API")} | {"PREFECT_HOME": str(tmp_path / "ph")}
+    root = tmp_path / "root"
+    cmd = [*ACTLOC, "build", "--root", str(root), "--meshes", str(mesh_dir / "room0.glb"), *TINY_ARGS]
+    p = subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    seen: set[int] = set()
+    while not list(root.glob("work/*/map/capture/images/*.png")):  # running: Prefect's temporary server and Dask workers are up
+        assert p.poll() is None and time.monotonic() < deadline, "the build ended or stalled before it could be killed"
+        seen |= _descendants(p.pid)
+        time.sleep(0.2)
+    seen |= _descendants(p.pid)
+    assert len(seen) >= 3, "expected the build, Prefect's server and Dask processes under the command"
+    os.kill(p.pid, sig)  # the command only, as `kill` or a closed terminal would
+    p.wait()
+    deadline = time.monotonic() + 60
+    while any(_alive(q) for q in seen) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    left = [q for q in seen if _alive(q)]
+    assert not left, f"left behind: {[(Path('/proc') / str(q) / 'cmdline').read_text().replace(chr(0), ' ')[:120] for q in left]}"

@@ -8,12 +8,13 @@ import pyarrow.parquet as pq
 import pycolmap
 import pytest
 
+from pipeline import features
 from pipeline.capture import load_capture
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, rotation_from_quat
 from pipeline.labels import SCHEMA, LabelConfig, success, summarize
 from pipeline.labels import main as label
-from pipeline.localize import STATUS_FEW_MATCHES, STATUS_OK, LocalizeConfig, MapIndex, extract, localize, make_extractor, pose_errors
+from pipeline.localize import STATUS_FEW_MATCHES, STATUS_OK, LocalizeConfig, MapIndex, localize, pose_errors
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.sparsify import check_map
@@ -29,7 +30,7 @@ SMALL = LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1)
 def located(small_map):
     out, _ = small_map
     K, views = load_capture(out / "capture")
-    return out, K, {v.name: v for v in views}, MapIndex.load(out, K), make_extractor(LocalizeConfig())
+    return out, K, {v.name: v for v in views}, MapIndex.load(out, K), features.Extractor(features.load(out))
 
 
 def test_feature_rich_view_localizes_within_centimetres(located):
@@ -40,7 +41,7 @@ def test_feature_rich_view_localizes_within_centimetres(located):
     R, t = rotation_from_quat(v.qvec), np.array(v.tvec)
     with Renderer(load_scene(out.parent / "scene.glb"), K, samples=0) as r:
         rgb, _ = r.render(R, t)
-    res = localize(index, *extract(sift, rgb), LocalizeConfig())
+    res = localize(index, *sift.extract(rgb), LocalizeConfig())
     dt, dr = pose_errors(res, R, t)
     assert res.status == STATUS_OK and res.n_inliers > 50
     assert dt < 0.05 and dr < 0.5
@@ -51,10 +52,10 @@ def test_ceiling_and_blank_views_fail_with_a_status(located):
     v = next(iter(views.values()))
     with Renderer(load_scene(out.parent / "scene.glb"), K, samples=0) as r:
         rgb, _ = r.render_view(v.position, 0, 89)  # straight at the flat ceiling
-    res = localize(index, *extract(sift, rgb), LocalizeConfig())
+    res = localize(index, *sift.extract(rgb), LocalizeConfig())
     assert res.status != STATUS_OK and all(np.isnan(pose_errors(res, np.eye(3), np.zeros(3))))
     blank = np.full((K.height, K.width, 3), 200, np.uint8)  # a blank wall filling the view
-    res = localize(index, *extract(sift, blank), LocalizeConfig())
+    res = localize(index, *sift.extract(blank), LocalizeConfig())
     assert res.status == STATUS_FEW_MATCHES and res.n_matches < 12
 
 

@@ -1,5 +1,7 @@
 """User meshes: formats, up axis and units, and an error that names the file for every bad input."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -79,3 +81,42 @@ def test_units_and_y_up(tmp_path):
     np.testing.assert_allclose(scene.bounds, box_room().bounds, atol=1e-4)
     # the same file read with an explicit up axis agrees with auto
     np.testing.assert_allclose(load_scene(p, up="y", unit_scale=0.01).bounds, scene.bounds)
+
+
+def _with_extension(src: Path, out: Path, ext: str, ktx2_image: bool = False) -> Path:
+    """A real GLB (from trimesh) whose JSON declares a glTF extension, re-packed as GLB."""
+    import json
+    import struct
+
+    data = src.read_bytes()
+    n = struct.unpack("<I", data[12:16])[0]
+    doc = json.loads(data[20 : 20 + n])
+    rest = data[20 + n :]
+    doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), ext] if ext else doc.get("extensionsUsed", [])
+    if ext:
+        doc["extensionsRequired"] = [ext]
+    if ktx2_image:
+        doc.setdefault("images", []).append({"uri": "wall.ktx2", "mimeType": "image/ktx2"})
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<I4s", len(js), b"JSON") + js + rest
+    out.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    return out
+
+
+@pytest.mark.parametrize(
+    "ext,fix",
+    [("KHR_texture_basisu", "plain .glb release"), ("KHR_draco_mesh_compression", "without Draco"), ("EXT_meshopt_compression", "without meshopt")],
+)
+def test_gltf_extensions_trimesh_cannot_decode_fail_at_load_naming_file_and_fix(tmp_path, marker_room, ext, fix):
+    p = _with_extension(marker_room, tmp_path / "home.basis.glb", ext)
+    with pytest.raises(InputError) as e:
+        load_scene(p)
+    msg = str(e.value)
+    assert str(p) in msg and ext in msg and fix in msg
+
+
+def test_ktx2_images_without_the_declaration_are_caught_and_plain_files_still_load(tmp_path, marker_room):
+    with pytest.raises(InputError, match="KHR_texture_basisu"):
+        load_scene(_with_extension(marker_room, tmp_path / "undeclared.glb", "", ktx2_image=True))
+    assert load_scene(_with_extension(marker_room, tmp_path / "plain.glb", "KHR_materials_emissive_strength")).num_triangles > 0

@@ -63,4 +63,54 @@ def test_texture_mix_textureless_and_feature_rich(procedural_scene):
 def test_rooms_parameter(tmp_path):
     for n in (1, 3, 6):
         info = generate_scene(SceneConfig(seed=3, rooms=n), tmp_path / f"r{n}.glb")
-        assert info.rooms == n and len(info.room_rects) == n and info.triangles > 100
+        rooms = [k for k in info.room_kinds if k != "corridor"]
+        assert info.rooms == n == len(rooms) and len(info.room_rects) == len(info.room_kinds) and info.triangles > 100
+        assert ("corridor" in info.room_kinds) == (n >= 3) and (info.room_kinds.count("plain") == (n >= 3))
+
+
+def _reachable_rooms(path, info) -> list[bool]:
+    """Flood fill over a 10 cm grid at 1 m height, through cells >= 0.2 m from any surface, from the first room."""
+    from collections import deque
+
+    fs = FreeSpace(load_scene(path))
+    rects = np.array(info.room_rects)
+    xs = np.arange(rects[:, 0].min(), rects[:, 2].max(), 0.1)
+    ys = np.arange(rects[:, 1].min(), rects[:, 3].max(), 0.1)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    free = (fs.clearance(np.column_stack([X.ravel(), Y.ravel(), np.ones(X.size)])) >= 0.2).reshape(X.shape)
+    x0, y0, x1, y1 = rects[0]
+    start = np.argwhere(free & (X > x0) & (X < x1) & (Y > y0) & (Y < y1))[0]
+    seen = np.zeros_like(free)
+    seen[tuple(start)] = True
+    q = deque([tuple(start)])
+    while q:
+        i, j = q.popleft()
+        for a, b in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            if 0 <= a < free.shape[0] and 0 <= b < free.shape[1] and free[a, b] and not seen[a, b]:
+                seen[a, b] = True
+                q.append((a, b))
+    return [bool((seen & (X > r[0]) & (X < r[2]) & (Y > r[1]) & (Y < r[3])).any()) for r in rects]
+
+
+def test_every_room_and_the_corridor_reachable_from_the_first(tmp_path):
+    for seed, rooms in ((0, 4), (5, 3), (2, 6)):
+        info = generate_scene(SceneConfig(seed=seed, rooms=rooms), tmp_path / f"s{seed}.glb")
+        assert all(_reachable_rooms(tmp_path / f"s{seed}.glb", info)), (seed, info.room_kinds)
+
+
+def test_walls_enclose_rooms_a_sealed_room_is_unreachable(tmp_path):
+    # the flood fill can fail: with no doors (one room per scene, its outside unreachable) nothing leaks out of the shell
+    info = generate_scene(SceneConfig(seed=1, rooms=1), tmp_path / "one.glb")
+    outside = [[info.room_rects[0][2] + 0.3, info.room_rects[0][1], info.room_rects[0][2] + 2.0, info.room_rects[0][3]]]
+    info.room_rects = info.room_rects + outside
+    assert _reachable_rooms(tmp_path / "one.glb", info) == [True, False]
+
+
+def test_hard_zones_plain_room_repeated_tile_and_tiled_walls():
+    scene, info = generate(SceneConfig(seed=4, rooms=4))
+    names = set(scene.geometry)
+    assert "wall_tile" in names and info.room_kinds.count("plain") == 1 and info.room_kinds.count("corridor") >= 2
+    tiled, tinfo = generate(SceneConfig(seed=4, rooms=4, tiled_walls=True))
+    assert not any(n.startswith("wall_") and n != "wall_tile" for n in tiled.geometry)  # every textured wall is the tile
+    uv = tiled.geometry["wall_tile"].visual.uv
+    assert uv.max() - uv.min() > 5  # metric UVs: the tile repeats across each wall
