@@ -18,7 +18,7 @@ setup:
 # Main job, the whole chain on the embedded default: build and publish a dataset version of procedural scenes through
 # the build-dataset flow (local Prefect, 2 Dask workers; defaults in flows/build.py), train a small ActLoc on it,
 # evaluate it against the baselines and print where the report is.
-# Bigger: make run VERSION=big ARGS="--scenes 40 --rooms 4 --mapping-points 32 --waypoints 40" EPOCHS=40 TRAIN_ARGS="--size full"
+# Bigger: make run VERSION=big ARGS="--scenes 40 --waypoints 40" EPOCHS=40 TRAIN_ARGS="--size full"
 run: setup
 	$(BIN)/actloc build --root $(ROOT) --version $(VERSION) $(ARGS)
 	$(BIN)/actloc dataset show --root $(ROOT) $(VERSION)
@@ -50,6 +50,7 @@ format: setup
 bench: setup
 	$(BIN)/python -m benchmarks.foundation
 	$(BIN)/python -m benchmarks.labels
+	$(BIN)/python -m benchmarks.mapping
 	$(BIN)/python -m benchmarks.build
 	$(BIN)/python -m benchmarks.model
 	$(BIN)/python -m benchmarks.evaluate

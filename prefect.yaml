@@ -11,8 +11,8 @@ push: null
 deployments:
   - name: default
     description: >-
-      Build a dataset version from the embedded procedural scenes (4 one-room scenes, 6 waypoints each).
-      Bigger: --param scenes=40 --param waypoints=40 --param mapping_points=32 --param rooms=4.
+      Build a dataset version from the embedded procedural scenes (4 four-room homes with a corridor, 6 waypoints each).
+      Bigger: --param scenes=40 --param waypoints=40.
     entrypoint: flows.build.build_dataset
     tags: [dataset]
     parameters: {}

@@ -1,8 +1,9 @@
 """Labelling speed and meaning, today's settings beside the previous ones, measured in one run on the same scene,
 the same mapping capture and the same waypoints:
 
-  previous  COLMAP SIFT (map and queries), incremental SfM, inverted file of sqrt(N) clusters
-  now       the defaults: OpenCV SIFT (map and queries), triangulation from the capture's poses, sqrt(N)/2 clusters
+  previous  COLMAP SIFT (map and queries), incremental SfM, inverted file of sqrt(N) clusters, 4 probed per feature
+  now       the defaults: OpenCV SIFT (map and queries), triangulation from the capture's poses, sqrt(N)/4 clusters,
+            2 probed per feature
 
 Prints wall seconds per waypoint (6x18 grid = 108 views, roll 0, sparsity 0 and 50, 2 workers) with a
 breakdown, success at 0.25m/2deg on the same waypoints, and map seconds per 100 images.
@@ -25,7 +26,7 @@ from pathlib import Path
 from benchmarks.table import print_grid
 
 SETTINGS = {
-    "previous": ({"extractor": "colmap", "mapper": "incremental"}, {"cluster_scale": 1.0}),
+    "previous": ({"extractor": "colmap", "mapper": "incremental"}, {"cluster_scale": 1.0, "probes": 4}),
     "now": ({}, {}),
 }
 
@@ -64,7 +65,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path)
     ap.add_argument("--points", type=int, default=14, help="mapping points (10 views each)")
-    ap.add_argument("--waypoints", type=int, default=8)
+    ap.add_argument("--waypoints", type=int, default=12)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     from pipeline.capture import CaptureConfig, capture

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -82,6 +83,7 @@ def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) ->
     from .render import Renderer
 
     torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
+    cv2.setNumThreads(1)
     if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
         _W.pop("renderer").release()
     K, _ = load_capture(Path(map_dirs[0]) / "capture")
@@ -276,23 +278,52 @@ def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConf
     return summary
 
 
+def _warm_worker() -> None:
+    """Pool initializer: the heavy imports (~2 s), done while the driver still samples waypoints and sparsifies."""
+    import pycolmap  # noqa: F401
+    import torch  # noqa: F401
+
+    from . import render  # noqa: F401  (moderngl, EGL)
+
+
+def _noop() -> None:
+    pass
+
+
+def _pool_chunk(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig, chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
+    """A chunk in a pool worker: its renderer and map indexes are built on the first chunk and kept for the rest."""
+    key = (scene_path, repr(sorted(map_dirs.items())), repr(cfg))
+    if _W.get("key") != key:
+        _init_worker(scene_path, map_dirs, cfg)
+        _W["key"] = key
+    return _label_chunk(chunk_id, first, points, out_dir)
+
+
 def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
     """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
     t0 = time.perf_counter()
-    map_dirs = plan(scene_path, map_dir, out, cfg)
-    points = _waypoints(out)
-    todo = _chunk_ids(out, len(points), cfg, pending_only=True)  # resume
-    n_todo = sum(len(points[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
-    args = (str(scene_path), map_dirs, cfg)
-    if cfg.workers <= 1:
-        results = (label_chunk(scene_path, map_dirs, out, c, cfg) for c in todo)
-        for _ in progress(results, len(todo)) if progress else results:
-            pass
-    else:
-        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_init_worker, initargs=args) as ex:
-            futs = [ex.submit(_label_chunk, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], str(Path(out) / "viewpoints")) for c in todo]
+    pool = None
+    if cfg.workers > 1:  # start the workers first: their imports overlap the planning below
+        pool = ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_warm_worker)
+        for _ in range(cfg.workers):
+            pool.submit(_noop)
+    try:
+        map_dirs = plan(scene_path, map_dir, out, cfg)
+        points = _waypoints(out)
+        todo = _chunk_ids(out, len(points), cfg, pending_only=True)  # resume
+        n_todo = sum(len(points[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
+        if pool is None:
+            results = (label_chunk(scene_path, map_dirs, out, c, cfg) for c in todo)
+            for _ in progress(results, len(todo)) if progress else results:
+                pass
+        else:
+            vp = str(Path(out) / "viewpoints")
+            futs = [pool.submit(_pool_chunk, str(scene_path), map_dirs, cfg, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], vp) for c in todo]
             for f in progress(futs, len(todo)) if progress else futs:
                 f.result()
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     summary = finish(scene_path, map_dirs, out, cfg)
     wall = time.perf_counter() - t0
     per_wp = round(wall / n_todo, 3) if n_todo else 0.0  # counts waypoints, not chunks: the last chunk may be short

@@ -25,8 +25,8 @@ STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)
 class LocalizeConfig:
     ratio: float = 0.85  # Lowe ratio test between the two nearest landmarks
     clusters: int = 0  # inverted-file coarse clusters over landmark descriptors; 0: cluster_scale x sqrt(N)
-    cluster_scale: float = 0.5  # 0.5: recall nearer exact search than 1.0 at less cost (fewer, larger matmuls)
-    probes: int = 4  # clusters searched per query descriptor; 0: exact brute force over all landmarks
+    cluster_scale: float = 0.25  # with 2 probes: 98 % of exact search's matches (sqrt(N) x 4 probes: 99 %) at 2/3 of its cost
+    probes: int = 2  # clusters searched per query descriptor; 0: exact brute force over all landmarks
     min_matches: int = 12  # fewer 2D-3D matches: no PnP attempt
     min_inliers: int = 12  # fewer PnP inliers: a failure
     ransac_max_error_px: float = 8.0

@@ -63,7 +63,10 @@ class SfMConfig:
     max_mean_reproj_error_px: float = 1.0
     min_image_observations: int = 20  # an image "sees the map" with this many triangulated observations
     min_image_features: int = 100  # images with fewer keypoints look at blank paint: nothing the map could hold
-    min_observed_fraction: float = 0.7  # quality gate: share of the images with features that see the map
+    # Quality gate: share of the images with features that see the map. A broken triangulation (wrong poses or
+    # intrinsics, failed matching) leaves nearly none; homes with plain rooms and one tile on every wall leave
+    # 65-95 % (benchmarks.mapping), since the ratio test rightly rejects the matches of repeated texture.
+    min_observed_fraction: float = 0.5
 
     @property
     def features(self) -> features.FeatureConfig:
@@ -329,6 +332,15 @@ def triangulate(database: Path, image_dir: Path, work: Path, views: list[Capture
     return pycolmap.triangulate_points(rec, database, image_dir, out, options=opts)
 
 
+def _clear_matches(database: Path) -> None:
+    db = pycolmap.Database.open(database)
+    try:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+
+
 def _stats(rec: pycolmap.Reconstruction, n_images: int, cfg: SfMConfig, database: Path) -> dict:
     """Model statistics; ``observed_fraction`` is over the images that have features (blank walls have none)."""
     db = pycolmap.Database.open(database)
@@ -434,6 +446,9 @@ def build_map(
                 mapper, rec = "triangulate", None
                 why = f"auto: incremental SfM failed its gate ({'; '.join(attempt['reasons'])}); triangulated from the capture's poses instead"
                 log.warning("%s", why)
+                _clear_matches(database)  # match again as triangulate does: the same map as mapper=triangulate
+                match(database, work, views, cfg, None if depths is None else (*depths, K), verify=False)
+                lap("rematch")
             else:
                 mapper, why = "incremental", "auto: incremental SfM passed its gate"
     if mapper == "triangulate":

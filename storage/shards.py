@@ -173,9 +173,20 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
         tmp / "map_images.parquet",
     )  # fmt: skip
     counts = {"landmarks": len(lm["xyz"]), "cameras": len(cams["name"]), "map_images": len(views), "waypoints": len(xyz), "viewpoints_rows": vp.num_rows}
-    scene_row = {"scene_id": [scene_id], "shard_id": [shard_id], "source": [str(scene_path)], **{k: [v] for k, v in counts.items()}}
+    map_summary = json.loads((map_dir / "summary.json").read_text())
+    mapper = {"mapper": map_summary.get("mapper", "incremental"), "mapper_reason": map_summary.get("mapper_reason", "")}  # older maps: incremental
+    scene_row = {
+        "scene_id": [scene_id],
+        "shard_id": [shard_id],
+        "source": [str(scene_path)],
+        **{k: [v] for k, v in counts.items()},
+        "mapper": [mapper["mapper"]],
+    }
     pq.write_table(pa.table(scene_row), tmp / "scenes.parquet")
     shutil.copytree(map_dir / "colmap", tmp / "colmap")
+    shutil.copy(map_dir / "summary.json", tmp / "map_summary.json")  # which mapper made the map and why, its gate figures
+    if (map_dir / "features.json").exists():
+        shutil.copy(map_dir / "features.json", tmp / "features.json")
 
     files = sorted(p for p in tmp.rglob("*") if p.is_file())
     success_doc = {
@@ -186,6 +197,7 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
         "code_version": code_version(),
         "config": config,
         "counts": counts,
+        "map": mapper,
         "labels": _label_stats(vp, levels[0]),
         "files": {str(p.relative_to(tmp)): sha256_file(p) for p in files},
     }

@@ -8,16 +8,17 @@ import pycolmap
 import pytest
 import trimesh
 
-from pipeline.capture import CapturedImage
-from pipeline.errors import StageFailed
+from pipeline import features
+from pipeline.capture import CapturedImage, load_capture
+from pipeline.errors import InputError, StageFailed
 from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
 from pipeline.mapping import MapConfig
 from pipeline.mapping import main as build_map
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
-from pipeline.sfm import SfMConfig, covisibility_pairs, load_cameras, load_landmarks, spatial_pairs
+from pipeline.sfm import SfMConfig, covisibility_pairs, drop_misplaced, incremental_gate, load_cameras, load_landmarks, spatial_pairs, triangulated_gate
 
-from .conftest import box_room, colored, export_z_up
+from .conftest import actloc, box_room, colored, export_z_up
 
 
 @pytest.mark.slow
@@ -29,6 +30,7 @@ def test_map_meets_quality_gates(small_map):
     assert s["registered"] >= 0.9 * s["images"]
     assert s["align_median_m"] <= 0.02
     assert s["landmarks"] > 1000 and 0 < s["mean_reproj_error_px"] < 1.0
+    assert s["mapper"] == "triangulate" and s["mean_track_length"] > 3 and s["observed_fraction"] > 0.8
 
 
 @pytest.mark.slow
@@ -57,7 +59,9 @@ def test_textureless_scene_fails_its_gate_with_a_reason(tmp_path):
     cfg = MapConfig(capture=replace(MapConfig().capture, points=3))
     with pytest.raises(StageFailed) as e:
         build_map(p, tmp_path / "map", cfg)
-    assert e.value.stage == "sfm" and ("no model" in e.value.reason or "registered" in e.value.reason)
+    assert e.value.stage == "sfm" and "only 0 landmarks" in e.value.reason
+    summary = json.loads((tmp_path / "map" / "summary.json").read_text())
+    assert not summary["passed"] and summary["mapper"] == "triangulate" and summary["landmarks"] == 0
 
 
 def _view(name, pos, yaw):
@@ -79,3 +83,65 @@ def test_covisibility_pairing_respects_walls(tmp_path):
     cov = set(covisibility_pairs(views, depths, stride, K, cfg))
     assert ("A", "C") in cov and ("A", "B") not in cov
     assert ("A", "B") in set(spatial_pairs(views, cfg))  # poses alone would pair them
+
+
+@pytest.mark.slow
+def test_a_home_tiled_alike_everywhere_folds_incremental_sfm_and_maps_with_auto(tmp_path):
+    scene = tmp_path / "tiled.glb"
+    assert actloc("scene", "generate", "--seed", "1", "--rooms", "3", "--tiled-walls", "--out", scene).returncode == 0
+    r = actloc("map", "build", "--scene", scene, "--out", tmp_path / "map", "--points", "10", "--mapper", "auto", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert s["passed"] and s["mapper"] == "triangulate" and "incremental SfM failed its gate" in s["mapper_reason"]
+    inc = s["incremental"]
+    assert inc["reason"] and inc["registered"] < 0.9 * s["images"], "the repeated tile should fold incremental SfM"
+    assert s["landmarks"] >= 500 and s["mean_reproj_error_px"] < 1.0
+    cams = load_cameras(tmp_path / "map")
+    np.testing.assert_allclose(cams["center"], cams["gt_center"], atol=1e-6)  # triangulated maps sit at the true poses
+
+
+@pytest.mark.slow
+def test_incremental_maps_drop_images_registered_in_the_wrong_place(small_map):
+    out, _ = small_map
+    rec = pycolmap.Reconstruction(out / "colmap")
+    _, views = load_capture(out / "capture")
+    im = max(rec.images.values(), key=lambda i: i.num_points3D)
+    frame = rec.frame(im.frame_id)
+    T = frame.rig_from_world
+    frame.rig_from_world = pycolmap.Rigid3d(T.rotation, np.asarray(T.translation) + np.array([1.0, 0.0, 0.0]))  # one image 1 m off
+    n_points = rec.num_points3D()
+    assert drop_misplaced(rec, views, 0.05) == 1
+    assert not rec.images[im.image_id].has_pose and rec.num_reg_images() == len(views) - 1
+    assert rec.num_points3D() < n_points and min(p.track.length() for p in rec.points3D.values()) >= 2
+
+
+def test_gates_name_what_failed():
+    cfg = SfMConfig()
+    good = {"landmarks": 5000, "mean_track_length": 4.0, "mean_reproj_error_px": 0.3, "observed_fraction": 0.9, "textured_images": 100}
+    assert triangulated_gate(good, cfg) == []
+    assert "track length" in triangulated_gate(good | {"mean_track_length": 2.0}, cfg)[0]
+    assert "reprojection" in triangulated_gate(good | {"mean_reproj_error_px": float("nan")}, cfg)[0]
+    assert "observe" in triangulated_gate(good | {"observed_fraction": 0.2}, cfg)[0]
+    assert incremental_gate({"registered": 100, "align_median_m": 0.01}, 100, cfg) == []
+    assert len(incremental_gate({"registered": 50, "align_median_m": 0.5}, 100, cfg)) == 2
+
+
+def test_opencv_and_colmap_sift_share_colmaps_pixel_convention(procedural_scene):
+    from pipeline.render import Renderer
+
+    with Renderer(load_scene(procedural_scene), Intrinsics()) as r:
+        rgb, _ = r.render_view((2.0, 2.0, 1.5), 30.0, -10.0)
+    a, _ = features.Extractor(features.FeatureConfig(extractor="opencv")).extract(rgb)
+    b, _ = features.Extractor(features.FeatureConfig(extractor="colmap")).extract(rgb)
+    assert len(a) > 100 and len(b) > 100
+    d = np.linalg.norm(a[:, None] - b[None], axis=2)
+    near = d.min(1)[d.min(1) < 1.0]  # the same blobs found by both
+    assert len(near) > 50 and np.median(near) < 0.2, np.median(near)  # a quarter pixel off either way: 0.36 px
+
+
+def test_a_map_records_its_features_and_old_maps_read_as_colmap_sift(tmp_path):
+    assert features.load(tmp_path) == features.LEGACY
+    features.save(tmp_path, features.FeatureConfig(max_features=1000))
+    assert features.load(tmp_path) == features.FeatureConfig(extractor="opencv", max_features=1000)
+    with pytest.raises(InputError, match="extractor"):
+        features.FeatureConfig(extractor="orb").check()

@@ -35,6 +35,9 @@ def test_shard_arrays_match_their_sources(small_map, small_labels, tmp_path):
     d = write_shard(tmp_path, scene, map_dir, labels, CFG)
     doc = read_success(d)
     assert doc["counts"]["waypoints"] == 2 and doc["labels"]["viewpoints"] == 2 * 18
+    assert doc["map"] == {"mapper": "triangulate", "mapper_reason": "map.sfm.mapper=triangulate"}  # what made the map, and why
+    assert pq.read_table(d / "scenes.parquet").column("mapper").to_pylist() == ["triangulate"]
+    assert json.loads((d / "features.json").read_text())["extractor"] == "opencv"
     g = open_arrays(d)
     np.testing.assert_array_equal(g["landmarks/xyz"][:], load_landmarks(map_dir)["xyz"])
     table = pq.read_table(sorted((labels / "viewpoints").glob("*.parquet")))
