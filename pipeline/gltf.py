@@ -1,8 +1,10 @@
-"""glTF extensions that change what a file means, checked before trimesh reads it.
+"""glTF extensions that change what a file means, handled before trimesh reads it.
 
 trimesh does not decode compressed geometry or GPU texture formats, and does not say so: a file with
 Basis Universal textures loads untextured (and then maps badly), one with compressed geometry loads empty
-or garbled. Such files fail here, at load time, naming the file, the extension and what to use instead.
+or garbled. trimesh decodes Draco geometry itself when DracoPy (the maintained binding of Google's
+decoder, a dependency) is installed; every other such file fails here, at load time, naming the file, the
+extension and what to use instead.
 """
 
 from __future__ import annotations
@@ -18,9 +20,9 @@ UNSUPPORTED = {
         "its textures are Basis Universal (KTX2), which no maintained Python package decodes here; it would load untextured",
         "For HM3D use the plain .glb release (e.g. hm3d-*-glb-v0.2), not *.basis.glb; otherwise re-export with PNG/JPEG textures (Blender's glTF exporter)",
     ),
-    "KHR_draco_mesh_compression": (
-        "its geometry is Draco-compressed, which trimesh does not decode",
-        "Re-export without Draco compression (Blender: glTF export, Compression off), or decompress it with the glTF-Transform CLI",
+    "KHR_draco_mesh_compression": (  # trimesh decodes it with DracoPy, a dependency: reached only where that is missing
+        "its geometry is Draco-compressed, and DracoPy (which trimesh decodes it with) is not installed",
+        "Install the project's dependencies (`pip install DracoPy`), or re-export without Draco compression",
     ),
     "EXT_meshopt_compression": (
         "its buffers are meshoptimizer-compressed, which trimesh does not decode",
@@ -59,6 +61,17 @@ def used_extensions(doc: dict) -> set[str]:
     return used
 
 
+DRACO = "KHR_draco_mesh_compression"
+
+
+def _draco_available() -> bool:
+    try:
+        import DracoPy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def check_extensions(path: Path) -> None:
     """Raise InputError for a glTF/GLB file that declares an extension this loader cannot honour."""
     path = Path(path)
@@ -67,7 +80,8 @@ def check_extensions(path: Path) -> None:
     doc = gltf_json(path)
     if doc is None:
         return
-    bad = sorted(used_extensions(doc) & set(UNSUPPORTED))
+    used = used_extensions(doc)
+    bad = sorted(used & set(UNSUPPORTED) - ({DRACO} if _draco_available() else set()))
     if bad:
         problem, fix = UNSUPPORTED[bad[0]]
         also = f" (also {', '.join(bad[1:])})" if len(bad) > 1 else ""

@@ -112,7 +112,7 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         transform = up_axis_to_z(up)
     except ValueError as e:
         raise InputError("--up", str(e), "Pass x, y, z (optionally with a leading '-') or auto.") from None
-    gltf.check_extensions(path)
+    gltf.check_extensions(path)  # extensions trimesh would silently mis-read
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as e:  # trimesh raises many types for corrupt input

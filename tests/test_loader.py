@@ -106,7 +106,7 @@ def _with_extension(src: Path, out: Path, ext: str, ktx2_image: bool = False) ->
 
 @pytest.mark.parametrize(
     "ext,fix",
-    [("KHR_texture_basisu", "plain .glb release"), ("KHR_draco_mesh_compression", "without Draco"), ("EXT_meshopt_compression", "without meshopt")],
+    [("KHR_texture_basisu", "plain .glb release"), ("EXT_meshopt_compression", "without meshopt")],
 )
 def test_gltf_extensions_trimesh_cannot_decode_fail_at_load_naming_file_and_fix(tmp_path, marker_room, ext, fix):
     p = _with_extension(marker_room, tmp_path / "home.basis.glb", ext)
@@ -120,3 +120,60 @@ def test_ktx2_images_without_the_declaration_are_caught_and_plain_files_still_lo
     with pytest.raises(InputError, match="KHR_texture_basisu"):
         load_scene(_with_extension(marker_room, tmp_path / "undeclared.glb", "", ktx2_image=True))
     assert load_scene(_with_extension(marker_room, tmp_path / "plain.glb", "KHR_materials_emissive_strength")).num_triangles > 0
+
+
+def _draco_glb(mesh: trimesh.Trimesh, out: Path) -> Path:
+    """A GLB whose only primitive is Draco-compressed, as exporters write it (accessors without buffer views)."""
+    import json
+    import struct
+
+    import DracoPy
+
+    v, f = np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32)
+    blob = DracoPy.encode(v, f, quantization_bits=16, preserve_order=True)
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [
+            {
+                "primitives": [
+                    {
+                        "attributes": {"POSITION": 0},
+                        "indices": 1,
+                        "extensions": {"KHR_draco_mesh_compression": {"bufferView": 0, "attributes": {"POSITION": 0}}},
+                    }
+                ]
+            }
+        ],  # noqa: E501
+        "accessors": [
+            {"componentType": 5126, "count": len(v), "type": "VEC3", "min": v.min(0).tolist(), "max": v.max(0).tolist()},
+            {"componentType": 5125, "count": f.size, "type": "SCALAR"},
+        ],
+        "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": len(blob)}],
+        "buffers": [{"byteLength": len(blob) + (-len(blob) % 4)}],
+        "extensionsUsed": ["KHR_draco_mesh_compression"],
+        "extensionsRequired": ["KHR_draco_mesh_compression"],
+    }
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\x00" * (-len(blob) % 4)
+    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(blob), b"BIN\x00") + blob
+    out.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    return out
+
+
+def test_draco_compressed_glb_loads_the_same_geometry(tmp_path):
+    room = box_room(size=(5.0, 4.0, 3.0))
+    scene = load_scene(_draco_glb(room, tmp_path / "draco.glb"), up="z")  # trimesh decodes it through DracoPy
+    assert scene.num_triangles == len(room.faces)
+    np.testing.assert_allclose(scene.bounds, room.bounds, atol=1e-3)  # 16-bit quantisation over a 5.2 m box
+
+
+def test_draco_without_its_decoder_fails_naming_the_fix(tmp_path, monkeypatch):
+    from pipeline import gltf
+
+    monkeypatch.setattr(gltf, "_draco_available", lambda: False)
+    with pytest.raises(InputError, match="KHR_draco_mesh_compression.*DracoPy"):
+        load_scene(_draco_glb(box_room(), tmp_path / "draco.glb"), up="z")
