@@ -374,12 +374,11 @@ def build_dataset(
             refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
             if stage == "chunk":
                 refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / "viewpoints" / f"chunk-{kw['chunk_id']:05d}.parquet").exists()
-            limit = s.timeouts[stage]
             if t is not prepare_scene and t is not write_shard:
-                t = t.with_options(result_storage=cache, refresh_cache=refresh, timeout_seconds=limit)
-            else:
-                t = t.with_options(timeout_seconds=limit)
-            jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + limit + GRACE_S)
+                t = t.with_options(result_storage=cache, refresh_cache=refresh)
+            # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
+            # in a Dask worker thread and only warns, once per task.
+            jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + s.timeouts[stage] + GRACE_S)
             s.tasks += 1
 
         for s in todo:

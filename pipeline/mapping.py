@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .capture import CaptureConfig, capture, load_depths
 from .meshes import load_scene
-from .sfm import SfMConfig, SfMSummary, build_map
+from .sfm import SfMConfig, SfMSummary, build_map, check_config
 
 
 @dataclass(frozen=True)
@@ -25,6 +25,7 @@ def main(scene_path: Path, out: Path, cfg: MapConfig = MapConfig(), progress=Non
     Raises InputError for a bad scene file and StageFailed when the map misses its quality gates.
     """
     out = Path(out)
+    check_config(cfg.sfm)
     scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
     cap = out / "capture"
     views = capture(scene, cap, cfg.capture, progress=progress)

@@ -405,6 +405,13 @@ def _incremental(database: Path, image_dir: Path, work: Path, views: list[Captur
     return rec, s
 
 
+def check_config(cfg: SfMConfig) -> None:
+    """Settings that would fail only after the capture: checked before it."""
+    if cfg.mapper not in MAPPERS:
+        raise InputError("map.sfm.mapper", f"is {cfg.mapper!r}", f"Use one of {', '.join(MAPPERS)} (--mapper on the command line).")
+    cfg.features.check()
+
+
 def build_map(
     image_dir: Path, views: list[CapturedImage], K: Intrinsics, out: Path, cfg: SfMConfig = SfMConfig(), depths: tuple[np.ndarray, int] | None = None
 ) -> SfMSummary:
@@ -413,8 +420,7 @@ def build_map(
     ``cfg.mapper``: incremental SfM (the paper's way), triangulation from the capture's poses, or auto (incremental,
     and triangulation when the incremental map fails its gate). The summary says which made the map and why.
     """
-    if cfg.mapper not in MAPPERS:
-        raise InputError("map.sfm.mapper", f"is {cfg.mapper!r}", f"Use one of {', '.join(MAPPERS)} (--mapper on the command line).")
+    check_config(cfg)
     out = Path(out)
     work = out / "sfm_work"
     if work.exists():

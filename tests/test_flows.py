@@ -346,3 +346,18 @@ def test_killing_actloc_build_leaves_no_process_behind(tmp_path, mesh_dir, sig):
         time.sleep(0.5)
     left = [q for q in seen if _alive(q)]
     assert not left, f"left behind: {[(Path('/proc') / str(q) / 'cmdline').read_text().replace(chr(0), ' ')[:120] for q in left]}"
+
+
+@pytest.mark.slow
+def test_a_stage_past_its_timeout_fails_its_scene(tmp_path, harness, mesh_dir, monkeypatch):
+    from flows import build
+    from flows.build import BuildFailed, build_dataset, stage_timeouts
+
+    monkeypatch.setattr(build, "GRACE_S", 0.0)
+    monkeypatch.setattr(build, "stage_timeouts", lambda m, lab: stage_timeouts(m, lab) | {"map": 2.0})  # a map takes > 10 s
+    t0 = time.monotonic()
+    with pytest.raises(BuildFailed) as e:
+        build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, **TINY)
+    [f] = e.value.report["failed"]
+    assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"], f
+    assert time.monotonic() - t0 < 120

@@ -145,3 +145,10 @@ def test_a_map_records_its_features_and_old_maps_read_as_colmap_sift(tmp_path):
     assert features.load(tmp_path) == features.FeatureConfig(extractor="opencv", max_features=1000)
     with pytest.raises(InputError, match="extractor"):
         features.FeatureConfig(extractor="orb").check()
+
+
+def test_bad_mapper_or_extractor_fail_before_the_capture(tmp_path, marker_room):
+    for bad, what in (({"mapper": "sfm"}, "map.sfm.mapper"), ({"extractor": "orb"}, "map.sfm.extractor")):
+        with pytest.raises(InputError, match=what):
+            build_map(marker_room, tmp_path / "m", MapConfig(sfm=SfMConfig(**bad)))
+        assert not (tmp_path / "m" / "capture").exists()
