@@ -355,9 +355,8 @@ def test_a_stage_past_its_timeout_fails_its_scene(tmp_path, harness, mesh_dir, m
 
     monkeypatch.setattr(build, "GRACE_S", 0.0)
     monkeypatch.setattr(build, "stage_timeouts", lambda m, lab: stage_timeouts(m, lab) | {"map": 2.0})  # a map takes > 10 s
-    t0 = time.monotonic()
     with pytest.raises(BuildFailed) as e:
         build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, **TINY)
     [f] = e.value.report["failed"]
     assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"], f
-    assert time.monotonic() - t0 < 120
+    assert not list((tmp_path / "r").glob("work/*/map/summary.json")), "the build waited for the map instead of failing it at its deadline"
