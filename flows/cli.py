@@ -144,7 +144,8 @@ def cmd_map_sparsify(args) -> int:
 
 def cmd_dataset(args) -> int:
     from storage import versions
-    from storage.shards import list_shards, write_shard
+    from storage.reader import list_shards
+    from storage.shards import write_shard
 
     root = args.root
     op = args.dataset_cmd

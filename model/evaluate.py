@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.geometry import THRESHOLDS, Grid, Intrinsics, threshold_key
-from pipeline.labels import success
+from pipeline.contract import THRESHOLDS, success, threshold_key
+from pipeline.geometry import Grid, Intrinsics
 from storage.dataset import collate, model_inputs
-from storage.shards import open_arrays
+from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
 from . import baselines as B
@@ -58,18 +58,13 @@ class _Level:
 
 
 def _levels(shard: Path, levels: tuple[int, ...]):
-    g = open_arrays(shard)
-    grid, K = Grid(**g.attrs["grid"]), Intrinsics(**g.attrs["intrinsics"])
-    have = list(g.attrs["levels"])
-    xyz, rgb, err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
-    center, q, wp = g["cameras/center"][:], g["cameras/qvec"][:], g["waypoints/xyz"][:]
+    """The shard at each of ``levels`` it was labelled at (others are skipped)."""
+    a = ShardArrays(shard)
     for lvl in levels:
-        if lvl not in have:
-            continue
-        li, ci = g[f"sparsity/{lvl}/landmark_index"][:], g[f"sparsity/{lvl}/camera_index"][:]
-        k = have.index(lvl)
-        t, r = g["viewpoints/t_err_m"][k, :, 0], g["viewpoints/r_err_deg"][k, :, 0]
-        yield _Level(g.attrs["scene_id"], lvl, xyz[li], rgb[li], err[li], center[ci], q[ci], wp, t, r, grid, K)
+        if lvl in a.levels:
+            li, ci = a.subsets(lvl)
+            t, r = a.locmap_errors(lvl)
+            yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics)
 
 
 class ActLocScorer:

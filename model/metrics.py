@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geometry import THRESHOLDS, threshold_key
-from pipeline.labels import success
+from pipeline.contract import THRESHOLDS, success, threshold_key
 
 
 def argmax_cells(scores: np.ndarray) -> np.ndarray:

@@ -9,32 +9,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.errors import InputError
+from pipeline.contract import read_waypoints
 from pipeline.geometry import Grid
 from pipeline.sfm import load_cameras, load_landmarks
 from storage.dataset import collate, model_inputs
 
 from .train import load_checkpoint, p_good, sample_config, train_config
-
-
-def read_waypoints(path: Path) -> np.ndarray:
-    """(N, 3) from .npy, .txt/.csv (x y z per line) or .parquet (columns x, y, z)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "does not exist", "Pass a .npy, .txt/.csv or .parquet file of x y z waypoints.")
-    if path.suffix == ".npy":
-        w = np.load(path)
-    elif path.suffix == ".parquet":
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(path, columns=["x", "y", "z"])
-        w = np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
-    else:
-        w = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
-    w = np.asarray(w, np.float32)
-    if w.ndim != 2 or w.shape[1] != 3 or not len(w):
-        raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
-    return w
 
 
 class Predictor:
@@ -90,7 +70,7 @@ def heatmap_png(prob: np.ndarray, grid: Grid, path: Path, title: str = "") -> No
 def main(checkpoint: Path, map_dir: Path, waypoints_file: Path, out: Path, batch_size: int = 16, pngs: bool = True, device: str = "cpu") -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    wp = read_waypoints(waypoints_file)
+    wp = read_waypoints(waypoints_file, np.float32)
     t0 = time.perf_counter()
     pred = Predictor(checkpoint, map_dir, device)
     prob = pred(wp, batch_size)

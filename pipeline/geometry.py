@@ -15,14 +15,6 @@ import numpy as np
 
 WORLD_UP = np.array([0.0, 0.0, 1.0])
 
-# Success thresholds (metres, degrees): the paper's four plus the benchmark's fine one.
-THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 0.4), (0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
-
-
-def threshold_key(t_m: float, r_deg: float) -> str:
-    """The name of a threshold as used in every JSON summary, e.g. ``"0.25m/2deg"``."""
-    return f"{t_m:g}m/{r_deg:g}deg"
-
 
 @dataclass(frozen=True)
 class Intrinsics:

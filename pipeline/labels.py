@@ -27,9 +27,22 @@ import pyarrow.parquet as pq
 
 from . import features
 from .capture import load_capture
+from .contract import (
+    HEADLINE,
+    MAPS_DIR,
+    THRESHOLDS,
+    TIMING_DIR,
+    VIEWPOINTS_DIR,
+    WAYPOINTS_FILE,
+    chunk_name,
+    read_waypoints,
+    success,
+    threshold_key,
+    viewpoint_files,
+)
 from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
-from .geometry import THRESHOLDS, Grid, pose_from_view, threshold_key
+from .geometry import Grid, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .meshes import load_scene
 from .sparsify import check_map
@@ -127,25 +140,20 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
                     ):  # fmt: skip
                         cols[k].append(v)
     t["total"] = time.perf_counter() - t_start
-    path = Path(out_dir) / f"chunk-{chunk_id:05d}.parquet"
+    path = Path(out_dir) / chunk_name(chunk_id)
     tmp = path.with_suffix(".tmp")
     pq.write_table(pa.table(cols, schema=SCHEMA), tmp)
     os.replace(tmp, path)
-    (Path(out_dir).parent / "timing" / f"chunk-{chunk_id:05d}.json").write_text(json.dumps(t))
+    (Path(out_dir).parent / TIMING_DIR / chunk_name(chunk_id, ".json")).write_text(json.dumps(t))
     return t
 
 
 # ------------------------------------------------------------------------------------------ driver side
-def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> np.ndarray:
-    """Binary labels derived from the stored errors (NaN = failed = not a success)."""
-    with np.errstate(invalid="ignore"):
-        return (t_err <= t_m) & (r_err <= r_deg)
 
 
 def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
     """Success rate, upper bound and mixed fraction per threshold and sparsity level, read back from disk."""
-    files = sorted((Path(out) / "viewpoints").glob("chunk-*.parquet"))
-    tab = pq.read_table(files, columns=["waypoint", "sparsity", "roll_deg", "t_err_m", "r_err_deg", "status"])
+    tab = pq.read_table(viewpoint_files(out), columns=["waypoint", "sparsity", "roll_deg", "t_err_m", "r_err_deg", "status"])
     d = {c: tab.column(c).to_numpy(zero_copy_only=False) for c in tab.column_names}
     per_level = {}
     for lvl in levels:
@@ -177,7 +185,7 @@ def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: La
     stamp = out / "inputs.sha256"
     if stamp.exists() and stamp.read_text() != key:
         log.warning("%s holds labels of other inputs; starting afresh", out)
-        for d in ("viewpoints", "timing", "maps"):
+        for d in (VIEWPOINTS_DIR, TIMING_DIR, MAPS_DIR):
             shutil.rmtree(out / d, ignore_errors=True)
     stamp.write_text(key)
 
@@ -193,17 +201,17 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
     out.mkdir(parents=True, exist_ok=True)
     _reset_if_inputs_changed(out, scene_path, map_dir, cfg)
-    (out / "viewpoints").mkdir(exist_ok=True)
-    (out / "timing").mkdir(exist_ok=True)
+    (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
+    (out / TIMING_DIR).mkdir(exist_ok=True)
     scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
     points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
     wp = {"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
-    pq.write_table(pa.table(wp), out / "waypoints.parquet")
+    pq.write_table(pa.table(wp), out / WAYPOINTS_FILE)
     map_dirs = {0: str(map_dir)}  # level 0, the map itself, is always labelled
     for lvl in cfg.sparsity:
         if lvl:
-            d = out / "maps" / f"sparsity-{lvl:02d}"
+            d = out / MAPS_DIR / f"sparsity-{lvl:02d}"
             if not (d / "summary.json").exists():
                 sparsify_map(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
@@ -211,12 +219,11 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
 
 
 def _waypoints(out: Path) -> np.ndarray:
-    t = pq.read_table(Path(out) / "waypoints.parquet")
-    return np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
+    return read_waypoints(Path(out) / WAYPOINTS_FILE)
 
 
 def _chunk_file(out: Path, chunk_id: int) -> Path:
-    return Path(out) / "viewpoints" / f"chunk-{chunk_id:05d}.parquet"
+    return Path(out) / VIEWPOINTS_DIR / chunk_name(chunk_id)
 
 
 def _chunk_ids(out: Path, n_waypoints: int, cfg: LabelConfig, pending_only: bool) -> list[int]:
@@ -231,13 +238,13 @@ def chunk_ids(out: Path, cfg: LabelConfig, pending_only: bool = False) -> list[i
 def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id: int, cfg: LabelConfig = LabelConfig()) -> dict:
     """Label one chunk of a planned folder in this process (its own GL context, released after); skips a finished chunk."""
     out = Path(out)
-    timing = out / "timing" / f"chunk-{chunk_id:05d}.json"
+    timing = out / TIMING_DIR / chunk_name(chunk_id, ".json")
     if _chunk_file(out, chunk_id).exists() and timing.exists():
         return json.loads(timing.read_text())
     first = chunk_id * cfg.chunk
     _init_worker(str(scene_path), {int(k): str(v) for k, v in map_dirs.items()}, cfg)
     try:
-        return _label_chunk(chunk_id, first, _waypoints(out)[first : first + cfg.chunk], str(out / "viewpoints"))
+        return _label_chunk(chunk_id, first, _waypoints(out)[first : first + cfg.chunk], str(out / VIEWPOINTS_DIR))
     finally:
         _W.pop("renderer").release()
         _W.clear()
@@ -252,14 +259,14 @@ def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConf
         raise InputError(out, f"has {len(missing)} unlabelled chunks", "Label every chunk (label_chunk) before finishing.")
     timing = {k: 0.0 for k in ("render", "extract", "match", "pnp", "total")}
     for c in _chunk_ids(out, n, cfg, pending_only=False):
-        for k, v in json.loads((out / "timing" / f"chunk-{c:05d}.json").read_text()).items():
+        for k, v in json.loads((out / TIMING_DIR / chunk_name(c, ".json")).read_text()).items():
             timing[k] += v
     levels = tuple(sorted(int(k) for k in map_dirs))
     per_level = summarize(out, n, levels)
     base = per_level[min(levels)]
     fractions = {f"success_{k}": np.asarray(v, np.float32) for k, v in base["per_waypoint_success"].items()}
     pq.write_table(pa.table({"waypoint": np.arange(n, dtype=np.int32), **fractions}), out / "waypoint_success.parquet")
-    frac = np.asarray(base["per_waypoint_success"][threshold_key(0.25, 2.0)])
+    frac = np.asarray(base["per_waypoint_success"][HEADLINE])
     summary = {
         "waypoints": n,
         "viewpoints": n * len(cfg.rolls) * cfg.grid.rows * cfg.grid.cols,
@@ -267,9 +274,9 @@ def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConf
         "sparsity_levels": list(levels),
         "success_rate": base["success_rate"],
         "upper_bound": base["upper_bound"],
-        "mixed_waypoints_fraction": base["mixed_waypoints_fraction"][threshold_key(0.25, 2.0)],
+        "mixed_waypoints_fraction": base["mixed_waypoints_fraction"][HEADLINE],
         "status": base["status"],
-        "per_waypoint_success_0.25m/2deg": {"mean": float(frac.mean()), "median": float(np.median(frac)), "min": float(frac.min()), "max": float(frac.max())},
+        f"per_waypoint_success_{HEADLINE}": {"mean": float(frac.mean()), "median": float(np.median(frac)), "min": float(frac.min()), "max": float(frac.max())},
         "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
         "worker_seconds_per_waypoint": {k: round(v / n, 4) for k, v in timing.items()},
     }
@@ -317,7 +324,7 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
             for _ in progress(results, len(todo)) if progress else results:
                 pass
         else:
-            vp = str(Path(out) / "viewpoints")
+            vp = str(Path(out) / VIEWPOINTS_DIR)
             futs = [pool.submit(_pool_chunk, str(scene_path), map_dirs, cfg, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], vp) for c in todo]
             for f in progress(futs, len(todo)) if progress else futs:
                 f.result()

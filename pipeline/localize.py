@@ -14,11 +14,9 @@ import numpy as np
 import pycolmap
 import torch
 
+from .contract import STATUS_FEW_MATCHES, STATUS_OK, STATUS_PNP_FAILED
 from .geometry import Intrinsics, camera_center, rotation_error_deg
 from .sfm import load_landmarks
-
-STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED = "ok", "too_few_matches", "pnp_failed"
-STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)
 
 
 @dataclass(frozen=True)

@@ -14,17 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import zarr
 
-from pipeline.labels import success
+from pipeline.contract import HEADLINE_THRESHOLD, success
 
-from .shards import open_arrays
+from .reader import ShardArrays, open_arrays
 from .versions import load_version, shard_dirs
 
 
 @dataclass(frozen=True)
 class SampleConfig:
-    threshold: tuple[float, float] = (0.25, 2.0)
+    threshold: tuple[float, float] = HEADLINE_THRESHOLD
     levels: tuple[int, ...] = (0,)  # sparsity levels to draw samples from (sparsified maps as augmentation)
     max_reproj_error_px: float = 0.5
     crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
@@ -65,20 +64,6 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
     return lm.astype(np.float32), cams.astype(np.float32)
 
 
-class _Scene:
-    """The arrays of one shard that samples need, read once."""
-
-    def __init__(self, shard: Path):
-        g: zarr.Group = open_arrays(shard)
-        self.scene_id = g.attrs["scene_id"]
-        self.levels = list(g.attrs["levels"])
-        self.xyz, self.rgb, self.err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
-        self.center, self.q = g["cameras/center"][:], g["cameras/qvec"][:]
-        self.waypoints = g["waypoints/xyz"][:]
-        self.t_err, self.r_err, self.status = g["viewpoints/t_err_m"], g["viewpoints/r_err_deg"], g["viewpoints/status"]
-        self.index = {lvl: (g[f"sparsity/{lvl}/landmark_index"][:], g[f"sparsity/{lvl}/camera_index"][:]) for lvl in self.levels}
-
-
 class VersionDataset(torch.utils.data.Dataset):
     """Samples of one split of a published version: (scene, waypoint, level) triples."""
 
@@ -96,16 +81,16 @@ class VersionDataset(torch.utils.data.Dataset):
                 raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {g.attrs['levels']})")
             n = g["waypoints/xyz"].shape[0]
             self.items += [(k, w, lvl) for w in range(n) for lvl in cfg.levels]
-        self._cache: OrderedDict[int, _Scene] = OrderedDict()
+        self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self.items)
 
-    def _scene(self, k: int) -> _Scene:
+    def _scene(self, k: int) -> ShardArrays:
         if k in self._cache:
             self._cache.move_to_end(k)
         else:
-            self._cache[k] = _Scene(self.shards[k])
+            self._cache[k] = ShardArrays(self.shards[k])
             while len(self._cache) > self.cache_scenes:
                 self._cache.popitem(last=False)
         return self._cache[k]
@@ -113,12 +98,11 @@ class VersionDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         k, w, lvl = self.items[i]
         s = self._scene(k)
-        li, ci = s.index[lvl]
+        li, ci = s.subsets(lvl)
         x = s.waypoints[w]
         rng = np.random.default_rng([self.cfg.seed, k, w, lvl])
         lm, cams = model_inputs(s.xyz[li], s.rgb[li], s.err[li], s.center[ci], s.q[ci], x, self.cfg, rng)
-        li_level = s.levels.index(lvl)
-        t, r = s.t_err[li_level, w, 0], s.r_err[li_level, w, 0]  # roll 0: the LocMap
+        t, r = s.locmap_errors(lvl, w)
         return {
             "landmarks": torch.from_numpy(lm),
             "cameras": torch.from_numpy(cams),
@@ -126,7 +110,7 @@ class VersionDataset(torch.utils.data.Dataset):
             "t_err": torch.from_numpy(t),
             "r_err": torch.from_numpy(r),
             "label": torch.from_numpy(success(t, r, *self.cfg.threshold)),
-            "status": torch.from_numpy(s.status[li_level, w, 0].astype(np.int64)),
+            "status": torch.from_numpy(s.locmap_status(lvl, w).astype(np.int64)),
             "scene_id": s.scene_id,
             "waypoint_index": w,
             "level": lvl,

@@ -28,14 +28,12 @@ import pyarrow.parquet as pq
 import zarr
 
 from pipeline.capture import load_capture
+from pipeline.contract import STATUSES, THRESHOLDS, WAYPOINTS_FILE, success, threshold_key, viewpoint_files
 from pipeline.errors import InputError
-from pipeline.geometry import THRESHOLDS, threshold_key
-from pipeline.labels import success
-from pipeline.localize import STATUSES
 from pipeline.sfm import load_cameras, load_landmarks
 from pipeline.sparsify import check_map
 
-from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, check_schema, code_version, content_id, scenes_dir, sha256_file
+from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, code_version, content_id, scenes_dir, sha256_file
 
 
 def scene_id_of(scene_path: Path) -> str:
@@ -131,8 +129,8 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
     label_cfg = json.loads((labels_dir / "config.json").read_text())
     K, views = load_capture(map_dir / "capture")
     lm, cams = load_landmarks(map_dir), load_cameras(map_dir)
-    wp = pq.read_table(labels_dir / "waypoints.parquet")
-    vp = pq.read_table(sorted((labels_dir / "viewpoints").glob("chunk-*.parquet")))
+    wp = pq.read_table(labels_dir / WAYPOINTS_FILE)
+    vp = pq.read_table(viewpoint_files(labels_dir))
     levels = sorted(int(x) for x in label_summary["sparsity_levels"])
     rolls = sorted(float(x) for x in label_cfg["rolls"])
     rows, cols = label_summary["grid"]
@@ -202,23 +200,3 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
         "files": {str(p.relative_to(tmp)): sha256_file(p) for p in files},
     }
     (tmp / SUCCESS).write_text(json.dumps(success_doc, indent=1))  # last: the shard exists from here on
-
-
-def read_success(shard: Path) -> dict:
-    """The shard's _SUCCESS.json; InputError when the shard is incomplete or from a newer schema."""
-    p = Path(shard) / SUCCESS
-    if not p.exists():
-        raise InputError(shard, "is not a complete shard (no _SUCCESS.json)", "Rebuild the scene; `actloc dataset gc` removes leftovers.")
-    doc = json.loads(p.read_text())
-    check_schema(int(doc.get("schema_version", 0)), shard)
-    return doc
-
-
-def list_shards(root: Path) -> list[Path]:
-    """Complete shards only (a folder without _SUCCESS.json is invisible)."""
-    return sorted(p.parent for p in scenes_dir(root).glob(f"*/*/{SUCCESS}") if not p.parent.name.startswith(TMP_PREFIX))
-
-
-def open_arrays(shard: Path) -> zarr.Group:
-    read_success(shard)
-    return zarr.open_group(Path(shard) / "arrays.zarr", mode="r")

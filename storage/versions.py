@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.errors import InputError
 
 from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, check_schema, code_version, scenes_dir, sha256_file, versions_dir
-from .shards import list_shards, read_success
+from .reader import list_shards, read_success
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -104,7 +104,7 @@ def shard_dirs(root: Path, manifest: dict, split: str | None = None) -> list[Pat
 
 
 def _stats(root: Path, manifest: dict) -> dict:
-    from pipeline.geometry import THRESHOLDS, threshold_key
+    from pipeline.contract import THRESHOLDS, threshold_key
 
     wp = vp = 0
     succ = {threshold_key(*t): 0 for t in THRESHOLDS}

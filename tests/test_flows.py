@@ -19,7 +19,7 @@ import yaml
 from flows.config import apply_overrides, find_meshes, scene_configs, shard_config
 from pipeline.errors import InputError
 from pipeline.mapping import MapConfig
-from storage.shards import open_arrays
+from storage.reader import open_arrays
 from storage.versions import load_version, show
 
 from .conftest import ACTLOC, ROOT

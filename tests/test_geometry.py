@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from pipeline.contract import threshold_key
 from pipeline.geometry import (
     Grid,
     Intrinsics,
@@ -9,7 +10,6 @@ from pipeline.geometry import (
     quat_from_rotation,
     rotation_error_deg,
     rotation_from_quat,
-    threshold_key,
     up_axis_to_z,
     world_from_cam_rotation,
 )

@@ -10,11 +10,12 @@ import pytest
 
 from pipeline import features
 from pipeline.capture import load_capture
+from pipeline.contract import STATUS_FEW_MATCHES, STATUS_OK, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, rotation_from_quat
-from pipeline.labels import SCHEMA, LabelConfig, success, summarize
+from pipeline.labels import SCHEMA, LabelConfig, summarize
 from pipeline.labels import main as label
-from pipeline.localize import STATUS_FEW_MATCHES, STATUS_OK, LocalizeConfig, MapIndex, localize, pose_errors
+from pipeline.localize import LocalizeConfig, MapIndex, localize, pose_errors
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.sparsify import check_map

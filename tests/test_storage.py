@@ -11,13 +11,14 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from pipeline.contract import success
 from pipeline.errors import InputError
-from pipeline.labels import success
 from pipeline.sfm import load_landmarks
 from storage import versions
 from storage.dataset import SampleConfig, VersionDataset, collate, model_inputs
 from storage.layout import SUCCESS, TMP_PREFIX
-from storage.shards import list_shards, open_arrays, read_success, write_shard
+from storage.reader import list_shards, open_arrays, read_success
+from storage.shards import write_shard
 
 from .conftest import ROOT, actloc
 from .conftest import other_scene as _other_scene
@@ -191,3 +192,45 @@ def test_dataset_cli(small_map, small_labels, tmp_path):
     assert actloc("dataset", "verify", "--root", root, "v1").returncode == 0
     r = actloc("dataset", "publish", "--root", root, "--name", "v1")
     assert r.returncode == 2 and "immutable" in r.stderr
+
+
+def test_reading_a_dataset_imports_no_pipeline_stage():
+    heavy = {"pycolmap", "trimesh", "cv2", "moderngl"}
+    code = "import sys, storage.dataset, storage.versions; print(','.join(sorted(%r & set(sys.modules))))" % heavy
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert r.stdout.strip() == "", f"storage.dataset pulls in {r.stdout.strip()}"
+
+
+def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
+    """Rolls are stored sorted: with (0, -90) the first stored roll is -90 degrees, and readers must not take it for roll 0."""
+    from model.evaluate import _levels
+    from pipeline.geometry import Grid
+    from pipeline.labels import LabelConfig
+    from pipeline.labels import main as label
+    from storage.reader import ShardArrays
+
+    map_dir = small_map[0]
+    scene = map_dir.parent / "scene.glb"
+    labels = tmp_path / "labels"
+    label(scene, map_dir, labels, LabelConfig(waypoints=1, grid=Grid(3, 6), rolls=(0.0, -90.0), workers=1))
+    d = write_shard(tmp_path / "root", scene, map_dir, labels, {"rolls": [0, -90]})
+    a = ShardArrays(d)
+    assert a.rolls == [-90.0, 0.0] and a.roll0 == 1
+    vp = pq.read_table(sorted((labels / "viewpoints").glob("*.parquet")))
+    col = {c: vp.column(c).to_numpy() for c in ("roll_deg", "row", "col", "t_err_m")}
+
+    def grid_of(roll):
+        m = col["roll_deg"] == roll
+        order = np.lexsort((col["col"][m], col["row"][m]))
+        return col["t_err_m"][m][order].astype(np.float32).reshape(3, 6)
+
+    for roll in (0.0, -90.0):
+        np.testing.assert_array_equal(a.t_err[0, 0, a.rolls.index(roll)], grid_of(roll))
+    t0 = grid_of(0.0)
+    assert not np.array_equal(t0, grid_of(-90.0), equal_nan=True), "the rolls' errors must differ for this test to tell them apart"
+    np.testing.assert_array_equal(a.locmap_errors(0)[0][0], t0)
+    [L] = list(_levels(d, (0,)))
+    np.testing.assert_array_equal(L.t_err[0], t0)
+    versions.publish(tmp_path / "root", "v1", split=(1.0, 0.0, 0.0))
+    s = VersionDataset(tmp_path / "root", "v1", "train")[0]
+    np.testing.assert_array_equal(s["t_err"].numpy(), t0)

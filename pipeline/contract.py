@@ -1,0 +1,75 @@
+"""The label contract between the pipeline (which writes labels) and its readers (storage, model, reports).
+
+Labels are stored as continuous pose errors; a success is derived at read time for any threshold. This module
+holds everything a reader needs to agree on: the thresholds and their keys, the headline threshold, the
+localization statuses, the success rule and the names inside a label folder. It imports only numpy, so reading a
+dataset never pulls in the pipeline's heavy dependencies (pycolmap, trimesh, OpenCV, OpenGL).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+# Success thresholds (metres, degrees): the paper's four plus the benchmark's fine one.
+THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 0.4), (0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+HEADLINE_THRESHOLD: tuple[float, float] = (0.25, 2.0)  # the paper's headline and the default training label
+
+
+def threshold_key(t_m: float, r_deg: float) -> str:
+    """The name of a threshold as used in every JSON summary, e.g. ``threshold_key(0.25, 2)``."""
+    return f"{t_m:g}m/{r_deg:g}deg"
+
+
+HEADLINE = threshold_key(*HEADLINE_THRESHOLD)
+
+STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED = "ok", "too_few_matches", "pnp_failed"
+STATUSES = (STATUS_OK, STATUS_FEW_MATCHES, STATUS_PNP_FAILED)  # stored as their index (int8) in shards
+
+
+def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> np.ndarray:
+    """Binary labels derived from the stored errors (NaN = failed = not a success)."""
+    with np.errstate(invalid="ignore"):
+        return (t_err <= t_m) & (r_err <= r_deg)
+
+
+# A label folder (pipeline.labels writes it, storage.shards turns it into a shard):
+#   waypoints.parquet  waypoint, x, y, z
+#   viewpoints/chunk-XXXXX.parquet  one row per (waypoint, roll, cell, sparsity level)
+#   timing/chunk-XXXXX.json  maps/sparsity-XX/  waypoint_success.parquet  summary.json  config.json
+WAYPOINTS_FILE = "waypoints.parquet"
+VIEWPOINTS_DIR = "viewpoints"
+TIMING_DIR = "timing"
+MAPS_DIR = "maps"
+
+
+def chunk_name(chunk_id: int, suffix: str = ".parquet") -> str:
+    return f"chunk-{chunk_id:05d}{suffix}"
+
+
+def viewpoint_files(labels_dir: Path) -> list[Path]:
+    """The finished viewpoint chunks of a label folder, in order."""
+    return sorted((Path(labels_dir) / VIEWPOINTS_DIR).glob("chunk-*.parquet"))
+
+
+def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
+    """(N, 3) waypoints from .npy, .txt/.csv (x y z per line) or .parquet (columns x, y, z; a label folder's file)."""
+    from .errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "does not exist", "Pass a .npy, .txt/.csv or .parquet file of x y z waypoints.")
+    if path.suffix == ".npy":
+        w = np.load(path)
+    elif path.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        t = pq.read_table(path, columns=["x", "y", "z"])
+        w = np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
+    else:
+        w = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
+    w = np.asarray(w, dtype)
+    if w.ndim != 2 or w.shape[1] != 3 or not len(w):
+        raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
+    return w

@@ -1,0 +1,80 @@
+"""Reading shards: which exist, their _SUCCESS.json, and their arrays (the one reader of ``arrays.zarr``'s keys).
+
+Light on purpose (zarr and numpy, no pipeline stage): training and evaluation read datasets without
+importing the pipeline's heavy dependencies.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from pipeline.errors import InputError
+from pipeline.geometry import Grid, Intrinsics
+
+from .layout import SUCCESS, TMP_PREFIX, check_schema, scenes_dir
+
+
+def read_success(shard: Path) -> dict:
+    """The shard's _SUCCESS.json; InputError when the shard is incomplete or from a newer schema."""
+    p = Path(shard) / SUCCESS
+    if not p.exists():
+        raise InputError(shard, "is not a complete shard (no _SUCCESS.json)", "Rebuild the scene; `actloc dataset gc` removes leftovers.")
+    doc = json.loads(p.read_text())
+    check_schema(int(doc.get("schema_version", 0)), shard)
+    return doc
+
+
+def list_shards(root: Path) -> list[Path]:
+    """Complete shards only (a folder without _SUCCESS.json is invisible)."""
+    return sorted(p.parent for p in scenes_dir(root).glob(f"*/*/{SUCCESS}") if not p.parent.name.startswith(TMP_PREFIX))
+
+
+def open_arrays(shard: Path) -> zarr.Group:
+    read_success(shard)
+    return zarr.open_group(Path(shard) / "arrays.zarr", mode="r")
+
+
+class ShardArrays:
+    """One shard's arrays: the map (landmarks, cameras) read into memory, the labels left on disk (read per waypoint).
+
+    Label arrays are shaped (level, waypoint, roll, row, col); ``level_index`` and ``roll0`` locate a level and
+    the roll-0 LocMap by value (rolls are stored sorted, so with (0, 90, -90, 180) index 0 is -90 degrees).
+    """
+
+    def __init__(self, shard: Path):
+        g = open_arrays(shard)
+        self.path = Path(shard)
+        self.scene_id: str = g.attrs["scene_id"]
+        self.levels: list[int] = list(g.attrs["levels"])
+        self.rolls: list[float] = [float(r) for r in g.attrs.get("rolls", [0.0])]
+        self.grid, self.intrinsics = Grid(**g.attrs["grid"]), Intrinsics(**g.attrs["intrinsics"])
+        self.xyz, self.rgb, self.err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
+        self.center, self.q = g["cameras/center"][:], g["cameras/qvec"][:]
+        self.waypoints: np.ndarray = g["waypoints/xyz"][:]
+        self.t_err, self.r_err, self.status = g["viewpoints/t_err_m"], g["viewpoints/r_err_deg"], g["viewpoints/status"]
+        self._group = g
+        if 0.0 not in self.rolls:
+            raise InputError(shard, f"has no roll-0 labels (rolls {self.rolls})", "Label with roll 0 among the rolls (the LocMap is roll 0).")
+        self.roll0 = self.rolls.index(0.0)
+
+    def level_index(self, level: int) -> int:
+        if level not in self.levels:
+            raise InputError(self.path, f"has no labels at sparsity {level} % (has {self.levels})", "Build the dataset with that sparsity level.")
+        return self.levels.index(level)
+
+    def subsets(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the landmarks and cameras that remain at a sparsity level."""
+        self.level_index(level)
+        return self._group[f"sparsity/{level}/landmark_index"][:], self._group[f"sparsity/{level}/camera_index"][:]
+
+    def locmap_errors(self, level: int, waypoints=slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """Translation and rotation errors of the roll-0 LocMap, (waypoint, row, col) (or (row, col) for one waypoint)."""
+        k = self.level_index(level)
+        return self.t_err[k, waypoints, self.roll0], self.r_err[k, waypoints, self.roll0]
+
+    def locmap_status(self, level: int, waypoint: int) -> np.ndarray:
+        return self.status[self.level_index(level), waypoint, self.roll0]
