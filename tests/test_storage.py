@@ -196,7 +196,7 @@ def test_dataset_cli(small_map, small_labels, tmp_path):
 
 def test_reading_a_dataset_imports_no_pipeline_stage():
     heavy = {"pycolmap", "trimesh", "cv2", "moderngl"}
-    code = "import sys, storage.dataset, storage.versions; print(','.join(sorted(%r & set(sys.modules))))" % heavy
+    code = f"import sys, storage.dataset, storage.versions; print(','.join(sorted({heavy!r} & set(sys.modules))))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert r.stdout.strip() == "", f"storage.dataset pulls in {r.stdout.strip()}"
 
