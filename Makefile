@@ -1,12 +1,10 @@
 # The two commands of the README: `make run` (main job on the embedded default) and `make test`.
 VENV := .venv
 BIN := $(VENV)/bin
-ROOT ?= data/dataset
-VERSION ?= default
+# Named defaults (root, scenes, waypoints, epochs, ...): flows/presets.py
+PRESET ?= default
+VERSION ?= $(PRESET)
 ARGS ?=
-MODELS ?= models
-REPORTS ?= reports
-EPOCHS ?= 15
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
@@ -16,14 +14,14 @@ setup:
 	@bash scripts/setup.sh
 
 # Main job, the whole chain on the embedded default: build and publish a dataset version of procedural scenes through
-# the build-dataset flow (local Prefect, 2 Dask workers; defaults in flows/build.py), train a small ActLoc on it,
-# evaluate it against the baselines and print where the report is.
-# Bigger: make run VERSION=big ARGS="--scenes 40 --waypoints 40" EPOCHS=40 TRAIN_ARGS="--size full"
+# the build-dataset flow (local Prefect, 2 Dask workers), train a small ActLoc on it, evaluate it against the
+# baselines and print where the report is. Every default is the preset's (flows/presets.py).
+# Bigger: make run VERSION=big ARGS="--scenes 40 --waypoints 40" TRAIN_ARGS="--epochs 40 --size full"
 run: setup
-	$(BIN)/actloc build --root $(ROOT) --version $(VERSION) $(ARGS)
-	$(BIN)/actloc dataset show --root $(ROOT) $(VERSION)
-	$(BIN)/actloc train --root $(ROOT) --version $(VERSION) --registry $(MODELS) --epochs $(EPOCHS) $(TRAIN_ARGS)
-	$(BIN)/actloc evaluate --root $(ROOT) --version $(VERSION) --registry $(MODELS) --model latest --out $(REPORTS)
+	$(BIN)/actloc build --preset $(PRESET) --version $(VERSION) $(ARGS)
+	$(BIN)/actloc dataset show --preset $(PRESET) $(VERSION)
+	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) $(TRAIN_ARGS)
+	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

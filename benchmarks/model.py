@@ -70,10 +70,11 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
 
 
 def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
-    from model.train import evaluate, load_checkpoint, sample_config, train_config
+    from model import registry
+    from model.train import evaluate, sample_config, train_config
     from storage.dataset import VersionDataset
 
-    model, ck = load_checkpoint(ckpt)
+    model, ck = registry.load(ckpt)
     tc = train_config(**ck["train_config"])
     rows = []
     for cap, how in caps:

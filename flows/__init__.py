@@ -1,1 +1,1 @@
-"""Orchestration: the `actloc` CLI now; Prefect flows and deployments (the only place that knows Prefect)."""
+"""Orchestration: the Prefect flows, their deployments and presets (the only place that knows Prefect)."""

@@ -21,6 +21,7 @@ from prefect.artifacts import create_markdown_artifact, create_progress_artifact
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
+from flows import presets
 from flows.config import find_meshes, jsonable, scene_configs, shard_config
 from flows.report import build_markdown
 from pipeline.errors import InputError, StageFailed
@@ -320,30 +321,35 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
 
 @flow(name="build-dataset", log_prints=True)
 def build_dataset(
-    root: str = "data/dataset",
+    preset: str = "default",
+    root: str | None = None,
     version: str | None = None,
-    scenes: int = 4,
-    first_seed: int = 0,
-    rooms: int = 4,
+    scenes: int | None = None,
+    first_seed: int | None = None,
+    rooms: int | None = None,
     meshes: str | None = None,
     up: str = "auto",
     unit_scale: float = 1.0,
-    waypoints: int = 6,
-    mapping_points: int = 24,
-    sparsity: tuple[int, ...] = (0, 50),
-    grid: tuple[int, int] = (6, 18),
+    waypoints: int | None = None,
+    mapping_points: int | None = None,
+    sparsity: tuple[int, ...] | None = None,
+    grid: tuple[int, int] | None = None,
     overrides: dict | None = None,
-    workers: int = 2,
+    workers: int | None = None,
     scheduler: str | None = None,
     fail_if: str = "all-failed",
     keep_work: bool = False,
-    split_seed: int = 0,
+    split_seed: int | None = None,
 ) -> dict:
     """Build shards for procedural scenes (`scenes` seeds from `first_seed`) or user `meshes` (folder or glob), publish `version`.
 
+    Unset parameters (None) come from the named `preset` (flows/presets.py).
     `overrides` = {"map": {...}, "labels": {...}} over pipeline.mapping.MapConfig / pipeline.labels.LabelConfig.
     `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
     """
+    p = presets.fill(preset, locals(), presets.BUILD_FIELDS)
+    root, scenes, first_seed, rooms, waypoints = p["root"], p["scenes"], p["first_seed"], p["rooms"], p["waypoints"]
+    mapping_points, sparsity, grid, workers, split_seed = p["mapping_points"], p["sparsity"], p["grid"], p["workers"], p["split_seed"]
     log = get_run_logger()
     t0 = time.perf_counter()
     if fail_if not in FAIL_POLICIES:

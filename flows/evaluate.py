@@ -8,31 +8,9 @@ from pathlib import Path
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from pipeline.errors import InputError
-
-
-def latest_checkpoint(registry: Path) -> Path:
-    found = sorted(Path(registry).glob("*/best.pt"), key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise InputError(registry, "holds no trained model (no */best.pt)", "Train one first: actloc train (or the train/default deployment).")
-    return found[-1]
-
-
-def latest_version(root: Path) -> str:
-    from storage.versions import list_versions, load_version
-
-    names = list_versions(root)
-    if not names:
-        raise InputError(root, "has no published versions", "Build one first: actloc build (or build-dataset/default).")
-    return max(names, key=lambda n: load_version(root, n)["created"])
-
-
-def resolve(root: str, registry: str, model: str, version: str) -> tuple[list[Path], str]:
-    ckpts = [latest_checkpoint(Path(registry))] if model == "latest" else [Path(m) for m in model.split(",") if m]
-    for c in ckpts:
-        if not c.is_file():
-            raise InputError(c, "is not a checkpoint file", "Pass best.pt of a run under the model registry, or 'latest'.")
-    return ckpts, latest_version(Path(root)) if version == "latest" else version
+from flows import presets
+from model import registry as model_registry
+from storage import versions
 
 
 @task(name="evaluate-methods")
@@ -51,22 +29,27 @@ def report_task(results: dict, reports: str, tolerance: float) -> str:
 
 @flow(name="evaluate", log_prints=True)
 def evaluate_model(
-    root: str = "data/dataset",
+    preset: str = "default",
+    root: str | None = None,
     version: str = "latest",
     model: str = "latest",
-    registry: str = "models",
-    reports: str = "reports",
+    registry: str | None = None,
+    reports: str | None = None,
     split: str = "test",
-    levels: tuple[int, ...] = (0, 50),
+    levels: tuple[int, ...] | None = None,
     thresholds: list[tuple[float, float]] | None = None,
-    lwl_epochs: int = 30,
+    lwl_epochs: int | None = None,
 ) -> dict:
-    """Evaluate `model` (a checkpoint, several comma-separated for ablations, or "latest") on `version` ("latest")."""
+    """Evaluate `model` (a checkpoint, several comma-separated for ablations, or "latest") on `version` ("latest");
+    unset parameters come from the named preset (flows/presets.py)."""
     from model.evaluate import EvalConfig
     from model.report import markdown
 
+    p = presets.get(preset)
+    root, registry, reports = root or p.root, registry or p.registry, reports or p.reports
+    levels, lwl_epochs = levels or p.eval_levels, lwl_epochs or p.lwl_epochs
     log = get_run_logger()
-    ckpts, name = resolve(root, registry, model, version)
+    ckpts, name = model_registry.resolve(Path(registry), model), versions.resolve(Path(root), version)
     kw = {"thresholds": tuple(tuple(t) for t in thresholds)} if thresholds else {}
     cfg = EvalConfig(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs, **kw)
     log.info("evaluating %s on %s/%s", ", ".join(map(str, ckpts)), name, split)

@@ -9,6 +9,7 @@ from pathlib import Path
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
+from flows import presets
 from model.train import TrainConfig, train_config
 
 
@@ -56,28 +57,19 @@ def train_markdown(meta: dict) -> str:
 
 @flow(name="train", log_prints=True)
 def train_model(
-    root: str = "data/dataset",
-    version: str = "default",
-    split: str = "train",
-    val_split: str = "val",
-    threshold: tuple[float, float] = (0.25, 2.0),
-    levels: tuple[int, ...] = (0, 50),
-    size: str = "small",
-    variant: str = "full",
-    classes: int = 2,
-    max_landmarks: int | None = 128,
-    epochs: int = 10,
-    batch_size: int = 8,
-    lr: float = 3e-4,
-    seed: int = 0,
-    device: str = "auto",
-    registry: str = "models",
+    preset: str = "default",
+    root: str | None = None,
+    version: str | None = None,
+    registry: str | None = None,
     name: str = "",
+    settings: dict | None = None,
     resume: bool = False,
 ) -> dict:
-    """Train and register a checkpoint; `resume` continues the run folder's last.pt."""
-    params = {k: v for k, v in locals().items() if k != "resume"}
-    cfg = train_config(**params)
+    """Train and register a checkpoint; `resume` continues the run folder's last.pt. `settings` are model.train.TrainConfig
+    fields (e.g. {"epochs": 40, "size": "full"}) over the preset's training settings (flows/presets.py)."""
+    p = presets.get(preset)
+    params = {"root": root or p.root, "version": version or p.version, "registry": registry or p.registry, "name": name}
+    cfg = train_config(**(dict(p.train) | params | (settings or {})))
     meta = train_task(cfg, resume)
     create_markdown_artifact(train_markdown(meta), key="train-summary", description="ActLoc training")
     create_table_artifact([{k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()} for r in meta["metrics"]], key="train-metrics")

@@ -79,9 +79,10 @@ class ActLocScorer:
 
     @classmethod
     def load(cls, checkpoint: Path) -> ActLocScorer:
-        from .train import load_checkpoint, train_config
+        from . import registry
+        from .train import train_config
 
-        model, ck = load_checkpoint(Path(checkpoint))
+        model, ck = registry.load(Path(checkpoint))
         return cls(model, train_config(**ck["train_config"]))
 
     def with_grid(self, rows: int, cols: int) -> ActLocScorer:

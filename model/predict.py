@@ -14,14 +14,15 @@ from pipeline.geometry import Grid
 from pipeline.sfm import load_cameras, load_landmarks
 from storage.dataset import collate, model_inputs
 
-from .train import load_checkpoint, p_good, sample_config, train_config
+from . import registry
+from .train import p_good, sample_config, train_config
 
 
 class Predictor:
     """A checkpoint plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
     def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None):
-        self.model, ck = load_checkpoint(Path(checkpoint), device)
+        self.model, ck = registry.load(Path(checkpoint), device)
         self.device = torch.device(device)
         self.train_cfg = tc = train_config(**ck["train_config"])
         self.sample = sample_config(tc, max_landmarks=tc.max_landmarks if max_landmarks is None else max_landmarks)

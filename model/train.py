@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader
 from storage.dataset import SampleConfig, VersionDataset, collate
 from storage.layout import code_version
 
+from . import registry
 from .actloc import ActLoc, ActLocConfig, parameter_count
 
 PRESETS = {  # model sizes; "full" is DESIGN.md's released architecture
@@ -187,7 +188,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     start, best, best_key, prev_best_epoch = 0, -1.0, None, None
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "last.pt").exists():
-        ck = torch.load(out / "last.pt", map_location=device, weights_only=False)
+        ck = registry.read(out / "last.pt", device)
         if ck["train_config"] != _jsonable(cfg):
             raise ValueError(f"{out}: last.pt was trained with another config; resume with the same settings or another --name")
         model.load_state_dict(ck["model"])
@@ -246,8 +247,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
             "train_config": _jsonable(cfg), "model_config": asdict(mcfg), "meta": dict(meta),
         }  # fmt: skip
         if improved:
-            _save(state, out / "best.pt")
-        _save(state, out / "last.pt")
+            registry.save(state, out / "best.pt")
+        registry.save(state, out / "last.pt")
         (out / "meta.json").write_text(json.dumps(meta, indent=1))
         if on_epoch:
             on_epoch(row)
@@ -255,12 +256,6 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     plot_curves(history, out / "curves.png")
     return meta
-
-
-def _save(state: dict, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
 
 
 def _jsonable(cfg: TrainConfig) -> dict:
@@ -289,11 +284,3 @@ def plot_curves(history: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def load_checkpoint(path: Path, device: str = "cpu") -> tuple[ActLoc, dict]:
-    ck = torch.load(path, map_location=device, weights_only=False)
-    model = ActLoc(ActLocConfig(**ck["model_config"])).to(device)
-    model.load_state_dict(ck["model"])
-    model.eval()
-    return model, ck

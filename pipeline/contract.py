@@ -60,16 +60,19 @@ def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "does not exist", "Pass a .npy, .txt/.csv or .parquet file of x y z waypoints.")
-    if path.suffix == ".npy":
-        w = np.load(path)
-    elif path.suffix == ".parquet":
-        import pyarrow.parquet as pq
+    try:
+        if path.suffix == ".npy":
+            w = np.load(path)
+        elif path.suffix == ".parquet":
+            import pyarrow.parquet as pq
 
-        t = pq.read_table(path, columns=["x", "y", "z"])
-        w = np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
-    else:
-        w = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
-    w = np.asarray(w, dtype)
+            t = pq.read_table(path, columns=["x", "y", "z"])
+            w = np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
+        else:
+            w = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
+        w = np.asarray(w, dtype)
+    except (ValueError, KeyError, OSError) as e:
+        raise InputError(path, f"cannot be read as waypoints ({e})", "Pass a .npy, .txt/.csv (x y z per row) or .parquet (x, y, z) file.") from None
     if w.ndim != 2 or w.shape[1] != 3 or not len(w):
         raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
     return w

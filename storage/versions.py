@@ -89,6 +89,19 @@ def list_versions(root: Path) -> list[str]:
     return sorted(p.stem for p in versions_dir(root).glob("*.json"))
 
 
+def latest(root: Path) -> str:
+    """The name of the most recently published version."""
+    names = list_versions(root)
+    if not names:
+        raise InputError(root, "has no published versions", "Build one first: actloc build (or build-dataset/default).")
+    return max(names, key=lambda n: load_version(root, n)["created"])
+
+
+def resolve(root: Path, version: str) -> str:
+    """``latest`` -> the newest version's name; any other name as it is."""
+    return latest(root) if version == "latest" else version
+
+
 def shard_dirs(root: Path, manifest: dict, split: str | None = None) -> list[Path]:
     """The shard folders of a version (optionally of one split), checked against the manifest."""
     keep = None if split is None else set(manifest["splits"][split])

@@ -15,12 +15,12 @@ from pipeline.geometry import up_axis_to_z
 from pipeline.scenegen import SceneConfig
 from pipeline.scenegen import main as generate_scene
 
-ACTLOC = [sys.executable, "-m", "flows.cli"]
+ACTLOC = [sys.executable, "-m", "actloc"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def actloc(*args: str) -> subprocess.CompletedProcess:
-    """Run the CLI as a user would (python -m flows.cli, the console script's module)."""
+    """Run the CLI as a user would (python -m actloc, the console script's module)."""
     return subprocess.run([*ACTLOC, *map(str, args)], capture_output=True, text=True, cwd=ROOT)
 
 

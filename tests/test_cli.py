@@ -37,3 +37,37 @@ def test_bad_input_exit_code_and_message(tmp_path):
     assert r.returncode == 2
     assert "missing.glb" in r.stderr and "not found" in r.stderr
     assert r.stdout == ""
+
+
+def test_a_file_that_is_no_checkpoint_is_named_in_a_clear_error(tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a model\n")
+    wp = tmp_path / "wp.txt"
+    wp.write_text("0 0 1\n")
+    for model in (notes, tmp_path / "missing.pt"):
+        r = run("predict", "--model", str(model), "--map", str(tmp_path), "--waypoints", str(wp), "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and str(model) in r.stderr and "checkpoint" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+    r = run("predict", "--model", str(notes), "--map", str(tmp_path), "--waypoints", str(notes), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and str(notes) in r.stderr and "waypoints" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_python_dash_m_actloc_and_help_prints_the_preset_defaults():
+    from flows.presets import DEFAULT
+
+    r = subprocess.run([sys.executable, "-m", "actloc", "build", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())
+    assert f"(default {DEFAULT.scenes})" in text and f"(default {DEFAULT.waypoints})" in text and DEFAULT.root in text
+
+
+def test_presets_fill_only_what_is_not_given():
+    import pytest
+
+    from flows import presets
+    from pipeline.errors import InputError
+
+    got = presets.fill("default", {"scenes": 9, "waypoints": None, "meshes": "m"}, presets.BUILD_FIELDS)
+    assert got["scenes"] == 9 and got["waypoints"] == presets.DEFAULT.waypoints and got["root"] == presets.DEFAULT.root and got["meshes"] == "m"
+    with pytest.raises(InputError, match="--preset"):
+        presets.get("nope")

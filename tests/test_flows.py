@@ -128,7 +128,7 @@ def test_find_meshes(tmp_path):
 
 
 def test_cli_set_parses_nested_overrides():
-    from flows.cli import _overrides
+    from actloc.commands.build import parse_overrides as _overrides
 
     assert _overrides(["map.capture.points=20", "labels.localize.device=cpu", "labels.rolls=[0, 90]"]) == {
         "map": {"capture": {"points": 20}},

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.train import TrainConfig, load_checkpoint, main, selection_success, targets
+from model import registry
+from model.train import TrainConfig, main, selection_success, targets
 
 from .conftest import actloc
 
@@ -40,7 +41,7 @@ def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
     assert len(saved["metrics"]) == 2 and 0.0 <= saved["best_val_selection_success"] <= 1.0
     assert meta["checkpoint"].endswith("best.pt")
 
-    model, ck = load_checkpoint(run / "last.pt")  # round trip: same outputs as the state dict it came from
+    model, ck = registry.load(run / "last.pt")  # round trip: same outputs as the state dict it came from
     ref = torch.load(run / "last.pt", weights_only=False)
     assert all(torch.equal(v, ref["model"][k]) for k, v in model.state_dict().items())
 
@@ -92,7 +93,7 @@ def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harnes
     from flows.train import train_model
 
     root, name = small_version
-    meta = train_model(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg"), name="flow")
+    meta = train_model(root=str(root), version=name, settings={"size": "tiny", "epochs": 1, "batch_size": 4}, registry=str(tmp_path / "reg"), name="flow")
     assert (tmp_path / "reg" / "flow" / "best.pt").exists() and meta["epochs_done"] == 1
     with get_client(sync_client=True) as client:
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["train-summary", "train-metrics"])))

@@ -30,10 +30,10 @@ def _die_with_parent() -> None:
 
 
 def supervise(argv: list[str]) -> int | None:
-    """Run ``python -m flows.cli *argv`` as a child group tied to this process; its exit code. None in the child."""
+    """Run ``python -m actloc *argv`` as a child group tied to this process; its exit code. None in the child."""
     if os.environ.get(ENV):
         return None
-    child = subprocess.Popen([sys.executable, "-m", "flows.cli", *argv], env=os.environ | {ENV: "1"}, start_new_session=True, preexec_fn=_die_with_parent)
+    child = subprocess.Popen([sys.executable, "-m", "actloc", *argv], env=os.environ | {ENV: "1"}, start_new_session=True, preexec_fn=_die_with_parent)
 
     def forward(signum, frame) -> None:
         try:

@@ -1,0 +1,5 @@
+import sys
+
+from actloc.cli import main
+
+sys.exit(main())

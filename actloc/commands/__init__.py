@@ -1,0 +1,1 @@
+"""One module per `actloc` command; each has ``register(subparsers)`` and the function it runs."""

@@ -1,0 +1,70 @@
+"""`actloc dataset ...`: a dataset root's shards and immutable versions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from actloc.common import add_common, emit
+from flows.presets import DEFAULT, PRESETS, get
+
+
+def run(args) -> int:
+    from storage import reader, shards, versions
+
+    root, op = args.root or Path(get(args.preset).root), args.dataset_cmd
+    if op == "write":
+        d = shards.write_shard(root, args.scene, args.map, args.labels, json.loads(args.config))
+        emit(args, {"shard": str(d)}, f"shard {d}")
+    elif op == "publish":
+        m = versions.publish(root, args.name, seed=args.seed, notes=args.notes)
+        d = {"name": m["name"], "scenes": len(m["shards"]), "splits": {k: len(v) for k, v in m["splits"].items()}}
+        emit(args, d, f"published {m['name']}: {len(m['shards'])} scenes")
+    elif op == "ls":
+        names = versions.list_versions(root)
+        emit(args, {"versions": names, "shards": len(reader.list_shards(root))}, "\n".join(names) or "(no versions)")
+    elif op == "show":
+        d = versions.show(root, args.name)
+        emit(args, d, json.dumps(d, indent=1))
+    elif op == "diff":
+        d = versions.diff(root, args.a, args.b)
+        emit(args, d, json.dumps(d, indent=1))
+    elif op == "verify":
+        problems = versions.verify(root, args.name)
+        emit(args, {"name": args.name, "ok": not problems, "problems": problems}, "\n".join(problems) or f"{args.name}: all checksums match")
+        return 1 if problems else 0
+    elif op == "gc":
+        removed = versions.gc(root, grace_s=args.grace, dry_run=args.dry_run)
+        emit(args, {"removed": removed, "dry_run": args.dry_run}, "\n".join(removed) or "nothing to remove")
+    return 0
+
+
+def register(sub) -> None:
+    ds = sub.add_parser("dataset", help="dataset root: shards and immutable versions").add_subparsers(dest="dataset_cmd", required=True)
+
+    def cmd(name, help_):
+        p = ds.add_parser(name, help=help_)
+        p.add_argument("--root", type=Path, help=f"dataset root folder (default: the preset's, {DEFAULT.root})")
+        p.add_argument("--preset", default=DEFAULT.name, help=f"named defaults: {', '.join(PRESETS)}")
+        add_common(p, scene=False)
+        p.set_defaults(fn=run)
+        return p
+
+    w = cmd("write", "write the shard of one labelled scene (idempotent)")
+    w.add_argument("--scene", type=Path, required=True)
+    w.add_argument("--map", type=Path, required=True)
+    w.add_argument("--labels", type=Path, required=True)
+    w.add_argument("--config", default="{}", help="JSON of the pipeline config that made the data (part of the shard id)")
+    p = cmd("publish", "publish a version over all complete shards")
+    p.add_argument("--name", required=True)
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene split")
+    p.add_argument("--notes", default="")
+    cmd("ls", "list versions")
+    cmd("show", "summary of a version").add_argument("name")
+    d = cmd("diff", "scenes added/removed/changed between two versions, label statistics side by side")
+    d.add_argument("a")
+    d.add_argument("b")
+    cmd("verify", "check every checksum of a version (exit 1 on problems)").add_argument("name")
+    g = cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
+    g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")
+    g.add_argument("--dry-run", action="store_true")

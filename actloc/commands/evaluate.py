@@ -1,0 +1,46 @@
+"""`actloc evaluate`: ActLoc vs LWL, FIF, max-visibility and random on a version's test split; writes a report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from actloc.common import add_common, bar, emit, int_list
+from flows.presets import DEFAULT, PRESETS, get
+
+
+def run(args) -> int:
+    from model import evaluate, registry, report
+    from pipeline.contract import HEADLINE
+    from storage import versions
+
+    p = get(args.preset)
+    root, reg, out_dir = Path(args.root or p.root), Path(args.registry or p.registry), Path(args.out or p.reports)
+    ckpts, version = registry.resolve(reg, args.model), versions.resolve(root, args.version)
+    cfg = evaluate.EvalConfig(split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs)
+    res = evaluate.evaluate(root, version, ckpts, cfg, progress=lambda it: bar("evaluate", "scene-level")(it))
+    out = report.write(res, out_dir, cfg.regression_tolerance)
+    human = [f"report {out / 'report.md'}"]
+    human += [
+        f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % at {HEADLINE}, {res['ms_per_waypoint'].get(m, 0):8.1f} ms/waypoint"
+        for m, v in res["methods"].items()
+    ]
+    human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
+    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report")
+    emit(args, {k: res[k] for k in keys} | {"by_sparsity": {lv: v["methods"] for lv, v in res["levels"].items()}}, "\n".join(human))
+    return 0
+
+
+def register(sub) -> None:
+    d = DEFAULT
+    ev = sub.add_parser("evaluate", help="ActLoc vs LWL, FIF, max-visibility and random on a version's test split; writes a report")
+    ev.add_argument("--preset", default=d.name, help=f"named defaults: {', '.join(PRESETS)} (default {d.name})")
+    ev.add_argument("--model", default="latest", help="checkpoint (best.pt), several comma-separated (ablations), or latest (newest in --registry)")
+    ev.add_argument("--version", default="latest", help="dataset version, or latest")
+    ev.add_argument("--root", type=Path, help=f"dataset root (default {d.root})")
+    ev.add_argument("--registry", type=Path, help=f"model registry (default {d.registry})")
+    ev.add_argument("--out", type=Path, help=f"reports folder: the report goes to OUT/<version>/<UTC time>/ (default {d.reports})")
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--levels", type=int_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs (default {d.lwl_epochs})")
+    add_common(ev, scene=False)
+    ev.set_defaults(fn=run)

@@ -1,0 +1,80 @@
+"""`actloc map build` (capture + SfM map aligned to the ground truth) and `actloc map sparsify`."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from actloc.common import add_common, bar, emit
+from flows.presets import DEFAULT
+
+
+def run_build(args) -> int:
+    import pycolmap
+
+    from pipeline import mapping
+    from pipeline.capture import CaptureConfig
+    from pipeline.freespace import MAPPING
+    from pipeline.sfm import SfMConfig
+
+    pycolmap.logging.minloglevel = 1 if args.verbose else 2
+    fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
+    cfg = mapping.MapConfig(
+        up=args.up,
+        unit_scale=args.unit_scale,
+        capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs),
+        sfm=SfMConfig(pairing=args.pairing, seed=args.seed, **({"mapper": args.mapper} if args.mapper else {})),
+    )
+    t0 = time.perf_counter()
+    s = mapping.main(args.scene, args.out, cfg, progress=bar("render", "img"))
+    d = asdict(s) | {"seconds": round(time.perf_counter() - t0, 2), "map": str(args.out)}
+    emit(
+        args,
+        d,
+        f"map {args.out} ({s.mapper}: {s.mapper_reason}): {s.registered}/{s.images} images, {s.landmarks} landmarks, "
+        f"track {s.mean_track_length:.1f}, align median {s.align_median_m * 100:.1f} cm, {d['seconds']} s",
+    )
+    return 0
+
+
+def run_sparsify(args) -> int:
+    from pipeline import sparsify
+
+    if args.level is not None:
+        s = sparsify.main(args.map, args.level, args.out, seed=args.seed)
+        emit(args, {**s, "map": str(args.out)}, f"map {args.out}: {s['registered']}/{s['source_registered']} cameras kept, {s['landmarks']} landmarks")
+        return 0
+    levels = {}
+    for lvl in sparsify.DEFAULT_LEVELS[1:]:  # level 0 is the map itself
+        s = sparsify.main(args.map, lvl, args.out / f"sparsity-{lvl:02d}", seed=args.seed)
+        levels[str(lvl)] = {k: s[k] for k in ("registered", "landmarks")} | {"map": str(args.out / f"sparsity-{lvl:02d}")}
+    lines = [f"sparsity {k} %: {v['registered']} cameras, {v['landmarks']} landmarks -> {v['map']}" for k, v in levels.items()]
+    emit(args, {"levels": levels}, "\n".join(lines))
+    return 0
+
+
+def register(sub) -> None:
+    m = sub.add_parser("map", help="SfM maps").add_subparsers(dest="map_cmd", required=True)
+    b = m.add_parser("build", help="capture mapping images and build an SfM map aligned to the ground truth")
+    b.add_argument("--scene", type=Path, required=True)
+    b.add_argument("--out", type=Path, required=True)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--points", type=int, default=DEFAULT.mapping_points, help=f"mapping points, 10 images each (default {DEFAULT.mapping_points})")
+    b.add_argument("--pairing", default="covisibility", choices=["covisibility", "spatial", "sequential", "exhaustive"])
+    b.add_argument(
+        "--mapper",
+        default=None,
+        help="triangulate (from the capture's poses; the default), incremental (SfM), or auto (incremental, then triangulate if it fails its gate)",
+    )
+    b.add_argument("--clearance", type=float, default=None, help="metres from geometry for mapping points (default 0.5)")
+    add_common(b)
+    b.set_defaults(fn=run_build)
+
+    sp = m.add_parser("sparsify", help="remove a share of the mapping cameras and the landmarks they alone supported")
+    sp.add_argument("--map", type=Path, required=True)
+    sp.add_argument("--level", type=int, default=None, help="percent of mapping cameras to remove; omitted: 10..90 into OUT/sparsity-XX")
+    sp.add_argument("--out", type=Path, required=True)
+    sp.add_argument("--seed", type=int, default=0)
+    add_common(sp, scene=False)
+    sp.set_defaults(fn=run_sparsify)

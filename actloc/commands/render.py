@@ -1,0 +1,46 @@
+"""`actloc render`: one view of a scene (and its metric depth)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from actloc.common import add_common, emit
+
+
+def run(args) -> int:
+    import cv2
+
+    from pipeline.geometry import Intrinsics
+    from pipeline.meshes import load_scene
+    from pipeline.render import Renderer
+
+    K = Intrinsics.from_fov(args.width, args.height, args.hfov) if (args.width, args.height, args.hfov) != (320, 320, 60.0) else Intrinsics()
+    scene = load_scene(args.scene, up=args.up, unit_scale=args.unit_scale)
+    with Renderer(scene, K) as r:
+        rgb, depth = r.render_view(args.position, args.yaw, args.pitch, args.roll, depth=args.depth is not None)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    d = {"path": str(args.out), "width": K.width, "height": K.height}
+    if args.depth is not None:
+        import numpy as np
+
+        np.save(args.depth, depth)
+        d["depth"] = str(args.depth)
+    emit(args, d, f"wrote {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    r = sub.add_parser("render", help="render one view of a scene")
+    r.add_argument("--scene", type=Path, required=True)
+    r.add_argument("--position", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
+    r.add_argument("--yaw", type=float, default=0.0, help="degrees about +z, 0 looks along +x")
+    r.add_argument("--pitch", type=float, default=0.0, help="degrees, positive looks up")
+    r.add_argument("--roll", type=float, default=0.0)
+    r.add_argument("--width", type=int, default=320)
+    r.add_argument("--height", type=int, default=320)
+    r.add_argument("--hfov", type=float, default=60.0)
+    r.add_argument("--depth", type=Path, default=None, help="also write metric depth as .npy")
+    r.add_argument("--out", type=Path, required=True)
+    add_common(r)
+    r.set_defaults(fn=run)

@@ -1,0 +1,61 @@
+"""`actloc train`: train ActLoc on a dataset version into the model registry (defaults: the preset's, then TrainConfig's)."""
+
+from __future__ import annotations
+
+import sys
+
+from actloc.common import add_common, bar, emit, int_list
+from flows.presets import DEFAULT, PRESETS, get
+
+SETTINGS = ("split", "val_split", "threshold", "levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "seed", "device", "workers", "name")
+
+
+def run(args) -> int:
+    from model import train
+
+    p = get(args.preset)
+    params = dict(p.train) | {"root": args.root or p.root, "version": args.version or p.version, "registry": args.registry or p.registry}
+    params |= {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
+    if args.max_landmarks is not None:
+        params["max_landmarks"] = args.max_landmarks or None  # 0: no cap
+    cfg = train.train_config(**params)
+
+    def on_epoch(r):
+        print(
+            f"epoch {r['epoch'] + 1}: loss {r['train_loss']:.4f}/{r['val_loss']:.4f} (train/val), val acc {r['val_accuracy']:.3f}, "
+            f"val selection {r['val_selection_success']:.3f} (random {r['val_random']:.3f}, upper bound {r['val_upper_bound']:.3f})",
+            file=sys.stderr,
+        )
+
+    meta = train.main(cfg, resume=args.resume, progress=lambda loader, epoch: bar(f"epoch {epoch + 1}/{cfg.epochs}", "batch")(loader), on_epoch=on_epoch)
+    d = {k: meta[k] for k in ("checkpoint", "best_epoch", "best_val_selection_success", "parameters", "dataset_version", "epochs_done", "device")}
+    d["last"] = meta["metrics"][-1] if meta["metrics"] else {}
+    emit(args, d, f"best checkpoint {d['checkpoint']} (epoch {d['best_epoch']}): val selection success {d['best_val_selection_success']:.1%}")
+    return 0
+
+
+def register(sub) -> None:
+    d = DEFAULT
+    tr = sub.add_parser("train", help="train ActLoc on a dataset version into the model registry (defaults: the preset's)")
+    tr.add_argument("--preset", default=d.name, help=f"named defaults: {', '.join(PRESETS)} (default {d.name}: {d.train})")
+    tr.add_argument("--root", help=f"dataset root (default {d.root})")
+    tr.add_argument("--version", help=f"dataset version (default: the preset's name, {d.version})")
+    tr.add_argument("--split")
+    tr.add_argument("--val-split")
+    tr.add_argument("--threshold", type=float, nargs=2, metavar=("M", "DEG"), help="label threshold (default 0.25 2)")
+    tr.add_argument("--levels", type=int_list, help="sparsity levels to sample from, e.g. 0,50")
+    tr.add_argument("--size", choices=["tiny", "small", "full"], help="model size (full = the released architecture)")
+    tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
+    tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
+    tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
+    tr.add_argument("--epochs", type=int)
+    tr.add_argument("--batch-size", type=int)
+    tr.add_argument("--lr", type=float)
+    tr.add_argument("--seed", type=int)
+    tr.add_argument("--device", help="auto (CUDA if present, bf16 autocast there), cpu, cuda")
+    tr.add_argument("--workers", type=int, help="DataLoader workers")
+    tr.add_argument("--registry", help=f"model registry folder (default {d.registry})")
+    tr.add_argument("--name", help="run folder under the registry")
+    tr.add_argument("--resume", action="store_true", help="continue the run folder's last.pt")
+    add_common(tr, scene=False)
+    tr.set_defaults(fn=run)

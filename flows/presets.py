@@ -1,0 +1,63 @@
+"""Named pipeline presets: the one place that says what a build, a training run and an evaluation use by default.
+
+The build flow, the train and evaluate flows, the `actloc` command line (whose help prints these values) and the
+Makefile (``PRESET=...``) all read a preset; a parameter given explicitly wins over it. Stage configs
+(``LabelConfig``, ``TrainConfig``, ...) keep their own defaults for direct library use; a preset states the
+values that differ from them. Light on purpose: no stage or Prefect import, so ``actloc --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from pipeline.errors import InputError
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    # where things go
+    root: str = "data/dataset"
+    registry: str = "models"
+    reports: str = "reports"
+    # build: procedural scenes, their maps and labels
+    scenes: int = 4
+    first_seed: int = 0
+    rooms: int = 4  # >= 3: a corridor, a plain room and a wall of one repeated tile
+    waypoints: int = 6  # per scene
+    mapping_points: int = 24  # per scene, 10 images each
+    sparsity: tuple[int, ...] = (0, 50)
+    grid: tuple[int, int] = (6, 18)
+    workers: int = 2  # local Dask workers, one core each
+    split_seed: int = 0
+    # training (model.train.TrainConfig fields) and evaluation
+    train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
+    eval_levels: tuple[int, ...] = (0, 50)
+    lwl_epochs: int = 30
+
+    @property
+    def version(self) -> str:
+        """The dataset version that training and evaluation read by default (make run publishes it under this name)."""
+        return self.name
+
+
+PRESETS: dict[str, Preset] = {
+    "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
+}
+DEFAULT = PRESETS["default"]
+BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "workers", "split_seed")
+
+
+def get(name: str) -> Preset:
+    if name not in PRESETS:
+        raise InputError("--preset", f"is {name!r}", f"Use one of {', '.join(PRESETS)}.")
+    return PRESETS[name]
+
+
+def fill(preset: str, given: dict, names: tuple[str, ...]) -> dict:
+    """``given`` (None = not given) with every missing one of ``names`` taken from the preset."""
+    p = get(preset)
+    known = {f.name for f in fields(Preset)} | {"version"}
+    return {k: (given[k] if given.get(k) is not None else getattr(p, k)) for k in names if k in known} | {
+        k: v for k, v in given.items() if k not in known and v is not None
+    }

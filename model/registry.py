@@ -1,0 +1,66 @@
+"""The model registry: a folder of training runs, ``<registry>/<run>/{best.pt, last.pt, meta.json, curves.png}``.
+
+Saving is atomic (a killed run never leaves half a checkpoint), loading checks that the file is a checkpoint,
+and ``latest`` / ``resolve`` are the lookups the CLI and the flows share.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+
+import torch
+
+from pipeline.errors import InputError
+
+from .actloc import ActLoc, ActLocConfig
+
+CHECKPOINT_KEYS = ("model", "model_config", "train_config")
+
+
+def save(state: dict, path: Path) -> None:
+    tmp = Path(path).with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def read(path: Path, device: str = "cpu") -> dict:
+    """A checkpoint's dict; InputError naming the file when it is missing or not an ActLoc checkpoint."""
+    path = Path(path)
+    fix = "Pass best.pt of a run under the model registry (actloc train writes it), or 'latest'."
+    if not path.is_file():
+        raise InputError(path, "is not a checkpoint file", fix)
+    try:
+        ck = torch.load(path, map_location=device, weights_only=False)
+    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, ValueError, AttributeError, ModuleNotFoundError) as e:
+        raise InputError(path, f"is not an ActLoc checkpoint ({type(e).__name__})", fix) from None
+    if not isinstance(ck, dict) or any(k not in ck for k in CHECKPOINT_KEYS):
+        raise InputError(path, "is a torch file but not an ActLoc checkpoint (no model/model_config/train_config)", fix)
+    return ck
+
+
+def load(path: Path, device: str = "cpu") -> tuple[ActLoc, dict]:
+    """The model of a checkpoint, in eval mode, and the checkpoint's dict."""
+    ck = read(path, device)
+    model = ActLoc(ActLocConfig(**ck["model_config"])).to(device)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck
+
+
+def latest(registry: Path) -> Path:
+    """The newest best.pt of the registry."""
+    found = sorted(Path(registry).glob("*/best.pt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise InputError(registry, "holds no trained model (no */best.pt)", "Train one first: actloc train (or the train/default deployment).")
+    return found[-1]
+
+
+def resolve(registry: Path, model: str) -> list[Path]:
+    """``latest`` or comma-separated checkpoint paths -> checkpoint files (each checked to be a file)."""
+    ckpts = [latest(Path(registry))] if model == "latest" else [Path(m) for m in model.split(",") if m]
+    for c in ckpts:
+        if not c.is_file():
+            raise InputError(c, "is not a checkpoint file", "Pass best.pt of a run under the model registry, or 'latest'.")
+    return ckpts
