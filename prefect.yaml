@@ -33,7 +33,7 @@ deployments:
   - name: default
     description: >-
       Train ActLoc on a dataset version into the model registry (models/): --param version=default
-      --param size=small|tiny|full --param epochs=10; resume an interrupted run with --param resume=true.
+      --param settings='{"size": "full", "epochs": 40}' (model.train.TrainConfig fields over the preset's); resume an interrupted run with --param resume=true.
     entrypoint: flows.train.train_model
     tags: [model]
     parameters: {}

@@ -6,7 +6,7 @@ the same mapping capture and the same waypoints:
             2 probed per feature
 
 Prints wall seconds per waypoint (6x18 grid = 108 views, roll 0, sparsity 0 and 50, 2 workers) with a
-breakdown, success at 0.25m/2deg on the same waypoints, and map seconds per 100 images.
+breakdown, success at the headline threshold (0.25 m, 2 deg) on the same waypoints, and map seconds per 100 images.
 
     .venv/bin/python -m benchmarks.labels [--scene S] [--points 14] [--waypoints 8] [--workers 2]
 
@@ -24,6 +24,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.table import print_grid
+from pipeline.contract import HEADLINE
 
 SETTINGS = {
     "previous": ({"extractor": "colmap", "mapper": "incremental"}, {"cluster_scale": 1.0, "probes": 4}),
@@ -87,7 +88,7 @@ def main() -> None:
             res[name] = (m, lab)
 
     (mp, lp), (mn, ln) = res["previous"], res["now"]
-    key = "0.25m/2deg"
+    key = HEADLINE
     rows = [
         (
             f"wall s/waypoint, {a.workers} workers",

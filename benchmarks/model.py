@@ -48,7 +48,7 @@ def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int =
             items.append({"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)})
         b = collate(items)
         with torch.inference_mode():
-            model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+            model(b)
 
     return _time(run, repeat)
 
@@ -61,7 +61,7 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
     y = torch.randint(0, 2, (batch, *grid))
 
     def step():
-        loss = torch.nn.functional.cross_entropy(m(lm, lmm, cam, camm), y)
+        loss = torch.nn.functional.cross_entropy(m({"landmarks": lm, "landmark_mask": lmm, "cameras": cam, "camera_mask": camm}), y)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -71,7 +71,7 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
 
 def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
     from model import registry
-    from model.train import evaluate, sample_config, train_config
+    from model.train import sample_config, train_config, validate
     from storage.dataset import VersionDataset
 
     model, ck = registry.load(ckpt)
@@ -81,7 +81,7 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
         sc = sample_config(tc, max_landmarks=cap, subsample=how)
         ds = torch.utils.data.ConcatDataset([VersionDataset(root, version, split, sc) for split in ("val", "test")])  # all held-out scenes
         loader = torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate)
-        r = evaluate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))
+        r = validate(model, loader, tc, torch.ones(tc.classes), torch.device("cpu"))
         label = f"cap {cap} ({how})" if cap else "no cap"
         rows.append((f"val selection success, {label}", 100 * r["selection_success"], f"% ({len(ds)} samples, cell acc {r['accuracy']:.3f})"))
     return rows

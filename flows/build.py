@@ -82,13 +82,12 @@ def prepare_scene(label: str, source: dict, root: str) -> dict:
     from storage.shards import scene_id_of
 
     if source["kind"] == "procedural":
-        from pipeline.scenegen import SceneConfig
-        from pipeline.scenegen import main as generate
+        from pipeline import scenegen
 
         path = Path(root) / "sources" / "procedural" / f"rooms{source['rooms']}-seed{source['seed']:04d}.glb"
         if not path.exists():
             tmp = path.with_suffix(".tmp.glb")
-            generate(SceneConfig(seed=source["seed"], rooms=source["rooms"]), tmp)
+            scenegen.main(scenegen.SceneConfig(seed=source["seed"], rooms=source["rooms"]), tmp)
             tmp.replace(path)
             tmp.with_suffix(".json").replace(path.with_suffix(".json"))
     else:
@@ -102,36 +101,37 @@ def prepare_scene(label: str, source: dict, root: str) -> dict:
 def build_map(label: str, scene_path: str, scene_id: str, out: str, cfg) -> dict:
     import pycolmap
 
-    from pipeline.mapping import main
+    from pipeline import mapping
 
     pycolmap.logging.minloglevel = 2
-    s = main(Path(scene_path), Path(out), cfg)
+    s = mapping.main(Path(scene_path), Path(out), cfg)
     get_run_logger().info("%s: %d/%d registered, align median %.1f mm, %.0f s", label, s.registered, s.images, 1000 * s.align_median_m, s.seconds)
     return {"registered": s.registered, "images": s.images, "landmarks": s.landmarks, "align_median_m": s.align_median_m, "seconds": s.seconds}
 
 
 @task(name="plan-labels", task_run_name="plan-{label}", **_cached)
 def plan_labels(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dict:
-    from pipeline.labels import chunk_ids, plan
+    from pipeline import labels
 
     t0 = time.perf_counter()
-    map_dirs = plan(Path(scene_path), Path(map_dir), Path(out), cfg)
-    return {"map_dirs": map_dirs, "chunks": chunk_ids(Path(out), cfg), "seconds": time.perf_counter() - t0}
+    map_dirs = labels.plan(Path(scene_path), Path(map_dir), Path(out), cfg)
+    return {"map_dirs": map_dirs, "chunks": labels.chunk_ids(Path(out), cfg), "seconds": time.perf_counter() - t0}
 
 
 @task(name="label-chunk", task_run_name="label-{label}", **_cached)
 def label_chunk(label: str, scene_path: str, map_dirs: dict, out: str, chunk_id: int, cfg) -> dict:
-    from pipeline.labels import label_chunk as run
+    from pipeline import labels
 
-    return run(Path(scene_path), map_dirs, Path(out), chunk_id, cfg)
+    return labels.label_chunk(Path(scene_path), map_dirs, Path(out), chunk_id, cfg)
 
 
 @task(name="finish-labels", task_run_name="finish-{label}", **_cached)
 def finish_labels(label: str, scene_path: str, map_dirs: dict, out: str, cfg) -> dict:
-    from pipeline.labels import finish
+    from pipeline import labels
+    from pipeline.contract import HEADLINE
 
-    s = finish(Path(scene_path), map_dirs, Path(out), cfg)
-    get_run_logger().info("%s: %d waypoints, success %.1f %% at 0.25m/2deg", label, s["waypoints"], 100 * s["success_rate"]["0.25m/2deg"])
+    s = labels.finish(Path(scene_path), map_dirs, Path(out), cfg)
+    get_run_logger().info("%s: %d waypoints, success %.1f %% at %s", label, s["waypoints"], 100 * s["success_rate"][HEADLINE], HEADLINE)
     return s
 
 

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-
-def _pct(x) -> str:
-    return "–" if x is None or x != x else f"{100 * x:.1f} %"
+from model.report import pct
+from pipeline.contract import HEADLINE
 
 
 def build_markdown(r: dict) -> str:
@@ -24,7 +23,7 @@ def build_markdown(r: dict) -> str:
             "| threshold | success rate | upper bound |",
             "|---|---|---|",
         ]
-        lines += [f"| {k} | {_pct(v)} | {_pct(ds.get('upper_bound', {}).get(k))} |" for k, v in ds["success_rate"].items()]
+        lines += [f"| {k} | {pct(v, ' %')} | {pct(ds.get('upper_bound', {}).get(k), ' %')} |" for k, v in ds["success_rate"].items()]
         lines.append("")
     if r["failed"]:
         lines += ["## Failed scenes", "", "| scene | source | stage | reason |", "|---|---|---|---|"]
@@ -32,8 +31,8 @@ def build_markdown(r: dict) -> str:
         lines.append("")
     lines += ["## Time per stage (worker seconds, work done in this run)", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in r["stage_seconds"].items()]
-    lines += ["", "## Scenes", "", "| scene | status | success 0.25m/2deg | upper bound | shard |", "|---|---|---|---|---|"]
+    lines += ["", "## Scenes", "", f"| scene | status | success {HEADLINE} | upper bound | shard |", "|---|---|---|---|---|"]
     for s in r["per_scene"]:
-        sr, ub = (s.get("success_rate") or {}).get("0.25m/2deg"), (s.get("upper_bound") or {}).get("0.25m/2deg")
-        lines.append(f"| {s['scene']} | {s['status']} | {_pct(sr)} | {_pct(ub)} | `{s['shard'].rsplit('/', 1)[-1] if s['shard'] else ''}` |")
+        sr, ub = (s.get("success_rate") or {}).get(HEADLINE), (s.get("upper_bound") or {}).get(HEADLINE)
+        lines.append(f"| {s['scene']} | {s['status']} | {pct(sr, ' %')} | {pct(ub, ' %')} | `{s['shard'].rsplit('/', 1)[-1] if s['shard'] else ''}` |")
     return "\n".join(lines) + "\n"

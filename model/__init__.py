@@ -1,1 +1,2 @@
-"""Training and evaluation stage (torch): the ActLoc model, baselines, planning, metrics. Consumes storage versions only."""
+"""Training and evaluation stage (torch): the ActLoc model, its checkpoint registry, baselines, metrics, evaluation and
+reports. Consumes storage versions only. Path planning is not built yet."""

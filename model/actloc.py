@@ -1,4 +1,4 @@
-"""The ActLoc network in one file (DESIGN.md: the released inference architecture).
+"""The ActLoc network in one file (the released inference architecture; see docs/architecture.md).
 
 Two token streams per waypoint: map landmarks [xyz - x, rgb/255] (6-D) and map cameras [C - x, qwxyz]
 (7-D). Each stream: linear embedding, a post-norm Transformer encoder without positional encoding
@@ -121,8 +121,13 @@ class ActLoc(nn.Module):
             nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
         )
 
-    def forward(self, landmarks: torch.Tensor, landmark_mask: torch.Tensor, cameras: torch.Tensor, camera_mask: torch.Tensor) -> torch.Tensor:
-        """(B, N, 6), (B, N) bool, (B, M, 7), (B, M) bool -> logits (B, classes, rows, cols). Masks are True on real tokens."""
+    def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
+        """A batch as ``storage.dataset.collate`` makes it -> logits (B, classes, rows, cols).
+
+        Reads ``landmarks`` (B, N, 6), ``landmark_mask`` (B, N) bool, ``cameras`` (B, M, 7) and ``camera_mask`` (B, M)
+        bool; masks are True on real tokens. Other keys (labels, ids) are ignored.
+        """
+        landmarks, landmark_mask, cameras, camera_mask = data["landmarks"], data["landmark_mask"], data["cameras"], data["camera_mask"]
         pooled = []
         lm_mask, cam_mask = _attendable(landmark_mask), _attendable(camera_mask)
         lm = self.landmarks(landmarks, lm_mask) if self.use_landmarks else None

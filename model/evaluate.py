@@ -99,7 +99,7 @@ class ActLocScorer:
         lm, cams = model_inputs(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, np.random.default_rng([self.sample.seed, w]))
         b = collate([{"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}])
         with torch.inference_mode():
-            return p_good(self.model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"]), self.cfg)[0].numpy()
+            return p_good(self.model(b), self.cfg)[0].numpy()
 
 
 def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:

@@ -44,7 +44,7 @@ class Predictor:
         out = []
         for s in range(0, len(waypoints), batch_size):
             b = self.inputs(waypoints[s : s + batch_size])
-            out.append(p_good(self.model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"]), self.train_cfg).cpu().numpy())
+            out.append(p_good(self.model(b), self.train_cfg).cpu().numpy())
         return np.concatenate(out).astype(np.float32)
 
 

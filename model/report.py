@@ -9,20 +9,30 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.contract import HEADLINE, threshold_key
+
 # The paper's HM3D test results (SuperPoint features, RTX 4090): reference only.
+_PAPER_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+def _paper_row(*values: float) -> dict[str, float]:
+    return {threshold_key(*t): v for t, v in zip(_PAPER_THRESHOLDS, values, strict=True)}
+
+
 PAPER = {
     "success": {
-        "actloc": {"0.1m/1deg": 0.9211, "0.25m/2deg": 0.9248, "0.5m/5deg": 0.9286, "5m/10deg": 0.9323},
-        "lwl": {"0.1m/1deg": 0.9004, "0.25m/2deg": 0.9098, "0.5m/5deg": 0.9117, "5m/10deg": 0.9192},
-        "fif": {"0.1m/1deg": 0.6071, "0.25m/2deg": 0.6241, "0.5m/5deg": 0.6353, "5m/10deg": 0.6466},
-        "upper_bound": {"0.1m/1deg": 0.9774, "0.25m/2deg": 0.9774, "0.5m/5deg": 0.9793, "5m/10deg": 0.9850},
+        "actloc": _paper_row(0.9211, 0.9248, 0.9286, 0.9323),
+        "lwl": _paper_row(0.9004, 0.9098, 0.9117, 0.9192),
+        "fif": _paper_row(0.6071, 0.6241, 0.6353, 0.6466),
+        "upper_bound": _paper_row(0.9774, 0.9774, 0.9793, 0.9850),
     },
     "ms_per_waypoint": {"actloc": {"6x18": 108, "12x36": 108, "24x72": 108}, "lwl": {"6x18": 8300, "12x36": 27500, "24x72": 104000}},
 }
 
 
-def _pct(x) -> str:
-    return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}"
+def pct(x, unit: str = "") -> str:
+    """A fraction as a percentage with one decimal; a dash for a missing value (None or NaN)."""
+    return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}{unit}"
 
 
 def regressions(previous: dict, current: dict, tolerance: float) -> list[str]:
@@ -73,7 +83,7 @@ def _charts(res: dict, out: Path) -> list[str]:
     levels = sorted(res["levels"], key=int)
     if len(levels) > 1:
         fig, ax = plt.subplots(figsize=(5, 3.2))
-        key = "0.25m/2deg" if "0.25m/2deg" in ths else ths[0]
+        key = HEADLINE if HEADLINE in ths else ths[0]
         for m in methods:
             ax.plot([int(lv) for lv in levels], [res["levels"][lv]["methods"].get(m, {}).get(key, np.nan) for lv in levels], "o-", label=m)
         ax.plot([int(lv) for lv in levels], [res["levels"][lv]["upper_bound"][key] for lv in levels], "k:", label="upper bound")
@@ -129,8 +139,8 @@ def markdown(res: dict) -> str:
     base = res["levels"][min(res["levels"], key=int)]
     lines += [f"## Selection success, % (ours: {base['waypoints']} test waypoints, SIFT, this CPU)", "", head, sep]
     for m, v in res["methods"].items():
-        lines.append(f"| {m} | " + " | ".join(_pct(v.get(t)) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
-    lines.append("| upper bound | " + " | ".join(_pct(res["upper_bound"].get(t)) for t in ths) + " | |")
+        lines.append(f"| {m} | " + " | ".join(pct(v.get(t)) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
+    lines.append("| upper bound | " + " | ".join(pct(res["upper_bound"].get(t)) for t in ths) + " | |")
     ps = PAPER["success"]
     pth = [t for t in ths if t in ps["actloc"]]
     lines += [
@@ -140,15 +150,15 @@ def markdown(res: dict) -> str:
         "| method | " + " | ".join(pth) + " |",
         "|---" * (len(pth) + 1) + "|",
     ]
-    lines += [f"| {m} (paper) | " + " | ".join(_pct(v[t]) for t in pth) + " |" for m, v in ps.items()]
+    lines += [f"| {m} (paper) | " + " | ".join(pct(v[t]) for t in pth) + " |" for m, v in ps.items()]
     lines += ["", "Paper latency per waypoint: ActLoc 108 ms at every grid; LWL 8.3 s (6×18), 27.5 s (12×36), 104 s (24×72).", ""]
     if len(res["levels"]) > 1:
-        key = "0.25m/2deg" if "0.25m/2deg" in ths else ths[0]
+        key = HEADLINE if HEADLINE in ths else ths[0]
         lvls = sorted(res["levels"], key=int)
         lines += [f"## Success at {key} vs sparsity, %", "", "| method | " + " | ".join(f"{lv} %" for lv in lvls) + " |", "|---" * (len(lvls) + 1) + "|"]
         for m in res["methods"]:
-            lines.append(f"| {m} | " + " | ".join(_pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
-        lines.append("| upper bound | " + " | ".join(_pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |")
+            lines.append(f"| {m} | " + " | ".join(pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
+        lines.append("| upper bound | " + " | ".join(pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |")
         lines.append("")
     if res.get("latency_vs_grid"):
         lat = res["latency_vs_grid"]
@@ -158,7 +168,7 @@ def markdown(res: dict) -> str:
         lines.append("")
     lines += ["## Per scene (success at each threshold, %)", ""]
     for sc, v in base["per_scene"].items():
-        lines.append(f"- `{sc}`: " + "; ".join(f"{m} " + "/".join(_pct(x.get(t)) for t in ths) for m, x in v.items()))
+        lines.append(f"- `{sc}`: " + "; ".join(f"{m} " + "/".join(pct(x.get(t)) for t in ths) for m, x in v.items()))
     lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
     return "\n".join(lines) + "\n"
 

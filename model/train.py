@@ -27,7 +27,7 @@ from storage.layout import code_version
 from . import registry
 from .actloc import ActLoc, ActLocConfig, parameter_count
 
-PRESETS = {  # model sizes; "full" is DESIGN.md's released architecture
+PRESETS = {  # model sizes; "full" is the released architecture
     "tiny": dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0),
     "small": dict(dim=64, heads=4, ffn=128, self_layers=2, cross_layers=2, head_hidden=128),
     "full": {},
@@ -124,7 +124,7 @@ def p_good(logits: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     return p[:, 1] if cfg.classes == 2 else p[:, : good_classes(cfg)].sum(1)
 
 
-def selection_success(prob: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+def argmax_success(prob: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
     """Per waypoint: does the argmax-probability viewpoint localize? (B, H, W) -> (B,) bool."""
     idx = prob.flatten(1).argmax(dim=1)
     return label.flatten(1).gather(1, idx[:, None])[:, 0].bool()
@@ -134,19 +134,19 @@ def _batch_to(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
 
 
-def evaluate(model: ActLoc, loader: DataLoader, cfg: TrainConfig, weights: torch.Tensor, device: torch.device) -> dict:
+def validate(model: ActLoc, loader: DataLoader, cfg: TrainConfig, weights: torch.Tensor, device: torch.device) -> dict:
     model.eval()
     loss = acc = sel = ub = rnd = n = cells = 0.0
     with torch.no_grad():
         for batch in loader:
             b = _batch_to(batch, device)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                logits = model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+                logits = model(b)
             y = targets(batch, cfg).to(device)
             loss += float(torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device), reduction="sum"))
             acc += float((logits.argmax(1) == y).sum())
             lab = b["label"]
-            sel += float(selection_success(p_good(logits, cfg), lab).sum())
+            sel += float(argmax_success(p_good(logits, cfg), lab).sum())
             ub += float(lab.flatten(1).any(1).sum())
             rnd += float(lab.float().flatten(1).mean(1).sum())
             n += len(lab)
@@ -189,7 +189,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     out.mkdir(parents=True, exist_ok=True)
     if resume and (out / "last.pt").exists():
         ck = registry.read(out / "last.pt", device)
-        if ck["train_config"] != _jsonable(cfg):
+        if ck["train_config"] != config_dict(cfg):
             raise ValueError(f"{out}: last.pt was trained with another config; resume with the same settings or another --name")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
@@ -202,7 +202,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     meta = {
         "dataset_version": cfg.version,
         "root": str(Path(cfg.root).resolve()),
-        "train_config": _jsonable(cfg),
+        "train_config": config_dict(cfg),
         "model_config": asdict(mcfg),
         "code_version": code_version(),
         "parameters": parameter_count(model),
@@ -219,7 +219,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
             b = _batch_to(batch, device)
             y = targets(batch, cfg).to(device)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                logits = model(b["landmarks"], b["landmark_mask"], b["cameras"], b["camera_mask"])
+                logits = model(b)
             loss = torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -231,7 +231,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
             correct += float((logits.argmax(1) == y).sum())
             cells += y.numel()
         train_s = time.perf_counter() - t0
-        val = evaluate(model, val_loader, cfg, weights, device)
+        val = validate(model, val_loader, cfg, weights, device)
         row = {"epoch": epoch, "train_loss": total / cells, "train_accuracy": correct / cells, "samples_per_s": seen / train_s, "lr": sched.get_last_lr()[0]}
         row |= {f"val_{k}": v for k, v in val.items()}
         history.append(row)
@@ -244,7 +244,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         state = {
             "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
             "torch_rng": torch.get_rng_state(), "epoch": epoch, "best": best, "best_key": best_key, "history": history,
-            "train_config": _jsonable(cfg), "model_config": asdict(mcfg), "meta": dict(meta),
+            "train_config": config_dict(cfg), "model_config": asdict(mcfg), "meta": dict(meta),
         }  # fmt: skip
         if improved:
             registry.save(state, out / "best.pt")
@@ -258,7 +258,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     return meta
 
 
-def _jsonable(cfg: TrainConfig) -> dict:
+def config_dict(cfg: TrainConfig) -> dict:
     return json.loads(json.dumps(asdict(cfg)))
 
 

@@ -1,4 +1,4 @@
-"""The project's geometric conventions, in one place (see shared/DESIGN.md).
+"""The project's geometric conventions, in one place (see docs/architecture.md).
 
 World: right-handed, z up, metres. Camera: OpenCV (x right, y down, z forward).
 Poses are ``cam_from_world`` (R, t) as in COLMAP; the centre is C = -R^T t.

@@ -25,7 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import features
+from . import features, sparsify
 from .capture import load_capture
 from .contract import (
     HEADLINE,
@@ -45,8 +45,6 @@ from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import Grid, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .meshes import load_scene
-from .sparsify import check_map
-from .sparsify import main as sparsify_map
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +194,7 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
     """
     scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
-    check_map(map_dir)
+    sparsify.check_map(map_dir)
     if cfg.waypoints < 1:
         raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
     out.mkdir(parents=True, exist_ok=True)
@@ -213,7 +211,7 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         if lvl:
             d = out / MAPS_DIR / f"sparsity-{lvl:02d}"
             if not (d / "summary.json").exists():
-                sparsify_map(map_dir, lvl, d, seed=cfg.seed)
+                sparsify.main(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
     return map_dirs
 

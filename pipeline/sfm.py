@@ -159,7 +159,7 @@ def covisibility_pairs(views: list[CapturedImage], depths: np.ndarray, stride: i
     return [(views[i].name, views[j].name) for i, j in sorted(pairs)]
 
 
-def extract(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
+def extract_features(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
     features.extract_to_database(database, image_dir, names, K, cfg.features, cfg.num_threads)
 
 
@@ -435,7 +435,7 @@ def build_map(
 
     names = [v.name for v in views]
     log.info("SIFT extraction (%s): %d images", cfg.extractor, len(names))
-    extract(database, image_dir, names, K, cfg)
+    extract_features(database, image_dir, names, K, cfg)
     features.save(out, cfg.features)
     lap("extract")
     log.info("matching (%s pairing)", cfg.pairing)

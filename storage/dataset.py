@@ -1,6 +1,6 @@
 """Training reader: a torch Dataset over one version and split, yielding model-ready samples.
 
-Per sample (one waypoint at one sparsity level), as DESIGN.md's model inputs: landmarks with
+Per sample (one waypoint at one sparsity level), as the released model's inputs (docs/architecture.md): landmarks with
 reprojection error < 0.5 px, shifted by -x (translation only), cropped to |dx|,|dy| <= 4 m,
 |dz| <= 2 m, features [xyz, rgb/255]; all map cameras of that level, features [C - x, qw, qx, qy, qz];
 the error grids and the binary labels at the chosen threshold. Scenes are read lazily and cached.

@@ -12,6 +12,10 @@ from storage.dataset import SampleConfig, model_inputs
 TINY = dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0)
 
 
+def _inputs(lm, lmm, cam, camm) -> dict:
+    return {"landmarks": lm, "landmark_mask": lmm, "cameras": cam, "camera_mask": camm}
+
+
 def _batch(b=3, n=40, m=12, seed=0, pad_lm=0, pad_cam=0):
     g = torch.Generator().manual_seed(seed)
     lm, cam = torch.randn(b, n + pad_lm, 6, generator=g), torch.randn(b, m + pad_cam, 7, generator=g)
@@ -27,7 +31,7 @@ def _batch(b=3, n=40, m=12, seed=0, pad_lm=0, pad_cam=0):
 @pytest.mark.parametrize("classes", [2, 4])
 def test_output_shape_for_every_variant_and_grid(variant, grid, classes):
     m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], classes=classes, variant=variant, **TINY)).eval()
-    out = m(*_batch())
+    out = m(_inputs(*_batch()))
     assert out.shape == (3, classes, *grid) and torch.isfinite(out).all()
 
 
@@ -35,18 +39,18 @@ def test_output_shape_for_every_variant_and_grid(variant, grid, classes):
 def test_padding_changes_nothing(variant):
     m = ActLoc(ActLocConfig(variant=variant, **TINY)).eval()
     lm, lmm, cam, camm = _batch()
-    ref = m(lm, lmm, cam, camm)
+    ref = m(_inputs(lm, lmm, cam, camm))
     lm2, lmm2, cam2, camm2 = _batch(pad_lm=17, pad_cam=5)
     lm2[:, :40], cam2[:, :12] = lm, cam
     lm2[:, 40:] = 1e3 * torch.randn_like(lm2[:, 40:])  # garbage in the padded slots
-    torch.testing.assert_close(m(lm2, lmm2, cam2, camm2), ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(m(_inputs(lm2, lmm2, cam2, camm2)), ref, rtol=1e-4, atol=1e-5)
 
 
 def test_token_order_changes_nothing():
     m = ActLoc(ActLocConfig(**TINY)).eval()
     lm, lmm, cam, camm = _batch()
-    ref = m(lm, lmm, cam, camm)
-    out = m(lm[:, torch.randperm(40)], lmm, cam[:, torch.randperm(12)], camm)
+    ref = m(_inputs(lm, lmm, cam, camm))
+    out = m(_inputs(lm[:, torch.randperm(40)], lmm, cam[:, torch.randperm(12)], camm))
     torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
 
 
@@ -54,7 +58,7 @@ def test_a_sample_without_landmarks_is_finite_and_mean_pool_ignores_padding():
     m = ActLoc(ActLocConfig(**TINY)).eval()
     lm, lmm, cam, camm = _batch()
     lmm[1] = False
-    assert torch.isfinite(m(lm, lmm, cam, camm)).all()
+    assert torch.isfinite(m(_inputs(lm, lmm, cam, camm))).all()
     x = torch.tensor([[[1.0], [3.0], [100.0]]])
     assert masked_mean(x, torch.tensor([[True, True, False]])).item() == 2.0
 
@@ -71,7 +75,8 @@ def test_shifting_scene_and_waypoint_together_changes_nothing():
     m = ActLoc(ActLocConfig(**TINY)).eval()
 
     def run(lm, cam):
-        return m(torch.from_numpy(lm)[None], torch.ones(1, len(lm), dtype=torch.bool), torch.from_numpy(cam)[None], torch.ones(1, len(cam), dtype=torch.bool))
+        ones = lambda k: torch.ones(1, k, dtype=torch.bool)  # noqa: E731
+        return m(_inputs(torch.from_numpy(lm)[None], ones(len(lm)), torch.from_numpy(cam)[None], ones(len(cam))))
 
     torch.testing.assert_close(run(*a), run(*b), rtol=1e-4, atol=1e-4)
 
@@ -109,10 +114,10 @@ def test_tiny_model_overfits_a_tiny_batch():
     y = (torch.rand(4, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
     for _ in range(300):
-        loss = torch.nn.functional.cross_entropy(m(lm, lmm, cam, camm), y)
+        loss = torch.nn.functional.cross_entropy(m(_inputs(lm, lmm, cam, camm)), y)
         opt.zero_grad()
         loss.backward()
         opt.step()
     m.eval()
-    acc = (m(lm, lmm, cam, camm).argmax(1) == y).float().mean().item()
+    acc = (m(_inputs(lm, lmm, cam, camm)).argmax(1) == y).float().mean().item()
     assert acc >= 0.95, acc

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model import registry
-from model.train import TrainConfig, main, selection_success, targets
+from model.train import TrainConfig, argmax_success, main, targets
 
 from .conftest import actloc
 
@@ -24,7 +24,7 @@ def _cfg(small_version, tmp_path, **kw) -> TrainConfig:
 def test_selection_metric_and_multiclass_targets():
     prob = torch.tensor([[[0.1, 0.9], [0.2, 0.3]], [[0.8, 0.1], [0.1, 0.1]]])
     label = torch.tensor([[[0, 1], [0, 0]], [[0, 1], [1, 1]]], dtype=torch.bool)
-    assert selection_success(prob, label).tolist() == [True, False]
+    assert argmax_success(prob, label).tolist() == [True, False]
     t = torch.tensor([[0.05, 0.2, 0.4, 3.0, float("nan")]])
     r = torch.tensor([[0.5, 1.5, 4.0, 1.0, float("nan")]])
     batch = {"t_err": t, "r_err": r, "label": torch.zeros_like(t, dtype=torch.bool)}
