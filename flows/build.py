@@ -24,6 +24,7 @@ from prefect_dask import DaskTaskRunner
 from flows import presets
 from flows.config import find_meshes, jsonable, scene_configs, shard_config
 from flows.report import build_markdown
+from pipeline.contract import VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
 from storage.layout import code_version
 
@@ -319,6 +320,155 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
     return False
 
 
+def _scenes_to_build(scenes, first_seed, rooms, meshes, mapping_points, waypoints, sparsity, grid, up, unit_scale, overrides) -> list[_Scene]:
+    """One _Scene per source with its typed stage configs, shard config and stage timeouts."""
+    todo = [_Scene(label, src) for label, src in _sources(scenes, first_seed, rooms, meshes)]
+    for i, s in enumerate(todo):
+        seed = s.source.get("seed", 0)
+        s.map_cfg, s.label_cfg = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides)
+        s.config = shard_config(s.map_cfg, s.label_cfg)
+        s.timeouts = stage_timeouts(s.map_cfg, s.label_cfg)
+        s.label = f"{i:03d}-{s.label}"
+    return todo
+
+
+class _Progress:
+    """The build-progress artifact: units per scene (prepare, map, plan, chunks, finish, shard)."""
+
+    def __init__(self, todo: list[_Scene], waypoints: int):
+        self.todo, self.per_scene = todo, 5 + -(-waypoints // todo[0].label_cfg.chunk)
+        self.id = create_progress_artifact(0.0, key="build-progress", description=f"build-dataset: {len(todo)} scenes")
+
+    def tick(self, s: _Scene, last: bool = False) -> None:
+        s.units = self.per_scene if last else min(s.units + 1, self.per_scene - 1)
+        update_progress_artifact(self.id, 100.0 * sum(x.units for x in self.todo) / (self.per_scene * len(self.todo)))
+
+    def done(self) -> None:
+        update_progress_artifact(self.id, 100.0)
+
+
+def _next_stages(s: _Scene, stage: str, res, rootp: Path, keep_work: bool) -> list[tuple[str, object, dict]]:
+    """The scene's DAG, prepare -> map -> plan -> chunk x N -> finish -> shard: what to submit once ``stage`` returned ``res``."""
+    log = get_run_logger()
+    labels_dir = str(s.work / "labels") if s.work else ""
+    if stage == "prepare":
+        from storage.shards import existing_shard, shard_id_of
+
+        s.path, s.scene_id = res["path"], res["scene_id"]
+        s.work = rootp / "work" / f"{s.scene_id}-{shard_id_of(s.scene_id, s.config)}"  # the shard it becomes
+        found = existing_shard(rootp, s.scene_id, s.config)
+        if found:
+            s.status, s.shard = "skipped", str(found)
+            log.info("scene %s: shard exists (%s), skipped", s.label, found.name)
+            return []
+        return [("map", build_map, dict(label=s.label, scene_path=s.path, scene_id=s.scene_id, out=str(s.work / "map"), cfg=s.map_cfg))]
+    if stage == "map":
+        s.seconds["map"] = res["seconds"]
+        return [("plan", plan_labels, dict(label=s.label, scene_path=s.path, map_dir=str(s.work / "map"), out=labels_dir, cfg=s.label_cfg))]
+    if stage == "plan":
+        s.plan, s.chunks_left, s.seconds["plan"] = res, len(res["chunks"]), res["seconds"]
+        common = dict(scene_path=s.path, map_dirs=res["map_dirs"], out=labels_dir, cfg=s.label_cfg)
+        return [("chunk", label_chunk, dict(label=f"{s.label}-{c}", chunk_id=c, **common)) for c in res["chunks"]]
+    if stage == "chunk":
+        s.chunks_left -= 1
+        for k in ("render", "extract", "match", "pnp"):
+            s.seconds[k] = s.seconds.get(k, 0.0) + res.get(k, 0.0)
+        if s.chunks_left:
+            return []
+        return [("finish", finish_labels, dict(label=s.label, scene_path=s.path, map_dirs=s.plan["map_dirs"], out=labels_dir, cfg=s.label_cfg))]
+    if stage == "finish":
+        s.labels = res
+        args = dict(label=s.label, root=str(rootp), scene_path=s.path, map_dir=str(s.work / "map"), labels_dir=labels_dir, config=s.config)
+        return [("shard", write_shard, args)]
+    if stage == "shard":
+        s.status, s.shard = "ok", res
+        if not keep_work:
+            shutil.rmtree(s.work, ignore_errors=True)
+        log.info("scene %s: shard %s written", s.label, Path(res).name)
+    return []
+
+
+def _run_dag(runner: DaskTaskRunner, todo: list[_Scene], rootp: Path, keep_work: bool, progress: _Progress) -> None:
+    """Submit every scene's DAG and settle each task as it ends: a failed, lost or timed-out task fails its scene only."""
+    log = get_run_logger()
+    cache = rootp / CACHE_DIR
+    jobs: dict = {}
+
+    def submit(s: _Scene, stage: str, t, kw: dict) -> None:
+        refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
+        if stage == "chunk":
+            refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"])).exists()
+        if t is not prepare_scene and t is not write_shard:
+            t = t.with_options(result_storage=cache, refresh_cache=refresh)
+        # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
+        # in a Dask worker thread and only warns, once per task.
+        jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + s.timeouts[stage] + GRACE_S)
+        s.tasks += 1
+
+    def fail(s: _Scene, stage: str, reason: str) -> None:
+        if s.status != "failed":
+            s.status, s.stage, s.reason = "failed", stage, reason
+            log.error("scene %s failed at %s: %s", s.label, stage, reason)
+            progress.tick(s, last=True)
+
+    for s in todo:
+        submit(s, "prepare", prepare_scene, dict(label=s.label, source=s.source, root=str(rootp)))
+    watch = _Watch(runner, START_TIMEOUT_S)
+    while jobs:
+        fut = watch.next(jobs)
+        s, stage, _ = jobs.pop(fut)
+        lost = watch.reason(fut, stage, s.timeouts[stage])
+        if lost:
+            fail(s, stage, lost)
+            continue
+        fut.wait()
+        if not fut.state.is_completed():
+            err = fut.result(raise_on_failure=False)
+            fail(s, stage, str(err) if isinstance(err, Exception) else fut.state.message)
+            continue
+        if s.status == "failed":  # a sibling chunk failed already
+            continue
+        res = fut.result()
+        if fut.state.name == "Cached":
+            s.cached += 1
+        elif stage not in ("prepare", "shard"):
+            s.ran.add(stage)
+        following = _next_stages(s, stage, res, rootp, keep_work)
+        progress.tick(s, last=stage == "shard" or s.status == "skipped")
+        for next_stage, t, kw in following:
+            submit(s, next_stage, t, kw)
+
+
+def _report(todo: list[_Scene], rootp: Path) -> dict:
+    failed = [s for s in todo if s.status == "failed"]
+    return {
+        "root": str(rootp),
+        "version": None,
+        "scenes": len(todo),
+        "ok": sum(s.status == "ok" for s in todo),
+        "skipped": sum(s.status == "skipped" for s in todo),
+        "failed": [{"scene": s.label, "source": _describe(s.source), "stage": s.stage, "reason": s.reason} for s in failed],
+        "tasks": sum(s.tasks for s in todo),
+        "cached_tasks": sum(s.cached for s in todo),
+        "stage_seconds": {k: round(sum(s.seconds.get(k, 0.0) for s in todo), 2) for k in ("map", "plan", "render", "extract", "match", "pnp")},
+        "per_scene": [
+            {
+                "scene": s.label,
+                "status": s.status,
+                "scene_id": s.scene_id,
+                "shard": s.shard,
+                "stage": s.stage,
+                "reason": s.reason,
+                "success_rate": s.labels.get("success_rate"),
+                "upper_bound": s.labels.get("upper_bound"),
+            }
+            for s in todo
+        ],  # fmt: skip
+        "seconds": 0.0,
+        "code_version": code_version(),
+    }
+
+
 @flow(name="build-dataset", log_prints=True)
 def build_dataset(
     preset: str = "default",
@@ -347,157 +497,37 @@ def build_dataset(
     `overrides` = {"map": {...}, "labels": {...}} over pipeline.mapping.MapConfig / pipeline.labels.LabelConfig.
     `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
     """
-    p = presets.fill(preset, locals(), presets.BUILD_FIELDS)
-    root, scenes, first_seed, rooms, waypoints = p["root"], p["scenes"], p["first_seed"], p["rooms"], p["waypoints"]
-    mapping_points, sparsity, grid, workers, split_seed = p["mapping_points"], p["sparsity"], p["grid"], p["workers"], p["split_seed"]
-    log = get_run_logger()
     t0 = time.perf_counter()
+    params = presets.fill(preset, {k: v for k, v in locals().items() if k != "t0"}, presets.BUILD_FIELDS)
     if fail_if not in FAIL_POLICIES:
         raise InputError("fail_if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
-    rootp = Path(root).resolve()
-    params = {k: v for k, v in locals().items() if k in build_dataset.parameters.properties}
-    todo = [_Scene(label, src) for label, src in _sources(scenes, first_seed, rooms, meshes)]
-    for i, s in enumerate(todo):
-        seed = s.source.get("seed", 0)
-        s.map_cfg, s.label_cfg = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides)
-        s.config = shard_config(s.map_cfg, s.label_cfg)
-        s.timeouts = stage_timeouts(s.map_cfg, s.label_cfg)
-        s.label = f"{i:03d}-{s.label}"
-    cache = rootp / CACHE_DIR
-    log.info("building %d scenes into %s (%s)", len(todo), rootp, f"scheduler {scheduler}" if scheduler else f"{workers} local Dask workers")
+    p = params
+    rootp = Path(p["root"]).resolve()
+    todo = _scenes_to_build(
+        p["scenes"], p["first_seed"], p["rooms"], meshes, p["mapping_points"], p["waypoints"], p["sparsity"], p["grid"], up, unit_scale, overrides
+    )
+    where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
+    get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
+    progress = _Progress(todo, p["waypoints"])
+    with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(p["workers"], scheduler) as runner:
+        _run_dag(runner, todo, rootp, keep_work, progress)
 
-    per_scene = 5 + -(-waypoints // todo[0].label_cfg.chunk)  # prepare, map, plan, chunks, finish, shard
-    progress_id = create_progress_artifact(0.0, key="build-progress", description=f"build-dataset: {len(todo)} scenes")
-
-    def tick(s: _Scene, last: bool = False) -> None:
-        s.units = per_scene if last else min(s.units + 1, per_scene - 1)
-        update_progress_artifact(progress_id, 100.0 * sum(x.units for x in todo) / (per_scene * len(todo)))
-
-    with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(workers, scheduler) as runner:
-        jobs: dict = {}
-
-        def submit(s: _Scene, stage: str, t, **kw) -> None:
-            refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
-            if stage == "chunk":
-                refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / "viewpoints" / f"chunk-{kw['chunk_id']:05d}.parquet").exists()
-            if t is not prepare_scene and t is not write_shard:
-                t = t.with_options(result_storage=cache, refresh_cache=refresh)
-            # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
-            # in a Dask worker thread and only warns, once per task.
-            jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + s.timeouts[stage] + GRACE_S)
-            s.tasks += 1
-
-        for s in todo:
-            submit(s, "prepare", prepare_scene, label=s.label, source=s.source, root=str(rootp))
-        watch = _Watch(runner, START_TIMEOUT_S)
-        while jobs:
-            fut = watch.next(jobs)
-            s, stage, _ = jobs.pop(fut)
-            lost = watch.reason(fut, stage, s.timeouts[stage])
-            if lost:
-                if s.status != "failed":
-                    s.status, s.stage, s.reason = "failed", stage, lost
-                    log.error("scene %s failed at %s: %s", s.label, stage, lost)
-                    tick(s, last=True)
-                continue
-            fut.wait()
-            state = fut.state
-            if not state.is_completed():
-                err = fut.result(raise_on_failure=False)
-                if s.status != "failed":
-                    s.status, s.stage, s.reason = "failed", stage, str(err) if isinstance(err, Exception) else state.message
-                    log.error("scene %s failed at %s: %s", s.label, stage, s.reason)
-                    tick(s, last=True)
-                continue
-            if s.status == "failed":  # a sibling chunk failed already
-                continue
-            res = fut.result()
-            if state.name == "Cached":
-                s.cached += 1
-            elif stage not in ("prepare", "shard"):
-                s.ran.add(stage)
-            tick(s, last=stage == "shard")
-            if stage == "prepare":
-                from storage.shards import existing_shard, shard_id_of
-
-                s.path, s.scene_id = res["path"], res["scene_id"]
-                s.work = rootp / "work" / f"{s.scene_id}-{shard_id_of(s.scene_id, s.config)}"  # the shard it becomes
-                found = existing_shard(rootp, s.scene_id, s.config)
-                if found:
-                    s.status, s.shard = "skipped", str(found)
-                    log.info("scene %s: shard exists (%s), skipped", s.label, found.name)
-                    tick(s, last=True)
-                    continue
-                submit(s, "map", build_map, label=s.label, scene_path=s.path, scene_id=s.scene_id, out=str(s.work / "map"), cfg=s.map_cfg)
-            elif stage == "map":
-                s.seconds["map"] = res["seconds"]
-                submit(s, "plan", plan_labels, label=s.label, scene_path=s.path, map_dir=str(s.work / "map"), out=str(s.work / "labels"), cfg=s.label_cfg)
-            elif stage == "plan":
-                s.plan, s.chunks_left = res, len(res["chunks"])
-                s.seconds["plan"] = res["seconds"]
-                for c in res["chunks"]:
-                    args = dict(scene_path=s.path, map_dirs=res["map_dirs"], out=str(s.work / "labels"), chunk_id=c, cfg=s.label_cfg)
-                    submit(s, "chunk", label_chunk, label=f"{s.label}-{c}", **args)
-            elif stage == "chunk":
-                s.chunks_left -= 1
-                for k in ("render", "extract", "match", "pnp"):
-                    s.seconds[k] = s.seconds.get(k, 0.0) + res.get(k, 0.0)
-                if s.chunks_left == 0:
-                    args = dict(scene_path=s.path, map_dirs=s.plan["map_dirs"], out=str(s.work / "labels"), cfg=s.label_cfg)
-                    submit(s, "finish", finish_labels, label=s.label, **args)
-            elif stage == "finish":
-                s.labels = res
-                args = dict(root=str(rootp), scene_path=s.path, map_dir=str(s.work / "map"), labels_dir=str(s.work / "labels"), config=s.config)
-                submit(s, "shard", write_shard, label=s.label, **args)
-            elif stage == "shard":
-                s.status, s.shard = "ok", res
-                if not keep_work:
-                    shutil.rmtree(s.work, ignore_errors=True)
-                log.info("scene %s: shard %s written", s.label, Path(res).name)
-
-    ok = [s for s in todo if s.status in ("ok", "skipped")]
-    failed = [s for s in todo if s.status == "failed"]
-    report = {
-        "root": str(rootp),
-        "version": None,
-        "scenes": len(todo),
-        "ok": sum(s.status == "ok" for s in todo),
-        "skipped": sum(s.status == "skipped" for s in todo),
-        "failed": [{"scene": s.label, "source": _describe(s.source), "stage": s.stage, "reason": s.reason} for s in failed],
-        "tasks": sum(s.tasks for s in todo),
-        "cached_tasks": sum(s.cached for s in todo),
-        "stage_seconds": {k: round(sum(s.seconds.get(k, 0.0) for s in todo), 2) for k in ("map", "plan", "render", "extract", "match", "pnp")},
-        "per_scene": [
-            {
-                "scene": s.label,
-                "status": s.status,
-                "scene_id": s.scene_id,
-                "shard": s.shard,
-                "stage": s.stage,
-                "reason": s.reason,
-                "success_rate": s.labels.get("success_rate"),
-                "upper_bound": s.labels.get("upper_bound"),
-            }
-            for s in todo
-        ],  # fmt: skip
-        "seconds": 0.0,
-        "code_version": code_version(),
-    }
+    report = _report(todo, rootp)
+    ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
     if ok and not (fail_if == "any-failed" and failed):
-        notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in report["failed"])
         from storage.versions import show
 
+        notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
         name = _version_name(version, [s.shard for s in ok])
-        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), split_seed)
-        report["version"] = name
-        report["dataset"] = show(rootp, name)
-        log.info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
+        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), p["split_seed"])
+        report["version"], report["dataset"] = name, show(rootp, name)
+        get_run_logger().info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
     report["seconds"] = round(time.perf_counter() - t0, 1)
     create_markdown_artifact(build_markdown(report), key="build-summary", description="build-dataset summary")
-    update_progress_artifact(progress_id, 100.0)
+    progress.done()
     (rootp / "builds").mkdir(parents=True, exist_ok=True)
     (rootp / "builds" / f"{time.strftime('%Y%m%dT%H%M%S')}-{report['version'] or 'unpublished'}.json").write_text(json.dumps(report, indent=1, default=str))
     if (not ok and fail_if != "never") or (failed and fail_if == "any-failed"):
-        why = "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in report["failed"])
+        why = "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in failed)
         raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: {why}", report)
     return report
