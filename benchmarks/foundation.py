@@ -16,6 +16,7 @@ import numpy as np
 import pycolmap
 
 from benchmarks.table import print_table
+from pipeline import scenegen
 from pipeline.capture import CaptureConfig, capture, load_depths
 from pipeline.features import Extractor, FeatureConfig
 from pipeline.freespace import WAYPOINTS, FreeSpace
@@ -23,7 +24,6 @@ from pipeline.geometry import Intrinsics
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.scenegen import SceneConfig
-from pipeline.scenegen import main as generate_scene
 from pipeline.sfm import SfMConfig, build_map
 
 
@@ -44,7 +44,7 @@ def main() -> None:
     rows: list[tuple[str, float, str]] = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        generate_scene(SceneConfig(seed=0), tmp / "scene.glb")
+        scenegen.main(SceneConfig(seed=0), tmp / "scene.glb")
         scene = load_scene(tmp / "scene.glb")
         pts = FreeSpace(scene).sample(a.frames, WAYPOINTS, seed=0)
         rng = np.random.default_rng(0)
@@ -69,7 +69,7 @@ def main() -> None:
         render_ms = rows[0][1]
         rows.append(("SIFT / render at 320x320", rows[4][1] / render_ms, "ratio"))
 
-        generate_scene(SceneConfig(seed=11, rooms=2), tmp / "small.glb")  # the scene of the SfM test
+        scenegen.main(SceneConfig(seed=11, rooms=2), tmp / "small.glb")  # the scene of the SfM test
         cap = tmp / "map" / "capture"
         cfg = CaptureConfig(points=a.points)
         t = time.perf_counter()

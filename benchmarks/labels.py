@@ -42,17 +42,16 @@ print(json.dumps(main(a["scene"], a["map"], a["out"], cfg)))
 """
 
 
-def build_map(capture: Path, out: Path, sfm: dict) -> dict:
+def build_map(capture: Path, out: Path, sfm_settings: dict) -> dict:
     import pycolmap
 
+    from pipeline import sfm
     from pipeline.capture import load_capture, load_depths
-    from pipeline.sfm import SfMConfig
-    from pipeline.sfm import build_map as sfm_build
 
     pycolmap.logging.minloglevel = 2
     shutil.copytree(capture, out / "capture")
     K, views = load_capture(out / "capture")
-    s = sfm_build(out / "capture" / "images", views, K, out, SfMConfig(**sfm), depths=load_depths(out / "capture"))
+    s = sfm.build_map(out / "capture" / "images", views, K, out, sfm.SfMConfig(**sfm_settings), depths=load_depths(out / "capture"))
     return {"seconds": s.seconds, "images": s.images, "landmarks": s.landmarks, "mapper": s.mapper}
 
 
@@ -69,17 +68,17 @@ def main() -> None:
     ap.add_argument("--waypoints", type=int, default=12)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
+    from pipeline import scenegen
     from pipeline.capture import CaptureConfig, capture
     from pipeline.meshes import load_scene
     from pipeline.scenegen import SceneConfig
-    from pipeline.scenegen import main as generate_scene
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         scene = a.scene
         if scene is None:
             scene = tmp / "scene.glb"
-            generate_scene(SceneConfig(seed=11, rooms=2), scene)
+            scenegen.main(SceneConfig(seed=11, rooms=2), scene)
         capture(load_scene(scene), tmp / "capture", CaptureConfig(points=a.points))
         res = {}
         for name, (sfm, loc) in SETTINGS.items():

@@ -24,20 +24,19 @@ PREVIOUS = {"extractor": "colmap", "mapper": "incremental"}  # the settings befo
 def map_one(seed: int, rooms: int, points: int, sfm: dict, tmp: str) -> dict:
     import pycolmap
 
+    from pipeline import mapping, scenegen
     from pipeline.capture import CaptureConfig
     from pipeline.errors import StageFailed
     from pipeline.mapping import MapConfig
-    from pipeline.mapping import main as build_map
     from pipeline.scenegen import SceneConfig
-    from pipeline.scenegen import main as generate_scene
     from pipeline.sfm import SfMConfig
 
     pycolmap.logging.minloglevel = 2
     d = Path(tmp) / f"seed{seed}-{'-'.join(f'{v}' for v in sfm.values()) or 'default'}"
-    generate_scene(SceneConfig(seed=seed, rooms=rooms), d / "scene.glb")
+    scenegen.main(SceneConfig(seed=seed, rooms=rooms), d / "scene.glb")
     cfg = MapConfig(capture=CaptureConfig(points=points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed, **sfm))
     try:
-        build_map(d / "scene.glb", d / "map", cfg)
+        mapping.main(d / "scene.glb", d / "map", cfg)
     except StageFailed:
         pass
     s = json.loads((d / "map" / "summary.json").read_text())

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from pipeline import scenegen
 from pipeline.geometry import up_axis_to_z
 from pipeline.scenegen import SceneConfig
-from pipeline.scenegen import main as generate_scene
 
 ACTLOC = [sys.executable, "-m", "actloc"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def export_z_up(mesh_or_scene, path: Path) -> Path:
 def procedural_scene(tmp_path_factory) -> Path:
     """A default-size procedural scene (4 rooms), generated once per session."""
     out = tmp_path_factory.mktemp("scene") / "scene.glb"
-    generate_scene(SceneConfig(seed=0), out)
+    scenegen.main(SceneConfig(seed=0), out)
     return out
 
 
@@ -100,12 +100,12 @@ def small_map(tmp_path_factory):
 @pytest.fixture(scope="session")
 def small_labels(small_map, tmp_path_factory):
     """Labels of 2 waypoints on a 3x6 grid at sparsity 0 and 50 against the session's small map."""
+    from pipeline import labels
     from pipeline.geometry import Grid
     from pipeline.labels import LabelConfig
-    from pipeline.labels import main as label
 
     out = tmp_path_factory.mktemp("labels") / "labels"
-    label(small_map[0].parent / "scene.glb", small_map[0], out, LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
+    labels.main(small_map[0].parent / "scene.glb", small_map[0], out, LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
     return out
 
 

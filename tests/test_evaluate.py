@@ -138,11 +138,11 @@ def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tm
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
 
     from flows.evaluate import evaluate_model
+    from model import train
     from model.train import TrainConfig
-    from model.train import main as train
 
     root, name = small_version
-    train(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
+    train.main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
     res = evaluate_model(root=str(root), registry=str(tmp_path / "reg"), reports=str(tmp_path / "rep"), lwl_epochs=1, levels=(0,))
     assert res["version"] == name and res["checkpoints"][0].endswith("best.pt")  # "latest" resolved both
     assert (tmp_path / "rep" / name).is_dir() and set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "random"}

@@ -31,12 +31,12 @@ TINY_ARGS = ["--waypoints", "4", "--mapping-points", "8", "--grid", "3", "6", "-
 @pytest.fixture(scope="session")
 def mesh_dir(tmp_path_factory) -> Path:
     """Two good 1-room scenes and one corrupt mesh."""
+    from pipeline import scenegen
     from pipeline.scenegen import SceneConfig
-    from pipeline.scenegen import main as generate
 
     d = tmp_path_factory.mktemp("meshes")
     for seed in (0, 1):
-        generate(SceneConfig(seed=seed, rooms=1), d / f"room{seed}.glb")
+        scenegen.main(SceneConfig(seed=seed, rooms=1), d / f"room{seed}.glb")
     (d / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + os.urandom(200))
     return d
 

@@ -8,18 +8,16 @@ import pyarrow.parquet as pq
 import pycolmap
 import pytest
 
-from pipeline import features
+from pipeline import features, labels, sparsify
 from pipeline.capture import load_capture
 from pipeline.contract import STATUS_FEW_MATCHES, STATUS_OK, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, rotation_from_quat
 from pipeline.labels import SCHEMA, LabelConfig, summarize
-from pipeline.labels import main as label
 from pipeline.localize import LocalizeConfig, MapIndex, localize, pose_errors
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.sparsify import check_map
-from pipeline.sparsify import main as sparsify
 
 from .conftest import actloc
 
@@ -62,7 +60,7 @@ def test_ceiling_and_blank_views_fail_with_a_status(located):
 
 def test_sparsified_map_at_50_percent(small_map, tmp_path):
     out, s = small_map
-    sp = sparsify(out, 50, tmp_path / "sp50", seed=0)
+    sp = sparsify.main(out, 50, tmp_path / "sp50", seed=0)
     assert sp["registered"] == round(0.5 * s["registered"]) or abs(sp["registered"] - 0.5 * s["registered"]) <= 1
     assert sp["landmarks"] < s["landmarks"]
     rec = pycolmap.Reconstruction(tmp_path / "sp50" / "colmap")
@@ -73,7 +71,7 @@ def test_sparsified_map_at_50_percent(small_map, tmp_path):
     assert len(lm["xyz"]) == sp["landmarks"] and lm["track_len"].min() >= 2
     assert len(np.load(tmp_path / "sp50" / "cameras.npz")["name"]) == sp["registered"]
     # seeded: the same level and seed removes the same cameras
-    again = sparsify(out, 50, tmp_path / "again", seed=0)
+    again = sparsify.main(out, 50, tmp_path / "again", seed=0)
     assert again == sp
 
 
@@ -85,8 +83,8 @@ def _table(d):
 def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
     out, _ = small_map
     scene = out.parent / "scene.glb"
-    a = label(scene, out, tmp_path / "a", SMALL)
-    b = label(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "workers": 2}))
+    a = labels.main(scene, out, tmp_path / "a", SMALL)
+    b = labels.main(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "workers": 2}))
     ta, tb = _table(tmp_path / "a"), _table(tmp_path / "b")
     assert ta.num_rows == 2 * 18 and ta.schema == SCHEMA
     assert ta.column("status").to_pylist() == tb.column("status").to_pylist()
@@ -99,12 +97,12 @@ def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
     kept = tmp_path / "b" / "viewpoints" / "chunk-00000.parquet"
     mtime = kept.stat().st_mtime_ns
     (tmp_path / "b" / "viewpoints" / "chunk-00001.parquet").unlink()
-    c = label(scene, out, tmp_path / "b", SMALL)
+    c = labels.main(scene, out, tmp_path / "b", SMALL)
     assert kept.stat().st_mtime_ns == mtime and c["success_rate"] == a["success_rate"]
     # other inputs in the same folder: the old chunks are discarded, not mixed in
-    finer = label(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "grid": Grid(3, 9)}))
+    finer = labels.main(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "grid": Grid(3, 9)}))
     assert finer["viewpoints"] == 2 * 27 and _table(tmp_path / "b").num_rows == 2 * 27
-    other = label(scene, out, tmp_path / "c", LabelConfig(**{**SMALL.__dict__, "seed": 1}))
+    other = labels.main(scene, out, tmp_path / "c", LabelConfig(**{**SMALL.__dict__, "seed": 1}))
     assert pq.read_table(tmp_path / "c" / "waypoints.parquet")["x"] != pq.read_table(tmp_path / "a" / "waypoints.parquet")["x"]
     assert other["waypoints"] == 2
 
@@ -134,7 +132,7 @@ def test_failed_map_is_a_clear_error(tmp_path, small_map):
     (bad / "landmarks.npz").write_bytes(b"")
     (bad / "summary.json").write_text(json.dumps({"passed": False, "reason": "only 10/100 mapping images registered"}))
     with pytest.raises(InputError, match="quality gate") as e:
-        label(small_map[0].parent / "scene.glb", bad, tmp_path / "out", SMALL)
+        labels.main(small_map[0].parent / "scene.glb", bad, tmp_path / "out", SMALL)
     assert "10/100" in str(e.value) and "badmap" in str(e.value)
 
 

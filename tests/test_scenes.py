@@ -4,10 +4,10 @@ import hashlib
 
 import numpy as np
 
+from pipeline import scenegen
 from pipeline.freespace import WAYPOINTS, FreeSpace
 from pipeline.meshes import load_scene
 from pipeline.scenegen import SceneConfig, generate
-from pipeline.scenegen import main as generate_scene
 
 
 def _sha(p):
@@ -15,9 +15,9 @@ def _sha(p):
 
 
 def test_same_seed_same_bytes_other_seed_other_scene(tmp_path):
-    a = generate_scene(SceneConfig(seed=7, rooms=2), tmp_path / "a.glb")
-    b = generate_scene(SceneConfig(seed=7, rooms=2), tmp_path / "b.glb")
-    c = generate_scene(SceneConfig(seed=8, rooms=2), tmp_path / "c.glb")
+    a = scenegen.main(SceneConfig(seed=7, rooms=2), tmp_path / "a.glb")
+    b = scenegen.main(SceneConfig(seed=7, rooms=2), tmp_path / "b.glb")
+    c = scenegen.main(SceneConfig(seed=8, rooms=2), tmp_path / "c.glb")
     assert _sha(tmp_path / "a.glb") == _sha(tmp_path / "b.glb")
     assert _sha(tmp_path / "a.glb") != _sha(tmp_path / "c.glb")
     assert a.room_rects == b.room_rects and a.room_rects != c.room_rects
@@ -62,7 +62,7 @@ def test_texture_mix_textureless_and_feature_rich(procedural_scene):
 
 def test_rooms_parameter(tmp_path):
     for n in (1, 3, 6):
-        info = generate_scene(SceneConfig(seed=3, rooms=n), tmp_path / f"r{n}.glb")
+        info = scenegen.main(SceneConfig(seed=3, rooms=n), tmp_path / f"r{n}.glb")
         rooms = [k for k in info.room_kinds if k != "corridor"]
         assert info.rooms == n == len(rooms) and len(info.room_rects) == len(info.room_kinds) and info.triangles > 100
         assert ("corridor" in info.room_kinds) == (n >= 3) and (info.room_kinds.count("plain") == (n >= 3))
@@ -94,13 +94,13 @@ def _reachable_rooms(path, info) -> list[bool]:
 
 def test_every_room_and_the_corridor_reachable_from_the_first(tmp_path):
     for seed, rooms in ((0, 4), (5, 3), (2, 6)):
-        info = generate_scene(SceneConfig(seed=seed, rooms=rooms), tmp_path / f"s{seed}.glb")
+        info = scenegen.main(SceneConfig(seed=seed, rooms=rooms), tmp_path / f"s{seed}.glb")
         assert all(_reachable_rooms(tmp_path / f"s{seed}.glb", info)), (seed, info.room_kinds)
 
 
 def test_walls_enclose_rooms_a_sealed_room_is_unreachable(tmp_path):
     # the flood fill can fail: with no doors (one room per scene, its outside unreachable) nothing leaks out of the shell
-    info = generate_scene(SceneConfig(seed=1, rooms=1), tmp_path / "one.glb")
+    info = scenegen.main(SceneConfig(seed=1, rooms=1), tmp_path / "one.glb")
     outside = [[info.room_rects[0][2] + 0.3, info.room_rects[0][1], info.room_rects[0][2] + 2.0, info.room_rects[0][3]]]
     info.room_rects = info.room_rects + outside
     assert _reachable_rooms(tmp_path / "one.glb", info) == [True, False]

@@ -8,12 +8,11 @@ import pycolmap
 import pytest
 import trimesh
 
-from pipeline import features
+from pipeline import features, mapping
 from pipeline.capture import CapturedImage, load_capture
 from pipeline.errors import InputError, StageFailed
 from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
 from pipeline.mapping import MapConfig
-from pipeline.mapping import main as build_map
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.sfm import SfMConfig, covisibility_pairs, drop_misplaced, incremental_gate, load_cameras, load_landmarks, spatial_pairs, triangulated_gate
@@ -58,7 +57,7 @@ def test_textureless_scene_fails_its_gate_with_a_reason(tmp_path):
     p = export_z_up(colored(box_room(size=(5, 5, 3)), (200, 200, 200)), tmp_path / "blank.ply")
     cfg = MapConfig(capture=replace(MapConfig().capture, points=3))
     with pytest.raises(StageFailed) as e:
-        build_map(p, tmp_path / "map", cfg)
+        mapping.main(p, tmp_path / "map", cfg)
     assert e.value.stage == "sfm" and "only 0 landmarks" in e.value.reason
     summary = json.loads((tmp_path / "map" / "summary.json").read_text())
     assert not summary["passed"] and summary["mapper"] == "triangulate" and summary["landmarks"] == 0
@@ -150,5 +149,5 @@ def test_a_map_records_its_features_and_old_maps_read_as_colmap_sift(tmp_path):
 def test_bad_mapper_or_extractor_fail_before_the_capture(tmp_path, marker_room):
     for bad, what in (({"mapper": "sfm"}, "map.sfm.mapper"), ({"extractor": "orb"}, "map.sfm.extractor")):
         with pytest.raises(InputError, match=what):
-            build_map(marker_room, tmp_path / "m", MapConfig(sfm=SfMConfig(**bad)))
+            mapping.main(marker_room, tmp_path / "m", MapConfig(sfm=SfMConfig(**bad)))
         assert not (tmp_path / "m" / "capture").exists()

@@ -204,19 +204,19 @@ def test_reading_a_dataset_imports_no_pipeline_stage():
 def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
     """Rolls are stored sorted: with (0, -90) the first stored roll is -90 degrees, and readers must not take it for roll 0."""
     from model.evaluate import _levels
+    from pipeline import labels
     from pipeline.geometry import Grid
     from pipeline.labels import LabelConfig
-    from pipeline.labels import main as label
     from storage.reader import ShardArrays
 
     map_dir = small_map[0]
     scene = map_dir.parent / "scene.glb"
-    labels = tmp_path / "labels"
-    label(scene, map_dir, labels, LabelConfig(waypoints=1, grid=Grid(3, 6), rolls=(0.0, -90.0), workers=1))
-    d = write_shard(tmp_path / "root", scene, map_dir, labels, {"rolls": [0, -90]})
+    out = tmp_path / "labels"
+    labels.main(scene, map_dir, out, LabelConfig(waypoints=1, grid=Grid(3, 6), rolls=(0.0, -90.0), workers=1))
+    d = write_shard(tmp_path / "root", scene, map_dir, out, {"rolls": [0, -90]})
     a = ShardArrays(d)
     assert a.rolls == [-90.0, 0.0] and a.roll0 == 1
-    vp = pq.read_table(sorted((labels / "viewpoints").glob("*.parquet")))
+    vp = pq.read_table(sorted((out / "viewpoints").glob("*.parquet")))
     col = {c: vp.column(c).to_numpy() for c in ("roll_deg", "row", "col", "t_err_m")}
 
     def grid_of(roll):
