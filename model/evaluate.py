@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.contract import THRESHOLDS, success, threshold_key
+from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
+from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 from storage.dataset import collate, model_inputs
 from storage.reader import ShardArrays
@@ -30,6 +31,8 @@ METHODS = ("actloc", "lwl", "fif", "max_visibility", "random")
 class EvalConfig:
     split: str = "test"
     train_split: str = "train"  # LWL is trained here
+    val_split: str = "val"  # FIF's score function is chosen here, never on the test split
+    max_reproj_error_px: float = 0.5  # every method sees only these landmarks, as ActLoc's reader does (the paper filters "following LWL")
     levels: tuple[int, ...] = (0, 50)  # selection success against sparsity
     lwl_epochs: int = 30
     latency_grids: tuple[tuple[int, int], ...] = ((6, 18), (12, 36), (24, 72))
@@ -57,12 +60,14 @@ class _Level:
     K: Intrinsics
 
 
-def _levels(shard: Path, levels: tuple[int, ...]):
-    """The shard at each of ``levels`` it was labelled at (others are skipped)."""
+def _levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = EvalConfig.max_reproj_error_px):
+    """The shard at each of ``levels`` it was labelled at (others are skipped), with only the landmarks whose
+    reprojection error is below ``max_reproj_error_px``: the same inputs for every method."""
     a = ShardArrays(shard)
     for lvl in levels:
         if lvl in a.levels:
             li, ci = a.subsets(lvl)
+            li = li[a.err[li] < max_reproj_error_px]
             t, r = a.locmap_errors(lvl)
             yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics)
 
@@ -83,7 +88,10 @@ class ActLocScorer:
         from .train import train_config
 
         model, ck = registry.load(Path(checkpoint))
-        return cls(model, train_config(**ck["train_config"]))
+        scorer = cls(model, train_config(**ck["train_config"]))
+        meta = ck.get("meta", {})
+        scorer.seen_scenes = set(meta.get("train_scenes", [])) | set(meta.get("val_scenes", []))  # older checkpoints: unknown
+        return scorer
 
     def with_grid(self, rows: int, cols: int) -> ActLocScorer:
         """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
@@ -106,7 +114,7 @@ def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, di
     feats, labels = [], []
     t0 = time.perf_counter()
     for shard in shard_dirs(root, manifest, cfg.train_split):
-        for L in _levels(shard, (0,)):
+        for L in _levels(shard, (0,), cfg.max_reproj_error_px):
             for w in range(len(L.waypoints)):
                 for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
                     feats.append(B.lwl_features(v, L.K))
@@ -115,6 +123,26 @@ def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, di
         raise ValueError(f"split {cfg.train_split!r} of version {manifest['name']!r} is empty: LWL has nothing to train on")
     m = B.train_lwl(np.stack(feats), np.array(labels), epochs=cfg.lwl_epochs, seed=cfg.seed)
     return m, {"views": len(feats), "positives": float(np.mean(labels)), "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def choose_fif(root: Path, manifest: dict, cfg: EvalConfig) -> dict:
+    """FIF's score function (min eigenvalue, determinant or trace of the Fisher information), chosen by selection
+    success on the validation split (level 0, the headline threshold), so the test split never tunes a method."""
+    split = cfg.val_split if manifest["splits"].get(cfg.val_split) else cfg.train_split
+    scores: dict[str, list] = {}
+    t, r = [], []
+    for shard in shard_dirs(root, manifest, split):
+        for L in _levels(shard, (0,), cfg.max_reproj_error_px):
+            for w in range(len(L.waypoints)):
+                for k, grid in B.fif(L.xyz, L.waypoints[w], L.grid, L.K).items():
+                    scores.setdefault(k, []).append(grid)
+                t.append(L.t_err[w])
+                r.append(L.r_err[w])
+    if not scores:
+        return {"variant": next(iter(B.FIF_SCORES)), "chosen_on": None, "success": {}}
+    T, R = np.stack(t), np.stack(r)
+    success_of = {k: selection_success(np.stack(v), T, R, (HEADLINE_THRESHOLD,))[HEADLINE] for k, v in scores.items()}
+    return {"variant": max(success_of, key=success_of.get), "chosen_on": split, "success": success_of}
 
 
 def _score_all(L: _Level, w: int, scorers: dict) -> tuple[dict, dict]:
@@ -156,19 +184,28 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         raise ValueError(f"version {version!r} has no scenes in split {cfg.split!r}")
     scorers: dict = {}
     names = []
+    test_ids = set(manifest["splits"][cfg.split])
     for ck in checkpoints:
         s = ActLocScorer.load(ck)
+        leaked = sorted(test_ids & s.seen_scenes)
+        if leaked:
+            raise InputError(
+                ck,
+                f"was trained or validated on {len(leaked)} of the {len(test_ids)} {cfg.split} scenes of version {version!r} ({', '.join(leaked[:3])})",
+                "Evaluate it on the version it was trained on, or train on this version.",
+            )
         name = "actloc" if not names else f"actloc_{s.variant}" if f"actloc_{s.variant}" not in names else f"actloc_{len(names)}"
         names.append(name)
         scorers[name] = s
     lwl, lwl_info = train_lwl_on(root, manifest, cfg)
+    fif_choice = choose_fif(root, manifest, cfg)
     scorers |= {"lwl": lwl, "fif": None, "max_visibility": None}
     ths = cfg.thresholds
     per: dict[int, dict] = {}  # level -> {"scores": {method: [grids]}, "t": [...], "r": [...], "scene": [...]}
     secs: dict[str, list[float]] = {}
     sample_maps = []
     levels = [lvl for lvl in cfg.levels]
-    todo = [L for shard in test for L in _levels(shard, tuple(levels))]
+    todo = [L for shard in test for L in _levels(shard, tuple(levels), cfg.max_reproj_error_px)]
     if todo:
         _score_all(todo[0], 0, scorers)  # warm-up (lazy inits, caches) so ms per waypoint measures steady state
     it = progress(todo) if progress else todo
@@ -189,15 +226,21 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
             if L.level == levels[0] and "actloc" in scores and len(sample_maps) < cfg.heatmaps:
                 sample_maps.append({"scene": L.scene_id, "waypoint": w, "pred": scores["actloc"].tolist(),
                                     "truth": success(L.t_err[w], L.r_err[w], *cfg.thresholds[1] if len(ths) > 1 else ths[0]).tolist()})  # fmt: skip
-    results: dict = {"version": version, "split": cfg.split, "checkpoints": [str(c) for c in checkpoints], "levels": {}, "lwl": lwl_info}
+    results: dict = {
+        "version": version,
+        "split": cfg.split,
+        "checkpoints": [str(c) for c in checkpoints],
+        "levels": {},
+        "lwl": lwl_info,
+        "fif": fif_choice,
+        "max_reproj_error_px": cfg.max_reproj_error_px,
+    }
     for lvl, acc in per.items():
         t, r = np.stack(acc["t"]), np.stack(acc["r"])
         methods = {k: selection_success(np.stack(v), t, r, ths) for k, v in acc["scores"].items()}
-        fif_keys = [k for k in methods if k.startswith("fif_")]
-        best = None
-        if fif_keys:  # the paper reports FIF's best score function
-            best = max(fif_keys, key=lambda k: np.mean(list(methods[k].values())))
-            methods["fif"] = dict(methods[best]) | {"_variant": best.removeprefix("fif_")}
+        best = f"fif_{fif_choice['variant']}"
+        if best in methods:  # the paper reports FIF's best score function: chosen on the validation split
+            methods["fif"] = dict(methods[best]) | {"_variant": fif_choice["variant"]}
         methods["random"] = random_expectation(t, r, ths)
         scenes = sorted(set(acc["scene"]))
         per_scene = {}

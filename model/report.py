@@ -141,6 +141,12 @@ def markdown(res: dict) -> str:
     for m, v in res["methods"].items():
         lines.append(f"| {m} | " + " | ".join(pct(v.get(t)) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
     lines.append("| upper bound | " + " | ".join(pct(res["upper_bound"].get(t)) for t in ths) + " | |")
+    fif = res.get("fif") or {}
+    if fif.get("chosen_on"):
+        tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())
+        lines += ["", f"FIF scores with its `{fif['variant']}` function, chosen on the `{fif['chosen_on']}` split at {HEADLINE} ({tried})."]
+    lines.append("")
+    lines.append(f"Every method sees the same landmarks: those with reprojection error below {res.get('max_reproj_error_px', 0.5)} px.")
     ps = PAPER["success"]
     pth = [t for t in ths if t in ps["actloc"]]
     lines += [

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 
 from storage.dataset import SampleConfig, VersionDataset, collate
 from storage.layout import code_version
+from storage.versions import load_version
 
 from . import registry
 from .actloc import ActLoc, ActLocConfig, parameter_count
@@ -199,8 +200,11 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         start, best, history = ck["epoch"] + 1, ck["best"], ck["history"]
         best_key = tuple(ck["best_key"]) if ck.get("best_key") else None
         prev_best_epoch = ck["meta"].get("best_epoch")
+    splits = load_version(cfg.root, cfg.version)["splits"]
     meta = {
         "dataset_version": cfg.version,
+        "train_scenes": list(splits.get(cfg.split, [])),  # evaluation refuses a test split that overlaps these
+        "val_scenes": list(splits.get(cfg.val_split, [])),
         "root": str(Path(cfg.root).resolve()),
         "train_config": config_dict(cfg),
         "model_config": asdict(mcfg),

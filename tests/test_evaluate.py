@@ -129,7 +129,11 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert {"actloc", "lwl", "fif", "max_visibility"} <= set(res["ms_per_waypoint"])
     assert set(res["latency_vs_grid"]) == {"6x18", "12x36", "24x72"}
     assert (json.loads(actloc(*args).stdout.strip().splitlines()[-1])["regressions"]) == []  # the same model again: nothing regressed
-    assert len(list((tmp_path / "reports" / name).glob("*/report.md"))) == 2
+    reports = sorted((tmp_path / "reports" / name).glob("*/report.md"))
+    assert len(reports) == 2
+    full = json.loads((reports[0].parent / "results.json").read_text())
+    assert full["fif"]["chosen_on"] == "val" and full["fif"]["variant"] in B.FIF_SCORES  # tuned on val, never on test
+    assert full["levels"]["0"]["methods"]["fif"]["_variant"] == full["fif"]["variant"]
 
 
 @pytest.mark.slow
@@ -151,3 +155,38 @@ def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tm
     assert {"evaluation-report", "evaluation-success"} <= {a.key for a in arts}
     with pytest.raises(InputError, match="no trained model"):
         evaluate_model(root=str(root), registry=str(tmp_path / "empty"), reports=str(tmp_path / "rep"))
+
+
+def test_every_method_sees_the_same_filtered_landmarks(small_version):
+    from model.evaluate import _levels
+    from storage.reader import ShardArrays
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    shard = shard_dirs(root, load_version(root, name), "test")[0]
+    a = ShardArrays(shard)
+    [L] = list(_levels(shard, (0,), 0.5))
+    li, _ = a.subsets(0)
+    assert np.all(L.err < 0.5) and len(L.xyz) == int((a.err[li] < 0.5).sum()) < len(li)
+
+
+def test_evaluation_refuses_a_model_trained_on_its_test_scenes(small_version, tmp_path):
+    """A newer version reshuffles the split: a model trained on v1 must not be scored on v2's test scenes."""
+    import shutil
+
+    from model import train
+    from model.evaluate import EvalConfig, evaluate
+    from model.train import TrainConfig
+    from storage import versions
+
+    src, name = small_version
+    root = tmp_path / "root"
+    shutil.copytree(src, root)
+    v1 = versions.load_version(root, name)
+    seed = next(k for k in range(1, 50) if versions._split([e["scene_id"] for e in v1["shards"]], (0.5, 0.25, 0.25), k)["test"] != v1["splits"]["test"])
+    v2 = versions.publish(root, "v2", split=(0.5, 0.25, 0.25), seed=seed)
+    meta = train.main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
+    assert meta["train_scenes"] == v1["splits"]["train"] and meta["val_scenes"] == v1["splits"]["val"]
+    with pytest.raises(InputError, match="trained or validated on 1 of the 1 test scenes"):
+        evaluate(root, "v2", [meta["checkpoint"]], EvalConfig(levels=(0,), lwl_epochs=1))
+    assert set(v2["splits"]["test"]) <= set(v1["splits"]["train"]) | set(v1["splits"]["val"])
