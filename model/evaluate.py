@@ -22,7 +22,7 @@ from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
 from . import baselines as B
-from .metrics import random_expectation, selection_success, upper_bound
+from .metrics import interval, oracle_hits, paired_difference, random_expectation, random_hits, scene_bootstrap, selection_hits, selection_success, upper_bound
 
 METHODS = ("actloc", "lwl", "fif", "max_visibility", "random")
 
@@ -38,6 +38,7 @@ class EvalConfig:
     latency_grids: tuple[tuple[int, int], ...] = ((6, 18), (12, 36), (24, 72))
     heatmaps: int = 2  # sample waypoints with prediction vs ground truth
     regression_tolerance: float = 0.02  # absolute drop in success that is flagged
+    bootstrap_reps: int = 2000  # draws of the scene-then-waypoint bootstrap behind every interval
     seed: int = 0
     thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))
 
@@ -176,6 +177,25 @@ def latency_vs_grid(L: _Level, scorers: dict, grids) -> dict[str, dict[str, floa
     return out
 
 
+def _uncertainty(acc: dict, t: np.ndarray, r: np.ndarray, fif_key: str, ths, cfg: EvalConfig) -> tuple[dict, dict]:
+    """95 % intervals of every method's success (and the upper bound's) and ActLoc's paired advantage over each method
+    (ActLoc minus the method on the same waypoints: > 0 where ActLoc is better), per threshold, from one two-level
+    bootstrap over the test scenes and their waypoints."""
+    draws = scene_bootstrap(np.asarray(acc["scene"]), cfg.bootstrap_reps, cfg.seed)
+    names = {("fif" if k == fif_key else k): k for k in acc["scores"] if not k.startswith("fif_") or k == fif_key}
+    ci: dict = {}
+    paired: dict = {}
+    for th in ths:
+        key = threshold_key(*th)
+        hits = {m: selection_hits(np.stack(acc["scores"][k]), t, r, th) for m, k in names.items()}
+        hits["random"], hits["upper_bound"] = random_hits(t, r, th), oracle_hits(t, r, th)
+        for m, h in hits.items():
+            ci.setdefault(m, {})[key] = list(interval(h, draws))
+            if "actloc" in hits and m not in ("actloc", "upper_bound"):
+                paired.setdefault(m, {})[key] = paired_difference(hits["actloc"], h, draws)  # ActLoc minus the method
+    return ci, paired
+
+
 def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
     root = Path(root)
     manifest = load_version(root, version)
@@ -252,10 +272,15 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
                 if not k.startswith("fif_") or k == best
             }
             per_scene[sc]["upper_bound"] = upper_bound(t[m], r[m], ths)
-        results["levels"][str(lvl)] = {"waypoints": len(t), "methods": methods, "upper_bound": upper_bound(t, r, ths), "per_scene": per_scene}
+        ci, paired = _uncertainty(acc, t, r, best, ths, cfg)
+        results["levels"][str(lvl)] = {
+            "waypoints": len(t), "scenes": len(scenes), "methods": methods, "upper_bound": upper_bound(t, r, ths), "per_scene": per_scene,
+            "ci": ci, "paired": paired,
+        }  # fmt: skip
     base = results["levels"][str(levels[0])] if str(levels[0]) in results["levels"] else next(iter(results["levels"].values()))
     results["methods"] = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in base["methods"].items() if not k.startswith("fif_")}
     results["upper_bound"] = base["upper_bound"]
+    results["ci"], results["paired"] = base["ci"], base["paired"]
     results["ms_per_waypoint"] = {k: round(1000 * float(np.mean(v)), 2) for k, v in secs.items()} | {"random": 0.0}
     results["latency_vs_grid"] = latency_vs_grid(first_level, scorers, cfg.latency_grids) if first_level is not None else {}
     results["sample_locmaps"] = sample_maps

@@ -70,8 +70,9 @@ def _charts(res: dict, out: Path) -> list[str]:
     fig, ax = plt.subplots(figsize=(8, 3.4))
     w = 0.8 / (len(methods) + 1)
     for k, m in enumerate(methods + ["upper_bound"]):
-        vals = [(res["upper_bound"] if m == "upper_bound" else res["methods"][m]).get(t, np.nan) for t in ths]
-        ax.bar(np.arange(len(ths)) + k * w, vals, w, label=m)
+        vals = np.array([(res["upper_bound"] if m == "upper_bound" else res["methods"][m]).get(t, np.nan) for t in ths])
+        ci = np.array([res.get("ci", {}).get(m, {}).get(t, (np.nan, np.nan)) for t in ths]).reshape(len(ths), 2)
+        ax.bar(np.arange(len(ths)) + k * w, vals, w, label=m, yerr=np.abs(ci.T - vals), capsize=2, error_kw={"lw": 0.7})
     ax.set_xticks(np.arange(len(ths)) + 0.4 - w / 2, ths)
     ax.set(ylabel="selection success", ylim=(0, 1.05), title=f"{res['version']} / {res['split']}: success per threshold (ours)")
     ax.legend(fontsize=7, ncol=3)
@@ -84,10 +85,13 @@ def _charts(res: dict, out: Path) -> list[str]:
     if len(levels) > 1:
         fig, ax = plt.subplots(figsize=(5, 3.2))
         key = HEADLINE if HEADLINE in ths else ths[0]
-        for m in methods:
-            ax.plot([int(lv) for lv in levels], [res["levels"][lv]["methods"].get(m, {}).get(key, np.nan) for lv in levels], "o-", label=m)
+        x = np.array([int(lv) for lv in levels], float)
+        for k, m in enumerate(methods):
+            y = np.array([res["levels"][lv]["methods"].get(m, {}).get(key, np.nan) for lv in levels])
+            ci = np.array([res["levels"][lv].get("ci", {}).get(m, {}).get(key, (np.nan, np.nan)) for lv in levels]).reshape(len(levels), 2)
+            ax.errorbar(x + 0.6 * (k - len(methods) / 2), y, yerr=np.abs(ci.T - y), fmt="o-", capsize=2, lw=1, label=m)
         ax.plot([int(lv) for lv in levels], [res["levels"][lv]["upper_bound"][key] for lv in levels], "k:", label="upper bound")
-        ax.set(xlabel="sparsity (% of mapping cameras removed)", ylabel=f"success at {key}", ylim=(0, 1.05), title="success vs sparsity")
+        ax.set(xlabel="sparsity (% of mapping cameras removed)", ylabel=f"success at {key}", ylim=(0, 1.05), title="success vs sparsity (95 % intervals)")
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "success_vs_sparsity.png", dpi=100)
@@ -138,9 +142,31 @@ def markdown(res: dict) -> str:
         lines += [f"No regression against the previous report ({res['previous']}).", ""]
     base = res["levels"][min(res["levels"], key=int)]
     lines += [f"## Selection success, % (ours: {base['waypoints']} test waypoints, SIFT, this CPU)", "", head, sep]
+    ci = res.get("ci", {})
+
+    def cell(m: str, v: dict, t: str) -> str:
+        lo_hi = ci.get(m, {}).get(t)
+        return pct(v.get(t)) + (f" [{pct(lo_hi[0])}, {pct(lo_hi[1])}]" if lo_hi else "")
+
     for m, v in res["methods"].items():
-        lines.append(f"| {m} | " + " | ".join(pct(v.get(t)) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
-    lines.append("| upper bound | " + " | ".join(pct(res["upper_bound"].get(t)) for t in ths) + " | |")
+        lines.append(f"| {m} | " + " | ".join(cell(m, v, t) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
+    lines.append("| upper bound | " + " | ".join(cell("upper_bound", res["upper_bound"], t) for t in ths) + " | |")
+    n_scenes = base.get("scenes", 0)
+    lines += ["", f"Brackets: 95 % intervals, bootstrap over the {n_scenes} test scenes, then waypoints within them."]
+    if n_scenes < 5:
+        lines += [f"With {n_scenes} test scene(s) the intervals cannot show how results vary between scenes: read them as a lower bound."]
+    paired = res.get("paired", {})
+    if paired:
+        lines += [
+            "",
+            "### ActLoc minus each method, paired on the same waypoints (points; > 0: ActLoc better)",
+            "",
+            head.replace(" ms/waypoint |", ""),
+            sep[:-4],
+        ]
+        for m, v in paired.items():
+            row = [f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]" if (d := v.get(t)) else "–" for t in ths]
+            lines.append(f"| {m} | " + " | ".join(row) + " |")
     fif = res.get("fif") or {}
     if fif.get("chosen_on"):
         tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())
@@ -172,9 +198,10 @@ def markdown(res: dict) -> str:
         lines += ["## ms per waypoint vs grid size (this CPU, one scene)", "", "| grid | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
         lines += [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat]
         lines.append("")
-    lines += ["## Per scene (success at each threshold, %)", ""]
-    for sc, v in base["per_scene"].items():
-        lines.append(f"- `{sc}`: " + "; ".join(f"{m} " + "/".join(pct(x.get(t)) for t in ths) for m, x in v.items()))
+    key = HEADLINE if HEADLINE in ths else ths[0]
+    cols = list(next(iter(base["per_scene"].values()), {}))
+    lines += [f"## Per scene (success at {key}, %)", "", "| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    lines += [f"| `{sc}` | " + " | ".join(pct(v.get(m, {}).get(key)) for m in cols) + " |" for sc, v in base["per_scene"].items()]
     lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
     return "\n".join(lines) + "\n"
 

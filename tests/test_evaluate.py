@@ -127,6 +127,15 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
         assert set(s) >= {"0.25m/2deg", "0.1m/1deg"} and all(0.0 <= v <= 1.0 for v in s.values()), m
         assert s["0.25m/2deg"] <= res["upper_bound"]["0.25m/2deg"] + 1e-9, m
     assert {"actloc", "lwl", "fif", "max_visibility"} <= set(res["ms_per_waypoint"])
+    for m, s in res["methods"].items():  # every success carries its interval, every method its paired difference to ActLoc
+        for t, v in s.items():
+            lo, hi = res["ci"][m][t]
+            assert lo - 1e-9 <= v <= hi + 1e-9, (m, t)
+    assert set(res["paired"]) == set(res["methods"]) - {"actloc"}
+    for m, by_t in res["paired"].items():
+        for t, d in by_t.items():
+            diff = res["methods"]["actloc"][t] - res["methods"][m][t]
+            assert d["difference"] == pytest.approx(diff) and d["low"] - 1e-9 <= diff <= d["high"] + 1e-9, (m, t)
     assert set(res["latency_vs_grid"]) == {"6x18", "12x36", "24x72"}
     assert (json.loads(actloc(*args).stdout.strip().splitlines()[-1])["regressions"]) == []  # the same model again: nothing regressed
     reports = sorted((tmp_path / "reports" / name).glob("*/report.md"))
@@ -190,3 +199,19 @@ def test_evaluation_refuses_a_model_trained_on_its_test_scenes(small_version, tm
     with pytest.raises(InputError, match="trained or validated on 1 of the 1 test scenes"):
         evaluate(root, "v2", [meta["checkpoint"]], EvalConfig(levels=(0,), lwl_epochs=1))
     assert set(v2["splits"]["test"]) <= set(v1["splits"]["train"]) | set(v1["splits"]["val"])
+
+
+def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
+    from model.metrics import interval, paired_difference, scene_bootstrap
+
+    scenes = np.repeat(["a", "b"], 200)
+    hits = np.r_[np.ones(200), np.zeros(200)]  # one scene always succeeds, the other never: 400 waypoints, but 2 scenes
+    draws = scene_bootstrap(scenes, reps=500, seed=0)
+    lo, hi = interval(hits, draws)
+    assert lo <= 0.05 and hi >= 0.95, "a waypoint-level bootstrap would claim 0.5 +- 0.05 here"
+    assert interval(np.full(400, 0.3), draws) == pytest.approx((0.3, 0.3))
+    other = hits.copy()
+    other[:10] = 0  # the same waypoints, 10 worse
+    d = paired_difference(hits, other, draws)
+    assert d["difference"] == pytest.approx(10 / 400) and 0 <= d["low"] <= d["high"] < 0.1  # paired: the scene spread cancels
+    assert interval(other, draws)[1] - interval(other, draws)[0] > 0.9  # unpaired, each method's own interval spans it all

@@ -20,12 +20,14 @@ def run(args) -> int:
     res = evaluate.evaluate(root, version, ckpts, cfg, progress=lambda it: bar("evaluate", "scene-level")(it))
     out = report.write(res, out_dir, cfg.regression_tolerance)
     human = [f"report {out / 'report.md'}"]
-    human += [
-        f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % at {HEADLINE}, {res['ms_per_waypoint'].get(m, 0):8.1f} ms/waypoint"
-        for m, v in res["methods"].items()
-    ]
+    for m, v in res["methods"].items():
+        lo, hi = res["ci"].get(m, {}).get(HEADLINE, (float("nan"), float("nan")))
+        d = res["paired"].get(m, {}).get(HEADLINE)
+        vs = f", ActLoc {100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]" if d else ""
+        human.append(f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] at {HEADLINE}{vs}, "
+                     f"{res['ms_per_waypoint'].get(m, 0):.1f} ms/waypoint")  # fmt: skip
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
-    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report")
+    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired")
     emit(args, {k: res[k] for k in keys} | {"by_sparsity": {lv: v["methods"] for lv, v in res["levels"].items()}}, "\n".join(human))
     return 0
 
