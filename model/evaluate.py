@@ -24,7 +24,7 @@ from storage.versions import load_version, shard_dirs
 from . import baselines as B
 from .metrics import interval, oracle_hits, paired_difference, random_expectation, random_hits, scene_bootstrap, selection_hits, selection_success, upper_bound
 
-METHODS = ("actloc", "lwl", "fif", "max_visibility", "random")
+METHODS = ("actloc", "lwl", "fif", "max_visibility", "prior", "random")
 
 
 @dataclass(frozen=True)
@@ -126,6 +126,20 @@ def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, di
     return m, {"views": len(feats), "positives": float(np.mean(labels)), "seconds": round(time.perf_counter() - t0, 1)}
 
 
+def train_prior(root: Path, manifest: dict, cfg: EvalConfig) -> dict[int, np.ndarray]:
+    """The floor every learned method must clear: the training split's success rate per LocMap cell (headline
+    threshold), per sparsity level, the same grid for every waypoint. It knows which directions tend to work
+    (not the floor, not the ceiling) but nothing of the map; a model that does not beat it does not use the map."""
+    sums: dict[int, np.ndarray] = {}
+    counts: dict[int, int] = {}
+    for shard in shard_dirs(root, manifest, cfg.train_split):
+        for L in _levels(shard, tuple(cfg.levels), cfg.max_reproj_error_px):
+            ok = success(np.asarray(L.t_err), np.asarray(L.r_err), *HEADLINE_THRESHOLD).astype(np.float64)
+            sums[L.level] = sums.get(L.level, 0.0) + ok.sum(axis=0)
+            counts[L.level] = counts.get(L.level, 0) + len(ok)
+    return {lvl: sums[lvl] / counts[lvl] for lvl in sums}
+
+
 def choose_fif(root: Path, manifest: dict, cfg: EvalConfig) -> dict:
     """FIF's score function (min eigenvalue, determinant or trace of the Fisher information), chosen by selection
     success on the validation split (level 0, the headline threshold), so the test split never tunes a method."""
@@ -159,6 +173,9 @@ def _score_all(L: _Level, w: int, scorers: dict) -> tuple[dict, dict]:
             scores[name] = B.max_visibility(L.xyz, x, L.grid, L.K)
         elif name == "lwl":
             scores[name] = B.lwl_scores(fn, L.xyz, x, L.grid, L.K)
+        elif name == "prior":
+            g = fn.get(L.level, fn.get(0))
+            scores[name] = g if g is not None and g.shape == (L.grid.rows, L.grid.cols) else np.zeros((L.grid.rows, L.grid.cols))  # latency grids
         else:
             scores[name] = fn(L, w)
         secs[name] = time.perf_counter() - t0
@@ -219,7 +236,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         scorers[name] = s
     lwl, lwl_info = train_lwl_on(root, manifest, cfg)
     fif_choice = choose_fif(root, manifest, cfg)
-    scorers |= {"lwl": lwl, "fif": None, "max_visibility": None}
+    scorers |= {"lwl": lwl, "fif": None, "max_visibility": None, "prior": train_prior(root, manifest, cfg)}
     ths = cfg.thresholds
     per: dict[int, dict] = {}  # level -> {"scores": {method: [grids]}, "t": [...], "r": [...], "scene": [...]}
     secs: dict[str, list[float]] = {}

@@ -167,6 +167,16 @@ def markdown(res: dict) -> str:
         for m, v in paired.items():
             row = [f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]" if (d := v.get(t)) else "–" for t in ths]
             lines.append(f"| {m} | " + " | ".join(row) + " |")
+        d = paired.get("prior", {}).get(HEADLINE)
+        if d:
+            gap = f"{100 * d['difference']:+.1f} points [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] at {HEADLINE}"
+            verdict = (
+                f"ActLoc beats the prior (the training split's success per cell, one LocMap for every waypoint) by {gap}: it uses the map."
+                if d["low"] > 0
+                else f"**ActLoc does not beat the prior** (the training split's success per cell, one LocMap for every waypoint): {gap}. "
+                "Nothing here shows that it uses the map."
+            )
+            lines += ["", verdict]
     fif = res.get("fif") or {}
     if fif.get("chosen_on"):
         tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())

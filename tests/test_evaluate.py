@@ -122,7 +122,7 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     out = actloc(*args)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "random"}
+    assert set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "prior", "random"}
     for m, s in res["methods"].items():
         assert set(s) >= {"0.25m/2deg", "0.1m/1deg"} and all(0.0 <= v <= 1.0 for v in s.values()), m
         assert s["0.25m/2deg"] <= res["upper_bound"]["0.25m/2deg"] + 1e-9, m
@@ -215,3 +215,19 @@ def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
     d = paired_difference(hits, other, draws)
     assert d["difference"] == pytest.approx(10 / 400) and 0 <= d["low"] <= d["high"] < 0.1  # paired: the scene spread cancels
     assert interval(other, draws)[1] - interval(other, draws)[0] > 0.9  # unpaired, each method's own interval spans it all
+
+
+def test_the_prior_is_the_training_splits_success_per_cell(small_version):
+    from model.evaluate import EvalConfig, train_prior
+    from pipeline.contract import success
+    from storage.reader import ShardArrays
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    manifest = load_version(root, name)
+    prior = train_prior(root, manifest, EvalConfig(levels=(0, 50)))
+    for lvl in (0, 50):
+        grids = [success(*ShardArrays(d).locmap_errors(lvl), 0.25, 2.0) for d in shard_dirs(root, manifest, "train")]
+        expect = np.concatenate(grids).mean(axis=0)
+        np.testing.assert_allclose(prior[lvl], expect)
+        assert prior[lvl].shape == (3, 6) and 0 < prior[lvl].mean() < 1
