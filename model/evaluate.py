@@ -262,7 +262,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
             acc["scene"].append(L.scene_id)
             if L.level == levels[0] and "actloc" in scores and len(sample_maps) < cfg.heatmaps:
                 sample_maps.append({"scene": L.scene_id, "waypoint": w, "pred": scores["actloc"].tolist(),
-                                    "truth": success(L.t_err[w], L.r_err[w], *cfg.thresholds[1] if len(ths) > 1 else ths[0]).tolist()})  # fmt: skip
+                                    "truth": success(L.t_err[w], L.r_err[w], *HEADLINE_THRESHOLD).tolist(), "threshold": HEADLINE})  # fmt: skip
     results: dict = {
         "version": version,
         "split": cfg.split,

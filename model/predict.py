@@ -48,21 +48,27 @@ class Predictor:
         return np.concatenate(out).astype(np.float32)
 
 
+def draw_locmap(ax, fig, values: np.ndarray, grid: Grid, title: str = "", label: str = "P(localizes well)", mark_argmax: bool = True) -> None:
+    """One LocMap on matplotlib axes: yaw and pitch in degrees, a colour bar, the argmax marked."""
+    pitch, yaw = grid.pitches(), grid.yaws()
+    hy, hp = grid.yaw_step_deg / 2, grid.pitch_step_deg / 2
+    im = ax.imshow(values, vmin=0, vmax=1, cmap="viridis", aspect="auto", extent=(yaw[0] - hy, yaw[-1] + hy, pitch[-1] - hp, pitch[0] + hp))
+    if mark_argmax:
+        r, c = np.unravel_index(int(np.argmax(values)), values.shape)
+        ax.plot(yaw[c], pitch[r], "r*", ms=12, label="argmax")
+        ax.legend(loc="lower right", fontsize=7)
+    ax.set(xlabel="yaw (deg, 0 = +x)", ylabel="pitch (deg)", title=title)
+    fig.colorbar(im, ax=ax, label=label)
+
+
 def heatmap_png(prob: np.ndarray, grid: Grid, path: Path, title: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pitch, yaw = grid.pitches(), grid.yaws()
     fig, ax = plt.subplots(figsize=(7, 2.9))
-    hy, hp = grid.yaw_step_deg / 2, grid.pitch_step_deg / 2
-    im = ax.imshow(prob, vmin=0, vmax=1, cmap="viridis", aspect="auto", extent=(yaw[0] - hy, yaw[-1] + hy, pitch[-1] - hp, pitch[0] + hp))
-    r, c = np.unravel_index(int(np.argmax(prob)), prob.shape)
-    ax.plot(yaw[c], pitch[r], "r*", ms=12, label="argmax")
-    ax.set(xlabel="yaw (deg, 0 = +x)", ylabel="pitch (deg)", title=title)
-    ax.legend(loc="lower right", fontsize=7)
-    fig.colorbar(im, ax=ax, label="P(localizes well)")
+    draw_locmap(ax, fig, prob, grid, title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

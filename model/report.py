@@ -112,13 +112,15 @@ def _charts(res: dict, out: Path) -> list[str]:
         made.append("latency_vs_grid.png")
 
     for k, s in enumerate(res.get("sample_locmaps", [])):
-        fig, ax = plt.subplots(1, 2, figsize=(9, 2.6))
-        ax[0].imshow(np.array(s["pred"]), vmin=0, vmax=1, cmap="viridis", aspect="auto")
-        ax[0].set_title("ActLoc P(localizes well)")
-        ax[1].imshow(np.array(s["truth"], float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
-        ax[1].set_title("ground truth success")
-        for a in ax:
-            a.set(xlabel="yaw cell", ylabel="pitch cell")
+        from pipeline.geometry import Grid
+
+        from .predict import draw_locmap
+
+        pred, truth = np.array(s["pred"]), np.array(s["truth"], float)
+        grid = Grid(*pred.shape)
+        fig, ax = plt.subplots(1, 2, figsize=(12, 2.9))
+        draw_locmap(ax[0], fig, pred, grid, "ActLoc")
+        draw_locmap(ax[1], fig, truth, grid, f"ground truth at {s.get('threshold', HEADLINE)}", label="localized", mark_argmax=False)
         fig.suptitle(f"scene {s['scene']}, waypoint {s['waypoint']}", fontsize=9)
         fig.tight_layout()
         name = f"locmap_{k}.png"

@@ -212,7 +212,11 @@ def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_di
     cmd = [*ACTLOC, "build", "--root", str(root), "--meshes", str(mesh_dir), "--version", "v1", *TINY_ARGS, "--keep-work", "--json"]
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 400
-    while len(list(root.glob("work/*/map/summary.json"))) < 2 or not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
+
+    def recorded(task: str) -> int:  # results Prefect has persisted (its cache): a stage counts as done only from here on
+        return len(list((root / ".prefect-cache").glob(f"{task}-*")))
+
+    while recorded("build-map") < 2 or recorded("plan-labels") < 2 or not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
         assert p.poll() is None, "the build ended before it could be killed"
         assert time.monotonic() < deadline, "no label chunk appeared in time"
         time.sleep(0.2)
