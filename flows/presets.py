@@ -33,7 +33,7 @@ class Preset:
     # training (model.train.TrainConfig fields) and evaluation
     train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
     eval_levels: tuple[int, ...] = (0, 50)
-    lwl_epochs: int = 30
+    lwl_epochs: int = 300  # at most (early stopping on val), as LWL's reference
 
     @property
     def version(self) -> str:

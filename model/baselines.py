@@ -99,28 +99,66 @@ def lwl_features(v: View, K: Intrinsics, bins: int = LWL_BINS) -> np.ndarray:
 
 
 class LWL(nn.Module):
-    def __init__(self, inputs: int = 5 * LWL_BINS * LWL_BINS, hidden: int = 300):
+    """LWL's MLP over the binned projection, with the standardisation of its inputs (from the training views) built in."""
+
+    def __init__(self, inputs: int = 5 * LWL_BINS * LWL_BINS, hidden: int = 300, dropout: float = 0.3):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.net = nn.Sequential(
+            nn.Linear(inputs, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, 1)
+        )  # fmt: skip
+        self.register_buffer("mean", torch.zeros(inputs))
+        self.register_buffer("std", torch.ones(inputs))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)[:, 0]
+        return self.net((x - self.mean) / self.std)[:, 0]
 
 
-def train_lwl(features: np.ndarray, labels: np.ndarray, epochs: int = 30, lr: float = 1e-4, batch: int = 256, seed: int = 0) -> LWL:
-    """BCE + Adam 1e-4 as LWL; features (n, 4500), labels (n,) bool."""
+def train_lwl(
+    features: np.ndarray,
+    labels: np.ndarray,
+    val_features: np.ndarray | None = None,
+    val_labels: np.ndarray | None = None,
+    epochs: int = 300,
+    patience: int = 15,
+    lr: float = 1e-4,
+    batch: int = 256,
+    seed: int = 0,
+) -> tuple[LWL, dict]:
+    """As LWL's reference trains it: standardised features, dropout, positives and negatives balanced in the loss,
+    Adam 1e-4, up to ``epochs`` with early stopping on the validation views' loss (the best epoch is kept)."""
     torch.manual_seed(seed)
-    m = LWL(features.shape[1])
+    X, y = torch.from_numpy(np.asarray(features, np.float32)), torch.from_numpy(np.asarray(labels, np.float32))
+    m = LWL(X.shape[1])
+    m.mean.copy_(X.mean(0))
+    m.std.copy_(X.std(0).clamp_min(1e-6))
+    pos = float(y.sum())
+    pos_weight = torch.tensor((len(y) - pos) / max(pos, 1.0))  # balance: positives weigh what negatives do
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
     opt = torch.optim.Adam(m.parameters(), lr=lr)
-    X, y = torch.from_numpy(features), torch.from_numpy(labels.astype(np.float32))
     g = torch.Generator().manual_seed(seed)
-    for _ in range(epochs):
+    has_val = val_features is not None and len(val_features) > 0
+    if has_val:
+        Xv, yv = torch.from_numpy(np.asarray(val_features, np.float32)), torch.from_numpy(np.asarray(val_labels, np.float32))
+    best, best_state, best_epoch, epoch = float("inf"), None, -1, -1
+    for epoch in range(epochs):
+        m.train()
         for idx in torch.randperm(len(X), generator=g).split(batch):
-            loss = nn.functional.binary_cross_entropy_with_logits(m(X[idx]), y[idx])
+            loss = loss_fn(m(X[idx]), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
-    return m.eval()
+        if not has_val:
+            continue
+        m.eval()
+        with torch.inference_mode():
+            val = float(loss_fn(m(Xv), yv))
+        if val < best:
+            best, best_epoch, best_state = val, epoch, {k: v.clone() for k, v in m.state_dict().items()}
+        elif epoch - best_epoch >= patience:
+            break
+    if best_state is not None:
+        m.load_state_dict(best_state)
+    return m.eval(), {"epochs_run": epoch + 1, "best_epoch": best_epoch if has_val else epoch, "val_loss": best if has_val else None}
 
 
 def lwl_scores(m: LWL, xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:

@@ -34,7 +34,7 @@ class EvalConfig:
     val_split: str = "val"  # FIF's score function is chosen here, never on the test split
     max_reproj_error_px: float = 0.5  # every method sees only these landmarks, as ActLoc's reader does (the paper filters "following LWL")
     levels: tuple[int, ...] = (0, 50)  # selection success against sparsity
-    lwl_epochs: int = 30
+    lwl_epochs: int = 300  # at most: early stopping on the val split's views decides
     latency_grids: tuple[tuple[int, int], ...] = ((6, 18), (12, 36), (24, 72))
     heatmaps: int = 2  # sample waypoints with prediction vs ground truth
     regression_tolerance: float = 0.02  # absolute drop in success that is flagged
@@ -111,19 +111,27 @@ class ActLocScorer:
             return p_good(self.model(b), self.cfg)[0].numpy()
 
 
-def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
+def _lwl_views(root: Path, manifest: dict, split: str, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray]:
+    """LWL's inputs and labels (success at its fine threshold) for every view of a split, at every evaluated level."""
     feats, labels = [], []
-    t0 = time.perf_counter()
-    for shard in shard_dirs(root, manifest, cfg.train_split):
-        for L in _levels(shard, (0,), cfg.max_reproj_error_px):
+    for shard in shard_dirs(root, manifest, split):
+        for L in _levels(shard, tuple(cfg.levels), cfg.max_reproj_error_px):
             for w in range(len(L.waypoints)):
                 for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
                     feats.append(B.lwl_features(v, L.K))
                     labels.append(bool(success(L.t_err[w, i, j], L.r_err[w, i, j], *B.LWL_THRESHOLD)))
-    if not feats:
+    return (np.stack(feats) if feats else np.zeros((0, 5 * B.LWL_BINS**2), np.float32)), np.array(labels, bool)
+
+
+def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
+    """LWL trained on the train split's views of every level, early-stopped on the val split's."""
+    t0 = time.perf_counter()
+    X, y = _lwl_views(root, manifest, cfg.train_split, cfg)
+    if not len(X):
         raise ValueError(f"split {cfg.train_split!r} of version {manifest['name']!r} is empty: LWL has nothing to train on")
-    m = B.train_lwl(np.stack(feats), np.array(labels), epochs=cfg.lwl_epochs, seed=cfg.seed)
-    return m, {"views": len(feats), "positives": float(np.mean(labels)), "seconds": round(time.perf_counter() - t0, 1)}
+    Xv, yv = _lwl_views(root, manifest, cfg.val_split, cfg) if manifest["splits"].get(cfg.val_split) else (None, None)
+    m, fit = B.train_lwl(X, y, Xv, yv, epochs=cfg.lwl_epochs, seed=cfg.seed)
+    return m, {"views": len(X), "val_views": 0 if Xv is None else len(Xv), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t0, 1)}
 
 
 def train_prior(root: Path, manifest: dict, cfg: EvalConfig) -> dict[int, np.ndarray]:

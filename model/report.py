@@ -179,6 +179,10 @@ def markdown(res: dict) -> str:
                 "Nothing here shows that it uses the map."
             )
             lines += ["", verdict]
+    lwl = res.get("lwl") or {}
+    if lwl.get("views"):
+        stop = f", early-stopped at epoch {lwl['best_epoch'] + 1} of {lwl['epochs_run']} on {lwl['val_views']} val views" if lwl.get("val_views") else ""
+        lines += ["", f"LWL trained on {lwl['views']} train views ({100 * lwl['positives']:.1f} % positive, balanced in the loss){stop}."]
     fif = res.get("fif") or {}
     if fif.get("chosen_on"):
         tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())

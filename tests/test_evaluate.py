@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from model import baselines as B
@@ -231,3 +232,16 @@ def test_the_prior_is_the_training_splits_success_per_cell(small_version):
         expect = np.concatenate(grids).mean(axis=0)
         np.testing.assert_allclose(prior[lvl], expect)
         assert prior[lvl].shape == (3, 6) and 0 < prior[lvl].mean() < 1
+
+
+def test_lwl_trains_as_its_reference_standardised_balanced_early_stopped():
+    rng = np.random.default_rng(0)
+    X = rng.normal(3.0, 5.0, (1200, 40)).astype(np.float32)
+    y = X[:, 0] > 3.0 + 5.0 * 1.28  # ~10 % positives, on raw features far from zero mean / unit scale
+    m, info = B.train_lwl(X[:900], y[:900], X[900:], y[900:], epochs=300, patience=5, lr=1e-3)
+    assert info["epochs_run"] < 300 and 0 <= info["best_epoch"] < info["epochs_run"]  # stopped early, kept its best epoch
+    np.testing.assert_allclose(m.mean.numpy(), X[:900].mean(0), rtol=1e-5, atol=1e-5)
+    with torch.inference_mode():
+        pred = m(torch.from_numpy(X[900:])).numpy() > 0
+    yv = y[900:]
+    assert (pred[yv]).mean() > 0.7 and (~pred[~yv]).mean() > 0.7  # balanced: the rare class is found too

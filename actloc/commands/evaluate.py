@@ -43,6 +43,6 @@ def register(sub) -> None:
     ev.add_argument("--out", type=Path, help=f"reports folder: the report goes to OUT/<version>/<UTC time>/ (default {d.reports})")
     ev.add_argument("--split", default="test")
     ev.add_argument("--levels", type=int_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
-    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs (default {d.lwl_epochs})")
+    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run)
