@@ -32,8 +32,27 @@ def _split(scene_ids: list[str], fractions: tuple[float, float, float], seed: in
     return {"train": sorted(order[n_val + n_test :]), "val": sorted(order[:n_val]), "test": sorted(order[n_val : n_val + n_test])}
 
 
-def publish(root: Path, name: str, shards: list[Path] | None = None, split=(0.8, 0.1, 0.1), seed: int = 0, notes: str = "", config: dict | None = None) -> dict:
-    """Publish ``name`` over the given complete shards (default: all complete shards of the root)."""
+def _given_split(ids: list[str], splits: dict[str, list[str]], name: str) -> dict[str, list[str]]:
+    given = [i for v in splits.values() for i in v]
+    if sorted(given) != sorted(ids) or set(splits) - {"train", "val", "test"}:
+        raise InputError(name, "has a split that does not put each of its scenes in exactly one of train, val, test", "List every scene id once.")
+    return {k: sorted(splits.get(k, [])) for k in ("train", "val", "test")}
+
+
+def publish(
+    root: Path,
+    name: str,
+    shards: list[Path] | None = None,
+    split=(0.8, 0.1, 0.1),
+    seed: int = 0,
+    notes: str = "",
+    config: dict | None = None,
+    splits: dict[str, list[str]] | None = None,
+) -> dict:
+    """Publish ``name`` over the given complete shards (default: all complete shards of the root).
+
+    The scenes are split at random by ``split`` fractions and ``seed``, or as ``splits`` says ({"train": [scene ids],
+    "val": [...], "test": [...]}, e.g. a dataset's official split): every scene in exactly one split."""
     root = Path(root)
     if not NAME.match(name):
         raise InputError(name, "is not a valid version name", "Use letters, digits, '.', '_' and '-' (e.g. v1 or 2026-12-hm3d).")
@@ -62,7 +81,7 @@ def publish(root: Path, name: str, shards: list[Path] | None = None, split=(0.8,
         "config": config or {},
         "notes": notes,
         "split_seed": seed,
-        "splits": _split(ids, tuple(split), seed),
+        "splits": _split(ids, tuple(split), seed) if splits is None else _given_split(ids, splits, name),
         "shards": sorted(entries, key=lambda e: e["scene_id"]),
     }
     versions_dir(root).mkdir(parents=True, exist_ok=True)

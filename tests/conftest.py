@@ -117,15 +117,34 @@ def other_scene(scene: Path, folder: Path, k: int) -> Path:
 
 
 @pytest.fixture(scope="session")
-def small_version(small_map, small_labels, tmp_path_factory):
-    """A published version of 4 shards (the small labels under 4 scene addresses): train 2, val 1, test 1."""
+def held_out(tmp_path_factory):
+    """Another scene (3 rooms, seed 12, 20 mapping points) with its own map and labels like small_labels: the held-out test scene."""
+    from pipeline import labels, mapping
+    from pipeline.capture import CaptureConfig
+    from pipeline.geometry import Grid
+    from pipeline.labels import LabelConfig
+
+    d = tmp_path_factory.mktemp("held_out")
+    scenegen.main(SceneConfig(seed=12, rooms=3), d / "scene.glb")
+    mapping.main(d / "scene.glb", d / "map", mapping.MapConfig(capture=CaptureConfig(points=20)))
+    labels.main(d / "scene.glb", d / "map", d / "labels", LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
+    return d / "scene.glb", d / "map", d / "labels"
+
+
+@pytest.fixture(scope="session")
+def small_version(small_map, small_labels, held_out, tmp_path_factory):
+    """A published version: train 2 and val 1 (the small labels under 3 scene addresses), test 1 held-out scene that no
+    training or validation sample comes from."""
+    from storage.reader import read_success
     from storage.shards import write_shard
     from storage.versions import publish
 
     root = tmp_path_factory.mktemp("store")
     scene = small_map[0].parent / "scene.glb"
-    shards = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}) for k in range(4)]
-    publish(root, "v1", shards, split=(0.5, 0.25, 0.25))
+    seen = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}) for k in range(3)]
+    test = write_shard(root, *held_out, {"grid": [3, 6]})
+    ids = [read_success(s)["scene_id"] for s in seen]
+    publish(root, "v1", [*seen, test], splits={"train": ids[:2], "val": ids[2:], "test": [read_success(test)["scene_id"]]})
     return root, "v1"
 
 

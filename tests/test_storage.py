@@ -234,3 +234,14 @@ def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
     versions.publish(tmp_path / "root", "v1", split=(1.0, 0.0, 0.0))
     s = VersionDataset(tmp_path / "root", "v1", "train")[0]
     np.testing.assert_array_equal(s["t_err"].numpy(), t0)
+
+
+def test_publish_with_a_given_split(small_map, small_labels, tmp_path):
+    scene, map_dir, labels = _inputs(small_map, small_labels)
+    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG) for k in range(3)]
+    ids = [read_success(s)["scene_id"] for s in shards]
+    m = versions.publish(tmp_path, "given", shards, splits={"train": ids[:1], "val": ids[1:2], "test": ids[2:]})
+    assert m["splits"] == {"train": ids[:1], "val": ids[1:2], "test": ids[2:]}
+    for bad in ({"train": ids[:2], "test": ids[1:]}, {"train": ids[:2]}, {"train": ids, "holdout": []}):
+        with pytest.raises(InputError, match="exactly one"):
+            versions.publish(tmp_path, "bad", shards, splits=bad)
