@@ -67,8 +67,7 @@ def test_formats_vertex_coloured_and_plain(tmp_path, suffix):
     scene = load_scene(p)
     np.testing.assert_allclose(scene.bounds, room.bounds, atol=1e-5)
     part = scene.parts[0]
-    if part.colors is not None:
-        assert tuple(part.colors[0]) == (10, 200, 30)
+    assert part.colors is not None and np.all(part.colors == (10, 200, 30)), f"{suffix}: the vertex colours were lost"
     plain = export_z_up(box_room(), tmp_path / f"plain{suffix}")
     assert load_scene(plain).num_triangles == len(box_room().faces)
 

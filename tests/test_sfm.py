@@ -21,15 +21,16 @@ from .conftest import actloc, box_room, colored, export_z_up
 
 
 @pytest.mark.slow
-def test_map_meets_quality_gates(small_map):
+def test_map_landmarks_lie_on_the_scenes_surfaces(small_map):
+    """What the gate cannot see: the triangulated points are where the geometry is (checked against the mesh)."""
     out, s = small_map
-    for key in ("images", "registered", "landmarks", "mean_reproj_error_px", "align_median_m", "align_max_m", "seconds"):
-        assert key in s
-    assert s["images"] == 140
-    assert s["registered"] >= 0.9 * s["images"]
-    assert s["align_median_m"] <= 0.02
-    assert s["landmarks"] > 1000 and 0 < s["mean_reproj_error_px"] < 1.0
-    assert s["mapper"] == "triangulate" and s["mean_track_length"] > 3 and s["observed_fraction"] > 0.8
+    assert s["passed"] and s["images"] == 140 and s["mapper"] == "triangulate"
+    scene = load_scene(out.parent / "scene.glb")
+    mesh = trimesh.util.concatenate([trimesh.Trimesh(p.vertices, p.faces, process=False) for p in scene.parts])
+    xyz = load_landmarks(out)["xyz"]
+    sample = xyz[np.random.default_rng(0).choice(len(xyz), min(len(xyz), 1500), replace=False)]
+    _, dist, _ = trimesh.proximity.closest_point(mesh, sample)
+    assert np.median(dist) < 0.01 and np.quantile(dist, 0.9) < 0.05, (np.median(dist), np.quantile(dist, 0.9))
 
 
 @pytest.mark.slow
