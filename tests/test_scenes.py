@@ -34,7 +34,7 @@ def test_glb_is_y_up_and_loads_z_up(procedural_scene):
     assert abs(lo[2] + 0.05) < 1e-3 and 2.6 < hi[2] < 3.0  # floor slab below z=0, ceiling slab on top
 
 
-def test_rooms_are_connected_and_each_has_free_space(procedural_scene):
+def test_each_room_has_free_space(procedural_scene):
     import json
 
     info = json.loads(procedural_scene.with_suffix(".json").read_text())
@@ -43,10 +43,7 @@ def test_rooms_are_connected_and_each_has_free_space(procedural_scene):
     pts = fs.sample(300, WAYPOINTS, seed=1)
     for x0, y0, x1, y1 in info["room_rects"]:
         inside = (pts[:, 0] > x0) & (pts[:, 0] < x1) & (pts[:, 1] > y0) & (pts[:, 1] < y1)
-        assert inside.sum() >= 10
-    # a doorway joins every room to the rest: rays through a doorway reach another room
-    scene, _ = generate(SceneConfig(seed=0))
-    assert len(scene.geometry) > 20
+        assert inside.sum() >= 10  # (that the rooms are joined: test_every_room_and_the_corridor_reachable_from_the_first)
 
 
 def test_texture_mix_textureless_and_feature_rich(procedural_scene):
