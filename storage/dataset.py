@@ -17,7 +17,7 @@ import torch
 
 from pipeline.contract import HEADLINE_THRESHOLD, success
 
-from .reader import ShardArrays, open_arrays
+from .reader import ShardArrays
 from .versions import load_version, shard_dirs
 
 
@@ -75,12 +75,11 @@ class VersionDataset(torch.utils.data.Dataset):
         self.shards = shard_dirs(root, manifest, split)
         self.items: list[tuple[int, int, int]] = []
         for k, d in enumerate(self.shards):
-            g = open_arrays(d)
-            missing = set(cfg.levels) - set(g.attrs["levels"])
+            a = ShardArrays(d)
+            missing = set(cfg.levels) - set(a.levels)
             if missing:
-                raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {g.attrs['levels']})")
-            n = g["waypoints/xyz"].shape[0]
-            self.items += [(k, w, lvl) for w in range(n) for lvl in cfg.levels]
+                raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {a.levels})")
+            self.items += [(k, w, lvl) for w in range(a.n_waypoints) for lvl in cfg.levels]
         self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
 
     def __len__(self) -> int:

@@ -7,6 +7,7 @@ importing the pipeline's heavy dependencies.
 from __future__ import annotations
 
 import json
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -47,19 +48,41 @@ class ShardArrays:
 
     def __init__(self, shard: Path):
         g = open_arrays(shard)
-        self.path = Path(shard)
+        self.path, self._group = Path(shard), g
         self.scene_id: str = g.attrs["scene_id"]
         self.levels: list[int] = list(g.attrs["levels"])
         self.rolls: list[float] = [float(r) for r in g.attrs.get("rolls", [0.0])]
         self.grid, self.intrinsics = Grid(**g.attrs["grid"]), Intrinsics(**g.attrs["intrinsics"])
-        self.xyz, self.rgb, self.err = g["landmarks/xyz"][:], g["landmarks/rgb"][:], g["landmarks/error"][:]
-        self.center, self.q = g["cameras/center"][:], g["cameras/qvec"][:]
-        self.waypoints: np.ndarray = g["waypoints/xyz"][:]
+        self.n_waypoints: int = g["waypoints/xyz"].shape[0]
         self.t_err, self.r_err, self.status = g["viewpoints/t_err_m"], g["viewpoints/r_err_deg"], g["viewpoints/status"]
-        self._group = g
         if 0.0 not in self.rolls:
             raise InputError(shard, f"has no roll-0 labels (rolls {self.rolls})", "Label with roll 0 among the rolls (the LocMap is roll 0).")
         self.roll0 = self.rolls.index(0.0)
+
+    # the map, read on first use (counting a version's samples needs none of it)
+    @cached_property
+    def xyz(self) -> np.ndarray:
+        return self._group["landmarks/xyz"][:]
+
+    @cached_property
+    def rgb(self) -> np.ndarray:
+        return self._group["landmarks/rgb"][:]
+
+    @cached_property
+    def err(self) -> np.ndarray:
+        return self._group["landmarks/error"][:]
+
+    @cached_property
+    def center(self) -> np.ndarray:
+        return self._group["cameras/center"][:]
+
+    @cached_property
+    def q(self) -> np.ndarray:
+        return self._group["cameras/qvec"][:]
+
+    @cached_property
+    def waypoints(self) -> np.ndarray:
+        return self._group["waypoints/xyz"][:]
 
     def level_index(self, level: int) -> int:
         if level not in self.levels:
