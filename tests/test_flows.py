@@ -3,6 +3,7 @@ LocalClusters, real renders, real pycolmap maps and real shards, on 1-room proce
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -220,18 +221,29 @@ def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_di
         assert p.poll() is None, "the build ended before it could be killed"
         assert time.monotonic() < deadline, "no label chunk appeared in time"
         time.sleep(0.2)
-    os.killpg(p.pid, signal.SIGKILL)  # mid-labels: the flow process and its Dask workers
+    # mid-labels, a hard kill of everything: the command, the build under it (its own process group, see
+    # actloc/lifeline.py), Prefect's temporary server and the Dask workers; resume only once all are gone
+    procs = _descendants(p.pid) | {p.pid}
+    for q in procs:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(q, signal.SIGKILL)
     p.wait()
+    gone = time.monotonic() + 60
+    while any(_alive(q) for q in procs):
+        assert time.monotonic() < gone, "killed processes did not go away"
+        time.sleep(0.2)
     done = {f: f.stat().st_mtime_ns for f in root.glob("work/*/labels/viewpoints/chunk-*.parquet")}
     maps = {f: f.stat().st_mtime_ns for f in root.glob("work/*/map/summary.json")}
     assert len(maps) == 2 and done
-    assert len(list(root.glob("scenes/*/*/_SUCCESS.json"))) < 2, "killed too late: both scenes were finished"
+    finished = len(list(root.glob("scenes/*/*/_SUCCESS.json")))
+    assert finished < 2, "killed too late: both scenes were finished"
 
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert report["ok"] + report["skipped"] == 2
-    assert report["cached_tasks"] >= 4, "maps and label plans of the killed build are reused from Prefect's cache"
+    assert report["skipped"] == finished  # a scene whose shard was written is skipped, not recomputed
+    assert report["cached_tasks"] >= 2 * (2 - finished), "maps and label plans of the killed build are reused from Prefect's cache"
     assert {f: f.stat().st_mtime_ns for f in maps} == maps, "a finished map was rebuilt"
     assert {f: f.stat().st_mtime_ns for f in done} == done, "a finished label chunk was redone"
     _assert_same_version(clean_build[0], root, "v1")
