@@ -49,6 +49,7 @@ class TrainConfig:
     classes: int = 2
     max_landmarks: int | None = 128  # full model: 66 ms per waypoint here at 128 (112 ms at 256); see benchmarks.model
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
+    rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
     epochs: int = 10
     batch_size: int = 8
     lr: float = 3e-4
@@ -78,6 +79,7 @@ def train_config(**params) -> TrainConfig:
 def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     """The reader settings a model was trained with (inference uses the same threshold, cap and subsampling)."""
     base = dict(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
+    base["rotate"] = cfg.rotate
     return SampleConfig(**(base | overrides))
 
 
@@ -173,7 +175,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     out = run_dir(cfg)
     sample = sample_config(cfg)
     train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
-    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,)))
+    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,), rotate=False))
     if not len(train_ds) or not len(val_ds):
         raise ValueError(f"version {cfg.version!r}: split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}; both must be non-empty")
     rows, cols = train_ds[0]["label"].shape
@@ -216,6 +218,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     if prev_best_epoch is not None:
         meta["best_epoch"] = prev_best_epoch
     for epoch in range(start, cfg.epochs):
+        train_ds.set_epoch(epoch)
         model.train()
         t0, seen, total, correct, cells = time.perf_counter(), 0, 0.0, 0.0, 0
         batches = progress(loader, epoch) if progress else loader

@@ -29,7 +29,24 @@ class SampleConfig:
     crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
     max_landmarks: int | None = None  # cap per sample, seeded per sample
     subsample: str = "voxel"  # voxel: one landmark per occupied voxel, the voxel as small as the cap allows; random: a subset
+    rotate: bool = False  # exact augmentation: the map turned about the vertical through the waypoint by k grid columns
     seed: int = 0
+
+
+def rotate_map(xyz: np.ndarray, center: np.ndarray, q_wxyz: np.ndarray, x: np.ndarray, theta_deg: float) -> tuple[np.ndarray, ...]:
+    """Landmarks and cameras (centres, cam_from_world quaternions) of the world turned by ``theta_deg`` about the
+    vertical axis through ``x``. Turning by k yaw columns is a true sample of a turned world: its LocMap at ``x`` is
+    this one's with the yaw columns rolled by k (a camera at x looking at yaw+theta sees what it saw at yaw)."""
+    from scipy.spatial.transform import Rotation
+
+    x = np.asarray(x, np.float64)
+    Rz = Rotation.from_euler("z", theta_deg, degrees=True)
+    xyz2 = Rz.apply(np.asarray(xyz, np.float64) - x) + x
+    c2 = Rz.apply(np.asarray(center, np.float64) - x) + x
+    q = np.asarray(q_wxyz, np.float64).reshape(-1, 4)
+    q2 = (Rotation.from_quat(q[:, [1, 2, 3, 0]]) * Rz.inv()).as_quat()[:, [3, 0, 1, 2]] if len(q) else q
+    q2 = q2 * np.where(q2[:, :1] < 0, -1.0, 1.0)  # w >= 0, as stored
+    return xyz2.astype(np.asarray(xyz).dtype), c2.astype(np.asarray(center).dtype), q2.astype(np.asarray(q_wxyz).dtype)
 
 
 def voxel_subsample(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25) -> np.ndarray:
@@ -81,6 +98,11 @@ class VersionDataset(torch.utils.data.Dataset):
                 raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {a.levels})")
             self.items += [(k, w, lvl) for w in range(a.n_waypoints) for lvl in cfg.levels]
         self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
+        self._epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """With ``rotate``: a new turn per sample each epoch (seeded: the same run draws the same turns)."""
+        self._epoch = epoch
 
     def __len__(self) -> int:
         return len(self.items)
@@ -100,8 +122,14 @@ class VersionDataset(torch.utils.data.Dataset):
         li, ci = s.subsets(lvl)
         x = s.waypoints[w]
         rng = np.random.default_rng([self.cfg.seed, k, w, lvl])
-        lm, cams = model_inputs(s.xyz[li], s.rgb[li], s.err[li], s.center[ci], s.q[ci], x, self.cfg, rng)
-        t, r = s.locmap_errors(lvl, w)
+        xyz, center, q = s.xyz[li], s.center[ci], s.q[ci]
+        t, r, status = s.locmap_errors(lvl, w) + (s.locmap_status(lvl, w),)
+        shift = 0
+        if self.cfg.rotate:  # a fresh turn per epoch would need the epoch; per sample and seed is enough to decorrelate
+            shift = int(np.random.default_rng([self.cfg.seed, k, w, lvl, self._epoch]).integers(t.shape[1]))
+            xyz, center, q = rotate_map(xyz, center, q, x, shift * 360.0 / t.shape[1])
+            t, r, status = (np.roll(a, shift, axis=1) for a in (t, r, status))
+        lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng)
         return {
             "landmarks": torch.from_numpy(lm),
             "cameras": torch.from_numpy(cams),
@@ -109,10 +137,11 @@ class VersionDataset(torch.utils.data.Dataset):
             "t_err": torch.from_numpy(t),
             "r_err": torch.from_numpy(r),
             "label": torch.from_numpy(success(t, r, *self.cfg.threshold)),
-            "status": torch.from_numpy(s.locmap_status(lvl, w).astype(np.int64)),
+            "status": torch.from_numpy(status.astype(np.int64)),
             "scene_id": s.scene_id,
             "waypoint_index": w,
             "level": lvl,
+            "yaw_shift": shift,  # columns the sample's world was turned by (0 without rotate)
         }
 
 

@@ -245,3 +245,40 @@ def test_publish_with_a_given_split(small_map, small_labels, tmp_path):
     for bad in ({"train": ids[:2], "test": ids[1:]}, {"train": ids[:2]}, {"train": ids, "holdout": []}):
         with pytest.raises(InputError, match="exactly one"):
             versions.publish(tmp_path, "bad", shards, splits=bad)
+
+
+def test_turning_the_map_about_the_waypoint_is_an_exact_yaw_shift():
+    from pipeline.geometry import pose_from_view, quat_from_rotation, rotation_from_quat
+    from storage.dataset import rotate_map
+
+    rng = np.random.default_rng(0)
+    x = np.array([1.0, -2.0, 1.3])
+    X = rng.uniform(-3, 3, (50, 3)) + x
+    R, t = pose_from_view([4.0, 1.0, 1.5], 30.0, 10.0)  # a map camera away from the waypoint
+    C = -R.T @ t
+    theta = 3 * 20.0
+    X2, C2, q2 = rotate_map(X, C[None], quat_from_rotation(R)[None], x, theta)
+    R2 = rotation_from_quat(q2[0])
+    np.testing.assert_allclose(R2 @ (X2 - C2[0]).T, R @ (X - C).T, atol=1e-9)  # the map camera sees the same points the same way
+    for yaw, pitch in ((-180.0, 0.0), (40.0, 20.0), (100.0, -40.0)):  # a LocMap view at yaw sees in the turned world at yaw + theta
+        Ra, ta = pose_from_view(x, yaw, pitch)
+        Rb, tb = pose_from_view(x, yaw + theta, pitch)
+        np.testing.assert_allclose((Rb @ X2.T).T + tb, (Ra @ X.T).T + ta, atol=1e-9)
+
+
+def test_rotate_rolls_the_labels_with_the_map(small_version):
+    root, name = small_version
+    plain = VersionDataset(root, name, "train", SampleConfig(levels=(0,)))
+    turned = VersionDataset(root, name, "train", SampleConfig(levels=(0,), rotate=True))
+    shifts = set()
+    for epoch in range(3):
+        turned.set_epoch(epoch)
+        for i in range(len(plain)):
+            a, b = plain[i], turned[i]
+            k = b["yaw_shift"]
+            shifts.add(k)
+            np.testing.assert_array_equal(b["label"].numpy(), np.roll(a["label"].numpy(), k, axis=1))
+            np.testing.assert_array_equal(b["t_err"].numpy(), np.roll(a["t_err"].numpy(), k, axis=1))
+            assert len(b["cameras"]) == len(a["cameras"])  # cameras are not cropped: the same ones, turned
+            np.testing.assert_allclose(np.linalg.norm(b["cameras"][:, :2], axis=1), np.linalg.norm(a["cameras"][:, :2], axis=1), atol=1e-4)
+    assert len(shifts) > 1

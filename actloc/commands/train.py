@@ -8,6 +8,7 @@ from actloc.common import add_common, bar, emit, int_list
 from flows.presets import DEFAULT, PRESETS, get
 
 SETTINGS = ("split", "val_split", "threshold", "levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "seed", "device", "workers", "name")
+SETTINGS += ("rotate",)
 
 
 def run(args) -> int:
@@ -48,6 +49,7 @@ def register(sub) -> None:
     tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
     tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
     tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
+    tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
     tr.add_argument("--epochs", type=int)
     tr.add_argument("--batch-size", type=int)
     tr.add_argument("--lr", type=float)
