@@ -18,25 +18,20 @@ def argmax_cells(scores: np.ndarray) -> np.ndarray:
 
 
 def selection_success(scores: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOLDS) -> dict[str, float]:
-    idx = argmax_cells(scores)
-    t = t_err.reshape(len(t_err), -1)[np.arange(len(idx)), idx]
-    r = r_err.reshape(len(r_err), -1)[np.arange(len(idx)), idx]
-    return {threshold_key(*th): float(success(t, r, *th).mean()) for th in thresholds}
+    return {threshold_key(*th): float(selection_hits(scores, t_err, r_err, th).mean()) for th in thresholds}
 
 
 def upper_bound(t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOLDS) -> dict[str, float]:
     """Share of waypoints where any viewpoint succeeds: what a perfect selector reaches."""
-    n = len(t_err)
-    return {threshold_key(*th): float(success(t_err, r_err, *th).reshape(n, -1).any(1).mean()) for th in thresholds}
+    return {threshold_key(*th): float(oracle_hits(t_err, r_err, th).mean()) for th in thresholds}
 
 
 def random_expectation(t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOLDS) -> dict[str, float]:
     """Expected success of a uniformly random viewpoint (exact, not sampled)."""
-    n = len(t_err)
-    return {threshold_key(*th): float(success(t_err, r_err, *th).reshape(n, -1).mean(1).mean()) for th in thresholds}
+    return {threshold_key(*th): float(random_hits(t_err, r_err, th).mean()) for th in thresholds}
 
 
-# ------------------------------------------------------------------------------------------ uncertainty
+# ------------------------------------------------------------------------ per waypoint, and uncertainty
 def selection_hits(scores: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, threshold: tuple[float, float]) -> np.ndarray:
     """(N,) 1.0 where the argmax viewpoint of waypoint n succeeds at ``threshold``: the per-waypoint form of selection_success."""
     idx = argmax_cells(scores)
