@@ -73,13 +73,20 @@ def _levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = E
             yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics)
 
 
+def _split_levels(root: Path, manifest: dict, split: str, levels: tuple[int, ...], cfg: EvalConfig):
+    """Every shard of a split at each of ``levels``, with the landmark filter every method shares."""
+    for shard in shard_dirs(root, manifest, split):
+        yield from _levels(shard, tuple(levels), cfg.max_reproj_error_px)
+
+
 class ActLocScorer:
     """A model with the reader settings it was trained with; scores one waypoint of a level."""
 
-    def __init__(self, model, cfg):
+    def __init__(self, model, cfg, seen_scenes: frozenset[str] = frozenset()):
         from .train import sample_config
 
         self.model, self.cfg = model.eval(), cfg
+        self.seen_scenes = seen_scenes  # the scenes it was trained and validated on (unknown, empty, for older checkpoints)
         self.sample = sample_config(cfg)
         self.variant = model.cfg.variant
 
@@ -89,10 +96,8 @@ class ActLocScorer:
         from .train import train_config
 
         model, ck = registry.load(Path(checkpoint))
-        scorer = cls(model, train_config(**ck["train_config"]))
         meta = ck.get("meta", {})
-        scorer.seen_scenes = set(meta.get("train_scenes", [])) | set(meta.get("val_scenes", []))  # older checkpoints: unknown
-        return scorer
+        return cls(model, train_config(**ck["train_config"]), frozenset(meta.get("train_scenes", [])) | frozenset(meta.get("val_scenes", [])))
 
     def with_grid(self, rows: int, cols: int) -> ActLocScorer:
         """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
@@ -100,7 +105,7 @@ class ActLocScorer:
 
         from .actloc import ActLoc
 
-        return ActLocScorer(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)), self.cfg)
+        return ActLocScorer(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)), self.cfg, self.seen_scenes)
 
     def __call__(self, L: _Level, w: int) -> np.ndarray:
         from .train import p_good
@@ -114,12 +119,11 @@ class ActLocScorer:
 def _lwl_views(root: Path, manifest: dict, split: str, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray]:
     """LWL's inputs and labels (success at its fine threshold) for every view of a split, at every evaluated level."""
     feats, labels = [], []
-    for shard in shard_dirs(root, manifest, split):
-        for L in _levels(shard, tuple(cfg.levels), cfg.max_reproj_error_px):
-            for w in range(len(L.waypoints)):
-                for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
-                    feats.append(B.lwl_features(v, L.K))
-                    labels.append(bool(success(L.t_err[w, i, j], L.r_err[w, i, j], *B.LWL_THRESHOLD)))
+    for L in _split_levels(root, manifest, split, cfg.levels, cfg):
+        for w in range(len(L.waypoints)):
+            for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
+                feats.append(B.lwl_features(v, L.K))
+                labels.append(bool(success(L.t_err[w, i, j], L.r_err[w, i, j], *B.LWL_THRESHOLD)))
     return (np.stack(feats) if feats else np.zeros((0, 5 * B.LWL_BINS**2), np.float32)), np.array(labels, bool)
 
 
@@ -140,11 +144,10 @@ def train_prior(root: Path, manifest: dict, cfg: EvalConfig) -> dict[int, np.nda
     (not the floor, not the ceiling) but nothing of the map; a model that does not beat it does not use the map."""
     sums: dict[int, np.ndarray] = {}
     counts: dict[int, int] = {}
-    for shard in shard_dirs(root, manifest, cfg.train_split):
-        for L in _levels(shard, tuple(cfg.levels), cfg.max_reproj_error_px):
-            ok = success(np.asarray(L.t_err), np.asarray(L.r_err), *HEADLINE_THRESHOLD).astype(np.float64)
-            sums[L.level] = sums.get(L.level, 0.0) + ok.sum(axis=0)
-            counts[L.level] = counts.get(L.level, 0) + len(ok)
+    for L in _split_levels(root, manifest, cfg.train_split, cfg.levels, cfg):
+        ok = success(L.t_err, L.r_err, *HEADLINE_THRESHOLD).astype(np.float64)
+        sums[L.level] = sums.get(L.level, 0.0) + ok.sum(axis=0)
+        counts[L.level] = counts.get(L.level, 0) + len(ok)
     return {lvl: sums[lvl] / counts[lvl] for lvl in sums}
 
 
@@ -154,13 +157,12 @@ def choose_fif(root: Path, manifest: dict, cfg: EvalConfig) -> dict:
     split = cfg.val_split if manifest["splits"].get(cfg.val_split) else cfg.train_split
     scores: dict[str, list] = {}
     t, r = [], []
-    for shard in shard_dirs(root, manifest, split):
-        for L in _levels(shard, (0,), cfg.max_reproj_error_px):
-            for w in range(len(L.waypoints)):
-                for k, grid in B.fif(L.xyz, L.waypoints[w], L.grid, L.K).items():
-                    scores.setdefault(k, []).append(grid)
-                t.append(L.t_err[w])
-                r.append(L.r_err[w])
+    for L in _split_levels(root, manifest, split, (0,), cfg):
+        for w in range(len(L.waypoints)):
+            for k, grid in B.fif(L.xyz, L.waypoints[w], L.grid, L.K).items():
+                scores.setdefault(k, []).append(grid)
+            t.append(L.t_err[w])
+            r.append(L.r_err[w])
     if not scores:
         return {"variant": next(iter(B.FIF_SCORES)), "chosen_on": None, "success": {}}
     T, R = np.stack(t), np.stack(r)
@@ -250,7 +252,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     secs: dict[str, list[float]] = {}
     sample_maps = []
     levels = [lvl for lvl in cfg.levels]
-    todo = [L for shard in test for L in _levels(shard, tuple(levels), cfg.max_reproj_error_px)]
+    todo = list(_split_levels(root, manifest, cfg.split, levels, cfg))
     if todo:
         _score_all(todo[0], 0, scorers)  # warm-up (lazy inits, caches) so ms per waypoint measures steady state
     it = progress(todo) if progress else todo

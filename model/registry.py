@@ -25,18 +25,24 @@ def save(state: dict, path: Path) -> None:
     tmp.replace(path)
 
 
+FIX = "Pass best.pt of a run under the model registry (actloc train writes it), or 'latest'."
+
+
+def _check_file(path: Path) -> Path:
+    if not Path(path).is_file():
+        raise InputError(path, "is not a checkpoint file", FIX)
+    return Path(path)
+
+
 def read(path: Path, device: str = "cpu") -> dict:
     """A checkpoint's dict; InputError naming the file when it is missing or not an ActLoc checkpoint."""
-    path = Path(path)
-    fix = "Pass best.pt of a run under the model registry (actloc train writes it), or 'latest'."
-    if not path.is_file():
-        raise InputError(path, "is not a checkpoint file", fix)
+    path = _check_file(path)
     try:
         ck = torch.load(path, map_location=device, weights_only=False)
     except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, ValueError, AttributeError, ModuleNotFoundError) as e:
-        raise InputError(path, f"is not an ActLoc checkpoint ({type(e).__name__})", fix) from None
+        raise InputError(path, f"is not an ActLoc checkpoint ({type(e).__name__})", FIX) from None
     if not isinstance(ck, dict) or any(k not in ck for k in CHECKPOINT_KEYS):
-        raise InputError(path, "is a torch file but not an ActLoc checkpoint (no model/model_config/train_config)", fix)
+        raise InputError(path, "is a torch file but not an ActLoc checkpoint (no model/model_config/train_config)", FIX)
     return ck
 
 
@@ -59,8 +65,4 @@ def latest(registry: Path) -> Path:
 
 def resolve(registry: Path, model: str) -> list[Path]:
     """``latest`` or comma-separated checkpoint paths -> checkpoint files (each checked to be a file)."""
-    ckpts = [latest(Path(registry))] if model == "latest" else [Path(m) for m in model.split(",") if m]
-    for c in ckpts:
-        if not c.is_file():
-            raise InputError(c, "is not a checkpoint file", "Pass best.pt of a run under the model registry, or 'latest'.")
-    return ckpts
+    return [latest(Path(registry))] if model == "latest" else [_check_file(m) for m in model.split(",") if m]

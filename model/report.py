@@ -30,6 +30,11 @@ PAPER = {
 }
 
 
+def signed_points(d: dict, unit: str = "") -> str:
+    """A paired difference {difference, low, high} (fractions) as signed points with its interval: ``+16.7 [+0.0, +50.0]``."""
+    return f"{100 * d['difference']:+.1f}{unit} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
+
+
 def pct(x, unit: str = "") -> str:
     """A fraction as a percentage with one decimal; a dash for a missing value (None or NaN)."""
     return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}{unit}"
@@ -167,11 +172,11 @@ def markdown(res: dict) -> str:
             sep[:-4],
         ]
         for m, v in paired.items():
-            row = [f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]" if (d := v.get(t)) else "–" for t in ths]
+            row = [signed_points(d) if (d := v.get(t)) else "–" for t in ths]
             lines.append(f"| {m} | " + " | ".join(row) + " |")
         d = paired.get("prior", {}).get(HEADLINE)
         if d:
-            gap = f"{100 * d['difference']:+.1f} points [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] at {HEADLINE}"
+            gap = f"{signed_points(d, ' points')} at {HEADLINE}"
             verdict = (
                 f"ActLoc beats the prior (the training split's success per cell, one LocMap for every waypoint) by {gap}: it uses the map."
                 if d["low"] > 0

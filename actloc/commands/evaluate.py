@@ -23,7 +23,7 @@ def run(args) -> int:
     for m, v in res["methods"].items():
         lo, hi = res["ci"].get(m, {}).get(HEADLINE, (float("nan"), float("nan")))
         d = res["paired"].get(m, {}).get(HEADLINE)
-        vs = f", ActLoc {100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]" if d else ""
+        vs = f", ActLoc {report.signed_points(d)}" if d else ""
         human.append(f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] at {HEADLINE}{vs}, "
                      f"{res['ms_per_waypoint'].get(m, 0):.1f} ms/waypoint")  # fmt: skip
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
