@@ -57,7 +57,7 @@ def get(name: str) -> Preset:
 def fill(preset: str, given: dict, names: tuple[str, ...]) -> dict:
     """``given`` (None = not given) with every missing one of ``names`` taken from the preset."""
     p = get(preset)
-    known = {f.name for f in fields(Preset)} | {"version"}
+    known = {f.name for f in fields(Preset)}
     return {k: (given[k] if given.get(k) is not None else getattr(p, k)) for k in names if k in known} | {
         k: v for k, v in given.items() if k not in known and v is not None
     }
