@@ -125,7 +125,7 @@ class VersionDataset(torch.utils.data.Dataset):
         xyz, center, q = s.xyz[li], s.center[ci], s.q[ci]
         t, r, status = s.locmap_errors(lvl, w) + (s.locmap_status(lvl, w),)
         shift = 0
-        if self.cfg.rotate:  # a fresh turn per epoch would need the epoch; per sample and seed is enough to decorrelate
+        if self.cfg.rotate:  # a turn per sample and epoch, seeded
             shift = int(np.random.default_rng([self.cfg.seed, k, w, lvl, self._epoch]).integers(t.shape[1]))
             xyz, center, q = rotate_map(xyz, center, q, x, shift * 360.0 / t.shape[1])
             t, r, status = (np.roll(a, shift, axis=1) for a in (t, r, status))

@@ -48,7 +48,7 @@ class ShardArrays:
 
     def __init__(self, shard: Path):
         g = open_arrays(shard)
-        self.path, self._group = Path(shard), g
+        self.path, self._group, self._subsets = Path(shard), g, {}
         self.scene_id: str = g.attrs["scene_id"]
         self.levels: list[int] = list(g.attrs["levels"])
         self.rolls: list[float] = [float(r) for r in g.attrs.get("rolls", [0.0])]
@@ -90,9 +90,11 @@ class ShardArrays:
         return self.levels.index(level)
 
     def subsets(self, level: int) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the landmarks and cameras that remain at a sparsity level."""
-        self.level_index(level)
-        return self._group[f"sparsity/{level}/landmark_index"][:], self._group[f"sparsity/{level}/camera_index"][:]
+        """Indices of the landmarks and cameras that remain at a sparsity level (read once: samples ask per waypoint)."""
+        if level not in self._subsets:
+            self.level_index(level)
+            self._subsets[level] = self._group[f"sparsity/{level}/landmark_index"][:], self._group[f"sparsity/{level}/camera_index"][:]
+        return self._subsets[level]
 
     def locmap_errors(self, level: int, waypoints=slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """Translation and rotation errors of the roll-0 LocMap, (waypoint, row, col) (or (row, col) for one waypoint)."""
