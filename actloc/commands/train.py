@@ -7,8 +7,23 @@ import sys
 from actloc.common import add_common, bar, emit, int_list
 from flows.presets import DEFAULT, PRESETS, get
 
-SETTINGS = ("split", "val_split", "threshold", "levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "seed", "device", "workers", "name")
-SETTINGS += ("rotate",)
+SETTINGS = (
+    "split",
+    "val_split",
+    "threshold",
+    "levels",
+    "size",
+    "variant",
+    "classes",
+    "epochs",
+    "batch_size",
+    "lr",
+    "seed",
+    "device",
+    "workers",
+    "name",
+    "rotate",
+)
 
 
 def run(args) -> int:
