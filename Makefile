@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -22,6 +22,16 @@ run: setup
 	$(BIN)/actloc dataset show --preset $(PRESET) $(VERSION)
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
+
+# The benchmark (issue 12; preset "benchmark" in flows/presets.py): build its dataset (resumes when rerun), train its
+# recipe, evaluate on its 6 held-out test scenes and copy the report into benchmarks/results/ (committed).
+BENCH_OUT := benchmarks/results
+benchmark: setup
+	$(BIN)/actloc build --preset benchmark
+	$(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
+	$(BIN)/actloc evaluate --preset benchmark --model latest --out reports
+	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
+	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && echo "report: $(BENCH_OUT)/report.md"
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

@@ -306,7 +306,7 @@ def _version_name(version: str | None, shards: list[str]) -> str:
     return version or "build-" + hashlib.sha256("\n".join(sorted(shards)).encode()).hexdigest()[:10]
 
 
-def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split_seed: int) -> bool:
+def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split: tuple, split_seed: int) -> bool:
     """Publish, or find the same version already published (a rerun after a crash past this point); True if found."""
     from storage.versions import list_versions, load_version, publish
 
@@ -316,7 +316,7 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
         if have == sorted(str(Path(s).resolve()) for s in shards):
             return True
         raise InputError(name, "is already published with other shards; versions are immutable", "Pass a new `version` name.")
-    publish(root, name, [Path(s) for s in shards], seed=split_seed, notes=notes, config=config)
+    publish(root, name, [Path(s) for s in shards], split=tuple(split), seed=split_seed, notes=notes, config=config)
     return False
 
 
@@ -489,6 +489,7 @@ def build_dataset(
     scheduler: str | None = None,
     fail_if: str = "all-failed",
     keep_work: bool = False,
+    split: tuple[float, float, float] | None = None,
     split_seed: int | None = None,
 ) -> dict:
     """Build shards for procedural scenes (`scenes` seeds from `first_seed`) or user `meshes` (folder or glob), publish `version`.
@@ -519,7 +520,7 @@ def build_dataset(
 
         notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
         name = _version_name(version, [s.shard for s in ok])
-        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), p["split_seed"])
+        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), p["split"], p["split_seed"])
         report["version"], report["dataset"] = name, show(rootp, name)
         get_run_logger().info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
     report["seconds"] = round(time.perf_counter() - t0, 1)

@@ -29,6 +29,7 @@ class Preset:
     sparsity: tuple[int, ...] = (0, 50)
     grid: tuple[int, int] = (6, 18)
     workers: int = 2  # local Dask workers, one core each
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train/val/test fractions of the scenes
     split_seed: int = 0
     # training (model.train.TrainConfig fields) and evaluation
     train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
@@ -43,9 +44,23 @@ class Preset:
 
 PRESETS: dict[str, Preset] = {
     "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
+    # make benchmark (issue 12): >= 6 held-out test scenes x 42 waypoints per sparsity level; multi-room homes whose walls
+    # hide landmarks, a plain room, a corridor and a repeated tile in each; sparsity up to 90 %. Built in <= 2 h on 2 cores.
+    "benchmark": Preset(
+        "benchmark",
+        root="data/benchmark",
+        registry="models/benchmark",
+        scenes=18,
+        first_seed=1000,  # not the default's or the tests' scenes
+        waypoints=42,
+        sparsity=(0, 30, 60, 90),
+        split=(0.5, 0.15, 0.35),  # 9 / 3 / 6 scenes (17 scenes, if one fails its gate, still give 6 test scenes)
+        train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": True},
+        eval_levels=(0, 30, 60, 90),
+    ),
 }
 DEFAULT = PRESETS["default"]
-BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "workers", "split_seed")
+BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "workers", "split", "split_seed")
 
 
 def get(name: str) -> Preset:

@@ -49,6 +49,7 @@ class TrainConfig:
     classes: int = 2
     max_landmarks: int | None = 128  # full model: 66 ms per waypoint here at 128 (112 ms at 256); see benchmarks.model
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
+    max_cameras: int | None = None  # cap on map cameras (the nearest to the waypoint); None: all, as the released model
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
     epochs: int = 10
     batch_size: int = 8
@@ -79,6 +80,7 @@ def train_config(**params) -> TrainConfig:
 def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     """The reader settings a model was trained with (inference uses the same threshold, cap and subsampling)."""
     base = dict(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
+    base["max_cameras"] = cfg.max_cameras
     base["rotate"] = cfg.rotate
     return SampleConfig(**(base | overrides))
 

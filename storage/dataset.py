@@ -29,6 +29,7 @@ class SampleConfig:
     crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
     max_landmarks: int | None = None  # cap per sample, seeded per sample
     subsample: str = "voxel"  # voxel: one landmark per occupied voxel, the voxel as small as the cap allows; random: a subset
+    max_cameras: int | None = None  # the nearest map cameras to the waypoint (the camera stream grows with the map)
     rotate: bool = False  # exact augmentation: the map turned about the vertical through the waypoint by k grid columns
     seed: int = 0
 
@@ -77,7 +78,11 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
         else:
             idx = np.sort(rng.choice(idx, cfg.max_landmarks, replace=False))
     lm = np.concatenate([d[idx], np.asarray(rgb, np.float32)[idx] / 255.0], axis=1)
-    cams = np.concatenate([np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)], axis=1)
+    dc, q = np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)
+    if cfg.max_cameras is not None and len(dc) > cfg.max_cameras:
+        near = np.sort(np.argpartition(np.einsum("ij,ij->i", dc, dc), cfg.max_cameras - 1)[: cfg.max_cameras])
+        dc, q = dc[near], q[near]
+    cams = np.concatenate([dc, q], axis=1)
     return lm.astype(np.float32), cams.astype(np.float32)
 
 

@@ -71,3 +71,16 @@ def test_presets_fill_only_what_is_not_given():
     assert got["scenes"] == 9 and got["waypoints"] == presets.DEFAULT.waypoints and got["root"] == presets.DEFAULT.root and got["meshes"] == "m"
     with pytest.raises(InputError, match="--preset"):
         presets.get("nope")
+    b = presets.get("benchmark")
+    assert presets.fill("benchmark", {}, presets.BUILD_FIELDS)["split"] == b.split and b.root != presets.DEFAULT.root
+
+
+def test_the_benchmark_split_holds_six_test_scenes_even_if_one_scene_fails():
+    from flows import presets
+    from storage.versions import _split
+
+    b = presets.get("benchmark")
+    ids = [f"s{i:02d}" for i in range(b.scenes)]
+    got = {k: len(v) for k, v in _split(ids, b.split, b.split_seed).items()}
+    assert got["test"] >= 6 and got["val"] >= 2 and sum(got.values()) == b.scenes
+    assert {k: len(v) for k, v in _split(ids[:-1], b.split, 0).items()}["test"] >= 6

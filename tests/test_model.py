@@ -94,6 +94,15 @@ def test_crop_and_error_filter():
         assert 1 <= len(capped) <= 2
 
 
+def test_camera_cap_keeps_the_nearest_cameras():
+    centres = np.array([[9.0, 0, 0], [1.0, 0, 0], [0, -3.0, 0], [0, 0, 0.5], [20.0, 0, 0]])
+    q = np.tile([1.0, 0, 0, 0], (5, 1))
+    _, cams = model_inputs(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), centres, q, np.zeros(3), SampleConfig(max_cameras=3))
+    np.testing.assert_allclose(cams[:, :3], centres[[1, 2, 3]])  # the 3 nearest, in map order
+    _, every = model_inputs(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1), centres, q, np.zeros(3), SampleConfig(max_cameras=None))
+    assert len(every) == 5
+
+
 def test_voxel_cap_spreads_landmarks_over_space():
     from storage.dataset import voxel_subsample
 

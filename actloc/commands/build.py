@@ -39,7 +39,7 @@ def _local_prefect_env() -> None:
 
 
 PARAMS = ("preset", "root", "version", "scenes", "first_seed", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points", "sparsity", "grid")
-PARAMS += ("workers", "scheduler", "fail_if", "keep_work", "split_seed")
+PARAMS += ("workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
 
 
 def run(args) -> int:
@@ -90,6 +90,7 @@ def register(sub) -> None:
     bd.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
     bd.add_argument("--fail-if", choices=["all-failed", "any-failed", "never"], help="when the build as a whole fails (default all-failed)")
     bd.add_argument("--keep-work", action="store_const", const=True, help="keep per-scene map/label folders after their shard is written")
+    bd.add_argument("--split", type=float, nargs=3, metavar=("TRAIN", "VAL", "TEST"), help=f"scene fractions per split (default {' '.join(map(str, d.split))})")
     bd.add_argument("--split-seed", type=int, help=f"seed of the train/val/test scene split (default {d.split_seed})")
     add_common(bd, scene=False)
     bd.set_defaults(fn=run, up=None, unit_scale=None)

@@ -32,8 +32,9 @@ def run(args) -> int:
     p = get(args.preset)
     params = dict(p.train) | {"root": args.root or p.root, "version": args.version or p.version, "registry": args.registry or p.registry}
     params |= {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
-    if args.max_landmarks is not None:
-        params["max_landmarks"] = args.max_landmarks or None  # 0: no cap
+    for cap in ("max_landmarks", "max_cameras"):
+        if getattr(args, cap) is not None:
+            params[cap] = getattr(args, cap) or None  # 0: no cap
     cfg = train.train_config(**params)
 
     def on_epoch(r):
@@ -64,6 +65,7 @@ def register(sub) -> None:
     tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
     tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
     tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
+    tr.add_argument("--max-cameras", type=int, help="map cameras per sample, the nearest to the waypoint (0: all)")
     tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
     tr.add_argument("--epochs", type=int)
     tr.add_argument("--batch-size", type=int)
