@@ -24,7 +24,7 @@ from prefect_dask import DaskTaskRunner
 from flows import presets
 from flows.config import find_meshes, jsonable, scene_configs, shard_config
 from flows.report import build_markdown
-from pipeline.contract import VIEWPOINTS_DIR, chunk_name
+from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
 from storage.layout import code_version
 
@@ -32,7 +32,7 @@ FAIL_POLICIES = ("all-failed", "any-failed", "never")
 GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the worker cannot interrupt native code
 START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
 CACHE_DIR = ".prefect-cache"
-STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "finish": "labels/summary.json"}  # gone -> rerun
+STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "paths": "labels/paths/waypoints.parquet", "finish": "labels/summary.json"}
 
 
 class BuildFailed(RuntimeError):
@@ -119,6 +119,16 @@ def plan_labels(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dic
     return {"map_dirs": map_dirs, "chunks": labels.chunk_ids(Path(out), cfg), "seconds": time.perf_counter() - t0}
 
 
+@task(name="plan-paths", task_run_name="paths-{label}", **_cached)
+def plan_paths(label: str, scene_path: str, map_dir: str, out: str, cfg, path_cfg) -> dict:
+    from pipeline import labels
+
+    chunks = labels.plan_paths(Path(scene_path), Path(map_dir), Path(out), cfg, path_cfg)
+    report = json.loads((Path(out) / "paths.json").read_text())
+    get_run_logger().info("%s: paths %s", label, ", ".join(f"{p['length_m']} m" if "length_m" in p else p["failed"] for p in report["paths"]))
+    return {"chunks": chunks}
+
+
 @task(name="label-chunk", task_run_name="label-{label}", **_cached)
 def label_chunk(label: str, scene_path: str, map_dirs: dict, out: str, chunk_id: int, cfg) -> dict:
     from pipeline import labels
@@ -127,10 +137,12 @@ def label_chunk(label: str, scene_path: str, map_dirs: dict, out: str, chunk_id:
 
 
 @task(name="finish-labels", task_run_name="finish-{label}", **_cached)
-def finish_labels(label: str, scene_path: str, map_dirs: dict, out: str, cfg) -> dict:
+def finish_labels(label: str, scene_path: str, map_dirs: dict, out: str, cfg, paths_out: str = "") -> dict:
     from pipeline import labels
     from pipeline.contract import HEADLINE
 
+    if paths_out:
+        labels.finish(Path(scene_path), map_dirs, Path(paths_out), cfg)
     s = labels.finish(Path(scene_path), map_dirs, Path(out), cfg)
     get_run_logger().info("%s: %d waypoints, success %.1f %% at %s", label, s["waypoints"], 100 * s["success_rate"][HEADLINE], HEADLINE)
     return s
@@ -143,7 +155,7 @@ def write_shard(label: str, root: str, scene_path: str, map_dir: str, labels_dir
     return str(write(Path(root), Path(scene_path), Path(map_dir), Path(labels_dir), config))
 
 
-def stage_timeouts(map_cfg, label_cfg) -> dict[str, float]:
+def stage_timeouts(map_cfg, label_cfg, path_cfg=None) -> dict[str, float]:
     """Seconds each stage may take, from its expected cost with a wide margin (here: incremental SfM on a tiled
     240-image home took 1.6 s per image, triangulation 0.1 s; labels ~0.05 s per view and map level)."""
     images = map_cfg.capture.points * map_cfg.capture.yaw_steps
@@ -153,6 +165,7 @@ def stage_timeouts(map_cfg, label_cfg) -> dict[str, float]:
         "prepare": 600.0,
         "map": 300.0 + 5.0 * images,
         "plan": 300.0 + 120.0 * levels,
+        "paths": 300.0 + 3.0 * path_cfg.time_s * path_cfg.paths if path_cfg else 300.0,
         "chunk": 120.0 + 1.0 * views * levels,
         "finish": 300.0,
         "shard": 600.0,
@@ -252,6 +265,7 @@ class _Scene:
     config: dict = field(default_factory=dict)
     map_cfg: object = None
     label_cfg: object = None
+    path_cfg: object = None
     timeouts: dict = field(default_factory=dict)
     work: Path | None = None
     status: str = "pending"  # pending | ok | skipped | failed
@@ -320,14 +334,15 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
     return False
 
 
-def _scenes_to_build(scenes, first_seed, rooms, meshes, mapping_points, waypoints, sparsity, grid, up, unit_scale, overrides) -> list[_Scene]:
+def _scenes_to_build(scenes, first_seed, rooms, meshes, mapping_points, waypoints, sparsity, grid, up, unit_scale, overrides, paths=0) -> list[_Scene]:
     """One _Scene per source with its typed stage configs, shard config and stage timeouts."""
     todo = [_Scene(label, src) for label, src in _sources(scenes, first_seed, rooms, meshes)]
     for i, s in enumerate(todo):
         seed = s.source.get("seed", 0)
-        s.map_cfg, s.label_cfg = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides)
-        s.config = shard_config(s.map_cfg, s.label_cfg)
-        s.timeouts = stage_timeouts(s.map_cfg, s.label_cfg)
+        cfgs = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides, paths)
+        s.map_cfg, s.label_cfg, s.path_cfg = cfgs
+        s.config = shard_config(*cfgs)
+        s.timeouts = stage_timeouts(*cfgs)
         s.label = f"{i:03d}-{s.label}"
     return todo
 
@@ -348,9 +363,11 @@ class _Progress:
 
 
 def _next_stages(s: _Scene, stage: str, res, rootp: Path, keep_work: bool) -> list[tuple[str, object, dict]]:
-    """The scene's DAG, prepare -> map -> plan -> chunk x N -> finish -> shard: what to submit once ``stage`` returned ``res``."""
+    """The scene's DAG, prepare -> map -> plan -> chunk x N -> finish -> shard, with paths -> chunk x M beside the
+    chunks when the scene has paths: what to submit once ``stage`` returned ``res``."""
     log = get_run_logger()
     labels_dir = str(s.work / "labels") if s.work else ""
+    paths_dir = str(s.work / "labels" / PATHS_DIR) if s.work and s.path_cfg.paths else ""
     if stage == "prepare":
         from storage.shards import existing_shard, shard_id_of
 
@@ -366,16 +383,28 @@ def _next_stages(s: _Scene, stage: str, res, rootp: Path, keep_work: bool) -> li
         s.seconds["map"] = res["seconds"]
         return [("plan", plan_labels, dict(label=s.label, scene_path=s.path, map_dir=str(s.work / "map"), out=labels_dir, cfg=s.label_cfg))]
     if stage == "plan":
-        s.plan, s.chunks_left, s.seconds["plan"] = res, len(res["chunks"]), res["seconds"]
+        s.plan, s.chunks_left, s.seconds["plan"] = res, len(res["chunks"]) + bool(paths_dir), res["seconds"]
         common = dict(scene_path=s.path, map_dirs=res["map_dirs"], out=labels_dir, cfg=s.label_cfg)
-        return [("chunk", label_chunk, dict(label=f"{s.label}-{c}", chunk_id=c, **common)) for c in res["chunks"]]
+        out = [("chunk", label_chunk, dict(label=f"{s.label}-{c}", chunk_id=c, **common)) for c in res["chunks"]]
+        if paths_dir:  # counted as one pending chunk until its own chunks are known
+            kw = dict(label=s.label, scene_path=s.path, map_dir=str(s.work / "map"), out=paths_dir, cfg=s.label_cfg, path_cfg=s.path_cfg)
+            out.append(("paths", plan_paths, kw))
+        return out
+    if stage == "paths":
+        s.chunks_left += len(res["chunks"])
+        common = dict(scene_path=s.path, map_dirs=s.plan["map_dirs"], out=paths_dir, cfg=s.label_cfg)
+        following = [("chunk", label_chunk, dict(label=f"{s.label}-path-{c}", chunk_id=c, **common)) for c in res["chunks"]]
+        stage = "chunk"  # the paths stage itself was the pending one
+    else:
+        following = []
     if stage == "chunk":
         s.chunks_left -= 1
         for k in ("render", "extract", "match", "pnp"):
             s.seconds[k] = s.seconds.get(k, 0.0) + res.get(k, 0.0)
         if s.chunks_left:
-            return []
-        return [("finish", finish_labels, dict(label=s.label, scene_path=s.path, map_dirs=s.plan["map_dirs"], out=labels_dir, cfg=s.label_cfg))]
+            return following
+        finish = dict(label=s.label, scene_path=s.path, map_dirs=s.plan["map_dirs"], out=labels_dir, cfg=s.label_cfg, paths_out=paths_dir)
+        return [*following, ("finish", finish_labels, finish)]
     if stage == "finish":
         s.labels = res
         args = dict(label=s.label, root=str(rootp), scene_path=s.path, map_dir=str(s.work / "map"), labels_dir=labels_dir, config=s.config)
@@ -397,7 +426,7 @@ def _run_dag(runner: DaskTaskRunner, todo: list[_Scene], rootp: Path, keep_work:
     def submit(s: _Scene, stage: str, t, kw: dict) -> None:
         refresh = bool(s.ran) or (stage in STAGE_OUTPUT and not (s.work / STAGE_OUTPUT[stage]).exists())
         if stage == "chunk":
-            refresh = bool(s.ran - {"chunk"}) or not (s.work / "labels" / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"])).exists()
+            refresh = bool(s.ran - {"chunk", "paths"}) or not (Path(kw["out"]) / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"])).exists()
         if t is not prepare_scene and t is not write_shard:
             t = t.with_options(result_storage=cache, refresh_cache=refresh)
         # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
@@ -484,6 +513,7 @@ def build_dataset(
     mapping_points: int | None = None,
     sparsity: tuple[int, ...] | None = None,
     grid: tuple[int, int] | None = None,
+    paths: int | None = None,
     overrides: dict | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
@@ -495,7 +525,8 @@ def build_dataset(
     """Build shards for procedural scenes (`scenes` seeds from `first_seed`) or user `meshes` (folder or glob), publish `version`.
 
     Unset parameters (None) come from the named `preset` (flows/presets.py).
-    `overrides` = {"map": {...}, "labels": {...}} over pipeline.mapping.MapConfig / pipeline.labels.LabelConfig.
+    `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
+    `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.paths.PathConfig.
     `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
     """
     t0 = time.perf_counter()
@@ -505,7 +536,7 @@ def build_dataset(
     p = params
     rootp = Path(p["root"]).resolve()
     todo = _scenes_to_build(
-        p["scenes"], p["first_seed"], p["rooms"], meshes, p["mapping_points"], p["waypoints"], p["sparsity"], p["grid"], up, unit_scale, overrides
+        p["scenes"], p["first_seed"], p["rooms"], meshes, p["mapping_points"], p["waypoints"], p["sparsity"], p["grid"], up, unit_scale, overrides, p["paths"]
     )
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)

@@ -10,6 +10,7 @@ from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from pipeline.labels import LabelConfig
 from pipeline.mapping import MapConfig
+from pipeline.paths import PathConfig
 from pipeline.sfm import SfMConfig
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
@@ -41,16 +42,27 @@ def apply_overrides(cfg, overrides: dict, where: str = "overrides"):
 
 
 def scene_configs(
-    seed: int, mapping_points: int, waypoints: int, sparsity: list[int], grid: list[int], up: str, unit_scale: float, overrides: dict | None
-) -> tuple[MapConfig, LabelConfig]:
-    """The map and label configs of one scene: one core per task (the scheduler supplies the parallelism)."""
+    seed: int,
+    mapping_points: int,
+    waypoints: int,
+    sparsity: list[int],
+    grid: list[int],
+    up: str,
+    unit_scale: float,
+    overrides: dict | None,
+    paths: int = 0,
+) -> tuple[MapConfig, LabelConfig, PathConfig]:
+    """The map, label and path configs of one scene: one core per task (the scheduler supplies the parallelism)."""
     overrides = overrides or {}
-    unknown = set(overrides) - {"map", "labels"}
+    unknown = set(overrides) - {"map", "labels", "paths"}
     if unknown:
-        raise InputError(f"overrides.{sorted(unknown)[0]}", "is not a stage", "Override 'map' or 'labels' settings.")
+        raise InputError(f"overrides.{sorted(unknown)[0]}", "is not a stage", "Override 'map', 'labels' or 'paths' settings.")
+    if paths < 0:
+        raise InputError("paths", f"must be >= 0, got {paths}", "Use 0 (no paths) or a count per scene.")
     m = MapConfig(up=up, unit_scale=unit_scale, capture=CaptureConfig(points=mapping_points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed))
     lab = LabelConfig(waypoints=waypoints, seed=seed, grid=Grid(*grid), sparsity=tuple(sorted({0, *sparsity})), workers=1, up=up, unit_scale=unit_scale)
-    return apply_overrides(m, overrides.get("map"), "overrides.map"), apply_overrides(lab, overrides.get("labels"), "overrides.labels")
+    pc = apply_overrides(PathConfig(paths=paths, seed=seed), overrides.get("paths"), "overrides.paths")
+    return apply_overrides(m, overrides.get("map"), "overrides.map"), apply_overrides(lab, overrides.get("labels"), "overrides.labels"), pc
 
 
 def _strip(d):
@@ -59,9 +71,11 @@ def _strip(d):
     return d
 
 
-def shard_config(map_cfg: MapConfig, label_cfg: LabelConfig) -> dict:
-    """What addresses a shard: every setting that changes its data."""
-    return _strip({"map": asdict(map_cfg), "labels": asdict(label_cfg)})
+def shard_config(map_cfg: MapConfig, label_cfg: LabelConfig, path_cfg: PathConfig | None = None) -> dict:
+    """What addresses a shard: every setting that changes its data (paths only when there are any, so a shard
+    without paths keeps its address)."""
+    paths = {"paths": asdict(path_cfg)} if path_cfg is not None and path_cfg.paths > 0 else {}
+    return _strip({"map": asdict(map_cfg), "labels": asdict(label_cfg)} | paths)
 
 
 def find_meshes(spec: str) -> list[Path]:

@@ -28,6 +28,7 @@ class Preset:
     mapping_points: int = 24  # per scene, 10 images each
     sparsity: tuple[int, ...] = (0, 50)
     grid: tuple[int, int] = (6, 18)
+    paths: int = 0  # OMPL paths per scene, every waypoint labelled (planning evaluation)
     workers: int = 2  # local Dask workers, one core each
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train/val/test fractions of the scenes
     split_seed: int = 0
@@ -60,7 +61,7 @@ PRESETS: dict[str, Preset] = {
     ),
 }
 DEFAULT = PRESETS["default"]
-BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "workers", "split", "split_seed")
+BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers", "split", "split_seed")
 
 
 def get(name: str) -> Preset:

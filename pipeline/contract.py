@@ -42,6 +42,8 @@ WAYPOINTS_FILE = "waypoints.parquet"
 VIEWPOINTS_DIR = "viewpoints"
 TIMING_DIR = "timing"
 MAPS_DIR = "maps"
+PATHS_DIR = "paths"  # inside a label folder: the scene's paths, their points labelled as a label folder of their own
+PATHS_FILE = "paths.parquet"  # path, step, x, y, z, tx, ty, tz
 
 
 def chunk_name(chunk_id: int, suffix: str = ".parquet") -> str:

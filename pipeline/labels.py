@@ -30,6 +30,7 @@ from .capture import load_capture
 from .contract import (
     HEADLINE,
     MAPS_DIR,
+    PATHS_FILE,
     THRESHOLDS,
     TIMING_DIR,
     VIEWPOINTS_DIR,
@@ -173,9 +174,11 @@ def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
     return per_level
 
 
-def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
+def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig, extra: dict | None = None) -> None:
     """Resume only over identical inputs: chunks labelled with another scene, map or config are discarded."""
     h = hashlib.sha256(scene_path.read_bytes())
+    if extra:
+        h.update(json.dumps(extra, sort_keys=True, default=str).encode())
     h.update((map_dir / "summary.json").read_bytes())
     h.update(hashlib.sha256((map_dir / "landmarks.npz").read_bytes()).digest())
     h.update(json.dumps(asdict(cfg) | {"workers": 0, "chunk": cfg.chunk}, sort_keys=True, default=str).encode())
@@ -185,6 +188,7 @@ def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: La
         log.warning("%s holds labels of other inputs; starting afresh", out)
         for d in (VIEWPOINTS_DIR, TIMING_DIR, MAPS_DIR):
             shutil.rmtree(out / d, ignore_errors=True)
+        (out / WAYPOINTS_FILE).unlink(missing_ok=True)
     stamp.write_text(key)
 
 
@@ -214,6 +218,27 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
                 sparsify.main(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
     return map_dirs
+
+
+def plan_paths(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, path_cfg) -> list[int]:
+    """Plan the scene's paths (pipeline.paths) into ``out`` and make their points the folder's waypoints, labelled
+    like any other (every cell, every level, the maps of the scene's label folder); returns its chunk ids."""
+    from . import paths
+
+    scene_path, out = Path(scene_path), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _reset_if_inputs_changed(out, scene_path, Path(map_dir), cfg, extra={"paths": asdict(path_cfg)})
+    (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
+    (out / TIMING_DIR).mkdir(exist_ok=True)
+    if not (out / WAYPOINTS_FILE).exists():
+        report = paths.main(scene_path, out, path_cfg, up=cfg.up, unit_scale=cfg.unit_scale)
+        t = pq.read_table(out / PATHS_FILE)
+        if t.num_rows == 0:
+            why = "; ".join(p.get("failed", "") for p in report["paths"])
+            raise InputError(scene_path, f"has no path through its free space ({why})", "Lower paths.clearance_m or paths.min_length_m, or set paths=0.")
+        wp = {"waypoint": np.arange(t.num_rows, dtype=np.int32), **{k: t.column(k).to_numpy() for k in ("x", "y", "z")}}
+        pq.write_table(pa.table(wp), out / WAYPOINTS_FILE)
+    return chunk_ids(out, cfg)
 
 
 def _waypoints(out: Path) -> np.ndarray:

@@ -101,5 +101,23 @@ class ShardArrays:
         k = self.level_index(level)
         return self.t_err[k, waypoints, self.roll0], self.r_err[k, waypoints, self.roll0]
 
+    @property
+    def has_paths(self) -> bool:
+        return "paths" in self._group
+
+    @cached_property
+    def paths(self) -> dict[str, np.ndarray]:
+        """The scene's planned paths: path id, step, xyz and unit tangent per path waypoint (empty without paths)."""
+        if not self.has_paths:
+            return {"path": np.zeros(0, np.int32), "step": np.zeros(0, np.int32), "xyz": np.zeros((0, 3), np.float32), "tangent": np.zeros((0, 3), np.float32)}
+        return {k: self._group[f"paths/{k}"][:] for k in ("path", "step", "xyz", "tangent")}
+
+    def path_errors(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Translation and rotation errors of every path waypoint's roll-0 LocMap, (path waypoint, row, col)."""
+        if not self.has_paths:
+            raise InputError(self.path, "has no paths", "Build the dataset with paths (actloc build --paths N).")
+        k = self.level_index(level)
+        return self._group["path_viewpoints/t_err_m"][k, :, self.roll0], self._group["path_viewpoints/r_err_deg"][k, :, self.roll0]
+
     def locmap_status(self, level: int, waypoint: int) -> np.ndarray:
         return self.status[self.level_index(level), waypoint, self.roll0]

@@ -7,8 +7,9 @@ folder without ``_SUCCESS.json`` does not exist for readers; ``gc`` removes left
     <root>/scenes/<scene_id>/<shard_id>/
         arrays.zarr/      landmarks/{xyz,rgb,error,track_len,point3D_id}, cameras/{qvec,tvec,center},
                           waypoints/xyz, viewpoints/{t_err_m,r_err_deg,n_inliers,status} shaped
-                          (level, waypoint, roll, row, col), sparsity/<level>/{landmark_index,camera_index}
-        scenes.parquet  map_images.parquet  waypoints.parquet  viewpoints.parquet
+                          (level, waypoint, roll, row, col), sparsity/<level>/{landmark_index,camera_index},
+                          with paths: paths/{path,step,xyz,tangent}, path_viewpoints/* (level, path waypoint, ...)
+        scenes.parquet  map_images.parquet  waypoints.parquet  viewpoints.parquet  (paths.parquet)
         colmap/           the SfM model (COLMAP binary)
         _SUCCESS.json
 """
@@ -28,7 +29,7 @@ import pyarrow.parquet as pq
 import zarr
 
 from pipeline.capture import load_capture
-from pipeline.contract import STATUSES, THRESHOLDS, WAYPOINTS_FILE, success, threshold_key, viewpoint_files
+from pipeline.contract import PATHS_DIR, PATHS_FILE, STATUSES, THRESHOLDS, WAYPOINTS_FILE, success, threshold_key, viewpoint_files
 from pipeline.errors import InputError
 from pipeline.sfm import load_cameras, load_landmarks
 from pipeline.sparsify import check_map
@@ -124,6 +125,22 @@ def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, c
     return final
 
 
+def _write_paths(g: zarr.Group, tmp: Path, scene_id: str, paths_dir: Path, levels: list[int], rolls: list[float], rows: int, cols: int) -> int:
+    """paths/{path,step,xyz,tangent} and path_viewpoints/* (level, path waypoint, roll, row, col); paths.parquet."""
+    t = pq.read_table(paths_dir / PATHS_FILE)
+    P = g.create_group("paths")
+    _array(P, "path", t.column("path").to_numpy().astype(np.int32))
+    _array(P, "step", t.column("step").to_numpy().astype(np.int32))
+    _array(P, "xyz", np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")]).astype(np.float32))
+    _array(P, "tangent", np.column_stack([t.column(c).to_numpy() for c in ("tx", "ty", "tz")]).astype(np.float32))
+    vp = pq.read_table(viewpoint_files(paths_dir))
+    V = g.create_group("path_viewpoints")
+    for k, a in _viewpoint_arrays(vp, t.num_rows, levels, rolls, rows, cols).items():
+        V.create_array(k, data=a, chunks=(1, min(max(t.num_rows, 1), 64), *a.shape[2:]))
+    pq.write_table(t.append_column("scene_id", pa.array([scene_id] * t.num_rows)), tmp / PATHS_FILE)
+    return t.num_rows
+
+
 def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict) -> None:
     label_summary = json.loads((labels_dir / "summary.json").read_text())
     label_cfg = json.loads((labels_dir / "config.json").read_text())
@@ -159,6 +176,9 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
         _array(G, "landmark_index", np.array([pid_index[int(p)] for p in load_landmarks(sub)["point3D_id"]], np.int64))
         _array(G, "camera_index", np.array([name_index[str(n)] for n in load_cameras(sub)["name"]], np.int64))
 
+    counts = {}
+    if (labels_dir / PATHS_DIR / "summary.json").exists():  # the scene's paths, every waypoint labelled like the waypoints
+        counts["path_waypoints"] = _write_paths(g, tmp, scene_id, labels_dir / PATHS_DIR, levels, rolls, rows, cols)
     pq.write_table(vp.append_column("scene_id", pa.array([scene_id] * vp.num_rows)), tmp / "viewpoints.parquet")
     pq.write_table(wp.append_column("scene_id", pa.array([scene_id] * wp.num_rows)), tmp / "waypoints.parquet")
     registered = set(cams["name"].tolist())
@@ -170,7 +190,8 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
         }),
         tmp / "map_images.parquet",
     )  # fmt: skip
-    counts = {"landmarks": len(lm["xyz"]), "cameras": len(cams["name"]), "map_images": len(views), "waypoints": len(xyz), "viewpoints_rows": vp.num_rows}
+    counts = {"landmarks": len(lm["xyz"]), "cameras": len(cams["name"]), "map_images": len(views), "waypoints": len(xyz), **counts}
+    counts["viewpoints_rows"] = vp.num_rows
     map_summary = json.loads((map_dir / "summary.json").read_text())
     mapper = {"mapper": map_summary.get("mapper", "incremental"), "mapper_reason": map_summary.get("mapper_reason", "")}  # older maps: incremental
     scene_row = {

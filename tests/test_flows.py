@@ -206,6 +206,29 @@ def test_failure_policy(tmp_path, harness):
         build_dataset(root=str(tmp_path / "r"), meshes=str(bad), fail_if="sometimes", **TINY)
 
 
+def test_a_build_with_paths_labels_every_path_waypoint(tmp_path, harness, mesh_dir, clean_build):
+    from flows.build import build_dataset
+    from storage.reader import ShardArrays
+
+    over = {"paths": {"spacing_m": 0.5, "min_length_m": 1.0}}  # one room: a short path, sparsely resampled
+    r = build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, paths=1, overrides=over, **TINY)
+    assert r["ok"] == 1, r["failed"]
+    shard = Path(r["per_scene"][0]["shard"])
+    a = ShardArrays(shard)
+    p = a.paths
+    assert a.has_paths and len(p["xyz"]) >= 3 and set(p["path"]) == {0} and list(p["step"]) == list(range(len(p["xyz"])))
+    step = np.linalg.norm(np.diff(p["xyz"], axis=0), axis=1)
+    assert np.all(step <= 0.5 + 1e-5) and np.allclose(step[:-1], 0.5, atol=0.05)
+    for level in (0, 50):
+        t, rot = a.path_errors(level)
+        assert t.shape == (len(p["xyz"]), 3, 6) and np.isfinite(t).any()  # every cell of every path waypoint labelled
+    status = open_arrays(shard)["path_viewpoints/status"][...]
+    assert (status >= 0).all()
+    no_paths = next(s for s in clean_build[1]["per_scene"] if s["scene"].endswith("room0"))
+    assert no_paths["scene_id"] == a.scene_id and Path(no_paths["shard"]).name != shard.name  # paths address another shard
+    assert not ShardArrays(Path(no_paths["shard"])).has_paths
+
+
 @pytest.mark.slow
 def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_dir, clean_build):
     _, env = server

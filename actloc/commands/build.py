@@ -39,7 +39,7 @@ def _local_prefect_env() -> None:
 
 
 PARAMS = ("preset", "root", "version", "scenes", "first_seed", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points", "sparsity", "grid")
-PARAMS += ("workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
+PARAMS += ("paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
 
 
 def run(args) -> int:
@@ -85,6 +85,7 @@ def register(sub) -> None:
     bd.add_argument("--mapping-points", type=int, help=f"mapping points per scene, 10 images each (default {d.mapping_points})")
     bd.add_argument("--sparsity", type=int_list, help=f"sparsity levels, e.g. 0,30,60 (default {','.join(map(str, d.sparsity))})")
     bd.add_argument("--grid", type=int, nargs=2, metavar=("ROWS", "COLS"), help=f"LocMap grid (default {d.grid[0]} {d.grid[1]})")
+    bd.add_argument("--paths", type=int, help=f"OMPL paths per scene, every waypoint labelled, for planning evaluation (default {d.paths})")
     bd.add_argument("--set", action="append", metavar="KEY=VALUE", help="pipeline override, e.g. map.sfm.max_features=2048 (repeatable)")
     bd.add_argument("--workers", type=int, help=f"local Dask workers, one core each (default {d.workers})")
     bd.add_argument("--scheduler", help="address of an existing Dask scheduler, e.g. tcp://10.0.0.5:8786")
