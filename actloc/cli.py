@@ -12,9 +12,9 @@ import json
 import logging
 import sys
 
-from actloc.commands import build, dataset, evaluate, label, maps, predict, render, scene, server, train
+from actloc.commands import build, dataset, evaluate, label, maps, plan, predict, render, scene, server, train
 
-COMMANDS = (scene, render, maps, label, build, server, train, predict, evaluate, dataset)
+COMMANDS = (scene, render, maps, label, build, server, train, predict, evaluate, plan, dataset)
 
 
 def build_parser() -> argparse.ArgumentParser:

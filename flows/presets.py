@@ -51,11 +51,11 @@ PRESETS: dict[str, Preset] = {
         "benchmark",
         root="data/benchmark",
         registry="models/benchmark",
-        scenes=18,
+        scenes=12,
         first_seed=1000,  # not the default's or the tests' scenes
         waypoints=42,
         sparsity=(0, 30, 60, 90),
-        split=(0.5, 0.15, 0.35),  # 9 / 3 / 6 scenes (17 scenes, if one fails its gate, still give 6 test scenes)
+        split=(0.4, 0.1, 0.5),  # 5 / 1 / 6 scenes (11 scenes, if one fails its gate, still give 6 test scenes)
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": True},
         eval_levels=(0, 30, 60, 90),
     ),

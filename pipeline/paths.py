@@ -71,10 +71,13 @@ class FreeGrid:
         return self.origin + np.stack([i, j], 1) * self.cell
 
 
-def free_grid(space: FreeSpace, cfg: PathConfig, seed: int = 0) -> FreeGrid:
-    """Clear cells (exact distance near the threshold) of the slice, kept only in the interior component."""
+def free_grid(space: FreeSpace, cfg: PathConfig, seed: int = 0, z: float | None = None) -> FreeGrid:
+    """Clear cells (exact distance near the threshold) of the slice at ``z`` (default: ``height_m`` above the
+    floor), kept only in the interior component."""
     lo, hi = space.mesh.bounds
-    z = space.floor_level() + cfg.height_m
+    floor = space.floor_level()
+    z = floor + cfg.height_m if z is None else float(z)
+    height = z - floor
     xs, ys = np.arange(lo[0], hi[0] + cfg.cell_m, cfg.cell_m), np.arange(lo[1], hi[1] + cfg.cell_m, cfg.cell_m)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     pts = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z)])
@@ -86,14 +89,14 @@ def free_grid(space: FreeSpace, cfg: PathConfig, seed: int = 0) -> FreeGrid:
         clear[near] = space.clearance(pts[near]) >= cfg.clearance_m
     mask = clear.reshape(X.shape)
     labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
-    anchors = space.sample(32, replace(WAYPOINTS, height=(cfg.height_m - 0.3, cfg.height_m + 0.3)), seed=seed)
+    anchors = space.sample(32, replace(WAYPOINTS, height=(max(height - 0.3, 0.05), height + 0.3)), seed=seed)
     grid = FreeGrid(np.array([xs[0], ys[0]]), cfg.cell_m, z, mask)
     ij = grid.index(anchors[:, :2])
     ok = np.all((ij >= 0) & (ij < mask.shape), axis=1)
     hit = labels[ij[ok, 0], ij[ok, 1]]
     hit = hit[hit > 0]
     if n == 0 or len(hit) == 0:
-        where = f"{cfg.clearance_m} m clear at {cfg.height_m} m above the floor"
+        where = f"{cfg.clearance_m} m clear at {height:.2f} m above the floor"
         raise InputError(space.scene.source or "scene", f"has no free space {where}", "Lower paths.clearance_m or paths.height_m.")
     grid.mask = labels == np.bincount(hit).argmax()  # the interior component holding most free-space samples
     return grid

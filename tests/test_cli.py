@@ -82,5 +82,5 @@ def test_the_benchmark_split_holds_six_test_scenes_even_if_one_scene_fails():
     b = presets.get("benchmark")
     ids = [f"s{i:02d}" for i in range(b.scenes)]
     got = {k: len(v) for k, v in _split(ids, b.split, b.split_seed).items()}
-    assert got["test"] >= 6 and got["val"] >= 2 and sum(got.values()) == b.scenes
+    assert got["test"] >= 6 and got["val"] >= 1 and got["train"] >= 5 and sum(got.values()) == b.scenes
     assert {k: len(v) for k, v in _split(ids[:-1], b.split, 0).items()}["test"] >= 6

@@ -20,7 +20,7 @@ import yaml
 from flows.config import apply_overrides, find_meshes, scene_configs, shard_config
 from pipeline.errors import InputError
 from pipeline.mapping import MapConfig
-from storage.reader import open_arrays
+from storage.reader import ShardArrays, open_arrays
 from storage.versions import load_version, show
 
 from .conftest import ACTLOC, ROOT
@@ -206,14 +206,26 @@ def test_failure_policy(tmp_path, harness):
         build_dataset(root=str(tmp_path / "r"), meshes=str(bad), fail_if="sometimes", **TINY)
 
 
-def test_a_build_with_paths_labels_every_path_waypoint(tmp_path, harness, mesh_dir, clean_build):
+@pytest.fixture(scope="module")
+def path_build(tmp_path_factory, harness, mesh_dir):
+    """Both good rooms built with one OMPL path each (sparsely resampled: a room is small), published with room1 to
+    train on and room0 held out."""
     from flows.build import build_dataset
-    from storage.reader import ShardArrays
+    from storage.versions import publish
 
-    over = {"paths": {"spacing_m": 0.5, "min_length_m": 1.0}}  # one room: a short path, sparsely resampled
-    r = build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, paths=1, overrides=over, **TINY)
-    assert r["ok"] == 1, r["failed"]
-    shard = Path(r["per_scene"][0]["shard"])
+    root = tmp_path_factory.mktemp("paths")
+    over = {"paths": {"spacing_m": 0.5, "min_length_m": 1.0}}
+    r = build_dataset(root=str(root), meshes=str(mesh_dir / "room*.glb"), workers=2, paths=1, overrides=over, **TINY)
+    shards = {s["scene"].split("-", 1)[1]: s for s in r["per_scene"]}
+    splits = {"train": [shards["room1"]["scene_id"]], "test": [shards["room0"]["scene_id"]]}
+    publish(root, "held-out", [Path(s["shard"]) for s in shards.values()], splits=splits)
+    return root, r, shards
+
+
+def test_a_build_with_paths_labels_every_path_waypoint(path_build, clean_build):
+    root, r, shards = path_build
+    assert r["ok"] == 2, r["failed"]
+    shard = Path(shards["room0"]["shard"])
     a = ShardArrays(shard)
     p = a.paths
     assert a.has_paths and len(p["xyz"]) >= 3 and set(p["path"]) == {0} and list(p["step"]) == list(range(len(p["xyz"])))
@@ -227,6 +239,29 @@ def test_a_build_with_paths_labels_every_path_waypoint(tmp_path, harness, mesh_d
     no_paths = next(s for s in clean_build[1]["per_scene"] if s["scene"].endswith("room0"))
     assert no_paths["scene_id"] == a.scene_id and Path(no_paths["shard"]).name != shard.name  # paths address another shard
     assert not ShardArrays(Path(no_paths["shard"])).has_paths
+
+
+def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
+    from model import train
+
+    from .conftest import actloc
+
+    root, _, shards = path_build
+    cfg = train.TrainConfig(root=str(root), version="held-out", size="tiny", epochs=1, levels=(0,), registry=str(tmp_path / "models"), val_split="train")
+    ckpt = train.main(cfg)["checkpoint"]
+    p = actloc("plan", "evaluate", "--root", str(root), "--version", "held-out", "--model", ckpt, "--levels", "0,50", "--out", str(tmp_path / "rep"), "--json")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    n = len(ShardArrays(Path(shards["room0"]["shard"])).paths["xyz"])
+    assert res["paths"] == 1 and res["frames"] == 2 * n  # room0's path at two sparsity levels
+    m = res["methods"]
+    assert set(m) == {"actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "lwl_local", "oracle"}
+    for name, v in m.items():
+        assert v["success"]["0.25m/2deg/30deg"] <= m["oracle"]["success"]["0.25m/2deg/30deg"] + 1e-9, name
+        assert v["success"]["0.25m/2deg/30deg"] <= v["success"]["5m/10deg"] + 1e-9, name
+    assert m["actloc_dp"]["violations_30deg"] == 0 and m["oracle"]["violations_30deg"] == 0
+    assert set(res["paired"]) == set(m) - {"actloc_dp"}
+    assert (tmp_path / "rep" / "plan_report.md").exists() and list((tmp_path / "rep").glob("topdown_*.png"))
 
 
 @pytest.mark.slow

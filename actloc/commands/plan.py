@@ -1,0 +1,75 @@
+"""`actloc plan`: plan the view directions along one path for a user; `actloc plan evaluate`: every planner on a
+version's test paths (success at 5 m/10 deg and the released 0.25 m/2 deg/30 deg rule, with intervals)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from actloc.common import add_common, bar, emit, int_list
+from flows.presets import DEFAULT, PRESETS, get
+
+
+def run(args) -> int:
+    if args.plan_command == "evaluate":
+        return run_evaluate(args)
+    missing = [f"--{k.replace('_', '-')}" for k in ("scene", "map", "model", "start", "goal", "out") if getattr(args, k) is None]
+    if missing:
+        print(f"error: actloc plan needs {', '.join(missing)} (or: actloc plan evaluate ...)", file=sys.stderr)
+        return 2
+    from model import plan_one
+
+    s = plan_one.main(args.scene, args.map, args.model, tuple(args.start), tuple(args.goal), args.out, up=args.up, unit_scale=args.unit_scale)
+    emit(args, s, f"{s['waypoints']} viewpoints over {s['length_m']} m in {s['out']}/viewpoints.parquet (picture path.png), mean P {s['mean_p_success']:.2f}")
+    return 0
+
+
+def run_evaluate(args) -> int:
+    from model import plan_evaluate, plan_report
+    from storage import versions
+
+    p = get(args.preset)
+    root = Path(args.root or p.root)
+    version = versions.resolve(root, args.version)
+    model = None if args.model in (None, "none") else Path(args.model)
+    if model is not None and args.model == "latest":
+        from model import registry
+
+        model = registry.latest(Path(args.registry or p.registry))
+    cfg = plan_evaluate.config(split=args.split, levels=args.levels or (0,), lwl_epochs=args.lwl_epochs or p.lwl_epochs)
+    res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
+    out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
+    keys = ("methods", "paths", "frames", "ci", "paired", "levels", "version")
+    human = [f"planning report {out / 'plan_report.md'} ({res['paths']} paths, {res['frames']} frames)"]
+    for m, v in res["methods"].items():
+        s = v["success"]
+        human.append(f"  {m:<20} {100 * s['5m/10deg']:5.1f} % at 5m/10deg, {100 * s['0.25m/2deg/30deg']:5.1f} % at 0.25m/2deg/30deg, "
+                     f"{v['violations_30deg']} frames > 30 deg, {v['ms_per_waypoint']:.1f} ms/waypoint")  # fmt: skip
+    emit(args, {k: res[k] for k in keys} | {"report": str(out)}, "\n".join(human))
+    return 0
+
+
+def register(sub) -> None:
+    d = DEFAULT
+    pl = sub.add_parser("plan", help="plan view directions along a path (or: plan evaluate, every planner on a version's test paths)")
+    pl.add_argument("--scene", type=Path, help="the scene mesh (glb/gltf/obj/ply)")
+    pl.add_argument("--map", type=Path, help="its map folder (actloc map build)")
+    pl.add_argument("--model", type=Path, help="checkpoint (best.pt)")
+    pl.add_argument("--from", dest="start", type=float, nargs=3, metavar=("X", "Y", "Z"), help="start point (its z is the flying height)")
+    pl.add_argument("--to", dest="goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal point")
+    pl.add_argument("--out", type=Path, help="output folder: viewpoints.parquet, path.png, summary.json")
+    add_common(pl)
+    pl.set_defaults(fn=run, plan_command=None)
+    ps = pl.add_subparsers(dest="plan_command")
+    ev = ps.add_parser("evaluate", help="every planner on a version's test paths, scored from the stored path labels")
+    ev.add_argument("--preset", default=d.name, help=f"named defaults: {', '.join(PRESETS)} (default {d.name})")
+    ev.add_argument("--root", help=f"dataset root (default {d.root})")
+    ev.add_argument("--version", default="latest")
+    ev.add_argument("--model", default="latest", help="checkpoint, latest (newest in the registry) or none (baselines only)")
+    ev.add_argument("--registry", help=f"model registry (default {d.registry})")
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--levels", type=int_list, help="sparsity levels (default 0)")
+    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
+    ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
+    add_common(ev, scene=False)
+    ev.set_defaults(fn=run_evaluate)

@@ -1,0 +1,256 @@
+"""Stage: planning evaluation (paper §4, "Path Planning Evaluation"), scored by lookup in the stored path labels.
+
+Every planner picks one LocMap cell per path waypoint from the same map (the landmark filter every method shares);
+the stored errors of that cell decide success. Two rules: the paper's 5 m / 10°, and the released benchmark's
+(≤ 0.25 m, ≤ 2° and ≤ 30° of rotation from the previous frame). Planners:
+
+- ``actloc_dp``: the model's P(success) with the exact Viterbi planner under the 30° limit (this project's planner);
+- ``actloc_greedy``: the released planner (argmax P - 0.02·d, cell steps d);
+- ``actloc_mahalanobis``: the paper's M = C + λ·D, D Mahalanobis (σ_pitch, σ_yaw of PlanConfig), λ tuned on val;
+- ``forward_facing``: the yaw nearest the path tangent, pitch 0°;
+- ``lwl_local``: LWL scoring only the cells within 30° of the previous viewpoint (the paper restricts its sampling to
+  a neighbourhood of the previous view), capped at as many views as fit in ActLoc's time per waypoint;
+- ``oracle``: the best sequence under the 30° limit from the stored errors (success at the released rule).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.contract import success
+from storage.reader import ShardArrays
+from storage.versions import load_version, shard_dirs
+
+from . import baselines as B
+from . import planning as P
+from .evaluate import ActLocScorer, EvalConfig, _Level, train_lwl_on
+from .metrics import interval, paired_difference, scene_bootstrap
+
+COARSE = (5.0, 10.0)
+RULE = (0.25, 2.0)
+COARSE_KEY, RULE_KEY = "5m/10deg", "0.25m/2deg/30deg"
+PLANNERS = ("actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "lwl_local", "oracle")
+REFERENCE = "actloc_dp"
+
+
+@dataclass(frozen=True)
+class PlanEvalConfig:
+    split: str = "test"
+    val_split: str = "val"  # λ of the Mahalanobis planner is tuned here
+    levels: tuple[int, ...] = (0,)
+    plan: P.PlanConfig = field(default_factory=P.PlanConfig)
+    lambdas: tuple[float, ...] = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+    lwl_epochs: int = 300
+    max_reproj_error_px: float = EvalConfig.max_reproj_error_px
+    bootstrap_reps: int = 2000
+    seed: int = 0
+
+
+@dataclass
+class _Path:
+    level: _Level  # the map at one sparsity level, ``waypoints`` = this path's points, t_err/r_err their LocMap errors
+    path: int
+    tangents: np.ndarray
+
+
+def split_paths(root: Path, manifest: dict, split: str, cfg: PlanEvalConfig):
+    """Every path of every shard of a split at each evaluated level (shards without paths are skipped)."""
+    for shard in shard_dirs(root, manifest, split):
+        a = ShardArrays(shard)
+        if not a.has_paths:
+            continue
+        p = a.paths
+        for lvl in cfg.levels:
+            if lvl not in a.levels:
+                continue
+            li, ci = a.subsets(lvl)
+            li = li[a.err[li] < cfg.max_reproj_error_px]
+            t, r = a.path_errors(lvl)
+            for pid in np.unique(p["path"]):
+                m = np.flatnonzero(p["path"] == pid)
+                m = m[np.argsort(p["step"][m])]
+                L = _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], p["xyz"][m], t[m], r[m], a.grid, a.intrinsics)
+                yield _Path(L, int(pid), p["tangent"][m])
+
+
+def lwl_local(model: B.LWL, L: _Level, turn: np.ndarray, max_turn_deg: float, budget_views: int | None) -> np.ndarray:
+    """LWL along a path: at each waypoint only the views within ``max_turn_deg`` of the previous choice (all at the
+    first), the nearest ``budget_views`` of them when a time budget applies; the best-scoring one is taken."""
+    cells = L.grid.cells()
+    out = np.empty(len(L.waypoints), np.int64)
+    prev = None
+    with torch.inference_mode():
+        for w, x in enumerate(L.waypoints):
+            cand = np.arange(len(cells)) if prev is None else np.flatnonzero(turn[prev] <= max_turn_deg + 1e-9)
+            if budget_views and prev is not None and len(cand) > budget_views:
+                cand = cand[np.argsort(turn[prev, cand], kind="stable")[:budget_views]]
+            feats = np.stack([B.lwl_features(B.project(L.xyz, x, cells[c][2], cells[c][3], L.K), L.K) for c in cand])
+            prev = int(cand[int(np.argmax(model(torch.from_numpy(feats)).numpy()))])
+            out[w] = prev
+    return out
+
+
+def frame_outcomes(cells: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, turn: np.ndarray, max_turn_deg: float) -> dict[str, np.ndarray]:
+    """Per frame of one path: errors of the chosen cell, success at both rules, and whether it broke the turn limit."""
+    n = len(cells)
+    t = t_err.reshape(n, -1)[np.arange(n), cells]
+    r = r_err.reshape(n, -1)[np.arange(n), cells]
+    turns = np.concatenate([[0.0], P.turns_along(cells, turn)])
+    broke = turns > max_turn_deg + 1e-6
+    return {"t": t, "r": r, "coarse": success(t, r, *COARSE), "rule": success(t, r, *RULE) & ~broke, "broke": broke}
+
+
+def plan_path(pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: PlanEvalConfig, tables: dict, lam: float) -> tuple[dict, dict]:
+    """Every planner's cells for one path and its planning seconds per waypoint."""
+    L, pc = pth.level, cfg.plan
+    n = len(L.waypoints)
+    cells, secs = {}, {}
+    if actloc is not None:
+        t0 = time.perf_counter()
+        prob = np.stack([actloc(L, w) for w in range(n)])
+        infer = (time.perf_counter() - t0) / n
+        for name, fn in (
+            ("actloc_dp", lambda: P.viterbi(prob, tables["turn"], pc.max_turn_deg, tables["steps"], pc.viterbi_lam)),
+            ("actloc_greedy", lambda: P.greedy(prob, tables["steps"], pc.lam)),
+            ("actloc_mahalanobis", lambda: P.greedy(prob, tables["maha"], lam)),
+        ):
+            t0 = time.perf_counter()
+            cells[name] = fn()
+            secs[name] = infer + (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    cells["forward_facing"] = P.forward_facing(pth.tangents, L.grid)
+    secs["forward_facing"] = (time.perf_counter() - t0) / n
+    if lwl is not None:
+        budget = None
+        if "actloc_dp" in secs:  # as many views as LWL can score in ActLoc's time per waypoint (at least one)
+            t0 = time.perf_counter()
+            feats = B.lwl_features(B.project(L.xyz, L.waypoints[0], 0.0, 0.0, L.K), L.K)
+            with torch.inference_mode():
+                lwl(torch.from_numpy(feats)[None])
+            budget = max(1, int(secs["actloc_dp"] / max(time.perf_counter() - t0, 1e-6)))
+        t0 = time.perf_counter()
+        cells["lwl_local"] = lwl_local(lwl, L, tables["turn"], pc.max_turn_deg, budget)
+        secs["lwl_local"] = (time.perf_counter() - t0) / n
+    hits = success(L.t_err, L.r_err, *RULE).astype(np.float64)
+    cells["oracle"] = P.viterbi(hits, tables["turn"], pc.max_turn_deg)
+    secs["oracle"] = 0.0
+    return cells, secs
+
+
+def _tables(grid) -> dict:
+    return {"turn": P.turn_angles(grid), "steps": P.cell_steps(grid)}
+
+
+def tune_lambda(paths: list[_Path], actloc: ActLocScorer, cfg: PlanEvalConfig) -> dict:
+    """λ of the Mahalanobis planner by success at the released rule on the val split's paths."""
+    if not paths:
+        return {"lambda": cfg.plan.mahalanobis_lam, "tuned_on": None, "success": {}}
+    cache = {}
+    got: dict[float, list] = {lam: [] for lam in cfg.lambdas}
+    for pth in paths:
+        L = pth.level
+        key = (L.grid.rows, L.grid.cols)
+        if key not in cache:
+            cache[key] = _tables(L.grid) | {"maha": P.mahalanobis(L.grid, cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg)}
+        tb = cache[key]
+        prob = np.stack([actloc(L, w) for w in range(len(L.waypoints))])
+        for lam in cfg.lambdas:
+            c = P.greedy(prob, tb["maha"], lam)
+            got[lam].append(frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)["rule"])
+    rate = {lam: float(np.concatenate(v).mean()) for lam, v in got.items()}
+    return {"lambda": max(rate, key=lambda k: (rate[k], -k)), "tuned_on": cfg.val_split, "success": {str(k): v for k, v in rate.items()}}
+
+
+def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalConfig = PlanEvalConfig(), progress=None) -> dict:
+    """Plan every test path with every planner; success, errors, violations and ms per waypoint, with intervals."""
+    root = Path(root)
+    manifest = load_version(root, version)
+    test = list(split_paths(root, manifest, cfg.split, cfg))
+    if not test:
+        raise ValueError(f"version {version!r} has no paths in split {cfg.split!r}: build it with paths (actloc build --paths N)")
+    actloc = ActLocScorer.load(checkpoint) if checkpoint else None
+    if actloc is not None:
+        leaked = sorted(set(manifest["splits"][cfg.split]) & actloc.seen_scenes)
+        if leaked:
+            from pipeline.errors import InputError
+
+            raise InputError(checkpoint, f"was trained or validated on {len(leaked)} {cfg.split} scenes of {version!r}", "Use the version it was trained on.")
+    ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
+    lwl, lwl_info = train_lwl_on(root, manifest, ev) if manifest["splits"].get(ev.train_split) else (None, {})
+    tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
+    lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam
+    frames: dict[str, dict[str, list]] = {}
+    secs: dict[str, list] = {}
+    scene_of: list[str] = []
+    per_path = []
+    cache: dict = {}
+    for pth in progress(test) if progress else test:
+        L = pth.level
+        key = (L.grid.rows, L.grid.cols)
+        if key not in cache:
+            cache[key] = _tables(L.grid) | {"maha": P.mahalanobis(L.grid, cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg)}
+        cells, s = plan_path(pth, actloc, lwl, cfg, cache[key], lam)
+        scene_of += [L.scene_id] * len(L.waypoints)
+        row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
+        for name, c in cells.items():
+            o = frame_outcomes(c, L.t_err, L.r_err, cache[key]["turn"], cfg.plan.max_turn_deg)
+            for k, v in o.items():
+                frames.setdefault(name, {}).setdefault(k, []).append(v)
+            secs.setdefault(name, []).append(s[name])
+            row["methods"][name] = {COARSE_KEY: float(o["coarse"].mean()), RULE_KEY: float(o["rule"].mean()), "cells": c.tolist()}
+        per_path.append(row)
+    scenes = np.array(scene_of)
+    draws = scene_bootstrap(scenes, cfg.bootstrap_reps, cfg.seed)
+    methods, ci, paired, per_scene = {}, {}, {}, {}
+    cat = {m: {k: np.concatenate(v) for k, v in f.items()} for m, f in frames.items()}
+    for m, f in cat.items():
+        ok = f["coarse"]
+        methods[m] = {
+            "success": {COARSE_KEY: float(ok.mean()), RULE_KEY: float(f["rule"].mean())},
+            "t_err_m": float(np.nanmean(f["t"][ok])) if ok.any() else float("nan"),
+            "r_err_deg": float(np.nanmean(f["r"][ok])) if ok.any() else float("nan"),
+            "violations_30deg": int(f["broke"].sum()),
+            "ms_per_waypoint": round(1000 * float(np.mean(secs[m])), 3),
+        }
+        ci[m] = {k: list(interval(f[src].astype(np.float64), draws)) for k, src in ((COARSE_KEY, "coarse"), (RULE_KEY, "rule"))}
+        for sc in np.unique(scenes):
+            sel = scenes == sc
+            per_scene.setdefault(str(sc), {})[m] = {COARSE_KEY: float(f["coarse"][sel].mean()), RULE_KEY: float(f["rule"][sel].mean())}
+    ref = REFERENCE if REFERENCE in cat else None
+    if ref:
+        for m, f in cat.items():
+            if m != ref:
+                paired[m] = {
+                    k: paired_difference(cat[ref][src].astype(np.float64), f[src].astype(np.float64), draws)
+                    for k, src in ((COARSE_KEY, "coarse"), (RULE_KEY, "rule"))
+                }  # ActLoc's planner minus the method
+    return {
+        "version": version,
+        "split": cfg.split,
+        "checkpoint": str(checkpoint) if checkpoint else None,
+        "levels": list(cfg.levels),
+        "paths": len({(p["scene"], p["path"]) for p in per_path}),
+        "frames": int(len(scenes)),  # path waypoints x evaluated levels
+        "methods": methods,
+        "ci": ci,
+        "paired": paired,
+        "reference": ref,
+        "per_scene": per_scene,
+        "per_path": per_path,
+        "mahalanobis": tuned | {"covariance_deg": [cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg]},
+        "lwl": lwl_info,
+        "config": {"max_turn_deg": cfg.plan.max_turn_deg, "greedy_lambda": cfg.plan.lam, "viterbi_lambda": cfg.plan.viterbi_lam},
+    }
+
+
+def config(**kw) -> PlanEvalConfig:
+    """PlanEvalConfig from flat settings (CLI / flow): PlanConfig fields go into ``plan``."""
+    plan_names = set(P.PlanConfig.__dataclass_fields__)
+    plan = replace(P.PlanConfig(), **{k: v for k, v in kw.items() if k in plan_names and v is not None})
+    rest = {k: (tuple(v) if isinstance(v, list) else v) for k, v in kw.items() if k not in plan_names and v is not None}
+    return PlanEvalConfig(plan=plan, **rest)

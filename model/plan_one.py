@@ -1,0 +1,87 @@
+"""Plan one path for a user: an OMPL path between two points of a scene's free space, the model's LocMap at every
+20 cm step and the Viterbi planner under the 30 degree limit; writes viewpoints.parquet and a top-down picture."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline import paths
+from pipeline.errors import InputError
+from pipeline.freespace import FreeSpace
+from pipeline.meshes import load_scene
+
+from . import planning as P
+from .predict import Predictor
+
+
+def main(
+    scene_path: Path,
+    map_dir: Path,
+    checkpoint: Path,
+    start: tuple[float, float, float],
+    goal: tuple[float, float, float],
+    out: Path,
+    cfg: paths.PathConfig = paths.PathConfig(),
+    plan: P.PlanConfig = P.PlanConfig(),
+    up: str = "auto",
+    unit_scale: float = 1.0,
+) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = load_scene(Path(scene_path), up=up, unit_scale=unit_scale)
+    grid = paths.free_grid(FreeSpace(scene), cfg, cfg.seed, z=start[2])
+    for name, p in (("--from", start), ("--to", goal)):
+        if not grid.valid(np.asarray(p[:2]))[0]:
+            why = f"{cfg.clearance_m} m from every surface, inside the building"
+            raise InputError(name, f"{tuple(p)} is not in the free space ({why})", "Pick a point in the open.")
+    line = paths.plan_lines(grid, [(np.asarray(start[:2], float), np.asarray(goal[:2], float))], cfg)[0]
+    if line is None:
+        raise InputError("--to", f"{tuple(goal)} cannot be reached from {tuple(start)} in {cfg.time_s} s ({cfg.planner})", "Check that a door connects them.")
+    pts2, tan2 = paths.resample(line, cfg.spacing_m)
+    xyz = np.column_stack([pts2, np.full(len(pts2), grid.z)])
+    predictor = Predictor(Path(checkpoint), Path(map_dir))
+    t0 = time.perf_counter()
+    prob = predictor(xyz)
+    g = predictor.grid
+    cells = P.viterbi(prob, P.turn_angles(g), plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam)
+    ms = 1000 * (time.perf_counter() - t0) / len(xyz)
+    r, c = np.divmod(cells, g.cols)
+    table = pa.table({
+        "step": np.arange(len(xyz), dtype=np.int32), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "tx": tan2[:, 0], "ty": tan2[:, 1],
+        "yaw_deg": g.yaws()[c].astype(np.float32), "pitch_deg": g.pitches()[r].astype(np.float32),
+        "p_success": prob.reshape(len(xyz), -1)[np.arange(len(xyz)), cells].astype(np.float32),
+    })  # fmt: skip
+    pq.write_table(table, out / "viewpoints.parquet")
+    _picture(predictor.xyz, xyz, g.yaws()[c], table.column("p_success").to_numpy(), out / "path.png")
+    turns = P.turns_along(cells, P.turn_angles(g))
+    summary = {
+        "waypoints": len(xyz), "length_m": round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3),
+        "mean_p_success": float(table.column("p_success").to_numpy().mean()), "max_turn_deg": float(turns.max()) if len(turns) else 0.0,
+        "ms_per_waypoint": round(ms, 2), "out": str(out),
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _picture(landmarks: np.ndarray, xyz: np.ndarray, yaw_deg: np.ndarray, p: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 6))
+    near = landmarks[np.abs(landmarks[:, 2] - xyz[0, 2]) < 1.0]
+    ax.scatter(near[:, 0], near[:, 1], s=0.2, c="0.7", rasterized=True)
+    ax.plot(xyz[:, 0], xyz[:, 1], "-", c="0.3", lw=0.8)
+    q = ax.quiver(xyz[:, 0], xyz[:, 1], np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg)), p, cmap="viridis", clim=(0, 1), scale=25, width=0.004)
+    fig.colorbar(q, ax=ax, label="predicted P(localizes well) of the chosen view")
+    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title="planned view directions (top-down, every 20 cm)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
