@@ -27,6 +27,18 @@ def report_task(results: dict, reports: str, tolerance: float) -> str:
     return str(write(results, Path(reports), tolerance))
 
 
+@task(name="evaluate-planning")
+def planning_task(root: str, version: str, checkpoint: str, levels: tuple[int, ...], lwl_epochs: int, out: str) -> dict | None:
+    """The planning table, when the version's test scenes have paths (built with `paths`); None otherwise."""
+    from model import plan_evaluate, plan_report
+
+    if not plan_evaluate.has_paths(Path(root), version):
+        return None
+    res = plan_evaluate.evaluate(Path(root), version, Path(checkpoint), plan_evaluate.config(levels=tuple(levels), lwl_epochs=lwl_epochs))
+    plan_report.write(res, Path(root), Path(out))
+    return res
+
+
 @flow(name="evaluate", log_prints=True)
 def evaluate_model(
     preset: str = "default",
@@ -63,6 +75,12 @@ def evaluate_model(
         [{"method": m, **{k: round(100 * v, 2) for k, v in s.items()}, "ms_per_waypoint": res["ms_per_waypoint"].get(m)} for m, s in res["methods"].items()],
         key="evaluation-success",
     )
+    plan = planning_task(root, name, str(ckpts[0]), tuple(levels), lwl_epochs, out)
+    if plan is not None:
+        from model.plan_report import markdown as plan_markdown
+
+        create_markdown_artifact(plan_markdown(plan), key="planning-report", description=f"planning evaluation of {name}")
+        res["planning"] = {k: plan[k] for k in ("methods", "ci", "paired", "paths", "frames")}
     for r in res["regressions"]:
         log.warning("regression: %s", r)
     log.info("report in %s", out)

@@ -248,6 +248,10 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     }
 
 
+def has_paths(root: Path, version: str, split: str = "test") -> bool:
+    return any(ShardArrays(d).has_paths for d in shard_dirs(Path(root), load_version(Path(root), version), split))
+
+
 def config(**kw) -> PlanEvalConfig:
     """PlanEvalConfig from flat settings (CLI / flow): PlanConfig fields go into ``plan``."""
     plan_names = set(P.PlanConfig.__dataclass_fields__)

@@ -27,8 +27,22 @@ def run(args) -> int:
         human.append(f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] at {HEADLINE}{vs}, "
                      f"{res['ms_per_waypoint'].get(m, 0):.1f} ms/waypoint")  # fmt: skip
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
+    from model import plan_evaluate, plan_report
+
+    if plan_evaluate.has_paths(root, version, args.split):  # the planning table beside the selection report
+        pcfg = plan_evaluate.config(split=args.split, levels=cfg.levels, lwl_epochs=cfg.lwl_epochs)
+        plan = plan_evaluate.evaluate(root, version, ckpts[0], pcfg, progress=lambda it: bar("plan", "path")(it))
+        plan_report.write(plan, root, out)
+        res["planning"] = {k: plan[k] for k in ("methods", "ci", "paired", "paths", "frames")}
+        human.append(f"  planning: {out / 'plan_report.md'} ({plan['paths']} paths)")
     keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired")
-    emit(args, {k: res[k] for k in keys} | {"by_sparsity": {lv: v["methods"] for lv, v in res["levels"].items()}}, "\n".join(human))
+    emit(
+        args,
+        {k: res[k] for k in keys}
+        | ({"planning": res["planning"]} if "planning" in res else {})
+        | {"by_sparsity": {lv: v["methods"] for lv, v in res["levels"].items()}},
+        "\n".join(human),
+    )
     return 0
 
 
