@@ -1,7 +1,7 @@
 """ActLoc inference and training speed on this machine, side by side in one run (paper: 108 ms per waypoint on
 an RTX 4090, preprocessing included).
 
-    .venv/bin/python -m benchmarks.model [--cap 1024] [--size full] [--model CKPT --root ROOT --version NAME]
+    .venv/bin/python -m benchmarks.model [--cap 1024] [--max-cameras 64] [--size full] [--model CKPT --root ROOT --version NAME]
 
 Synthetic scenes (landmarks uniform in a 30 x 30 x 3 m floor, 300 map cameras) stand in for scene size; with
 --model/--root/--version the landmark cap's effect on validation selection success is measured on real data.
@@ -35,10 +35,10 @@ def _time(fn, repeat: int) -> float:
     return (time.perf_counter() - t0) / repeat
 
 
-def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int = 10) -> float:
-    """Seconds for preprocessing + forward of `batch` waypoints."""
+def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int = 10, cameras: int | None = None) -> float:
+    """Seconds for preprocessing + forward of `batch` waypoints (``cameras``: the camera cap)."""
     xyz, rgb, err, c, q = scene
-    cfg = SampleConfig(max_landmarks=cap)
+    cfg = SampleConfig(max_landmarks=cap, max_cameras=cameras)
     xs = np.random.default_rng(1).uniform([8, 8, 0.5], [22, 22, 2.0], (batch, 3))
 
     def run():
@@ -69,6 +69,24 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
     return batch / _time(step, steps)
 
 
+def camera_cap_effect(ckpt: str, root: str, version: str, caps: list[int | None]) -> list[tuple[str, float, str]]:
+    """Selection success on the held-out scenes (val and test) with the map's cameras capped at inference."""
+    from model import registry
+    from model.train import sample_config, train_config, validate
+    from storage.dataset import VersionDataset
+
+    model, ck = registry.load(ckpt)
+    tc = train_config(**ck["train_config"])
+    rows = []
+    for cap in caps:
+        sc = sample_config(tc, max_cameras=cap)
+        ds = torch.utils.data.ConcatDataset([VersionDataset(root, version, split, sc) for split in ("val", "test")])
+        r = validate(model, torch.utils.data.DataLoader(ds, batch_size=8, collate_fn=collate), tc, torch.ones(tc.classes), torch.device("cpu"))
+        label = f"camera cap {cap}" if cap else "all cameras"
+        rows.append((f"held-out selection success, {label}", 100 * r["selection_success"], f"% ({len(ds)} samples; trained with {tc.max_cameras or 'all'})"))
+    return rows
+
+
 def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
     from model import registry
     from model.train import sample_config, train_config, validate
@@ -91,6 +109,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cap", type=int, default=128, help="landmark cap per waypoint (0: none); the training default")
     ap.add_argument("--cameras", type=int, default=80, help="map cameras (80: a default one-room scene)")
+    ap.add_argument("--max-cameras", type=int, default=64, help="camera cap for the 300-camera rows (0: none)")
     ap.add_argument("--size", default="full", choices=sorted(PRESETS))
     ap.add_argument("--model")
     ap.add_argument("--root")
@@ -110,6 +129,11 @@ def main() -> None:
     for c in (256, 512):
         rows.append((f"1 waypoint, 6x18, 50k landmarks, cap {c}", 1000 * latency(m, base, c), "ms"))
     rows.append(("1 waypoint, 6x18, 50k landmarks, 300 cameras", 1000 * latency(m, _scene(50_000, 300), cap), "ms (the camera stream grows with the map)"))
+    big, cc = _scene(150_000, 300), args.max_cameras or None
+    for grid in ((6, 18), (12, 36), (24, 72)):
+        g = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[args.size])).eval()
+        for cams, note in ((None, "all 300 cameras"), (cc, f"camera cap {cc}")):
+            rows.append((f"1 waypoint, {grid[0]}x{grid[1]}, 150k landmarks, 300 cameras", 1000 * latency(g, big, cap, cameras=cams), f"ms ({note})"))
     rows.append(("1 waypoint, 6x18, 50k landmarks, no cap", 1000 * latency(m, base, None, repeat=3), "ms (for the cap's cost)"))
     for b in (8, 32):
         rows.append((f"batched {b}, 6x18, 50k landmarks", b / latency(m, base, cap, batch=b, repeat=3), "waypoints/s"))
@@ -118,6 +142,7 @@ def main() -> None:
     if args.model and args.root and args.version:
         caps = [(64, "voxel"), (128, "voxel"), (128, "random"), (256, "voxel"), (512, "voxel"), (None, "voxel")]
         rows += cap_effect(args.model, args.root, args.version, caps)
+        rows += camera_cap_effect(args.model, args.root, args.version, [None, 128, 64, 32])
     print_table(rows, "ActLoc on this CPU (2 threads)", digits=1)
 
 

@@ -56,6 +56,9 @@ PRESETS: dict[str, Preset] = {
         waypoints=42,
         sparsity=(0, 30, 60, 90),
         split=(0.4, 0.1, 0.5),  # 5 / 1 / 6 scenes (11 scenes, if one fails its gate, still give 6 test scenes)
+        # The seed puts the scenes the build finishes first (seeds 1000-1003, 1005 and 1007) in train/val, so training can
+        # start while the test scenes still label; it was chosen from the build order alone, before any test label existed.
+        split_seed=918,
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": True},
         eval_levels=(0, 30, 60, 90),
     ),

@@ -31,6 +31,7 @@ from .actloc import ActLoc, ActLocConfig, parameter_count
 PRESETS = {  # model sizes; "full" is the released architecture
     "tiny": dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0),
     "small": dict(dim=64, heads=4, ffn=128, self_layers=2, cross_layers=2, head_hidden=128),
+    "medium": dict(dim=128, heads=4, ffn=256, self_layers=3, cross_layers=2, head_hidden=256),
     "full": {},
 }
 LEVEL_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0))  # 4-class labels: within the first, second, third, none
@@ -177,7 +178,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     out = run_dir(cfg)
     sample = sample_config(cfg)
     train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
-    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, levels=(0,), rotate=False))
+    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, rotate=False))  # every trained level: the test's mix
     if not len(train_ds) or not len(val_ds):
         raise ValueError(f"version {cfg.version!r}: split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}; both must be non-empty")
     rows, cols = train_ds[0]["label"].shape

@@ -61,7 +61,7 @@ def register(sub) -> None:
     tr.add_argument("--val-split")
     tr.add_argument("--threshold", type=float, nargs=2, metavar=("M", "DEG"), help="label threshold (default 0.25 2)")
     tr.add_argument("--levels", type=int_list, help="sparsity levels to sample from, e.g. 0,50")
-    tr.add_argument("--size", choices=["tiny", "small", "full"], help="model size (full = the released architecture)")
+    tr.add_argument("--size", choices=["tiny", "small", "medium", "full"], help="model size (full = the released architecture)")
     tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
     tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
     tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
