@@ -109,3 +109,36 @@ def test_train_config_keeps_an_explicit_no_cap():
     assert train_config(levels=[0, 30]).levels == (0, 30) and train_config().max_landmarks == TrainConfig().max_landmarks
     with pytest.raises(TypeError, match="unknown training settings"):
         train_config(epoch=3)
+
+
+def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_path):
+    import pyarrow.parquet as pq
+
+    from model import planning
+    from pipeline import paths
+    from pipeline.freespace import FreeSpace
+    from pipeline.geometry import Grid
+    from pipeline.meshes import load_scene
+
+    ckpt = main(_cfg(small_version, tmp_path, epochs=1))["checkpoint"]
+    scene = small_map[0].parent / "scene.glb"
+    grid = paths.free_grid(FreeSpace(load_scene(scene)), paths.PathConfig())
+    a, b = paths.key_locations(grid, 2, seed=0)  # the two rooms' far ends
+    ends = [*map(str, a), str(grid.z), *map(str, b), str(grid.z)]
+    out = actloc("plan", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--from", *ends[:3], "--to", *ends[3:], "--out", tmp_path / "p", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    t = pq.read_table(tmp_path / "p" / "viewpoints.parquet")
+    xyz = np.column_stack([t.column(c).to_numpy() for c in "xyz"])
+    assert np.allclose(np.linalg.norm(np.diff(xyz, axis=0), axis=1)[:-1], 0.2, atol=0.02) and np.allclose(xyz[-1, :2], b, atol=1e-4)
+    model, _ = registry.load(ckpt)
+    g = Grid(model.cfg.rows, model.cfg.cols)
+    cells = [int(np.flatnonzero(np.isclose(g.pitches(), p))[0]) * g.cols + int(np.flatnonzero(np.isclose(g.yaws(), y))[0])
+             for y, p in zip(t.column("yaw_deg").to_numpy(), t.column("pitch_deg").to_numpy(), strict=True)]  # fmt: skip
+    assert planning.turns_along(np.array(cells), planning.turn_angles(g)).max() <= 30.0 + 1e-6
+    assert (tmp_path / "p" / "path.png").stat().st_size > 0
+    bad = actloc("plan", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--from", "99", "99", ends[2], "--to", *ends[3:], "--out", tmp_path / "q")
+    assert bad.returncode == 2 and "--from" in bad.stderr and "free space" in bad.stderr
+    hm = actloc("plan", "heatmap", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--out", tmp_path / "h", "--json")
+    assert hm.returncode == 0, hm.stderr[-2000:]
+    score = np.load(tmp_path / "h" / "heatmap_score.npy")
+    assert json.loads(hm.stdout.strip().splitlines()[-1])["places"] == len(score) > 20 and ((score >= 0) & (score <= 1)).all()

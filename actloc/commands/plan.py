@@ -13,6 +13,12 @@ from flows.presets import DEFAULT, PRESETS, get
 def run(args) -> int:
     if args.plan_command == "evaluate":
         return run_evaluate(args)
+    if args.plan_command == "heatmap":
+        from model import global_heatmap
+
+        s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=args.up)
+        emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
+        return 0
     missing = [f"--{k.replace('_', '-')}" for k in ("scene", "map", "model", "start", "goal", "out") if getattr(args, k) is None]
     if missing:
         print(f"error: actloc plan needs {', '.join(missing)} (or: actloc plan evaluate ...)", file=sys.stderr)
@@ -73,3 +79,12 @@ def register(sub) -> None:
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run_evaluate)
+    hm = ps.add_parser("heatmap", help="the paper's global score heatmap: dense places at 0.5 m, mean of the 5 best cells")
+    hm.add_argument("--scene", type=Path, required=True)
+    hm.add_argument("--map", type=Path, required=True)
+    hm.add_argument("--model", type=Path, required=True)
+    hm.add_argument("--out", type=Path, required=True)
+    hm.add_argument("--height", type=float, default=0.5, help="metres above the floor (default 0.5, the paper's)")
+    hm.add_argument("--spacing", type=float, default=0.25, help="metres between places")
+    add_common(hm)
+    hm.set_defaults(fn=run)
