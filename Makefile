@@ -31,7 +31,8 @@ benchmark: setup
 	$(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
 	$(BIN)/actloc evaluate --preset benchmark --model latest --out reports
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
-	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && echo "report: $(BENCH_OUT)/report.md"
+	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
+	  echo "report: $(BENCH_OUT)/report.md"
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

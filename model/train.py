@@ -220,6 +220,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     }
     if prev_best_epoch is not None:
         meta["best_epoch"] = prev_best_epoch
+    if start:  # resumed (a finished run resumes to nothing and reports what it has)
+        meta |= {"epochs_done": start, "best_val_selection_success": best, "metrics": history}
     for epoch in range(start, cfg.epochs):
         train_ds.set_epoch(epoch)
         model.train()

@@ -67,6 +67,8 @@ def test_resume_equals_an_uninterrupted_run(small_version, tmp_path):
     a = [m["train_loss"] for m in full["metrics"]]
     b = [m["train_loss"] for m in resumed["metrics"]]
     np.testing.assert_allclose(b, a, rtol=1e-5)
+    again = main(half, resume=True)  # a finished run resumes to nothing (make benchmark reruns train --resume)
+    assert again["epochs_done"] == 3 and again["best_epoch"] == resumed["best_epoch"] and again["checkpoint"] == resumed["checkpoint"]
 
 
 def test_train_and_predict_cli(small_version, small_map, tmp_path):
