@@ -62,6 +62,21 @@ PRESETS: dict[str, Preset] = {
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": True},
         eval_levels=(0, 30, 60, 90),
     ),
+    # Planning evaluation (issue 13) on four homes the benchmark model never trained on (its val scene 1007 and test
+    # scenes 1008-1010): one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels; one scene is val
+    # (the Mahalanobis planner's lambda is tuned there), three are test. LWL trains on the benchmark's train split.
+    "planning": Preset(
+        "planning",
+        root="data/planning",
+        registry="models/benchmark",
+        scenes=4,
+        first_seed=1007,
+        waypoints=2,
+        sparsity=(0, 30, 60, 90),
+        paths=1,
+        split=(0.0, 0.25, 0.75),
+        eval_levels=(0, 30, 60, 90),
+    ),
 }
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers", "split", "split_seed")

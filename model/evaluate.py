@@ -128,7 +128,30 @@ def _lwl_views(root: Path, manifest: dict, split: str, cfg: EvalConfig) -> tuple
 
 
 def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
-    """LWL trained on the train split's views of every level, early-stopped on the val split's."""
+    """LWL trained on the train split's views of every level, early-stopped on the val split's; kept under
+    <root>/cache/lwl/ by version, split contents and settings, so the selection and planning evaluations (and the
+    next night's) train it once."""
+    import hashlib
+    import json
+
+    key = json.dumps(
+        [manifest["name"], manifest["splits"], cfg.train_split, cfg.val_split, list(cfg.levels), cfg.lwl_epochs, cfg.max_reproj_error_px, cfg.seed]
+    )
+    cache = Path(root) / "cache" / "lwl" / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+    if cache.exists():
+        saved = torch.load(cache, weights_only=False)
+        m = B.LWL()
+        m.load_state_dict(saved["model"])
+        return m.eval(), saved["info"] | {"cached": True}
+    m, info = _train_lwl(root, manifest, cfg)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    torch.save({"model": m.state_dict(), "info": info}, tmp)
+    tmp.replace(cache)
+    return m, info
+
+
+def _train_lwl(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
     t0 = time.perf_counter()
     X, y = _lwl_views(root, manifest, cfg.train_split, cfg)
     if not len(X):

@@ -46,6 +46,8 @@ class PlanEvalConfig:
     plan: P.PlanConfig = field(default_factory=P.PlanConfig)
     lambdas: tuple[float, ...] = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
     lwl_epochs: int = 300
+    lwl_root: str | None = None  # LWL's training version (default: the evaluated one), e.g. the benchmark's
+    lwl_version: str | None = None
     max_reproj_error_px: float = EvalConfig.max_reproj_error_px
     bootstrap_reps: int = 2000
     seed: int = 0
@@ -181,7 +183,11 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
 
             raise InputError(checkpoint, f"was trained or validated on {len(leaked)} {cfg.split} scenes of {version!r}", "Use the version it was trained on.")
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
-    lwl, lwl_info = train_lwl_on(root, manifest, ev) if manifest["splits"].get(ev.train_split) else (None, {})
+    lwl_root = Path(cfg.lwl_root or root)
+    lwl_manifest = load_version(lwl_root, cfg.lwl_version) if cfg.lwl_version else manifest
+    if set(lwl_manifest["splits"].get(ev.train_split, [])) & set(manifest["splits"][cfg.split]):
+        raise ValueError(f"LWL's training version {lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}")
+    lwl, lwl_info = train_lwl_on(lwl_root, lwl_manifest, ev) if lwl_manifest["splits"].get(ev.train_split) else (None, {})
     tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
     lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam
     frames: dict[str, dict[str, list]] = {}

@@ -28,7 +28,8 @@ def _split(scene_ids: list[str], fractions: tuple[float, float, float], seed: in
     n = len(ids)
     n_val = int(round(fractions[1] * n)) if n >= 3 else 0
     n_test = int(round(fractions[2] * n)) if n >= 3 else 0
-    n_val, n_test = (max(n_val, 1), max(n_test, 1)) if n >= 3 else (n_val, n_test)
+    if n >= 3:  # a split asked for gets a scene even when its fraction rounds to none
+        n_val, n_test = (max(n_val, 1) if fractions[1] > 0 else 0), (max(n_test, 1) if fractions[2] > 0 else 0)
     return {"train": sorted(order[n_val + n_test :]), "val": sorted(order[:n_val]), "test": sorted(order[n_val : n_val + n_test])}
 
 

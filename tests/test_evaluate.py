@@ -245,3 +245,18 @@ def test_lwl_trains_as_its_reference_standardised_balanced_early_stopped():
         pred = m(torch.from_numpy(X[900:])).numpy() > 0
     yv = y[900:]
     assert (pred[yv]).mean() > 0.7 and (~pred[~yv]).mean() > 0.7  # balanced: the rare class is found too
+
+
+def test_lwl_is_trained_once_per_version_and_settings(small_version):
+    from model.evaluate import EvalConfig, train_lwl_on
+    from storage.versions import load_version
+
+    root, name = small_version
+    manifest = load_version(root, name)
+    cfg = EvalConfig(levels=(0,), lwl_epochs=1, seed=7)
+    m1, info1 = train_lwl_on(root, manifest, cfg)
+    m2, info2 = train_lwl_on(root, manifest, cfg)
+    assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
+    assert all(torch.equal(a, b) for a, b in zip(m1.state_dict().values(), m2.state_dict().values(), strict=True))
+    _, info3 = train_lwl_on(root, manifest, EvalConfig(levels=(0,), lwl_epochs=2, seed=7))
+    assert "cached" not in info3  # other settings train again

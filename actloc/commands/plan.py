@@ -42,7 +42,9 @@ def run_evaluate(args) -> int:
         from model import registry
 
         model = registry.latest(Path(args.registry or p.registry))
-    cfg = plan_evaluate.config(split=args.split, levels=args.levels or (0,), lwl_epochs=args.lwl_epochs or p.lwl_epochs)
+    cfg = plan_evaluate.config(
+        split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, lwl_root=args.lwl_root, lwl_version=args.lwl_version
+    )
     res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
     out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
     keys = ("methods", "paths", "frames", "ci", "paired", "levels", "version")
@@ -74,7 +76,9 @@ def register(sub) -> None:
     ev.add_argument("--model", default="latest", help="checkpoint, latest (newest in the registry) or none (baselines only)")
     ev.add_argument("--registry", help=f"model registry (default {d.registry})")
     ev.add_argument("--split", default="test")
-    ev.add_argument("--levels", type=int_list, help="sparsity levels (default 0)")
+    ev.add_argument("--levels", type=int_list, help=f"sparsity levels (default the preset's, {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--lwl-root", help="dataset root of LWL's training version (default --root)")
+    ev.add_argument("--lwl-version", help="version whose train split LWL trains on (default the evaluated version)")
     ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
     add_common(ev, scene=False)
