@@ -173,9 +173,11 @@ def stage_timeouts(map_cfg, label_cfg, path_cfg=None) -> dict[str, float]:
 
 
 def _scheduler_view(dask_scheduler, keys: list) -> dict:
-    """Runs on the Dask scheduler: how many times each task's worker vanished under it, and the threads left."""
+    """Runs on the Dask scheduler: how many times each task's worker vanished under it, which tasks a worker holds
+    (processing), and the threads left."""
     tasks = dask_scheduler.tasks
-    return {"suspicious": {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}, "nthreads": dask_scheduler.total_nthreads}
+    running = [k for k in keys if k in tasks and tasks[k].state in ("processing", "memory", "erred")]
+    return {"suspicious": {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}, "running": running, "nthreads": dask_scheduler.total_nthreads}
 
 
 def _has_started(fut) -> bool:
@@ -192,7 +194,8 @@ class _Watch:
     worker's connection before Prefect hears of the task: Dask requeues it as "suspicious", its Prefect state
     stays Pending forever, and with no worker left nothing ever errs. So a job that Dask saw lose its worker,
     or that waits on a cluster with no worker, and has not started within START_TIMEOUT_S is settled as lost;
-    every job is settled when it runs past its deadline.
+    every job is settled when it runs past its timeout, counted from when a worker took it (a job queued behind
+    hundreds of others is not late; without a Dask client to ask, from its submission).
     """
 
     def __init__(self, runner, start_timeout_s: float):
@@ -201,6 +204,7 @@ class _Watch:
         self.since: dict = {}  # future -> when it was first seen suspicious or workerless
         self.started: set = set()
         self.lost: dict = {}  # future -> reason
+        self.began: dict = {}  # future -> when a worker took it
         self._checked = 0.0
 
     def _check_starts(self, jobs: dict) -> None:
@@ -208,12 +212,16 @@ class _Watch:
             return
         now = time.monotonic()
         self._checked = now
-        keys = {fut.wrapped_future.key: fut for fut in jobs if fut not in self.started}
+        keys = {fut.wrapped_future.key: fut for fut in jobs if fut not in self.started or fut not in self.began}
         try:
             view = self.client.run_on_scheduler(_scheduler_view, keys=list(keys))
         except Exception:  # the scheduler is gone: the futures will say so
             return
+        for key in view["running"]:
+            self.began.setdefault(keys[key], now)
         for key, fut in keys.items():
+            if fut in self.started:
+                continue
             susp = view["suspicious"].get(key, 0)
             if not susp and view["nthreads"] > 0:
                 self.since.pop(fut, None)
@@ -234,7 +242,8 @@ class _Watch:
         while True:
             now = time.monotonic()
             for fut, job in jobs.items():
-                if fut.wrapped_future.done() or now > job[2] or fut in self.lost:
+                began = self.began.setdefault(fut, now) if self.client is None else self.began.get(fut, float("inf"))
+                if fut.wrapped_future.done() or now > began + job[2] or fut in self.lost:
                     return fut
             if now - self._checked > 2.0:
                 self._check_starts(jobs)
@@ -431,7 +440,7 @@ def _run_dag(runner: DaskTaskRunner, todo: list[_Scene], rootp: Path, keep_work:
             t = t.with_options(result_storage=cache, refresh_cache=refresh)
         # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
         # in a Dask worker thread and only warns, once per task.
-        jobs[runner.submit(t, parameters=kw)] = (s, stage, time.monotonic() + s.timeouts[stage] + GRACE_S)
+        jobs[runner.submit(t, parameters=kw)] = (s, stage, s.timeouts[stage] + GRACE_S)  # seconds once a worker has it
         s.tasks += 1
 
     def fail(s: _Scene, stage: str, reason: str) -> None:

@@ -422,13 +422,37 @@ def test_killing_actloc_build_leaves_no_process_behind(tmp_path, mesh_dir, sig):
     assert not left, f"left behind: {[(Path('/proc') / str(q) / 'cmdline').read_text().replace(chr(0), ' ')[:120] for q in left]}"
 
 
+def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue():
+    from distributed import Client, LocalCluster
+
+    from flows.build import _Watch
+
+    class Job:  # what _Watch reads of a PrefectDaskFuture
+        def __init__(self, f):
+            self.wrapped_future = f
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, Client(cluster) as client:
+        queued = [Job(client.submit(time.sleep, 1.0, pure=False)) for _ in range(4)]  # the last waits ~3 s, then runs 1 s
+        stuck = Job(client.submit(time.sleep, 8.0, pure=False))
+        jobs = {j: (None, "chunk", 2.5) for j in [*queued, stuck]}
+        watch = _Watch(type("Runner", (), {"_client": client})(), start_timeout_s=60.0)
+        settled = []
+        while jobs:
+            j = watch.next(jobs, poll_s=0.05)
+            jobs.pop(j)
+            settled.append((j, watch.reason(j, "chunk", 2.5)))
+    assert all(reason is None for j, reason in settled if j in queued)  # queued 3 s, yet none ran past 2.5 s
+    [why] = [reason for j, reason in settled if j is stuck]
+    assert why and "ran past its 2 s timeout" in why
+
+
 @pytest.mark.slow
 def test_a_stage_past_its_timeout_fails_its_scene(tmp_path, harness, mesh_dir, monkeypatch):
     from flows import build
     from flows.build import BuildFailed, build_dataset, stage_timeouts
 
     monkeypatch.setattr(build, "GRACE_S", 0.0)
-    monkeypatch.setattr(build, "stage_timeouts", lambda m, lab: stage_timeouts(m, lab) | {"map": 2.0})  # a map takes > 10 s
+    monkeypatch.setattr(build, "stage_timeouts", lambda *cfgs: stage_timeouts(*cfgs) | {"map": 2.0})  # a map takes > 10 s
     with pytest.raises(BuildFailed) as e:
         build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, **TINY)
     [f] = e.value.report["failed"]
