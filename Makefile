@@ -27,7 +27,7 @@ run: setup
 # recipe, evaluate on its 6 held-out test scenes and copy the report into benchmarks/results/ (committed).
 BENCH_OUT := benchmarks/results
 benchmark: setup
-	$(BIN)/actloc build --preset benchmark
+	$(BIN)/actloc build --preset benchmark --version benchmark
 	$(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
 	$(BIN)/actloc evaluate --preset benchmark --model latest --out reports
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \

@@ -8,6 +8,7 @@ within 45 minutes is the `benchmark` preset's recipe (flows/presets.py); the tes
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -52,7 +53,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--registry", default="models/recipes")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))  # 1 when recipes train side by side
     names = list(RECIPES)
     if args.recipes:
         names = [names[int(i)] for i in args.recipes.split(",")]
