@@ -135,6 +135,39 @@ def _charts(res: dict, out: Path) -> list[str]:
     return made
 
 
+def pooled(res: dict, key: str) -> dict:
+    """Every method's success, the upper bound and random over all evaluated levels together (weighted by waypoints)."""
+    lv = list(res["levels"].values())
+    n = np.array([v["waypoints"] for v in lv], float)
+    out = {m: float(np.dot([v["methods"].get(m, {}).get(key, np.nan) for v in lv], n) / n.sum()) for m in res["methods"]}
+    out["upper_bound"] = float(np.dot([v["upper_bound"][key] for v in lv], n) / n.sum())
+    return out | {"waypoints": int(n.sum())}
+
+
+def _per_level(res: dict, lvls: list[str], key: str) -> list[str]:
+    """Per sparsity level: each method's success with its interval and ActLoc's paired difference to it."""
+    lines = [f"### Per level at {key}: success [95 % interval] and ActLoc minus the method, paired (points)", ""]
+    lines += ["| level | method | success | ActLoc minus it |", "|---|---|---|---|"]
+    for lv in lvls:
+        L = res["levels"][lv]
+        for m, v in L["methods"].items():
+            if m.startswith("fif_"):
+                continue
+            lo_hi = L.get("ci", {}).get(m, {}).get(key)
+            d = L.get("paired", {}).get(m, {}).get(key)
+            succ = pct(v.get(key)) + (f" [{pct(lo_hi[0])}, {pct(lo_hi[1])}]" if lo_hi else "")
+            lines.append(f"| {lv} % | {m} | {succ} | {signed_points(d) if d else '–'} |")
+    p = pooled(res, key)
+    rest = ", ".join(f"{m} {pct(v)} %" for m, v in p.items() if m not in ("upper_bound", "random", "waypoints"))
+    lines += [
+        "",
+        f"Over all levels together ({p['waypoints']} waypoint-levels) at {key}: upper bound {pct(p['upper_bound'])} %, "
+        f"random {pct(p.get('random'))} %, {rest}.",
+        "",
+    ]
+    return lines
+
+
 def markdown(res: dict) -> str:
     ths = res["thresholds"]
     head = "| method | " + " | ".join(ths) + " | ms/waypoint |"
@@ -213,6 +246,7 @@ def markdown(res: dict) -> str:
             lines.append(f"| {m} | " + " | ".join(pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
         lines.append("| upper bound | " + " | ".join(pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |")
         lines.append("")
+        lines += _per_level(res, lvls, key)
     if res.get("latency_vs_grid"):
         lat = res["latency_vs_grid"]
         ms = list(next(iter(lat.values())))

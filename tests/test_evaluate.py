@@ -96,6 +96,7 @@ def test_reports_and_regression_flags(tmp_path):
     }
     md = (first / "report.md").read_text()
     assert "the paper's numbers (HM3D, SuperPoint" in md and "actloc (paper)" in md and "92.5" in md
+    assert "Over all levels together (20 waypoint-levels) at 0.25m/2deg: upper bound 95.0 %, random 50.0 %" in md
     time.sleep(1.1)  # report folders are named by the second
     second = write(_fake(actloc=0.7), tmp_path, tolerance=0.02)
     res = json.loads((second / "results.json").read_text())
