@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -33,6 +33,14 @@ benchmark: setup
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
+
+# Planning evaluation (issue 13; preset "planning"): four homes the benchmark model never trained on, one OMPL path each,
+# every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
+# on the benchmark's train split; the report goes to benchmarks/results/planning/.
+planning: setup
+	$(BIN)/actloc build --preset planning --version planning
+	$(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
+	  --out $(BENCH_OUT)/planning
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup
