@@ -59,7 +59,7 @@ PRESETS: dict[str, Preset] = {
         # The seed puts the scenes the build finishes first (seeds 1000-1003, 1005 and 1007) in train/val, so training can
         # start while the test scenes still label; it was chosen from the build order alone, before any test label existed.
         split_seed=918,
-        train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": True, "max_cameras": 64},  # benchmarks.recipe
+        train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64},  # won on val: benchmarks.recipe
         eval_levels=(0, 30, 60, 90),
     ),
     # Planning evaluation (issue 13) on four homes the benchmark model never trained on (its val scene 1007 and test
