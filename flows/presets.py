@@ -75,6 +75,7 @@ PRESETS: dict[str, Preset] = {
         sparsity=(0, 30, 60, 90),
         paths=1,
         split=(0.0, 0.25, 0.75),
+        split_seed=2,  # puts seed 1007, the benchmark model's val scene, in val (evaluation refuses it as a test scene)
         eval_levels=(0, 30, 60, 90),
     ),
 }
