@@ -24,12 +24,14 @@ run: setup
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
 
 # The benchmark (issue 12; preset "benchmark" in flows/presets.py): build its dataset (resumes when rerun), train its
-# recipe, evaluate on its 6 held-out test scenes and copy the report into benchmarks/results/ (committed).
+# recipe, evaluate on its 6 held-out test scenes and copy the report into benchmarks/results/ (committed). One torch
+# thread: on a busy 2-core machine two threads make the per-view baselines' tiny MLP calls ~25x slower (and the
+# committed model was trained with one).
 BENCH_OUT := benchmarks/results
 benchmark: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
-	$(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
-	$(BIN)/actloc evaluate --preset benchmark --model latest --out reports
+	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
+	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model latest --out reports
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
@@ -39,7 +41,7 @@ benchmark: setup
 # on the benchmark's train split; the report goes to benchmarks/results/planning/.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
-	$(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
+	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
 	  --out $(BENCH_OUT)/planning
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
