@@ -30,13 +30,9 @@ def report_task(results: dict, reports: str, tolerance: float) -> str:
 @task(name="evaluate-planning")
 def planning_task(root: str, version: str, checkpoint: str, levels: tuple[int, ...], lwl_epochs: int, out: str) -> dict | None:
     """The planning table, when the version's test scenes have paths (built with `paths`); None otherwise."""
-    from model import plan_evaluate, plan_report
+    from model import plan_report
 
-    if not plan_evaluate.has_paths(Path(root), version):
-        return None
-    res = plan_evaluate.evaluate(Path(root), version, Path(checkpoint), plan_evaluate.config(levels=tuple(levels), lwl_epochs=lwl_epochs))
-    plan_report.write(res, Path(root), Path(out))
-    return res
+    return plan_report.beside_selection(Path(root), version, Path(checkpoint), Path(out), levels=levels, lwl_epochs=lwl_epochs)
 
 
 @flow(name="evaluate", log_prints=True)
@@ -77,10 +73,11 @@ def evaluate_model(
     )
     plan = planning_task(root, name, str(ckpts[0]), tuple(levels), lwl_epochs, out)
     if plan is not None:
+        from model.plan_report import SUMMARY_KEYS
         from model.plan_report import markdown as plan_markdown
 
         create_markdown_artifact(plan_markdown(plan), key="planning-report", description=f"planning evaluation of {name}")
-        res["planning"] = {k: plan[k] for k in ("methods", "ci", "paired", "paths", "frames")}
+        res["planning"] = {k: plan[k] for k in SUMMARY_KEYS}
     for r in res["regressions"]:
         log.warning("regression: %s", r)
     log.info("report in %s", out)

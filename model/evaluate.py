@@ -61,14 +61,19 @@ class _Level:
     K: Intrinsics
 
 
+def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the landmarks (below the reprojection-error filter) and cameras of a level: what every method sees."""
+    li, ci = a.subsets(level)
+    return li[a.err[li] < max_reproj_error_px], ci
+
+
 def _levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = EvalConfig.max_reproj_error_px):
     """The shard at each of ``levels`` it was labelled at (others are skipped), with only the landmarks whose
     reprojection error is below ``max_reproj_error_px``: the same inputs for every method."""
     a = ShardArrays(shard)
     for lvl in levels:
         if lvl in a.levels:
-            li, ci = a.subsets(lvl)
-            li = li[a.err[li] < max_reproj_error_px]
+            li, ci = shared_map(a, lvl, max_reproj_error_px)
             t, r = a.locmap_errors(lvl)
             yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics)
 

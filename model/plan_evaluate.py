@@ -15,6 +15,7 @@ the stored errors of that cell decide success. Two rules: the paper's 5 m / 10°
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -23,12 +24,13 @@ import numpy as np
 import torch
 
 from pipeline.contract import success
+from pipeline.geometry import Grid
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
 from . import baselines as B
 from . import planning as P
-from .evaluate import ActLocScorer, EvalConfig, _Level, train_lwl_on
+from .evaluate import ActLocScorer, EvalConfig, _Level, shared_map, train_lwl_on
 from .metrics import interval, paired_difference, scene_bootstrap
 
 COARSE = (5.0, 10.0)
@@ -70,8 +72,7 @@ def split_paths(root: Path, manifest: dict, split: str, cfg: PlanEvalConfig):
         for lvl in cfg.levels:
             if lvl not in a.levels:
                 continue
-            li, ci = a.subsets(lvl)
-            li = li[a.err[li] < cfg.max_reproj_error_px]
+            li, ci = shared_map(a, lvl, cfg.max_reproj_error_px)
             t, r = a.path_errors(lvl)
             for pid in np.unique(p["path"]):
                 m = np.flatnonzero(p["path"] == pid)
@@ -144,22 +145,25 @@ def plan_path(pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: P
     return cells, secs
 
 
-def _tables(grid) -> dict:
-    return {"turn": P.turn_angles(grid), "steps": P.cell_steps(grid)}
+@functools.lru_cache(maxsize=8)
+def _tables(rows: int, cols: int, sigma_pitch_deg: float, sigma_yaw_deg: float) -> dict:
+    """The per-grid cell-to-cell matrices every planner reads, made once per grid."""
+    g = Grid(rows, cols)
+    return {"turn": P.turn_angles(g), "steps": P.cell_steps(g), "maha": P.mahalanobis(g, sigma_pitch_deg, sigma_yaw_deg)}
+
+
+def tables(grid: Grid, plan: P.PlanConfig) -> dict:
+    return _tables(grid.rows, grid.cols, plan.sigma_pitch_deg, plan.sigma_yaw_deg)
 
 
 def tune_lambda(paths: list[_Path], actloc: ActLocScorer, cfg: PlanEvalConfig) -> dict:
     """λ of the Mahalanobis planner by success at the released rule on the val split's paths."""
     if not paths:
         return {"lambda": cfg.plan.mahalanobis_lam, "tuned_on": None, "success": {}}
-    cache = {}
     got: dict[float, list] = {lam: [] for lam in cfg.lambdas}
     for pth in paths:
         L = pth.level
-        key = (L.grid.rows, L.grid.cols)
-        if key not in cache:
-            cache[key] = _tables(L.grid) | {"maha": P.mahalanobis(L.grid, cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg)}
-        tb = cache[key]
+        tb = tables(L.grid, cfg.plan)
         prob = np.stack([actloc(L, w) for w in range(len(L.waypoints))])
         for lam in cfg.lambdas:
             c = P.greedy(prob, tb["maha"], lam)
@@ -194,17 +198,14 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     secs: dict[str, list] = {}
     scene_of: list[str] = []
     per_path = []
-    cache: dict = {}
     for pth in progress(test) if progress else test:
         L = pth.level
-        key = (L.grid.rows, L.grid.cols)
-        if key not in cache:
-            cache[key] = _tables(L.grid) | {"maha": P.mahalanobis(L.grid, cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg)}
-        cells, s = plan_path(pth, actloc, lwl, cfg, cache[key], lam)
+        tb = tables(L.grid, cfg.plan)
+        cells, s = plan_path(pth, actloc, lwl, cfg, tb, lam)
         scene_of += [L.scene_id] * len(L.waypoints)
         row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
         for name, c in cells.items():
-            o = frame_outcomes(c, L.t_err, L.r_err, cache[key]["turn"], cfg.plan.max_turn_deg)
+            o = frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
             for k, v in o.items():
                 frames.setdefault(name, {}).setdefault(k, []).append(v)
             secs.setdefault(name, []).append(s[name])

@@ -49,7 +49,8 @@ def main(
     t0 = time.perf_counter()
     prob = predictor(xyz)
     g = predictor.grid
-    cells = P.viterbi(prob, P.turn_angles(g), plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam)
+    turn = P.turn_angles(g)
+    cells = P.viterbi(prob, turn, plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam)
     ms = 1000 * (time.perf_counter() - t0) / len(xyz)
     r, c = np.divmod(cells, g.cols)
     table = pa.table({
@@ -59,7 +60,7 @@ def main(
     })  # fmt: skip
     pq.write_table(table, out / "viewpoints.parquet")
     _picture(predictor.xyz, xyz, g.yaws()[c], table.column("p_success").to_numpy(), out / "path.png")
-    turns = P.turns_along(cells, P.turn_angles(g))
+    turns = P.turns_along(cells, turn)
     summary = {
         "waypoints": len(xyz), "length_m": round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3),
         "mean_p_success": float(table.column("p_success").to_numpy().mean()), "max_turn_deg": float(turns.max()) if len(turns) else 0.0,

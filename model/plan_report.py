@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.contract import success
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
-from .plan_evaluate import COARSE_KEY, RULE_KEY
+from .plan_evaluate import COARSE_KEY, RULE, RULE_KEY
 from .report import pct, signed_points
 
 
@@ -80,7 +81,7 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
                 yaw = np.radians(grid.yaws()[c_])
                 t = t_all[sel].reshape(len(sel), -1)[np.arange(len(sel)), cells]
                 r = r_all[sel].reshape(len(sel), -1)[np.arange(len(sel)), cells]
-                ok = (t <= 0.25) & (r <= 2.0)
+                ok = success(t, r, *RULE)
                 hits.append(ok)
                 ax.plot(xy[:, 0], xy[:, 1], "-", c="0.3", lw=0.8)
                 ax.quiver(xy[:, 0], xy[:, 1], np.cos(yaw), np.sin(yaw), color=np.where(ok, "tab:green", "tab:red"), scale=25, width=0.004)
@@ -93,6 +94,22 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
         plt.close(fig)
         made.append(name)
     return made
+
+
+SUMMARY_KEYS = ("methods", "ci", "paired", "paths", "frames")  # what the selection report's results carry of planning
+
+
+def beside_selection(root: Path, version: str, checkpoint: Path, out: Path, split: str = "test", levels=(0,), lwl_epochs: int = 300, progress=None):
+    """The planning evaluation written into a selection report's folder when the split's scenes have paths; its
+    results, or None without paths (the CLI's `evaluate` and the evaluate flow both call this)."""
+    from . import plan_evaluate
+
+    if not plan_evaluate.has_paths(Path(root), version, split):
+        return None
+    cfg = plan_evaluate.config(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs)
+    res = plan_evaluate.evaluate(Path(root), version, Path(checkpoint), cfg, progress=progress)
+    write(res, Path(root), Path(out))
+    return res
 
 
 def write(res: dict, root: Path, out: Path) -> Path:

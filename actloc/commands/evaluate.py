@@ -27,13 +27,11 @@ def run(args) -> int:
         human.append(f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] at {HEADLINE}{vs}, "
                      f"{res['ms_per_waypoint'].get(m, 0):.1f} ms/waypoint")  # fmt: skip
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
-    from model import plan_evaluate, plan_report
+    from model import plan_report
 
-    if plan_evaluate.has_paths(root, version, args.split):  # the planning table beside the selection report
-        pcfg = plan_evaluate.config(split=args.split, levels=cfg.levels, lwl_epochs=cfg.lwl_epochs)
-        plan = plan_evaluate.evaluate(root, version, ckpts[0], pcfg, progress=lambda it: bar("plan", "path")(it))
-        plan_report.write(plan, root, out)
-        res["planning"] = {k: plan[k] for k in ("methods", "ci", "paired", "paths", "frames")}
+    plan = plan_report.beside_selection(root, version, ckpts[0], out, args.split, cfg.levels, cfg.lwl_epochs, lambda it: bar("plan", "path")(it))
+    if plan is not None:  # the planning table beside the selection report
+        res["planning"] = {k: plan[k] for k in plan_report.SUMMARY_KEYS}
         human.append(f"  planning: {out / 'plan_report.md'} ({plan['paths']} paths)")
     keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired")
     emit(
