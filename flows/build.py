@@ -291,12 +291,14 @@ class _Scene:
     labels: dict = field(default_factory=dict)
 
 
-def _sources(scenes: int, first_seed: int, rooms: int, meshes: str | None) -> list[tuple[str, dict]]:
+def _sources(scenes: int, first_seed: int, rooms: int, meshes: str | None, seeds: tuple[int, ...] = ()) -> list[tuple[str, dict]]:
     if meshes:
         return [(f"{p.stem}", {"kind": "mesh", "path": str(p)}) for p in find_meshes(meshes)]
-    if scenes < 1:
+    if not seeds and scenes < 1:
         raise InputError("scenes", f"must be >= 1, got {scenes}", "Ask for at least one procedural scene.")
-    return [(f"seed{s}", {"kind": "procedural", "seed": s, "rooms": rooms}) for s in range(first_seed, first_seed + scenes)]
+    if len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):
+        raise InputError("seeds", f"are {list(seeds)}", "List distinct seeds >= 0, e.g. 4,6,11.")
+    return [(f"seed{s}", {"kind": "procedural", "seed": s, "rooms": rooms}) for s in (seeds or range(first_seed, first_seed + scenes))]
 
 
 def _describe(source: dict) -> str:
@@ -343,12 +345,13 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
     return False
 
 
-def _scenes_to_build(scenes, first_seed, rooms, meshes, mapping_points, waypoints, sparsity, grid, up, unit_scale, overrides, paths=0) -> list[_Scene]:
-    """One _Scene per source with its typed stage configs, shard config and stage timeouts."""
-    todo = [_Scene(label, src) for label, src in _sources(scenes, first_seed, rooms, meshes)]
+def _scenes_to_build(p: dict, meshes: str | None, up: str, unit_scale: float, overrides: dict | None) -> list[_Scene]:
+    """One _Scene per source with its typed stage configs, shard config and stage timeouts (``p``: the filled build
+    parameters)."""
+    todo = [_Scene(label, src) for label, src in _sources(p["scenes"], p["first_seed"], p["rooms"], meshes, tuple(p.get("seeds") or ()))]
     for i, s in enumerate(todo):
         seed = s.source.get("seed", 0)
-        cfgs = scene_configs(seed, mapping_points, waypoints, list(sparsity), list(grid), up, unit_scale, overrides, paths)
+        cfgs = scene_configs(seed, p["mapping_points"], p["waypoints"], list(p["sparsity"]), list(p["grid"]), up, unit_scale, overrides, p["paths"])
         s.map_cfg, s.label_cfg, s.path_cfg = cfgs
         s.config = shard_config(*cfgs)
         s.timeouts = stage_timeouts(*cfgs)
@@ -514,6 +517,7 @@ def build_dataset(
     version: str | None = None,
     scenes: int | None = None,
     first_seed: int | None = None,
+    seeds: tuple[int, ...] | None = None,
     rooms: int | None = None,
     meshes: str | None = None,
     up: str = "auto",
@@ -531,7 +535,7 @@ def build_dataset(
     split: tuple[float, float, float] | None = None,
     split_seed: int | None = None,
 ) -> dict:
-    """Build shards for procedural scenes (`scenes` seeds from `first_seed`) or user `meshes` (folder or glob), publish `version`.
+    """Build shards for procedural scenes (`scenes` seeds from `first_seed`, or the listed `seeds`) or user `meshes` (folder or glob), publish `version`.
 
     Unset parameters (None) come from the named `preset` (flows/presets.py).
     `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
@@ -544,9 +548,7 @@ def build_dataset(
         raise InputError("fail_if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
     p = params
     rootp = Path(p["root"]).resolve()
-    todo = _scenes_to_build(
-        p["scenes"], p["first_seed"], p["rooms"], meshes, p["mapping_points"], p["waypoints"], p["sparsity"], p["grid"], up, unit_scale, overrides, p["paths"]
-    )
+    todo = _scenes_to_build(p, meshes, up, unit_scale, overrides)
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
     progress = _Progress(todo, p["waypoints"])

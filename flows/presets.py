@@ -23,6 +23,7 @@ class Preset:
     # build: procedural scenes, their maps and labels
     scenes: int = 4
     first_seed: int = 0
+    seeds: tuple[int, ...] = ()  # explicit procedural seeds instead of `scenes` from `first_seed`
     rooms: int = 4  # >= 3: a corridor, a plain room and a wall of one repeated tile
     waypoints: int = 6  # per scene
     mapping_points: int = 24  # per scene, 10 images each
@@ -62,25 +63,26 @@ PRESETS: dict[str, Preset] = {
         train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64},  # won on val: benchmarks.recipe
         eval_levels=(0, 30, 60, 90),
     ),
-    # Planning evaluation (issue 13) on four homes the benchmark model never trained on (its val scene 1007 and test
-    # scenes 1008-1010): one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels; one scene is val
-    # (the Mahalanobis planner's lambda is tuned there), three are test. LWL trains on the benchmark's train split.
+    # Planning evaluation (issue 13) on the benchmark's held-out homes: its val scene (seed 1007) and its six test scenes,
+    # one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels. The val scene tunes the Mahalanobis
+    # planner's lambda; the six test scenes score the planners. LWL trains on the benchmark's train split. A version of
+    # its own, not paths inside the benchmark's build: a path labels ~200 waypoints (~9 min a scene here), which would
+    # push the benchmark's build past its 2 h.
     "planning": Preset(
         "planning",
         root="data/planning",
         registry="models/benchmark",
-        scenes=4,
-        first_seed=1007,
+        seeds=(1004, 1006, 1007, 1008, 1009, 1010, 1011),  # the benchmark's val + test split (split_seed 918)
         waypoints=2,
         sparsity=(0, 30, 60, 90),
         paths=1,
-        split=(0.0, 0.25, 0.75),
-        split_seed=2,  # puts seed 1007, the benchmark model's val scene, in val (evaluation refuses it as a test scene)
+        split=(0.0, 1 / 7, 6 / 7),
+        split_seed=14,  # puts seed 1007, the benchmark model's val scene, in val (evaluation refuses it as a test scene)
         eval_levels=(0, 30, 60, 90),
     ),
 }
 DEFAULT = PRESETS["default"]
-BUILD_FIELDS = ("root", "scenes", "first_seed", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers", "split", "split_seed")
+BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers", "split", "split_seed")
 
 
 def get(name: str) -> Preset:

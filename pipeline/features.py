@@ -80,23 +80,38 @@ class Extractor:
                 warnings.simplefilter("ignore", DeprecationWarning)
                 self._sift = pycolmap.Sift(colmap_sift_options(cfg, 1), device=pycolmap.Device.cpu)
 
+    def _opencv(self, gray: np.ndarray) -> tuple[tuple, np.ndarray | None]:
+        kps, desc = self._sift.detectAndCompute(gray, None)
+        return (kps, desc) if desc is not None and kps else ((), None)
+
     def extract_gray(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.cfg.extractor == "opencv":
-            kps, desc = self._sift.detectAndCompute(gray, None)
-            if desc is None or not kps:
+            kps, desc = self._opencv(gray)
+            if desc is None:
                 return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
-            # OpenCV reports positions of its 2x-upsampled octave halved, a quarter pixel short of its pixel-centre
-            # convention; COLMAP's puts the top-left pixel centre at (0.5, 0.5). Measured on Gaussian blobs at known
-            # sub-pixel centres: +0.25 makes OpenCV's agree with the truth and with COLMAP's SIFT to 0.01 px.
-            kp = np.array([(k.pt[0] + 0.25, k.pt[1] + 0.25, k.size / 2, np.radians(k.angle)) for k in kps], np.float32)
-            return kp, root_sift_u8(desc)
+            xy = _colmap_xy(kps)
+            shape = np.array([(k.size / 2, np.radians(k.angle)) for k in kps], np.float32)
+            return np.hstack([xy, shape]), root_sift_u8(desc)
         kp, desc = self._sift.extract(np.ascontiguousarray(gray.astype(np.float32) / 255.0))
         return np.asarray(kp, np.float32), np.asarray(desc, np.float32)  # COLMAP's float RootSIFT
 
     def extract(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints (m, 2) in COLMAP's pixel convention and L2-normalised float32 descriptors (m, 128), for localization."""
-        kp, desc = self.extract_gray(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY))
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+        if self.cfg.extractor == "opencv":  # positions only: no per-keypoint Python loop over scale and angle
+            kps, desc = self._opencv(gray)
+            if desc is None:
+                return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+            return _colmap_xy(kps).astype(np.float64), unit(root_sift_u8(desc))
+        kp, desc = self.extract_gray(gray)
         return np.asarray(kp[:, :2], np.float64), unit(desc)
+
+
+def _colmap_xy(kps) -> np.ndarray:
+    """OpenCV reports positions of its 2x-upsampled octave halved, a quarter pixel short of its pixel-centre convention;
+    COLMAP's puts the top-left pixel centre at (0.5, 0.5). Measured on Gaussian blobs at known sub-pixel centres: +0.25
+    makes OpenCV's agree with the truth and with COLMAP's SIFT to 0.01 px."""
+    return cv2.KeyPoint_convert(kps).astype(np.float32) + np.float32(0.25)
 
 
 def extract_to_database(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: FeatureConfig, num_threads: int = -1) -> None:

@@ -90,20 +90,30 @@ _W: dict = {}
 
 
 def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
+    """This process's renderer, SIFT and map indexes; what it already holds for the same scene and config is kept
+    (a pool worker sets up the scene and level 0 while the driver still sparsifies, and adds the levels after)."""
     import torch
 
     from .render import Renderer
 
-    torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
-    cv2.setNumThreads(1)
-    if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
-        _W.pop("renderer").release()
-    K, _ = load_capture(Path(map_dirs[0]) / "capture")
-    _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
-    _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
+    key = (scene_path, map_dirs[0], repr(cfg))
+    if _W.get("key") != key:
+        torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
+        cv2.setNumThreads(1)
+        if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
+            _W.pop("renderer").release()
+        _W.clear()
+        K, _ = load_capture(Path(map_dirs[0]) / "capture")
+        _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
+        _W.update(key=key, K=K, cfg=cfg, index={}, dirs={})
+        _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
     loc = cfg.localize
-    _W["index"] = {lvl: MapIndex.load(Path(d), K, loc.device, loc.clusters, loc.cluster_scale) for lvl, d in map_dirs.items()}
-    _W["cfg"] = cfg
+    for lvl, d in map_dirs.items():
+        if _W["dirs"].get(lvl) != d:
+            _W["index"][lvl] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
+            _W["dirs"][lvl] = d
+    for lvl in set(_W["index"]) - set(map_dirs):
+        del _W["index"][lvl], _W["dirs"][lvl]
 
 
 def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
@@ -308,24 +318,35 @@ def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConf
     return summary
 
 
-def _warm_worker() -> None:
-    """Pool initializer: the heavy imports (~2 s), done while the driver still samples waypoints and sparsifies."""
-    import pycolmap  # noqa: F401
-    import torch  # noqa: F401
-
-    from . import render  # noqa: F401  (moderngl, EGL)
+def _warm_worker(scene_path: str, map_dir: str, cfg: LabelConfig) -> None:
+    """Pool initializer: the scene's renderer and the level-0 index, built while the driver samples waypoints and
+    sparsifies (with spawn, the heavy imports too). A failure here is left for the first chunk to raise with its
+    message: a failing initializer would only break the pool."""
+    try:
+        _init_worker(scene_path, {0: map_dir}, cfg)
+    except Exception:
+        if "renderer" in _W:
+            _W["renderer"].release()
+        _W.clear()
 
 
 def _noop() -> None:
     pass
 
 
+def _pool_context():
+    """Fork on Linux while this process has no GL context: the workers start with the driver's imports done (~2.5 s
+    per run sooner than spawn, which re-imports torch, pycolmap and moderngl); spawn elsewhere."""
+    import sys
+
+    from .render import has_started_gl
+
+    return get_context("fork" if sys.platform == "linux" and not has_started_gl() else "spawn")
+
+
 def _pool_chunk(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig, chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
-    """A chunk in a pool worker: its renderer and map indexes are built on the first chunk and kept for the rest."""
-    key = (scene_path, repr(sorted(map_dirs.items())), repr(cfg))
-    if _W.get("key") != key:
-        _init_worker(scene_path, map_dirs, cfg)
-        _W["key"] = key
+    """A chunk in a pool worker: its renderer and map indexes are built once and kept for the rest."""
+    _init_worker(scene_path, map_dirs, cfg)
     return _label_chunk(chunk_id, first, points, out_dir)
 
 
@@ -334,7 +355,9 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     t0 = time.perf_counter()
     pool = None
     if cfg.workers > 1:  # start the workers first: their imports overlap the planning below
-        pool = ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn"), initializer=_warm_worker)
+        sparsify.check_map(map_dir)
+        warm = (str(scene_path), str(map_dir), cfg)
+        pool = ProcessPoolExecutor(cfg.workers, mp_context=_pool_context(), initializer=_warm_worker, initargs=warm)
         for _ in range(cfg.workers):
             pool.submit(_noop)
     try:

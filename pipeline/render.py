@@ -55,10 +55,18 @@ class EGLUnavailable(RuntimeError):
     pass
 
 
+_STARTED = []  # set once this process has made a GL context: a fork of it would inherit the driver's state
+
+
+def has_started_gl() -> bool:
+    return bool(_STARTED)
+
+
 def create_context():
     """A headless OpenGL 3.3 context on EGL (Mesa llvmpipe on CPU machines, the vendor driver on GPUs)."""
     import moderngl
 
+    _STARTED.append(True)
     try:
         return moderngl.create_standalone_context(backend="egl", require=330)
     except Exception as e:

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
 
 ACTLOC = str(Path(sys.executable).parent / "actloc")  # the console script installed beside this interpreter
 
@@ -62,8 +63,6 @@ def test_python_dash_m_actloc_and_help_prints_the_preset_defaults():
 
 
 def test_presets_fill_only_what_is_not_given():
-    import pytest
-
     from flows import presets
     from pipeline.errors import InputError
 
@@ -84,3 +83,33 @@ def test_the_benchmark_split_holds_six_test_scenes_even_if_one_scene_fails():
     got = {k: len(v) for k, v in _split(ids, b.split, b.split_seed).items()}
     assert got["test"] >= 6 and got["val"] >= 1 and got["train"] >= 5 and sum(got.values()) == b.scenes
     assert {k: len(v) for k, v in _split(ids[:-1], b.split, 0).items()}["test"] >= 6
+
+
+@pytest.mark.slow
+def test_the_planning_preset_holds_the_benchmarks_held_out_homes_with_its_val_scene_in_val(tmp_path):
+    """Planning is scored on the benchmark's test homes and tuned on its val home: the planning preset's seeds must be
+    exactly the scenes the benchmark's split holds out, and its own split must keep the benchmark's val scene in val."""
+    from flows import presets
+    from pipeline import scenegen
+    from storage.shards import scene_id_of
+    from storage.versions import _split
+
+    b, p = presets.get("benchmark"), presets.get("planning")
+    ids = {}
+    for seed in range(b.first_seed, b.first_seed + b.scenes):
+        scenegen.main(scenegen.SceneConfig(seed=seed, rooms=b.rooms), tmp_path / f"{seed}.glb")
+        ids[seed] = scene_id_of(tmp_path / f"{seed}.glb")
+    bench = _split(list(ids.values()), b.split, b.split_seed)
+    assert sorted(ids[s] for s in p.seeds) == sorted(bench["val"] + bench["test"]) and p.rooms == b.rooms
+    plan = _split([ids[s] for s in p.seeds], p.split, p.split_seed)
+    assert plan["val"] == bench["val"] and sorted(plan["test"]) == sorted(bench["test"]) and not plan["train"]
+
+
+def test_explicit_seeds_name_the_procedural_scenes():
+    from flows.build import _sources
+    from pipeline.errors import InputError
+
+    assert [(label, src["seed"]) for label, src in _sources(1, 0, 4, None, (1006, 1004))] == [("seed1006", 1006), ("seed1004", 1004)]
+    assert [label for label, _ in _sources(2, 7, 4, None)] == ["seed7", "seed8"]
+    with pytest.raises(InputError, match="seeds"):
+        _sources(1, 0, 4, None, (3, 3))

@@ -1,6 +1,8 @@
 """Per-viewpoint localization labels and sparsified maps, on the real 2-room map of the session."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pyarrow as pa
@@ -19,7 +21,7 @@ from pipeline.meshes import load_scene
 from pipeline.render import Renderer
 from pipeline.sparsify import check_map
 
-from .conftest import actloc
+from .conftest import ROOT, actloc
 
 pytestmark = pytest.mark.slow
 SMALL = LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1)
@@ -84,7 +86,13 @@ def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
     out, _ = small_map
     scene = out.parent / "scene.glb"
     a = labels.main(scene, out, tmp_path / "a", SMALL)
-    b = labels.main(scene, out, tmp_path / "b", LabelConfig(**{**SMALL.__dict__, "workers": 2}))
+    # two workers from a fresh process (forked: it has no GL context yet) give the in-process labels
+    run = (
+        "import sys; from pathlib import Path; from pipeline.geometry import Grid; from pipeline.labels import LabelConfig, main; "
+        "main(*map(Path, sys.argv[1:]), LabelConfig(waypoints=2, grid=Grid(3, 6), workers=2, chunk=1))"
+    )
+    subprocess.run([sys.executable, "-c", run, str(scene), str(out), str(tmp_path / "b")], check=True, cwd=ROOT)
+    b = json.loads((tmp_path / "b" / "summary.json").read_text())
     ta, tb = _table(tmp_path / "a"), _table(tmp_path / "b")
     assert ta.num_rows == 2 * 18 and ta.schema == SCHEMA
     assert ta.column("status").to_pylist() == tb.column("status").to_pylist()
@@ -155,3 +163,13 @@ def test_cli_label_and_sparsify_json(small_map, tmp_path):
     assert kept == sorted(kept, reverse=True) and (tmp_path / "all" / "sparsity-90" / "landmarks.npz").exists()
     r = actloc("map", "sparsify", "--map", out, "--level", 100, "--out", tmp_path / "s100")
     assert r.returncode == 2 and "--level" in r.stderr
+
+
+def test_the_pool_forks_only_a_process_without_a_gl_context():
+    """A fork of a process that made a GL context would inherit the driver's state: such a process spawns instead."""
+    code = (
+        "from pipeline import labels, render; a = labels._pool_context().get_start_method(); "
+        "render.create_context().release(); print(a, labels._pool_context().get_start_method())"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert r.stdout.split()[-2:] == ["fork", "spawn"]

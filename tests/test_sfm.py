@@ -139,6 +139,25 @@ def test_opencv_and_colmap_sift_share_colmaps_pixel_convention(procedural_scene)
     assert len(near) > 50 and np.median(near) < 0.2, np.median(near)  # a quarter pixel off either way: 0.36 px
 
 
+def test_localization_features_are_the_databases_features(procedural_scene):
+    """``extract`` (queries, positions only, vectorised) and ``extract_gray`` (the map's database) must describe a view
+    identically, or queries would be matched against landmarks described another way."""
+    import cv2
+
+    from pipeline.render import Renderer
+
+    with Renderer(load_scene(procedural_scene), Intrinsics()) as r:
+        rgb, _ = r.render_view((2.0, 2.0, 1.5), 30.0, -10.0)
+    ex = features.Extractor(features.FeatureConfig())
+    kp, desc = ex.extract(rgb)
+    kp_db, desc_db = ex.extract_gray(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    assert len(kp) > 100 and kp.shape == (len(kp_db), 2) and desc_db.dtype == np.uint8
+    np.testing.assert_array_equal(kp, kp_db[:, :2].astype(np.float64))
+    np.testing.assert_array_equal(desc, features.unit(desc_db))
+    empty_kp, empty_desc = ex.extract(np.zeros((64, 64, 3), np.uint8))
+    assert empty_kp.shape == (0, 2) and empty_desc.shape == (0, 128)
+
+
 def test_a_map_records_its_features_and_old_maps_read_as_colmap_sift(tmp_path):
     assert features.load(tmp_path) == features.LEGACY
     features.save(tmp_path, features.FeatureConfig(max_features=1000))

@@ -38,8 +38,8 @@ def _local_prefect_env() -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")  # a first start migrates its database: slow on a busy machine
 
 
-PARAMS = ("preset", "root", "version", "scenes", "first_seed", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points", "sparsity", "grid")
-PARAMS += ("paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
+PARAMS = ("preset", "root", "version", "scenes", "first_seed", "seeds", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points")
+PARAMS += ("sparsity", "grid", "paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
 
 
 def run(args) -> int:
@@ -77,6 +77,7 @@ def register(sub) -> None:
     bd.add_argument("--version", help="version name to publish (default: build-<hash of its shards>)")
     bd.add_argument("--scenes", type=int, help=f"procedural scenes (default {d.scenes})")
     bd.add_argument("--first-seed", type=int, help=f"seed of the first procedural scene (default {d.first_seed})")
+    bd.add_argument("--seeds", type=int_list, help="explicit procedural seeds, e.g. 1004,1006 (instead of --scenes/--first-seed)")
     bd.add_argument("--rooms", type=int, help=f"rooms per procedural scene (default {d.rooms}; >= 3: with a corridor, a plain room and a repeated tile)")
     bd.add_argument("--meshes", help="your meshes instead: a folder or a glob such as 'hm3d/**/*.glb'")
     bd.add_argument("--up", help="up axis of the meshes (auto, y, z, ...)")
