@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,6 +14,11 @@ from .errors import InputError
 from .geometry import up_axis_to_z
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
+PLANE_MARGIN, EXTENT_MARGIN = 1.15, 1.3  # how clearly geometry must say another up axis than the format's convention
+MAX_HEIGHT_M = 100.0  # taller is no indoor scene in metres: centimetres or millimetres
+MIN_STOREY_M = 2.0  # an up axis along which the scene is lower than this cannot be one people stand in
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -31,6 +37,7 @@ class Part:
 class SceneMesh:
     parts: list[Part]
     source: str = ""
+    up: str = "z"  # the file's up axis it was loaded with
     _geometry: trimesh.Trimesh | None = field(default=None, repr=False)
 
     @property
@@ -91,10 +98,46 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     return Part(v, f)
 
 
+def geometric_up(meshes: list[trimesh.Trimesh], unit_scale: float = 1.0) -> str | None:
+    """The up axis the geometry says, in the file's coordinates, or None when it does not say one clearly.
+
+    Two signals must agree, each with a margin over the runner-up: the axis across which the largest plane lies
+    (every room's floor is one plane, and so is every ceiling; walls split between two axes and rarely line up as
+    far) and the axis of the smallest extent (homes are wider than tall). The scene must be at least MIN_STOREY_M high
+    along it (no corridor turned on its side). Signed so that the area-weighted median of the faces lying across it is
+    in the lower half: floors and furniture tops low, at most a ceiling high.
+    """
+    lo = np.min([m.bounds[0] for m in meshes], axis=0)
+    hi = np.max([m.bounds[1] for m in meshes], axis=0)
+    extent = (hi - lo) * unit_scale
+    plane = np.zeros(3)
+    flat: list[tuple[np.ndarray, np.ndarray]] = []
+    for k in range(3):
+        sel = [np.abs(m.face_normals[:, k]) > 0.95 for m in meshes]
+        h = np.concatenate([m.triangles_center[s, k] for m, s in zip(meshes, sel, strict=True)])
+        w = np.concatenate([m.area_faces[s] for m, s in zip(meshes, sel, strict=True)])
+        flat.append((h, w))
+        if len(h):
+            b = np.clip(np.floor((h - lo[k]) * unit_scale / 0.05), 0, None).astype(np.int64)  # 5 cm slabs, a plane may straddle two
+            acc = np.bincount(b, weights=w)
+            plane[k] = (acc + np.append(acc[1:], 0.0)).max()
+    by_plane, by_extent = np.argsort(-plane), np.argsort(extent)
+    k = int(by_plane[0])
+    if k != by_extent[0] or plane[k] < PLANE_MARGIN * plane[by_plane[1]] or extent[by_extent[1]] < EXTENT_MARGIN * extent[k]:
+        return None
+    if extent[k] < MIN_STOREY_M:
+        return None
+    h, w = flat[k]
+    order = np.argsort(h)
+    median = h[order][np.searchsorted(np.cumsum(w[order]), 0.5 * w.sum())]
+    return "xyz"[k] if median <= 0.5 * (lo[k] + hi[k]) else f"-{'xyz'[k]}"
+
+
 def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> SceneMesh:
     """Load a mesh file (glb/gltf/obj/ply/...) as a z-up, metric SceneMesh.
 
-    ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise.
+    ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise, unless the geometry
+    clearly says another axis (``geometric_up``: a y-up OBJ from Blender, a z-up glb), which then wins with a warning.
     ``unit_scale`` multiplies coordinates into metres (e.g. 0.01 for centimetres).
     """
     path = Path(path)
@@ -106,12 +149,11 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         raise InputError(path, "file is empty", "Re-export or re-download the mesh.")
     if not np.isfinite(unit_scale) or unit_scale <= 0:
         raise InputError("--unit-scale", f"must be a positive number, got {unit_scale}", "Use e.g. 1 for metres, 0.01 for centimetres.")
-    if up == "auto":
-        up = "y" if path.suffix.lower() in (".glb", ".gltf") else "z"
-    try:
-        transform = up_axis_to_z(up)
-    except ValueError as e:
-        raise InputError("--up", str(e), "Pass x, y, z (optionally with a leading '-') or auto.") from None
+    if up != "auto":
+        try:
+            up_axis_to_z(up)
+        except ValueError as e:
+            raise InputError("--up", str(e), "Pass x, y, z (optionally with a leading '-') or auto.") from None
     gltf.check_extensions(path)  # extensions trimesh would silently mis-read
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
@@ -123,15 +165,27 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
     meshes = [m for m in meshes if len(m.faces) > 0]
     if not meshes:
         raise InputError(path, "contains no triangles (a point cloud or empty scene)", "Pass a triangle mesh of the scene, not a point cloud.")
-    T = transform.copy()
+    if up == "auto":
+        up = "y" if path.suffix.lower() in (".glb", ".gltf") else "z"
+        geo = geometric_up(meshes, unit_scale)
+        if geo is not None and geo.lstrip("-") != up:
+            log.warning("%s: its geometry says up is %s, not %s as its format suggests; using %s (force with --up)", path, geo, up, geo)
+            up = geo
+    T = up_axis_to_z(up)
     T[:3, :3] *= unit_scale
     parts = []
     for m in meshes:
         m = m.copy()
         m.apply_transform(T)
         parts.append(_part_from_trimesh(m))
-    scene = SceneMesh(parts, source=str(path))
+    scene = SceneMesh(parts, source=str(path), up=up)
     ext = scene.bounds[1] - scene.bounds[0]
     if not np.all(np.isfinite(ext)) or ext.max() <= 0:
         raise InputError(path, "has degenerate geometry (zero or non-finite extent)", "Check the mesh in a viewer.")
+    if ext[2] > MAX_HEIGHT_M:  # left alone it maps nothing, and the failed gate would not say why
+        raise InputError(
+            path,
+            f"is {ext[2]:.0f} m tall at --unit-scale {unit_scale:g}, {ext[0]:.0f} x {ext[1]:.0f} m across (up: {up})",
+            "If its units are centimetres pass --unit-scale 0.01 (millimetres: 0.001); if it lies on its side pass --up.",
+        )
     return scene

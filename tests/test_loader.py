@@ -176,3 +176,48 @@ def test_draco_without_its_decoder_fails_naming_the_fix(tmp_path, monkeypatch):
     monkeypatch.setattr(gltf, "_draco_available", lambda: False)
     with pytest.raises(InputError, match="KHR_draco_mesh_compression.*DracoPy"):
         load_scene(_draco_glb(box_room(), tmp_path / "draco.glb"), up="z")
+
+
+def _raw_export(obj, path: Path) -> Path:
+    """Write the coordinates as they are, whatever the format's convention (as a careless exporter would)."""
+    data = obj.export(file_type=path.suffix[1:])
+    path.write_bytes(data.encode() if isinstance(data, str) else data)
+    return path
+
+
+def test_auto_up_follows_the_geometry_when_a_file_breaks_its_formats_convention(procedural_scene, tmp_path, caplog):
+    """A y-up OBJ (Blender's default export) and a z-up GLB would otherwise load lying on their side and map and
+    label without complaint; `auto` reads the up axis off the geometry then, and says so."""
+    home = trimesh.load(procedural_scene, force="scene", process=False)  # y-up, as glTF requires
+    truth = load_scene(procedural_scene)
+    assert truth.up == "y"
+    y_up_obj = load_scene(_raw_export(home, tmp_path / "home.obj"))
+    assert y_up_obj.up == "y" and "up is y" in caplog.text
+    np.testing.assert_allclose(y_up_obj.bounds, truth.bounds, atol=1e-4)
+    z_up = home.copy()
+    z_up.apply_transform(np.array([[1.0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]]))  # y-up -> z-up
+    z_up_glb = load_scene(_raw_export(z_up, tmp_path / "home_z.glb"))
+    assert z_up_glb.up == "z"
+    np.testing.assert_allclose(z_up_glb.bounds, truth.bounds, atol=1e-4)
+    # an explicit axis is obeyed, even a wrong one
+    assert load_scene(tmp_path / "home.obj", up="z").up == "z"
+
+
+def test_auto_up_keeps_the_convention_where_the_geometry_is_not_clear(tmp_path):
+    """A bare corridor is narrower than tall and its walls outweigh its floor: no reason to overrule z-up."""
+    corridor = export_z_up(box_room(size=(10.0, 1.5, 2.5)), tmp_path / "corridor.ply")
+    assert load_scene(corridor).up == "z"
+    cube = export_z_up(box_room(size=(3.0, 3.0, 3.0)), tmp_path / "cube.obj")
+    assert load_scene(cube).up == "z"
+    shallow = export_z_up(box_room(size=(10.0, 1.5, 2.5)), tmp_path / "corridor.glb")  # y-up by convention, kept
+    assert load_scene(shallow).up == "y"
+
+
+def test_a_home_in_centimetres_is_refused_with_the_unit_scale_that_fixes_it(tmp_path):
+    room = box_room(size=(6.0, 5.0, 2.7))
+    room.apply_scale(100.0)
+    p = export_z_up(room, tmp_path / "room_cm.ply")
+    with pytest.raises(InputError, match="unit-scale 0.01") as e:
+        load_scene(p)
+    assert "room_cm.ply" in str(e.value) and "290 m tall" in str(e.value)  # slab to slab
+    assert load_scene(p, unit_scale=0.01).bounds[:, 2] == pytest.approx([-0.1, 2.8])
