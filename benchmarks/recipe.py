@@ -29,6 +29,7 @@ RECIPES = {  # the second won on val and is the benchmark preset's (flows/preset
     "medium, rotations, 64 cameras": {"size": "medium", "rotate": True},
     "small, rotations, all cameras": {"size": "small", "rotate": True, "max_cameras": None},
     "small, rotations, 64 cameras, 4 classes": {"size": "small", "rotate": True, "classes": 4},
+    "small, no rotations, 64 cameras, density": {"size": "small", "rotate": False, "density": True},
 }
 
 
@@ -58,9 +59,9 @@ def main() -> None:
     if args.recipes:
         names = [names[int(i)] for i in args.recipes.split(",")]
     rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version), f"% at {HEADLINE}")]
-    for k, name in enumerate(names):
+    for name in names:
         settings = BASE | RECIPES[name] | {"epochs": args.epochs}
-        cfg = train.train_config(root=args.root, version=args.version, registry=args.registry, name=f"recipe-{k}", **settings)
+        cfg = train.train_config(root=args.root, version=args.version, registry=args.registry, name=f"recipe-{list(RECIPES).index(name)}", **settings)
         t0 = time.perf_counter()
         meta = train.main(cfg)
         minutes = (time.perf_counter() - t0) / 60

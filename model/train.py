@@ -52,6 +52,7 @@ class TrainConfig:
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
     max_cameras: int | None = None  # cap on map cameras (the nearest to the waypoint); None: all, as the released model
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
+    density: bool = False  # landmarks carry how many the cap merged into each (storage.dataset.SampleConfig.density)
     epochs: int = 10
     batch_size: int = 8
     lr: float = 3e-4
@@ -83,6 +84,7 @@ def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     base = dict(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
     base["max_cameras"] = cfg.max_cameras
     base["rotate"] = cfg.rotate
+    base["density"] = cfg.density
     return SampleConfig(**(base | overrides))
 
 
@@ -93,7 +95,8 @@ def resolve_device(device: str) -> torch.device:
 def model_config(cfg: TrainConfig, rows: int, cols: int) -> ActLocConfig:
     if cfg.size not in PRESETS:
         raise ValueError(f"size {cfg.size!r}: use one of {sorted(PRESETS)}")
-    return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**PRESETS[cfg.size], **cfg.model_overrides})
+    extra = {"landmark_features": 7} if cfg.density else {}
+    return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**PRESETS[cfg.size], **extra, **cfg.model_overrides})
 
 
 def targets(batch: dict, cfg: TrainConfig) -> torch.Tensor:

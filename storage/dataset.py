@@ -31,6 +31,7 @@ class SampleConfig:
     subsample: str = "voxel"  # voxel: one landmark per occupied voxel, the voxel as small as the cap allows; random: a subset
     max_cameras: int | None = None  # the nearest map cameras to the waypoint (the camera stream grows with the map)
     rotate: bool = False  # exact augmentation: the map turned about the vertical through the waypoint by k grid columns
+    density: bool = False  # a 7th landmark feature: how many landmarks of the crop the kept one stands for (log2 / 8)
     seed: int = 0
 
 
@@ -52,32 +53,45 @@ def rotate_map(xyz: np.ndarray, center: np.ndarray, q_wxyz: np.ndarray, x: np.nd
 
 def voxel_subsample(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25) -> np.ndarray:
     """Indices of at most ``cap`` landmarks spread over space: a random one per voxel of the finest grid that fits."""
+    return voxel_subsample_counts(xyz, cap, rng, start_m, grow)[0]
+
+
+def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25):
+    """``voxel_subsample`` and, per kept landmark, how many landmarks its voxel holds (what a cap hides from the model:
+    how densely mapped each direction is, the signal max-visibility counts)."""
     if len(xyz) <= cap:
-        return np.arange(len(xyz))
+        return np.arange(len(xyz)), np.ones(len(xyz), np.int64)
     perm = rng.permutation(len(xyz))
     p = xyz[perm] - xyz.min(axis=0)
     size = start_m
     while True:
         k = np.floor(p / size).astype(np.int64)
         key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # < 2^21 voxels per axis for any crop of 8 m
-        _, first = np.unique(key, return_index=True)
+        _, first, counts = np.unique(key, return_index=True, return_counts=True)
         if len(first) <= cap:
-            return np.sort(perm[first])
+            order = np.argsort(perm[first])
+            return perm[first][order], counts[order]
         size *= grow
 
 
 def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None):
-    """Landmark (n, 6) and camera (m, 7) features for waypoint x, float32."""
+    """Landmark (n, 6; 7 with ``density``) and camera (m, 7) features for waypoint x, float32."""
     d = np.asarray(xyz, np.float32) - np.asarray(x, np.float32)
     keep = (np.asarray(err) < cfg.max_reproj_error_px) & np.all(np.abs(d) <= np.asarray(cfg.crop_half_extent_m, np.float32), axis=1)
     idx = np.flatnonzero(keep)
+    counts = np.ones(len(idx))
     if cfg.max_landmarks is not None and len(idx) > cfg.max_landmarks:
         rng = rng or np.random.default_rng(0)
         if cfg.subsample == "voxel":
-            idx = idx[voxel_subsample(d[idx], cfg.max_landmarks, rng)]
+            kept, counts = voxel_subsample_counts(d[idx], cfg.max_landmarks, rng)
+            idx = idx[kept]
         else:
+            counts = np.full(cfg.max_landmarks, len(idx) / cfg.max_landmarks)
             idx = np.sort(rng.choice(idx, cfg.max_landmarks, replace=False))
-    lm = np.concatenate([d[idx], np.asarray(rgb, np.float32)[idx] / 255.0], axis=1)
+    feats = [d[idx], np.asarray(rgb, np.float32)[idx] / 255.0]
+    if cfg.density:
+        feats.append((np.log2(counts) / 8.0).astype(np.float32)[:, None])
+    lm = np.concatenate(feats, axis=1)
     dc, q = np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)
     if cfg.max_cameras is not None and len(dc) > cfg.max_cameras:
         near = np.sort(np.argpartition(np.einsum("ij,ij->i", dc, dc), cfg.max_cameras - 1)[: cfg.max_cameras])

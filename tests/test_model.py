@@ -116,6 +116,26 @@ def test_voxel_cap_spreads_landmarks_over_space():
     np.testing.assert_array_equal(voxel_subsample(xyz, 300, np.random.default_rng(1)), idx)
 
 
+def test_density_feature_says_how_many_landmarks_each_kept_one_stands_for():
+    """Capped at 300, a 5000-landmark poster and 200 spread landmarks look alike to the model unless each kept landmark
+    says how many it stands for: the counts add up to the crop, and the poster's are the large ones."""
+    from storage.dataset import voxel_subsample, voxel_subsample_counts
+
+    rng = np.random.default_rng(0)
+    xyz = np.concatenate([rng.normal([1, 0, 0], 0.05, (5000, 3)), rng.uniform(-3, 3, (200, 3))])
+    idx, counts = voxel_subsample_counts(xyz, 300, np.random.default_rng(1))
+    np.testing.assert_array_equal(idx, voxel_subsample(xyz, 300, np.random.default_rng(1)))
+    assert counts.sum() == len(xyz) and counts[idx < 5000].mean() > 20 * counts[idx >= 5000].mean()
+    rgb, err, cams = np.zeros((len(xyz), 3)), np.zeros(len(xyz)), (np.zeros((1, 3)), np.tile([1.0, 0, 0, 0], (1, 1)))
+    plain, _ = model_inputs(xyz, rgb, err, *cams, np.zeros(3), SampleConfig(max_landmarks=300))
+    dense, _ = model_inputs(xyz, rgb, err, *cams, np.zeros(3), SampleConfig(max_landmarks=300, density=True))
+    assert plain.shape[1] == 6 and dense.shape == (len(plain), 7)
+    np.testing.assert_array_equal(dense[:, :6], plain)
+    assert dense[:, 6].max() > 0.4 and dense[:, 6].min() == 0.0  # log2(count) / 8: a voxel of one landmark is 0
+    uncapped, _ = model_inputs(xyz[:50], rgb[:50], err[:50], *cams, np.zeros(3), SampleConfig(max_landmarks=300, density=True))
+    assert np.all(uncapped[:, 6] == 0.0)
+
+
 def test_tiny_model_overfits_a_tiny_batch():
     torch.manual_seed(0)
     m = ActLoc(ActLocConfig(rows=6, cols=18, **{**TINY, "dim": 64, "ffn": 128}))

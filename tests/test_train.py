@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,6 +103,15 @@ def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harnes
     assert {"train-summary", "train-metrics"} <= {a.key for a in arts}
     md = next(a for a in arts if a.key == "train-summary").data
     assert "validation selection success" in md and "flow" in md
+
+
+def test_a_density_model_trains_saves_and_scores_with_its_seventh_feature(small_version, tmp_path):
+    from model.evaluate import ActLocScorer
+
+    cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "density": True, "epochs": 1, "max_landmarks": 32})
+    meta = main(cfg)
+    scorer = ActLocScorer.load(Path(meta["checkpoint"]))
+    assert scorer.sample.density and scorer.model.cfg.landmark_features == 7
 
 
 def test_train_config_keeps_an_explicit_no_cap():

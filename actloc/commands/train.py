@@ -23,6 +23,7 @@ SETTINGS = (
     "workers",
     "name",
     "rotate",
+    "density",
 )
 
 
@@ -67,6 +68,7 @@ def register(sub) -> None:
     tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
     tr.add_argument("--max-cameras", type=int, help="map cameras per sample, the nearest to the waypoint (0: all)")
     tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
+    tr.add_argument("--density", action="store_const", const=True, help="landmarks carry how many the cap merged into each (a 7th feature)")
     tr.add_argument("--epochs", type=int)
     tr.add_argument("--batch-size", type=int)
     tr.add_argument("--lr", type=float)
