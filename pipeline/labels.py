@@ -184,12 +184,21 @@ def summarize(out: Path, n_waypoints: int, levels: tuple[int, ...]) -> dict:
     return per_level
 
 
+TIMING_KEYS = ("seconds", "stage_seconds")  # how long a map took: a rebuilt identical map keeps its labels
+
+
+def _without_timings(d):
+    if isinstance(d, dict):
+        return {k: _without_timings(v) for k, v in d.items() if k not in TIMING_KEYS}
+    return d
+
+
 def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig, extra: dict | None = None) -> None:
     """Resume only over identical inputs: chunks labelled with another scene, map or config are discarded."""
     h = hashlib.sha256(scene_path.read_bytes())
     if extra:
         h.update(json.dumps(extra, sort_keys=True, default=str).encode())
-    h.update((map_dir / "summary.json").read_bytes())
+    h.update(json.dumps(_without_timings(json.loads((map_dir / "summary.json").read_text())), sort_keys=True).encode())
     h.update(hashlib.sha256((map_dir / "landmarks.npz").read_bytes()).digest())
     h.update(json.dumps(asdict(cfg) | {"workers": 0, "chunk": cfg.chunk}, sort_keys=True, default=str).encode())
     key = h.hexdigest()

@@ -173,3 +173,24 @@ def test_the_pool_forks_only_a_process_without_a_gl_context():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert r.stdout.split()[-2:] == ["fork", "spawn"]
+
+
+def test_a_rebuilt_identical_map_keeps_its_labels_and_a_changed_one_does_not(small_map, tmp_path):
+    """A map rebuilt after a cache miss differs from the first only in how long it took: its labels must survive a
+    resume; a map whose content changed must not keep them."""
+    import shutil
+
+    src, _ = small_map
+    m = tmp_path / "map"
+    shutil.copytree(src, m, ignore=shutil.ignore_patterns("sfm_work"))
+    scene, out, cfg = src.parent / "scene.glb", tmp_path / "labels", LabelConfig(**{**SMALL.__dict__, "waypoints": 1})
+    labels.main(scene, m, out, cfg)
+    chunk = out / "viewpoints" / "chunk-00000.parquet"
+    first = chunk.stat().st_mtime_ns
+    summary = json.loads((m / "summary.json").read_text())
+    (m / "summary.json").write_text(json.dumps(summary | {"seconds": summary["seconds"] + 100.0, "stage_seconds": {}}))
+    labels.main(scene, m, out, cfg)
+    assert chunk.stat().st_mtime_ns == first
+    (m / "summary.json").write_text(json.dumps(summary | {"mean_reproj_error_px": 0.01}))
+    labels.main(scene, m, out, cfg)
+    assert chunk.stat().st_mtime_ns != first
