@@ -36,13 +36,14 @@ benchmark: setup
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
 
-# Planning evaluation (issue 13; preset "planning"): four homes the benchmark model never trained on, one OMPL path each,
+# Planning evaluation (issue 13; preset "planning"): the benchmark's val home and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
-# on the benchmark's train split; the report goes to benchmarks/results/planning/.
+# on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 6 views per waypoint is
+# the time budget measured here (ActLoc's ~6 ms per waypoint / LWL's ~1 ms per view), fixed so the report repeats.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
 	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
-	  --out $(BENCH_OUT)/planning
+	  --lwl-budget-views 6 --out $(BENCH_OUT)/planning
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

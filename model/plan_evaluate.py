@@ -50,6 +50,7 @@ class PlanEvalConfig:
     lwl_epochs: int = 300
     lwl_root: str | None = None  # LWL's training version (default: the evaluated one), e.g. the benchmark's
     lwl_version: str | None = None
+    lwl_budget_views: int | None = None  # LWL-local's views per waypoint; None: as many as it scores in ActLoc's time (measured once)
     max_reproj_error_px: float = EvalConfig.max_reproj_error_px
     bootstrap_reps: int = 2000
     seed: int = 0
@@ -98,6 +99,19 @@ def lwl_local(model: B.LWL, L: _Level, turn: np.ndarray, max_turn_deg: float, bu
     return out
 
 
+def _lwl_seconds_per_view(lwl: B.LWL, L: _Level, repeats: int = 31) -> float:
+    """LWL's cost of one view (projection, features, the MLP), the median of ``repeats`` timings: one timing on a
+    busy machine moves the budget, and with it LWL's success, by tens of views."""
+    times = []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        feats = B.lwl_features(B.project(L.xyz, L.waypoints[k % len(L.waypoints)], 0.0, 0.0, L.K), L.K)
+        with torch.inference_mode():
+            lwl(torch.from_numpy(feats)[None])
+        times.append(time.perf_counter() - t0)
+    return max(float(np.median(times)), 1e-6)
+
+
 def frame_outcomes(cells: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, turn: np.ndarray, max_turn_deg: float) -> dict[str, np.ndarray]:
     """Per frame of one path: errors of the chosen cell, success at both rules, and whether it broke the turn limit."""
     n = len(cells)
@@ -108,8 +122,16 @@ def frame_outcomes(cells: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, turn
     return {"t": t, "r": r, "coarse": success(t, r, *COARSE), "rule": success(t, r, *RULE) & ~broke, "broke": broke}
 
 
-def plan_path(pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: PlanEvalConfig, tables: dict, lam: float) -> tuple[dict, dict]:
-    """Every planner's cells for one path and its planning seconds per waypoint."""
+def _median_budget(per_path: list[dict]) -> float | None:
+    b = [p["lwl_budget_views"] for p in per_path if p.get("lwl_budget_views")]
+    return float(np.median(b)) if b else None
+
+
+def plan_path(
+    pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: PlanEvalConfig, tables: dict, lam: float, budget: int | None = None
+) -> tuple[dict, dict]:
+    """Every planner's cells for one path and its planning seconds per waypoint. LWL-local scores ``budget`` views per
+    waypoint; None: as many as it scores in ActLoc's time on this path (the count is returned as lwl_budget_views)."""
     L, pc = pth.level, cfg.plan
     n = len(L.waypoints)
     cells, secs = {}, {}
@@ -129,13 +151,9 @@ def plan_path(pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: P
     cells["forward_facing"] = P.forward_facing(pth.tangents, L.grid)
     secs["forward_facing"] = (time.perf_counter() - t0) / n
     if lwl is not None:
-        budget = None
-        if "actloc_dp" in secs:  # as many views as LWL can score in ActLoc's time per waypoint (at least one)
-            t0 = time.perf_counter()
-            feats = B.lwl_features(B.project(L.xyz, L.waypoints[0], 0.0, 0.0, L.K), L.K)
-            with torch.inference_mode():
-                lwl(torch.from_numpy(feats)[None])
-            budget = max(1, int(secs["actloc_dp"] / max(time.perf_counter() - t0, 1e-6)))
+        if budget is None and "actloc_dp" in secs:  # as many views as LWL can score in ActLoc's time per waypoint (at least one)
+            budget = max(1, int(secs["actloc_dp"] / _lwl_seconds_per_view(lwl, L)))
+        secs["lwl_budget_views"] = budget
         t0 = time.perf_counter()
         cells["lwl_local"] = lwl_local(lwl, L, tables["turn"], pc.max_turn_deg, budget)
         secs["lwl_local"] = (time.perf_counter() - t0) / n
@@ -198,12 +216,15 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     secs: dict[str, list] = {}
     scene_of: list[str] = []
     per_path = []
+    budget = cfg.lwl_budget_views
     for pth in progress(test) if progress else test:
         L = pth.level
         tb = tables(L.grid, cfg.plan)
-        cells, s = plan_path(pth, actloc, lwl, cfg, tb, lam)
+        cells, s = plan_path(pth, actloc, lwl, cfg, tb, lam, budget)
+        budget = s["lwl_budget_views"] if "lwl_budget_views" in s else None  # measured on the first path, kept for the rest
         scene_of += [L.scene_id] * len(L.waypoints)
         row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
+        row["lwl_budget_views"] = s.get("lwl_budget_views")
         for name, c in cells.items():
             o = frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
             for k, v in o.items():
@@ -243,6 +264,8 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         "levels": list(cfg.levels),
         "paths": len({(p["scene"], p["path"]) for p in per_path}),
         "frames": int(len(scenes)),  # path waypoints x evaluated levels
+        "lwl_budget_views": _median_budget(per_path),
+        "lwl_budget_given": cfg.lwl_budget_views is not None,
         "methods": methods,
         "ci": ci,
         "paired": paired,

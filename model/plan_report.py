@@ -41,6 +41,10 @@ def markdown(res: dict) -> str:
     if mh.get("lambda") is not None:
         where = f"tuned on {mh['tuned_on']}" if mh.get("tuned_on") else "not tuned (no val paths): the default"
         lines += ["", f"Mahalanobis planner: lambda {mh['lambda']} ({where}), covariance diag(sigma_pitch, sigma_yaw)^2 = {mh['covariance_deg']} deg."]
+    if res.get("lwl_budget_views"):
+        budget = f"LWL-local: at most {res['lwl_budget_views']:.0f} views per waypoint"
+        why = "as given" if res.get("lwl_budget_given") else "as many as it scores in ActLoc's planning time, measured on this machine"
+        lines += ["", f"{budget} ({why}; the views within 30 deg of the previous one, nearest first)."]
     lines += ["", "## Per scene", "", f"| scene | {' | '.join(res['methods'])} |", "|---|" + "---|" * len(res["methods"])]
     for sc, row in res["per_scene"].items():
         lines.append(f"| {sc} | " + " | ".join(f"{pct(row[m][RULE_KEY])} / {pct(row[m][COARSE_KEY])}" for m in res["methods"]) + " |")
@@ -86,6 +90,10 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
                 ax.plot(xy[:, 0], xy[:, 1], "-", c="0.3", lw=0.8)
                 ax.quiver(xy[:, 0], xy[:, 1], np.cos(yaw), np.sin(yaw), color=np.where(ok, "tab:green", "tab:red"), scale=25, width=0.004)
             share = float(np.concatenate(hits).mean())
+            # the home and its paths, not the few stray landmarks triangulated metres outside it
+            lo = np.minimum(np.percentile(keep[:, :2], 0.5, axis=0), a.paths["xyz"][:, :2].min(0)) - 0.5
+            hi = np.maximum(np.percentile(keep[:, :2], 99.5, axis=0), a.paths["xyz"][:, :2].max(0)) + 0.5
+            ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]))
             ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title=f"{m}: {100 * share:.0f} % of frames within 0.25 m / 2 deg")
         fig.suptitle(f"scene {sc}, sparsity {res['levels'][0]} %: view direction per 20 cm step (green: localized)")
         fig.tight_layout()

@@ -262,6 +262,13 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
     assert m["actloc_dp"]["violations_30deg"] == 0 and m["oracle"]["violations_30deg"] == 0
     assert set(res["paired"]) == set(m) - {"actloc_dp"}
     assert (tmp_path / "rep" / "plan_report.md").exists() and list((tmp_path / "rep").glob("topdown_*.png"))
+    measured = json.loads((tmp_path / "rep" / "plan_results.json").read_text())
+    assert measured["lwl_budget_views"] >= 1 and not measured["lwl_budget_given"]
+    # a fixed budget (the report then repeats on any machine) is obeyed and said
+    p = actloc("plan", "evaluate", "--root", str(root), "--version", "held-out", "--model", ckpt, "--lwl-budget-views", "1", "--out", str(tmp_path / "one"))
+    assert p.returncode == 0, p.stderr
+    one = json.loads((tmp_path / "one" / "plan_results.json").read_text())
+    assert one["lwl_budget_views"] == 1 and one["lwl_budget_given"] and "at most 1 views" in (tmp_path / "one" / "plan_report.md").read_text()
 
 
 @pytest.mark.slow

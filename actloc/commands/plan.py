@@ -43,7 +43,12 @@ def run_evaluate(args) -> int:
 
         model = registry.latest(Path(args.registry or p.registry))
     cfg = plan_evaluate.config(
-        split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, lwl_root=args.lwl_root, lwl_version=args.lwl_version
+        split=args.split,
+        levels=args.levels or p.eval_levels,
+        lwl_epochs=args.lwl_epochs or p.lwl_epochs,
+        lwl_root=args.lwl_root,
+        lwl_version=args.lwl_version,
+        lwl_budget_views=args.lwl_budget_views,
     )
     res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
     out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
@@ -78,6 +83,7 @@ def register(sub) -> None:
     ev.add_argument("--split", default="test")
     ev.add_argument("--levels", type=int_list, help=f"sparsity levels (default the preset's, {','.join(map(str, d.eval_levels))})")
     ev.add_argument("--lwl-root", help="dataset root of LWL's training version (default --root)")
+    ev.add_argument("--lwl-budget-views", type=int, help="LWL-local's views per waypoint (default: as many as it scores in ActLoc's time, measured)")
     ev.add_argument("--lwl-version", help="version whose train split LWL trains on (default the evaluated version)")
     ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
