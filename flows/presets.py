@@ -66,8 +66,8 @@ PRESETS: dict[str, Preset] = {
     # Planning evaluation (issue 13) on the benchmark's held-out homes: its val scene (seed 1007) and its six test scenes,
     # one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels. The val scene tunes the Mahalanobis
     # planner's lambda; the six test scenes score the planners. LWL trains on the benchmark's train split. A version of
-    # its own, not paths inside the benchmark's build: a path labels ~200 waypoints (~9 min a scene here), which would
-    # push the benchmark's build past its 2 h.
+    # its own, not paths inside the benchmark's build: a path is ~55 waypoints (~5 min a home here), ~30 min on the
+    # benchmark's 83, near its 2 h, and a shard with paths has another address (its homes would be rebuilt).
     "planning": Preset(
         "planning",
         root="data/planning",
