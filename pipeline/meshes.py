@@ -98,6 +98,26 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     return Part(v, f)
 
 
+def missing_obj_textures(path: Path) -> list[str]:
+    """Texture files an OBJ's materials name that are not on disk (trimesh then loads those parts untextured, and a
+    scene without its textures maps badly or not at all, with no word about why)."""
+    missing = []
+    with open(path, errors="replace") as f:
+        libs = [line.split(None, 1)[1].strip() for line in f if line.startswith("mtllib ") and len(line.split(None, 1)) > 1]
+    for lib in libs:
+        mtl = Path(path).parent / lib
+        if not mtl.is_file():
+            missing.append(str(mtl))
+            continue
+        for line in mtl.read_text(errors="replace").splitlines():
+            parts = line.split()
+            if parts and parts[0].lower() in ("map_kd", "map_ka") and len(parts) > 1:
+                tex = mtl.parent / parts[-1]  # options (-s, -o ...) come before the file name
+                if not tex.is_file():
+                    missing.append(str(tex))
+    return sorted(set(missing))
+
+
 def geometric_up(meshes: list[trimesh.Trimesh], unit_scale: float = 1.0) -> str | None:
     """The up axis the geometry says, in the file's coordinates, or None when it does not say one clearly.
 
@@ -155,6 +175,8 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         except ValueError as e:
             raise InputError("--up", str(e), "Pass x, y, z (optionally with a leading '-') or auto.") from None
     gltf.check_extensions(path)  # extensions trimesh would silently mis-read
+    if path.suffix.lower() == ".obj" and (missing := missing_obj_textures(path)):
+        log.warning("%s: %d material/texture files are missing (%s); those surfaces load untextured", path, len(missing), ", ".join(missing[:5]))
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as e:  # trimesh raises many types for corrupt input

@@ -221,3 +221,16 @@ def test_a_home_in_centimetres_is_refused_with_the_unit_scale_that_fixes_it(tmp_
         load_scene(p)
     assert "room_cm.ply" in str(e.value) and "290 m tall" in str(e.value)  # slab to slab
     assert load_scene(p, unit_scale=0.01).bounds[:, 2] == pytest.approx([-0.1, 2.8])
+
+
+def test_an_obj_whose_textures_are_missing_says_which(procedural_scene, tmp_path, caplog):
+    home = trimesh.load(procedural_scene, force="scene", process=False)
+    obj = tmp_path / "home.obj"
+    home.export(str(obj))  # to a path: material.mtl and its textures beside it
+    load_scene(obj)
+    assert "missing" not in caplog.text
+    gone = sorted(tmp_path.glob("*.png"))[:3]
+    for g in gone:
+        g.unlink()
+    load_scene(obj)
+    assert "3 material/texture files are missing" in caplog.text and gone[0].name in caplog.text
