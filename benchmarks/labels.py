@@ -7,8 +7,10 @@ the same mapping capture and the same waypoints:
 
 Prints wall seconds per waypoint (6x18 grid = 108 views, roll 0, sparsity 0 and 50, 2 workers) with a
 breakdown, success at the headline threshold (0.25 m, 2 deg) on the same waypoints, and map seconds per 100 images.
+This machine's speed drifts by 10-20 % within minutes, so the two settings label in rounds ordered ABBA (previous,
+now, now, previous for 2 rounds): a drift that is linear in time then weighs on both alike. Times are the rounds' means.
 
-    .venv/bin/python -m benchmarks.labels [--scene S] [--points 14] [--waypoints 8] [--workers 2]
+    .venv/bin/python -m benchmarks.labels [--scene S] [--points 14] [--waypoints 12] [--workers 2] [--rounds 2]
 
 Without --scene it generates the 2-room scene of the test suite (seed 11).
 """
@@ -61,12 +63,21 @@ def label(scene: Path, map_dir: Path, out: Path, n: int, workers: int, localize:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def _mean_runs(runs: list[dict]) -> dict:
+    """The first run's labels (every run labels the same waypoints the same way) with the runs' mean timings."""
+    first = runs[0]
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    timing = {k: mean([r["worker_seconds_per_waypoint"][k] for r in runs]) for k in first["worker_seconds_per_waypoint"]}
+    return first | {"seconds_per_waypoint": mean([r["seconds_per_waypoint"] for r in runs]), "worker_seconds_per_waypoint": timing}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path)
     ap.add_argument("--points", type=int, default=14, help="mapping points (10 views each)")
     ap.add_argument("--waypoints", type=int, default=12)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=2, help="label runs per setting, in ABBA order (1: one run each)")
     a = ap.parse_args()
     from pipeline import scenegen
     from pipeline.capture import CaptureConfig, capture
@@ -80,11 +91,13 @@ def main() -> None:
             scene = tmp / "scene.glb"
             scenegen.main(SceneConfig(seed=11, rooms=2), scene)
         capture(load_scene(scene), tmp / "capture", CaptureConfig(points=a.points))
-        res = {}
-        for name, (sfm, loc) in SETTINGS.items():
-            m = build_map(tmp / "capture", tmp / f"map-{name}", sfm)
-            lab = label(scene, tmp / f"map-{name}", tmp / f"labels-{name}", a.waypoints, a.workers, loc)
-            res[name] = (m, lab)
+        maps = {name: build_map(tmp / "capture", tmp / f"map-{name}", sfm) for name, (sfm, _) in SETTINGS.items()}
+        runs: dict[str, list[dict]] = {name: [] for name in SETTINGS}
+        for k in range(a.rounds):
+            for name in list(SETTINGS)[:: 1 if k % 2 == 0 else -1]:  # ABBA: first-order drift cancels
+                out = tmp / f"labels-{name}-{k}"
+                runs[name].append(label(scene, tmp / f"map-{name}", out, a.waypoints, a.workers, SETTINGS[name][1]))
+        res = {name: (maps[name], _mean_runs(runs[name])) for name in SETTINGS}
 
     (mp, lp), (mn, ln) = res["previous"], res["now"]
     key = HEADLINE
@@ -107,7 +120,7 @@ def main() -> None:
         ("map s/100 images (SfM stage)", per100(mp), per100(mn), f"{per100(mp) / per100(mn):.2f}x (target >= 2x)"),
         ("map landmarks", mp["landmarks"], mn["landmarks"], f"{mp['mapper']} | {mn['mapper']}"),
     ]
-    print(f"{a.waypoints} waypoints x 108 views, the same scene, capture and waypoints")
+    print(f"{a.waypoints} waypoints x 108 views, the same scene, capture and waypoints; mean of {a.rounds} rounds per setting (ABBA)")
     print_grid(rows, ("figure", "previous", "now", "ratio / difference"), digits=3)
 
 

@@ -98,6 +98,7 @@ class MapIndex:
     def __len__(self) -> int:
         return len(self.xyz)
 
+    @torch.inference_mode()  # no autograd bookkeeping: ~7 % of a match, whose cost is per-op overhead
     def match(self, desc: np.ndarray, ratio: float, probes: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """Indices (query, landmark) of nearest-neighbour matches passing the ratio test."""
         if len(desc) == 0 or len(self) < 2:
