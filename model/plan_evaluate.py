@@ -122,11 +122,6 @@ def frame_outcomes(cells: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, turn
     return {"t": t, "r": r, "coarse": success(t, r, *COARSE), "rule": success(t, r, *RULE) & ~broke, "broke": broke}
 
 
-def _median_budget(per_path: list[dict]) -> float | None:
-    b = [p["lwl_budget_views"] for p in per_path if p.get("lwl_budget_views")]
-    return float(np.median(b)) if b else None
-
-
 def plan_path(
     pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: PlanEvalConfig, tables: dict, lam: float, budget: int | None = None
 ) -> tuple[dict, dict]:
@@ -221,10 +216,9 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         L = pth.level
         tb = tables(L.grid, cfg.plan)
         cells, s = plan_path(pth, actloc, lwl, cfg, tb, lam, budget)
-        budget = s["lwl_budget_views"] if "lwl_budget_views" in s else None  # measured on the first path, kept for the rest
+        budget = s.get("lwl_budget_views")  # measured on the first path, kept for the rest
         scene_of += [L.scene_id] * len(L.waypoints)
         row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
-        row["lwl_budget_views"] = s.get("lwl_budget_views")
         for name, c in cells.items():
             o = frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
             for k, v in o.items():
@@ -264,7 +258,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         "levels": list(cfg.levels),
         "paths": len({(p["scene"], p["path"]) for p in per_path}),
         "frames": int(len(scenes)),  # path waypoints x evaluated levels
-        "lwl_budget_views": _median_budget(per_path),
+        "lwl_budget_views": budget,
         "lwl_budget_given": cfg.lwl_budget_views is not None,
         "methods": methods,
         "ci": ci,

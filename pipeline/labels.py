@@ -105,15 +105,13 @@ def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) ->
         _W.clear()
         K, _ = load_capture(Path(map_dirs[0]) / "capture")
         _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
-        _W.update(key=key, K=K, cfg=cfg, index={}, dirs={})
+        _W.update(key=key, K=K, cfg=cfg, by_dir={})
         _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
-    loc = cfg.localize
-    for lvl, d in map_dirs.items():
-        if _W["dirs"].get(lvl) != d:
-            _W["index"][lvl] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
-            _W["dirs"][lvl] = d
-    for lvl in set(_W["index"]) - set(map_dirs):
-        del _W["index"][lvl], _W["dirs"][lvl]
+    loc, held = cfg.localize, _W["by_dir"]
+    for d in map_dirs.values():
+        if d not in held:
+            held[d] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
+    _W["index"] = {lvl: held[d] for lvl, d in map_dirs.items()}
 
 
 def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
@@ -364,7 +362,6 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     t0 = time.perf_counter()
     pool = None
     if cfg.workers > 1:  # start the workers first: their imports overlap the planning below
-        sparsify.check_map(map_dir)
         warm = (str(scene_path), str(map_dir), cfg)
         pool = ProcessPoolExecutor(cfg.workers, mp_context=_pool_context(), initializer=_warm_worker, initargs=warm)
         for _ in range(cfg.workers):
