@@ -23,13 +23,15 @@ from storage.versions import load_version
 
 LEVELS = (0, 30, 60, 90)
 BASE = {"levels": LEVELS, "max_cameras": 64}
-RECIPES = {  # the second won on val and is the benchmark preset's (flows/presets.py)
+RECIPES = {  # the last won on val and is the benchmark preset's (flows/presets.py)
     "small, rotations, 64 cameras": {"size": "small", "rotate": True},
     "small, no rotations, 64 cameras": {"size": "small", "rotate": False},
     "medium, rotations, 64 cameras": {"size": "medium", "rotate": True},
     "small, rotations, all cameras": {"size": "small", "rotate": True, "max_cameras": None},
     "small, rotations, 64 cameras, 4 classes": {"size": "small", "rotate": True, "classes": 4},
     "small, no rotations, 64 cameras, density": {"size": "small", "rotate": False, "density": True},
+    "small, no rotations, 64 cameras, visibility": {"size": "small", "rotate": False, "visibility": True},
+    "small, no rotations, 64 cameras, visibility, selection loss": {"size": "small", "rotate": False, "visibility": True, "selection_loss": 1.0},
 }
 
 

@@ -5,6 +5,10 @@ Two token streams per waypoint: map landmarks [xyz - x, rgb/255] (6-D) and map c
 (the inputs are sets); then bidirectional cross-attention layers let each stream read the other;
 masked mean pooling of each stream, concatenation and an MLP head give logits over the LocMap
 grid: (B, classes, H, W). classes = 2 (localizes well / not) or 4 (error levels, the paper's appendix).
+Ours, beyond the released model (``visibility``): a per-cell input, the log-count of the map's landmarks in each
+cell's view (storage.dataset.visibility_input), read by a small convolution (circular in yaw) whose logits are
+added to the head's. The token streams see at most a few hundred landmarks and pool them into one vector, so they
+cannot tell how densely each direction is mapped; the count can, and costs one projection per grid row.
 All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
 tokens change nothing. Variants: full, cameras (cameras only), landmarks (landmarks only).
 """
@@ -36,6 +40,9 @@ class ActLocConfig:
     attention_dropout: float = 0.0  # on attention weights: > 0 forces SDPA's unfused kernel, 4.7x slower per layer on this CPU
     landmark_features: int = 6
     camera_features: int = 7
+    visibility: bool = False  # read the per-cell visibility input (batch key "visibility", (B, H, W))
+    visibility_channels: int = 16
+    camera: tuple[float, ...] = ()  # the label views' (width, height, fx, fy, cx, cy) the visibility input assumes
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -101,6 +108,31 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * w).sum(1) / w.sum(1).clamp(min=1.0)
 
 
+class YawConv(nn.Module):
+    """3x3 convolution over a LocMap: circular along yaw (the columns wrap around), zero-padded along pitch."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(F.pad(F.pad(x, (1, 1, 0, 0), mode="circular"), (0, 0, 1, 1)))
+
+
+class VisibilityHead(nn.Module):
+    """Per-cell logits from the visibility grid and each row's pitch (whether a count helps depends on where one looks)."""
+
+    def __init__(self, cfg: ActLocConfig):
+        super().__init__()
+        c = cfg.visibility_channels
+        self.net = nn.Sequential(YawConv(2, c), nn.ReLU(), YawConv(c, c), nn.ReLU(), nn.Conv2d(c, cfg.classes, 1))
+
+    def forward(self, vis: torch.Tensor) -> torch.Tensor:
+        b, h, w = vis.shape
+        pitch = torch.linspace(1.0, -1.0, h, device=vis.device, dtype=vis.dtype)[None, :, None].expand(b, h, w)
+        return self.net(torch.stack([vis, pitch], dim=1))
+
+
 class ActLoc(nn.Module):
     def __init__(self, cfg: ActLocConfig = ActLocConfig()):
         super().__init__()
@@ -120,12 +152,14 @@ class ActLoc(nn.Module):
             nn.LayerNorm(cfg.head_hidden),
             nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
         )
+        self.visibility = VisibilityHead(cfg) if cfg.visibility else None
 
     def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
         """A batch as ``storage.dataset.collate`` makes it -> logits (B, classes, rows, cols).
 
         Reads ``landmarks`` (B, N, 6), ``landmark_mask`` (B, N) bool, ``cameras`` (B, M, 7) and ``camera_mask`` (B, M)
-        bool; masks are True on real tokens. Other keys (labels, ids) are ignored.
+        bool; masks are True on real tokens; with ``cfg.visibility`` also ``visibility`` (B, rows, cols). Other keys
+        (labels, ids) are ignored.
         """
         landmarks, landmark_mask, cameras, camera_mask = data["landmarks"], data["landmark_mask"], data["cameras"], data["camera_mask"]
         pooled = []
@@ -139,8 +173,10 @@ class ActLoc(nn.Module):
             pooled.append(masked_mean(lm, landmark_mask))
         if cam is not None:
             pooled.append(masked_mean(cam, camera_mask))
-        logits = self.head(torch.cat(pooled, dim=-1))
-        return logits.view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
+        logits = self.head(torch.cat(pooled, dim=-1)).view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
+        if self.visibility is not None:
+            logits = logits + self.visibility(data["visibility"])
+        return logits
 
 
 def parameter_count(m: nn.Module) -> int:

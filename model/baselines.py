@@ -17,10 +17,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline.geometry import Grid, Intrinsics, pose_from_view
-
-MAX_RANGE_M = 8.0
-MIN_DEPTH_M = 0.1
+from pipeline.geometry import VIEW_MIN_DEPTH_M as MIN_DEPTH_M
+from pipeline.geometry import VIEW_RANGE_M as MAX_RANGE_M
+from pipeline.geometry import Grid, Intrinsics, frustum_counts, pose_from_view
 
 
 @dataclass
@@ -48,10 +47,7 @@ def views(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics):
 
 
 def max_visibility(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
-    out = np.zeros((grid.rows, grid.cols), np.float32)
-    for i, j, v in views(xyz, x, grid, K):
-        out[i, j] = len(v.uv)
-    return out
+    return frustum_counts(xyz, x, grid, K).astype(np.float32)
 
 
 def fisher_information(pc: np.ndarray) -> np.ndarray:

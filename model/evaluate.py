@@ -17,7 +17,7 @@ import torch
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
-from storage.dataset import collate, model_inputs
+from storage.dataset import collate, inference_item
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
@@ -113,10 +113,10 @@ class ActLocScorer:
         return ActLocScorer(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)), self.cfg, self.seen_scenes)
 
     def __call__(self, L: _Level, w: int) -> np.ndarray:
-        from .train import p_good
+        from .train import p_good, view_camera
 
-        lm, cams = model_inputs(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, np.random.default_rng([self.sample.seed, w]))
-        b = collate([{"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}])
+        rng = np.random.default_rng([self.sample.seed, w])
+        b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *view_camera(self.model.cfg))])
         with torch.inference_mode():
             return p_good(self.model(b), self.cfg)[0].numpy()
 

@@ -12,10 +12,10 @@ import torch
 from pipeline.contract import read_waypoints
 from pipeline.geometry import Grid
 from pipeline.sfm import load_cameras, load_landmarks
-from storage.dataset import collate, model_inputs
+from storage.dataset import collate, inference_item
 
 from . import registry
-from .train import p_good, sample_config, train_config
+from .train import p_good, sample_config, train_config, view_camera
 
 
 class Predictor:
@@ -29,14 +29,13 @@ class Predictor:
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
         self.xyz, self.rgb, self.err = lm["xyz"], lm["rgb"], lm["error"]
         self.center, self.q = cams["center"], cams["qvec"]
-        cfg = self.model.cfg
-        self.grid = Grid(cfg.rows, cfg.cols)
+        self.grid, self.camera = view_camera(self.model.cfg)
 
     def inputs(self, waypoints: np.ndarray) -> dict:
         items = []
         for i, x in enumerate(waypoints):
-            lm, cams = model_inputs(self.xyz, self.rgb, self.err, self.center, self.q, x, self.sample, np.random.default_rng([self.sample.seed, i]))
-            items.append({"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)})
+            rng = np.random.default_rng([self.sample.seed, i])
+            items.append(inference_item(self.xyz, self.rgb, self.err, self.center, self.q, x, self.sample, rng, self.grid, self.camera))
         return {k: v.to(self.device) for k, v in collate(items).items()}
 
     @torch.no_grad()

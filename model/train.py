@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from pipeline.geometry import Grid, Intrinsics
 from storage.dataset import SampleConfig, VersionDataset, collate
 from storage.layout import code_version
 from storage.versions import load_version
@@ -53,6 +54,8 @@ class TrainConfig:
     max_cameras: int | None = None  # cap on map cameras (the nearest to the waypoint); None: all, as the released model
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
     density: bool = False  # landmarks carry how many the cap merged into each (storage.dataset.SampleConfig.density)
+    visibility: bool = False  # the per-cell landmark count in view as an input (ActLocConfig.visibility)
+    selection_loss: float = 0.0  # weight of selection_loss beside the per-cell cross-entropy (0: the paper's loss alone)
     epochs: int = 10
     batch_size: int = 8
     lr: float = 3e-4
@@ -85,6 +88,7 @@ def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     base["max_cameras"] = cfg.max_cameras
     base["rotate"] = cfg.rotate
     base["density"] = cfg.density
+    base["visibility"] = cfg.visibility
     return SampleConfig(**(base | overrides))
 
 
@@ -92,10 +96,14 @@ def resolve_device(device: str) -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
 
 
-def model_config(cfg: TrainConfig, rows: int, cols: int) -> ActLocConfig:
+def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | None = None) -> ActLocConfig:
+    """``camera``: the label views' camera (VersionDataset.camera), which the visibility input needs at inference."""
     if cfg.size not in PRESETS:
         raise ValueError(f"size {cfg.size!r}: use one of {sorted(PRESETS)}")
     extra = {"landmark_features": 7} if cfg.density else {}
+    if cfg.visibility:
+        cam = camera or Intrinsics()
+        extra |= {"visibility": True, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}
     return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**PRESETS[cfg.size], **extra, **cfg.model_overrides})
 
 
@@ -131,6 +139,19 @@ def class_weights(ds: VersionDataset, cfg: TrainConfig) -> torch.Tensor:
 def p_good(logits: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     p = logits.float().softmax(dim=1)
     return p[:, 1] if cfg.classes == 2 else p[:, : good_classes(cfg)].sum(1)
+
+
+def selection_loss(logits: torch.Tensor, label: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """Per waypoint, a softmax over its cells' log-odds toward the cells that localize (uniformly): the per-cell loss
+    weighs every cell alike, while the evaluation scores only the argmax, i.e. how the cells rank within a waypoint.
+    Waypoints where no cell localizes carry no ranking and are left out."""
+    p = p_good(logits, cfg).clamp(1e-6, 1 - 1e-6).flatten(1)
+    y = label.flatten(1).float()
+    has = y.sum(1) > 0
+    if not has.any():
+        return logits.sum() * 0.0
+    q = y[has] / y[has].sum(1, keepdim=True)
+    return -(q * (p[has].log() - (-p[has]).log1p()).log_softmax(1)).sum(1).mean()
 
 
 def argmax_success(prob: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
@@ -169,6 +190,12 @@ def _lr_lambda(total: int, warmup: float):
     return lambda step: (step + 1) / w if step < w else 0.5 * (1 + math.cos(math.pi * (step - w) / max(1, total - w)))
 
 
+def view_camera(mcfg: ActLocConfig) -> tuple[Grid, Intrinsics]:
+    """The grid and camera a model scores, for the inputs it reads (the visibility input needs both)."""
+    cam = Intrinsics(*mcfg.camera[:2], *mcfg.camera[2:]) if mcfg.camera else Intrinsics()
+    return Grid(mcfg.rows, mcfg.cols), cam
+
+
 def run_dir(cfg: TrainConfig) -> Path:
     return Path(cfg.registry) / (cfg.name or f"{cfg.version}-{cfg.size}-{cfg.variant}-c{cfg.classes}-s{cfg.seed}")
 
@@ -185,7 +212,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     if not len(train_ds) or not len(val_ds):
         raise ValueError(f"version {cfg.version!r}: split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}; both must be non-empty")
     rows, cols = train_ds[0]["label"].shape
-    mcfg = model_config(cfg, rows, cols)
+    mcfg = model_config(cfg, rows, cols, train_ds.camera if cfg.visibility else None)
     model = ActLoc(mcfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -236,6 +263,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
                 logits = model(b)
             loss = torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device))
+            if cfg.selection_loss:
+                loss = loss + cfg.selection_loss * selection_loss(logits.float(), b["label"], cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -97,6 +97,34 @@ def pose_from_view(position, yaw_deg: float, pitch_deg: float, roll_deg: float =
     return R, t
 
 
+VIEW_RANGE_M = 8.0  # what a view "sees" for the visibility count: points nearer than this ...
+VIEW_MIN_DEPTH_M = 0.1  # ... and at least this far in front of the camera
+
+
+def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, weights: np.ndarray | None = None) -> np.ndarray:
+    """(rows, cols): how many points (or how much weight) each LocMap cell's view at ``position`` has in its image,
+    nearer than ``max_range``; the max-visibility baseline's score and ActLoc's visibility input. One matrix
+    product per grid row instead of a projection per cell."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    w = np.ones(len(xyz)) if weights is None else np.asarray(weights, np.float64)
+    out = np.zeros((grid.rows, grid.cols), np.float64)
+    yaws = grid.yaws()
+    near = np.linalg.norm(xyz - np.asarray(position, np.float64), axis=1) <= max_range  # rotation keeps the range
+    xyz, w = xyz[near], w[near]
+    for i, pitch in enumerate(grid.pitches()):
+        poses = [pose_from_view(position, float(y), float(pitch)) for y in yaws]
+        R = np.concatenate([r for r, _ in poses])  # (3 cols, 3)
+        t = np.concatenate([t for _, t in poses])
+        pc = (xyz @ R.T + t).reshape(len(xyz), grid.cols, 3)
+        z = pc[..., 2]
+        front = z > VIEW_MIN_DEPTH_M
+        zs = np.where(front, z, 1.0)
+        u, v = K.fx * pc[..., 0] / zs + K.cx, K.fy * pc[..., 1] / zs + K.cy
+        inside = front & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
+        out[i] = w @ inside
+    return out
+
+
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return -R.T @ t
 

@@ -125,13 +125,15 @@ class Renderer:
         )
         self.fbo_rgb = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4)])
         self.fbo_depth = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer((W, H)))
+        self._use_tex = self.prog_rgb["use_tex"]
+        self.prog_rgb["tex"].value = 0  # texture unit 0, bound per draw
         for prog in (self.prog_rgb, self.prog_depth):
             prog["K"].value = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
             prog["size"].value = (float(W), float(H))
             prog["nearfar"].value = (near, far)
 
-    def _set_pose(self, R: np.ndarray, t: np.ndarray) -> None:
-        for prog in (self.prog_rgb, self.prog_depth):
+    def _set_pose(self, R: np.ndarray, t: np.ndarray, progs: tuple) -> None:
+        for prog in progs:
             prog["R"].write(np.asarray(R, dtype="f4").T.tobytes())  # GLSL mat3 is column-major
             prog["t"].value = tuple(float(x) for x in t)
 
@@ -141,16 +143,18 @@ class Renderer:
 
         ctx = self.ctx
         W, H = self.K.width, self.K.height
-        self._set_pose(R, t)
+        self._set_pose(R, t, (self.prog_rgb, self.prog_depth) if depth else (self.prog_rgb,))
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         self.fbo_ms.use()
         self.fbo_ms.clear(0.0, 0.0, 0.0, 1.0)
+        use_tex = None  # uniforms are set only when they change: per-draw Python -> GL calls are a fifth of a frame
         for d in self.draws:
-            self.prog_rgb["use_tex"].value = d.texture is not None
-            if d.texture is not None:
+            if (d.texture is not None) != use_tex:
+                use_tex = d.texture is not None
+                self._use_tex.value = use_tex
+            if use_tex:
                 d.texture.use(0)
-                self.prog_rgb["tex"].value = 0
             d.vao_rgb.render(moderngl.TRIANGLES)
         ctx.copy_framebuffer(self.fbo_rgb, self.fbo_ms)
         rgb = np.frombuffer(self.fbo_rgb.read(components=3, alignment=1), np.uint8).reshape(H, W, 3)[::-1].copy()

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from pipeline.contract import HEADLINE_THRESHOLD, success
+from pipeline.geometry import Grid, Intrinsics, frustum_counts
 
 from .reader import ShardArrays
 from .versions import load_version, shard_dirs
@@ -32,6 +33,7 @@ class SampleConfig:
     max_cameras: int | None = None  # the nearest map cameras to the waypoint (the camera stream grows with the map)
     rotate: bool = False  # exact augmentation: the map turned about the vertical through the waypoint by k grid columns
     density: bool = False  # a 7th landmark feature: how many landmarks of the crop the kept one stands for (log2 / 8)
+    visibility: bool = False  # a (rows, cols) input: how many landmarks each cell's view holds (visibility_input)
     seed: int = 0
 
 
@@ -100,6 +102,26 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
     return lm.astype(np.float32), cams.astype(np.float32)
 
 
+VISIBILITY_SCALE = 8.0  # log1p(count) / 8: ~1 at 3000 landmarks in view
+
+
+def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig = SampleConfig()) -> np.ndarray:
+    """(rows, cols) float32, log1p(landmarks in each cell's image within 8 m) / 8, over every landmark that passes the
+    reprojection filter (not only the capped tokens): the density in each direction that the 128-landmark cap hides
+    from the token streams, and exactly what the max-visibility baseline scores from the same landmarks."""
+    keep = np.asarray(err) < cfg.max_reproj_error_px
+    return (np.log1p(frustum_counts(np.asarray(xyz)[keep], x, grid, K)) / VISIBILITY_SCALE).astype(np.float32)
+
+
+def inference_item(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None) -> dict:
+    """One waypoint's model inputs as tensors, for ``collate``; the grid and camera are needed with ``cfg.visibility``."""
+    lm, cams = model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg, rng)
+    item = {"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}
+    if cfg.visibility:
+        item["visibility"] = torch.from_numpy(visibility_input(xyz, err, x, grid, K, cfg))
+    return item
+
+
 class VersionDataset(torch.utils.data.Dataset):
     """Samples of one split of a published version: (scene, waypoint, level) triples."""
 
@@ -117,7 +139,16 @@ class VersionDataset(torch.utils.data.Dataset):
                 raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {a.levels})")
             self.items += [(k, w, lvl) for w in range(a.n_waypoints) for lvl in cfg.levels]
         self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
+        self._visibility: dict[tuple[int, int, int], np.ndarray] = {}  # per sample, unturned: the costliest input to make
         self._epoch = 0
+
+    @property
+    def camera(self) -> Intrinsics:
+        """The label views' camera, the same in every shard (a LocMap is defined for one camera)."""
+        cams = {ShardArrays(d).intrinsics for d in self.shards}
+        if len(cams) != 1:
+            raise ValueError(f"the split's shards were labelled with {len(cams)} different cameras: {sorted(map(str, cams))}")
+        return cams.pop()
 
     def set_epoch(self, epoch: int) -> None:
         """With ``rotate``: a new turn per sample each epoch (seeded: the same run draws the same turns)."""
@@ -149,7 +180,12 @@ class VersionDataset(torch.utils.data.Dataset):
             xyz, center, q = rotate_map(xyz, center, q, x, shift * 360.0 / t.shape[1])
             t, r, status = (np.roll(a, shift, axis=1) for a in (t, r, status))
         lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng)
-        return {
+        extra = {}
+        if self.cfg.visibility:
+            if (k, w, lvl) not in self._visibility:
+                self._visibility[(k, w, lvl)] = visibility_input(s.xyz[li], s.err[li], x, s.grid, s.intrinsics, self.cfg)
+            extra["visibility"] = torch.from_numpy(np.roll(self._visibility[(k, w, lvl)], shift, axis=1))
+        return extra | {
             "landmarks": torch.from_numpy(lm),
             "cameras": torch.from_numpy(cams),
             "waypoint": torch.from_numpy(x.astype(np.float32)),
@@ -180,7 +216,7 @@ def collate(batch: list[dict]) -> dict:
     lm, lm_mask = _pad([b["landmarks"] for b in batch])
     cams, cam_mask = _pad([b["cameras"] for b in batch])
     out = {"landmarks": lm, "landmark_mask": lm_mask, "cameras": cams, "camera_mask": cam_mask}
-    for k in ("waypoint", "t_err", "r_err", "label", "status"):
+    for k in ("visibility", "waypoint", "t_err", "r_err", "label", "status"):
         if k in batch[0]:
             out[k] = torch.stack([b[k] for b in batch])
     for k in ("scene_id", "waypoint_index", "level"):

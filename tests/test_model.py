@@ -150,3 +150,47 @@ def test_tiny_model_overfits_a_tiny_batch():
     m.eval()
     acc = (m(_inputs(lm, lmm, cam, camm)).argmax(1) == y).float().mean().item()
     assert acc >= 0.95, acc
+
+
+def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
+    """Circular along yaw: the visibility grid rolled by k columns rolls the head's logits by k; a count added in one
+    cell moves that cell's logits (and its neighbours'), not a cell far away."""
+    torch.manual_seed(0)
+    m = ActLoc(ActLocConfig(**TINY, visibility=True)).eval()
+    lm, lmm, cam, camm = _batch(b=2)
+    vis = torch.rand(2, 6, 18)
+    base = _inputs(lm, lmm, cam, camm)
+    with torch.no_grad():
+        a = m(base | {"visibility": vis})
+        b = m(base | {"visibility": torch.roll(vis, 5, dims=2)})
+        head = a - m.visibility(vis)  # the token streams' part, the same for both
+        torch.testing.assert_close(b - head, torch.roll(a - head, 5, dims=3))
+        bumped = vis.clone()
+        bumped[:, 3, 9] += 1.0
+        c = m(base | {"visibility": bumped})
+    moved = (c - a).abs().amax(dim=(0, 1))
+    assert moved[3, 9] > 0 and moved[3, 0] == 0 and moved[0, 9] == 0
+
+
+def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
+    from pipeline.geometry import Grid, Intrinsics, frustum_counts, pose_from_view
+    from storage.dataset import rotate_map, visibility_input
+
+    rng = np.random.default_rng(3)
+    K, grid = Intrinsics(), Grid()
+    xyz, x = rng.uniform(-5, 5, (3000, 3)), np.array([0.3, -0.2, 1.1])
+    w = rng.uniform(0, 2, len(xyz))
+    slow = np.zeros((grid.rows, grid.cols))
+    for i, j, yaw, pitch in grid.cells():  # one projection per cell, the definition
+        R, t = pose_from_view(x, yaw, pitch)
+        pc = xyz @ R.T + t
+        z = np.where(pc[:, 2] > 0.1, pc[:, 2], 1.0)
+        u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
+        ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
+        slow[i, j] = w[ok].sum()
+    np.testing.assert_allclose(frustum_counts(xyz, x, grid, K, weights=w), slow, rtol=1e-12)
+    err = np.where(rng.random(len(xyz)) < 0.3, 2.0, 0.1)  # 30 % fail the 0.5 px filter and are not counted
+    vis = visibility_input(xyz, err, x, grid, K)
+    np.testing.assert_allclose(vis, np.log1p(frustum_counts(xyz[err < 0.5], x, grid, K)) / 8.0, rtol=1e-6)
+    turned, _, _ = rotate_map(xyz, np.zeros((0, 3)), np.zeros((0, 4)), x, 3 * 20.0)  # 3 columns of 20 deg
+    np.testing.assert_allclose(visibility_input(turned, err, x, grid, K), np.roll(vis, 3, axis=1), atol=0.02)

@@ -32,6 +32,24 @@ def test_selection_metric_and_multiclass_targets():
     assert targets(batch, TrainConfig(classes=4)).tolist() == [[0, 1, 2, 3, 3]]
 
 
+def test_selection_loss_ranks_the_cells_that_localize_and_skips_waypoints_with_none():
+    from model.train import selection_loss
+
+    cfg = TrainConfig()
+    label = torch.tensor([[[0, 1], [0, 0]], [[0, 0], [0, 0]]], dtype=torch.bool)  # waypoint 1: no cell localizes
+    logits = torch.zeros(2, 2, 2, 2, requires_grad=True)  # (B, classes, H, W): every cell at p = 0.5
+    loss = selection_loss(logits, label, cfg)
+    assert float(loss) == pytest.approx(np.log(4))  # uniform over 4 cells, one of them the target
+    loss.backward()
+    g = logits.grad[:, 1]  # d loss / d good-class logit
+    assert g[0, 0, 1] < 0 and (g[0].flatten()[[0, 2, 3]] > 0).all()  # raise the cell that localizes, lower the rest
+    assert (logits.grad[1] == 0).all()  # a waypoint with no good cell carries no ranking
+    ranked = torch.zeros(2, 2, 2, 2)
+    ranked[0, 1, 0, 1] = 3.0  # the good cell first
+    assert float(selection_loss(ranked, label, cfg)) < float(loss)
+    assert float(selection_loss(torch.zeros(1, 2, 2, 2), label[1:], cfg)) == 0.0
+
+
 def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
     cfg = _cfg(small_version, tmp_path)
     meta = main(cfg)
@@ -154,3 +172,24 @@ def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_
     assert hm.returncode == 0, hm.stderr[-2000:]
     score = np.load(tmp_path / "h" / "heatmap_score.npy")
     assert json.loads(hm.stdout.strip().splitlines()[-1])["places"] == len(score) > 20 and ((score >= 0) & (score <= 1)).all()
+
+
+def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, small_map, tmp_path):
+    """The checkpoint records the label views' camera, which inference needs to count landmarks per cell."""
+    from model.evaluate import ActLocScorer
+    from model.predict import Predictor
+    from pipeline.geometry import Grid
+    from storage.dataset import VersionDataset, visibility_input
+
+    cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "visibility": True, "epochs": 1, "max_landmarks": 32})
+    meta = main(cfg)
+    scorer = ActLocScorer.load(Path(meta["checkpoint"]))
+    cam = VersionDataset(*small_version).camera
+    assert scorer.sample.visibility and scorer.model.cfg.camera == (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    predict = Predictor(Path(meta["checkpoint"]), small_map[0])
+    wp = np.array([[1.0, 1.0, 1.2], [2.0, 1.5, 0.8]])
+    a = predict(wp)
+    assert a.shape == (2, 3, 6) and np.isfinite(a).all()
+    vis = predict.inputs(wp)["visibility"].numpy()
+    assert vis.shape == (2, 3, 6) and vis.max() > 0
+    np.testing.assert_allclose(vis[1], visibility_input(predict.xyz, predict.err, wp[1], Grid(3, 6), cam))

@@ -24,6 +24,8 @@ SETTINGS = (
     "name",
     "rotate",
     "density",
+    "visibility",
+    "selection_loss",
 )
 
 
@@ -69,6 +71,8 @@ def register(sub) -> None:
     tr.add_argument("--max-cameras", type=int, help="map cameras per sample, the nearest to the waypoint (0: all)")
     tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
     tr.add_argument("--density", action="store_const", const=True, help="landmarks carry how many the cap merged into each (a 7th feature)")
+    tr.add_argument("--visibility", action="store_const", const=True, help="the landmark count in each cell's view as a per-cell input")
+    tr.add_argument("--selection-loss", type=float, help="weight of a per-waypoint ranking loss over the cells (0: none)")
     tr.add_argument("--epochs", type=int)
     tr.add_argument("--batch-size", type=int)
     tr.add_argument("--lr", type=float)
