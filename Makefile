@@ -38,12 +38,13 @@ benchmark: setup
 
 # Planning evaluation (issue 13; preset "planning"): the benchmark's val home and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
-# on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 6 views per waypoint is
-# the time budget measured here (ActLoc's ~6 ms per waypoint / LWL's ~1 ms per view), fixed so the report repeats.
+# on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
+# the time budget measured here (ActLoc's ~15 ms per waypoint with its visibility input / LWL's ~1.5 ms per view),
+# fixed so the report repeats.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
 	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
-	  --lwl-budget-views 6 --out $(BENCH_OUT)/planning
+	  --lwl-budget-views 10 --out $(BENCH_OUT)/planning
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

@@ -1,5 +1,5 @@
 """ms per waypoint of every evaluated method at 6x18, 12x36, 24x72 and at 10k/50k/150k landmarks, side by side
-in one run (paper: ActLoc 108 ms at every grid on an RTX 4090; LWL 8.3 s -> 27.5 s -> 104 s).
+in one run, ActLoc with and without its visibility input (paper: ActLoc 108 ms at every grid on an RTX 4090; LWL 8.3 s -> 27.5 s -> 104 s).
 
     .venv/bin/python -m benchmarks.evaluate [--size full] [--cap 128]
 
@@ -35,7 +35,9 @@ def main() -> None:
         for r, k in grids:
             L = _Level("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
             actloc = ActLocScorer(ActLoc(ActLocConfig(rows=r, cols=k, **PRESETS[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
-            scorers = {"actloc": actloc, "lwl": lwl, "fif": None, "max_visibility": None}
+            seeing = ActLoc(ActLocConfig(rows=r, cols=k, visibility=True, **PRESETS[args.size]))  # + the per-cell landmark count
+            with_vis = ActLocScorer(seeing, TrainConfig(size=args.size, max_landmarks=args.cap, visibility=True))
+            scorers = {"actloc": actloc, "actloc_visibility": with_vis, "lwl": lwl, "fif": None, "max_visibility": None}
             _score_all(L, 0, scorers)  # warm
             _, secs = _score_all(L, 0, scorers)
             for m, s in secs.items():
@@ -44,6 +46,7 @@ def main() -> None:
     rows.append(("lwl / actloc at 6x18, 50k", by["lwl, 6x18, 50k landmarks"] / by["actloc, 6x18, 50k landmarks"], "x"))
     rows.append(("lwl 24x72 / 6x18 (paper: 12.5x)", by["lwl, 24x72, 50k landmarks"] / by["lwl, 6x18, 50k landmarks"], "x"))
     rows.append(("actloc 24x72 / 6x18 (paper: 1.0x)", by["actloc, 24x72, 50k landmarks"] / by["actloc, 6x18, 50k landmarks"], "x"))
+    rows.append(("actloc_visibility 24x72 / 6x18", by["actloc_visibility, 24x72, 50k landmarks"] / by["actloc_visibility, 6x18, 50k landmarks"], "x"))
     print_table(rows, f"methods on this CPU (ActLoc {args.size}, cap {args.cap})", digits=1)
 
 

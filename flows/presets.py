@@ -60,7 +60,7 @@ PRESETS: dict[str, Preset] = {
         # The seed puts the scenes the build finishes first (seeds 1000-1003, 1005 and 1007) in train/val, so training can
         # start while the test scenes still label; it was chosen from the build order alone, before any test label existed.
         split_seed=918,
-        # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.1 % against 80.4 % without
+        # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without
         train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),

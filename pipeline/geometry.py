@@ -10,6 +10,7 @@ about the optical axis (positive turns the image clockwise as seen by the camera
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -99,30 +100,85 @@ def pose_from_view(position, yaw_deg: float, pitch_deg: float, roll_deg: float =
 
 VIEW_RANGE_M = 8.0  # what a view "sees" for the visibility count: points nearer than this ...
 VIEW_MIN_DEPTH_M = 0.1  # ... and at least this far in front of the camera
+DIRECTION_BIN_DEG = 0.5  # frustum_counts' direction histogram
+
+
+def _direction_bins(deg: float) -> np.ndarray:
+    """Unit vectors of the centres of a (elevation, azimuth) histogram, row-major, elevation from -90."""
+    el = np.radians(-90.0 + deg * (np.arange(round(180 / deg)) + 0.5))[:, None]
+    az = np.radians(-180.0 + deg * (np.arange(round(360 / deg)) + 0.5))[None, :]
+    return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), axis=-1).reshape(-1, 3)
+
+
+def _bins_in_view(dirs: np.ndarray, K: Intrinsics, yaw: float, pitch: float) -> np.ndarray:
+    R, _ = pose_from_view((0.0, 0.0, 0.0), yaw, pitch)
+    pc = dirs @ R.T
+    z = pc[:, 2]
+    zs = np.where(z > 1e-9, z, 1.0)
+    u, v = K.fx * pc[:, 0] / zs + K.cx, K.fy * pc[:, 1] / zs + K.cy
+    return np.flatnonzero((z > 1e-9) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5))
+
+
+def _runs(bins: np.ndarray, n_az: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Histogram bins (flat) -> runs of consecutive azimuths per elevation band: (band, first azimuth, length), a
+    run through azimuth 0 kept whole (first near the end, length past it)."""
+    el, az = np.divmod(np.sort(bins), n_az)
+    out = []
+    for e in np.unique(el):
+        a = az[el == e]
+        if len(a) == n_az:
+            out.append((e, 0, n_az))
+            continue
+        cut = np.flatnonzero(np.diff(a) != 1) + 1
+        runs = [(r[0], len(r)) for r in np.split(a, cut)]
+        if len(runs) > 1 and runs[0][0] == 0 and runs[-1][0] + runs[-1][1] == n_az:  # wraps through azimuth 0
+            runs = [(runs[-1][0], runs[-1][1] + runs[0][1])] + runs[1:-1]
+        out += [(e, a0, n) for a0, n in runs]
+    b, a0, n = (np.array(x, np.int64) for x in zip(*out, strict=True)) if out else (np.zeros(0, np.int64),) * 3
+    return b, a0, n
+
+
+@lru_cache(maxsize=16)
+def _cell_runs(grid: Grid, K: Intrinsics, deg: float) -> tuple[np.ndarray, ...]:
+    """The runs of histogram bins each cell's image holds, concatenated: (cell, band, first azimuth, length); once
+    per grid and camera. A row's cells differ by a turn about the vertical, a shift of whole azimuth bins when the
+    yaw step is a multiple of the bin: one projection per row."""
+    dirs, n_az = _direction_bins(deg), round(360 / deg)
+    step = grid.yaw_step_deg / deg
+    parts = []
+    for i, pitch in enumerate(grid.pitches()):
+        first = _runs(_bins_in_view(dirs, K, float(grid.yaws()[0]), float(pitch)), n_az)
+        for j, yaw in enumerate(grid.yaws()):
+            if abs(step - round(step)) < 1e-9:
+                b, a, n = first[0], (first[1] + j * round(step)) % n_az, first[2]
+            else:
+                b, a, n = _runs(_bins_in_view(dirs, K, float(yaw), float(pitch)), n_az)
+            parts.append((np.full(len(b), i * grid.cols + j), b, a, n))
+    return tuple(np.concatenate(x) for x in zip(*parts, strict=True))
 
 
 def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, weights: np.ndarray | None = None) -> np.ndarray:
-    """(rows, cols): how many points (or how much weight) each LocMap cell's view at ``position`` has in its image,
-    nearer than ``max_range``; the max-visibility baseline's score and ActLoc's visibility input. One matrix
-    product per grid row instead of a projection per cell."""
-    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
-    w = np.ones(len(xyz)) if weights is None else np.asarray(weights, np.float64)
-    out = np.zeros((grid.rows, grid.cols), np.float64)
-    yaws = grid.yaws()
-    near = np.linalg.norm(xyz - np.asarray(position, np.float64), axis=1) <= max_range  # rotation keeps the range
-    xyz, w = xyz[near], w[near]
-    for i, pitch in enumerate(grid.pitches()):
-        poses = [pose_from_view(position, float(y), float(pitch)) for y in yaws]
-        R = np.concatenate([r for r, _ in poses])  # (3 cols, 3)
-        t = np.concatenate([t for _, t in poses])
-        pc = (xyz @ R.T + t).reshape(len(xyz), grid.cols, 3)
-        z = pc[..., 2]
-        front = z > VIEW_MIN_DEPTH_M
-        zs = np.where(front, z, 1.0)
-        u, v = K.fx * pc[..., 0] / zs + K.cx, K.fy * pc[..., 1] / zs + K.cy
-        inside = front & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
-        out[i] = w @ inside
-    return out
+    """(rows, cols): how many points (or how much weight) each LocMap cell's view at ``position`` holds in its image,
+    nearer than ``max_range``: the max-visibility baseline's score and ActLoc's visibility input.
+
+    The points are binned once by direction (0.5 deg bins); a cell's image holds runs of bins along each elevation
+    band, summed from prefix sums, so a waypoint costs one pass over the points and a few hundred sums per cell at
+    any grid (a projection per cell cost 0.6 s on a 60k-point map). A point within a quarter degree of an image edge
+    may be counted as its bin's centre is."""
+    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
+    w = np.ones(len(d)) if weights is None else np.asarray(weights, np.float64)
+    dist = np.linalg.norm(d, axis=1)
+    keep = (dist <= max_range) & (dist > VIEW_MIN_DEPTH_M)
+    d, w, dist = d[keep], w[keep], dist[keep]
+    deg = DIRECTION_BIN_DEG
+    n_el, n_az = round(180 / deg), round(360 / deg)
+    el = np.clip(((np.degrees(np.arcsin(np.clip(d[:, 2] / dist, -1, 1))) + 90.0) / deg).astype(np.int64), 0, n_el - 1)
+    az = np.clip(((np.degrees(np.arctan2(d[:, 1], d[:, 0])) + 180.0) / deg).astype(np.int64), 0, n_az - 1)
+    hist = np.bincount(el * n_az + az, weights=w, minlength=n_el * n_az).reshape(n_el, n_az)
+    prefix = np.zeros((n_el, 2 * n_az + 1))
+    np.cumsum(np.concatenate([hist, hist], axis=1), axis=1, out=prefix[:, 1:])  # twice round: runs through 0
+    cell, b, a, n = _cell_runs(grid, K, deg)
+    return np.bincount(cell, weights=prefix[b, a + n] - prefix[b, a], minlength=grid.rows * grid.cols).reshape(grid.rows, grid.cols)
 
 
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -180,15 +180,18 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     K, grid = Intrinsics(), Grid()
     xyz, x = rng.uniform(-5, 5, (3000, 3)), np.array([0.3, -0.2, 1.1])
     w = rng.uniform(0, 2, len(xyz))
-    slow = np.zeros((grid.rows, grid.cols))
-    for i, j, yaw, pitch in grid.cells():  # one projection per cell, the definition
-        R, t = pose_from_view(x, yaw, pitch)
-        pc = xyz @ R.T + t
-        z = np.where(pc[:, 2] > 0.1, pc[:, 2], 1.0)
-        u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
-        ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
-        slow[i, j] = w[ok].sum()
-    np.testing.assert_allclose(frustum_counts(xyz, x, grid, K, weights=w), slow, rtol=1e-12)
+    for g in (grid, Grid(12, 36), Grid(4, 7)):  # 7 columns: a yaw step of no whole number of direction bins
+        slow = np.zeros((g.rows, g.cols))
+        for i, j, yaw, pitch in g.cells():  # one projection per cell, the definition
+            R, t = pose_from_view(x, yaw, pitch)
+            pc = xyz @ R.T + t
+            z = np.where(pc[:, 2] > 0.1, pc[:, 2], 1.0)
+            u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
+            ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
+            slow[i, j] = w[ok].sum()
+        fast = frustum_counts(xyz, x, g, K, weights=w)  # 0.5 deg direction bins: only points at an image edge may differ
+        assert np.abs(fast - slow).max() <= 0.03 * slow.max() and np.abs(fast - slow).sum() <= 0.01 * slow.sum(), g
+    assert frustum_counts(xyz[:0], x, grid, K).sum() == 0
     err = np.where(rng.random(len(xyz)) < 0.3, 2.0, 0.1)  # 30 % fail the 0.5 px filter and are not counted
     vis = visibility_input(xyz, err, x, grid, K)
     np.testing.assert_allclose(vis, np.log1p(frustum_counts(xyz[err < 0.5], x, grid, K)) / 8.0, rtol=1e-6)
