@@ -39,14 +39,14 @@ def test_selection_loss_ranks_the_cells_that_localize_and_skips_waypoints_with_n
     label = torch.tensor([[[0, 1], [0, 0]], [[0, 0], [0, 0]]], dtype=torch.bool)  # waypoint 1: no cell localizes
     logits = torch.zeros(2, 2, 2, 2, requires_grad=True)  # (B, classes, H, W): every cell at p = 0.5
     loss = selection_loss(logits, label, cfg)
-    assert float(loss) == pytest.approx(np.log(4))  # uniform over 4 cells, one of them the target
+    assert float(loss.detach()) == pytest.approx(np.log(4))  # uniform over 4 cells, one of them the target
     loss.backward()
     g = logits.grad[:, 1]  # d loss / d good-class logit
     assert g[0, 0, 1] < 0 and (g[0].flatten()[[0, 2, 3]] > 0).all()  # raise the cell that localizes, lower the rest
     assert (logits.grad[1] == 0).all()  # a waypoint with no good cell carries no ranking
     ranked = torch.zeros(2, 2, 2, 2)
     ranked[0, 1, 0, 1] = 3.0  # the good cell first
-    assert float(selection_loss(ranked, label, cfg)) < float(loss)
+    assert float(selection_loss(ranked, label, cfg)) < float(loss.detach())
     assert float(selection_loss(torch.zeros(1, 2, 2, 2), label[1:], cfg)) == 0.0
 
 
