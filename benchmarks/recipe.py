@@ -23,7 +23,7 @@ from storage.versions import load_version
 
 LEVELS = (0, 30, 60, 90)
 BASE = {"levels": LEVELS, "max_cameras": 64}
-RECIPES = {  # the last won on val and is the benchmark preset's (flows/presets.py)
+RECIPES = {  # "..., visibility" won on val and is the benchmark preset's (flows/presets.py)
     "small, rotations, 64 cameras": {"size": "small", "rotate": True},
     "small, no rotations, 64 cameras": {"size": "small", "rotate": False},
     "medium, rotations, 64 cameras": {"size": "medium", "rotate": True},

@@ -8,7 +8,7 @@ grid: (B, classes, H, W). classes = 2 (localizes well / not) or 4 (error levels,
 Ours, beyond the released model (``visibility``): a per-cell input, the log-count of the map's landmarks in each
 cell's view (storage.dataset.visibility_input), read by a small convolution (circular in yaw) whose logits are
 added to the head's. The token streams see at most a few hundred landmarks and pool them into one vector, so they
-cannot tell how densely each direction is mapped; the count can, and costs one projection per grid row.
+cannot tell how densely each direction is mapped; the count can, from one direction histogram per waypoint.
 All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
 tokens change nothing. Variants: full, cameras (cameras only), landmarks (landmarks only).
 """

@@ -88,12 +88,13 @@ class ActLocScorer:
     """A model with the reader settings it was trained with; scores one waypoint of a level."""
 
     def __init__(self, model, cfg, seen_scenes: frozenset[str] = frozenset()):
-        from .train import sample_config
+        from .train import sample_config, view_camera
 
         self.model, self.cfg = model.eval(), cfg
         self.seen_scenes = seen_scenes  # the scenes it was trained and validated on (unknown, empty, for older checkpoints)
         self.sample = sample_config(cfg)
         self.variant = model.cfg.variant
+        self.view = view_camera(model.cfg)  # grid and camera of the visibility input
 
     @classmethod
     def load(cls, checkpoint: Path) -> ActLocScorer:
@@ -113,10 +114,10 @@ class ActLocScorer:
         return ActLocScorer(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)), self.cfg, self.seen_scenes)
 
     def __call__(self, L: _Level, w: int) -> np.ndarray:
-        from .train import p_good, view_camera
+        from .train import p_good
 
         rng = np.random.default_rng([self.sample.seed, w])
-        b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *view_camera(self.model.cfg))])
+        b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *self.view)])
         with torch.inference_mode():
             return p_good(self.model(b), self.cfg)[0].numpy()
 

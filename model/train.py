@@ -192,7 +192,7 @@ def _lr_lambda(total: int, warmup: float):
 
 def view_camera(mcfg: ActLocConfig) -> tuple[Grid, Intrinsics]:
     """The grid and camera a model scores, for the inputs it reads (the visibility input needs both)."""
-    cam = Intrinsics(*mcfg.camera[:2], *mcfg.camera[2:]) if mcfg.camera else Intrinsics()
+    cam = Intrinsics(*mcfg.camera) if mcfg.camera else Intrinsics()
     return Grid(mcfg.rows, mcfg.cols), cam
 
 

@@ -145,11 +145,12 @@ def _cell_runs(grid: Grid, K: Intrinsics, deg: float) -> tuple[np.ndarray, ...]:
     yaw step is a multiple of the bin: one projection per row."""
     dirs, n_az = _direction_bins(deg), round(360 / deg)
     step = grid.yaw_step_deg / deg
+    whole = abs(step - round(step)) < 1e-9
     parts = []
     for i, pitch in enumerate(grid.pitches()):
         first = _runs(_bins_in_view(dirs, K, float(grid.yaws()[0]), float(pitch)), n_az)
         for j, yaw in enumerate(grid.yaws()):
-            if abs(step - round(step)) < 1e-9:
+            if whole:
                 b, a, n = first[0], (first[1] + j * round(step)) % n_az, first[2]
             else:
                 b, a, n = _runs(_bins_in_view(dirs, K, float(yaw), float(pitch)), n_az)
@@ -157,8 +158,8 @@ def _cell_runs(grid: Grid, K: Intrinsics, deg: float) -> tuple[np.ndarray, ...]:
     return tuple(np.concatenate(x) for x in zip(*parts, strict=True))
 
 
-def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, weights: np.ndarray | None = None) -> np.ndarray:
-    """(rows, cols): how many points (or how much weight) each LocMap cell's view at ``position`` holds in its image,
+def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    """(rows, cols): how many points each LocMap cell's view at ``position`` holds in its image,
     nearer than ``max_range``: the max-visibility baseline's score and ActLoc's visibility input.
 
     The points are binned once by direction (0.5 deg bins); a cell's image holds runs of bins along each elevation
@@ -166,15 +167,14 @@ def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_ran
     any grid (a projection per cell cost 0.6 s on a 60k-point map). A point within a quarter degree of an image edge
     may be counted as its bin's centre is."""
     d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
-    w = np.ones(len(d)) if weights is None else np.asarray(weights, np.float64)
     dist = np.linalg.norm(d, axis=1)
     keep = (dist <= max_range) & (dist > VIEW_MIN_DEPTH_M)
-    d, w, dist = d[keep], w[keep], dist[keep]
+    d, dist = d[keep], dist[keep]
     deg = DIRECTION_BIN_DEG
     n_el, n_az = round(180 / deg), round(360 / deg)
     el = np.clip(((np.degrees(np.arcsin(np.clip(d[:, 2] / dist, -1, 1))) + 90.0) / deg).astype(np.int64), 0, n_el - 1)
     az = np.clip(((np.degrees(np.arctan2(d[:, 1], d[:, 0])) + 180.0) / deg).astype(np.int64), 0, n_az - 1)
-    hist = np.bincount(el * n_az + az, weights=w, minlength=n_el * n_az).reshape(n_el, n_az)
+    hist = np.bincount(el * n_az + az, minlength=n_el * n_az).astype(np.float64).reshape(n_el, n_az)
     prefix = np.zeros((n_el, 2 * n_az + 1))
     np.cumsum(np.concatenate([hist, hist], axis=1), axis=1, out=prefix[:, 1:])  # twice round: runs through 0
     cell, b, a, n = _cell_runs(grid, K, deg)
