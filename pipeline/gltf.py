@@ -4,16 +4,23 @@ trimesh does not decode compressed geometry or GPU texture formats, and does not
 Basis Universal textures loads untextured (and then maps badly), one with compressed geometry loads empty
 or garbled. trimesh decodes Draco geometry itself when DracoPy (the maintained binding of Google's
 decoder, a dependency) is installed; every other such file fails here, at load time, naming the file, the
-extension and what to use instead.
+extension and what to use instead. KHR_texture_transform (how exporters write tiled textures), which trimesh
+ignores, is applied to the uvs after loading.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import logging
 import struct
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InputError
+
+log = logging.getLogger(__name__)
 
 UNSUPPORTED = {
     "KHR_texture_basisu": (
@@ -86,3 +93,59 @@ def check_extensions(path: Path) -> None:
         problem, fix = UNSUPPORTED[bad[0]]
         also = f" (also {', '.join(bad[1:])})" if len(bad) > 1 else ""
         raise InputError(path, f"uses the glTF extension {bad[0]}{also}: {problem}", f"{fix}.")
+
+
+TEXTURE_TRANSFORM = "KHR_texture_transform"
+_TAG = "actloc-material-"  # materials are renamed to this + their index, so each loaded mesh says which it uses
+
+
+def uv_transforms(doc: dict) -> dict[int, np.ndarray]:
+    """Per material index, the 3x3 KHR_texture_transform of its base-colour texture, in glTF's uv convention.
+
+    Exporters write texture tiling this way (three.js's texture.repeat, Blender's mapping scale): the uvs in the
+    buffers cover one tile and the transform repeats it. trimesh ignores it, so a tiled floor would render as one
+    stretched tile, blurred and nearly featureless.
+    """
+    out = {}
+    for i, mat in enumerate(doc.get("materials", [])):
+        info = (mat.get("pbrMetallicRoughness") or {}).get("baseColorTexture") or {}
+        ext = (info.get("extensions") or {}).get(TEXTURE_TRANSFORM)
+        if not isinstance(ext, dict):
+            continue
+        if ext.get("texCoord", info.get("texCoord", 0)) != 0:
+            log.warning("material %d samples its base colour with uv set %s; only set 0 is read", i, ext.get("texCoord", info.get("texCoord")))
+        ox, oy = (float(x) for x in ext.get("offset", (0.0, 0.0)))
+        sx, sy = (float(x) for x in ext.get("scale", (1.0, 1.0)))
+        r = float(ext.get("rotation", 0.0))
+        c, s = np.cos(r), np.sin(r)
+        T = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1.0]]) @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) @ np.diag([sx, sy, 1.0])
+        out[i] = T
+    return out
+
+
+def tagged(path: Path, doc: dict) -> tuple[io.BytesIO, str]:
+    """The file with every material named by its index (for ``material_index``), as bytes trimesh can load."""
+    doc = json.loads(json.dumps(doc))
+    for i, mat in enumerate(doc.get("materials", [])):
+        mat["name"] = f"{_TAG}{i}"
+    text = json.dumps(doc).encode("utf-8")
+    if Path(path).suffix.lower() == ".gltf":
+        return io.BytesIO(text), "gltf"
+    data = Path(path).read_bytes()
+    length = struct.unpack("<I", data[12:16])[0]
+    rest = data[20 + length :]  # the chunks after the JSON one (the binary buffer)
+    text += b" " * (-len(text) % 4)
+    body = struct.pack("<I4s", len(text), b"JSON") + text + rest
+    return io.BytesIO(struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body), "glb"
+
+
+def material_index(name: str | None) -> int | None:
+    if name and name.startswith(_TAG) and name[len(_TAG) :].isdigit():
+        return int(name[len(_TAG) :])
+    return None
+
+
+def transform_uv(uv: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Apply a glTF-convention uv transform to uvs as trimesh holds them (v flipped: v_trimesh = 1 - v_gltf)."""
+    g = np.column_stack([uv[:, 0], 1.0 - uv[:, 1], np.ones(len(uv))]) @ T.T
+    return np.column_stack([g[:, 0], 1.0 - g[:, 1]]).astype(np.float32)

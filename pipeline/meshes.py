@@ -98,6 +98,15 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     return Part(v, f)
 
 
+def _apply_uv_transform(m: trimesh.Trimesh, transforms: dict[int, np.ndarray]) -> None:
+    vis = m.visual
+    if not transforms or not isinstance(vis, trimesh.visual.TextureVisuals) or vis.uv is None or vis.material is None:
+        return
+    k = gltf.material_index(getattr(vis.material, "name", None))
+    if k in transforms:
+        vis.uv = gltf.transform_uv(np.asarray(vis.uv, dtype=np.float64), transforms[k])
+
+
 def missing_obj_textures(path: Path) -> list[str]:
     """Texture files an OBJ's materials name that are not on disk (trimesh then loads those parts untextured, and a
     scene without its textures maps badly or not at all, with no word about why)."""
@@ -177,8 +186,14 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
     gltf.check_extensions(path)  # extensions trimesh would silently mis-read
     if path.suffix.lower() == ".obj" and (missing := missing_obj_textures(path)):
         log.warning("%s: %d material/texture files are missing (%s); those surfaces load untextured", path, len(missing), ", ".join(missing[:5]))
+    doc = gltf.gltf_json(path) if path.suffix.lower() in (".glb", ".gltf") else None
+    uv_transforms = gltf.uv_transforms(doc) if doc else {}
     try:
-        loaded = trimesh.load(str(path), force="scene", process=False)
+        if uv_transforms:  # load a copy whose materials say their index, to apply each one's transform
+            data, kind = gltf.tagged(path, doc)
+            loaded = trimesh.load(data, file_type=kind, resolver=trimesh.resolvers.FilePathResolver(str(path)), force="scene", process=False)
+        else:
+            loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as e:  # trimesh raises many types for corrupt input
         raise InputError(
             path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated."
@@ -199,6 +214,7 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
     for m in meshes:
         m = m.copy()
         m.apply_transform(T)
+        _apply_uv_transform(m, uv_transforms)
         parts.append(_part_from_trimesh(m))
     scene = SceneMesh(parts, source=str(path), up=up)
     ext = scene.bounds[1] - scene.bounds[0]

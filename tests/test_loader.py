@@ -234,3 +234,60 @@ def test_an_obj_whose_textures_are_missing_says_which(procedural_scene, tmp_path
         g.unlink()
     load_scene(obj)
     assert "3 material/texture files are missing" in caplog.text and gone[0].name in caplog.text
+
+
+def _patch_glb(src: Path, out: Path, edit) -> Path:
+    """Re-pack a GLB after ``edit(doc)`` changed its JSON (the binary chunk kept as is)."""
+    import json
+    import struct
+
+    data = src.read_bytes()
+    n = struct.unpack("<I", data[12:16])[0]
+    doc = json.loads(data[20 : 20 + n])
+    edit(doc)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<I4s", len(js), b"JSON") + js + data[20 + n :]
+    out.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    return out
+
+
+def _textured_wall(uv_gltf: np.ndarray, tex: np.ndarray, path: Path) -> Path:
+    """A 2 x 2 m textured wall 2 m ahead of the origin (+x), written as a y-up GLB with the given glTF uvs."""
+    from PIL import Image
+
+    v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
+    uv = np.column_stack([uv_gltf[:, 0], 1.0 - uv_gltf[:, 1]])  # trimesh holds v up; glTF files store v down
+    mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(tex), baseColorFactor=[255, 255, 255, 255])
+    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], visual=trimesh.visual.TextureVisuals(uv=uv, material=mat), process=False)
+    return export_z_up(trimesh.Scene(mesh), path)
+
+
+def test_khr_texture_transform_tiles_the_texture_as_if_the_uvs_were_baked(tmp_path):
+    # exporters write tiling as KHR_texture_transform (three.js texture.repeat, Blender's mapping node); trimesh ignores it
+    from pipeline.render import Renderer
+
+    tex = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0.0]])  # glTF uvs: v down, one tile over the wall
+    offset, rotation, scale = (0.25, 0.5), np.pi / 2, (3.0, 2.0)
+    # the same uvs baked, by Blender's importer's reading of the extension (a Mapping node in v-flipped space)
+    c, s = np.cos(rotation), np.sin(rotation)
+    ob = np.array([offset[0] + scale[1] * s, 1 - offset[1] - scale[1] * c])
+    pb = np.column_stack([scale[0] * uv[:, 0], scale[1] * (1 - uv[:, 1])])
+    out_b = ob + pb @ np.array([[c, -s], [s, c]]).T
+    baked = np.column_stack([out_b[:, 0], 1 - out_b[:, 1]])
+
+    def add_transform(doc):
+        info = doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"]
+        info["extensions"] = {"KHR_texture_transform": {"offset": list(offset), "rotation": rotation, "scale": list(scale)}}
+        doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), "KHR_texture_transform"]
+
+    plain = _textured_wall(uv, tex, tmp_path / "plain.glb")
+    transformed = _patch_glb(plain, tmp_path / "transformed.glb", add_transform)
+    expected = _textured_wall(baked, tex, tmp_path / "baked.glb")
+    renders = {}
+    for name, p in [("plain", plain), ("transformed", transformed), ("baked", expected)]:
+        with Renderer(load_scene(p)) as r:
+            renders[name] = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
+    assert np.abs(renders["transformed"] - renders["baked"]).mean() < 1.0
+    assert np.abs(renders["plain"] - renders["baked"]).mean() > 20  # the transform changes what the wall shows
