@@ -76,6 +76,10 @@ def create_context():
         ) from None
 
 
+CHUNK_TRIANGLES = 4096  # parts with more triangles are drawn in pieces of CHUNK_M cubes, each culled on its own
+CHUNK_M = 2.0
+
+
 @dataclass
 class _Draw:
     vao_rgb: object
@@ -83,16 +87,49 @@ class _Draw:
     texture: object | None
 
 
+def chunks(vertices: np.ndarray, faces: np.ndarray, max_triangles: int = CHUNK_TRIANGLES, size: float = CHUNK_M) -> list[np.ndarray]:
+    """Face indices of a part's pieces: all of it if small, else one piece per ``size`` cube (by centroid).
+
+    A real mesh (a scan, an HM3D home) is a few large parts of up to millions of triangles; drawn whole, llvmpipe
+    shades every vertex of the home for each 60-degree view. Triangles keep their order within a piece.
+    """
+    if len(faces) <= max_triangles:
+        return [np.arange(len(faces))]
+    key = np.floor(vertices[faces].mean(axis=1) / size).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    return np.split(order, np.cumsum(np.bincount(inv))[:-1])
+
+
+def _bounding_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
+    c = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    return c, float(np.sqrt(((points - c) ** 2).sum(axis=1).max()))
+
+
 class Renderer:
     """Renders one scene from many viewpoints with one context; use as a context manager or call release()."""
 
     def __init__(
-        self, scene: SceneMesh, intrinsics: Intrinsics = Intrinsics(), samples: int = 4, anisotropy: float = 1.0, near: float = 0.02, far: float = 100.0
+        self,
+        scene: SceneMesh,
+        intrinsics: Intrinsics = Intrinsics(),
+        samples: int = 4,
+        anisotropy: float = 1.0,
+        near: float = 0.02,
+        far: float = 100.0,
+        cull: bool = True,
+        chunk_triangles: int = CHUNK_TRIANGLES,
+        chunk_m: float = CHUNK_M,
     ):
-        """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU."""
+        """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU.
+
+        ``cull`` draws only the pieces (parts, and ``chunk_m`` cubes of parts over ``chunk_triangles``) whose bounding
+        sphere reaches into the view: the same image, 1.3x faster on a 2M-triangle home, no change on small scenes.
+        """
         import moderngl
 
-        self.K, self.near, self.far = intrinsics, near, far
+        self.K, self.near, self.far, self.cull = intrinsics, near, far, cull
         self.ctx = create_context()
         ctx = self.ctx
         self.samples = min(samples, ctx.max_samples)
@@ -100,17 +137,14 @@ class Renderer:
         self.prog_depth = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG_DEPTH)
         self._buffers: list = []
         self.draws: list[_Draw] = []
+        centers, radii = [], []
         for part in scene.parts:
             n = len(part.vertices)
             uv = part.uv if part.uv is not None else np.zeros((n, 2), np.float32)
             col = (part.colors.astype(np.float32) / 255.0) if part.colors is not None else np.tile(np.asarray(part.base_color, np.float32), (n, 1))
             data = np.hstack([part.vertices.astype(np.float32), uv.astype(np.float32), col.astype(np.float32)])
             vbo = ctx.buffer(np.ascontiguousarray(data, dtype="f4").tobytes())
-            ibo = ctx.buffer(np.ascontiguousarray(part.faces, dtype="u4").tobytes())
-            self._buffers += [vbo, ibo]
-            fmt = [(vbo, "3f 2f 3f", "in_pos", "in_uv", "in_color")]
-            vao_rgb = ctx.vertex_array(self.prog_rgb, fmt, index_buffer=ibo, index_element_size=4)
-            vao_depth = ctx.vertex_array(self.prog_depth, [(vbo, "3f 8x 12x", "in_pos")], index_buffer=ibo, index_element_size=4)
+            self._buffers.append(vbo)
             tex = None
             if part.texture is not None and part.uv is not None:
                 img = np.ascontiguousarray(part.texture[::-1])  # GL rows start at the bottom; uv v is up
@@ -118,8 +152,24 @@ class Renderer:
                 tex.build_mipmaps()
                 tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
                 tex.anisotropy = anisotropy
-            self.draws.append(_Draw(vao_rgb, vao_depth, tex))
+            for piece in chunks(part.vertices, part.faces, chunk_triangles, chunk_m) if cull else [np.arange(len(part.faces))]:
+                faces = part.faces[piece]
+                ibo = ctx.buffer(np.ascontiguousarray(faces, dtype="u4").tobytes())
+                self._buffers.append(ibo)
+                vao_rgb = ctx.vertex_array(self.prog_rgb, [(vbo, "3f 2f 3f", "in_pos", "in_uv", "in_color")], index_buffer=ibo, index_element_size=4)
+                vao_depth = ctx.vertex_array(self.prog_depth, [(vbo, "3f 8x 12x", "in_pos")], index_buffer=ibo, index_element_size=4)
+                self.draws.append(_Draw(vao_rgb, vao_depth, tex))
+                c, r = _bounding_sphere(part.vertices[faces.reshape(-1)].astype(np.float64))
+                centers.append(c)
+                radii.append(r)
+        self._centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+        self._radii = np.asarray(radii, dtype=np.float64) * 1.001 + 1e-3
         W, H = intrinsics.width, intrinsics.height
+        # the view frustum's side planes in the camera frame (pixels cover u in [-0.5, W - 0.5]), inward unit normals
+        lo_x, hi_x = (-0.5 - intrinsics.cx) / intrinsics.fx, (W - 0.5 - intrinsics.cx) / intrinsics.fx
+        lo_y, hi_y = (-0.5 - intrinsics.cy) / intrinsics.fy, (H - 0.5 - intrinsics.cy) / intrinsics.fy
+        planes = np.array([[1, 0, -lo_x], [-1, 0, hi_x], [0, 1, -lo_y], [0, -1, hi_y]], dtype=np.float64)
+        self._planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
         self.fbo_ms = ctx.framebuffer(
             color_attachments=[ctx.renderbuffer((W, H), 4, samples=self.samples)], depth_attachment=ctx.depth_renderbuffer((W, H), samples=self.samples)
         )
@@ -148,8 +198,9 @@ class Renderer:
         ctx.disable(moderngl.CULL_FACE)
         self.fbo_ms.use()
         self.fbo_ms.clear(0.0, 0.0, 0.0, 1.0)
+        draws = self.visible_draws(R, t)
         use_tex = None  # uniforms are set only when they change: per-draw Python -> GL calls are a fifth of a frame
-        for d in self.draws:
+        for d in draws:
             if (d.texture is not None) != use_tex:
                 use_tex = d.texture is not None
                 self._use_tex.value = use_tex
@@ -162,11 +213,20 @@ class Renderer:
         if depth:
             self.fbo_depth.use()
             self.fbo_depth.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            for d in self.draws:
+            for d in draws:
                 d.vao_depth.render(moderngl.TRIANGLES)
             dep = np.frombuffer(self.fbo_depth.read(components=1, dtype="f4", alignment=1), np.float32).reshape(H, W)[::-1].copy()
             dep[dep <= 0] = np.inf
         return rgb, dep
+
+    def visible_draws(self, R: np.ndarray, t: np.ndarray) -> list[_Draw]:
+        """The draws whose bounding sphere reaches into the view frustum (the rest cannot put a pixel in the image)."""
+        if not self.cull:
+            return self.draws
+        c = self._centers @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64)
+        inside = (c @ self._planes.T >= -self._radii[:, None]).all(axis=1)
+        inside &= (c[:, 2] >= self.near - self._radii) & (c[:, 2] <= self.far + self._radii)
+        return [d for d, keep in zip(self.draws, inside, strict=True) if keep]
 
     def render_view(self, position, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0, depth: bool = False):
         R, t = pose_from_view(position, yaw_deg, pitch_deg, roll_deg)

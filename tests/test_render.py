@@ -129,3 +129,27 @@ def test_missing_egl_names_the_apt_packages(monkeypatch, marker_room):
     with pytest.raises(EGLUnavailable) as e:
         Renderer(load_scene(marker_room))
     assert EGL_APT_PACKAGES in str(e.value)
+
+
+def test_culled_pieces_render_the_same_image(procedural_scene):
+    # split into 0.5 m pieces so that most of them are out of view in each frame: every pixel and depth must stay
+    rng = np.random.default_rng(0)
+    scene = load_scene(procedural_scene)
+    lo, hi = scene.bounds
+    views = [
+        ([rng.uniform(lo[0] + 1, hi[0] - 1), rng.uniform(lo[1] + 1, hi[1] - 1), rng.uniform(0.5, 2.0)], *rng.uniform([-180, -60, -90], [180, 60, 90]))
+        for _ in range(24)
+    ]
+    frames = {}
+    for name, kw in [("full", {"cull": False}), ("culled", {"chunk_triangles": 8, "chunk_m": 0.5})]:
+        with Renderer(scene, **kw) as r:  # one context at a time: GL calls go to the current one
+            frames[name] = [r.render_view(*v, depth=True) for v in views]
+            poses = [pose_from_view(*v) for v in views]
+            frames[name + " kept"] = [len(r.visible_draws(R, t)) / len(r.draws) for R, t in poses]
+            frames[name + " draws"] = len(r.draws)
+    assert frames["culled draws"] > 2 * frames["full draws"]
+    # pieces draw in another order, so where two surfaces tie in depth another one may win: a few pixels of 2.5M
+    rgb_off = sum(int((a != b).any(axis=-1).sum()) for (a, _), (b, _) in zip(frames["full"], frames["culled"], strict=True))
+    depth_off = sum(int((np.abs(da - db) > 1e-4).sum()) for (_, da), (_, db) in zip(frames["full"], frames["culled"], strict=True))
+    assert rgb_off <= 10 and depth_off <= 10
+    assert np.mean(frames["culled kept"]) < 0.6  # culling did leave pieces out
