@@ -31,7 +31,8 @@ def subdivided(scene, triangles: int):
                 uv = attr["uv"]
             else:
                 v, f = trimesh.remesh.subdivide(v, f)
-        parts.append(Part(v.astype(np.float32), f.astype(np.uint32), uv=None if uv is None else uv.astype(np.float32), texture=q.texture, base_color=q.base_color))
+        uv = None if uv is None else uv.astype(np.float32)
+        parts.append(Part(v.astype(np.float32), f.astype(np.uint32), uv=uv, texture=q.texture, base_color=q.base_color))
     return SceneMesh(parts, source=scene.source)
 
 
@@ -75,7 +76,8 @@ def main(argv: list[str] | None = None) -> None:
         off = sum(int((a[0] != b[0]).any(axis=-1).sum()) for a, b in zip(full, culled, strict=True))
         a, b = np.median(t[False]), np.median(t[True])
         kind = "rgb + depth" if depth else "rgb"
-        print(f"{kind:12s} draw all {1000 * a:7.1f} ms/frame   culled {1000 * b:7.1f} ms/frame   {a / b:.2f}x   pixels that differ: {off} of {len(views) * 320 * 320:,}")
+        n = len(views) * 320 * 320
+        print(f"{kind:12s} draw all {1000 * a:7.1f} ms/frame   culled {1000 * b:7.1f} ms/frame   {a / b:.2f}x   pixels that differ: {off} of {n:,}")
 
 
 if __name__ == "__main__":
