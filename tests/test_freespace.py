@@ -70,3 +70,60 @@ def test_outside_the_building_is_not_free_space(tmp_path):
     p = export_z_up(trimesh.util.concatenate([room, ground]), tmp_path / "yard.ply")
     pts = FreeSpace(load_scene(p)).sample(100, WAYPOINTS, seed=0)
     assert np.all(np.abs(pts[:, :2]) < 2.0)
+
+
+def _quad_room(size=(5.0, 4.0, 2.8), flip=(), ceiling=True) -> trimesh.Trimesh:
+    """A room of single-sided quads facing in (as a careless exporter writes walls drawn double-sided); the
+    surfaces named in ``flip`` face out."""
+    sx, sy, sz = size[0] / 2, size[1] / 2, size[2]
+    quads = {  # corners counter-clockwise as seen from inside the room
+        "floor": [(-sx, -sy, 0), (sx, -sy, 0), (sx, sy, 0), (-sx, sy, 0)],
+        "ceiling": [(-sx, -sy, sz), (-sx, sy, sz), (sx, sy, sz), (sx, -sy, sz)],
+        "east": [(sx, -sy, 0), (sx, -sy, sz), (sx, sy, sz), (sx, sy, 0)],
+        "west": [(-sx, -sy, 0), (-sx, sy, 0), (-sx, sy, sz), (-sx, -sy, sz)],
+        "north": [(-sx, sy, 0), (sx, sy, 0), (sx, sy, sz), (-sx, sy, sz)],
+        "south": [(-sx, -sy, 0), (-sx, -sy, sz), (sx, -sy, sz), (sx, -sy, 0)],
+    }
+    parts = []
+    for name, q in quads.items():
+        if name == "ceiling" and not ceiling:
+            continue
+        faces = np.array([[0, 1, 2], [0, 2, 3]])
+        parts.append(trimesh.Trimesh(np.array(q, float), faces[:, ::-1] if name in flip else faces, process=False))
+    return trimesh.util.concatenate(parts)
+
+
+def test_walls_wound_away_from_the_room_are_turned(tmp_path):
+    good = FreeSpace(load_scene(export_z_up(_quad_room(), tmp_path / "good.ply")))
+    assert good.flipped_fraction == 0 and not good.open_top
+    assert (good.normals[:, 2][np.abs(good.normals[:, 2]) > 0.9] > 0).sum() == 2  # the floor faces up, the ceiling down
+    careless = FreeSpace(load_scene(export_z_up(_quad_room(flip=("east", "north", "ceiling")), tmp_path / "careless.ply")))
+    assert careless.flipped_fraction > 0.3
+    np.testing.assert_allclose(careless.normals, good.normals, atol=1e-9)
+    pts = careless.sample(60, WAYPOINTS, seed=0)
+    assert len(pts) == 60 and np.all(np.abs(pts[:, 0]) < 2.5 - 0.3) and np.all(np.abs(pts[:, 1]) < 2.0 - 0.3)
+
+
+def test_a_home_without_ceilings_is_sampled_inside_its_walls_not_in_the_yard(tmp_path):
+    ground = trimesh.creation.box(extents=(30, 30, 0.1), transform=trimesh.transformations.translation_matrix((0, 0, -0.06)))
+    p = export_z_up(trimesh.util.concatenate([_quad_room(ceiling=False), ground]), tmp_path / "roofless.ply")
+    space = FreeSpace(load_scene(p))
+    assert space.open_top
+    pts = space.sample(100, WAYPOINTS, seed=0)
+    assert len(pts) == 100 and np.all(np.abs(pts[:, 0]) < 2.5) and np.all(np.abs(pts[:, 1]) < 2.0)
+    covered = FreeSpace(load_scene(export_z_up(trimesh.util.concatenate([_quad_room(), ground]), tmp_path / "roofed.ply")))
+    assert not covered.open_top
+
+
+def test_every_storey_is_sampled(tmp_path):
+    lower = box_room(size=(6, 6, 3))
+    upper = box_room(size=(4, 5, 2.6))
+    upper.apply_translation((0.5, 0, 3.2))  # its floor top at 3.2 m, on the lower room's ceiling slab
+    p = export_z_up(trimesh.util.concatenate([lower, upper]), tmp_path / "two_storeys.ply")
+    space = FreeSpace(load_scene(p))
+    floors = sorted(h for h, _ in space.storeys())
+    np.testing.assert_allclose(floors, [0.0, 3.2], atol=0.05)
+    pts = space.sample(200, WAYPOINTS, seed=0)
+    _check(space.mesh, pts, WAYPOINTS)
+    upstairs = pts[:, 2] > 3.2
+    assert 0.2 < upstairs.mean() < 0.6  # by floor area: 20 of 56 m2
