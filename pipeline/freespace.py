@@ -113,7 +113,7 @@ class FreeSpace:
         area = np.asarray(self.mesh.area_faces)
         share = float(area[flip].sum() / max(area.sum(), 1e-12))
         if share > 0:
-            log.warning("%s: %.0f %% of its surface area faces away from the free space that sees it (careless winding); turned", self.scene.source, 100 * share)
+            log.warning("%s: %.0f %% of its surface faces away from the free space that sees it (careless winding); turned", self.scene.source, 100 * share)
         return share, open_top
 
     def _rays(self, pts: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
