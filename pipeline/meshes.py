@@ -98,6 +98,13 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     return Part(v, f)
 
 
+def _apply_mtl_uv(m: trimesh.Trimesh, uv: dict) -> None:
+    vis = m.visual
+    if isinstance(vis, trimesh.visual.TextureVisuals) and vis.uv is not None and getattr(vis.material, "name", None) in uv:
+        scale, offset = uv[vis.material.name]
+        vis.uv = (np.asarray(vis.uv, dtype=np.float64) * scale + offset).astype(np.float32)
+
+
 def _apply_uv_transform(m: trimesh.Trimesh, transforms: dict[int, np.ndarray]) -> None:
     vis = m.visual
     if not transforms or not isinstance(vis, trimesh.visual.TextureVisuals) or vis.uv is None or vis.material is None:
@@ -105,6 +112,64 @@ def _apply_uv_transform(m: trimesh.Trimesh, transforms: dict[int, np.ndarray]) -
     k = gltf.material_index(getattr(vis.material, "name", None))
     if k in transforms:
         vis.uv = gltf.transform_uv(np.asarray(vis.uv, dtype=np.float64), transforms[k])
+
+
+_MTL_OPTION_ARGS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1, "-mm": 2, "-texres": 1, "-type": 1}
+
+
+def mtl_texture(line: str) -> tuple[str, tuple[float, float], tuple[float, float]]:
+    """A ``map_Kd`` line's file name (may hold spaces), uv scale (-s) and offset (-o).
+
+    Options come before the file name; trimesh reads them as part of it, fails to open that file and loads the
+    surface untextured without a word."""
+    tok = line.split()[1:]
+    scale, offset, i = [1.0, 1.0], [0.0, 0.0], 0
+    while i < len(tok) and tok[i].startswith("-") and not _is_number(tok[i]):
+        opt, i = tok[i].lower(), i + 1
+        if opt in ("-s", "-o", "-t"):
+            vals = []
+            while i < len(tok) and len(vals) < 3 and _is_number(tok[i]):
+                vals.append(float(tok[i]))
+                i += 1
+            target = {"-s": scale, "-o": offset}.get(opt)
+            if target is not None:
+                target[: min(len(vals), 2)] = vals[:2]
+        else:
+            i += _MTL_OPTION_ARGS.get(opt, 0)
+    return " ".join(tok[i:]), (scale[0], scale[1]), (offset[0], offset[1])
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+class _MtlResolver(trimesh.resolvers.FilePathResolver):
+    """Hands trimesh each MTL with the options taken out of its map_Kd lines, and keeps them per material."""
+
+    def __init__(self, source: str):
+        super().__init__(source)
+        self.uv: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}  # material -> (scale, offset)
+
+    def get(self, name: str) -> bytes:
+        data = super().get(name)
+        if not str(name).lower().endswith(".mtl"):
+            return data
+        lines, material = [], None
+        for line in data.decode("utf-8", errors="replace").splitlines():
+            words = line.split()
+            if words and words[0].lower() == "newmtl":
+                material = " ".join(words[1:])
+            if words and words[0].lower() == "map_kd" and len(words) > 2:
+                file, scale, offset = mtl_texture(line)
+                if material is not None and (scale, offset) != ((1.0, 1.0), (0.0, 0.0)):
+                    self.uv[material] = (scale, offset)
+                line = f"{words[0]} {file}"
+            lines.append(line)
+        return "\n".join(lines).encode("utf-8")
 
 
 def missing_obj_textures(path: Path) -> list[str]:
@@ -121,7 +186,7 @@ def missing_obj_textures(path: Path) -> list[str]:
         for line in mtl.read_text(errors="replace").splitlines():
             parts = line.split()
             if parts and parts[0].lower() in ("map_kd", "map_ka") and len(parts) > 1:
-                tex = mtl.parent / parts[-1]  # options (-s, -o ...) come before the file name
+                tex = mtl.parent / mtl_texture(line)[0]
                 if not tex.is_file():
                     missing.append(str(tex))
     return sorted(set(missing))
@@ -189,11 +254,12 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
     doc = gltf.gltf_json(path) if path.suffix.lower() in (".glb", ".gltf") else None
     uv_transforms = gltf.uv_transforms(doc) if doc else {}
     try:
+        mtl = _MtlResolver(str(path)) if path.suffix.lower() == ".obj" else None
         if uv_transforms:  # load a copy whose materials say their index, to apply each one's transform
             data, kind = gltf.tagged(path, doc)
             loaded = trimesh.load(data, file_type=kind, resolver=trimesh.resolvers.FilePathResolver(str(path)), force="scene", process=False)
         else:
-            loaded = trimesh.load(str(path), force="scene", process=False)
+            loaded = trimesh.load(str(path), force="scene", process=False, resolver=mtl)
     except Exception as e:  # trimesh raises many types for corrupt input
         raise InputError(
             path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated."
@@ -215,6 +281,8 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         m = m.copy()
         m.apply_transform(T)
         _apply_uv_transform(m, uv_transforms)
+        if mtl is not None and mtl.uv:
+            _apply_mtl_uv(m, mtl.uv)
         parts.append(_part_from_trimesh(m))
     scene = SceneMesh(parts, source=str(path), up=up)
     ext = scene.bounds[1] - scene.bounds[0]

@@ -291,3 +291,39 @@ def test_khr_texture_transform_tiles_the_texture_as_if_the_uvs_were_baked(tmp_pa
             renders[name] = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
     assert np.abs(renders["transformed"] - renders["baked"]).mean() < 1.0
     assert np.abs(renders["plain"] - renders["baked"]).mean() > 20  # the transform changes what the wall shows
+
+
+def test_obj_texture_options_scale_and_offset_the_uvs_and_the_texture_still_loads(tmp_path):
+    # `map_Kd -s 3 2 1 -o 0.25 0.5 0 wall.png`: trimesh reads the options as part of the file name and drops the texture
+    from PIL import Image
+
+    from pipeline.render import Renderer
+
+    tex = np.random.default_rng(1).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+
+    def wall(uvs, folder):
+        mat = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(tex), name="wall")
+        mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], visual=trimesh.visual.TextureVisuals(uv=uvs, material=mat), process=False)
+        (tmp_path / folder).mkdir()
+        trimesh.exchange.export.export_mesh(mesh, tmp_path / folder / "wall.obj")
+        return tmp_path / folder / "wall.obj"
+
+    plain, baked = wall(uv, "plain"), wall(uv * [3, 2] + [0.25, 0.5], "baked")
+    opts = tmp_path / "options"
+    opts.mkdir()
+    for f in plain.parent.iterdir():
+        text = f.read_bytes()
+        if f.suffix == ".mtl":
+            lines = [("map_Kd -s 3 2 1 -o 0.25 0.5 0 " + ln.split(None, 1)[1]) if ln.startswith("map_Kd") else ln for ln in text.decode().splitlines()]
+            text = "\n".join(lines).encode()
+        (opts / f.name).write_bytes(text)
+    renders = {}
+    for name, p in [("plain", plain), ("options", opts / "wall.obj"), ("baked", baked)]:
+        scene = load_scene(p, up="z")
+        assert all(part.texture is not None for part in scene.parts), name
+        with Renderer(scene) as r:
+            renders[name] = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
+    assert np.abs(renders["options"] - renders["baked"]).mean() < 1.0
+    assert np.abs(renders["plain"] - renders["baked"]).mean() > 10  # the wall fills half the image
