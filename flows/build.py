@@ -22,7 +22,7 @@ from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
 from flows import presets
-from flows.config import find_meshes, jsonable, scene_configs, shard_config
+from flows.config import find_meshes, jsonable, mesh_labels, scene_configs, shard_config
 from flows.report import build_markdown
 from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
@@ -293,7 +293,8 @@ class _Scene:
 
 def _sources(scenes: int, first_seed: int, rooms: int, meshes: str | None, seeds: tuple[int, ...] = ()) -> list[tuple[str, dict]]:
     if meshes:
-        return [(f"{p.stem}", {"kind": "mesh", "path": str(p)}) for p in find_meshes(meshes)]
+        found = find_meshes(meshes)
+        return [(label, {"kind": "mesh", "path": str(p)}) for label, p in zip(mesh_labels(found), found, strict=True)]
     if not seeds and scenes < 1:
         raise InputError("scenes", f"must be >= 1, got {scenes}", "Ask for at least one procedural scene.")
     if len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):

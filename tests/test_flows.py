@@ -128,6 +128,30 @@ def test_find_meshes(tmp_path):
         find_meshes(str(tmp_path / "nothing-*.glb"))
 
 
+def test_find_meshes_skips_semantic_and_basis_duplicates_and_names_scenes_apart(tmp_path):
+    from flows.config import mesh_labels
+
+    names = [
+        "hm3d/00800-TEEsavR23oF/TEEsavR23oF.glb",
+        "hm3d/00800-TEEsavR23oF/TEEsavR23oF.basis.glb",  # the same home with Basis textures
+        "hm3d/00800-TEEsavR23oF/TEEsavR23oF.semantic.glb",  # objects coloured by label
+        "hm3d/00801-HaxA7YrQdEC/HaxA7YrQdEC.basis.glb",  # only the Basis file: kept, and its load will say why it fails
+        "replica/room_0/mesh.ply",
+        "replica/room_0/habitat/mesh_semantic.ply",
+        "replica/room_0/habitat/mesh_preseg_semantic.ply",
+        "replica/room_1/mesh.ply",
+    ]
+    for name in names:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"x")
+    found = find_meshes(str(tmp_path))
+    assert [str(p.relative_to(tmp_path)) for p in found] == [names[0], names[3], names[4], names[7]]
+    assert mesh_labels(found) == ["TEEsavR23oF", "HaxA7YrQdEC", "room_0-mesh", "room_1-mesh"]
+    assert find_meshes(str(tmp_path / names[2])) == [tmp_path / names[2]]  # named on its own: taken as it is
+    with pytest.raises(InputError, match="only semantic"):
+        find_meshes(str(tmp_path / "replica/room_0/habitat"))
+
+
 def test_cli_set_parses_nested_overrides():
     from actloc.commands.build import parse_overrides as _overrides
 
