@@ -15,6 +15,7 @@ from .geometry import up_axis_to_z
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
 PLANE_MARGIN, EXTENT_MARGIN = 1.15, 1.3  # how clearly geometry must say another up axis than the format's convention
+VERTEX_COLOR = "actloc_color"  # vertex colours of a surface with a material, kept where trimesh's copies keep them
 MAX_HEIGHT_M = 100.0  # taller is no indoor scene in metres: centimetres or millimetres
 MIN_STOREY_M = 2.0  # an up axis along which the scene is lower than this cannot be one people stand in
 
@@ -67,6 +68,19 @@ def _image_rgb(img) -> np.ndarray | None:
     return np.asarray(img.convert("RGB"), dtype=np.uint8)
 
 
+def _vertex_colors(raw, n: int, factor: tuple[float, float, float]) -> np.ndarray | None:
+    """glTF COLOR_0 / OBJ vertex colours that trimesh keeps aside when the surface also has a material (exporters
+    always write one): times the material's base colour factor, as glTF says; None if there are none."""
+    if raw is None or len(raw) != n:
+        return None
+    c = np.asarray(raw)[:, :3]
+    if np.issubdtype(c.dtype, np.floating):
+        c = np.clip(c, 0.0, 1.0) * 255.0
+    elif c.dtype == np.uint16:
+        c = c / 257.0
+    return np.clip(np.rint(c * np.asarray(factor)), 0, 255).astype(np.uint8)
+
+
 def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     v = np.asarray(m.vertices, dtype=np.float32)
     f = np.asarray(m.faces, dtype=np.uint32)
@@ -81,9 +95,10 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
             tex = _image_rgb(getattr(mat, "image", None))
             factor = getattr(mat, "diffuse", None)
         base = (0.8, 0.8, 0.8) if factor is None else tuple(float(c) / (255.0 if np.max(factor) > 1 else 1.0) for c in np.asarray(factor)[:3])
+        colors = _vertex_colors(m.vertex_attributes.get(VERTEX_COLOR), len(v), base)  # a scan's colours beside a material
         if tex is not None and vis.uv is not None and len(vis.uv) == len(v):
-            return Part(v, f, uv=np.asarray(vis.uv, dtype=np.float32), texture=tex, base_color=base)
-        return Part(v, f, base_color=base)
+            return Part(v, f, uv=np.asarray(vis.uv, dtype=np.float32), texture=tex, colors=colors, base_color=base)
+        return Part(v, f, colors=colors, base_color=base)
     if isinstance(vis, trimesh.visual.ColorVisuals) and vis.kind is not None:
         if vis.kind == "face":
             m = m.copy()
@@ -264,6 +279,10 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         raise InputError(
             path, f"cannot be read as a mesh ({type(e).__name__}: {e})", "Check that the file is a valid glb/gltf/obj/ply and not truncated."
         ) from None
+    for g in loaded.geometry.values() if isinstance(loaded, trimesh.Scene) else []:
+        va = getattr(g.visual, "vertex_attributes", None)  # copies made by dump() drop the visual's own attributes
+        if isinstance(g, trimesh.Trimesh) and va is not None and "color" in va:
+            g.vertex_attributes[VERTEX_COLOR] = np.asarray(va["color"])
     meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else []
     meshes = [m for m in meshes if len(m.faces) > 0]
     if not meshes:

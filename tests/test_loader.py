@@ -327,3 +327,22 @@ def test_obj_texture_options_scale_and_offset_the_uvs_and_the_texture_still_load
             renders[name] = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
     assert np.abs(renders["options"] - renders["baked"]).mean() < 1.0
     assert np.abs(renders["plain"] - renders["baked"]).mean() > 10  # the wall fills half the image
+
+
+def test_vertex_colours_beside_a_material_are_kept_and_tinted_by_its_factor(tmp_path):
+    # scans exported as glTF (Blender, phone scanners) carry COLOR_0 and a material: trimesh keeps the colours aside
+    from pipeline.render import Renderer
+
+    v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
+    wall = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+    wall.visual = trimesh.visual.ColorVisuals(wall, vertex_colors=np.tile([0, 255, 0, 255], (4, 1)).astype(np.uint8))
+    plain = export_z_up(trimesh.Scene(wall), tmp_path / "plain.glb")
+
+    def add_material(doc):
+        doc["materials"] = [{"pbrMetallicRoughness": {"baseColorFactor": [1.0, 0.5, 1.0, 1.0]}}]
+        doc["meshes"][0]["primitives"][0]["material"] = 0
+
+    p = _patch_glb(plain, tmp_path / "with_material.glb", add_material)
+    with Renderer(load_scene(p)) as r:
+        rgb = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
+    np.testing.assert_allclose(rgb[160, 160], [0, 128, 0], atol=3)
