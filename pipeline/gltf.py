@@ -79,6 +79,22 @@ def _draco_available() -> bool:
     return True
 
 
+QUANTIZED = "KHR_mesh_quantization"
+
+
+def normalized_attributes(doc: dict) -> list[str]:
+    """Vertex attributes stored as normalized integers (KHR_mesh_quantization, gltfpack's default), which trimesh
+    reads as raw integers: uvs off by up to 65535, positions by 32767."""
+    acc = doc.get("accessors", [])
+    found = set()
+    for mesh in doc.get("meshes", []):
+        for prim in mesh.get("primitives", []):
+            for name, i in (prim.get("attributes") or {}).items():
+                if name != "COLOR_0" and isinstance(i, int) and i < len(acc) and acc[i].get("normalized") and acc[i].get("componentType", 5126) != 5126:
+                    found.add(name)
+    return sorted(found)
+
+
 def check_extensions(path: Path) -> None:
     """Raise InputError for a glTF/GLB file that declares an extension this loader cannot honour."""
     path = Path(path)
@@ -88,6 +104,12 @@ def check_extensions(path: Path) -> None:
     if doc is None:
         return
     used = used_extensions(doc)
+    if QUANTIZED in used and (attrs := normalized_attributes(doc)):
+        raise InputError(
+            path,
+            f"uses the glTF extension {QUANTIZED} with normalized integer {', '.join(attrs)}, which trimesh reads unscaled",
+            "Dequantize it first, e.g. `npx @gltf-transform/cli dequantize in.glb out.glb`, or re-export without quantization",
+        )
     bad = sorted(used & set(UNSUPPORTED) - ({DRACO} if _draco_available() else set()))
     if bad:
         problem, fix = UNSUPPORTED[bad[0]]

@@ -346,3 +346,22 @@ def test_vertex_colours_beside_a_material_are_kept_and_tinted_by_its_factor(tmp_
     with Renderer(load_scene(p)) as r:
         rgb = r.render_view([0, 0, 1.5], 0, 0)[0].astype(int)
     np.testing.assert_allclose(rgb[160, 160], [0, 128, 0], atol=3)
+
+
+def test_quantized_gltf_with_normalized_uvs_fails_naming_the_extension_and_the_fix(tmp_path):
+    tex = np.zeros((8, 8, 3), np.uint8)
+    plain = _textured_wall(np.array([[0, 1], [1, 1], [1, 0], [0, 0.0]]), tex, tmp_path / "plain.glb")
+
+    def declare(doc):
+        doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), "KHR_mesh_quantization"]
+
+    def quantize_uvs(doc):  # as gltfpack writes them: normalized uint16, rescaled by a texture transform
+        declare(doc)
+        acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"]]
+        acc.update(componentType=5123, normalized=True)
+
+    assert load_scene(_patch_glb(plain, tmp_path / "float.glb", declare)).num_triangles == 2  # declared, all floats: fine
+    p = _patch_glb(plain, tmp_path / "quantized.glb", quantize_uvs)
+    with pytest.raises(InputError) as e:
+        load_scene(p)
+    assert str(p) in str(e.value) and "KHR_mesh_quantization" in str(e.value) and "TEXCOORD_0" in str(e.value) and "dequantize" in str(e.value)
