@@ -42,6 +42,7 @@ HORIZON_RAYS = 16  # open-top scenes: the inside test's ring of rays on the hori
 VOTE_POINTS = 4096  # candidate points that vote how each surface faces
 MIN_STOREY_AREA = 0.25  # a storey's floor has at least this share of the largest storey's roofed floor area
 MIN_STOREY_GAP_M = 2.0
+CLEARANCE_BLOCK = 64  # candidates per exact clearance query
 MIN_HEADROOM_M = 1.8  # a floor has a ceiling at least this far above it
 
 
@@ -82,6 +83,7 @@ class FreeSpace:
         self.normals = np.asarray(self.mesh.face_normals).copy()
         self._tree: cKDTree | None = None
         self._tree_spacing = 0.0
+        self._near: tuple | None = None
         self.flipped_fraction, self.open_top = self._orient()
 
     def _orient(self, clearance: float = 0.3) -> tuple[float, bool]:
@@ -141,6 +143,31 @@ class FreeSpace:
             return np.zeros(0)
         _, dist, _ = trimesh.proximity.closest_point(self.mesh, points)
         return np.asarray(dist)
+
+    def is_clear(self, points: np.ndarray, radius: float) -> np.ndarray:
+        """Exactly ``clearance(points) >= radius``, from the triangles that can reach within ``radius`` only: small
+        ones found by their centroid (a KD-tree, built in a second where an R-tree of a 2M-triangle scan's boxes takes
+        17), the largest 1 % always."""
+        import trimesh
+
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        if self._near is None:
+            tri = np.asarray(self.mesh.triangles)
+            centroid = tri.mean(axis=1)
+            reach = np.linalg.norm(tri - centroid[:, None], axis=2).max(axis=1)
+            cut = max(float(np.quantile(reach, 0.99)), 0.25)
+            small = reach <= cut
+            self._near = (cKDTree(centroid[small]), np.flatnonzero(small), np.flatnonzero(~small), cut)
+        tree, small, large, cut = self._near
+        found = tree.query_ball_point(points, radius + cut)
+        counts = np.array([len(f) for f in found], dtype=np.int64) + len(large)
+        ids = np.concatenate([np.concatenate([small[np.asarray(f, dtype=np.int64)], large]) for f in found])
+        owner = np.repeat(np.arange(len(points)), counts)
+        near = np.asarray(trimesh.triangles.closest_point(self.mesh.triangles[ids], points[owner]))
+        d = np.linalg.norm(near - points[owner], axis=1)
+        return np.bincount(owner[d < radius], minlength=len(points)) == 0
 
     def _first_hits(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the first hit along each ray (inf if none) and the face index (-1)."""
@@ -224,13 +251,15 @@ class FreeSpace:
             if len(c) == 0:
                 continue
             c = c[self._inside(c, cfg)]
-            c = c[self.clearance(c) >= cfg.clearance]
-            for p in c:
-                if len(kept) >= n:
+            for block in np.array_split(c, -(-len(c) // CLEARANCE_BLOCK)) if len(c) else []:
+                if len(kept) >= n:  # exact clearance is the costliest test: only for as many candidates as it takes
                     break
-                if cfg.min_spacing > 0 and len(kept) and np.min(np.linalg.norm(kept - p, axis=1)) < cfg.min_spacing:
-                    continue
-                kept = np.vstack([kept, p])
+                for p in block[self.is_clear(block, cfg.clearance)]:
+                    if len(kept) >= n:
+                        break
+                    if cfg.min_spacing > 0 and len(kept) and np.min(np.linalg.norm(kept - p, axis=1)) < cfg.min_spacing:
+                        continue
+                    kept = np.vstack([kept, p])
         if len(kept) == 0:
             roof = "" if self.open_top else ", with a ceiling above"
             raise InputError(

@@ -86,7 +86,7 @@ def free_grid(space: FreeSpace, cfg: PathConfig, seed: int = 0, z: float | None 
     clear = d >= cfg.clearance_m + 2 * spacing  # surface samples are never nearer than the surface: sure
     near = np.flatnonzero(np.isfinite(d) & (d >= cfg.clearance_m) & ~clear)  # undecided: exact distance
     if len(near):
-        clear[near] = space.clearance(pts[near]) >= cfg.clearance_m
+        clear[near] = space.is_clear(pts[near], cfg.clearance_m)
     mask = clear.reshape(X.shape)
     labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
     anchors = space.sample(32, replace(WAYPOINTS, height=(max(height - 0.3, 0.05), height + 0.3)), seed=seed)

@@ -127,3 +127,15 @@ def test_every_storey_is_sampled(tmp_path):
     _check(space.mesh, pts, WAYPOINTS)
     upstairs = pts[:, 2] > 3.2
     assert 0.2 < upstairs.mean() < 0.6  # by floor area: 20 of 56 m2
+
+
+def test_is_clear_agrees_with_the_exact_distance(procedural_scene):
+    # large walls and small furniture triangles alike; points near and far from surfaces
+    space = FreeSpace(load_scene(procedural_scene))
+    lo, hi = space.mesh.bounds
+    pts = np.random.default_rng(0).uniform(lo, hi, (3000, 3))
+    d = space.clearance(pts)
+    for r in (0.05, 0.3, 0.5):
+        decided = np.abs(d - r) > 1e-9
+        np.testing.assert_array_equal(space.is_clear(pts, r)[decided], (d >= r)[decided])
+    assert 0.2 < (d >= 0.3).mean() < 0.9  # both answers occur
