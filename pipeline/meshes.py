@@ -254,6 +254,12 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         raise InputError(path, "file not found", "Check the path, or generate a scene with `actloc scene generate`.")
     if path.is_dir():
         raise InputError(path, "is a folder, not a mesh file", f"Pass one file ending in {', '.join(MESH_SUFFIXES)}.")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(
+            path,
+            f"is a {path.suffix or 'suffix-less'} file, not a mesh format this loader reads ({', '.join(MESH_SUFFIXES)})",
+            "Export the scene as glb (Blender: File > Export > glTF 2.0) or obj/ply.",
+        )
     if path.stat().st_size == 0:
         raise InputError(path, "file is empty", "Re-export or re-download the mesh.")
     if not np.isfinite(unit_scale) or unit_scale <= 0:

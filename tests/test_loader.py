@@ -35,6 +35,14 @@ def test_unreadable_file(tmp_path):
     assert "garbage.glb" in str(e.value) and "valid" in e.value.fix
 
 
+def test_a_format_the_loader_does_not_read_names_the_formats_and_how_to_convert(tmp_path):
+    p = tmp_path / "home.fbx"
+    p.write_bytes(b"Kaydara FBX Binary  \x00")
+    with pytest.raises(InputError, match=r"\.fbx file, not a mesh format") as e:
+        load_scene(p)
+    assert str(p) in str(e.value) and ".glb" in e.value.problem and "Export the scene as glb" in e.value.fix
+
+
 def test_point_cloud_has_no_faces(tmp_path):
     p = tmp_path / "cloud.ply"
     p.write_bytes(trimesh.PointCloud(np.random.default_rng(0).random((100, 3))).export(file_type="ply"))
