@@ -68,6 +68,19 @@ def _image_rgb(img) -> np.ndarray | None:
     return np.asarray(img.convert("RGB"), dtype=np.uint8)
 
 
+def _finite(m: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
+    """The mesh without the triangles that touch non-finite vertices (an exporter's NaNs fail those, not the scene)."""
+    bad = ~np.isfinite(np.asarray(m.vertices)).all(axis=1)
+    if not bad.any():
+        return m
+    m = m.copy()
+    keep = ~bad[m.faces].any(axis=1)
+    log.warning("%s: dropped %d triangles with non-finite vertices", path, int((~keep).sum()))
+    m.update_faces(keep)
+    m.vertices[bad] = 0.0
+    return m
+
+
 def _vertex_colors(raw, n: int, factor: tuple[float, float, float]) -> np.ndarray | None:
     """glTF COLOR_0 / OBJ vertex colours that trimesh keeps aside when the surface also has a material (exporters
     always write one): times the material's base colour factor, as glTF says; None if there are none."""
@@ -290,7 +303,7 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         if isinstance(g, trimesh.Trimesh) and va is not None and "color" in va:
             g.vertex_attributes[VERTEX_COLOR] = np.asarray(va["color"])
     meshes = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh)] if isinstance(loaded, trimesh.Scene) else []
-    meshes = [m for m in meshes if len(m.faces) > 0]
+    meshes = [m for m in (_finite(m, path) for m in meshes) if len(m.faces) > 0]
     if not meshes:
         raise InputError(path, "contains no triangles (a point cloud or empty scene)", "Pass a triangle mesh of the scene, not a point cloud.")
     if up == "auto":

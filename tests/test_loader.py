@@ -373,3 +373,16 @@ def test_quantized_gltf_with_normalized_uvs_fails_naming_the_extension_and_the_f
     with pytest.raises(InputError) as e:
         load_scene(p)
     assert str(p) in str(e.value) and "KHR_mesh_quantization" in str(e.value) and "TEXCOORD_0" in str(e.value) and "dequantize" in str(e.value)
+
+
+def test_triangles_with_non_finite_vertices_are_dropped_not_the_scene(tmp_path, caplog):
+    room = box_room()
+    v = np.vstack([room.vertices, [[np.nan, 0, 0], [1, np.inf, 0], [0, 0, 1]]])
+    n = len(room.vertices)
+    broken = trimesh.Trimesh(v, np.vstack([room.faces, [[n, n + 1, n + 2]]]), process=False)
+    p = tmp_path / "nan.ply"
+    p.write_bytes(broken.export(file_type="ply"))
+    scene = load_scene(p)
+    assert scene.num_triangles == len(room.faces) and np.all(np.isfinite(scene.bounds))
+    assert "non-finite" in caplog.text
+    assert len(FreeSpace(scene).sample(10, MAPPING)) == 10
