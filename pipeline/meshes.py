@@ -314,7 +314,7 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
             up = geo
     T = up_axis_to_z(up)
     T[:3, :3] *= unit_scale
-    parts = []
+    parts, no_uv = [], 0
     for m in meshes:
         m = m.copy()
         m.apply_transform(T)
@@ -322,6 +322,10 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         if mtl is not None and mtl.uv:
             _apply_mtl_uv(m, mtl.uv)
         parts.append(_part_from_trimesh(m))
+        mat = getattr(m.visual, "material", None)
+        no_uv += parts[-1].texture is None and (getattr(mat, "image", None) is not None or getattr(mat, "baseColorTexture", None) is not None)
+    if no_uv:  # e.g. an OBJ whose faces name no or out-of-range uv indices
+        log.warning("%s: %d of %d surfaces have a texture but no usable uv coordinates; they render in their base colour", path, no_uv, len(parts))
     scene = SceneMesh(parts, source=str(path), up=up)
     ext = scene.bounds[1] - scene.bounds[0]
     if not np.all(np.isfinite(ext)) or ext.max() <= 0:

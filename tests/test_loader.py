@@ -386,3 +386,18 @@ def test_triangles_with_non_finite_vertices_are_dropped_not_the_scene(tmp_path, 
     assert scene.num_triangles == len(room.faces) and np.all(np.isfinite(scene.bounds))
     assert "non-finite" in caplog.text
     assert len(FreeSpace(scene).sample(10, MAPPING)) == 10
+
+
+def test_a_texture_without_uvs_is_reported(tmp_path, caplog):
+    from PIL import Image
+
+    v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
+    mat = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(np.zeros((4, 4, 3), np.uint8)), name="wall")
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]])
+    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], visual=trimesh.visual.TextureVisuals(uv=uv, material=mat), process=False)
+    obj = tmp_path / "wall.obj"
+    trimesh.exchange.export.export_mesh(mesh, obj)
+    lines = [ln for ln in obj.read_text().splitlines() if not ln.startswith("vt ")]
+    obj.write_text("\n".join(" ".join(w.split("/")[0] for w in ln.split()) if ln.startswith("f ") else ln for ln in lines))
+    scene = load_scene(obj, up="z")
+    assert scene.parts[0].texture is None and "no usable uv" in caplog.text

@@ -1,0 +1,142 @@
+"""Meshes as people have them: one procedural home written the ways third-party exports come, each mapped with
+the defaults as `actloc map build` would (free space, capture, SfM and its gate), side by side with the home as
+generated. A row that fails says why; none should.
+
+  reference      the generated glb
+  obj-cm-y-up    OBJ + MTL + PNGs, y up, centimetres (read with --unit-scale 0.01; the up axis is told by geometry)
+  careless       glb without ceilings, a third of the surfaces wound away from the room, drawn double-sided
+  two-storeys    glb of the home stacked on itself (HM3D homes have storeys)
+  dense          glb subdivided to ~1M triangles (an HM3D/Replica-sized mesh, same look)
+
+    .venv/bin/python -m benchmarks.meshes [--seed 3] [--points 24] [--triangles 1000000] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.table import print_grid
+
+
+def _trimesh(part, faces=None, dz: float = 0.0):
+    import trimesh
+    from PIL import Image
+
+    v = part.vertices.astype(np.float64) + [0.0, 0.0, dz]
+    faces = part.faces if faces is None else faces
+    textured = part.uv is not None and part.texture is not None
+    # flat parts get a one-pixel texture: trimesh's OBJ writer numbers uvs wrongly after a part without any
+    tex = part.texture if textured else np.full((1, 1, 3), 255, np.uint8)
+    uv = part.uv if textured else np.zeros((len(v), 2))
+    factor = [*(int(255 * c) for c in part.base_color), 255]
+    mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(tex), baseColorFactor=factor, doubleSided=True)
+    return trimesh.Trimesh(v, faces, visual=trimesh.visual.TextureVisuals(uv=uv, material=mat), process=False)
+
+
+def _write_glb(meshes: list, path: Path) -> Path:
+    import trimesh
+
+    from pipeline.geometry import up_axis_to_z
+
+    scene = trimesh.Scene(meshes)
+    scene.apply_transform(np.linalg.inv(up_axis_to_z("y")))
+    path.write_bytes(scene.export(file_type="glb"))
+    return path
+
+
+def variants(seed: int, triangles: int, out: Path) -> dict[str, tuple[Path, dict]]:
+    """name -> (file, load_scene keyword arguments)."""
+    import trimesh
+
+    from benchmarks.render import subdivided
+    from pipeline import scenegen
+    from pipeline.geometry import up_axis_to_z
+    from pipeline.meshes import load_scene
+    from pipeline.scenegen import SceneConfig
+
+    ref = out / "reference.glb"
+    scenegen.main(SceneConfig(seed=seed), ref)
+    home = load_scene(ref)
+    lo, hi = home.bounds
+    rng = np.random.default_rng(seed)
+    found = {"reference": (ref, {})}
+    obj = out / "obj" / "home.obj"
+    obj.parent.mkdir()
+    cm = trimesh.Scene([_trimesh(p) for p in home.parts])
+    cm.apply_transform(np.diag([100.0, 100.0, 100.0, 1.0]) @ np.linalg.inv(up_axis_to_z("y")))
+    trimesh.exchange.export.export_scene(cm, obj)
+    found["obj-cm-y-up"] = (obj, {"unit_scale": 0.01})
+    careless = []
+    for p in home.parts:
+        f = p.faces[~(p.vertices[p.faces][:, :, 2].min(axis=1) > hi[2] - 0.35)]  # no ceilings
+        if len(f):
+            careless.append(_trimesh(p, f[:, ::-1] if rng.random() < 1 / 3 else f))
+    found["careless"] = (_write_glb(careless, out / "careless.glb"), {})
+    storeys = [_trimesh(p) for p in home.parts] + [_trimesh(p, dz=hi[2] - lo[2]) for p in home.parts]
+    found["two-storeys"] = (_write_glb(storeys, out / "two_storeys.glb"), {})
+    dense = subdivided(home, triangles)
+    found["dense"] = (_write_glb([_trimesh(p) for p in dense.parts], out / "dense.glb"), {})
+    return found
+
+
+def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: str) -> dict:
+    import pycolmap
+
+    from pipeline import mapping
+    from pipeline.capture import CaptureConfig
+    from pipeline.errors import InputError, StageFailed
+    from pipeline.freespace import FreeSpace
+    from pipeline.mapping import MapConfig
+    from pipeline.meshes import load_scene
+    from pipeline.sfm import SfMConfig
+
+    pycolmap.logging.minloglevel = 2
+    t = time.perf_counter()
+    row = {"variant": name, "triangles": 0, "storeys": 0, "open_top": False, "turned": 0.0, "passed": False, "landmarks": 0, "reason": ""}
+    try:
+        scene = load_scene(path, **load_kw)
+        space = FreeSpace(scene)
+        row.update(triangles=scene.num_triangles, storeys=len(space.storeys()), open_top=space.open_top, turned=space.flipped_fraction)
+        cfg = MapConfig(capture=CaptureConfig(points=points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed), unit_scale=load_kw.get("unit_scale", 1.0))
+        mapping.main(path, Path(out) / name, cfg)
+    except (InputError, StageFailed) as e:
+        row["reason"] = str(e)[:120]
+    summary = Path(out) / name / "summary.json"
+    if summary.is_file():
+        s = json.loads(summary.read_text())
+        row.update(passed=bool(s["passed"]), landmarks=s["landmarks"], reason=row["reason"] or s.get("reason", ""))
+    row["seconds"] = time.perf_counter() - t
+    return row
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--points", type=int, default=24)
+    ap.add_argument("--triangles", type=int, default=1_000_000)
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        found = variants(a.seed, a.triangles, Path(tmp))
+        names = list(found)
+        args = [names, [str(found[n][0]) for n in names], [found[n][1] for n in names], [a.points] * len(names), [a.seed] * len(names)]
+        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn")) as ex:
+            rows = list(ex.map(map_one, *args, [tmp] * len(names)))
+    grid = []
+    for r in rows:
+        top = "yes" if r["open_top"] else "no"
+        grid.append((r["variant"], r["triangles"], r["storeys"], top, f"{100 * r['turned']:.0f} %", r["landmarks"], r["seconds"], r["reason"] or "pass"))
+    print_grid(grid, ("variant", "triangles", "storeys", "open-top", "turned", "landmarks", "s", "gate"), digits=1)
+    print(f"{sum(r['passed'] for r in rows)}/{len(rows)} variants pass the map gate")
+
+
+if __name__ == "__main__":
+    main()
