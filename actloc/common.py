@@ -5,13 +5,34 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def add_common(p: argparse.ArgumentParser, scene: bool = True) -> None:
     p.add_argument("--json", action="store_true", help="print a one-line JSON summary on stdout")
     if scene:
-        p.add_argument("--up", default="auto", help="up axis of the mesh: auto (y for glb/gltf, else z), x, y, z, -y, ...")
-        p.add_argument("--unit-scale", type=float, default=1.0, help="multiply coordinates into metres (0.01 for cm)")
+        p.add_argument("--up", default=None, help="up axis of the mesh: auto (y for glb/gltf, else z), x, y, z, -y, ... (default: the map's, else auto)")
+        p.add_argument("--unit-scale", type=float, default=None, help="multiply coordinates into metres, 0.01 for cm (default: the map's, else 1)")
+
+
+def scene_frame(args, map_dir: Path | None = None) -> tuple[str, float]:
+    """--up and --unit-scale; where a map is given, what it was built with unless told (a map of a mesh in centimetres
+    labelled in metres fails every view, and would not say why), and an error where told otherwise."""
+    up, scale = args.up, args.unit_scale
+    config = Path(map_dir) / "config.json" if map_dir is not None else None
+    if config is None or not config.is_file():
+        return up or "auto", 1.0 if scale is None else scale
+    built = json.loads(config.read_text())
+    m_up, m_scale = str(built.get("up", "auto")), float(built.get("unit_scale", 1.0))
+    if (scale is not None and scale != m_scale) or (up not in (None, "auto") and m_up != "auto" and up != m_up):
+        from pipeline.errors import InputError
+
+        raise InputError(
+            "--up/--unit-scale",
+            f"are {up or 'auto'} / {scale if scale is not None else m_scale}, but {map_dir} was built with {m_up} / {m_scale}",
+            "Leave them out to use the map's.",
+        )
+    return (up if up not in (None, "auto") else m_up), m_scale
 
 
 def emit(args, summary: dict, human: str) -> None:

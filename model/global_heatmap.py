@@ -45,14 +45,16 @@ def draw(xyz: np.ndarray, score: np.ndarray, landmarks: np.ndarray, path: Path, 
     plt.close(fig)
 
 
-def main(scene_path: Path, map_dir: Path, checkpoint: Path, out: Path, height_m: float = 0.5, spacing_m: float = 0.25, up: str = "auto") -> dict:
+def main(
+    scene_path: Path, map_dir: Path, checkpoint: Path, out: Path, height_m: float = 0.5, spacing_m: float = 0.25, up: str = "auto", unit_scale: float = 1.0
+) -> dict:
     from pipeline.meshes import load_scene
 
     from .predict import Predictor
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    xyz = dense_waypoints(load_scene(Path(scene_path), up=up), height_m, spacing_m)
+    xyz = dense_waypoints(load_scene(Path(scene_path), up=up, unit_scale=unit_scale), height_m, spacing_m)
     predictor = Predictor(Path(checkpoint), Path(map_dir))
     score = top_k_score(predictor(xyz))
     np.save(out / "heatmap_xyz.npy", xyz)

@@ -113,3 +113,25 @@ def test_explicit_seeds_name_the_procedural_scenes():
     assert [label for label, _ in _sources(2, 7, 4, None)] == ["seed7", "seed8"]
     with pytest.raises(InputError, match="seeds"):
         _sources(1, 0, 4, None, (3, 3))
+
+
+def test_scene_commands_take_the_maps_up_axis_and_units_unless_told(tmp_path):
+    import argparse
+    import json
+
+    from actloc.common import scene_frame
+    from pipeline.errors import InputError
+
+    def args(up=None, unit_scale=None):
+        return argparse.Namespace(up=up, unit_scale=unit_scale)
+
+    assert scene_frame(args()) == ("auto", 1.0)
+    assert scene_frame(args("z", 0.01)) == ("z", 0.01)
+    (tmp_path / "config.json").write_text(json.dumps({"up": "auto", "unit_scale": 0.01}))
+    assert scene_frame(args(), tmp_path) == ("auto", 0.01)  # a map of a mesh in centimetres: labelled in centimetres
+    assert scene_frame(args("y"), tmp_path) == ("y", 0.01)
+    with pytest.raises(InputError, match="was built with auto / 0.01"):
+        scene_frame(args(unit_scale=1.0), tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"up": "z", "unit_scale": 1.0}))
+    with pytest.raises(InputError, match="--up"):
+        scene_frame(args("y"), tmp_path)

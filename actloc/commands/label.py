@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, int_list
+from actloc.common import add_common, bar, emit, int_list, scene_frame
 from flows.presets import DEFAULT
 
 
@@ -13,6 +13,7 @@ def run(args) -> int:
     from pipeline.contract import HEADLINE
     from pipeline.geometry import Grid
 
+    up, unit_scale = scene_frame(args, args.map)
     cfg = labels.LabelConfig(
         waypoints=args.waypoints,
         seed=args.seed,
@@ -20,8 +21,8 @@ def run(args) -> int:
         rolls=tuple(args.rolls),
         sparsity=args.sparsity,
         workers=args.workers,
-        up=args.up,
-        unit_scale=args.unit_scale,
+        up=up,
+        unit_scale=unit_scale,
     )
     s = labels.main(args.scene, args.map, args.out, cfg, progress=bar("label", "chunk"))
     emit(

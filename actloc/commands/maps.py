@@ -6,7 +6,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit
+from actloc.common import add_common, bar, emit, scene_frame
 from flows.presets import DEFAULT
 
 
@@ -20,9 +20,10 @@ def run_build(args) -> int:
 
     pycolmap.logging.minloglevel = 1 if args.verbose else 2
     fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
+    up, unit_scale = scene_frame(args)
     cfg = mapping.MapConfig(
-        up=args.up,
-        unit_scale=args.unit_scale,
+        up=up,
+        unit_scale=unit_scale,
         capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs),
         sfm=SfMConfig(pairing=args.pairing, seed=args.seed, **({"mapper": args.mapper} if args.mapper else {})),
     )

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, int_list
+from actloc.common import add_common, bar, emit, int_list, scene_frame
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -16,7 +16,8 @@ def run(args) -> int:
     if args.plan_command == "heatmap":
         from model import global_heatmap
 
-        s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=args.up)
+        up, unit_scale = scene_frame(args, args.map)
+        s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
     missing = [f"--{k.replace('_', '-')}" for k in ("scene", "map", "model", "start", "goal", "out") if getattr(args, k) is None]
@@ -25,7 +26,8 @@ def run(args) -> int:
         return 2
     from model import plan_one
 
-    s = plan_one.main(args.scene, args.map, args.model, tuple(args.start), tuple(args.goal), args.out, up=args.up, unit_scale=args.unit_scale)
+    up, unit_scale = scene_frame(args, args.map)
+    s = plan_one.main(args.scene, args.map, args.model, tuple(args.start), tuple(args.goal), args.out, up=up, unit_scale=unit_scale)
     emit(args, s, f"{s['waypoints']} viewpoints over {s['length_m']} m in {s['out']}/viewpoints.parquet (picture path.png), mean P {s['mean_p_success']:.2f}")
     return 0
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, emit
+from actloc.common import add_common, emit, scene_frame
 
 
 def run(args) -> int:
@@ -15,7 +15,7 @@ def run(args) -> int:
     from pipeline.render import Renderer
 
     K = Intrinsics.from_fov(args.width, args.height, args.hfov) if (args.width, args.height, args.hfov) != (320, 320, 60.0) else Intrinsics()
-    scene = load_scene(args.scene, up=args.up, unit_scale=args.unit_scale)
+    scene = load_scene(args.scene, *scene_frame(args))
     with Renderer(scene, K) as r:
         rgb, depth = r.render_view(args.position, args.yaw, args.pitch, args.roll, depth=args.depth is not None)
     args.out.parent.mkdir(parents=True, exist_ok=True)
