@@ -121,6 +121,18 @@ TEXTURE_TRANSFORM = "KHR_texture_transform"
 _TAG = "actloc-material-"  # materials are renamed to this + their index, so each loaded mesh says which it uses
 
 
+def missing_images(path: Path, doc: dict) -> list[str]:
+    """Image files a .gltf names beside it that are not on disk (trimesh then loads those surfaces untextured)."""
+    from urllib.parse import unquote
+
+    out = []
+    for im in doc.get("images", []):
+        uri = str(im.get("uri", ""))
+        if uri and not uri.startswith("data:") and not (Path(path).parent / unquote(uri)).is_file():
+            out.append(str(Path(path).parent / unquote(uri)))
+    return sorted(set(out))
+
+
 def uv_transforms(doc: dict) -> dict[int, np.ndarray]:
     """Per material index, the 3x3 KHR_texture_transform of its base-colour texture, in glTF's uv convention.
 

@@ -287,6 +287,8 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         log.warning("%s: %d material/texture files are missing (%s); those surfaces load untextured", path, len(missing), ", ".join(missing[:5]))
     doc = gltf.gltf_json(path) if path.suffix.lower() in (".glb", ".gltf") else None
     uv_transforms = gltf.uv_transforms(doc) if doc else {}
+    if doc and (missing := gltf.missing_images(path, doc)):
+        log.warning("%s: %d image files are missing (%s); those surfaces load untextured", path, len(missing), ", ".join(missing[:5]))
     try:
         mtl = _MtlResolver(str(path)) if path.suffix.lower() == ".obj" else None
         if uv_transforms:  # load a copy whose materials say their index, to apply each one's transform

@@ -1,5 +1,6 @@
 """User meshes: formats, up axis and units, and an error that names the file for every bad input."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -401,3 +402,16 @@ def test_a_texture_without_uvs_is_reported(tmp_path, caplog):
     obj.write_text("\n".join(" ".join(w.split("/")[0] for w in ln.split()) if ln.startswith("f ") else ln for ln in lines))
     scene = load_scene(obj, up="z")
     assert scene.parts[0].texture is None and "no usable uv" in caplog.text
+
+
+def test_a_gltf_whose_images_are_missing_says_which(tmp_path, caplog):
+    tex = np.zeros((8, 8, 3), np.uint8)
+    wall = trimesh.load(_textured_wall(np.array([[0, 1], [1, 1], [1, 0], [0, 0.0]]), tex, tmp_path / "w.glb"), force="scene")
+    for name, data in wall.export(file_type="gltf").items():
+        (tmp_path / name).write_bytes(data)
+    doc = json.loads((tmp_path / "model.gltf").read_text())
+    doc["images"] = [{"uri": "wall texture.png"}]  # an external image, as most .gltf exports write them
+    doc["textures"][0]["source"] = 0
+    (tmp_path / "model.gltf").write_text(json.dumps(doc))
+    load_scene(tmp_path / "model.gltf")
+    assert "1 image files are missing" in caplog.text and "wall texture.png" in caplog.text
