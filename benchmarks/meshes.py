@@ -6,7 +6,7 @@ generated. A row that fails says why; none should.
   obj-cm-y-up    OBJ + MTL + PNGs, y up, centimetres (read with --unit-scale 0.01; the up axis is told by geometry)
   careless       glb without ceilings, a third of the surfaces wound away from the room, drawn double-sided
   two-storeys    glb of the home stacked on itself (HM3D homes have storeys)
-  dense          glb subdivided to ~1M triangles (an HM3D/Replica-sized mesh, same look)
+  dense          glb subdivided to at least --triangles (x4 per step: 2.1M; an HM3D/Replica-sized mesh, same look)
 
     .venv/bin/python -m benchmarks.meshes [--seed 3] [--points 24] [--triangles 1000000] [--workers 2]
 """
