@@ -7,6 +7,8 @@ generated. A row that fails says why; none should.
   careless       glb without ceilings, a third of the surfaces wound away from the room, drawn double-sided
   two-storeys    glb of the home stacked on itself (HM3D homes have storeys)
   dense          glb subdivided to at least --triangles (x4 per step: 2.1M; an HM3D/Replica-sized mesh, same look)
+  replica-like   that mesh as one z-up PLY with colours per vertex only, sampled from the textures (Replica's
+                 mesh.ply; coarser than Replica's ~1 cm vertices, so less texture survives)
 
     .venv/bin/python -m benchmarks.meshes [--seed 3] [--points 24] [--triangles 1000000] [--workers 2]
 """
@@ -84,7 +86,29 @@ def variants(seed: int, triangles: int, out: Path) -> dict[str, tuple[Path, dict
     found["two-storeys"] = (_write_glb(storeys, out / "two_storeys.glb"), {})
     dense = subdivided(home, triangles)
     found["dense"] = (_write_glb([_trimesh(p) for p in dense.parts], out / "dense.glb"), {})
+    ply = out / "vertex_colours.ply"
+    ply.write_bytes(_vertex_coloured(dense).export(file_type="ply"))
+    found["replica-like"] = (ply, {})
     return found
+
+
+def _vertex_coloured(scene):
+    """One z-up mesh whose colours are per vertex, sampled from the textures (as Replica's mesh.ply)."""
+    import trimesh
+
+    verts, faces, cols, off = [], [], [], 0
+    for p in scene.parts:
+        c = np.tile(np.asarray(p.base_color) * 255, (len(p.vertices), 1))
+        if p.texture is not None and p.uv is not None:
+            h, w = p.texture.shape[:2]
+            x = np.clip((np.mod(p.uv[:, 0], 1.0) * w).astype(int), 0, w - 1)
+            y = np.clip(((1 - np.mod(p.uv[:, 1], 1.0)) * h).astype(int), 0, h - 1)
+            c = p.texture[y, x] * np.asarray(p.base_color)
+        verts.append(p.vertices)
+        faces.append(p.faces.astype(np.int64) + off)
+        cols.append(np.column_stack([c, np.full(len(c), 255)]).astype(np.uint8))
+        off += len(p.vertices)
+    return trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), vertex_colors=np.concatenate(cols), process=False)
 
 
 def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: str) -> dict:
