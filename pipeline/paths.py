@@ -72,10 +72,12 @@ class FreeGrid:
 
 
 def free_grid(space: FreeSpace, cfg: PathConfig, seed: int = 0, z: float | None = None) -> FreeGrid:
-    """Clear cells (exact distance near the threshold) of the slice at ``z`` (default: ``height_m`` above the
-    floor), kept only in the interior component."""
+    """Clear cells (exact distance near the threshold) of the slice at ``z`` (default: ``height_m`` above the main
+    storey's floor), kept only in the interior component."""
     lo, hi = space.mesh.bounds
     floor = space.floor_level()
+    if z is not None:  # the storey the slice is in: the highest floor below it
+        floor = max((h for h, _ in space.storeys() if h <= float(z) - 0.05), default=floor)
     z = floor + cfg.height_m if z is None else float(z)
     height = z - floor
     xs, ys = np.arange(lo[0], hi[0] + cfg.cell_m, cfg.cell_m), np.arange(lo[1], hi[1] + cfg.cell_m, cfg.cell_m)

@@ -64,3 +64,19 @@ def test_resample_by_arc_length_keeps_the_corner():
     np.testing.assert_allclose(pts[-1], [1.0, 0.5])
     np.testing.assert_allclose(tan[0], [1.0, 0.0])
     np.testing.assert_allclose(tan[-1], [0.0, 1.0])
+
+
+def test_the_free_slice_of_an_upper_storey(tmp_path):
+    import trimesh
+
+    from .conftest import box_room, export_z_up
+
+    lower = box_room(size=(6, 6, 3))
+    upper = box_room(size=(4, 5, 2.6))
+    upper.apply_translation((0.5, 0, 3.2))
+    space = FreeSpace(load_scene(export_z_up(trimesh.util.concatenate([lower, upper]), tmp_path / "two_storeys.ply")))
+    cfg = paths.PathConfig()
+    down, up = paths.free_grid(space, cfg, z=1.0), paths.free_grid(space, cfg, z=4.2)
+    xy = up.centres()
+    assert down.mask.sum() > up.mask.sum() > 0
+    assert np.all(np.abs(xy[:, 0] - 0.5) < 2.0) and np.all(np.abs(xy[:, 1]) < 2.5)  # inside the upper room
