@@ -87,9 +87,9 @@ class FreeSpace:
         self.flipped_fraction, self.open_top = self._orient()
 
     def _orient(self, clearance: float = 0.3) -> tuple[float, bool]:
-        """Turn each connected surface's normals toward the side enclosed, clear points see it from; say whether the
-        scene is open-top (no point is enclosed with a ceiling, some are by walls and floor). Returns (share of the
-        area turned, open_top)."""
+        """Turn each consistently wound patch's normals toward the side enclosed, clear points see it from; say
+        whether the scene is open-top (of the points enclosed by walls and floor, under a tenth have a ceiling above).
+        Returns (share of the area turned, open_top)."""
         rng = np.random.default_rng(0)
         lo, hi = self.mesh.bounds
         c = rng.uniform(lo, hi, (VOTE_POINTS, 3))
