@@ -144,10 +144,11 @@ def uv_transforms(doc: dict) -> dict[int, np.ndarray]:
     for i, mat in enumerate(doc.get("materials", [])):
         info = (mat.get("pbrMetallicRoughness") or {}).get("baseColorTexture") or {}
         ext = (info.get("extensions") or {}).get(TEXTURE_TRANSFORM)
+        uv_set = (ext if isinstance(ext, dict) else {}).get("texCoord", info.get("texCoord", 0))
+        if uv_set != 0:  # trimesh reads TEXCOORD_0 only
+            log.warning("material %d samples its base colour with uv set %s; only set 0 is read, the texture may land wrong", i, uv_set)
         if not isinstance(ext, dict):
             continue
-        if ext.get("texCoord", info.get("texCoord", 0)) != 0:
-            log.warning("material %d samples its base colour with uv set %s; only set 0 is read", i, ext.get("texCoord", info.get("texCoord")))
         ox, oy = (float(x) for x in ext.get("offset", (0.0, 0.0)))
         sx, sy = (float(x) for x in ext.get("scale", (1.0, 1.0)))
         r = float(ext.get("rotation", 0.0))

@@ -415,3 +415,13 @@ def test_a_gltf_whose_images_are_missing_says_which(tmp_path, caplog):
     (tmp_path / "model.gltf").write_text(json.dumps(doc))
     load_scene(tmp_path / "model.gltf")
     assert "1 image files are missing" in caplog.text and "wall texture.png" in caplog.text
+
+
+def test_a_base_colour_on_another_uv_set_is_reported(tmp_path, caplog):
+    plain = _textured_wall(np.array([[0, 1], [1, 1], [1, 0], [0, 0.0]]), np.zeros((4, 4, 3), np.uint8), tmp_path / "plain.glb")
+
+    def second_set(doc):
+        doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"]["texCoord"] = 1
+
+    load_scene(_patch_glb(plain, tmp_path / "uv1.glb", second_set))
+    assert "uv set 1" in caplog.text
