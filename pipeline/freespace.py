@@ -84,6 +84,7 @@ class FreeSpace:
         self._tree: cKDTree | None = None
         self._tree_spacing = 0.0
         self._near: tuple | None = None
+        self._storeys: list[tuple[float, float]] | None = None
         self.flipped_fraction, self.open_top = self._orient()
 
     def _orient(self, clearance: float = 0.3) -> tuple[float, bool]:
@@ -201,7 +202,7 @@ class FreeSpace:
         """(floor height, floor area) of each storey, largest first: peaks of upward-facing area with a ceiling at least
         MIN_HEADROOM_M above, MIN_STOREY_GAP_M apart, with MIN_STOREY_AREA of the largest (tables and steps are
         neither)."""
-        if hasattr(self, "_storeys"):
+        if self._storeys is not None:
             return self._storeys
         m = self.mesh
         up = self.normals[:, 2] > 0.9

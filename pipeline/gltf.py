@@ -133,8 +133,16 @@ def missing_images(path: Path, doc: dict) -> list[str]:
     return sorted(set(out))
 
 
-def uv_transforms(doc: dict) -> dict[int, np.ndarray]:
-    """Per material index, the 3x3 KHR_texture_transform of its base-colour texture, in glTF's uv convention.
+_FLIP_V = np.array([[1.0, 0, 0], [0, -1.0, 1.0], [0, 0, 1.0]])  # glTF's v (down) <-> trimesh's (up); its own inverse
+
+
+def material_name(index: int) -> str:
+    return f"{_TAG}{index}"
+
+
+def uv_transforms(doc: dict) -> dict[str, np.ndarray]:
+    """Per material (by its ``tagged`` name), the 3x3 KHR_texture_transform of its base-colour texture, as an affine
+    map of uvs as trimesh holds them (v up).
 
     Exporters write texture tiling this way (three.js's texture.repeat, Blender's mapping scale): the uvs in the
     buffers cover one tile and the transform repeats it. trimesh ignores it, so a tiled floor would render as one
@@ -154,15 +162,15 @@ def uv_transforms(doc: dict) -> dict[int, np.ndarray]:
         r = float(ext.get("rotation", 0.0))
         c, s = np.cos(r), np.sin(r)
         T = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1.0]]) @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) @ np.diag([sx, sy, 1.0])
-        out[i] = T
+        out[material_name(i)] = _FLIP_V @ T @ _FLIP_V
     return out
 
 
 def tagged(path: Path, doc: dict) -> tuple[io.BytesIO, str]:
-    """The file with every material named by its index (for ``material_index``), as bytes trimesh can load."""
+    """The file with every material named ``material_name(index)``, as bytes trimesh can load."""
     doc = json.loads(json.dumps(doc))
     for i, mat in enumerate(doc.get("materials", [])):
-        mat["name"] = f"{_TAG}{i}"
+        mat["name"] = material_name(i)
     text = json.dumps(doc).encode("utf-8")
     if Path(path).suffix.lower() == ".gltf":
         return io.BytesIO(text), "gltf"
@@ -172,15 +180,3 @@ def tagged(path: Path, doc: dict) -> tuple[io.BytesIO, str]:
     text += b" " * (-len(text) % 4)
     body = struct.pack("<I4s", len(text), b"JSON") + text + rest
     return io.BytesIO(struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body), "glb"
-
-
-def material_index(name: str | None) -> int | None:
-    if name and name.startswith(_TAG) and name[len(_TAG) :].isdigit():
-        return int(name[len(_TAG) :])
-    return None
-
-
-def transform_uv(uv: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Apply a glTF-convention uv transform to uvs as trimesh holds them (v flipped: v_trimesh = 1 - v_gltf)."""
-    g = np.column_stack([uv[:, 0], 1.0 - uv[:, 1], np.ones(len(uv))]) @ T.T
-    return np.column_stack([g[:, 0], 1.0 - g[:, 1]]).astype(np.float32)

@@ -126,20 +126,12 @@ def _part_from_trimesh(m: trimesh.Trimesh) -> Part:
     return Part(v, f)
 
 
-def _apply_mtl_uv(m: trimesh.Trimesh, uv: dict) -> None:
+def _apply_uv_maps(m: trimesh.Trimesh, maps: dict[str, np.ndarray]) -> None:
+    """Map a surface's uvs by the 3x3 affine its material has (glTF texture transforms, OBJ -s/-o), if any."""
     vis = m.visual
-    if isinstance(vis, trimesh.visual.TextureVisuals) and vis.uv is not None and getattr(vis.material, "name", None) in uv:
-        scale, offset = uv[vis.material.name]
-        vis.uv = (np.asarray(vis.uv, dtype=np.float64) * scale + offset).astype(np.float32)
-
-
-def _apply_uv_transform(m: trimesh.Trimesh, transforms: dict[int, np.ndarray]) -> None:
-    vis = m.visual
-    if not transforms or not isinstance(vis, trimesh.visual.TextureVisuals) or vis.uv is None or vis.material is None:
-        return
-    k = gltf.material_index(getattr(vis.material, "name", None))
-    if k in transforms:
-        vis.uv = gltf.transform_uv(np.asarray(vis.uv, dtype=np.float64), transforms[k])
+    if isinstance(vis, trimesh.visual.TextureVisuals) and vis.uv is not None and (A := maps.get(getattr(vis.material, "name", None))) is not None:
+        uv = np.asarray(vis.uv, dtype=np.float64)
+        vis.uv = (uv @ A[:2, :2].T + A[:2, 2]).astype(np.float32)
 
 
 _MTL_OPTION_ARGS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1, "-mm": 2, "-texres": 1, "-type": 1}
@@ -180,7 +172,7 @@ class _MtlResolver(trimesh.resolvers.FilePathResolver):
 
     def __init__(self, source: str):
         super().__init__(source)
-        self.uv: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {}  # material -> (scale, offset)
+        self.uv: dict[str, np.ndarray] = {}  # material -> its uv scale and offset as a 3x3 affine
 
     def get(self, name: str) -> bytes:
         data = super().get(name)
@@ -194,7 +186,7 @@ class _MtlResolver(trimesh.resolvers.FilePathResolver):
             if words and words[0].lower() == "map_kd" and len(words) > 2:
                 file, scale, offset = mtl_texture(line)
                 if material is not None and (scale, offset) != ((1.0, 1.0), (0.0, 0.0)):
-                    self.uv[material] = (scale, offset)
+                    self.uv[material] = np.array([[scale[0], 0, offset[0]], [0, scale[1], offset[1]], [0, 0, 1.0]])
                 line = f"{words[0]} {file}"
             lines.append(line)
         return "\n".join(lines).encode("utf-8")
@@ -316,13 +308,12 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
             up = geo
     T = up_axis_to_z(up)
     T[:3, :3] *= unit_scale
+    uv_maps = uv_transforms | (mtl.uv if mtl is not None else {})  # filled by the resolver while trimesh read the MTL
     parts, no_uv = [], 0
     for m in meshes:
         m = m.copy()
         m.apply_transform(T)
-        _apply_uv_transform(m, uv_transforms)
-        if mtl is not None and mtl.uv:
-            _apply_mtl_uv(m, mtl.uv)
+        _apply_uv_maps(m, uv_maps)
         parts.append(_part_from_trimesh(m))
         mat = getattr(m.visual, "material", None)
         no_uv += parts[-1].texture is None and (getattr(mat, "image", None) is not None or getattr(mat, "baseColorTexture", None) is not None)

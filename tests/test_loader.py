@@ -93,23 +93,15 @@ def test_units_and_y_up(tmp_path):
 
 def _with_extension(src: Path, out: Path, ext: str, ktx2_image: bool = False) -> Path:
     """A real GLB (from trimesh) whose JSON declares a glTF extension, re-packed as GLB."""
-    import json
-    import struct
 
-    data = src.read_bytes()
-    n = struct.unpack("<I", data[12:16])[0]
-    doc = json.loads(data[20 : 20 + n])
-    rest = data[20 + n :]
-    doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), ext] if ext else doc.get("extensionsUsed", [])
-    if ext:
-        doc["extensionsRequired"] = [ext]
-    if ktx2_image:
-        doc.setdefault("images", []).append({"uri": "wall.ktx2", "mimeType": "image/ktx2"})
-    js = json.dumps(doc).encode()
-    js += b" " * (-len(js) % 4)
-    body = struct.pack("<I4s", len(js), b"JSON") + js + rest
-    out.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
-    return out
+    def declare(doc):
+        doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), ext] if ext else doc.get("extensionsUsed", [])
+        if ext:
+            doc["extensionsRequired"] = [ext]
+        if ktx2_image:
+            doc.setdefault("images", []).append({"uri": "wall.ktx2", "mimeType": "image/ktx2"})
+
+    return _patch_glb(src, out, declare)
 
 
 @pytest.mark.parametrize(
@@ -247,7 +239,6 @@ def test_an_obj_whose_textures_are_missing_says_which(procedural_scene, tmp_path
 
 def _patch_glb(src: Path, out: Path, edit) -> Path:
     """Re-pack a GLB after ``edit(doc)`` changed its JSON (the binary chunk kept as is)."""
-    import json
     import struct
 
     data = src.read_bytes()
