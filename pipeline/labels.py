@@ -121,31 +121,33 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
     t = dict(render=0.0, extract=0.0, match=0.0, pnp=0.0)
     cols: dict[str, list] = {f.name: [] for f in SCHEMA}
     t_start = time.perf_counter()
+    cells = cfg.grid.cells()
     for w, p in enumerate(points, start=first):
-        for roll in cfg.rolls:
-            for i, j, yaw, pitch in cfg.grid.cells():
-                t0 = time.perf_counter()
-                R, tt = pose_from_view(p, yaw, pitch, roll)
-                rgb, _ = r.render(R, tt)
-                t1 = time.perf_counter()
-                kp, desc = sift.extract(rgb)
-                t2 = time.perf_counter()
-                t["render"] += t1 - t0
-                t["extract"] += t2 - t1
-                for lvl, index in indexes.items():
-                    t3 = time.perf_counter()
-                    qi, li = index.match(desc, cfg.localize.ratio, cfg.localize.probes)
-                    t4 = time.perf_counter()
-                    res = solve_pnp(index, kp, qi, li, cfg.localize)
-                    t["match"] += t4 - t3
-                    t["pnp"] += time.perf_counter() - t4
+        for roll in cfg.rolls:  # a waypoint's views in phases (render, describe, match, PnP): each keeps its caches warm
+            t0 = time.perf_counter()
+            poses = [pose_from_view(p, yaw, pitch, roll) for _, _, yaw, pitch in cells]
+            frames = r.render_many(poses)
+            t1 = time.perf_counter()
+            feats = [sift.extract(rgb) for rgb, _ in frames]
+            t["render"] += t1 - t0
+            t["extract"] += time.perf_counter() - t1
+            results = []
+            for index in indexes.values():
+                t3 = time.perf_counter()
+                matches = index.match_many([desc for _, desc in feats], cfg.localize.ratio, cfg.localize.probes)
+                t4 = time.perf_counter()
+                results.append([solve_pnp(index, kp, qi, li, cfg.localize) for (kp, _), (qi, li) in zip(feats, matches, strict=True)])
+                t["match"] += t4 - t3
+                t["pnp"] += time.perf_counter() - t4
+            for v, ((i, j, yaw, pitch), (R, tt)) in enumerate(zip(cells, poses, strict=True)):
+                for lvl, res in zip(indexes, (level[v] for level in results), strict=True):
                     dt, dr = pose_errors(res, R, tt)
-                    for k, v in (
+                    for k, val in (
                         ("waypoint", w), ("row", i), ("col", j), ("yaw_deg", yaw), ("pitch_deg", pitch), ("roll_deg", roll), ("sparsity", lvl),
                         ("status", res.status), ("n_features", res.n_features), ("n_matches", res.n_matches), ("n_inliers", res.n_inliers),
                         ("t_err_m", dt), ("r_err_deg", dr),
                     ):  # fmt: skip
-                        cols[k].append(v)
+                        cols[k].append(val)
     t["total"] = time.perf_counter() - t_start
     path = Path(out_dir) / chunk_name(chunk_id)
     tmp = path.with_suffix(".tmp")

@@ -113,6 +113,24 @@ class MapIndex:
         qi = torch.nonzero(ok).squeeze(1)
         return qi.cpu().numpy(), idx[qi, 0].cpu().numpy()
 
+    def match_many(self, descs: list[np.ndarray], ratio: float, probes: int = 4, max_queries: int = 16384) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``match`` for each of many images, the same matches: the images' features are searched together (up to
+        ``max_queries`` at a time), so the search's per-call and per-cluster overhead is paid once per batch."""
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        start = 0
+        while start < len(descs):
+            stop, n = start + 1, len(descs[start])
+            while stop < len(descs) and n + len(descs[stop]) <= max_queries:
+                n += len(descs[stop])
+                stop += 1
+            part = descs[start:stop]
+            first = np.cumsum([0] + [len(d) for d in part])
+            qi, li = self.match(np.concatenate(part), ratio, probes) if first[-1] else (np.zeros(0, int), np.zeros(0, int))
+            cut = np.searchsorted(qi, first)  # qi is ascending
+            out += [(qi[a:b] - first[k], li[a:b]) for k, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True))]
+            start = stop
+        return out
+
     def _search_ivf(self, q: torch.Tensor, probes: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Top-2 similarities among the landmarks of each query's ``probes`` nearest clusters.
 
@@ -122,7 +140,7 @@ class MapIndex:
         m = len(q)
         probe = (q @ self.centroids.T).topk(probes, dim=1).indices.reshape(-1)  # (m * probes,)
         order = torch.argsort(probe)
-        Q = q[order // probes]  # queries in cluster order
+        Q = q.index_select(0, order // probes)  # queries in cluster order
         clusters, counts = torch.unique_consecutive(probe[order], return_counts=True)
         vals = torch.full((m * probes, 2), -2.0, device=self.device)
         local = torch.zeros((m * probes, 2), dtype=torch.long, device=self.device)

@@ -80,6 +80,18 @@ CHUNK_TRIANGLES = 4096  # parts with more triangles are drawn in pieces of CHUNK
 CHUNK_M = 2.0
 
 
+BATCH = 18  # frames drawn before the first is read back: llvmpipe then rasterises them in one go (0.8x per frame)
+
+
+@dataclass
+class _Target:
+    """One frame's framebuffers: colour (multisampled if asked, resolved into ``rgb``) and the single-sample depth pass."""
+
+    rgb: object
+    ms: object | None
+    depth: object | None = None
+
+
 @dataclass
 class _Draw:
     vao_rgb: object
@@ -121,11 +133,14 @@ class Renderer:
         cull: bool = True,
         chunk_triangles: int = CHUNK_TRIANGLES,
         chunk_m: float = CHUNK_M,
+        batch: int = BATCH,
     ):
         """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU.
 
         ``cull`` draws only the pieces (parts, and ``chunk_m`` cubes of parts over ``chunk_triangles``) whose bounding
         sphere reaches into the view: the same image, 1.3x faster on a 2M-triangle home, no change on small scenes.
+
+        ``batch``: how many frames ``render_many`` draws, each into its own framebuffer, before reading any back.
         """
         import moderngl
 
@@ -170,11 +185,8 @@ class Renderer:
         lo_y, hi_y = (-0.5 - intrinsics.cy) / intrinsics.fy, (H - 0.5 - intrinsics.cy) / intrinsics.fy
         planes = np.array([[1, 0, -lo_x], [-1, 0, hi_x], [0, 1, -lo_y], [0, -1, hi_y]], dtype=np.float64)
         self._planes = planes / np.linalg.norm(planes, axis=1, keepdims=True)
-        self.fbo_ms = ctx.framebuffer(
-            color_attachments=[ctx.renderbuffer((W, H), 4, samples=self.samples)], depth_attachment=ctx.depth_renderbuffer((W, H), samples=self.samples)
-        )
-        self.fbo_rgb = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 4)])
-        self.fbo_depth = ctx.framebuffer(color_attachments=[ctx.renderbuffer((W, H), 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer((W, H)))
+        self.batch = max(1, batch)
+        self._targets: list[_Target] = []
         self._use_tex = self.prog_rgb["use_tex"]
         self.prog_rgb["tex"].value = 0  # texture unit 0, bound per draw
         for prog in (self.prog_rgb, self.prog_depth):
@@ -189,15 +201,46 @@ class Renderer:
 
     def render(self, R: np.ndarray, t: np.ndarray, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """RGB (H, W, 3) uint8 and, if asked, metric depth along the optical axis (H, W) float32, inf where empty."""
+        return self.render_many([(R, t)], depth=depth)[0]
+
+    def render_many(self, poses, depth: bool = False) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """``render`` for many (R, t) poses, the same pixels: up to ``batch`` frames are drawn, each into its own
+        framebuffer, before the first is read back, which spares llvmpipe a flush and a wait per frame."""
+        out = []
+        for s in range(0, len(poses), self.batch):
+            part = poses[s : s + self.batch]
+            targets = self._frame_targets(len(part), depth)
+            for target, (R, t) in zip(targets, part, strict=True):
+                self._draw(target, R, t, depth)
+            out += [self._read(target, depth) for target in targets]
+        return out
+
+    def _frame_targets(self, n: int, depth: bool) -> list[_Target]:
+        ctx, size = self.ctx, (self.K.width, self.K.height)
+        while len(self._targets) < n:
+            if self.samples:
+                colour, z = ctx.renderbuffer(size, 4, samples=self.samples), ctx.depth_renderbuffer(size, samples=self.samples)
+                ms = ctx.framebuffer(color_attachments=[colour], depth_attachment=z)
+                rgb = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 4)])
+            else:  # nothing to resolve: draw straight into the frame that is read
+                ms, rgb = None, ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 4)], depth_attachment=ctx.depth_renderbuffer(size))
+            self._targets.append(_Target(rgb, ms))
+        targets = self._targets[:n]
+        for tg in targets:
+            if depth and tg.depth is None:
+                tg.depth = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer(size))
+        return targets
+
+    def _draw(self, target: _Target, R: np.ndarray, t: np.ndarray, depth: bool) -> None:
         import moderngl
 
         ctx = self.ctx
-        W, H = self.K.width, self.K.height
         self._set_pose(R, t, (self.prog_rgb, self.prog_depth) if depth else (self.prog_rgb,))
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
-        self.fbo_ms.use()
-        self.fbo_ms.clear(0.0, 0.0, 0.0, 1.0)
+        fbo = target.ms or target.rgb
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 1.0)
         draws = self.visible_draws(R, t)
         use_tex = None  # uniforms are set only when they change: per-draw Python -> GL calls are a fifth of a frame
         for d in draws:
@@ -207,16 +250,21 @@ class Renderer:
             if use_tex:
                 d.texture.use(0)
             d.vao_rgb.render(moderngl.TRIANGLES)
-        ctx.copy_framebuffer(self.fbo_rgb, self.fbo_ms)
-        rgb = np.frombuffer(self.fbo_rgb.read(components=3, alignment=1), np.uint8).reshape(H, W, 3)[::-1].copy()
-        dep = None
+        if target.ms is not None:
+            ctx.copy_framebuffer(target.rgb, target.ms)
         if depth:
-            self.fbo_depth.use()
-            self.fbo_depth.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            target.depth.use()
+            target.depth.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
             for d in draws:
                 d.vao_depth.render(moderngl.TRIANGLES)
-            dep = np.frombuffer(self.fbo_depth.read(components=1, dtype="f4", alignment=1), np.float32).reshape(H, W)[::-1].copy()
-            dep[dep <= 0] = np.inf
+
+    def _read(self, target: _Target, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        W, H = self.K.width, self.K.height
+        rgb = np.frombuffer(target.rgb.read(components=3, alignment=1), np.uint8).reshape(H, W, 3)[::-1].copy()
+        if not depth:
+            return rgb, None
+        dep = np.frombuffer(target.depth.read(components=1, dtype="f4", alignment=1), np.float32).reshape(H, W)[::-1].copy()
+        dep[dep <= 0] = np.inf
         return rgb, dep
 
     def visible_draws(self, R: np.ndarray, t: np.ndarray) -> list[_Draw]:

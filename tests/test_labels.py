@@ -14,7 +14,7 @@ from pipeline import features, labels, sparsify
 from pipeline.capture import load_capture
 from pipeline.contract import STATUS_FEW_MATCHES, STATUS_OK, success
 from pipeline.errors import InputError
-from pipeline.geometry import Grid, rotation_from_quat
+from pipeline.geometry import Grid, pose_from_view, rotation_from_quat
 from pipeline.labels import SCHEMA, LabelConfig, summarize
 from pipeline.localize import LocalizeConfig, MapIndex, localize, pose_errors
 from pipeline.meshes import load_scene
@@ -58,6 +58,22 @@ def test_ceiling_and_blank_views_fail_with_a_status(located):
     blank = np.full((K.height, K.width, 3), 200, np.uint8)  # a blank wall filling the view
     res = localize(index, *sift.extract(blank), LocalizeConfig())
     assert res.status == STATUS_FEW_MATCHES and res.n_matches < 12
+
+
+def test_matching_many_images_at_once_gives_each_its_own_matches(located):
+    out, K, views, index, sift = located
+    with Renderer(load_scene(out.parent / "scene.glb"), K, samples=0) as r:
+        v = next(iter(views.values()))
+        frames = r.render_many([pose_from_view(v.position, yaw, pitch) for yaw in range(-180, 180, 30) for pitch in (-30, 0, 30, 89)])
+    descs = [sift.extract(rgb)[1] for rgb, _ in frames]
+    descs.insert(3, np.zeros((0, 128), np.float32))  # an image without features keeps its place
+    one = [index.match(d, 0.85, 2) for d in descs]
+    assert sum(len(q) for q, _ in one) > 500
+    for cap in (1, 700, 1 << 20):  # one image per search, a few, all of them
+        many = index.match_many(descs, 0.85, 2, max_queries=cap)
+        assert len(many) == len(descs)
+        for (qa, la), (qb, lb) in zip(one, many, strict=True):
+            assert np.array_equal(qa, qb) and np.array_equal(la, lb)
 
 
 def test_sparsified_map_at_50_percent(small_map, tmp_path):

@@ -153,3 +153,21 @@ def test_culled_pieces_render_the_same_image(procedural_scene):
     depth_off = sum(int((np.abs(da - db) > 1e-4).sum()) for (_, da), (_, db) in zip(frames["full"], frames["culled"], strict=True))
     assert rgb_off <= 10 and depth_off <= 10
     assert np.mean(frames["culled kept"]) < 0.6  # culling did leave pieces out
+
+
+@pytest.mark.parametrize("samples", [0, 4])
+def test_batched_frames_are_the_frames_of_single_renders(procedural_scene, samples):
+    # render_many draws `batch` frames before reading any back; each must be the frame render() gives, bit for bit
+    rng = np.random.default_rng(1)
+    scene = load_scene(procedural_scene)
+    lo, hi = scene.bounds
+    poses = [pose_from_view([*rng.uniform(lo[:2] + 1, hi[:2] - 1), rng.uniform(0.5, 2.0)], *rng.uniform([-180, -60, -30], [180, 60, 30])) for _ in range(11)]
+    with Renderer(scene, samples=samples, batch=4) as r:  # 11 frames: batches of 4, 4 and 3
+        single = [r.render(R, t, depth=True) for R, t in poses]
+        many = r.render_many(poses, depth=True)
+        rgb_only = r.render_many(poses[:5])
+    assert len(many) == len(poses) and all(d is None for _, d in rgb_only)
+    for (a, da), (b, db) in zip(single, many, strict=True):
+        assert np.array_equal(a, b) and np.array_equal(da, db)
+    assert all(np.array_equal(a, b) for (a, _), (b, _) in zip(single, rgb_only, strict=False))
+    assert len({a.tobytes() for a, _ in single}) == len(poses)  # distinct views: a stale frame would show
