@@ -4,6 +4,7 @@ each view with an integer pitch drawn from [-15, 15). Writes images and their gr
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -15,10 +16,13 @@ from .geometry import Intrinsics, pose_from_view, quat_from_rotation
 from .meshes import SceneMesh
 from .render import Renderer
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class CaptureConfig:
-    points: int = 24
+    points: int = 24  # at least; more where the floor is larger than points x area_per_point_m2
+    area_per_point_m2: float = 5.0  # one mapping point per this much floor (all storeys); 0: exactly `points`
     yaw_steps: int = 10  # 36 deg apart
     pitch_range: tuple[int, int] = (-15, 15)  # integer pitch in [lo, hi)
     min_spacing: float = 0.6  # metres between mapping points
@@ -52,13 +56,25 @@ def plan_views(points: np.ndarray, cfg: CaptureConfig) -> list[CapturedImage]:
     return views
 
 
+def mapping_points(fs: FreeSpace, cfg: CaptureConfig) -> int:
+    """How many mapping points a scene gets: ``cfg.points``, or one per ``area_per_point_m2`` of floor where that is
+    more, so a 200 m2 two-storey home is mapped as densely as a procedural 100 m2 one (40 points, not 24)."""
+    if cfg.area_per_point_m2 <= 0:
+        return cfg.points
+    return max(cfg.points, round(fs.floor_area() / cfg.area_per_point_m2))
+
+
 def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), free_space: FreeSpace | None = None, progress=None) -> list[CapturedImage]:
     """Render the mapping images into ``out/images`` and write ``out/capture.json``."""
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     fs = free_space or FreeSpace(scene)
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
-    points = fs.sample(cfg.points, fs_cfg, seed=cfg.seed)
+    n = mapping_points(fs, cfg)
+    if n > cfg.points:
+        where = scene.source or "scene"
+        log.info("%s: %d mapping points for %.0f m2 of floor (one per %g m2; at least %d)", where, n, fs.floor_area(), cfg.area_per_point_m2, cfg.points)
+    points = fs.sample(n, fs_cfg, seed=cfg.seed)
     views = plan_views(points, cfg)
     s = cfg.depth_stride
     depths = np.zeros((len(views), cfg.intrinsics.height // s, cfg.intrinsics.width // s), np.float16)
@@ -68,7 +84,13 @@ def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), f
             cv2.imwrite(str(out / "images" / v.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             depths[k] = np.minimum(depth[s // 2 :: s, s // 2 :: s], 6e4)[: depths.shape[1], : depths.shape[2]]
     np.save(out / "depths.npy", depths)
-    meta = {"intrinsics": cfg.intrinsics.to_dict(), "depth_stride": s, "points": points.tolist(), "images": [asdict(v) for v in views]}
+    meta = {
+        "intrinsics": cfg.intrinsics.to_dict(),
+        "depth_stride": s,
+        "floor_area_m2": round(fs.floor_area(), 2),
+        "points": points.tolist(),
+        "images": [asdict(v) for v in views],
+    }
     (out / "capture.json").write_text(json.dumps(meta))
     return views
 

@@ -44,6 +44,7 @@ MIN_STOREY_AREA = 0.25  # a storey's floor has at least this share of the larges
 MIN_STOREY_GAP_M = 2.0
 CLEARANCE_BLOCK = 64  # candidates per exact clearance query
 MIN_HEADROOM_M = 1.8  # a floor has a ceiling at least this far above it
+FLOOR_BAND_M = 0.15  # upward faces this close to a storey's floor are its floor (scans are flat to a few cm)
 
 
 MAPPING = FreeSpaceConfig(clearance=0.5, height=(1.5, 2.0))  # mapping walks the open middle of rooms
@@ -85,6 +86,7 @@ class FreeSpace:
         self._tree_spacing = 0.0
         self._near: tuple | None = None
         self._storeys: list[tuple[float, float]] | None = None
+        self._floor_faces: tuple[np.ndarray, np.ndarray] | None = None  # roofed upward faces: heights, areas from above
         self.flipped_fraction, self.open_top = self._orient()
 
     def _orient(self, clearance: float = 0.3) -> tuple[float, bool]:
@@ -218,6 +220,7 @@ class FreeSpace:
             return self._storeys
         z = centers[roofed, 2]
         w = m.area_faces[up][roofed]
+        self._floor_faces = (z, w * self.normals[up][roofed, 2])  # area as seen from above
         hist, edges = np.histogram(z, bins=max(int((z.max() - z.min()) / 0.05), 1), weights=w)
         levels: list[tuple[float, float]] = []
         for k in np.argsort(-hist, kind="stable"):
@@ -228,6 +231,18 @@ class FreeSpace:
                 levels.append((h, float(hist[k])))
         self._storeys = levels
         return levels
+
+    def floor_area(self) -> float:
+        """Floor area of all storeys (m2): roofed upward-facing area within FLOOR_BAND_M of a storey's floor, so that a
+        scanned floor, flat only to a few centimetres, counts whole (the storeys' histogram peaks hold 5 cm each)."""
+        levels = self.storeys()
+        if self._floor_faces is None:
+            return 0.0
+        z, w = self._floor_faces
+        near = np.zeros(len(z), bool)
+        for h, _ in levels:
+            near |= np.abs(z - h) <= FLOOR_BAND_M
+        return float(w[near].sum())
 
     def sample(self, n: int, cfg: FreeSpaceConfig = MAPPING, seed: int = 0) -> np.ndarray:
         """Up to ``n`` free-space points (n, 3); raises InputError if the scene has none at all."""

@@ -139,3 +139,52 @@ def test_is_clear_agrees_with_the_exact_distance(procedural_scene):
         decided = np.abs(d - r) > 1e-9
         np.testing.assert_array_equal(space.is_clear(pts, r)[decided], (d >= r)[decided])
     assert 0.2 < (d >= 0.3).mean() < 0.9  # both answers occur
+
+
+def _room_with_scanned_floor(size, uneven_m: float) -> trimesh.Trimesh:
+    """A quad room with a table, whose floor is a grid that rises and falls gently by up to ``uneven_m`` (a scanned
+    floor is flat to centimetres)."""
+    sx, sy = size[0] / 2, size[1] / 2
+    nx, ny = int(size[0] * 5), int(size[1] * 5)
+    x, y = np.meshgrid(np.linspace(-sx, sx, nx + 1), np.linspace(-sy, sy, ny + 1), indexing="ij")
+    z = uneven_m * np.sin(x / 1.5) * np.cos(y / 1.3)
+    v = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    k = np.arange((nx + 1) * (ny + 1)).reshape(nx + 1, ny + 1)[:-1, :-1].ravel()
+    faces = np.vstack([np.column_stack([k, k + ny + 1, k + ny + 2]), np.column_stack([k, k + ny + 2, k + 1])])  # up
+    walls = _quad_room(size)
+    walls.update_faces(np.arange(2, len(walls.faces)))  # the quad floor gives way to the scanned one
+    table = trimesh.creation.box(extents=(2, 1, 0.05), transform=trimesh.transformations.translation_matrix((1, 1, 0.75)))
+    return trimesh.util.concatenate([trimesh.Trimesh(v, faces, process=False), walls, table])
+
+
+def test_floor_area_counts_every_storey_and_a_floor_flat_only_to_centimetres(tmp_path):
+    from pipeline.capture import CaptureConfig, mapping_points
+
+    lower, upper = box_room(size=(6, 6, 3)), box_room(size=(4, 5, 2.6))
+    upper.apply_translation((0.5, 0, 3.2))
+    two = FreeSpace(load_scene(export_z_up(trimesh.util.concatenate([lower, upper]), tmp_path / "two.ply")))
+    assert two.floor_area() == pytest.approx(6.2 * 6.2 + 4.2 * 5.2, rel=0.01)  # the slabs' tops
+    scanned = FreeSpace(load_scene(export_z_up(_room_with_scanned_floor((10, 8, 2.8), 0.05), tmp_path / "scan.ply")))
+    assert scanned.floor_area() == pytest.approx(80 - 2, rel=0.02)  # not the table top, nor the floor under it
+    assert sum(a for _, a in scanned.storeys()) < 0.85 * scanned.floor_area()  # a 5 cm histogram bin holds only part of it
+    big = FreeSpace(load_scene(export_z_up(_room_with_scanned_floor((20, 12, 2.8), 0.01), tmp_path / "big.ply")))
+    assert mapping_points(scanned, CaptureConfig()) == 24  # 80 m2 / 5 = 16: the minimum holds
+    assert mapping_points(big, CaptureConfig()) == 48  # 240 m2: one point per 5 m2
+    assert mapping_points(big, CaptureConfig(points=10, area_per_point_m2=0)) == 10
+
+
+@pytest.mark.slow
+def test_map_build_takes_one_mapping_point_per_area_or_exactly_the_points_asked(tmp_path):
+    import json
+
+    from .conftest import actloc
+
+    scene = export_z_up(_room_with_scanned_floor((20, 12, 2.8), 0.01), tmp_path / "hall.ply")  # 238 m2 of floor
+    counts = {}
+    for area in ("0", "40"):
+        out = tmp_path / f"map-{area}"
+        actloc("map", "build", "--scene", scene, "--out", out, "--points", "2", "--area-per-point", area, "--json")  # a plain hall: the gate may fail
+        meta = json.loads((out / "capture" / "capture.json").read_text())
+        counts[area] = len(meta["points"])
+        assert meta["floor_area_m2"] == pytest.approx(238, rel=0.02)
+    assert counts == {"0": 2, "40": 6}

@@ -83,7 +83,11 @@ def register(sub) -> None:
     bd.add_argument("--up", help="up axis of the meshes (auto, y, z, ...)")
     bd.add_argument("--unit-scale", type=float, help="multiply mesh coordinates into metres")
     bd.add_argument("--waypoints", type=int, help=f"waypoints per scene (default {d.waypoints})")
-    bd.add_argument("--mapping-points", type=int, help=f"mapping points per scene, 10 images each (default {d.mapping_points})")
+    bd.add_argument(
+        "--mapping-points",
+        type=int,
+        help=f"mapping points per scene, 10 images each: at least this many, one per 5 m2 of floor in larger homes (default {d.mapping_points})",
+    )
     bd.add_argument("--sparsity", type=int_list, help=f"sparsity levels, e.g. 0,30,60 (default {','.join(map(str, d.sparsity))})")
     bd.add_argument("--grid", type=int, nargs=2, metavar=("ROWS", "COLS"), help=f"LocMap grid (default {d.grid[0]} {d.grid[1]})")
     bd.add_argument("--paths", type=int, help=f"OMPL paths per scene, every waypoint labelled, for planning evaluation (default {d.paths})")

@@ -20,11 +20,12 @@ def run_build(args) -> int:
 
     pycolmap.logging.minloglevel = 1 if args.verbose else 2
     fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
+    density = {} if args.area_per_point is None else {"area_per_point_m2": args.area_per_point}
     up, unit_scale = scene_frame(args)
     cfg = mapping.MapConfig(
         up=up,
         unit_scale=unit_scale,
-        capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs),
+        capture=CaptureConfig(points=args.points, seed=args.seed, free_space=fs, **density),
         sfm=SfMConfig(pairing=args.pairing, seed=args.seed, **({"mapper": args.mapper} if args.mapper else {})),
     )
     t0 = time.perf_counter()
@@ -61,7 +62,15 @@ def register(sub) -> None:
     b.add_argument("--scene", type=Path, required=True)
     b.add_argument("--out", type=Path, required=True)
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--points", type=int, default=DEFAULT.mapping_points, help=f"mapping points, 10 images each (default {DEFAULT.mapping_points})")
+    b.add_argument(
+        "--points", type=int, default=DEFAULT.mapping_points, help=f"mapping points, 10 images each: at least this many (default {DEFAULT.mapping_points})"
+    )
+    b.add_argument(
+        "--area-per-point",
+        type=float,
+        default=None,
+        help="one mapping point per this many m2 of floor (all storeys) where that gives more than --points (default 5; 0: exactly --points)",
+    )
     b.add_argument("--pairing", default="covisibility", choices=["covisibility", "spatial", "sequential", "exhaustive"])
     b.add_argument(
         "--mapper",
