@@ -115,7 +115,7 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
     import pycolmap
 
     from pipeline import mapping
-    from pipeline.capture import CaptureConfig
+    from pipeline.capture import CaptureConfig, mapping_points
     from pipeline.errors import InputError, StageFailed
     from pipeline.freespace import FreeSpace
     from pipeline.mapping import MapConfig
@@ -124,12 +124,14 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
 
     pycolmap.logging.minloglevel = 2
     t = time.perf_counter()
-    row = {"variant": name, "triangles": 0, "storeys": 0, "open_top": False, "turned": 0.0, "passed": False, "landmarks": 0, "reason": ""}
+    row = {"variant": name, "triangles": 0, "storeys": 0, "floor_m2": 0.0, "points": 0, "open_top": False, "turned": 0.0, "passed": False, "landmarks": 0}
+    row["reason"] = ""
     try:
         scene = load_scene(path, **load_kw)
         space = FreeSpace(scene)
         row.update(triangles=scene.num_triangles, storeys=len(space.storeys()), open_top=space.open_top, turned=space.flipped_fraction)
         cfg = MapConfig(capture=CaptureConfig(points=points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed), unit_scale=load_kw.get("unit_scale", 1.0))
+        row.update(floor_m2=space.floor_area(), points=mapping_points(space, cfg.capture))
         mapping.main(path, Path(out) / name, cfg)
     except (InputError, StageFailed) as e:
         row["reason"] = str(e)[:120]
@@ -144,7 +146,7 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--points", type=int, default=24)
+    ap.add_argument("--points", type=int, default=24, help="at least; one per 5 m2 of floor in larger variants (the default)")
     ap.add_argument("--triangles", type=int, default=1_000_000)
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
@@ -157,8 +159,9 @@ def main(argv: list[str] | None = None) -> None:
     grid = []
     for r in rows:
         top = "yes" if r["open_top"] else "no"
-        grid.append((r["variant"], r["triangles"], r["storeys"], top, f"{100 * r['turned']:.0f} %", r["landmarks"], r["seconds"], r["reason"] or "pass"))
-    print_grid(grid, ("variant", "triangles", "storeys", "open-top", "turned", "landmarks", "s", "gate"), digits=1)
+        cells = (r["variant"], r["triangles"], r["storeys"], r["floor_m2"], r["points"], top, f"{100 * r['turned']:.0f} %", r["landmarks"], r["seconds"])
+        grid.append((*cells, r["reason"] or "pass"))
+    print_grid(grid, ("variant", "triangles", "storeys", "floor m2", "points", "open-top", "turned", "landmarks", "s", "gate"), digits=1)
     print(f"{sum(r['passed'] for r in rows)}/{len(rows)} variants pass the map gate")
 
 

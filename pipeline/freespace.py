@@ -212,10 +212,10 @@ class FreeSpace:
         if not up.any():
             return self._storeys
         centers = m.triangles_center[up]
-        roofed = np.ones(len(centers), bool)
+        covered, _ = self._first_hits(centers + [0, 0, 1e-3], np.tile([0, 0, 1.0], (len(centers), 1)))
+        roofed = covered >= MIN_HEADROOM_M  # headroom: not a slab's underside wound upward, nor the floor under a table
         if not self.open_top:
-            covered, _ = self._first_hits(centers + [0, 0, 1e-3], np.tile([0, 0, 1.0], (len(centers), 1)))
-            roofed = np.isfinite(covered) & (covered >= MIN_HEADROOM_M)  # the top of a roof or a slab is no floor
+            roofed &= np.isfinite(covered)  # the top of a roof or a slab is no floor
         if not roofed.any():
             return self._storeys
         z = centers[roofed, 2]

@@ -167,6 +167,12 @@ def test_floor_area_counts_every_storey_and_a_floor_flat_only_to_centimetres(tmp
     scanned = FreeSpace(load_scene(export_z_up(_room_with_scanned_floor((10, 8, 2.8), 0.05), tmp_path / "scan.ply")))
     assert scanned.floor_area() == pytest.approx(80 - 2, rel=0.02)  # not the table top, nor the floor under it
     assert sum(a for _, a in scanned.storeys()) < 0.85 * scanned.floor_area()  # a 5 cm histogram bin holds only part of it
+    # no ceiling, and the floor slab's underside 5 cm below wound upward like the floor: it is no second floor
+    roofless = _quad_room(ceiling=False)
+    under = trimesh.Trimesh(np.array([(-2.5, -2, -0.05), (2.5, -2, -0.05), (2.5, 2, -0.05), (-2.5, 2, -0.05)]), [[0, 1, 2], [0, 2, 3]], process=False)
+    open_top = FreeSpace(load_scene(export_z_up(trimesh.util.concatenate([roofless, under]), tmp_path / "roofless.ply")))
+    assert open_top.open_top and open_top.floor_area() == pytest.approx(20, rel=0.01)
+    assert abs(open_top.floor_level()) < 0.03
     big = FreeSpace(load_scene(export_z_up(_room_with_scanned_floor((20, 12, 2.8), 0.01), tmp_path / "big.ply")))
     assert mapping_points(scanned, CaptureConfig()) == 24  # 80 m2 / 5 = 16: the minimum holds
     assert mapping_points(big, CaptureConfig()) == 48  # 240 m2: one point per 5 m2
