@@ -131,7 +131,8 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
         space = FreeSpace(scene)
         row.update(triangles=scene.num_triangles, storeys=len(space.storeys()), open_top=space.open_top, turned=space.flipped_fraction)
         cfg = MapConfig(capture=CaptureConfig(points=points, seed=seed), sfm=SfMConfig(num_threads=1, seed=seed), unit_scale=load_kw.get("unit_scale", 1.0))
-        row.update(floor_m2=space.floor_area(), points=mapping_points(space, cfg.capture))
+        area = space.floor_area()
+        row.update(floor_m2=area, points=mapping_points(area, cfg.capture))
         mapping.main(path, Path(out) / name, cfg)
     except (InputError, StageFailed) as e:
         row["reason"] = str(e)[:120]

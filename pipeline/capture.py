@@ -56,12 +56,13 @@ def plan_views(points: np.ndarray, cfg: CaptureConfig) -> list[CapturedImage]:
     return views
 
 
-def mapping_points(fs: FreeSpace, cfg: CaptureConfig) -> int:
-    """How many mapping points a scene gets: ``cfg.points``, or one per ``area_per_point_m2`` of floor where that is
-    more, so a 200 m2 two-storey home is mapped as densely as a procedural 100 m2 one (40 points, not 24)."""
+def mapping_points(floor_area_m2: float, cfg: CaptureConfig) -> int:
+    """How many mapping points a scene with this much floor (``FreeSpace.floor_area``) gets: ``cfg.points``, or one per
+    ``area_per_point_m2`` where that is more, so a 200 m2 two-storey home is mapped as densely as a procedural 100 m2
+    one (40 points, not 24)."""
     if cfg.area_per_point_m2 <= 0:
         return cfg.points
-    return max(cfg.points, round(fs.floor_area() / cfg.area_per_point_m2))
+    return max(cfg.points, round(floor_area_m2 / cfg.area_per_point_m2))
 
 
 def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), free_space: FreeSpace | None = None, progress=None) -> list[CapturedImage]:
@@ -70,10 +71,10 @@ def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), f
     (out / "images").mkdir(parents=True, exist_ok=True)
     fs = free_space or FreeSpace(scene)
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
-    n = mapping_points(fs, cfg)
+    area = fs.floor_area()
+    n = mapping_points(area, cfg)
     if n > cfg.points:
-        where = scene.source or "scene"
-        log.info("%s: %d mapping points for %.0f m2 of floor (one per %g m2; at least %d)", where, n, fs.floor_area(), cfg.area_per_point_m2, cfg.points)
+        log.info("%s: %d mapping points for %.0f m2 of floor (one per %g m2; at least %d)", scene.source or "scene", n, area, cfg.area_per_point_m2, cfg.points)
     points = fs.sample(n, fs_cfg, seed=cfg.seed)
     views = plan_views(points, cfg)
     s = cfg.depth_stride
@@ -87,7 +88,7 @@ def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), f
     meta = {
         "intrinsics": cfg.intrinsics.to_dict(),
         "depth_stride": s,
-        "floor_area_m2": round(fs.floor_area(), 2),
+        "floor_area_m2": round(area, 2),
         "points": points.tolist(),
         "images": [asdict(v) for v in views],
     }

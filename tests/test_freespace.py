@@ -174,9 +174,9 @@ def test_floor_area_counts_every_storey_and_a_floor_flat_only_to_centimetres(tmp
     assert open_top.open_top and open_top.floor_area() == pytest.approx(20, rel=0.01)
     assert abs(open_top.floor_level()) < 0.03
     big = FreeSpace(load_scene(export_z_up(_room_with_scanned_floor((20, 12, 2.8), 0.01), tmp_path / "big.ply")))
-    assert mapping_points(scanned, CaptureConfig()) == 24  # 80 m2 / 5 = 16: the minimum holds
-    assert mapping_points(big, CaptureConfig()) == 48  # 240 m2: one point per 5 m2
-    assert mapping_points(big, CaptureConfig(points=10, area_per_point_m2=0)) == 10
+    assert mapping_points(scanned.floor_area(), CaptureConfig()) == 24  # 80 m2 / 5 = 16: the minimum holds
+    assert mapping_points(big.floor_area(), CaptureConfig()) == 48  # 240 m2: one point per 5 m2
+    assert mapping_points(big.floor_area(), CaptureConfig(points=10, area_per_point_m2=0)) == 10
 
 
 @pytest.mark.slow
