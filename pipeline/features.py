@@ -26,6 +26,7 @@ import pycolmap
 
 from .errors import InputError
 from .geometry import Intrinsics
+from .malloc import keep_freed_memory
 
 EXTRACTORS = ("opencv", "colmap")
 FILE = "features.json"
@@ -116,6 +117,7 @@ def _colmap_xy(kps) -> np.ndarray:
 
 def extract_to_database(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: FeatureConfig, num_threads: int = -1) -> None:
     """Describe the mapping images into a COLMAP database (one shared PINHOLE camera with the known intrinsics)."""
+    keep_freed_memory()  # each image's scale space reuses the last one's pages
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     reader.camera_params = ",".join(f"{p:.6f}" for p in K.colmap_params())

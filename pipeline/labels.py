@@ -45,6 +45,7 @@ from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import Grid, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
+from .malloc import keep_freed_memory
 from .meshes import load_scene
 
 log = logging.getLogger(__name__)
@@ -100,6 +101,7 @@ def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) ->
     if _W.get("key") != key:
         torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
         cv2.setNumThreads(1)
+        keep_freed_memory()  # every view's SIFT scale space reuses the last one's pages
         if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
             _W.pop("renderer").release()
         _W.clear()

@@ -210,3 +210,33 @@ def test_a_rebuilt_identical_map_keeps_its_labels_and_a_changed_one_does_not(sma
     (m / "summary.json").write_text(json.dumps(summary | {"mean_reproj_error_px": 0.01}))
     labels.main(scene, m, out, cfg)
     assert chunk.stat().st_mtime_ns != first
+
+
+FAULTS = """
+import resource, sys
+import numpy as np
+from pipeline.malloc import keep_freed_memory
+kept = keep_freed_memory() if sys.argv[1] == "keep" else False
+def scale_space():  # what SIFT allocates per 2x-upsampled 320x320 view: a dozen 640x640 float images, freed after
+    levels = [np.ones((640, 640), np.float32) for _ in range(12)]
+    return sum(float(x[0, 0]) for x in levels)
+scale_space()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(10):
+    scale_space()
+print(kept, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_kept_freed_memory_spares_sift_page_faults():
+    """SIFT's scale space (~20 MB a view) is freed and allocated again for every view; with glibc's default trim
+    threshold the freed heap top goes back to the kernel and the next view faults every page in (in label workers a
+    quarter of SIFT's time here). Kept, a later view reuses the pages."""
+    runs = {
+        m: subprocess.run([sys.executable, "-c", FAULTS, m], capture_output=True, text=True, cwd=ROOT, check=True).stdout.split() for m in ("default", "keep")
+    }
+    assert runs["keep"][0] == "True"
+    default, kept = float(runs["default"][1]), float(runs["keep"][1])
+    assert default > 1000  # pages per view by default (a 640x640 float image is 400 pages)
+    assert kept < default / 10
