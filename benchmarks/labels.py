@@ -120,6 +120,9 @@ def main() -> None:
         ("map s/100 images (SfM stage)", per100(mp), per100(mn), f"{per100(mp) / per100(mn):.2f}x (target >= 2x)"),
         ("map landmarks", mp["landmarks"], mn["landmarks"], f"{mp['mapper']} | {mn['mapper']}"),
     ]
+    per_round = [p["seconds_per_waypoint"] / n["seconds_per_waypoint"] for p, n in zip(runs["previous"], runs["now"], strict=True)]
+    if len(per_round) > 1:  # the machine's drift, seen within one run
+        rows.insert(1, ("  wall ratio per round", "", "", ", ".join(f"{r:.2f}x" for r in per_round)))
     print(f"{a.waypoints} waypoints x 108 views, the same scene, capture and waypoints; mean of {a.rounds} rounds per setting (ABBA)")
     print_grid(rows, ("figure", "previous", "now", "ratio / difference"), digits=3)
 
