@@ -216,7 +216,10 @@ FAULTS = """
 import resource, sys
 import numpy as np
 from pipeline.malloc import keep_freed_memory
-kept = keep_freed_memory() if sys.argv[1] == "keep" else False
+if sys.argv[1] == "worker":  # a label worker's set-up (renderer, SIFT, map index) must keep it on its own
+    from pipeline import labels
+    labels._init_worker(sys.argv[2], {0: sys.argv[3]}, labels.LabelConfig())
+kept = keep_freed_memory() if sys.argv[1] == "keep" else sys.argv[1]
 def scale_space():  # what SIFT allocates per 2x-upsampled 320x320 view: a dozen 640x640 float images, freed after
     levels = [np.ones((640, 640), np.float32) for _ in range(12)]
     return sum(float(x[0, 0]) for x in levels)
@@ -229,14 +232,19 @@ print(kept, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
-def test_kept_freed_memory_spares_sift_page_faults():
+def test_kept_freed_memory_spares_sift_page_faults(small_map):
     """SIFT's scale space (~20 MB a view) is freed and allocated again for every view; with glibc's default trim
     threshold the freed heap top goes back to the kernel and the next view faults every page in (in label workers a
-    quarter of SIFT's time here). Kept, a later view reuses the pages."""
-    runs = {
-        m: subprocess.run([sys.executable, "-c", FAULTS, m], capture_output=True, text=True, cwd=ROOT, check=True).stdout.split() for m in ("default", "keep")
-    }
-    assert runs["keep"][0] == "True"
-    default, kept = float(runs["default"][1]), float(runs["keep"][1])
-    assert default > 1000  # pages per view by default (a 640x640 float image is 400 pages)
-    assert kept < default / 10
+    quarter of SIFT's time here). Kept, a later view reuses the pages; a label worker keeps it from its set-up on."""
+    out, _ = small_map
+
+    def faults(*args: str) -> tuple[str, float]:
+        r = subprocess.run([sys.executable, "-c", FAULTS, *args], capture_output=True, text=True, cwd=ROOT, check=True)
+        mode, per_view = r.stdout.split("\n")[-2].split()
+        return mode, float(per_view)
+
+    default, kept, worker = faults("default"), faults("keep"), faults("worker", str(out.parent / "scene.glb"), str(out))
+    assert kept[0] == "True"
+    assert default[1] > 1000  # pages per view by default (a 640x640 float image is 400 pages)
+    assert kept[1] < default[1] / 10
+    assert worker[1] < default[1] / 10
