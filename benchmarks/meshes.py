@@ -124,8 +124,18 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
 
     pycolmap.logging.minloglevel = 2
     t = time.perf_counter()
-    row = {"variant": name, "triangles": 0, "storeys": 0, "floor_m2": 0.0, "points": 0, "open_top": False, "turned": 0.0, "passed": False, "landmarks": 0}
-    row["reason"] = ""
+    row = {
+        "variant": name,
+        "triangles": 0,
+        "storeys": 0,
+        "floor_m2": 0.0,
+        "points": 0,
+        "open_top": False,
+        "turned": 0.0,
+        "passed": False,
+        "landmarks": 0,
+        "reason": "",
+    }
     try:
         scene = load_scene(path, **load_kw)
         space = FreeSpace(scene)
