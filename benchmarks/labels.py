@@ -1,9 +1,13 @@
 """Labelling speed and meaning, today's settings beside the previous ones, measured in one run on the same scene,
 the same mapping capture and the same waypoints:
 
-  previous  COLMAP SIFT (map and queries), incremental SfM, inverted file of sqrt(N) clusters, 4 probed per feature
-  now       the defaults: OpenCV SIFT (map and queries), triangulation from the capture's poses, sqrt(N)/4 clusters,
-            2 probed per feature
+  previous  COLMAP SIFT (map and queries, peak threshold 0.004), incremental SfM, inverted file of sqrt(N) clusters,
+            4 probed per feature
+  now       the defaults: OpenCV SIFT (map and queries, peak threshold 0.006), triangulation from the capture's poses
+            keeping two-view tracks, sqrt(N)/4 clusters, 2 probed per feature
+
+Also labels once on an incremental map built with today's SIFT (the mapper alone changed), the check that
+triangulated and incremental maps give the same labels (success within +-3 points) behind triangulate's default.
 
 Prints wall seconds per waypoint (6x18 grid = 108 views, roll 0, sparsity 0 and 50, 2 workers) with a
 breakdown, success at the headline threshold (0.25 m, 2 deg) on the same waypoints, and map seconds per 100 images.
@@ -27,11 +31,13 @@ from pathlib import Path
 
 from benchmarks.table import print_grid
 from pipeline.contract import HEADLINE
+from pipeline.errors import StageFailed
 
 SETTINGS = {
-    "previous": ({"extractor": "colmap", "mapper": "incremental"}, {"cluster_scale": 1.0, "probes": 4}),
+    "previous": ({"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}, {"cluster_scale": 1.0, "probes": 4}),
     "now": ({}, {}),
 }
+MAPPER_CHECK = {"mapper": "incremental"}  # today's settings but the mapper: labelled once, success only
 
 RUN = """
 import json, sys
@@ -98,6 +104,11 @@ def main() -> None:
                 out = tmp / f"labels-{name}-{k}"
                 runs[name].append(label(scene, tmp / f"map-{name}", out, a.waypoints, a.workers, SETTINGS[name][1]))
         res = {name: (maps[name], _mean_runs(runs[name])) for name in SETTINGS}
+        try:
+            build_map(tmp / "capture", tmp / "map-incremental", MAPPER_CHECK)
+            inc = label(scene, tmp / "map-incremental", tmp / "labels-incremental", a.waypoints, a.workers, {})
+        except StageFailed as e:  # the incremental map missed its gate: nothing to compare, say why
+            inc = e.reason
 
     (mp, lp), (mn, ln) = res["previous"], res["now"]
     key = HEADLINE
@@ -115,6 +126,12 @@ def main() -> None:
     for lvl in ("0", "50"):
         sp, sn = lp["by_sparsity"][lvl]["success_rate"][key], ln["by_sparsity"][lvl]["success_rate"][key]
         rows.append((f"success {key}, sparsity {lvl} %", 100 * sp, 100 * sn, f"{100 * (sn - sp):+.1f} points (target within +-3)"))
+    for lvl in ("0", "50"):
+        if isinstance(inc, str):
+            rows.append((f"  now but an incremental map, {lvl} %", "", "", f"gate failed: {inc}"))
+            continue
+        si, sn = inc["by_sparsity"][lvl]["success_rate"][key], ln["by_sparsity"][lvl]["success_rate"][key]
+        rows.append((f"  now but an incremental map, {lvl} %", "", 100 * si, f"triangulated - incremental {100 * (sn - si):+.1f} points"))
     per100 = lambda m: 100 * m["seconds"] / m["images"]  # noqa: E731
     rows += [
         ("map s/100 images (SfM stage)", per100(mp), per100(mn), f"{per100(mp) / per100(mn):.2f}x (target >= 2x)"),

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from benchmarks.table import print_grid
 
-PREVIOUS = {"extractor": "colmap", "mapper": "incremental"}  # the settings before known-pose mapping and OpenCV SIFT
+PREVIOUS = {"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}  # the settings before issue 11
 
 
 def map_one(seed: int, rooms: int, points: int, sfm: dict, tmp: str) -> dict:

@@ -36,7 +36,10 @@ FILE = "features.json"
 class FeatureConfig:
     extractor: str = "opencv"
     max_features: int = 4096
-    peak_threshold: float = 0.004  # COLMAP's DoG peak threshold; OpenCV's contrastThreshold is 6x this (3 layers, /2)
+    # COLMAP's DoG peak threshold (OpenCV's contrastThreshold is 6x this: 3 layers, /2). Below COLMAP's 0.0067 to
+    # find features on weak texture; 0.006 rather than 0.004 since SIFT is most of a label's cost (benchmarks.labels:
+    # 11 % less worker time, the success points it costs won back by the triangulated map's two-view tracks).
+    peak_threshold: float = 0.006
 
     def check(self) -> FeatureConfig:
         if self.extractor not in EXTRACTORS:
@@ -44,7 +47,7 @@ class FeatureConfig:
         return self
 
 
-LEGACY = FeatureConfig(extractor="colmap")  # maps written before features.json
+LEGACY = FeatureConfig(extractor="colmap", peak_threshold=0.004)  # maps written before features.json
 
 
 def colmap_sift_options(cfg: FeatureConfig, num_threads: int = -1) -> pycolmap.FeatureExtractionOptions:

@@ -50,7 +50,7 @@ class SfMConfig:
     min_pair_inliers: int = 30  # two-view verification (RANSAC); periodic textures give small wrong inlier sets
     min_known_pose_inliers: int = 10  # verification against the known geometry: no model to fit, only to check
     min_pose_inliers: int = 30  # registering an image into the model
-    peak_threshold: float = 0.004  # SIFT; below COLMAP's 0.0067 to find features on weak texture
+    peak_threshold: float = features.FeatureConfig.peak_threshold
     num_threads: int = -1
     seed: int = 0
     # incremental maps
@@ -58,6 +58,10 @@ class SfMConfig:
     min_registered_fraction: float = 0.9  # quality gate: kept images / mapping images
     max_align_median_m: float = 0.02  # quality gate
     # triangulated maps (poses are the ground truth: the gate is on what can still go wrong)
+    # Keep points seen by only two images. With known poses and matches verified against them, a two-view point is
+    # as well placed as a longer track (COLMAP drops them because incremental SfM cannot yet trust their geometry);
+    # on benchmarks.labels' map they add 34-36 % landmarks and 1.7 success points at 0.25 m/2 deg (0.3 at 50 % sparsity).
+    two_view_tracks: bool = True
     min_landmarks: int = 500
     min_mean_track_length: float = 2.5
     max_mean_reproj_error_px: float = 1.0
@@ -327,6 +331,7 @@ def triangulate(database: Path, image_dir: Path, work: Path, views: list[Capture
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = cfg.num_threads
     opts.random_seed = cfg.seed
+    opts.triangulation.ignore_two_view_tracks = not cfg.two_view_tracks
     out = work / "triangulated"
     out.mkdir(parents=True, exist_ok=True)
     return pycolmap.triangulate_points(rec, database, image_dir, out, options=opts)

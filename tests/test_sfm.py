@@ -1,6 +1,7 @@
 """A real SfM run (capture -> pycolmap -> Sim3 to ground truth), its outputs, its quality gate, and pairing."""
 
 import json
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -15,7 +16,17 @@ from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
 from pipeline.mapping import MapConfig
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
-from pipeline.sfm import SfMConfig, covisibility_pairs, drop_misplaced, incremental_gate, load_cameras, load_landmarks, spatial_pairs, triangulated_gate
+from pipeline.sfm import (
+    SfMConfig,
+    covisibility_pairs,
+    drop_misplaced,
+    incremental_gate,
+    load_cameras,
+    load_landmarks,
+    spatial_pairs,
+    triangulate,
+    triangulated_gate,
+)
 
 from .conftest import actloc, box_room, colored, export_z_up
 
@@ -44,7 +55,7 @@ def test_map_outputs_agree_with_the_colmap_model(small_map):
     k = int(np.argmax(lm["track_len"]))
     p = rec.points3D[int(lm["point3D_id"][k])]
     np.testing.assert_allclose(lm["xyz"][k], p.xyz, atol=1e-4)
-    assert lm["track_len"][k] == len(p.track.elements) and lm["track_len"].min() >= 2
+    assert lm["track_len"][k] == len(p.track.elements) and lm["track_len"].min() == 2  # two-view tracks are kept
     np.testing.assert_allclose(np.linalg.norm(lm["descriptor"].astype(np.float32), axis=1), 1, atol=1e-2)
     # the model is in the world frame: landmarks lie inside the building, cameras near their true centres
     cams = load_cameras(out)
@@ -98,6 +109,20 @@ def test_a_home_tiled_alike_everywhere_folds_incremental_sfm_and_maps_with_auto(
     assert s["landmarks"] >= 500 and s["mean_reproj_error_px"] < 1.0
     cams = load_cameras(tmp_path / "map")
     np.testing.assert_allclose(cams["center"], cams["gt_center"], atol=1e-6)  # triangulated maps sit at the true poses
+
+
+@pytest.mark.slow
+def test_triangulated_maps_keep_two_view_points_only_when_asked(small_map, tmp_path):
+    """The same database triangulated again without two-view tracks (COLMAP's default; a few tracks shrink to two in
+    its filtering): far fewer two-view points and fewer landmarks."""
+    out, s = small_map
+    shutil.copy(out / "sfm_work" / "database.db", tmp_path / "database.db")
+    _, views = load_capture(out / "capture")
+    rec = triangulate(tmp_path / "database.db", out / "capture" / "images", tmp_path, views, SfMConfig(two_view_tracks=False, num_threads=2))
+    lengths = np.array([p.track.length() for p in rec.points3D.values()])
+    kept = load_landmarks(out)["track_len"]  # the fixture's map: two-view tracks kept (~27 % of its points)
+    assert (lengths == 2).mean() < 0.05 and (kept == 2).mean() > 0.15, ((lengths == 2).mean(), (kept == 2).mean())
+    assert len(lengths) < 0.9 * s["landmarks"], (len(lengths), s["landmarks"])
 
 
 @pytest.mark.slow
@@ -159,7 +184,7 @@ def test_localization_features_are_the_databases_features(procedural_scene):
 
 
 def test_a_map_records_its_features_and_old_maps_read_as_colmap_sift(tmp_path):
-    assert features.load(tmp_path) == features.LEGACY
+    assert features.load(tmp_path) == features.LEGACY and features.LEGACY.peak_threshold == 0.004  # as they were built
     features.save(tmp_path, features.FeatureConfig(max_features=1000))
     assert features.load(tmp_path) == features.FeatureConfig(extractor="opencv", max_features=1000)
     with pytest.raises(InputError, match="extractor"):
