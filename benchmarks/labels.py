@@ -29,12 +29,13 @@ import sys
 import tempfile
 from pathlib import Path
 
+from benchmarks.mapping import PREVIOUS
 from benchmarks.table import print_grid
 from pipeline.contract import HEADLINE
 from pipeline.errors import StageFailed
 
 SETTINGS = {
-    "previous": ({"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}, {"cluster_scale": 1.0, "probes": 4}),
+    "previous": (PREVIOUS, {"cluster_scale": 1.0, "probes": 4}),  # PREVIOUS: the map settings before issue 11
     "now": ({}, {}),
 }
 MAPPER_CHECK = {"mapper": "incremental"}  # today's settings but the mapper: labelled once, success only
