@@ -21,8 +21,8 @@ deployments:
 
   - name: benchmark
     description: >-
-      Build the benchmark dataset (flows/presets.py "benchmark": 12 four-room homes x 42 waypoints, sparsity 0/30/60/90,
-      6 held-out test scenes) into data/benchmark; about 1-2 hours on 2 cores, resumes when rerun.
+      Build the benchmark dataset (flows/presets.py "benchmark": 18 four-room homes x 42 waypoints, sparsity 0/30/60/90,
+      10 train / 2 val / 6 test homes) into data/benchmark; about 1 hour on 2 cores, resumes when rerun.
     entrypoint: flows.build.build_dataset
     tags: [dataset, benchmark]
     parameters:

@@ -332,7 +332,7 @@ def _version_name(version: str | None, shards: list[str]) -> str:
     return version or "build-" + hashlib.sha256("\n".join(sorted(shards)).encode()).hexdigest()[:10]
 
 
-def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split: tuple, split_seed: int) -> bool:
+def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict, split: tuple, split_seed: int, splits: dict | None = None) -> bool:
     """Publish, or find the same version already published (a rerun after a crash past this point); True if found."""
     from storage.versions import list_versions, load_version, publish
 
@@ -342,8 +342,28 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
         if have == sorted(str(Path(s).resolve()) for s in shards):
             return True
         raise InputError(name, "is already published with other shards; versions are immutable", "Pass a new `version` name.")
-    publish(root, name, [Path(s) for s in shards], split=tuple(split), seed=split_seed, notes=notes, config=config)
+    publish(root, name, [Path(s) for s in shards], split=tuple(split), seed=split_seed, notes=notes, config=config, splits=splits)
     return False
+
+
+def _splits_by_seed(scenes: list[_Scene], val_seeds: tuple[int, ...], test_seeds: tuple[int, ...]) -> dict | None:
+    """The split the seeds fix (listed seeds in val / test, every other scene in train), or None when none is listed.
+
+    A fixed split keeps a benchmark's held-out homes when training homes are added (a seeded split would reshuffle)."""
+    if not (val_seeds or test_seeds):
+        return None
+    if set(val_seeds) & set(test_seeds):
+        raise InputError("val_seeds/test_seeds", f"share seeds {sorted(set(val_seeds) & set(test_seeds))}", "List each held-out seed once.")
+    if any("seed" not in s.source for s in scenes):
+        raise InputError("val_seeds/test_seeds", "split procedural scenes by seed; this build has meshes", "Use --split fractions for meshes.")
+    which = {**{v: "val" for v in val_seeds}, **{t: "test" for t in test_seeds}}
+    if missing := sorted(set(which) - {s.source["seed"] for s in scenes}):
+        fix = "List seeds of the build's scenes, or give split fractions (--split) instead."
+        raise InputError("val_seeds/test_seeds", f"name seeds {missing} that this build does not build", fix)
+    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for s in scenes:
+        splits[which.get(s.source["seed"], "train")].append(s.scene_id)
+    return splits
 
 
 def _scenes_to_build(p: dict, meshes: str | None, up: str, unit_scale: float, overrides: dict | None) -> list[_Scene]:
@@ -535,12 +555,15 @@ def build_dataset(
     keep_work: bool = False,
     split: tuple[float, float, float] | None = None,
     split_seed: int | None = None,
+    val_seeds: tuple[int, ...] | None = None,
+    test_seeds: tuple[int, ...] | None = None,
 ) -> dict:
     """Build shards for procedural scenes (`scenes` seeds from `first_seed`, or the listed `seeds`) or user `meshes` (folder or glob), publish `version`.
 
     Unset parameters (None) come from the named `preset` (flows/presets.py).
     `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
     `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.paths.PathConfig.
+    `val_seeds`/`test_seeds`: procedural seeds held out as val / test, every other scene train (instead of `split`).
     `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
     """
     t0 = time.perf_counter()
@@ -548,8 +571,11 @@ def build_dataset(
     if fail_if not in FAIL_POLICIES:
         raise InputError("fail_if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
     p = params
+    if (split is not None or split_seed is not None) and val_seeds is None and test_seeds is None:
+        p["val_seeds"] = p["test_seeds"] = ()  # fractions asked for: the preset's held-out seeds give way
     rootp = Path(p["root"]).resolve()
     todo = _scenes_to_build(p, meshes, up, unit_scale, overrides)
+    _splits_by_seed(todo, tuple(p["val_seeds"]), tuple(p["test_seeds"]))  # refuse a bad split before building anything
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
     progress = _Progress(todo, p["waypoints"])
@@ -563,7 +589,11 @@ def build_dataset(
 
         notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
         name = _version_name(version, [s.shard for s in ok])
-        existed = _publish(rootp, name, [s.shard for s in ok], notes, json.loads(json.dumps(params, default=jsonable)), p["split"], p["split_seed"])
+        splits = _splits_by_seed(todo, tuple(p["val_seeds"]), tuple(p["test_seeds"]))
+        if splits:  # a failed scene (in its report) leaves its split
+            splits = {k: [i for i in v if i in {s.scene_id for s in ok}] for k, v in splits.items()}
+        config = json.loads(json.dumps(params, default=jsonable))
+        existed = _publish(rootp, name, [s.shard for s in ok], notes, config, p["split"], p["split_seed"], splits)
         report["version"], report["dataset"] = name, show(rootp, name)
         get_run_logger().info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
     report["seconds"] = round(time.perf_counter() - t0, 1)

@@ -33,6 +33,10 @@ class Preset:
     workers: int = 2  # local Dask workers, one core each
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train/val/test fractions of the scenes
     split_seed: int = 0
+    # procedural seeds held out as val / test, every other scene train (instead of `split`): a benchmark keeps its
+    # held-out homes when training homes are added
+    val_seeds: tuple[int, ...] = ()
+    test_seeds: tuple[int, ...] = ()
     # training (model.train.TrainConfig fields) and evaluation
     train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
     eval_levels: tuple[int, ...] = (0, 50)
@@ -44,6 +48,10 @@ class Preset:
         return self.name
 
 
+BENCHMARK_VAL = (1007, 1012)  # the benchmark's held-out homes (procedural seeds)
+BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
+PLANNING_TEST = BENCHMARK_TEST + tuple(range(1018, 1024))  # and six homes no benchmark split holds (never trained on)
+
 PRESETS: dict[str, Preset] = {
     "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
     # make benchmark (issue 12): >= 6 held-out test scenes x 42 waypoints per sparsity level; multi-room homes whose walls
@@ -52,38 +60,39 @@ PRESETS: dict[str, Preset] = {
         "benchmark",
         root="data/benchmark",
         registry="models/benchmark",
-        scenes=12,
-        first_seed=1000,  # not the default's or the tests' scenes
+        seeds=tuple(range(1000, 1018)),  # not the default's or the tests' scenes
         waypoints=42,
         sparsity=(0, 30, 60, 90),
-        split=(0.4, 0.1, 0.5),  # 5 / 1 / 6 scenes (11 scenes, if one fails its gate, still give 6 test scenes)
-        # The seed puts the scenes the build finishes first (seeds 1000-1003, 1005 and 1007) in train/val, so training can
-        # start while the test scenes still label; it was chosen from the build order alone, before any test label existed.
-        split_seed=918,
+        # 10 train / 2 val / 6 test homes. The six test homes and the first val home are those a seeded split (seed 918)
+        # held out when the benchmark had 12 homes (chosen from the build order alone, before any test label existed);
+        # homes 1012-1017 were added later, 1012 to val and the rest to train, so the test homes never changed.
+        val_seeds=BENCHMARK_VAL,
+        test_seeds=BENCHMARK_TEST,
         # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without
         train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),
-    # Planning evaluation (issue 13) on the benchmark's held-out homes: its val scene (seed 1007) and its six test scenes,
-    # one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels. The val scene tunes the Mahalanobis
-    # planner's lambda; the six test scenes score the planners. LWL trains on the benchmark's train split. A version of
-    # its own, not paths inside the benchmark's build: a path is ~55 waypoints (~5 min a home here), ~30 min on the
-    # benchmark's 83, near its 2 h, and a shard with paths has another address (its homes would be rebuilt).
+    # Planning evaluation (issue 13) on held-out homes: the benchmark's val and test scenes and six more homes no split of
+    # the benchmark holds, one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels. The val homes tune
+    # the Mahalanobis planner's lambda; the twelve test homes score the planners. LWL trains on the benchmark's train
+    # split. A version of its own, not paths inside the benchmark's build: a path is ~55 waypoints (~3 min a home here),
+    # and a shard with paths has another address (its homes would be rebuilt).
     "planning": Preset(
         "planning",
         root="data/planning",
         registry="models/benchmark",
-        seeds=(1004, 1006, 1007, 1008, 1009, 1010, 1011),  # the benchmark's val + test split (split_seed 918)
+        seeds=BENCHMARK_VAL + PLANNING_TEST,
         waypoints=2,
         sparsity=(0, 30, 60, 90),
         paths=1,
-        split=(0.0, 1 / 7, 6 / 7),
-        split_seed=14,  # puts seed 1007, the benchmark model's val scene, in val (evaluation refuses it as a test scene)
+        val_seeds=BENCHMARK_VAL,  # the benchmark model's val scenes (evaluation refuses them as test scenes)
+        test_seeds=PLANNING_TEST,
         eval_levels=(0, 30, 60, 90),
     ),
 }
 DEFAULT = PRESETS["default"]
-BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers", "split", "split_seed")
+BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")
+BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds")
 
 
 def get(name: str) -> Preset:

@@ -74,35 +74,48 @@ def test_presets_fill_only_what_is_not_given():
     assert presets.fill("benchmark", {}, presets.BUILD_FIELDS)["split"] == b.split and b.root != presets.DEFAULT.root
 
 
-def test_the_benchmark_split_holds_six_test_scenes_even_if_one_scene_fails():
-    from flows import presets
-    from storage.versions import _split
+def test_held_out_seeds_fix_the_split_and_bad_ones_are_refused():
+    from flows.build import _Scene, _splits_by_seed
+    from pipeline.errors import InputError
 
-    b = presets.get("benchmark")
-    ids = [f"s{i:02d}" for i in range(b.scenes)]
-    got = {k: len(v) for k, v in _split(ids, b.split, b.split_seed).items()}
-    assert got["test"] >= 6 and got["val"] >= 1 and got["train"] >= 5 and sum(got.values()) == b.scenes
-    assert {k: len(v) for k, v in _split(ids[:-1], b.split, 0).items()}["test"] >= 6
+    scenes = [_Scene(f"seed{k}", {"kind": "procedural", "seed": k, "rooms": 4}, scene_id=f"id{k}") for k in (5, 1, 7, 3)]
+    assert _splits_by_seed(scenes, (7,), (3, 5)) == {"train": ["id1"], "val": ["id7"], "test": ["id5", "id3"]}
+    assert _splits_by_seed(scenes, (), ()) is None  # the seeded fractions then
+    with pytest.raises(InputError, match="share seeds"):
+        _splits_by_seed(scenes, (7,), (7, 3))
+    with pytest.raises(InputError, match=r"seeds \[9\]"):
+        _splits_by_seed(scenes, (9,), (3,))
+    with pytest.raises(InputError, match="meshes"):
+        _splits_by_seed([_Scene("room0", {"kind": "mesh", "path": "room0.glb"})], (1,), ())
+
+
+def test_the_benchmark_holds_out_six_test_homes_and_planning_scores_only_held_out_homes():
+    from flows import presets
+
+    b, p = presets.get("benchmark"), presets.get("planning")
+    held_out = set(b.val_seeds) | set(b.test_seeds)
+    assert len(b.test_seeds) >= 6 and b.val_seeds and held_out <= set(b.seeds) and not set(b.val_seeds) & set(b.test_seeds)
+    assert len(set(b.seeds) - held_out) >= 10  # training homes
+    assert p.val_seeds == b.val_seeds and set(b.test_seeds) <= set(p.test_seeds) and set(p.seeds) == set(p.val_seeds) | set(p.test_seeds)
+    assert not set(p.seeds) & (set(b.seeds) - held_out) and p.rooms == b.rooms  # never a home the benchmark trains on
 
 
 @pytest.mark.slow
-def test_the_planning_preset_holds_the_benchmarks_held_out_homes_with_its_val_scene_in_val(tmp_path):
-    """Planning is scored on the benchmark's test homes and tuned on its val home: the planning preset's seeds must be
-    exactly the scenes the benchmark's split holds out, and its own split must keep the benchmark's val scene in val."""
+def test_the_benchmarks_first_test_homes_are_those_its_seeded_split_chose(tmp_path):
+    """The six test homes were chosen by a seeded split of the first 12 homes (seed 918) before any test label existed;
+    the fixed split keeps exactly them (and that split's val home)."""
     from flows import presets
     from pipeline import scenegen
     from storage.shards import scene_id_of
     from storage.versions import _split
 
-    b, p = presets.get("benchmark"), presets.get("planning")
+    b = presets.get("benchmark")
     ids = {}
-    for seed in range(b.first_seed, b.first_seed + b.scenes):
+    for seed in range(1000, 1012):
         scenegen.main(scenegen.SceneConfig(seed=seed, rooms=b.rooms), tmp_path / f"{seed}.glb")
-        ids[seed] = scene_id_of(tmp_path / f"{seed}.glb")
-    bench = _split(list(ids.values()), b.split, b.split_seed)
-    assert sorted(ids[s] for s in p.seeds) == sorted(bench["val"] + bench["test"]) and p.rooms == b.rooms
-    plan = _split([ids[s] for s in p.seeds], p.split, p.split_seed)
-    assert plan["val"] == bench["val"] and sorted(plan["test"]) == sorted(bench["test"]) and not plan["train"]
+        ids[scene_id_of(tmp_path / f"{seed}.glb")] = seed
+    seeded = _split(list(ids), (0.4, 0.1, 0.5), 918)
+    assert sorted(ids[i] for i in seeded["test"]) == sorted(b.test_seeds) and [ids[i] for i in seeded["val"]] == [b.val_seeds[0]]
 
 
 def test_explicit_seeds_name_the_procedural_scenes():

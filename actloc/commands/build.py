@@ -39,7 +39,7 @@ def _local_prefect_env() -> None:
 
 
 PARAMS = ("preset", "root", "version", "scenes", "first_seed", "seeds", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points")
-PARAMS += ("sparsity", "grid", "paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed")
+PARAMS += ("sparsity", "grid", "paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed", "val_seeds", "test_seeds")
 
 
 def run(args) -> int:
@@ -98,5 +98,7 @@ def register(sub) -> None:
     bd.add_argument("--keep-work", action="store_const", const=True, help="keep per-scene map/label folders after their shard is written")
     bd.add_argument("--split", type=float, nargs=3, metavar=("TRAIN", "VAL", "TEST"), help=f"scene fractions per split (default {' '.join(map(str, d.split))})")
     bd.add_argument("--split-seed", type=int, help=f"seed of the train/val/test scene split (default {d.split_seed})")
+    bd.add_argument("--val-seeds", type=int_list, help="procedural seeds held out as val, e.g. 1007 (every other scene trains; instead of --split)")
+    bd.add_argument("--test-seeds", type=int_list, help="procedural seeds held out as test, e.g. 1004,1006")
     add_common(bd, scene=False)
     bd.set_defaults(fn=run, up=None, unit_scale=None)
