@@ -36,8 +36,7 @@ benchmark: setup
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
 
-# Planning evaluation (issue 13; preset "planning"): the benchmark's val homes, its six test homes and six more held-out
-# homes, one OMPL path each,
+# Planning evaluation (issue 13; preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
 # on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
 # the time budget measured here (ActLoc's ~15 ms per waypoint with its visibility input / LWL's ~1.5 ms per view),

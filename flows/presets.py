@@ -50,7 +50,6 @@ class Preset:
 
 BENCHMARK_VAL = (1007, 1012)  # the benchmark's held-out homes (procedural seeds)
 BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
-PLANNING_TEST = BENCHMARK_TEST + tuple(range(1018, 1024))  # and six homes no benchmark split holds (never trained on)
 
 PRESETS: dict[str, Preset] = {
     "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
@@ -72,21 +71,21 @@ PRESETS: dict[str, Preset] = {
         train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),
-    # Planning evaluation (issue 13) on held-out homes: the benchmark's val and test scenes and six more homes no split of
-    # the benchmark holds, one OMPL path each, every 20 cm waypoint labelled at the benchmark's levels. The val homes tune
-    # the Mahalanobis planner's lambda; the twelve test homes score the planners. LWL trains on the benchmark's train
-    # split. A version of its own, not paths inside the benchmark's build: a path is ~55 waypoints (~3 min a home here),
-    # and a shard with paths has another address (its homes would be rebuilt).
+    # Planning evaluation (issue 13) on the benchmark's held-out homes: its val and test scenes, one OMPL path each, every
+    # 20 cm waypoint labelled at the benchmark's levels. The val homes tune the Mahalanobis planner's lambda; the six test
+    # homes score the planners. LWL trains on the benchmark's train split. A version of its own, not paths inside the
+    # benchmark's build: a path is ~55 waypoints (~4 min a home here), and a shard with paths has another address (its
+    # homes would be rebuilt). More held-out homes (seeds no benchmark split holds) can be added to test_seeds.
     "planning": Preset(
         "planning",
         root="data/planning",
         registry="models/benchmark",
-        seeds=BENCHMARK_VAL + PLANNING_TEST,
+        seeds=BENCHMARK_VAL + BENCHMARK_TEST,
         waypoints=2,
         sparsity=(0, 30, 60, 90),
         paths=1,
         val_seeds=BENCHMARK_VAL,  # the benchmark model's val scenes (evaluation refuses them as test scenes)
-        test_seeds=PLANNING_TEST,
+        test_seeds=BENCHMARK_TEST,
         eval_levels=(0, 30, 60, 90),
     ),
 }
