@@ -67,8 +67,9 @@ PRESETS: dict[str, Preset] = {
         # homes 1012-1017 were added later, 1012 to val and the rest to train, so the test homes never changed.
         val_seeds=BENCHMARK_VAL,
         test_seeds=BENCHMARK_TEST,
-        # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without
-        train={"epochs": 30, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
+        # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without.
+        # 15 epochs over the 10 training homes: the optimisation steps of the 30 epochs over 5 homes that recipe was chosen with
+        train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),
     # Planning evaluation (issue 13) on the benchmark's held-out homes: its val and test scenes, one OMPL path each, every
