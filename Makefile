@@ -40,7 +40,7 @@ benchmark: setup
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
 # on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
 # the time budget measured here (ActLoc's ~15 ms per waypoint with its visibility input / LWL's ~1.5 ms per view),
-# fixed so the report repeats.
+# fixed so the report repeats. It does not bind on the 6x18 grid: a view has at most 9 cells within 30 degrees.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
 	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \

@@ -591,7 +591,8 @@ def build_dataset(
         name = _version_name(version, [s.shard for s in ok])
         splits = _splits_by_seed(todo, tuple(p["val_seeds"]), tuple(p["test_seeds"]))
         if splits:  # a failed scene (in its report) leaves its split
-            splits = {k: [i for i in v if i in {s.scene_id for s in ok}] for k, v in splits.items()}
+            built = {s.scene_id for s in ok}
+            splits = {k: [i for i in v if i in built] for k, v in splits.items()}
         config = json.loads(json.dumps(params, default=jsonable))
         existed = _publish(rootp, name, [s.shard for s in ok], notes, config, p["split"], p["split_seed"], splits)
         report["version"], report["dataset"] = name, show(rootp, name)
