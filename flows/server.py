@@ -58,13 +58,34 @@ def _healthy(api_url: str) -> bool:
 
 
 def _alive(pid: int) -> bool:
+    """True while the process runs; a zombie (exited, not yet reaped by its parent) counts as gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True  # no procfs: kill(0) is all we know
+
+
+def _wait_gone(pid: int, timeout_s: float) -> bool:
+    """Wait until ``pid`` has exited, reaping it where this process is its parent (tests start and stop the services
+    in one process: an unreaped child stays a zombie, and its pid exists); True once it is gone."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if os.waitpid(pid, os.WNOHANG)[0] == pid:
+                return True
+        except ChildProcessError:  # not our child: its own parent (or init) reaps it
+            pass
+        if not _alive(pid):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
 
 
 def _tail(path: Path, n: int = 20) -> str:
@@ -145,7 +166,8 @@ def start(home: Path, port: int = 4200, worker: bool = True, deploy: bool = True
 
 
 def stop(home: Path, timeout_s: float = 15.0) -> dict:
-    """Stop the worker, then the server, by their recorded process groups (TERM, then KILL)."""
+    """Stop the worker, then the server, by their recorded process groups (TERM, then KILL); returns once each
+    process is gone (reaped where it is this process's child)."""
     home = Path(home).resolve()
     f = home / "services.json"
     if not f.exists():
@@ -156,22 +178,15 @@ def stop(home: Path, timeout_s: float = 15.0) -> dict:
         pid = s.get(key)
         if not pid or not _alive(pid):
             continue
-        try:
-            os.killpg(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            continue
-        deadline = time.monotonic() + timeout_s
-        while _alive(pid) and time.monotonic() < deadline:
-            time.sleep(0.2)
+        for sig, wait_s in ((signal.SIGTERM, timeout_s), (signal.SIGKILL, timeout_s)):
             try:
-                os.waitpid(pid, os.WNOHANG)  # reap when we are the parent (tests)
-            except ChildProcessError:
-                pass
-        if _alive(pid):
-            try:
-                os.killpg(pid, signal.SIGKILL)
+                os.killpg(pid, sig)
             except ProcessLookupError:
-                pass
+                break
+            if _wait_gone(pid, wait_s):
+                break
+        else:
+            raise StageFailed("server", f"{key.removesuffix('_pid')} (pid {pid}) survived SIGTERM and SIGKILL; see {home}")
         stopped.append(key.removesuffix("_pid"))
     f.unlink()
     return {"stopped": stopped, "home": str(home)}

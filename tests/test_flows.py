@@ -370,6 +370,21 @@ def test_server_stop_kills_what_start_started(tmp_path):
     assert not srv.status(tmp_path / "home")["running"]
 
 
+def test_server_stop_returns_when_a_process_that_ignores_term_is_gone(tmp_path):
+    """A server slow to stop (here one that ignores SIGTERM) is killed and reaped before `stop` returns."""
+    from flows import server as srv
+
+    code = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('up', flush=True); time.sleep(120)"
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, start_new_session=True)
+    assert p.stdout.readline().strip() == "up"  # SIGTERM is ignored from here on
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "services.json").write_text(json.dumps({"server_pid": p.pid, "worker_pid": None, "api_url": "http://127.0.0.1:9/api"}))
+    assert srv.stop(home, timeout_s=1.0)["stopped"] == ["server"]
+    with pytest.raises(ProcessLookupError):
+        os.kill(p.pid, 0)
+
+
 # ------------------------------------------------------------------------------------- fail, don't hang
 BLOCK_FLOWS = """
 import sys
