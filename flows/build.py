@@ -31,6 +31,7 @@ from storage.layout import code_version
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the worker cannot interrupt native code
 START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
+RESTART_TIMEOUT_S = 60.0  # how long the nanny may take to end a worker that runs a task past its deadline
 CACHE_DIR = ".prefect-cache"
 STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "paths": "labels/paths/waypoints.parquet", "finish": "labels/summary.json"}
 
@@ -180,6 +181,15 @@ def _scheduler_view(dask_scheduler, keys: list) -> dict:
     return {"suspicious": {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}, "running": running, "nthreads": dask_scheduler.total_nthreads}
 
 
+def _worker_of(dask_scheduler, key: str) -> dict:
+    """Runs on the Dask scheduler: the worker that runs task ``key`` (None when none does) and the other tasks it holds."""
+    ts = dask_scheduler.tasks.get(key)
+    ws = ts.processing_on if ts is not None else None
+    if ws is None:
+        return {"worker": None, "others": []}
+    return {"worker": ws.address, "others": [t.key for t in ws.processing if t.key != key]}
+
+
 def _has_started(fut) -> bool:
     try:
         return fut.state.name not in ("Pending", "Scheduled")
@@ -199,12 +209,13 @@ class _Watch:
     """
 
     def __init__(self, runner, start_timeout_s: float):
-        self.client = getattr(runner, "_client", None)
+        self.client = getattr(runner, "client", None)
         self.start_timeout_s = start_timeout_s
         self.since: dict = {}  # future -> when it was first seen suspicious or workerless
         self.started: set = set()
         self.lost: dict = {}  # future -> reason
         self.began: dict = {}  # future -> when a worker took it
+        self.excused: dict = {}  # task key -> worker losses this watch caused itself (it restarted a worker under it)
         self._checked = 0.0
 
     def _check_starts(self, jobs: dict) -> None:
@@ -222,7 +233,7 @@ class _Watch:
         for key, fut in keys.items():
             if fut in self.started:
                 continue
-            susp = view["suspicious"].get(key, 0)
+            susp = view["suspicious"].get(key, 0) - self.excused.get(key, 0)
             if not susp and view["nthreads"] > 0:
                 self.since.pop(fut, None)
                 continue
@@ -256,12 +267,37 @@ class _Watch:
             w.cancel()
             return f"{stage} {self.lost.pop(fut)}"
         if not w.done():
-            w.cancel()
-            return f"{stage} ran past its {timeout_s:.0f} s timeout (+{GRACE_S:.0f} s grace); the task was cancelled"
+            stopped = self._stop(fut)
+            return f"{stage} ran past its {timeout_s:.0f} s timeout (+{GRACE_S:.0f} s grace); {stopped}"
         if w.status == "error":
             exc = w.exception()
             return f"{stage} task failed in Dask before Prefect could record it ({type(exc).__name__}: {exc})"
         return None
+
+    def _stop(self, fut) -> str:
+        """Cancel a job past its deadline and end the work itself: a Dask worker cannot interrupt a running task (native
+        code least of all), so the worker that runs it is restarted by its nanny, and the task's unfinished output is
+        never written. Says what was done."""
+        w = fut.wrapped_future
+        where = {"worker": None, "others": []}
+        if self.client is not None:
+            try:
+                where = self.client.run_on_scheduler(_worker_of, key=w.key)
+            except Exception:  # the scheduler is gone: so is the work
+                pass
+        w.cancel()
+        if not where["worker"]:
+            return "the task was cancelled"
+        for k in where["others"]:  # their worker vanishes under them by our hand: not a sign they cannot start
+            self.excused[k] = self.excused.get(k, 0) + 1
+        try:
+            status = self.client.restart_workers([where["worker"]], timeout=RESTART_TIMEOUT_S, raise_for_error=False).get(where["worker"])
+        except Exception as e:  # noqa: BLE001 - said in the reason
+            status = f"{type(e).__name__}: {e}"
+        if status == "OK":
+            return f"the task was cancelled and its worker {where['worker']} restarted to stop it"
+        why = f"{status}; a worker without a nanny cannot be"
+        return f"the task was cancelled, but its worker {where['worker']} could not be restarted ({why}): it may still run"
 
 
 # ------------------------------------------------------------------------------------------ the driver

@@ -8,13 +8,12 @@ import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .freespace import MAPPING, FreeSpace, FreeSpaceConfig
 from .geometry import Intrinsics, pose_from_view, quat_from_rotation
 from .meshes import SceneMesh
-from .render import Renderer
+from .render import Renderer, write_image
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), f
     with Renderer(scene, cfg.intrinsics) as r:
         for k, v in enumerate(views if progress is None else progress(views)):
             rgb, depth = r.render_view(v.position, v.yaw_deg, v.pitch_deg, depth=True)
-            cv2.imwrite(str(out / "images" / v.name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            write_image(out / "images" / v.name, rgb)
             depths[k] = np.minimum(depth[s // 2 :: s, s // 2 :: s], 6e4)[: depths.shape[1], : depths.shape[2]]
     np.save(out / "depths.npy", depths)
     meta = {

@@ -8,6 +8,7 @@ Shading is unlit (albedo only), like Habitat's textured-mesh renders: textureles
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -15,6 +16,24 @@ from .geometry import Intrinsics, pose_from_view
 from .meshes import SceneMesh
 
 EGL_APT_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def write_image(path: Path, rgb: np.ndarray) -> None:
+    """Write an RGB frame (written whole or not at all); OpenCV's imwrite reports failure only by returning False."""
+    import cv2
+
+    from .atomic import replacing
+    from .errors import InputError
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise InputError(path, f"has suffix {path.suffix!r}, not an image format", f"Name the image with one of {', '.join(IMAGE_SUFFIXES)}.")
+    with replacing(path) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise InputError(path, "could not be written", "Check that its folder exists and is writable, and that the disk has space.")
+
 
 _VERT = """
 #version 330

@@ -481,7 +481,7 @@ def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue()
         queued = [Job(client.submit(time.sleep, 1.0, pure=False)) for _ in range(4)]  # the last waits ~3 s, then runs 1 s
         stuck = Job(client.submit(time.sleep, 8.0, pure=False))
         jobs = {j: (None, "chunk", 2.5) for j in [*queued, stuck]}
-        watch = _Watch(type("Runner", (), {"_client": client})(), start_timeout_s=60.0)
+        watch = _Watch(type("Runner", (), {"client": client})(), start_timeout_s=60.0)
         settled = []
         while jobs:
             j = watch.next(jobs, poll_s=0.05)
@@ -502,5 +502,5 @@ def test_a_stage_past_its_timeout_fails_its_scene(tmp_path, harness, mesh_dir, m
     with pytest.raises(BuildFailed) as e:
         build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, **TINY)
     [f] = e.value.report["failed"]
-    assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"], f
+    assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"] and "restarted to stop it" in f["reason"], f
     assert not list((tmp_path / "r").glob("work/*/map/summary.json")), "the build waited for the map instead of failing it at its deadline"

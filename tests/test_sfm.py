@@ -196,3 +196,38 @@ def test_bad_mapper_or_extractor_fail_before_the_capture(tmp_path, marker_room):
         with pytest.raises(InputError, match=what):
             mapping.main(marker_room, tmp_path / "m", MapConfig(sfm=SfMConfig(**bad)))
         assert not (tmp_path / "m" / "capture").exists()
+
+
+def test_a_map_rebuild_killed_midway_leaves_the_old_map_whole(small_map, tmp_path):
+    """`map build` over an existing map, killed while capturing: the old summary, landmarks and capture stay as they were
+    (the new map is built beside and swapped in), so no stale summary.json ever describes new files."""
+    import hashlib
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from .conftest import ACTLOC, ROOT
+
+    def digest(d):
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (d / "summary.json", d / "landmarks.npz", d / "capture" / "capture.json")}
+
+    old = tmp_path / "map"
+    shutil.copytree(small_map[0], old)
+    before = digest(old)
+    scene = small_map[0].parent / "scene.glb"
+    p = subprocess.Popen([*ACTLOC, "map", "build", "--scene", str(scene), "--out", str(old), "--points", "14", "--seed", "1"], cwd=ROOT)
+    deadline = time.monotonic() + 300
+    while not list(tmp_path.glob(".map.tmp-*/capture/images/*.png")):  # the new capture has begun
+        assert p.poll() is None and time.monotonic() < deadline, "the rebuild ended before it could be killed"
+        time.sleep(0.1)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert digest(old) == before
+    assert not list(old.glob("**/*.tmp-*"))
+    mapping.check_map_out(old)  # still a map folder to rebuild over
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("not a map")
+    with pytest.raises(InputError, match="not a map folder"):
+        mapping.main(scene, tmp_path / "mine", MapConfig())
+    assert (tmp_path / "mine" / "notes.txt").exists()

@@ -8,18 +8,16 @@ from actloc.common import add_common, emit, scene_frame
 
 
 def run(args) -> int:
-    import cv2
-
     from pipeline.geometry import Intrinsics
     from pipeline.meshes import load_scene
-    from pipeline.render import Renderer
+    from pipeline.render import Renderer, write_image
 
     K = Intrinsics.from_fov(args.width, args.height, args.hfov) if (args.width, args.height, args.hfov) != (320, 320, 60.0) else Intrinsics()
     scene = load_scene(args.scene, *scene_frame(args))
     with Renderer(scene, K) as r:
         rgb, depth = r.render_view(args.position, args.yaw, args.pitch, args.roll, depth=args.depth is not None)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(args.out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    write_image(args.out, rgb)
     d = {"path": str(args.out), "width": K.width, "height": K.height}
     if args.depth is not None:
         import numpy as np
