@@ -65,6 +65,23 @@ def write_json(path: Path, obj, **kw) -> None:
     write_text(path, json.dumps(obj, **kw))
 
 
+def create_exclusive(path: Path, data: bytes) -> None:
+    """Create ``path`` with ``data`` whole, or raise FileExistsError if it exists: written to a temporary file and
+    hard-linked into place (a link never replaces a name), so neither a crash nor a full disk leaves a truncated
+    ``path``, and two writers cannot both succeed."""
+    path = Path(path)
+    tmp = temp_sibling(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_dir(path.parent)
+
+
 def building(final: Path) -> Path:
     """A fresh, empty folder beside ``final`` to build its new content in (a stale one of a killed run is removed)."""
     final = Path(final)

@@ -16,7 +16,7 @@ import zarr
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 
-from .layout import SUCCESS, TMP_PREFIX, check_schema, scenes_dir
+from .layout import SUCCESS, TMP_PREFIX, check_schema, scenes_dir, sha256_file
 
 
 def read_success(shard: Path) -> dict:
@@ -34,8 +34,51 @@ def list_shards(root: Path) -> list[Path]:
     return sorted(p.parent for p in scenes_dir(root).glob(f"*/*/{SUCCESS}") if not p.parent.name.startswith(TMP_PREFIX))
 
 
+_CHECKED: set[tuple[str, int, int]] = set()  # shards whose arrays were checked in this process (path, _SUCCESS.json mtime, size)
+
+
+def check_arrays(shard: Path) -> None:
+    """Every file of ``arrays.zarr`` as _SUCCESS.json recorded it: present, with the same sha256.
+
+    Zarr reads a missing chunk as the array's fill value and decodes a damaged one quietly into other numbers, so
+    without this a lost label chunk would read as perfect localization. Checked once per shard and process (a read
+    of the arrays' files: `benchmarks.integrity` measures it against reading them).
+    """
+    shard = Path(shard).resolve()
+    doc = read_success(shard)
+    st = (shard / SUCCESS).stat()
+    key = (str(shard), st.st_mtime_ns, st.st_size)
+    if key in _CHECKED:
+        return
+    bad = []
+    for rel, sha in doc.get("files", {}).items():
+        if rel.startswith("arrays.zarr/"):
+            f = shard / rel
+            if not f.is_file():
+                bad.append(f"{rel} is missing")
+            elif sha256_file(f) != sha:
+                bad.append(f"{rel} differs from its checksum")
+    if bad:
+        arrays = sorted({_array_of(b.split(" ")[0]) for b in bad})
+        more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
+        raise InputError(
+            shard,
+            f"is damaged: arrays {', '.join(arrays)}: {'; '.join(bad[:3])}{more}",
+            "Run `actloc dataset verify` for every damaged file; delete this shard folder and rebuild its scene (`actloc build` "
+            "builds only what is missing), then publish a new version.",
+        )
+    _CHECKED.add(key)
+
+
+def _array_of(rel: str) -> str:
+    """arrays.zarr/viewpoints/t_err_m/c/0/0 -> viewpoints/t_err_m (the array a chunk or metadata file belongs to)."""
+    parts = rel.split("/")[1:]
+    return "/".join(parts[: parts.index("c")] if "c" in parts else parts[:-1]) or "(root)"
+
+
 def open_arrays(shard: Path) -> zarr.Group:
-    read_success(shard)
+    """The shard's arrays, checked against its _SUCCESS.json first (a damaged shard is refused, never read)."""
+    check_arrays(shard)
     return zarr.open_group(Path(shard) / "arrays.zarr", mode="r")
 
 

@@ -59,7 +59,16 @@ def existing_shard(root: Path, scene_id: str, config: dict) -> Path | None:
 def _array(g: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 65536) -> None:
     data = np.ascontiguousarray(data)
     chunks = (min(max(len(data), 1), chunk_rows), *data.shape[1:]) if data.ndim else ()
-    g.create_array(name, data=data, chunks=chunks)
+    g.create_array(name, data=data, chunks=chunks, fill_value=_fill(data))
+
+
+def _fill(data: np.ndarray):
+    """What a chunk that is not on disk reads as: NaN for floats (a lost label reads as a failure, never as 0 m
+    error), -1 for signed integers (no status, no index), 0 otherwise. The readers refuse a shard with a listed
+    chunk missing anyway (storage.reader.check_arrays)."""
+    if np.issubdtype(data.dtype, np.floating):
+        return np.nan
+    return -1 if np.issubdtype(data.dtype, np.signedinteger) else 0
 
 
 def _viewpoint_arrays(vp: pa.Table, n_wp: int, levels: list[int], rolls: list[float], rows: int, cols: int) -> dict[str, np.ndarray]:
@@ -136,7 +145,7 @@ def _write_paths(g: zarr.Group, tmp: Path, scene_id: str, paths_dir: Path, level
     vp = pq.read_table(viewpoint_files(paths_dir))
     V = g.create_group("path_viewpoints")
     for k, a in _viewpoint_arrays(vp, t.num_rows, levels, rolls, rows, cols).items():
-        V.create_array(k, data=a, chunks=(1, min(max(t.num_rows, 1), 64), *a.shape[2:]))
+        V.create_array(k, data=a, chunks=(1, min(max(t.num_rows, 1), 64), *a.shape[2:]), fill_value=_fill(a))
     pq.write_table(t.append_column("scene_id", pa.array([scene_id] * t.num_rows)), tmp / PATHS_FILE)
     return t.num_rows
 
@@ -166,7 +175,7 @@ def _write_contents(tmp: Path, scene_id: str, shard_id: str, scene_path: Path, m
     _array(g.create_group("waypoints"), "xyz", xyz)
     V = g.create_group("viewpoints")
     for k, a in _viewpoint_arrays(vp, len(xyz), levels, rolls, rows, cols).items():
-        V.create_array(k, data=a, chunks=(1, min(len(xyz), 64), *a.shape[2:]))
+        V.create_array(k, data=a, chunks=(1, min(len(xyz), 64), *a.shape[2:]), fill_value=_fill(a))
     S = g.create_group("sparsity")
     pid_index = {int(p): i for i, p in enumerate(lm["point3D_id"])}
     name_index = {str(n): i for i, n in enumerate(cams["name"])}

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import create_exclusive
 from pipeline.errors import InputError
 
 from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, check_schema, code_version, scenes_dir, sha256_file, versions_dir
@@ -87,9 +88,8 @@ def publish(
     }
     versions_dir(root).mkdir(parents=True, exist_ok=True)
     path = versions_dir(root) / f"{name}.json"
-    try:
-        with open(path, "x") as f:  # exclusive create: a published version is never overwritten
-            json.dump(manifest, f, indent=1)
+    try:  # whole or not at all, and never over a published version
+        create_exclusive(path, json.dumps(manifest, indent=1).encode())
     except FileExistsError:
         raise InputError(name, "is already published; versions are immutable", "Choose a new name.") from None
     return manifest
@@ -100,13 +100,19 @@ def load_version(root: Path, name: str) -> dict:
     if not path.exists():
         known = ", ".join(list_versions(root)) or "none"
         raise InputError(name, f"is no version in {root} (known: {known})", "Check the name with `actloc dataset ls`.")
-    m = json.loads(path.read_text())
+    try:
+        m = json.loads(path.read_text())
+        if not isinstance(m, dict) or not isinstance(m.get("shards"), list) or not isinstance(m.get("splits"), dict):
+            raise ValueError("not a version manifest")
+    except ValueError as e:
+        fix = f"Move it aside and publish the version again (`actloc dataset publish` or the build); its shards are untouched ({e})."
+        raise InputError(path, "is damaged (not a version manifest: an interrupted write of an older actloc?)", fix) from None
     check_schema(int(m.get("schema_version", 0)), path)
     return m
 
 
 def list_versions(root: Path) -> list[str]:
-    return sorted(p.stem for p in versions_dir(root).glob("*.json"))
+    return sorted(p.stem for p in versions_dir(root).glob("*.json") if not p.name.startswith("."))  # not a writer's temporary file
 
 
 def latest(root: Path) -> str:

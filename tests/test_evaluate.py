@@ -146,6 +146,30 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert full["fif"]["chosen_on"] == "val" and full["fif"]["variant"] in B.FIF_SCORES  # tuned on val, never on test
     assert full["levels"]["0"]["methods"]["fif"]["_variant"] == full["fif"]["variant"]
 
+    # a damaged copy of the dataset is refused before anything is scored: a label chunk deleted (it would read as 0 m
+    # error, every method at 100 %), or a few bytes of one overwritten (they would decode quietly into other numbers)
+    import shutil
+
+    from storage.versions import load_version, shard_dirs
+
+    [test_shard] = shard_dirs(root, load_version(root, name), "test")
+    for damage in ("deleted", "overwritten"):
+        copy = tmp_path / f"copy-{damage}"
+        shutil.copytree(root, copy)
+        chunks = sorted((copy / test_shard.relative_to(root) / "arrays.zarr" / "viewpoints").glob("[tr]_err_*/c/0/0/0/0/0"))  # level 0
+        assert len(chunks) == 2, chunks
+        for c in chunks:
+            if damage == "deleted":
+                c.unlink()
+            else:
+                with open(c, "r+b") as f:
+                    f.seek(len(c.read_bytes()) // 2)
+                    f.write(b"\x00" * 8)
+        out = actloc("evaluate", "--model", ckpt, "--version", name, "--root", copy, "--out", tmp_path / "r2", "--lwl-epochs", "2", "--json")
+        assert out.returncode == 2, (damage, out.returncode, out.stderr[-2000:])
+        assert "is damaged" in out.stderr and "viewpoints/t_err_m" in out.stderr and "dataset verify" in out.stderr, out.stderr[-2000:]
+        assert "Traceback" not in out.stderr
+
 
 @pytest.mark.slow
 def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tmp_path, harness):

@@ -282,3 +282,42 @@ def test_rotate_rolls_the_labels_with_the_map(small_version):
             assert len(b["cameras"]) == len(a["cameras"])  # cameras are not cropped: the same ones, turned
             np.testing.assert_allclose(np.linalg.norm(b["cameras"][:, :2], axis=1), np.linalg.norm(a["cameras"][:, :2], axis=1), atol=1e-4)
     assert len(shifts) > 1
+
+
+def test_a_lost_label_chunk_reads_as_a_failure_and_the_reader_refuses_the_shard(small_map, small_labels, tmp_path):
+    import zarr
+
+    from storage.reader import ShardArrays
+
+    shard = write_shard(tmp_path, *_inputs(small_map, small_labels), CFG)
+    (shard / "arrays.zarr" / "viewpoints" / "t_err_m" / "c" / "0" / "0" / "0" / "0" / "0").unlink()  # level 0, every waypoint
+    raw = zarr.open_group(shard / "arrays.zarr", mode="r")["viewpoints/t_err_m"][:]  # what zarr alone reads
+    assert np.isnan(raw[0, 0]).all(), "a missing label chunk must not read as 0 m error"
+    with pytest.raises(InputError, match=r"is damaged: arrays viewpoints/t_err_m: .* is missing.*dataset verify"):
+        ShardArrays(shard)
+    with pytest.raises(InputError, match="is damaged"):
+        open_arrays(shard)
+
+
+def test_a_publish_that_fails_midway_leaves_no_manifest_and_can_be_retried(small_map, small_labels, tmp_path, monkeypatch):
+    """A full disk (or a kill) while the manifest is written leaves nothing under the version's name."""
+    from pipeline import atomic
+
+    shard = write_shard(tmp_path, *_inputs(small_map, small_labels), CFG)
+    real_fsync = os.fsync
+
+    def full_disk(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(atomic.os, "fsync", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        versions.publish(tmp_path, "v1", [shard])
+    monkeypatch.setattr(atomic.os, "fsync", real_fsync)
+    assert versions.list_versions(tmp_path) == [] and list((tmp_path / "versions").iterdir()) == []
+    versions.publish(tmp_path, "v1", [shard])  # not "already published"
+    assert versions.verify(tmp_path, "v1") == []
+    with pytest.raises(InputError, match="immutable"):
+        versions.publish(tmp_path, "v1", [shard])
+    (tmp_path / "versions" / "v0.json").write_bytes(b"")  # what an older actloc's interrupted publish left
+    with pytest.raises(InputError, match=r"v0.json: is damaged .*Move it aside"):
+        versions.load_version(tmp_path, "v0")
