@@ -20,7 +20,7 @@ setup:
 run: setup
 	$(BIN)/actloc build --preset $(PRESET) --version $(VERSION) $(ARGS)
 	$(BIN)/actloc dataset show --preset $(PRESET) $(VERSION)
-	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) $(TRAIN_ARGS)
+	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
 
 # The benchmark (issue 12; preset "benchmark" in flows/presets.py): build its dataset (resumes when rerun), train its

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 from storage.dataset import SampleConfig, VersionDataset, collate
 from storage.layout import code_version
@@ -200,17 +201,34 @@ def run_dir(cfg: TrainConfig) -> Path:
     return Path(cfg.registry) / (cfg.name or f"{cfg.version}-{cfg.size}-{cfg.variant}-c{cfg.classes}-s{cfg.seed}")
 
 
+def _existing_run(out: Path, cfg: TrainConfig, resume: bool, device) -> dict | None:
+    """The run folder's last checkpoint to resume from (None: a new run); a run is never overwritten, nor resumed
+    with other settings."""
+    if not (out / "last.pt").exists():
+        return None
+    ck = registry.read(out / "last.pt", device)
+    now, then = config_dict(cfg), ck["train_config"]
+    if then != now:
+        changed = ", ".join(f"{k} {then.get(k)!r} -> {v!r}" for k, v in now.items() if then.get(k) != v)
+        raise InputError(out, f"holds a run trained with other settings ({changed}); a run is never overwritten", "Pass --name NEW for a new run.")
+    if not resume:
+        raise InputError(out, "holds a run with these settings already; a run is never overwritten", "Pass --resume to continue (or reuse) it, or --name NEW.")
+    return ck
+
+
 def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, on_epoch=None) -> dict:
     """Train into the registry; returns meta.json's content. ``resume`` continues from last.pt of the same run folder."""
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     device = resolve_device(cfg.device)
     out = run_dir(cfg)
+    ck = _existing_run(out, cfg, resume, device)
     sample = sample_config(cfg)
     train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
     val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, rotate=False))  # every trained level: the test's mix
     if not len(train_ds) or not len(val_ds):
-        raise ValueError(f"version {cfg.version!r}: split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}; both must be non-empty")
+        sizes = f"split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}"
+        raise InputError(f"version {cfg.version}", f"{sizes}; both must be non-empty", "Pick splits that hold scenes (`actloc dataset show`).")
     rows, cols = train_ds[0]["label"].shape
     mcfg = model_config(cfg, rows, cols, train_ds.camera if cfg.visibility else None)
     model = ActLoc(mcfg).to(device)
@@ -223,10 +241,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     history: list[dict] = []
     start, best, best_key, prev_best_epoch = 0, -1.0, None, None
     out.mkdir(parents=True, exist_ok=True)
-    if resume and (out / "last.pt").exists():
-        ck = registry.read(out / "last.pt", device)
-        if ck["train_config"] != config_dict(cfg):
-            raise ValueError(f"{out}: last.pt was trained with another config; resume with the same settings or another --name")
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])

@@ -11,6 +11,7 @@ import torch
 
 from model import registry
 from model.train import TrainConfig, argmax_success, main, targets
+from pipeline.errors import InputError
 
 from .conftest import actloc
 
@@ -65,8 +66,14 @@ def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
     assert all(torch.equal(v, ref["model"][k]) for k, v in model.state_dict().items())
 
     longer = TrainConfig(**{**cfg.__dict__, "epochs": 3})
-    with pytest.raises(ValueError, match="another config"):
+    before = (run / "best.pt").read_bytes()
+    with pytest.raises(InputError, match=r"other settings \(epochs 2 -> 3\).*--name"):
         main(longer, resume=True)  # a different config never resumes silently
+    with pytest.raises(InputError, match=r"other settings \(epochs 2 -> 3\)"):
+        main(longer)  # nor overwrites the run
+    with pytest.raises(InputError, match="--resume"):
+        main(cfg)  # the same settings again: refused unless resumed
+    assert (run / "best.pt").read_bytes() == before
 
 
 def test_resume_equals_an_uninterrupted_run(small_version, tmp_path):
