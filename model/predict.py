@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from pipeline.atomic import write_json
 from pipeline.contract import read_waypoints
+from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from pipeline.sfm import load_cameras, load_landmarks
+from pipeline.sparsify import check_map
 from storage.dataset import collate, inference_item
 
 from . import registry
@@ -47,36 +49,64 @@ class Predictor:
         return np.concatenate(out).astype(np.float32)
 
 
-def draw_locmap(ax, fig, values: np.ndarray, grid: Grid, title: str = "", label: str = "P(localizes well)", mark_argmax: bool = True) -> None:
-    """One LocMap on matplotlib axes: yaw and pitch in degrees, a colour bar, the argmax marked."""
+def draw_locmap(
+    ax, fig, values: np.ndarray, grid: Grid, title: str = "", label: str = "P(localizes well)", mark_argmax: bool = True, pick: tuple[int, int] | None = None
+) -> None:
+    """One LocMap on matplotlib axes: yaw and pitch in degrees, a colour bar, the argmax marked (or ``pick``, the cell
+    a method chose, marked on another map such as the ground truth)."""
     pitch, yaw = grid.pitches(), grid.yaws()
     hy, hp = grid.yaw_step_deg / 2, grid.pitch_step_deg / 2
     im = ax.imshow(values, vmin=0, vmax=1, cmap="viridis", aspect="auto", extent=(yaw[0] - hy, yaw[-1] + hy, pitch[-1] - hp, pitch[0] + hp))
+    marks = []
     if mark_argmax:
-        r, c = np.unravel_index(int(np.argmax(values)), values.shape)
-        ax.plot(yaw[c], pitch[r], "r*", ms=12, label="argmax")
-        ax.legend(loc="lower right", fontsize=7)
+        marks.append((np.unravel_index(int(np.argmax(values)), values.shape), "argmax"))
+    if pick is not None:
+        marks.append((pick, "ActLoc's pick"))
+    for (r, c), name in marks:
+        ax.plot(yaw[c], pitch[r], "r*", ms=12, label=name, markeredgecolor="white")
+    if marks:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.25, 1.0), fontsize=7, frameon=False)  # beside the colour bar, never over a cell
     ax.set(xlabel="yaw (deg, 0 = +x)", ylabel="pitch (deg)", title=title)
     fig.colorbar(im, ax=ax, label=label)
 
 
-def heatmap_png(prob: np.ndarray, grid: Grid, path: Path, title: str = "") -> None:
+def heatmap_png(prob: np.ndarray, grid: Grid, path: Path, title: str = "", label: str = "P(localizes well)") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 2.9))
-    draw_locmap(ax, fig, prob, grid, title)
+    fig, ax = plt.subplots(figsize=(8, 2.9))
+    draw_locmap(ax, fig, prob, grid, title, label)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def main(checkpoint: Path, map_dir: Path, waypoints_file: Path, out: Path, batch_size: int = 16, pngs: bool = True, device: str = "cpu") -> dict:
+MAP_MARGIN_M = 1.0  # how far past the map's landmarks (their 1st-99th percentile box) a waypoint may lie
+
+
+def off_map(waypoints: np.ndarray, landmarks: np.ndarray, margin_m: float = MAP_MARGIN_M) -> np.ndarray:
+    """Waypoints outside the map: beyond the box of its landmarks (stray points trimmed) by more than ``margin_m``.
+    The model was never shown such inputs; its LocMap there is a guess, however confident."""
+    lo, hi = np.percentile(landmarks, 1, axis=0) - margin_m, np.percentile(landmarks, 99, axis=0) + margin_m
+    return ((waypoints < lo) | (waypoints > hi)).any(axis=1)
+
+
+def main(
+    checkpoint: Path, map_dir: Path, waypoints_file: Path, out: Path, batch_size: int = 16, pngs: bool = True, device: str = "cpu", allow_off_map: bool = False
+) -> dict:
+    """Predict and write the LocMaps; waypoints off the map are refused unless ``allow_off_map`` (then flagged)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_map(map_dir)
     wp = read_waypoints(waypoints_file, np.float32)
+    outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
+    if outside.any() and not allow_off_map:
+        rows = np.flatnonzero(outside).tolist()
+        what = f"{len(rows)} of {len(wp)} waypoints lie off the map (more than {MAP_MARGIN_M:g} m outside its landmarks' box): rows {rows[:10]}"
+        fix = "Give waypoints inside the mapped space (same frame and units as the map), or pass --allow-off-map to flag them."
+        raise InputError(waypoints_file, what, fix)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     pred = Predictor(checkpoint, map_dir, device)
     prob = pred(wp, batch_size)
@@ -90,17 +120,23 @@ def main(checkpoint: Path, map_dir: Path, waypoints_file: Path, out: Path, batch
     g.create_array("waypoints", data=wp)
     g.attrs.update({"grid": [pred.grid.rows, pred.grid.cols], "checkpoint": str(checkpoint), "map": str(map_dir)})
     if pngs:
+        t_m, r_deg = pred.train_cfg.threshold
+        good = f"P(within {t_m:g} m and {r_deg:g}°)"
         (out / "png").mkdir(exist_ok=True)
         for i, p in enumerate(prob):
-            heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", f"waypoint {i} at ({wp[i, 0]:.2f}, {wp[i, 1]:.2f}, {wp[i, 2]:.2f})")
+            where = f"waypoint {i} at ({wp[i, 0]:.2f}, {wp[i, 1]:.2f}, {wp[i, 2]:.2f})" + (" OFF THE MAP" if outside[i] else "")
+            heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=good)
     best = [np.unravel_index(int(np.argmax(p)), p.shape) for p in prob]
     yaws, pitches = pred.grid.yaws(), pred.grid.pitches()
     summary = {
         "waypoints": len(wp),
         "grid": [pred.grid.rows, pred.grid.cols],
         "out": str(out),
-        "best_viewpoint": [{"yaw_deg": float(yaws[c]), "pitch_deg": float(pitches[r]), "p": float(prob[i][r, c])} for i, (r, c) in enumerate(best)],
+        "best_viewpoint": [
+            {"yaw_deg": float(yaws[c]), "pitch_deg": float(pitches[r]), "p": float(prob[i][r, c]), "off_map": bool(outside[i])} for i, (r, c) in enumerate(best)
+        ],
+        "off_map": int(outside.sum()),
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary

@@ -123,9 +123,11 @@ def _charts(res: dict, out: Path) -> list[str]:
 
         pred, truth = np.array(s["pred"]), np.array(s["truth"], float)
         grid = Grid(*pred.shape)
-        fig, ax = plt.subplots(1, 2, figsize=(12, 2.9))
-        draw_locmap(ax[0], fig, pred, grid, "ActLoc")
-        draw_locmap(ax[1], fig, truth, grid, f"ground truth at {s.get('threshold', HEADLINE)}", label="localized", mark_argmax=False)
+        fig, ax = plt.subplots(1, 2, figsize=(14, 2.9))
+        at = s.get("threshold", HEADLINE)
+        draw_locmap(ax[0], fig, pred, grid, "ActLoc", label=f"P(localized at {at})")
+        pick = np.unravel_index(int(np.argmax(pred)), pred.shape)
+        draw_locmap(ax[1], fig, truth, grid, f"ground truth at {at}", label="localized", mark_argmax=False, pick=pick)
         fig.suptitle(f"scene {s['scene']}, waypoint {s['waypoint']}", fontsize=9)
         fig.tight_layout()
         name = f"locmap_{k}.png"

@@ -77,4 +77,6 @@ def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
         raise InputError(path, f"cannot be read as waypoints ({e})", "Pass a .npy, .txt/.csv (x y z per row) or .parquet (x, y, z) file.") from None
     if w.ndim != 2 or w.shape[1] != 3 or not len(w):
         raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
+    if bad := np.flatnonzero(~np.isfinite(w).all(axis=1)).tolist():
+        raise InputError(path, f"has non-finite coordinates (NaN or inf) in rows {bad[:10]}", "Give every waypoint finite x y z (metres, z up).")
     return w

@@ -112,6 +112,22 @@ def test_train_and_predict_cli(small_version, small_map, tmp_path):
     assert len(list((tmp_path / "pred" / "png").glob("*.png"))) == 3
     bad = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", tmp_path / "none.npy", "--out", tmp_path / "p2")
     assert bad.returncode == 2 and "none.npy" in bad.stderr
+    # a waypoint 1 km off the map is refused (or, when asked, predicted and flagged); a NaN one is refused
+    far = tmp_path / "far.txt"
+    np.savetxt(far, [[1.0, 1.0, 1.2], [1000.0, 1.0, 1.2]])
+    bad = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", far, "--out", tmp_path / "p3")
+    assert bad.returncode == 2 and "lie off the map" in bad.stderr and "rows [1]" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+    out = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", far, "--out", tmp_path / "p3", "--allow-off-map", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    s = json.loads(out.stdout.strip().splitlines()[-1])
+    assert s["off_map"] == 1 and [b["off_map"] for b in s["best_viewpoint"]] == [False, True]
+    json.loads((tmp_path / "p3" / "summary.json").read_text())
+    nan = tmp_path / "nan.txt"
+    nan.write_text("1 1 1.2\nnan 1 1.2\n")
+    bad = actloc("predict", "--model", d["checkpoint"], "--map", small_map[0], "--waypoints", nan, "--out", tmp_path / "p4")
+    assert bad.returncode == 2 and "non-finite" in bad.stderr and not (tmp_path / "p4").exists(), bad.stderr[-2000:]
+    bad = actloc("predict", "--model", d["checkpoint"], "--map", tmp_path / "nomap", "--waypoints", wp, "--out", tmp_path / "p5")
+    assert bad.returncode == 2 and "is not a map folder" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-2000:]
 
 
 def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harness):

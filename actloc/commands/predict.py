@@ -10,7 +10,8 @@ from actloc.common import add_common, emit
 def run(args) -> int:
     from model import predict
 
-    s = predict.main(args.model, args.map, args.waypoints, args.out, batch_size=args.batch_size, pngs=not args.no_png, device=args.device)
+    opts = dict(batch_size=args.batch_size, pngs=not args.no_png, device=args.device, allow_off_map=args.allow_off_map)
+    s = predict.main(args.model, args.map, args.waypoints, args.out, **opts)
     emit(args, s, f"LocMaps of {s['waypoints']} waypoints ({s['grid'][0]}x{s['grid'][1]}) in {s['out']}, {s['ms_per_waypoint']} ms/waypoint")
     return 0
 
@@ -24,5 +25,6 @@ def register(sub) -> None:
     pr.add_argument("--batch-size", type=int, default=16)
     pr.add_argument("--device", default="cpu")
     pr.add_argument("--no-png", action="store_true")
+    pr.add_argument("--allow-off-map", action="store_true", help="predict waypoints off the map too (flagged in summary.json), instead of refusing them")
     add_common(pr, scene=False)
     pr.set_defaults(fn=run)
