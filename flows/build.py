@@ -26,6 +26,7 @@ from flows.config import find_meshes, jsonable, mesh_labels, scene_configs, shar
 from flows.report import build_markdown
 from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
+from storage import leases
 from storage.layout import code_version
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
@@ -567,6 +568,25 @@ def _report(todo: list[_Scene], rootp: Path) -> dict:
     }
 
 
+def _publish_built(todo: list[_Scene], rootp: Path, report: dict, version: str | None, params: dict, fail_if: str) -> None:
+    """Publish the built and skipped scenes as the version (unless the failure policy forbids it); fills ``report``."""
+    from storage.versions import show
+
+    ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
+    if not ok or (fail_if == "any-failed" and failed):
+        return
+    notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
+    name = _version_name(version, [s.shard for s in ok])
+    splits = _splits_by_seed(todo, tuple(params["val_seeds"]), tuple(params["test_seeds"]))
+    if splits:  # a failed scene (in its report) leaves its split
+        built = {s.scene_id for s in ok}
+        splits = {k: [i for i in v if i in built] for k, v in splits.items()}
+    config = json.loads(json.dumps(params, default=jsonable))
+    existed = _publish(rootp, name, [s.shard for s in ok], notes, config, params["split"], params["split_seed"], splits)
+    report["version"], report["dataset"] = name, show(rootp, name)
+    get_run_logger().info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
+
+
 @flow(name="build-dataset", log_prints=True)
 def build_dataset(
     preset: str = "default",
@@ -615,29 +635,18 @@ def build_dataset(
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
     progress = _Progress(todo, p["waypoints"])
-    with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(p["workers"], scheduler) as runner:
-        _run_dag(runner, todo, rootp, keep_work, progress)
+    with leases.hold(rootp, f"build {version or '(unnamed)'}"):  # `gc` keeps this build's shards until it has published
+        with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(p["workers"], scheduler) as runner:
+            _run_dag(runner, todo, rootp, keep_work, progress)
+        report = _report(todo, rootp)
+        _publish_built(todo, rootp, report, version, params, fail_if)
 
-    report = _report(todo, rootp)
-    ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
-    if ok and not (fail_if == "any-failed" and failed):
-        from storage.versions import show
-
-        notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
-        name = _version_name(version, [s.shard for s in ok])
-        splits = _splits_by_seed(todo, tuple(p["val_seeds"]), tuple(p["test_seeds"]))
-        if splits:  # a failed scene (in its report) leaves its split
-            built = {s.scene_id for s in ok}
-            splits = {k: [i for i in v if i in built] for k, v in splits.items()}
-        config = json.loads(json.dumps(params, default=jsonable))
-        existed = _publish(rootp, name, [s.shard for s in ok], notes, config, p["split"], p["split_seed"], splits)
-        report["version"], report["dataset"] = name, show(rootp, name)
-        get_run_logger().info("%s version %s: %d scenes", "found the same, already published" if existed else "published", name, len(ok))
     report["seconds"] = round(time.perf_counter() - t0, 1)
     create_markdown_artifact(build_markdown(report), key="build-summary", description="build-dataset summary")
     progress.done()
     (rootp / "builds").mkdir(parents=True, exist_ok=True)
     (rootp / "builds" / f"{time.strftime('%Y%m%dT%H%M%S')}-{report['version'] or 'unpublished'}.json").write_text(json.dumps(report, indent=1, default=str))
+    ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
     if (not ok and fail_if != "never") or (failed and fail_if == "any-failed"):
         why = "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in failed)
         raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: {why}", report)

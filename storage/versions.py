@@ -213,8 +213,15 @@ def verify(root: Path, name: str) -> list[str]:
 
 
 def gc(root: Path, grace_s: float = 3600.0, dry_run: bool = False) -> list[str]:
-    """Remove shards no version references and crashed writers' leftovers older than the grace period."""
+    """Remove shards no version references and crashed writers' leftovers older than the grace period.
+
+    Nothing while a build holds a lease on the root: its finished shards are unreferenced until it publishes."""
+    from .leases import live
+
     root = Path(root)
+    if held := live(root):
+        who = "; ".join(f"{h['what']} (host {h['host']}, pid {h['pid']})" for h in held)
+        raise InputError(root, f"is in use by a running build ({who}): its shards are not published yet", "Run gc once the build has ended.")
     referenced = {(Path(root) / e["path"]).resolve() for n in list_versions(root) for e in load_version(root, n)["shards"]}
     now = time.time()
     removed = []

@@ -321,3 +321,20 @@ def test_a_publish_that_fails_midway_leaves_no_manifest_and_can_be_retried(small
     (tmp_path / "versions" / "v0.json").write_bytes(b"")  # what an older actloc's interrupted publish left
     with pytest.raises(InputError, match=r"v0.json: is damaged .*Move it aside"):
         versions.load_version(tmp_path, "v0")
+
+
+def test_gc_deletes_nothing_while_a_build_holds_the_root(small_map, small_labels, tmp_path):
+    """A running build's finished shards are unreferenced until it publishes: gc must not take them for leftovers."""
+    from storage import leases
+
+    shard = write_shard(tmp_path, *_inputs(small_map, small_labels), CFG)  # finished, not yet published
+    with leases.hold(tmp_path, "build v9"):
+        with pytest.raises(InputError, match=r"in use by a running build \(build v9"):
+            versions.gc(tmp_path, grace_s=0)
+        assert list_shards(tmp_path) == [shard]
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+
+    (tmp_path / "leases" / "dead.json").write_text(json.dumps({"what": "build", "host": socket.gethostname(), "pid": int(dead.stdout)}))
+    assert versions.gc(tmp_path, grace_s=0) == [str(shard)]  # a dead holder's lease holds nothing
+    assert not (tmp_path / "leases" / "dead.json").exists()

@@ -32,7 +32,7 @@ def run(args) -> int:
     elif op == "verify":
         problems = versions.verify(root, args.name)
         emit(args, {"name": args.name, "ok": not problems, "problems": problems}, "\n".join(problems) or f"{args.name}: all checksums match")
-        return 1 if problems else 0
+        return 2 if problems else 0  # damaged input, as a reader of the damaged shard would say
     elif op == "gc":
         removed = versions.gc(root, grace_s=args.grace, dry_run=args.dry_run)
         emit(args, {"removed": removed, "dry_run": args.dry_run}, "\n".join(removed) or "nothing to remove")
@@ -64,7 +64,7 @@ def register(sub) -> None:
     d = cmd("diff", "scenes added/removed/changed between two versions, label statistics side by side")
     d.add_argument("a")
     d.add_argument("b")
-    cmd("verify", "check every checksum of a version (exit 1 on problems)").add_argument("name")
+    cmd("verify", "check every checksum of a version (exit 2 on problems)").add_argument("name")
     g = cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
     g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")
     g.add_argument("--dry-run", action="store_true")
