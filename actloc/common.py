@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -47,6 +48,39 @@ def int_list(text: str) -> tuple[int, ...]:
         return tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,30,60, got {text!r}") from None
+
+
+def _checked(convert, ok, what: str):
+    """An argparse type: ``convert`` the text, then ``ok`` or a usage error (exit 2) that says what is expected."""
+
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except (ValueError, argparse.ArgumentTypeError):
+            value = None
+        if value is None or not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    parse.__name__ = what  # argparse names the type in its messages
+    return parse
+
+
+def _finite(v: float) -> bool:
+    return math.isfinite(v)
+
+
+positive_int = _checked(int, lambda v: v >= 1, "an integer >= 1")
+count = _checked(int, lambda v: v >= 0, "an integer >= 0")
+finite = _checked(float, _finite, "a finite number")
+positive = _checked(float, lambda v: _finite(v) and v > 0, "a number > 0")
+nonnegative = _checked(float, lambda v: _finite(v) and v >= 0, "a number >= 0")
+fraction = _checked(float, lambda v: 0 <= v <= 1, "a fraction in 0..1")
+hfov = _checked(float, lambda v: 0 < v < 180, "a horizontal field of view in degrees, 0 < HFOV < 180")
+port = _checked(int, lambda v: 0 <= v <= 65535, "a port 0..65535 (0: any free one)")
+json_object = _checked(json.loads, lambda v: isinstance(v, dict), "a JSON object such as '{\"grid\": [6, 18]}'")
+sparsity_level = _checked(int, lambda v: 1 <= v <= 99, "a sparsity level in percent, 1..99")
+percent_list = _checked(int_list, lambda v: all(0 <= x < 100 for x in v), "sparsity percentages 0..99, comma-separated, such as 0,30,60")
 
 
 def bar(desc: str, unit: str):

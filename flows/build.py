@@ -21,15 +21,13 @@ from prefect.artifacts import create_markdown_artifact, create_progress_artifact
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from flows import presets
-from flows.config import find_meshes, jsonable, mesh_labels, scene_configs, shard_config
+from flows.config import check_build, find_meshes, jsonable, mesh_labels, scene_configs, shard_config
 from flows.report import build_markdown
 from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
 from storage import leases
 from storage.layout import code_version
 
-FAIL_POLICIES = ("all-failed", "any-failed", "never")
 GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the worker cannot interrupt native code
 START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
 RESTART_TIMEOUT_S = 60.0  # how long the nanny may take to end a worker that runs a task past its deadline
@@ -623,9 +621,7 @@ def build_dataset(
     `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
     """
     t0 = time.perf_counter()
-    params = presets.fill(preset, {k: v for k, v in locals().items() if k != "t0"}, presets.BUILD_FIELDS)
-    if fail_if not in FAIL_POLICIES:
-        raise InputError("fail_if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
+    params = check_build({k: v for k, v in locals().items() if k != "t0"})
     p = params
     if (split is not None or split_seed is not None) and val_seeds is None and test_seeds is None:
         p["val_seeds"] = p["test_seeds"] = ()  # fractions asked for: the preset's held-out seeds give way

@@ -16,6 +16,7 @@ from pipeline.paths import PathConfig
 from pipeline.sfm import SfMConfig
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+FAIL_POLICIES = ("all-failed", "any-failed", "never")
 log = logging.getLogger(__name__)
 RUNTIME_ONLY = {"workers", "chunk", "num_threads"}  # change speed, not data: left out of the shard address
 
@@ -66,6 +67,69 @@ def scene_configs(
     lab = LabelConfig(waypoints=waypoints, seed=seed, grid=Grid(*grid), sparsity=tuple(sorted({0, *sparsity})), workers=1, up=up, unit_scale=unit_scale)
     pc = apply_overrides(PathConfig(paths=paths, seed=seed), overrides.get("paths"), "overrides.paths")
     return apply_overrides(m, overrides.get("map"), "overrides.map"), apply_overrides(lab, overrides.get("labels"), "overrides.labels"), pc
+
+
+def check_build(given: dict) -> dict:
+    """Every parameter of a build checked before Prefect, Dask or any scene starts (a typo costs no start-up and no
+    traceback): ranges, conflicts, the split, the version name, the root, the overrides. ``given``: the flow's
+    parameters as passed (None = not given); returns them filled from the preset."""
+    import math
+
+    from flows import presets
+    from pipeline.geometry import UP_AXES
+    from storage.versions import NAME
+
+    p = presets.fill(given.get("preset") or "default", given, presets.BUILD_FIELDS)
+    meshes = given.get("meshes")
+    if meshes:
+        if clash := [k for k in ("scenes", "first_seed", "seeds", "rooms", "val_seeds", "test_seeds") if given.get(k) not in (None, ())]:
+            flags = ", ".join("--" + k.replace("_", "-") for k in clash)
+            raise InputError(flags, "choose procedural scenes, but --meshes is given too", "Build either --meshes or procedural scenes.")
+    elif not p.get("seeds") and p["scenes"] < 1:
+        raise InputError("--scenes", f"must be >= 1, got {p['scenes']}", "Ask for at least one procedural scene.")
+    for k, low in (("first_seed", 0), ("rooms", 1), ("waypoints", 1), ("mapping_points", 1), ("paths", 0), ("workers", 1), ("split_seed", 0)):
+        if k == "workers" and given.get("scheduler"):
+            continue
+        if not isinstance(p[k], int) or p[k] < low:
+            raise InputError("--" + k.replace("_", "-"), f"must be an integer >= {low}, got {p[k]!r}", "Pass a count in range.")
+    if bad := [s for s in p["sparsity"] if not 0 <= s < 100]:
+        raise InputError("--sparsity", f"has levels {bad} outside 0..99 %", "Give percentages of the map to remove, e.g. 0,30,60,90.")
+    Grid(*p["grid"])
+    split = tuple(p["split"])
+    if len(split) != 3 or any(not math.isfinite(f) or f < 0 for f in split) or abs(sum(split) - 1.0) > 1e-6:
+        raise InputError("--split", f"is {list(split)}, which does not sum to 1", "Give three fractions >= 0 that sum to 1, e.g. 0.8 0.1 0.1.")
+    if set(p["val_seeds"]) & set(p["test_seeds"]):
+        raise InputError("--val-seeds/--test-seeds", f"share seeds {sorted(set(p['val_seeds']) & set(p['test_seeds']))}", "List each held-out seed once.")
+    version = given.get("version")
+    if version is not None and not NAME.match(str(version)):
+        raise InputError("--version", f"is {version!r}", "Use letters, digits, '.', '_' and '-' (no path separators), starting with a letter or digit.")
+    up, unit_scale = given.get("up") or "auto", given.get("unit_scale", 1.0)
+    if up != "auto" and up.lower() not in UP_AXES:
+        raise InputError("--up", f"is {up!r}", f"Use auto or one of {', '.join(UP_AXES)}.")
+    if unit_scale is not None and (not math.isfinite(unit_scale) or unit_scale <= 0):
+        raise InputError("--unit-scale", f"is {unit_scale}", "Give a positive factor into metres, e.g. 0.01 for centimetres.")
+    if (fail_if := given.get("fail_if")) not in (None, *FAIL_POLICIES):
+        raise InputError("--fail-if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
+    scene_configs(0, p["mapping_points"], p["waypoints"], list(p["sparsity"]), list(p["grid"]), up, unit_scale or 1.0, given.get("overrides"), p["paths"])
+    check_writable(Path(p["root"]), "--root")
+    return p
+
+
+def check_writable(folder: Path, what: str) -> None:
+    """``folder`` exists as a folder we can write in, or can be made: refused before any work otherwise."""
+    import tempfile
+
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(what, f"{folder}: {probe} is not a folder", "Give a folder path.")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise InputError(what, f"{folder} cannot be written ({e.strerror})", "Give a folder you can write to.") from None
 
 
 def _strip(d):

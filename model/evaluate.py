@@ -161,7 +161,9 @@ def _train_lwl(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict
     t0 = time.perf_counter()
     X, y = _lwl_views(root, manifest, cfg.train_split, cfg)
     if not len(X):
-        raise ValueError(f"split {cfg.train_split!r} of version {manifest['name']!r} is empty: LWL has nothing to train on")
+        raise InputError(
+            f"split {cfg.train_split}", f"of version {manifest['name']!r} is empty: LWL has nothing to train on", "Evaluate a version with training scenes."
+        )
     Xv, yv = _lwl_views(root, manifest, cfg.val_split, cfg) if manifest["splits"].get(cfg.val_split) else (None, None)
     m, fit = B.train_lwl(X, y, Xv, yv, epochs=cfg.lwl_epochs, seed=cfg.seed)
     return m, {"views": len(X), "val_views": 0 if Xv is None else len(Xv), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t0, 1)}
@@ -257,7 +259,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     manifest = load_version(root, version)
     test = shard_dirs(root, manifest, cfg.split)
     if not test:
-        raise ValueError(f"version {version!r} has no scenes in split {cfg.split!r}")
+        raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
     scorers: dict = {}
     names = []
     test_ids = set(manifest["splits"][cfg.split])

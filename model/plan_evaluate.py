@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from pipeline.contract import success
+from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
@@ -191,19 +192,17 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     manifest = load_version(root, version)
     test = list(split_paths(root, manifest, cfg.split, cfg))
     if not test:
-        raise ValueError(f"version {version!r} has no paths in split {cfg.split!r}: build it with paths (actloc build --paths N)")
+        raise InputError(f"version {version}", f"has no paths in split {cfg.split!r}", "Build it with paths (actloc build --paths N).")
     actloc = ActLocScorer.load(checkpoint) if checkpoint else None
     if actloc is not None:
         leaked = sorted(set(manifest["splits"][cfg.split]) & actloc.seen_scenes)
         if leaked:
-            from pipeline.errors import InputError
-
             raise InputError(checkpoint, f"was trained or validated on {len(leaked)} {cfg.split} scenes of {version!r}", "Use the version it was trained on.")
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
     lwl_root = Path(cfg.lwl_root or root)
     lwl_manifest = load_version(lwl_root, cfg.lwl_version) if cfg.lwl_version else manifest
     if set(lwl_manifest["splits"].get(ev.train_split, [])) & set(manifest["splits"][cfg.split]):
-        raise ValueError(f"LWL's training version {lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}")
+        raise InputError("--lwl-version", f"{lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}", "Train LWL on a version without them.")
     lwl, lwl_info = train_lwl_on(lwl_root, lwl_manifest, ev) if lwl_manifest["splits"].get(ev.train_split) else (None, {})
     tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
     lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam

@@ -17,15 +17,15 @@ from pipeline.sparsify import check_map
 from storage.dataset import collate, inference_item
 
 from . import registry
-from .train import p_good, sample_config, train_config, view_camera
+from .train import p_good, resolve_device, sample_config, train_config, view_camera
 
 
 class Predictor:
     """A checkpoint plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
     def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None):
-        self.model, ck = registry.load(Path(checkpoint), device)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
+        self.model, ck = registry.load(Path(checkpoint), self.device)
         self.train_cfg = tc = train_config(**ck["train_config"])
         self.sample = sample_config(tc, max_landmarks=tc.max_landmarks if max_landmarks is None else max_landmarks)
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
@@ -98,8 +98,9 @@ def main(
 ) -> dict:
     """Predict and write the LocMaps; waypoints off the map are refused unless ``allow_off_map`` (then flagged)."""
     out = Path(out)
-    check_map(map_dir)
     wp = read_waypoints(waypoints_file, np.float32)
+    registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
+    check_map(map_dir)
     outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
     if outside.any() and not allow_off_map:
         rows = np.flatnonzero(outside).tolist()

@@ -94,13 +94,24 @@ def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
 
 
 def resolve_device(device: str) -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
+    """auto: CUDA where there is one, else the CPU; a device asked for that this machine lacks is an input error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise InputError("--device", f"is {device!r}, not a torch device", "Use auto, cpu or cuda (cuda:N).") from None
+    if dev.type == "cuda" and (not torch.cuda.is_available() or (dev.index or 0) >= torch.cuda.device_count()):
+        raise InputError("--device", f"is {device!r}, but this machine has no such CUDA device", "Use --device cpu (or auto).")
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError("--device", f"is {device!r}", "Use auto, cpu or cuda (cuda:N).")
+    return dev
 
 
 def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | None = None) -> ActLocConfig:
     """``camera``: the label views' camera (VersionDataset.camera), which the visibility input needs at inference."""
     if cfg.size not in PRESETS:
-        raise ValueError(f"size {cfg.size!r}: use one of {sorted(PRESETS)}")
+        raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(PRESETS)}.")
     extra = {"landmark_features": 7} if cfg.density else {}
     if cfg.visibility:
         cam = camera or Intrinsics()

@@ -55,6 +55,12 @@ class Grid:
     pitch_top_deg: float = 60.0
     yaw_start_deg: float = -180.0
 
+    def __post_init__(self) -> None:
+        if not all(isinstance(n, int | np.integer) and n >= 1 for n in (self.rows, self.cols)):
+            from .errors import InputError
+
+            raise InputError("--grid", f"is {self.rows} x {self.cols}", "Give rows and columns >= 1: 6 18, 12 36 or 24 72 (the same span, finer).")
+
     @property
     def pitch_step_deg(self) -> float:
         return 120.0 / self.rows
@@ -205,6 +211,9 @@ def rotation_from_quat(q_wxyz) -> np.ndarray:
 
     w, x, y, z = q_wxyz
     return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+UP_AXES = ("x", "-x", "y", "-y", "z", "-z")
 
 
 def up_axis_to_z(up: str) -> np.ndarray:

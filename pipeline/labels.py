@@ -213,15 +213,24 @@ def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: La
     stamp.write_text(key)
 
 
+def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
+    """What labelling needs, checked before any work: a scene file, a map that passed its gate, sane settings."""
+    sparsify.check_map(map_dir)
+    if not Path(scene_path).is_file():
+        raise InputError(scene_path, "is not a scene file", "Pass the mesh the map was built from (--scene).")
+    if cfg.waypoints < 1:
+        raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
+    if bad := [s for s in cfg.sparsity if not 0 <= s < 100]:
+        raise InputError("--sparsity", f"has levels {bad} outside 0..99 %", "Give percentages of the map to remove, e.g. 0,30,60.")
+
+
 def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
     """Sample the waypoints and build the sparsified maps into ``out``; returns {level: map folder}.
 
     Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
     """
     scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
-    sparsify.check_map(map_dir)
-    if cfg.waypoints < 1:
-        raise InputError("--waypoints", f"must be >= 1, got {cfg.waypoints}", "Ask for at least one waypoint.")
+    check_inputs(scene_path, map_dir, cfg)
     out.mkdir(parents=True, exist_ok=True)
     _reset_if_inputs_changed(out, scene_path, map_dir, cfg)
     (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
@@ -364,6 +373,7 @@ def _pool_chunk(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig, chu
 def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig(), progress=None) -> dict:
     """Label ``cfg.waypoints`` waypoints of a scene against its map (and sparsified variants) into ``out``."""
     t0 = time.perf_counter()
+    check_inputs(scene_path, map_dir, cfg)  # before any worker starts
     pool = None
     if cfg.workers > 1:  # start the workers first: their imports overlap the planning below
         warm = (str(scene_path), str(map_dir), cfg)

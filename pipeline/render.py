@@ -20,6 +20,16 @@ EGL_APT_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
+def check_image_path(path: Path) -> Path:
+    """An image name OpenCV can write (checked before the work that makes the image)."""
+    from .errors import InputError
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise InputError(path, f"has suffix {path.suffix!r}, not an image format", f"Name the image with one of {', '.join(IMAGE_SUFFIXES)}.")
+    return path
+
+
 def write_image(path: Path, rgb: np.ndarray) -> None:
     """Write an RGB frame (written whole or not at all); OpenCV's imwrite reports failure only by returning False."""
     import cv2
@@ -27,9 +37,7 @@ def write_image(path: Path, rgb: np.ndarray) -> None:
     from .atomic import replacing
     from .errors import InputError
 
-    path = Path(path)
-    if path.suffix.lower() not in IMAGE_SUFFIXES:
-        raise InputError(path, f"has suffix {path.suffix!r}, not an image format", f"Name the image with one of {', '.join(IMAGE_SUFFIXES)}.")
+    path = check_image_path(path)
     with replacing(path) as tmp:
         if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
             raise InputError(path, "could not be written", "Check that its folder exists and is writable, and that the disk has space.")

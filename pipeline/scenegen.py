@@ -230,7 +230,9 @@ def _grid_shape(n: int) -> tuple[int, int]:
 
 def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
     if cfg.rooms < 1:
-        raise ValueError(f"rooms must be >= 1, got {cfg.rooms}")
+        from .errors import InputError
+
+        raise InputError("--rooms", f"must be >= 1, got {cfg.rooms}", "Ask for at least one room.")
     rng = np.random.default_rng(cfg.seed)
     b = _Builder()
     cols, rows = _grid_shape(cfg.rooms)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from pipeline.contract import HEADLINE_THRESHOLD, success
+from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics, frustum_counts
 
 from .reader import ShardArrays
@@ -129,14 +130,16 @@ class VersionDataset(torch.utils.data.Dataset):
         self.root, self.cfg, self.cache_scenes = Path(root), cfg, cache_scenes
         manifest = load_version(root, version)
         if split not in manifest["splits"]:
-            raise KeyError(f"split {split!r} not in version {version!r}: {sorted(manifest['splits'])}")
+            raise InputError(f"split {split}", f"is not in version {version!r} (has {sorted(manifest['splits'])})", "Use train, val or test.")
         self.shards = shard_dirs(root, manifest, split)
         self.items: list[tuple[int, int, int]] = []
         for k, d in enumerate(self.shards):
             a = ShardArrays(d)
             missing = set(cfg.levels) - set(a.levels)
             if missing:
-                raise ValueError(f"{d}: sparsity levels {sorted(missing)} were not labelled (has {a.levels})")
+                raise InputError(
+                    d, f"has no labels at sparsity levels {sorted(missing)} (has {a.levels})", "Ask for levels the version was built with (--levels)."
+                )
             self.items += [(k, w, lvl) for w in range(a.n_waypoints) for lvl in cfg.levels]
         self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
         self._visibility: dict[tuple[int, int, int], np.ndarray] = {}  # per sample, unturned: the costliest input to make
@@ -147,7 +150,9 @@ class VersionDataset(torch.utils.data.Dataset):
         """The label views' camera, the same in every shard (a LocMap is defined for one camera)."""
         cams = {ShardArrays(d).intrinsics for d in self.shards}
         if len(cams) != 1:
-            raise ValueError(f"the split's shards were labelled with {len(cams)} different cameras: {sorted(map(str, cams))}")
+            raise InputError(
+                "the split", f"mixes shards labelled with {len(cams)} different cameras: {sorted(map(str, cams))}", "Train on a version of one camera."
+            )
         return cams.pop()
 
     def set_epoch(self, epoch: int) -> None:

@@ -106,13 +106,18 @@ def _label_stats(vp: pa.Table, base_level: int) -> dict:
     }
 
 
-def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict) -> Path:
-    """Write (or find) the shard of one labelled scene; returns its folder. Idempotent and crash-safe."""
+def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, config: dict, check_scene: bool = True) -> Path:
+    """Write (or find) the shard of one labelled scene; returns its folder. Idempotent and crash-safe.
+
+    ``check_scene=False`` files the labels under another scene file's address on purpose (tests that need several
+    scenes of one labelled folder)."""
     scene_path, map_dir, labels_dir = Path(scene_path), Path(map_dir), Path(labels_dir)
     check_map(map_dir)
     if not (labels_dir / "summary.json").exists():
         raise InputError(labels_dir, "is not a finished label folder (no summary.json)", "Run `actloc label` to completion first.")
     scene_id = scene_id_of(scene_path)
+    if check_scene:
+        _check_same_scene(scene_path, scene_id, labels_dir)
     shard_id = shard_id_of(scene_id, config)
     final = shard_path(root, scene_id, shard_id)
     if (final / SUCCESS).exists():
@@ -132,6 +137,15 @@ def write_shard(root: Path, scene_path: Path, map_dir: Path, labels_dir: Path, c
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+def _check_same_scene(scene_path: Path, scene_id: str, labels_dir: Path) -> None:
+    """The labels were made of this scene (their config names the scene file; where it is still there, its content
+    must be this one): labels filed under another scene's id would train on the wrong map."""
+    cfg = labels_dir / "config.json"
+    made_of = Path(json.loads(cfg.read_text()).get("scene", "")) if cfg.exists() else None
+    if made_of and made_of.is_file() and scene_id_of(made_of) != scene_id:
+        raise InputError(scene_path, f"is not the scene {labels_dir} was labelled in ({made_of})", f"Pass --scene {made_of}, or label this scene first.")
 
 
 def _write_paths(g: zarr.Group, tmp: Path, scene_id: str, paths_dir: Path, levels: list[int], rolls: list[float], rows: int, cols: int) -> int:

@@ -141,7 +141,7 @@ def small_version(small_map, small_labels, held_out, tmp_path_factory):
 
     root = tmp_path_factory.mktemp("store")
     scene = small_map[0].parent / "scene.glb"
-    seen = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}) for k in range(3)]
+    seen = [write_shard(root, other_scene(scene, root, k), small_map[0], small_labels, {"grid": [3, 6]}, check_scene=False) for k in range(3)]
     test = write_shard(root, *held_out, {"grid": [3, 6]})
     ids = [read_success(s)["scene_id"] for s in seen]
     publish(root, "v1", [*seen, test], splits={"train": ids[:2], "val": ids[2:], "test": [read_success(test)["scene_id"]]})

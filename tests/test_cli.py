@@ -37,7 +37,8 @@ def test_bad_input_exit_code_and_message(tmp_path):
     r = run("map", "build", "--scene", str(tmp_path / "missing.glb"), "--out", str(tmp_path / "m"), "--json")
     assert r.returncode == 2
     assert "missing.glb" in r.stderr and "not found" in r.stderr
-    assert r.stdout == ""
+    err = json.loads(r.stdout)  # --json: the error as one JSON line on stdout too
+    assert err["input"].endswith("missing.glb") and err["fix"] and "not found" in err["error"]
 
 
 def test_a_file_that_is_no_checkpoint_is_named_in_a_clear_error(tmp_path):

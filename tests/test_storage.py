@@ -89,7 +89,7 @@ def test_killed_writer_leaves_no_visible_shard_and_rerun_completes(small_map, sm
 WRITE = """
 import sys
 from storage.shards import write_shard
-print(write_shard(*sys.argv[1:5], {"grid": [3, 6], "waypoints": 2}))
+print(write_shard(*sys.argv[1:5], {"grid": [3, 6], "waypoints": 2}, check_scene=False))
 """
 
 
@@ -107,7 +107,7 @@ def test_two_writers_at_once(small_map, small_labels, tmp_path):
 
 def test_versions_publish_show_diff_verify(small_map, small_labels, tmp_path):
     scene, map_dir, labels = _inputs(small_map, small_labels)
-    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG) for k in range(4)]
+    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG, check_scene=False) for k in range(4)]
     m = versions.publish(tmp_path, "v1", shards[:3], seed=3, notes="three scenes")
     assert sorted(sum(m["splits"].values(), [])) == sorted(e["scene_id"] for e in m["shards"])
     assert all(len(v) >= 1 for v in m["splits"].values())
@@ -238,7 +238,7 @@ def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
 
 def test_publish_with_a_given_split(small_map, small_labels, tmp_path):
     scene, map_dir, labels = _inputs(small_map, small_labels)
-    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG) for k in range(3)]
+    shards = [write_shard(tmp_path, _other_scene(scene, tmp_path, k), map_dir, labels, CFG, check_scene=False) for k in range(3)]
     ids = [read_success(s)["scene_id"] for s in shards]
     m = versions.publish(tmp_path, "given", shards, splits={"train": ids[:1], "val": ids[1:2], "test": ids[2:]})
     assert m["splits"] == {"train": ids[:1], "val": ids[1:2], "test": ids[2:]}

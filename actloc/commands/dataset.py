@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from actloc.common import add_common, emit
+from actloc.common import add_common, emit, json_object
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -14,7 +14,7 @@ def run(args) -> int:
 
     root, op = args.root or Path(get(args.preset).root), args.dataset_cmd
     if op == "write":
-        d = shards.write_shard(root, args.scene, args.map, args.labels, json.loads(args.config))
+        d = shards.write_shard(root, args.scene, args.map, args.labels, args.config)
         emit(args, {"shard": str(d)}, f"shard {d}")
     elif op == "publish":
         m = versions.publish(root, args.name, seed=args.seed, notes=args.notes)
@@ -54,7 +54,7 @@ def register(sub) -> None:
     w.add_argument("--scene", type=Path, required=True)
     w.add_argument("--map", type=Path, required=True)
     w.add_argument("--labels", type=Path, required=True)
-    w.add_argument("--config", default="{}", help="JSON of the pipeline config that made the data (part of the shard id)")
+    w.add_argument("--config", default={}, type=json_object, help="JSON of the pipeline config that made the data (part of the shard id)")
     p = cmd("publish", "publish a version over all complete shards")
     p.add_argument("--name", required=True)
     p.add_argument("--seed", type=int, default=0, help="seed of the scene split")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, int_list
+from actloc.common import add_common, bar, emit, percent_list, positive_int
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -53,8 +53,8 @@ def register(sub) -> None:
     ev.add_argument("--root", type=Path, help=f"dataset root (default {d.root})")
     ev.add_argument("--registry", type=Path, help=f"model registry (default {d.registry})")
     ev.add_argument("--out", type=Path, help=f"reports folder: the report goes to OUT/<version>/<UTC time>/ (default {d.reports})")
-    ev.add_argument("--split", default="test")
-    ev.add_argument("--levels", type=int_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
-    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
+    ev.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, int_list, scene_frame
+from actloc.common import add_common, bar, count, emit, finite, percent_list, positive_int, scene_frame
 from flows.presets import DEFAULT
 
 
@@ -39,11 +39,11 @@ def register(sub) -> None:
     lb.add_argument("--scene", type=Path, required=True)
     lb.add_argument("--map", type=Path, required=True)
     lb.add_argument("--out", type=Path, required=True)
-    lb.add_argument("--waypoints", type=int, default=DEFAULT.waypoints, help=f"(default {DEFAULT.waypoints})")
-    lb.add_argument("--seed", type=int, default=0)
-    lb.add_argument("--sparsity", type=int_list, default=(0,), help="sparsity levels in percent, e.g. 0,30,60 (0, the map itself, is always in)")
-    lb.add_argument("--grid", type=int, nargs=2, default=DEFAULT.grid, metavar=("ROWS", "COLS"), help="LocMap grid: 6 18, 12 36 or 24 72")
-    lb.add_argument("--rolls", type=float, nargs="+", default=[0.0], help="roll variants in degrees, e.g. 0 90 -90 180")
-    lb.add_argument("--workers", type=int, default=DEFAULT.workers, help="processes (each with its own EGL context)")
+    lb.add_argument("--waypoints", type=positive_int, default=DEFAULT.waypoints, help=f"(default {DEFAULT.waypoints})")
+    lb.add_argument("--seed", type=count, default=0)
+    lb.add_argument("--sparsity", type=percent_list, default=(0,), help="sparsity levels in percent, e.g. 0,30,60 (0, the map itself, is always in)")
+    lb.add_argument("--grid", type=positive_int, nargs=2, default=DEFAULT.grid, metavar=("ROWS", "COLS"), help="LocMap grid: 6 18, 12 36 or 24 72")
+    lb.add_argument("--rolls", type=finite, nargs="+", default=[0.0], help="roll variants in degrees, e.g. 0 90 -90 180")
+    lb.add_argument("--workers", type=positive_int, default=DEFAULT.workers, help="processes (each with its own EGL context)")
     add_common(lb)
     lb.set_defaults(fn=run)

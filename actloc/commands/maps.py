@@ -6,7 +6,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, scene_frame
+from actloc.common import add_common, bar, count, emit, nonnegative, positive_int, scene_frame, sparsity_level
 from flows.presets import DEFAULT
 
 
@@ -61,13 +61,16 @@ def register(sub) -> None:
     b = m.add_parser("build", help="capture mapping images and build an SfM map aligned to the ground truth")
     b.add_argument("--scene", type=Path, required=True)
     b.add_argument("--out", type=Path, required=True)
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=count, default=0)
     b.add_argument(
-        "--points", type=int, default=DEFAULT.mapping_points, help=f"mapping points, 10 images each: at least this many (default {DEFAULT.mapping_points})"
+        "--points",
+        type=positive_int,
+        default=DEFAULT.mapping_points,
+        help=f"mapping points, 10 images each: at least this many (default {DEFAULT.mapping_points})",
     )
     b.add_argument(
         "--area-per-point",
-        type=float,
+        type=nonnegative,
         default=None,
         help="one mapping point per this many m2 of floor (all storeys) where that gives more than --points (default 5; 0: exactly --points)",
     )
@@ -75,16 +78,17 @@ def register(sub) -> None:
     b.add_argument(
         "--mapper",
         default=None,
+        choices=["triangulate", "incremental", "auto"],
         help="triangulate (from the capture's poses; the default), incremental (SfM), or auto (incremental, then triangulate if it fails its gate)",
     )
-    b.add_argument("--clearance", type=float, default=None, help="metres from geometry for mapping points (default 0.5)")
+    b.add_argument("--clearance", type=nonnegative, default=None, help="metres from geometry for mapping points (default 0.5)")
     add_common(b)
     b.set_defaults(fn=run_build)
 
     sp = m.add_parser("sparsify", help="remove a share of the mapping cameras and the landmarks they alone supported")
     sp.add_argument("--map", type=Path, required=True)
-    sp.add_argument("--level", type=int, default=None, help="percent of mapping cameras to remove; omitted: 10..90 into OUT/sparsity-XX")
+    sp.add_argument("--level", type=sparsity_level, default=None, help="percent of mapping cameras to remove; omitted: 10..90 into OUT/sparsity-XX")
     sp.add_argument("--out", type=Path, required=True)
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=count, default=0)
     add_common(sp, scene=False)
     sp.set_defaults(fn=run_sparsify)

@@ -3,10 +3,9 @@ version's test paths (success at 5 m/10 deg and the released 0.25 m/2 deg/30 deg
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, int_list, scene_frame
+from actloc.common import add_common, bar, emit, finite, nonnegative, percent_list, positive, positive_int, scene_frame
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -20,10 +19,11 @@ def run(args) -> int:
         s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
-    missing = [f"--{k.replace('_', '-')}" for k in ("scene", "map", "model", "start", "goal", "out") if getattr(args, k) is None]
-    if missing:
-        print(f"error: actloc plan needs {', '.join(missing)} (or: actloc plan evaluate ...)", file=sys.stderr)
-        return 2
+    flags = {"scene": "--scene", "map": "--map", "model": "--model", "start": "--from", "goal": "--to", "out": "--out"}
+    if missing := [flag for dest, flag in flags.items() if getattr(args, dest) is None]:
+        from pipeline.errors import InputError
+
+        raise InputError("actloc plan", f"needs {', '.join(missing)}", "Give them all (or run `actloc plan evaluate ...`).")
     from model import plan_one
 
     up, unit_scale = scene_frame(args, args.map)
@@ -70,8 +70,8 @@ def register(sub) -> None:
     pl.add_argument("--scene", type=Path, help="the scene mesh (glb/gltf/obj/ply)")
     pl.add_argument("--map", type=Path, help="its map folder (actloc map build)")
     pl.add_argument("--model", type=Path, help="checkpoint (best.pt)")
-    pl.add_argument("--from", dest="start", type=float, nargs=3, metavar=("X", "Y", "Z"), help="start point (its z is the flying height)")
-    pl.add_argument("--to", dest="goal", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal point")
+    pl.add_argument("--from", dest="start", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="start point (its z is the flying height)")
+    pl.add_argument("--to", dest="goal", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="goal point")
     pl.add_argument("--out", type=Path, help="output folder: viewpoints.parquet, path.png, summary.json")
     add_common(pl)
     pl.set_defaults(fn=run, plan_command=None)
@@ -82,12 +82,12 @@ def register(sub) -> None:
     ev.add_argument("--version", default="latest")
     ev.add_argument("--model", default="latest", help="checkpoint, latest (newest in the registry) or none (baselines only)")
     ev.add_argument("--registry", help=f"model registry (default {d.registry})")
-    ev.add_argument("--split", default="test")
-    ev.add_argument("--levels", type=int_list, help=f"sparsity levels (default the preset's, {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ev.add_argument("--levels", type=percent_list, help=f"sparsity levels (default the preset's, {','.join(map(str, d.eval_levels))})")
     ev.add_argument("--lwl-root", help="dataset root of LWL's training version (default --root)")
-    ev.add_argument("--lwl-budget-views", type=int, help="LWL-local's views per waypoint (default: as many as it scores in ActLoc's time, measured)")
+    ev.add_argument("--lwl-budget-views", type=positive_int, help="LWL-local's views per waypoint (default: as many as it scores in ActLoc's time, measured)")
     ev.add_argument("--lwl-version", help="version whose train split LWL trains on (default the evaluated version)")
-    ev.add_argument("--lwl-epochs", type=int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
+    ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run_evaluate)
@@ -96,7 +96,7 @@ def register(sub) -> None:
     hm.add_argument("--map", type=Path, required=True)
     hm.add_argument("--model", type=Path, required=True)
     hm.add_argument("--out", type=Path, required=True)
-    hm.add_argument("--height", type=float, default=0.5, help="metres above the floor (default 0.5, the paper's)")
-    hm.add_argument("--spacing", type=float, default=0.25, help="metres between places")
+    hm.add_argument("--height", type=nonnegative, default=0.5, help="metres above the floor (default 0.5, the paper's)")
+    hm.add_argument("--spacing", type=positive, default=0.25, help="metres between places")
     add_common(hm)
     hm.set_defaults(fn=run)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, emit
+from actloc.common import add_common, emit, positive_int
 
 
 def run(args) -> int:
@@ -22,7 +22,7 @@ def register(sub) -> None:
     pr.add_argument("--map", type=Path, required=True, help="map folder (actloc map build)")
     pr.add_argument("--waypoints", type=Path, required=True, help=".npy, .txt/.csv (x y z per row) or .parquet (x, y, z)")
     pr.add_argument("--out", type=Path, required=True)
-    pr.add_argument("--batch-size", type=int, default=16)
+    pr.add_argument("--batch-size", type=positive_int, default=16)
     pr.add_argument("--device", default="cpu")
     pr.add_argument("--no-png", action="store_true")
     pr.add_argument("--allow-off-map", action="store_true", help="predict waypoints off the map too (flagged in summary.json), instead of refusing them")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from actloc.common import add_common, emit
+from actloc.common import add_common, emit, port
 
 
 def run(args) -> int:
@@ -22,7 +22,7 @@ def run(args) -> int:
         s = server.status(args.home)
         human = json.dumps(s, indent=1)
     emit(args, s, human)
-    return 0 if args.server_cmd != "status" or s["running"] else 1
+    return 0 if args.server_cmd != "status" or s["running"] else 3  # status: 3 when not running (as `systemctl status`)
 
 
 def register(sub) -> None:
@@ -31,7 +31,7 @@ def register(sub) -> None:
         p = sv.add_parser(name, help=help_)
         p.add_argument("--home", type=Path, default=Path(".actloc"), help="state folder (default .actloc)")
         if name == "start":
-            p.add_argument("--port", type=int, default=4200, help="loopback port (0: any free port)")
+            p.add_argument("--port", type=port, default=4200, help="loopback port (0: any free port)")
             p.add_argument("--no-worker", action="store_true")
             p.add_argument("--no-deploy", action="store_true")
         add_common(p, scene=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from actloc.common import add_common, bar, emit, int_list
+from actloc.common import add_common, bar, count, emit, nonnegative, percent_list, positive, positive_int
 from flows.presets import DEFAULT, PRESETS, get
 
 SETTINGS = (
@@ -62,23 +62,23 @@ def register(sub) -> None:
     tr.add_argument("--version", help=f"dataset version (default: the preset's name, {d.version})")
     tr.add_argument("--split")
     tr.add_argument("--val-split")
-    tr.add_argument("--threshold", type=float, nargs=2, metavar=("M", "DEG"), help="label threshold (default 0.25 2)")
-    tr.add_argument("--levels", type=int_list, help="sparsity levels to sample from, e.g. 0,50")
+    tr.add_argument("--threshold", type=positive, nargs=2, metavar=("M", "DEG"), help="label threshold (default 0.25 2)")
+    tr.add_argument("--levels", type=percent_list, help="sparsity levels to sample from, e.g. 0,50")
     tr.add_argument("--size", choices=["tiny", "small", "medium", "full"], help="model size (full = the released architecture)")
     tr.add_argument("--variant", choices=["full", "cameras", "landmarks"])
     tr.add_argument("--classes", type=int, choices=[2, 4], help="2: good/bad; 4: error levels")
-    tr.add_argument("--max-landmarks", type=int, help="landmark cap per sample (0: none)")
-    tr.add_argument("--max-cameras", type=int, help="map cameras per sample, the nearest to the waypoint (0: all)")
+    tr.add_argument("--max-landmarks", type=count, help="landmark cap per sample (0: none)")
+    tr.add_argument("--max-cameras", type=count, help="map cameras per sample, the nearest to the waypoint (0: all)")
     tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
     tr.add_argument("--density", action="store_const", const=True, help="landmarks carry how many the cap merged into each (a 7th feature)")
     tr.add_argument("--visibility", action="store_const", const=True, help="the landmark count in each cell's view as a per-cell input")
-    tr.add_argument("--selection-loss", type=float, help="weight of a per-waypoint ranking loss over the cells (0: none)")
-    tr.add_argument("--epochs", type=int)
-    tr.add_argument("--batch-size", type=int)
-    tr.add_argument("--lr", type=float)
-    tr.add_argument("--seed", type=int)
+    tr.add_argument("--selection-loss", type=nonnegative, help="weight of a per-waypoint ranking loss over the cells (0: none)")
+    tr.add_argument("--epochs", type=positive_int)
+    tr.add_argument("--batch-size", type=positive_int)
+    tr.add_argument("--lr", type=positive)
+    tr.add_argument("--seed", type=count)
     tr.add_argument("--device", help="auto (CUDA if present, bf16 autocast there), cpu, cuda")
-    tr.add_argument("--workers", type=int, help="DataLoader workers")
+    tr.add_argument("--workers", type=count, help="DataLoader workers")
     tr.add_argument("--registry", help=f"model registry folder (default {d.registry})")
     tr.add_argument("--name", help="run folder under the registry")
     tr.add_argument("--resume", action="store_true", help="continue the run folder's last.pt")
