@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import dask
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, update_progress_artifact
 from prefect.settings import PREFECT_API_URL, temporary_settings
@@ -32,6 +33,11 @@ GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the w
 START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
 RESTART_TIMEOUT_S = 60.0  # how long the nanny may take to end a worker that runs a task past its deadline
 CACHE_DIR = ".prefect-cache"
+# One task per worker thread, none queued on a worker behind it: Dask blames every task a dying worker holds, so a
+# task that crashes its worker would otherwise take the one queued behind it down too (4 deaths fail a task). Tasks
+# here run for seconds, so the prefetch this gives up is worth nothing. Applies to the LocalCluster a build starts;
+# an existing scheduler needs it in its own config.
+DASK_CONFIG = {"distributed.scheduler.worker-saturation": 1.0}
 STAGE_OUTPUT = {"map": "map/summary.json", "plan": "labels/waypoints.parquet", "paths": "labels/paths/waypoints.parquet", "finish": "labels/summary.json"}
 
 
@@ -177,7 +183,9 @@ def _scheduler_view(dask_scheduler, keys: list) -> dict:
     (processing), and the threads left."""
     tasks = dask_scheduler.tasks
     running = [k for k in keys if k in tasks and tasks[k].state in ("processing", "memory", "erred")]
-    return {"suspicious": {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}, "running": running, "nthreads": dask_scheduler.total_nthreads}
+    idle = sum(max(0, ws.nthreads - len(ws.processing)) for ws in dask_scheduler.workers.values())
+    suspicious = {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}
+    return {"suspicious": suspicious, "running": running, "nthreads": dask_scheduler.total_nthreads, "idle": idle}
 
 
 def _worker_of(dask_scheduler, key: str) -> dict:
@@ -194,6 +202,15 @@ def _has_started(fut) -> bool:
         return fut.state.name not in ("Pending", "Scheduled")
     except Exception:  # the engine on the worker has not even created the task run
         return False
+
+
+def _signal_name(n: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(n).name
+    except ValueError:
+        return "unknown"
 
 
 class _Watch:
@@ -236,6 +253,9 @@ class _Watch:
             if not susp and view["nthreads"] > 0:
                 self.since.pop(fut, None)
                 continue
+            if susp and view["idle"] == 0:  # requeued after its worker died, behind busy workers: waiting, not lost
+                self.since[fut] = now
+                continue
             waited = now - self.since.setdefault(fut, now)
             if waited > self.start_timeout_s:
                 if _has_started(fut):
@@ -243,7 +263,8 @@ class _Watch:
                 elif susp:
                     self.lost[fut] = (
                         f"task could not start on a Dask worker: the worker it was sent to dropped out ({susp}x) and it never started in"
-                        f" {waited:.0f} s (a worker that cannot deserialize a task, e.g. a module it cannot import, does this; see the worker's log)"
+                        f" {waited:.0f} s while workers were idle (a worker that cannot deserialize a task, e.g. a module it cannot import,"
+                        f" does this; see the worker's log; {self.deaths()})"
                     )
                 else:
                     self.lost[fut] = f"task could not start: no Dask worker left to run it for {waited:.0f} s (see the workers' logs)"
@@ -270,33 +291,32 @@ class _Watch:
             return f"{stage} ran past its {timeout_s:.0f} s timeout (+{GRACE_S:.0f} s grace); {stopped}"
         if w.status == "error":
             exc = w.exception()
+            if type(exc).__name__ == "KilledWorker":
+                return f"{stage}: every Dask worker that ran it died (Dask retried it on others; {self.deaths()}); {exc}"
             return f"{stage} task failed in Dask before Prefect could record it ({type(exc).__name__}: {exc})"
         return None
 
-    def _stop(self, fut) -> str:
-        """Cancel a job past its deadline and end the work itself: a Dask worker cannot interrupt a running task (native
-        code least of all), so the worker that runs it is restarted by its nanny, and the task's unfinished output is
-        never written. Says what was done."""
-        w = fut.wrapped_future
-        where = {"worker": None, "others": []}
-        if self.client is not None:
+    def deaths(self, wait_s: float = 10.0) -> str:
+        """How the cluster's workers died, as their nannies logged it (a signal names a crash in native code). A nanny
+        is reachable only while its worker is registered, so a worker being restarted is waited for a little."""
+        if self.client is None:
+            return "no Dask client to ask how"
+        deadline = time.monotonic() + wait_s
+        while True:
             try:
-                where = self.client.run_on_scheduler(_worker_of, key=w.key)
-            except Exception:  # the scheduler is gone: so is the work
-                pass
-        w.cancel()
-        if not where["worker"]:
-            return "the task was cancelled"
-        for k in where["others"]:  # their worker vanishes under them by our hand: not a sign they cannot start
-            self.excused[k] = self.excused.get(k, 0) + 1
-        try:
-            status = self.client.restart_workers([where["worker"]], timeout=RESTART_TIMEOUT_S, raise_for_error=False).get(where["worker"])
-        except Exception as e:  # noqa: BLE001 - said in the reason
-            status = f"{type(e).__name__}: {e}"
-        if status == "OK":
-            return f"the task was cancelled and its worker {where['worker']} restarted to stop it"
-        why = f"{status}; a worker without a nanny cannot be"
-        return f"the task was cancelled, but its worker {where['worker']} could not be restarted ({why}): it may still run"
+                logs = self.client.get_worker_logs(n=200, nanny=True)
+            except Exception:  # noqa: BLE001 - a cluster without nannies, or gone
+                return "the nannies' logs could not be read"
+            lines = [m for entries in logs.values() for _, m in entries if "Worker process" in m and ("signal" in m or "exited" in m)]
+            if lines or time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
+        if not lines:
+            return "no nanny logged a worker death"
+        sig = {int(m.rsplit(" ", 1)[-1]) for m in lines if "killed by signal" in m and m.rsplit(" ", 1)[-1].isdigit()}
+        names = ", ".join(f"{n} = {_signal_name(n)}" for n in sorted(sig))
+        last = lines[0].split(" - ")[-1]  # newest first
+        return f"{len(lines)} worker deaths logged, the last: {last!r}" + (f" (signal {names})" if names else "")
 
 
 # ------------------------------------------------------------------------------------------ the driver
@@ -519,14 +539,14 @@ def _run_dag(runner: DaskTaskRunner, todo: list[_Scene], rootp: Path, keep_work:
             fail(s, stage, lost)
             continue
         fut.wait()
-        if not fut.state.is_completed():
-            err = fut.result(raise_on_failure=False)
-            fail(s, stage, str(err) if isinstance(err, Exception) else fut.state.message)
+        state, res = fut.state, fut.result(raise_on_failure=False)
+        fut.wrapped_future.release()  # settled: a worker lost later must not make Dask recompute it
+        if not state.is_completed():
+            fail(s, stage, str(res) if isinstance(res, Exception) else state.message)
             continue
         if s.status == "failed":  # a sibling chunk failed already
             continue
-        res = fut.result()
-        if fut.state.name == "Cached":
+        if state.name == "Cached":
             s.cached += 1
         elif stage not in ("prepare", "shard"):
             s.ran.add(stage)
@@ -566,12 +586,12 @@ def _report(todo: list[_Scene], rootp: Path) -> dict:
     }
 
 
-def _publish_built(todo: list[_Scene], rootp: Path, report: dict, version: str | None, params: dict, fail_if: str) -> None:
+def _publish_built(todo: list[_Scene], rootp: Path, report: dict, version: str | None, params: dict) -> None:
     """Publish the built and skipped scenes as the version (unless the failure policy forbids it); fills ``report``."""
     from storage.versions import show
 
     ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
-    if not ok or (fail_if == "any-failed" and failed):
+    if not ok or (params["fail_if"] == "any-failed" and failed):
         return
     notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
     name = _version_name(version, [s.shard for s in ok])
@@ -605,7 +625,7 @@ def build_dataset(
     overrides: dict | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
-    fail_if: str = "all-failed",
+    fail_if: str | None = None,
     keep_work: bool = False,
     split: tuple[float, float, float] | None = None,
     split_seed: int | None = None,
@@ -618,7 +638,8 @@ def build_dataset(
     `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
     `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.paths.PathConfig.
     `val_seeds`/`test_seeds`: procedural seeds held out as val / test, every other scene train (instead of `split`).
-    `fail_if`: all-failed (default: Failed only if no scene succeeded), any-failed (and then nothing is published), never.
+    `fail_if`: all-failed (the default preset's: Failed only if no scene succeeded), any-failed (and then nothing is
+    published; the benchmark presets'), never.
     """
     t0 = time.perf_counter()
     params = check_build({k: v for k, v in locals().items() if k != "t0"})
@@ -632,10 +653,10 @@ def build_dataset(
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
     progress = _Progress(todo, p["waypoints"])
     with leases.hold(rootp, f"build {version or '(unnamed)'}"):  # `gc` keeps this build's shards until it has published
-        with temporary_settings({PREFECT_API_URL: _api_url()}), _runner(p["workers"], scheduler) as runner:
+        with temporary_settings({PREFECT_API_URL: _api_url()}), dask.config.set(DASK_CONFIG), _runner(p["workers"], scheduler) as runner:
             _run_dag(runner, todo, rootp, keep_work, progress)
         report = _report(todo, rootp)
-        _publish_built(todo, rootp, report, version, params, fail_if)
+        _publish_built(todo, rootp, report, version, params)
 
     report["seconds"] = round(time.perf_counter() - t0, 1)
     create_markdown_artifact(build_markdown(report), key="build-summary", description="build-dataset summary")
@@ -643,6 +664,7 @@ def build_dataset(
     (rootp / "builds").mkdir(parents=True, exist_ok=True)
     (rootp / "builds" / f"{time.strftime('%Y%m%dT%H%M%S')}-{report['version'] or 'unpublished'}.json").write_text(json.dumps(report, indent=1, default=str))
     ok, failed = [s for s in todo if s.status in ("ok", "skipped")], report["failed"]
+    fail_if = p["fail_if"]
     if (not ok and fail_if != "never") or (failed and fail_if == "any-failed"):
         why = "; ".join(f"{f['scene']} at {f['stage']}: {f['reason']}" for f in failed)
         raise BuildFailed(f"{len(failed)} of {len(todo)} scenes failed: {why}", report)

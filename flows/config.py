@@ -108,8 +108,8 @@ def check_build(given: dict) -> dict:
         raise InputError("--up", f"is {up!r}", f"Use auto or one of {', '.join(UP_AXES)}.")
     if unit_scale is not None and (not math.isfinite(unit_scale) or unit_scale <= 0):
         raise InputError("--unit-scale", f"is {unit_scale}", "Give a positive factor into metres, e.g. 0.01 for centimetres.")
-    if (fail_if := given.get("fail_if")) not in (None, *FAIL_POLICIES):
-        raise InputError("--fail-if", f"is {fail_if!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
+    if p["fail_if"] not in FAIL_POLICIES:
+        raise InputError("--fail-if", f"is {p['fail_if']!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
     scene_configs(0, p["mapping_points"], p["waypoints"], list(p["sparsity"]), list(p["grid"]), up, unit_scale or 1.0, given.get("overrides"), p["paths"])
     check_writable(Path(p["root"]), "--root")
     return p

@@ -37,6 +37,9 @@ class Preset:
     # held-out homes when training homes are added
     val_seeds: tuple[int, ...] = ()
     test_seeds: tuple[int, ...] = ()
+    # when the build as a whole fails: all-failed (publish what was built), any-failed (publish nothing unless every
+    # scene was built: a benchmark must not train or score on a subset of its homes; rerun to resume), never
+    fail_if: str = "all-failed"
     # training (model.train.TrainConfig fields) and evaluation
     train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
     eval_levels: tuple[int, ...] = (0, 50)
@@ -67,6 +70,7 @@ PRESETS: dict[str, Preset] = {
         # homes 1012-1017 were added later, 1012 to val and the rest to train, so the test homes never changed.
         val_seeds=BENCHMARK_VAL,
         test_seeds=BENCHMARK_TEST,
+        fail_if="any-failed",  # a home lost to a failure stops `make benchmark` before training (a rerun resumes)
         # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without.
         # 15 epochs over the 10 training homes: the optimisation steps of the 30 epochs over 5 homes that recipe was chosen with
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
@@ -87,12 +91,13 @@ PRESETS: dict[str, Preset] = {
         paths=1,
         val_seeds=BENCHMARK_VAL,  # the benchmark model's val scenes (evaluation refuses them as test scenes)
         test_seeds=BENCHMARK_TEST,
+        fail_if="any-failed",
         eval_levels=(0, 30, 60, 90),
     ),
 }
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")
-BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds")
+BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds", "fail_if")
 
 
 def get(name: str) -> Preset:

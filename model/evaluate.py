@@ -59,6 +59,7 @@ class _Level:
     r_err: np.ndarray
     grid: Grid
     K: Intrinsics
+    name: str = ""  # the scene as a person knows it (source file stem), for titles
 
 
 def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +76,7 @@ def _levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = E
         if lvl in a.levels:
             li, ci = shared_map(a, lvl, max_reproj_error_px)
             t, r = a.locmap_errors(lvl)
-            yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics)
+            yield _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], a.waypoints, t, r, a.grid, a.intrinsics, a.name)
 
 
 def _split_levels(root: Path, manifest: dict, split: str, levels: tuple[int, ...], cfg: EvalConfig):
@@ -302,7 +303,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
             acc["r"].append(L.r_err[w])
             acc["scene"].append(L.scene_id)
             if L.level == levels[0] and "actloc" in scores and len(sample_maps) < cfg.heatmaps:
-                sample_maps.append({"scene": L.scene_id, "waypoint": w, "pred": scores["actloc"].tolist(),
+                sample_maps.append({"scene": L.scene_id, "name": L.name, "waypoint": w, "pred": scores["actloc"].tolist(),
                                     "truth": success(L.t_err[w], L.r_err[w], *HEADLINE_THRESHOLD).tolist(), "threshold": HEADLINE})  # fmt: skip
     results: dict = {
         "version": version,

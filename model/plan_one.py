@@ -79,6 +79,11 @@ def _picture(landmarks: np.ndarray, xyz: np.ndarray, yaw_deg: np.ndarray, p: np.
     fig, ax = plt.subplots(figsize=(7, 6))
     near = landmarks[np.abs(landmarks[:, 2] - xyz[0, 2]) < 1.0]
     ax.scatter(near[:, 0], near[:, 1], s=0.2, c="0.7", rasterized=True)
+    # the home, not its stray landmarks: the path and the bulk of the map (1st-99th percentile) with a margin
+    lo = np.minimum(xyz[:, :2].min(axis=0), np.percentile(near[:, :2], 1, axis=0) if len(near) else np.inf) - 0.5
+    hi = np.maximum(xyz[:, :2].max(axis=0), np.percentile(near[:, :2], 99, axis=0) if len(near) else -np.inf) + 0.5
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.plot(xyz[:, 0], xyz[:, 1], "-", c="0.3", lw=0.8)
     q = ax.quiver(xyz[:, 0], xyz[:, 1], np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg)), p, cmap="viridis", clim=(0, 1), scale=25, width=0.004)
     fig.colorbar(q, ax=ax, label="predicted P(localizes well) of the chosen view")

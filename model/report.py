@@ -72,7 +72,7 @@ def _charts(res: dict, out: Path) -> list[str]:
     made = []
     ths = res["thresholds"]
     methods = list(res["methods"])
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, ax = plt.subplots(figsize=(9.5, 3.4))
     w = 0.8 / (len(methods) + 1)
     for k, m in enumerate(methods + ["upper_bound"]):
         vals = np.array([(res["upper_bound"] if m == "upper_bound" else res["methods"][m]).get(t, np.nan) for t in ths])
@@ -80,7 +80,7 @@ def _charts(res: dict, out: Path) -> list[str]:
         ax.bar(np.arange(len(ths)) + k * w, vals, w, label=m, yerr=np.abs(ci.T - vals), capsize=2, error_kw={"lw": 0.7})
     ax.set_xticks(np.arange(len(ths)) + 0.4 - w / 2, ths)
     ax.set(ylabel="selection success", ylim=(0, 1.05), title=f"{res['version']} / {res['split']}: success per threshold (ours)")
-    ax.legend(fontsize=7, ncol=3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)  # beside the bars, never over one
     fig.tight_layout()
     fig.savefig(out / "success_per_threshold.png", dpi=100)
     plt.close(fig)
@@ -88,7 +88,7 @@ def _charts(res: dict, out: Path) -> list[str]:
 
     levels = sorted(res["levels"], key=int)
     if len(levels) > 1:
-        fig, ax = plt.subplots(figsize=(5, 3.2))
+        fig, ax = plt.subplots(figsize=(6.5, 3.2))
         key = HEADLINE if HEADLINE in ths else ths[0]
         x = np.array([int(lv) for lv in levels], float)
         for k, m in enumerate(methods):
@@ -97,7 +97,7 @@ def _charts(res: dict, out: Path) -> list[str]:
             ax.errorbar(x + 0.6 * (k - len(methods) / 2), y, yerr=np.abs(ci.T - y), fmt="o-", capsize=2, lw=1, label=m)
         ax.plot([int(lv) for lv in levels], [res["levels"][lv]["upper_bound"][key] for lv in levels], "k:", label="upper bound")
         ax.set(xlabel="sparsity (% of mapping cameras removed)", ylabel=f"success at {key}", ylim=(0, 1.05), title="success vs sparsity (95 % intervals)")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
         fig.tight_layout()
         fig.savefig(out / "success_vs_sparsity.png", dpi=100)
         plt.close(fig)
@@ -128,7 +128,7 @@ def _charts(res: dict, out: Path) -> list[str]:
         draw_locmap(ax[0], fig, pred, grid, "ActLoc", label=f"P(localized at {at})")
         pick = np.unravel_index(int(np.argmax(pred)), pred.shape)
         draw_locmap(ax[1], fig, truth, grid, f"ground truth at {at}", label="localized", mark_argmax=False, pick=pick)
-        fig.suptitle(f"scene {s['scene']}, waypoint {s['waypoint']}", fontsize=9)
+        fig.suptitle(f"{s.get('name') or 'scene ' + s['scene']}, waypoint {s['waypoint']}", fontsize=9)
         fig.tight_layout()
         name = f"locmap_{k}.png"
         fig.savefig(out / name, dpi=100)

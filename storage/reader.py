@@ -127,6 +127,15 @@ class ShardArrays:
     def waypoints(self) -> np.ndarray:
         return self._group["waypoints/xyz"][:]
 
+    @cached_property
+    def name(self) -> str:
+        """A person's name for the scene: its source file's stem (a procedural home's seed, a mesh's file name)."""
+        import pyarrow.parquet as pq
+
+        f = self.path / "scenes.parquet"
+        src = pq.read_table(f, columns=["source"]).column("source")[0].as_py() if f.exists() else ""
+        return Path(src).stem.removesuffix(".basis") if src else self.scene_id
+
     def level_index(self, level: int) -> int:
         if level not in self.levels:
             raise InputError(self.path, f"has no labels at sparsity {level} % (has {self.levels})", "Build the dataset with that sparsity level.")

@@ -411,6 +411,47 @@ def test_a_task_no_worker_can_start_fails_its_scene_instead_of_hanging(tmp_path,
     assert time.monotonic() - t0 < 120
 
 
+CRASH_CHUNKS = """
+import os
+from pathlib import Path
+
+from pipeline import labels
+
+_real = labels.__dict__.setdefault("_unpatched_label_chunk", labels.label_chunk)  # Dask may run a preload twice
+
+
+def label_chunk(scene_path, map_dirs, out, chunk_id, cfg=labels.LabelConfig()):
+    marker = Path(os.environ["ACTLOC_TEST_DEATHS"]) / f"chunk{chunk_id}"
+    tries = int(marker.read_text()) if marker.exists() else 0
+    marker.write_text(str(tries + 1))
+    if chunk_id == 0 or tries == 0:  # chunk 0 kills every worker that runs it; chunk 1 only the first
+        os.abort()
+    return _real(scene_path, map_dirs, out, chunk_id, cfg)
+
+
+labels.label_chunk = label_chunk
+"""
+
+
+@pytest.mark.slow
+def test_a_worker_death_is_retried_and_a_scene_that_keeps_killing_workers_fails_naming_the_signal(tmp_path, harness, mesh_dir, monkeypatch):
+    import dask
+
+    from flows.build import BuildFailed, build_dataset
+
+    (tmp_path / "deaths").mkdir()
+    monkeypatch.setenv("ACTLOC_TEST_DEATHS", str(tmp_path / "deaths"))
+    crash = tmp_path / "crash_chunks.py"
+    crash.write_text(CRASH_CHUNKS)
+    with dask.config.set({"distributed.worker.preload": [str(crash)]}):  # the build's own LocalCluster of 2 workers
+        with pytest.raises(BuildFailed) as e:
+            build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=2, **TINY)
+    [f] = e.value.report["failed"]
+    assert f["stage"] == "chunk" and "every Dask worker that ran it died" in f["reason"] and "SIGABRT" in f["reason"], f
+    assert int((tmp_path / "deaths" / "chunk1").read_text()) == 2, "the chunk whose first worker died was not run again"
+    assert int((tmp_path / "deaths" / "chunk0").read_text()) >= 2
+
+
 def test_stage_timeouts_grow_with_the_work():
     from flows.build import stage_timeouts
 
