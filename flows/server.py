@@ -18,6 +18,7 @@ import urllib.request
 from pathlib import Path
 
 from pipeline.errors import InputError, StageFailed
+from pipeline.procs import alive
 
 POOL = "actloc-process"
 PROJECT = Path(__file__).resolve().parent.parent  # where prefect.yaml lives
@@ -57,20 +58,6 @@ def _healthy(api_url: str) -> bool:
         return False
 
 
-def _alive(pid: int) -> bool:
-    """True while the process runs; a zombie (exited, not yet reaped by its parent) counts as gone."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True  # no procfs: kill(0) is all we know
-
-
 def _wait_gone(pid: int, timeout_s: float) -> bool:
     """Wait until ``pid`` has exited, reaping it where this process is its parent (tests start and stop the services
     in one process: an unreaped child stays a zombie, and its pid exists); True once it is gone."""
@@ -81,7 +68,7 @@ def _wait_gone(pid: int, timeout_s: float) -> bool:
                 return True
         except ChildProcessError:  # not our child: its own parent (or init) reaps it
             pass
-        if not _alive(pid):
+        if not alive(pid):
             return True
         if time.monotonic() > deadline:
             return False
@@ -104,7 +91,7 @@ def status(home: Path) -> dict:
     if not f.exists():
         return {"running": False, "home": str(Path(home).resolve())}
     s = json.loads(f.read_text())
-    s["server_alive"], s["worker_alive"] = _alive(s["server_pid"]), bool(s.get("worker_pid")) and _alive(s["worker_pid"])
+    s["server_alive"], s["worker_alive"] = alive(s["server_pid"]), bool(s.get("worker_pid")) and alive(s["worker_pid"])
     s["healthy"] = s["server_alive"] and _healthy(s["api_url"])
     s["running"] = s["healthy"]
     return s
@@ -176,7 +163,7 @@ def stop(home: Path, timeout_s: float = 15.0) -> dict:
     stopped = []
     for key in ("worker_pid", "server_pid"):
         pid = s.get(key)
-        if not pid or not _alive(pid):
+        if not pid or not alive(pid):
             continue
         for sig, wait_s in ((signal.SIGTERM, timeout_s), (signal.SIGKILL, timeout_s)):
             try:

@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from pipeline.atomic import write_json
+from pipeline.procs import alive
 
 HEARTBEAT_S = 60.0
 STALE_S = 10 * HEARTBEAT_S  # a lease of another host untouched this long is a dead holder's
@@ -26,16 +27,6 @@ STALE_S = 10 * HEARTBEAT_S  # a lease of another host untouched this long is a d
 
 def leases_dir(root: Path) -> Path:
     return Path(root) / "leases"
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 @contextmanager
@@ -73,7 +64,7 @@ def live(root: Path) -> list[dict]:
         except (OSError, ValueError):
             continue
         here = doc.get("host") == socket.gethostname()
-        if (here and _pid_alive(int(doc.get("pid", -1)))) or (not here and age < STALE_S):
+        if (here and alive(int(doc.get("pid", -1)))) or (not here and age < STALE_S):
             out.append(doc | {"lease": str(p)})
         else:
             p.unlink(missing_ok=True)
