@@ -185,7 +185,10 @@ def _scheduler_view(dask_scheduler, keys: list) -> dict:
     running = [k for k in keys if k in tasks and tasks[k].state in ("processing", "memory", "erred")]
     idle = sum(max(0, ws.nthreads - len(ws.processing)) for ws in dask_scheduler.workers.values())
     suspicious = {k: (tasks[k].suspicious if k in tasks else 0) for k in keys}
-    return {"suspicious": suspicious, "running": running, "nthreads": dask_scheduler.total_nthreads, "idle": idle}
+    # queued (on no worker) while every thread runs something else: waiting its turn, whatever happened to it before
+    busy = not idle and any(ws.processing for ws in dask_scheduler.workers.values())
+    waiting = [k for k in keys if k in tasks and tasks[k].processing_on is None and busy]
+    return {"suspicious": suspicious, "running": running, "nthreads": dask_scheduler.total_nthreads, "waiting": waiting}
 
 
 def _worker_of(dask_scheduler, key: str) -> dict:
@@ -253,7 +256,7 @@ class _Watch:
             if not susp and view["nthreads"] > 0:
                 self.since.pop(fut, None)
                 continue
-            if susp and view["idle"] == 0:  # requeued after its worker died, behind busy workers: waiting, not lost
+            if key in view["waiting"]:  # requeued after its worker died, behind busy workers: not lost
                 self.since[fut] = now
                 continue
             waited = now - self.since.setdefault(fut, now)
@@ -263,7 +266,7 @@ class _Watch:
                 elif susp:
                     self.lost[fut] = (
                         f"task could not start on a Dask worker: the worker it was sent to dropped out ({susp}x) and it never started in"
-                        f" {waited:.0f} s while workers were idle (a worker that cannot deserialize a task, e.g. a module it cannot import,"
+                        f" {waited:.0f} s (a worker that cannot deserialize a task, e.g. a module it cannot import,"
                         f" does this; see the worker's log; {self.deaths()})"
                     )
                 else:
