@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from pipeline.atomic import replacing
 from pipeline.errors import InputError
 
 from .actloc import ActLoc, ActLocConfig
@@ -20,9 +21,9 @@ CHECKPOINT_KEYS = ("model", "model_config", "train_config")
 
 
 def save(state: dict, path: Path) -> None:
-    tmp = Path(path).with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    """Whole or not at all (temporary file, fsync, rename)."""
+    with replacing(Path(path)) as tmp:
+        torch.save(state, tmp)
 
 
 FIX = "Pass best.pt of a run under the model registry (actloc train writes it), or 'latest'."

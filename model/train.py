@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from pipeline.atomic import write_json
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 from storage.dataset import SampleConfig, VersionDataset, collate
@@ -319,11 +320,11 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         if improved:
             registry.save(state, out / "best.pt")
         registry.save(state, out / "last.pt")
-        (out / "meta.json").write_text(json.dumps(meta, indent=1))
+        write_json(out / "meta.json", meta, indent=1)
         if on_epoch:
             on_epoch(row)
     meta["checkpoint"] = str(out / "best.pt")
-    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+    write_json(out / "meta.json", meta, indent=1)
     plot_curves(history, out / "curves.png")
     return meta
 

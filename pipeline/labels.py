@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import features, sparsify
+from .atomic import replacing, write_json
 from .capture import load_capture
 from .contract import (
     HEADLINE,
@@ -155,7 +156,7 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
     tmp = path.with_suffix(".tmp")
     pq.write_table(pa.table(cols, schema=SCHEMA), tmp)
     os.replace(tmp, path)
-    (Path(out_dir).parent / TIMING_DIR / chunk_name(chunk_id, ".json")).write_text(json.dumps(t))
+    write_json(Path(out_dir).parent / TIMING_DIR / chunk_name(chunk_id, ".json"), t)
     return t
 
 
@@ -239,7 +240,8 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
     points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
     wp = {"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
-    pq.write_table(pa.table(wp), out / WAYPOINTS_FILE)
+    with replacing(out / WAYPOINTS_FILE) as tmp:  # the resume trusts it: whole or not at all
+        pq.write_table(pa.table(wp), tmp)
     map_dirs = {0: str(map_dir)}  # level 0, the map itself, is always labelled
     for lvl in cfg.sparsity:
         if lvl:
@@ -267,7 +269,8 @@ def plan_paths(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, pat
             why = "; ".join(p.get("failed", "") for p in report["paths"])
             raise InputError(scene_path, f"has no path through its free space ({why})", "Lower paths.clearance_m or paths.min_length_m, or set paths=0.")
         wp = {"waypoint": np.arange(t.num_rows, dtype=np.int32), **{k: t.column(k).to_numpy() for k in ("x", "y", "z")}}
-        pq.write_table(pa.table(wp), out / WAYPOINTS_FILE)
+        with replacing(out / WAYPOINTS_FILE) as tmp:
+            pq.write_table(pa.table(wp), tmp)
     return chunk_ids(out, cfg)
 
 
@@ -333,8 +336,8 @@ def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConf
         "by_sparsity": {str(k): {"success_rate": v["success_rate"], "upper_bound": v["upper_bound"]} for k, v in per_level.items()},
         "worker_seconds_per_waypoint": {k: round(v / n, 4) for k, v in timing.items()},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "config.json").write_text(json.dumps({"scene": str(scene_path), "map": str(map_dirs[0]), **asdict(cfg)}, indent=1, default=str))
+    write_json(out / "config.json", {"scene": str(scene_path), "map": str(map_dirs[0]), **asdict(cfg)}, indent=1, default=str)
+    write_json(out / "summary.json", summary, indent=1)  # last: a finished folder from here on
     return summary
 
 
@@ -401,5 +404,5 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     wall = time.perf_counter() - t0
     per_wp = round(wall / n_todo, 3) if n_todo else 0.0  # counts waypoints, not chunks: the last chunk may be short
     summary |= {"seconds": round(wall, 2), "seconds_per_waypoint": per_wp, "workers": cfg.workers}
-    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(Path(out) / "summary.json", summary, indent=1)
     return summary
