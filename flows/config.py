@@ -91,7 +91,7 @@ def check_build(given: dict) -> dict:
         if k == "workers" and given.get("scheduler"):
             continue
         if not isinstance(p[k], int) or p[k] < low:
-            raise InputError("--" + k.replace("_", "-"), f"must be an integer >= {low}, got {p[k]!r}", "Pass a count in range.")
+            raise InputError(f"{k} (--{k.replace('_', '-')})", f"must be an integer >= {low}, got {p[k]!r}", "Pass a count in range.")
     if bad := [s for s in p["sparsity"] if not 0 <= s < 100]:
         raise InputError("--sparsity", f"has levels {bad} outside 0..99 %", "Give percentages of the map to remove, e.g. 0,30,60,90.")
     Grid(*p["grid"])
@@ -109,7 +109,7 @@ def check_build(given: dict) -> dict:
     if unit_scale is not None and (not math.isfinite(unit_scale) or unit_scale <= 0):
         raise InputError("--unit-scale", f"is {unit_scale}", "Give a positive factor into metres, e.g. 0.01 for centimetres.")
     if p["fail_if"] not in FAIL_POLICIES:
-        raise InputError("--fail-if", f"is {p['fail_if']!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
+        raise InputError("fail_if (--fail-if)", f"is {p['fail_if']!r}", f"Use one of {', '.join(FAIL_POLICIES)}.")
     scene_configs(0, p["mapping_points"], p["waypoints"], list(p["sparsity"]), list(p["grid"]), up, unit_scale or 1.0, given.get("overrides"), p["paths"])
     check_writable(Path(p["root"]), "--root")
     return p

@@ -65,11 +65,10 @@ def _wait_gone(pid: int, timeout_s: float) -> bool:
     while True:
         try:
             if os.waitpid(pid, os.WNOHANG)[0] == pid:
+                return True  # our child, reaped
+        except ChildProcessError:  # not our child (or reaped already): its own parent, or init, reaps it
+            if not alive(pid):
                 return True
-        except ChildProcessError:  # not our child: its own parent (or init) reaps it
-            pass
-        if not alive(pid):
-            return True
         if time.monotonic() > deadline:
             return False
         time.sleep(0.1)
