@@ -321,6 +321,31 @@ class _Watch:
         last = lines[0].split(" - ")[-1]  # newest first
         return f"{len(lines)} worker deaths logged, the last: {last!r}" + (f" (signal {names})" if names else "")
 
+    def _stop(self, fut) -> str:
+        """Cancel a job past its deadline and end the work itself: a Dask worker cannot interrupt a running task (native
+        code least of all), so the worker that runs it is restarted by its nanny, and the task's unfinished output is
+        never written. Says what was done."""
+        w = fut.wrapped_future
+        where = {"worker": None, "others": []}
+        if self.client is not None:
+            try:
+                where = self.client.run_on_scheduler(_worker_of, key=w.key)
+            except Exception:  # the scheduler is gone: so is the work
+                pass
+        w.cancel()
+        if not where["worker"]:
+            return "the task was cancelled"
+        for k in where["others"]:  # their worker vanishes under them by our hand: not a sign they cannot start
+            self.excused[k] = self.excused.get(k, 0) + 1
+        try:
+            status = self.client.restart_workers([where["worker"]], timeout=RESTART_TIMEOUT_S, raise_for_error=False).get(where["worker"])
+        except Exception as e:  # noqa: BLE001 - said in the reason
+            status = f"{type(e).__name__}: {e}"
+        if status == "OK":
+            return f"the task was cancelled and its worker {where['worker']} restarted to stop it"
+        why = f"{status}; a worker without a nanny cannot be"
+        return f"the task was cancelled, but its worker {where['worker']} could not be restarted ({why}): it may still run"
+
 
 # ------------------------------------------------------------------------------------------ the driver
 @dataclass
