@@ -448,7 +448,9 @@ def test_a_worker_death_is_retried_and_a_scene_that_keeps_killing_workers_fails_
             build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=2, **TINY)
     [f] = e.value.report["failed"]
     assert f["stage"] == "chunk" and "every Dask worker that ran it died" in f["reason"] and "SIGABRT" in f["reason"], f
-    assert int((tmp_path / "deaths" / "chunk1").read_text()) == 2, "the chunk whose first worker died was not run again"
+    # run again after its worker died (and once more if a later death took the worker holding its finished result
+    # before the driver read it: Dask recomputes a lost result, so the count is at least 2, not exactly 2)
+    assert int((tmp_path / "deaths" / "chunk1").read_text()) >= 2, "the chunk whose first worker died was not run again"
     assert int((tmp_path / "deaths" / "chunk0").read_text()) >= 2
 
 
