@@ -31,7 +31,6 @@ from storage.layout import code_version
 
 GRACE_S = 30.0  # past a task's timeout: the driver gives up on it even if the worker cannot interrupt native code
 START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never will
-RESTART_TIMEOUT_S = 60.0  # how long the nanny may take to end a worker that runs a task past its deadline
 CACHE_DIR = ".prefect-cache"
 # One task per worker thread, none queued on a worker behind it: Dask blames every task a dying worker holds, so a
 # task that crashes its worker would otherwise take the one queued behind it down too (4 deaths fail a task). Tasks
@@ -323,8 +322,8 @@ class _Watch:
 
     def _stop(self, fut) -> str:
         """Cancel a job past its deadline and end the work itself: a Dask worker cannot interrupt a running task (native
-        code least of all), so the worker that runs it is restarted by its nanny, and the task's unfinished output is
-        never written. Says what was done."""
+        code least of all, and a graceful restart waits for it), so the worker process that runs it is killed and its
+        nanny starts a new one; the task's unfinished output is never written. Says what was done."""
         w = fut.wrapped_future
         where = {"worker": None, "others": []}
         if self.client is not None:
@@ -337,14 +336,33 @@ class _Watch:
             return "the task was cancelled"
         for k in where["others"]:  # their worker vanishes under them by our hand: not a sign they cannot start
             self.excused[k] = self.excused.get(k, 0) + 1
-        try:
-            status = self.client.restart_workers([where["worker"]], timeout=RESTART_TIMEOUT_S, raise_for_error=False).get(where["worker"])
+        try:  # a graceful restart would wait for the running task to finish (it joins the worker's threads): kill it
+            pids = self.client.run(_pid_and_host, workers=[where["worker"]])
+            pid, host = pids[where["worker"]]
         except Exception as e:  # noqa: BLE001 - said in the reason
-            status = f"{type(e).__name__}: {e}"
-        if status == "OK":
-            return f"the task was cancelled and its worker {where['worker']} restarted to stop it"
-        why = f"{status}; a worker without a nanny cannot be"
-        return f"the task was cancelled, but its worker {where['worker']} could not be restarted ({why}): it may still run"
+            return f"the task was cancelled, but its worker {where['worker']} could not be reached ({type(e).__name__}): it may still run"
+        if (pid, host) == _pid_and_host():
+            return f"the task was cancelled, but its worker {where['worker']} runs in this process: it may still run"
+        try:
+            self.client.run(_kill_self, workers=[where["worker"]], wait=False)
+        except Exception:  # noqa: BLE001 - the worker died while answering: as intended
+            pass
+        return f"the task was cancelled and its worker {where['worker']} killed to stop it (its nanny starts a new one)"
+
+
+def _pid_and_host() -> tuple[int, str]:
+    import os
+    import socket
+
+    return os.getpid(), socket.gethostname()
+
+
+def _kill_self() -> None:
+    """Runs on a worker: SIGKILL its own process (nothing to wait for, no thread to join)."""
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 # ------------------------------------------------------------------------------------------ the driver
@@ -614,6 +632,18 @@ def _report(todo: list[_Scene], rootp: Path) -> dict:
     }
 
 
+def _drop_timed_out_outputs(todo: list[_Scene]) -> None:
+    """A stage stopped at its deadline may still have been run to its end by Dask (a rescheduled copy) before the
+    cluster closed: its output is removed, so a rerun does it again instead of trusting it."""
+    for s in todo:
+        if s.status == "failed" and s.work is not None and "ran past its" in s.reason and s.stage in STAGE_OUTPUT:
+            out = s.work / STAGE_OUTPUT[s.stage]
+            if s.stage == "map":
+                shutil.rmtree(out.parent, ignore_errors=True)
+            else:
+                out.unlink(missing_ok=True)
+
+
 def _publish_built(todo: list[_Scene], rootp: Path, report: dict, version: str | None, params: dict) -> None:
     """Publish the built and skipped scenes as the version (unless the failure policy forbids it); fills ``report``."""
     from storage.versions import show
@@ -683,6 +713,7 @@ def build_dataset(
     with leases.hold(rootp, f"build {version or '(unnamed)'}"):  # `gc` keeps this build's shards until it has published
         with temporary_settings({PREFECT_API_URL: _api_url()}), dask.config.set(DASK_CONFIG), _runner(p["workers"], scheduler) as runner:
             _run_dag(runner, todo, rootp, keep_work, progress)
+        _drop_timed_out_outputs(todo)  # the cluster is closed: nothing runs any more
         report = _report(todo, rootp)
         _publish_built(todo, rootp, report, version, params)
 

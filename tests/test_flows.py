@@ -545,5 +545,5 @@ def test_a_stage_past_its_timeout_fails_its_scene(tmp_path, harness, mesh_dir, m
     with pytest.raises(BuildFailed) as e:
         build_dataset(root=str(tmp_path / "r"), meshes=str(mesh_dir / "room0.glb"), workers=1, **TINY)
     [f] = e.value.report["failed"]
-    assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"] and "restarted to stop it" in f["reason"], f
+    assert f["stage"] == "map" and "ran past its 2 s timeout" in f["reason"] and "killed to stop it" in f["reason"], f
     assert not list((tmp_path / "r").glob("work/*/map/summary.json")), "the build waited for the map instead of failing it at its deadline"
