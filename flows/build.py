@@ -233,7 +233,7 @@ class _Watch:
         self.started: set = set()
         self.lost: dict = {}  # future -> reason
         self.began: dict = {}  # future -> when a worker took it
-        self.excused: dict = {}  # task key -> worker losses this watch caused itself (it restarted a worker under it)
+        self.excused: dict = {}  # task key -> worker losses this watch caused itself (it killed a timed-out task's worker under them)
         self._checked = 0.0
 
     def _check_starts(self, jobs: dict) -> None:
@@ -323,7 +323,7 @@ class _Watch:
     def _stop(self, fut) -> str:
         """Cancel a job past its deadline and end the work itself: a Dask worker cannot interrupt a running task (native
         code least of all, and a graceful restart waits for it), so the worker process that runs it is killed and its
-        nanny starts a new one; the task's unfinished output is never written. Says what was done."""
+        nanny starts a new one (the build removes the stage's output once the cluster is closed). Says what was done."""
         w = fut.wrapped_future
         where = {"worker": None, "others": []}
         if self.client is not None:
