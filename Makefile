@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark planning test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark recipes planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -23,18 +23,29 @@ run: setup
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
 
-# The benchmark (issue 12; preset "benchmark" in flows/presets.py): build its dataset (resumes when rerun), train its
-# recipe, evaluate on its 6 held-out test scenes and copy the report into benchmarks/results/ (committed). One torch
-# thread: on a busy 2-core machine two threads make the per-view baselines' tiny MLP calls ~25x slower (and the
-# committed model was trained with one).
+# The benchmark (preset "benchmark" in flows/presets.py; the protocol: docs/protocol.md): build its dataset (resumes
+# when rerun), train the recipe chosen on its val homes (benchmarks/results/recipe.json, written by `make recipes`),
+# score its 6 held-out test homes once, log the scoring (benchmarks/results/test_log.tsv) and copy the report into
+# benchmarks/results/ (committed). One torch thread: on a busy 2-core machine two threads make the per-view
+# baselines' tiny MLP calls ~25x slower.
 BENCH_OUT := benchmarks/results
+RECIPE := $(BENCH_OUT)/recipe.json
+RECIPE_RUN = $$($(BIN)/python -c "import json; print(json.load(open('$(RECIPE)'))['name'])")
 benchmark: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
-	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --name benchmark-recipe --resume
-	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model latest --out reports
+	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --recipe $(RECIPE) --resume
+	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
+	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
+
+# The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
+# homes (never the test homes); the winner goes to $(RECIPE), the candidates' figures to $(BENCH_OUT)/recipes.txt.
+RECIPES ?= 1,6
+recipes: setup
+	$(BIN)/actloc build --preset benchmark --version benchmark
+	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root data/benchmark --version benchmark --recipes $(RECIPES)
 
 # Planning evaluation (issue 13; preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
@@ -43,8 +54,9 @@ benchmark: setup
 # fixed so the report repeats. It does not bind on the 6x18 grid: a view has at most 9 cells within 30 degrees.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
-	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model latest --lwl-root data/benchmark --lwl-version benchmark \
-	  --lwl-budget-views 10 --out $(BENCH_OUT)/planning
+	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model models/benchmark/$(RECIPE_RUN)/best.pt \
+	  --lwl-root data/benchmark --lwl-version benchmark --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
+	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

@@ -1,8 +1,9 @@
-"""ActLoc training recipes side by side on one version: each trained on the train split and picked on the val split
-(selection success at 0.25 m/2 deg over every trained sparsity level), with its CPU training minutes. The winner
-within 45 minutes is the `benchmark` preset's recipe (flows/presets.py); the test split is never read here.
+"""The protocol's recipe choice (docs/protocol.md): ActLoc recipes side by side on one version, each trained on the
+train split and scored on the val split (selection success at 0.25 m/2 deg over every trained sparsity level), with
+its CPU training minutes. The winner is written to benchmarks/results/recipe.json, the file `make benchmark` trains
+from; the candidates' val figures go to benchmarks/results/recipes.txt. The test split is never read here.
 
-    .venv/bin/python -m benchmarks.recipe --root data/benchmark --version benchmark [--recipes a,b] [--epochs 30]
+    .venv/bin/python -m benchmarks.recipe --root data/benchmark --version benchmark [--recipes 1,6] [--epochs 15]
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -18,21 +20,24 @@ from benchmarks.table import print_table
 from model import train
 from model.evaluate import EvalConfig, _split_levels, train_prior
 from model.metrics import selection_success
+from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
+from pipeline.errors import InputError
 from storage.versions import load_version
 
 LEVELS = (0, 30, 60, 90)
-BASE = {"levels": LEVELS, "max_cameras": 64}
-RECIPES = {  # "..., visibility" won on val and is the benchmark preset's (flows/presets.py)
-    "small, rotations, 64 cameras": {"size": "small", "rotate": True},
-    "small, no rotations, 64 cameras": {"size": "small", "rotate": False},
+BASE = {"levels": LEVELS, "max_cameras": 64, "size": "small"}
+RECIPES = {
+    "small, rotations, 64 cameras": {"rotate": True},
+    "small, no rotations, 64 cameras": {"rotate": False},
     "medium, rotations, 64 cameras": {"size": "medium", "rotate": True},
-    "small, rotations, all cameras": {"size": "small", "rotate": True, "max_cameras": None},
-    "small, rotations, 64 cameras, 4 classes": {"size": "small", "rotate": True, "classes": 4},
-    "small, no rotations, 64 cameras, density": {"size": "small", "rotate": False, "density": True},
-    "small, no rotations, 64 cameras, visibility": {"size": "small", "rotate": False, "visibility": True},
-    "small, no rotations, 64 cameras, visibility, selection loss": {"size": "small", "rotate": False, "visibility": True, "selection_loss": 1.0},
+    "small, rotations, all cameras": {"rotate": True, "max_cameras": None},
+    "small, rotations, 64 cameras, 4 classes": {"rotate": True, "classes": 4},
+    "small, no rotations, 64 cameras, density": {"rotate": False, "density": True},
+    "small, no rotations, 64 cameras, visibility": {"rotate": False, "visibility": True},
+    "small, no rotations, 64 cameras, visibility, selection loss": {"rotate": False, "visibility": True, "selection_loss": 1.0},
 }
+MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 
 
 def prior_on_val(root: str, version: str) -> float:
@@ -53,25 +58,50 @@ def main() -> None:
     ap.add_argument("--root", default="data/benchmark")
     ap.add_argument("--version", default="benchmark")
     ap.add_argument("--recipes", help="comma-separated indices into RECIPES (default: all)")
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--registry", default="models/recipes")
+    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--registry", default="models/benchmark")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = ap.parse_args()
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))  # 1 when recipes train side by side
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    manifest = load_version(args.root, args.version)
+    val_homes = manifest["splits"].get("val", [])
+    if len(val_homes) < MIN_VAL_HOMES:
+        raise InputError(f"version {args.version}", f"has {len(val_homes)} val homes", f"The protocol compares recipes on >= {MIN_VAL_HOMES}: add val seeds.")
     names = list(RECIPES)
     if args.recipes:
         names = [names[int(i)] for i in args.recipes.split(",")]
+    title = f"ActLoc recipes on {args.version} (train -> {len(val_homes)} val homes), {args.epochs} epochs"
     rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version), f"% at {HEADLINE}")]
+    scores: dict[str, dict] = {}
     for name in names:
         settings = BASE | RECIPES[name] | {"epochs": args.epochs}
-        cfg = train.train_config(root=args.root, version=args.version, registry=args.registry, name=f"recipe-{list(RECIPES).index(name)}", **settings)
+        run = f"recipe-{list(RECIPES).index(name)}"
+        cfg = train.train_config(root=args.root, version=args.version, registry=args.registry, name=run, **settings)
         t0 = time.perf_counter()
-        meta = train.main(cfg)
+        meta = train.main(cfg, resume=True)  # a candidate trained before is reused (same settings), never overwritten
         minutes = (time.perf_counter() - t0) / 60
         last = meta["metrics"][meta["best_epoch"]]
         ref = f"random {100 * last['val_random']:.1f}, UB {100 * last['val_upper_bound']:.1f}"
-        note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref})"
+        note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref}; {args.registry}/{run})"
         rows.append((f"val selection success, {name}", 100 * meta["best_val_selection_success"], note))
-        print_table(rows, f"ActLoc recipes on {args.version} (train -> val), {args.epochs} epochs", digits=1)
+        scores[name] = {"val_selection_success": meta["best_val_selection_success"], "run": run, "train": settings, "minutes": round(minutes, 1)}
+        print_table(rows, title, digits=1)
+    best = max(scores, key=lambda k: scores[k]["val_selection_success"])
+    recipe = {
+        "recipe": best, "name": scores[best]["run"], "train": scores[best]["train"],
+        "chosen_on": {"version": args.version, "split": "val", "homes": sorted(val_homes), "metric": f"selection success at {HEADLINE}"},
+        "candidates": {k: v["val_selection_success"] for k, v in scores.items()},
+    }  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / "recipe.json", recipe, indent=1)
+    import io
+    from contextlib import redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        print_table(rows, title, digits=1)
+    write_text(args.out / "recipes.txt", buf.getvalue() + f"chosen: {best} -> {args.out / 'recipe.json'}\n")
+    print(f"chosen on val: {best} -> {args.out / 'recipe.json'}")
 
 
 if __name__ == "__main__":

@@ -51,7 +51,7 @@ class Preset:
         return self.name
 
 
-BENCHMARK_VAL = (1007, 1012)  # the benchmark's held-out homes (procedural seeds)
+BENCHMARK_VAL = (1007, 1012, 1018, 1019)  # the benchmark's held-out homes (procedural seeds); recipes are chosen on these four
 BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
 
 PRESETS: dict[str, Preset] = {
@@ -62,12 +62,12 @@ PRESETS: dict[str, Preset] = {
         "benchmark",
         root="data/benchmark",
         registry="models/benchmark",
-        seeds=tuple(range(1000, 1018)),  # not the default's or the tests' scenes
+        seeds=tuple(range(1000, 1020)),  # not the default's or the tests' scenes
         waypoints=42,
         sparsity=(0, 30, 60, 90),
-        # 10 train / 2 val / 6 test homes. The six test homes and the first val home are those a seeded split (seed 918)
-        # held out when the benchmark had 12 homes (chosen from the build order alone, before any test label existed);
-        # homes 1012-1017 were added later, 1012 to val and the rest to train, so the test homes never changed.
+        # 10 train / 4 val / 6 test homes. The six test homes and the first val home were held out by a seeded split
+        # (seed 918) chosen from the build order alone, before any test label existed; later homes went to train or val
+        # (the protocol compares recipes on >= 4 val homes: docs/protocol.md), so the test homes never changed.
         val_seeds=BENCHMARK_VAL,
         test_seeds=BENCHMARK_TEST,
         fail_if="any-failed",  # a home lost to a failure stops `make benchmark` before training (a rerun resumes)

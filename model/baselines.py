@@ -1,11 +1,14 @@
 """The paper's baselines, each scoring every LocMap cell of a waypoint from the same map inputs.
 
 - max_visibility: landmarks inside the candidate view's frustum within range;
-- FIF: Fisher information of the landmarks' bearing vectors about the camera position (min eigenvalue,
-  determinant or trace of the 3x3 information matrix);
+- FIF: Fisher information of the landmarks' observations about the camera (min eigenvalue, determinant or trace),
+  in two forms: the 6x6 information of the full pose from the projection Jacobians, as the Fisher information field
+  defines it (Zhang & Scaramuzza, RSS 2019), and the 3x3 information of the position from unit bearings; the variant
+  (form and score) is chosen on the val split;
 - LWL: per view, the image in 30 x 30 bins, per bin the mean pixel position and the mean camera-frame
   point of the landmarks projecting there (5 x 900 = 4500-D), an MLP 4500 -> 300 -> 300 -> 1 trained
-  with BCE (label: success at 0.05 m / 0.4 deg) on the training split, applied one viewpoint at a time.
+  with BCE (label: success at 0.05 m / 0.4 deg, the reference's; also at the headline threshold) on the training
+  split, applied one viewpoint at a time.
 Random is scored exactly as an expectation in model.metrics.
 """
 
@@ -17,9 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline.geometry import VIEW_MIN_DEPTH_M as MIN_DEPTH_M
 from pipeline.geometry import VIEW_RANGE_M as MAX_RANGE_M
-from pipeline.geometry import Grid, Intrinsics, frustum_counts, pose_from_view
+from pipeline.geometry import Grid, Intrinsics, frustum_counts, in_view, pixels, pose_from_view
 
 
 @dataclass
@@ -32,13 +34,9 @@ class View:
 
 def project(xyz: np.ndarray, x: np.ndarray, yaw: float, pitch: float, K: Intrinsics, max_range: float = MAX_RANGE_M) -> View:
     R, t = pose_from_view(x, yaw, pitch)
-    pc = xyz @ R.T + t
-    z = pc[:, 2]
-    ok = (z > MIN_DEPTH_M) & (np.linalg.norm(pc, axis=1) <= max_range)
-    pc = pc[ok]
-    uv = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
-    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5)
-    return View(uv[inside], pc[inside])
+    pc = np.asarray(xyz, np.float64) @ R.T + t
+    pc = pc[in_view(pc, K, max_range)]
+    return View(pixels(pc, K), pc)
 
 
 def views(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics):
@@ -58,20 +56,44 @@ def fisher_information(pc: np.ndarray) -> np.ndarray:
     return (w[:, None, None] * (np.eye(3)[None] - b[:, :, None] * b[:, None, :])).sum(0) if len(pc) else np.zeros((3, 3))
 
 
-FIF_SCORES = {
-    "min_eig": lambda F: float(np.linalg.eigvalsh(F)[0]),
-    "det": lambda F: float(np.linalg.det(F)),
-    "trace": lambda F: float(np.trace(F)),
+def pose_information(pc: np.ndarray) -> np.ndarray:
+    """6x6 information about the camera pose (translation, rotation) from the normalised image coordinates of
+    camera-frame points, unit pixel noise: sum J^T J with J = d(x/z, y/z)/dp . [I | -[p]x] (the FIF's form)."""
+    if not len(pc):
+        return np.zeros((6, 6))
+    x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
+    iz = 1.0 / z
+    Jp = np.zeros((len(pc), 2, 3))
+    Jp[:, 0, 0], Jp[:, 0, 2], Jp[:, 1, 1], Jp[:, 1, 2] = iz, -x * iz**2, iz, -y * iz**2
+    skew = np.zeros((len(pc), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
+    J = np.concatenate([Jp, -Jp @ skew], axis=2)  # (n, 2, 6)
+    return np.einsum("nki,nkj->ij", J, J)
+
+
+def _logdet(F: np.ndarray) -> float:
+    sign, val = np.linalg.slogdet(F)
+    return float(val) if sign > 0 else -np.inf
+
+
+FIF_SCORES = {  # variant -> (information matrix, score of it)
+    "min_eig": (fisher_information, lambda F: float(np.linalg.eigvalsh(F)[0])),
+    "det": (fisher_information, lambda F: float(np.linalg.det(F))),
+    "trace": (fisher_information, lambda F: float(np.trace(F))),
+    "pose_min_eig": (pose_information, lambda F: float(np.linalg.eigvalsh(F)[0])),
+    "pose_logdet": (pose_information, _logdet),
+    "pose_trace": (pose_information, lambda F: float(np.trace(F))),
 }
 
 
 def fif(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> dict[str, np.ndarray]:
-    """All three FIF scores at once (one projection per cell); the evaluation reports the best, as the paper does."""
+    """Every FIF variant at once (one projection per cell); the evaluation reports the one chosen on val."""
     out = {k: np.zeros((grid.rows, grid.cols), np.float64) for k in FIF_SCORES}
     for i, j, v in views(xyz, x, grid, K):
-        F = fisher_information(v.pc)
-        for k, f in FIF_SCORES.items():
-            out[k][i, j] = f(F)
+        F = {fn: fn(v.pc) for fn in {fn for fn, _ in FIF_SCORES.values()}}
+        for k, (fn, score) in FIF_SCORES.items():
+            out[k][i, j] = score(F[fn])
     return out
 
 
@@ -94,67 +116,125 @@ def lwl_features(v: View, K: Intrinsics, bins: int = LWL_BINS) -> np.ndarray:
     return f.T.reshape(-1)  # channel-major: 900 u, 900 v, 900 x, 900 y, 900 z
 
 
-class LWL(nn.Module):
-    """LWL's MLP over the binned projection, with the standardisation of its inputs (from the training views) built in."""
+LWL_NOISE = (1.0, 0.02)  # training noise of the reference: 1 px on the pixel means, 2 cm on the point means
 
-    def __init__(self, inputs: int = 5 * LWL_BINS * LWL_BINS, hidden: int = 300, dropout: float = 0.3):
+
+class LWL(nn.Module):
+    """LWL's MLP over the binned projection, as its reference builds it: each of the 5 channels standardised over the
+    occupied bins of the training views (empty bins stay at 0, the channel's mean), dropout on the input and on each
+    hidden layer."""
+
+    def __init__(self, bins: int = LWL_BINS, hidden: int = 300, dropout: float = 0.5):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(inputs, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, 1)
-        )  # fmt: skip
-        self.register_buffer("mean", torch.zeros(inputs))
-        self.register_buffer("std", torch.ones(inputs))
+        self.bins = bins
+        d = nn.Dropout(dropout)
+        self.net = nn.Sequential(d, nn.Linear(5 * bins * bins, hidden), nn.ReLU(), d, nn.Linear(hidden, hidden), nn.ReLU(), d, nn.Linear(hidden, 1))
+        self.register_buffer("mean", torch.zeros(5))
+        self.register_buffer("std", torch.ones(5))
+
+    def standardise(self, x: torch.Tensor) -> torch.Tensor:
+        f = x.reshape(len(x), 5, -1)
+        occupied = f[:, 4:5] > 0  # a bin holds a point iff its mean depth is > 0 (points are >= 0.1 m deep)
+        return ((f - self.mean[:, None]) / self.std[:, None] * occupied).flatten(1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x - self.mean) / self.std)[:, 0]
+        return self.net(self.standardise(x))[:, 0]
+
+
+def channel_stats(X: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std over the occupied bins of binned views (N, 5 * bins^2), streamed in chunks."""
+    s, s2, n = np.zeros(5), np.zeros(5), 0.0
+    for k in range(0, len(X), chunk):
+        f = np.asarray(X[k : k + chunk], np.float64).reshape(-1, 5, X.shape[1] // 5)
+        occ = f[:, 4] > 0
+        s += (f * occ[:, None]).sum(axis=(0, 2))
+        s2 += (f**2 * occ[:, None]).sum(axis=(0, 2))
+        n += occ.sum()
+    mean = s / max(n, 1.0)
+    return mean, np.sqrt(np.maximum(s2 / max(n, 1.0) - mean**2, 1e-12))
+
+
+def _noisy(x: torch.Tensor, std: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Gaussian noise of ``std`` (5,) per channel on the occupied bins."""
+    f = x.reshape(len(x), 5, -1)
+    occupied = f[:, 4:5] > 0
+    return (f + torch.randn(f.shape, generator=g) * std[None, :, None] * occupied).flatten(1)
 
 
 def train_lwl(
     features: np.ndarray,
     labels: np.ndarray,
-    val_features: np.ndarray | None = None,
-    val_labels: np.ndarray | None = None,
+    val: tuple[np.ndarray, np.ndarray] | None = None,
+    K: Intrinsics | None = None,
     epochs: int = 300,
-    patience: int = 15,
+    patience: int = 10,
     lr: float = 1e-4,
     batch: int = 256,
     seed: int = 0,
+    noise: tuple[float, float] = LWL_NOISE,
 ) -> tuple[LWL, dict]:
-    """As LWL's reference trains it: standardised features, dropout, positives and negatives balanced in the loss,
-    Adam 1e-4, up to ``epochs`` with early stopping on the validation views' loss (the best epoch is kept)."""
+    """As LWL's reference trains it: channels standardised over occupied bins, dropout 0.5, 1 px / 2 cm noise on the
+    inputs, positives and negatives balanced in the loss, Adam 1e-4. The epoch kept is the one with the best val
+    selection success (``val``: the val views, cell-major per waypoint, and whether each succeeds at the headline
+    threshold, (waypoints, cells)), the rule ActLoc's checkpoint is chosen by; training stops ``patience`` epochs
+    after it."""
     torch.manual_seed(seed)
     X, y = torch.from_numpy(np.asarray(features, np.float32)), torch.from_numpy(np.asarray(labels, np.float32))
-    m = LWL(X.shape[1])
-    m.mean.copy_(X.mean(0))
-    m.std.copy_(X.std(0).clamp_min(1e-6))
+    bins = int(round((X.shape[1] / 5) ** 0.5))
+    m = LWL(bins)
+    mean, std = channel_stats(features)
+    m.mean.copy_(torch.from_numpy(mean))
+    m.std.copy_(torch.from_numpy(std))
+    K = K or Intrinsics()
+    px, metres = noise
+    noise_std = torch.tensor([px / K.width, px / K.height, metres, metres, metres], dtype=torch.float32)
     pos = float(y.sum())
-    pos_weight = torch.tensor((len(y) - pos) / max(pos, 1.0))  # balance: positives weigh what negatives do
-    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((len(y) - pos) / max(pos, 1.0)))  # positives weigh what negatives do
     opt = torch.optim.Adam(m.parameters(), lr=lr)
     g = torch.Generator().manual_seed(seed)
-    has_val = val_features is not None and len(val_features) > 0
-    if has_val:
-        Xv, yv = torch.from_numpy(np.asarray(val_features, np.float32)), torch.from_numpy(np.asarray(val_labels, np.float32))
-    best, best_state, best_epoch, epoch = float("inf"), None, -1, -1
+    best, best_state, best_epoch, epoch, history = -1.0, None, -1, -1, []
     for epoch in range(epochs):
         m.train()
         for idx in torch.randperm(len(X), generator=g).split(batch):
-            loss = loss_fn(m(X[idx]), y[idx])
+            loss = loss_fn(m(_noisy(X[idx], noise_std, g)), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
-        if not has_val:
+        if val is None or not len(val[1]):
             continue
-        m.eval()
-        with torch.inference_mode():
-            val = float(loss_fn(m(Xv), yv))
-        if val < best:
-            best, best_epoch, best_state = val, epoch, {k: v.clone() for k, v in m.state_dict().items()}
+        score = val_selection_success(m, *val)
+        history.append(round(score, 4))
+        if score > best:
+            best, best_epoch, best_state = score, epoch, {k: v.clone() for k, v in m.state_dict().items()}
         elif epoch - best_epoch >= patience:
             break
     if best_state is not None:
         m.load_state_dict(best_state)
-    return m.eval(), {"epochs_run": epoch + 1, "best_epoch": best_epoch if has_val else epoch, "val_loss": best if has_val else None}
+    has_val = best_state is not None
+    return m.eval(), {"epochs_run": epoch + 1, "best_epoch": best_epoch if has_val else epoch, "val_selection_success": best if has_val else None,
+                      "val_history": history}  # fmt: skip
+
+
+def val_selection_success(m: LWL, features: np.ndarray, ok: np.ndarray, chunk: int = 8192) -> float:
+    """Share of val waypoints whose best-scored view succeeds (ties: the tied views' share, as model.metrics scores)."""
+    from .metrics import best_cells
+
+    m.eval()
+    with torch.inference_mode():
+        s = np.concatenate([m(torch.from_numpy(np.asarray(features[k : k + chunk], np.float32))).numpy() for k in range(0, len(features), chunk)])
+    best = best_cells(s.reshape(ok.shape[0], 1, -1))
+    return float(((best & ok).sum(1) / best.sum(1)).mean())
+
+
+def view_features(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
+    """(cells, 5 * bins^2) LWL's input of every cell's view at ``x``, row-major."""
+    return np.stack([lwl_features(v, K) for _, _, v in views(xyz, x, grid, K)])
+
+
+def lwl_apply(m: LWL, feats: np.ndarray, grid: Grid) -> np.ndarray:
+    """LWL's score of each view, one view at a time, as LWL is used (rows of ``view_features``)."""
+    with torch.inference_mode():
+        return np.array([float(m(torch.from_numpy(f)[None])[0]) for f in feats], np.float32).reshape(grid.rows, grid.cols)
 
 
 def lwl_scores(m: LWL, xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:

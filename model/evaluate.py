@@ -22,6 +22,7 @@ from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
 from . import baselines as B
+from . import provenance
 from .metrics import interval, oracle_hits, paired_difference, random_expectation, random_hits, scene_bootstrap, selection_hits, selection_success, upper_bound
 
 METHODS = ("actloc", "lwl", "fif", "max_visibility", "prior", "random")
@@ -40,6 +41,7 @@ class EvalConfig:
     regression_tolerance: float = 0.02  # absolute drop in success that is flagged
     bootstrap_reps: int = 2000  # draws of the scene-then-waypoint bootstrap behind every interval
     seed: int = 0
+    device: str = "cpu"  # where ActLoc runs (the baselines are numpy, or LWL's small MLP one view at a time: CPU)
     thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))
 
 
@@ -92,19 +94,26 @@ class ActLocScorer:
         from .train import sample_config, view_camera
 
         self.model, self.cfg = model.eval(), cfg
+        self.device = next(model.parameters()).device
         self.seen_scenes = seen_scenes  # the scenes it was trained and validated on (unknown, empty, for older checkpoints)
         self.sample = sample_config(cfg)
         self.variant = model.cfg.variant
         self.view = view_camera(model.cfg)  # grid and camera of the visibility input
 
     @classmethod
-    def load(cls, checkpoint: Path) -> ActLocScorer:
+    def load(cls, checkpoint: Path, device: str = "cpu") -> ActLocScorer:
         from . import registry
-        from .train import train_config
+        from .train import resolve_device, train_config
 
-        model, ck = registry.load(Path(checkpoint))
+        model, ck = registry.load(Path(checkpoint), resolve_device(device))
         meta = ck.get("meta", {})
         return cls(model, train_config(**ck["train_config"]), frozenset(meta.get("train_scenes", [])) | frozenset(meta.get("val_scenes", [])))
+
+    def inputs(self) -> dict:
+        """What this model sees of a map (the report's "what each method sees")."""
+        s = self.sample
+        return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
+                "max_cameras": s.max_cameras, "visibility": s.visibility}  # fmt: skip
 
     def with_grid(self, rows: int, cols: int) -> ActLocScorer:
         """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
@@ -119,55 +128,88 @@ class ActLocScorer:
 
         rng = np.random.default_rng([self.sample.seed, w])
         b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *self.view)])
+        b = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in b.items()}
         with torch.inference_mode():
-            return p_good(self.model(b), self.cfg)[0].numpy()
+            return p_good(self.model(b), self.cfg)[0].float().cpu().numpy()
 
 
-def _lwl_views(root: Path, manifest: dict, split: str, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray]:
-    """LWL's inputs and labels (success at its fine threshold) for every view of a split, at every evaluated level."""
-    feats, labels = [], []
+LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LWL at its reference's threshold, and at ours
+
+
+def _lwl_views(root: Path, manifest: dict, split: str, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, Intrinsics | None]:
+    """LWL's inputs for every view of a split at every evaluated level, cell-major per waypoint, and each view's
+    errors (t, r): one feature pass serves both LWL variants and the val selection that picks their epochs."""
+    feats, t, r, K = [], [], [], None
     for L in _split_levels(root, manifest, split, cfg.levels, cfg):
+        K = L.K
         for w in range(len(L.waypoints)):
-            for i, j, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K):
-                feats.append(B.lwl_features(v, L.K))
-                labels.append(bool(success(L.t_err[w, i, j], L.r_err[w, i, j], *B.LWL_THRESHOLD)))
-    return (np.stack(feats) if feats else np.zeros((0, 5 * B.LWL_BINS**2), np.float32)), np.array(labels, bool)
+            feats += [B.lwl_features(v, L.K) for _, _, v in B.views(L.xyz, L.waypoints[w], L.grid, L.K)]
+            t.append(L.t_err[w].reshape(-1))
+            r.append(L.r_err[w].reshape(-1))
+    if not feats:
+        return np.zeros((0, 5 * B.LWL_BINS**2), np.float32), np.zeros((0, 0)), np.zeros((0, 0)), K
+    return np.stack(feats), np.stack(t), np.stack(r), K
 
 
-def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
-    """LWL trained on the train split's views of every level, early-stopped on the val split's; kept under
-    <root>/cache/lwl/ by version, split contents and settings, so the selection and planning evaluations (and the
-    next night's) train it once."""
+def lwl_cache_key(manifest: dict, cfg: EvalConfig) -> str:
+    """What LWL's weights depend on: its code, its settings and the content of the shards it trains and stops on
+    (their ids and _SUCCESS.json hashes), so a rebuilt map under the same version name, or changed code, trains it
+    again."""
     import hashlib
     import json
 
-    key = json.dumps(
-        [manifest["name"], manifest["splits"], cfg.train_split, cfg.val_split, list(cfg.levels), cfg.lwl_epochs, cfg.max_reproj_error_px, cfg.seed]
-    )
-    cache = Path(root) / "cache" / "lwl" / f"{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+    from . import provenance
+
+    used = set(manifest["splits"].get(cfg.train_split, [])) | set(manifest["splits"].get(cfg.val_split, []))
+    shards = sorted((e["scene_id"], e["shard_id"], e["success_sha256"]) for e in manifest["shards"] if e["scene_id"] in used)
+    splits = {k: sorted(manifest["splits"].get(k, [])) for k in (cfg.train_split, cfg.val_split)}
+    code = provenance.code_sha256(B, _lwl_views, _train_lwl, shared_map)
+    key = [code, shards, splits, list(cfg.levels), cfg.lwl_epochs, cfg.max_reproj_error_px, cfg.seed, LWL_LABELS]
+    return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
+
+
+def train_lwl_on(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[dict[str, B.LWL], dict]:
+    """LWL at each threshold of LWL_LABELS, trained on the train split's views of every level, its epoch chosen by
+    val selection success; kept under <root>/cache/lwl/ by ``lwl_cache_key``, so the selection and planning
+    evaluations (and the next night's) train it once."""
+    from pipeline.atomic import replacing
+
+    cache = Path(root) / "cache" / "lwl" / f"{lwl_cache_key(manifest, cfg)}.pt"
     if cache.exists():
         saved = torch.load(cache, weights_only=False)
-        m = B.LWL()
-        m.load_state_dict(saved["model"])
-        return m.eval(), saved["info"] | {"cached": True}
-    m, info = _train_lwl(root, manifest, cfg)
+        models = {}
+        for name, state in saved["models"].items():
+            models[name] = B.LWL(saved["bins"])
+            models[name].load_state_dict(state)
+            models[name].eval()
+        return models, saved["info"] | {"cached": True}
+    models, info = _train_lwl(root, manifest, cfg)
+    info["cache_key"] = cache.stem
     cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache.with_suffix(".tmp")
-    torch.save({"model": m.state_dict(), "info": info}, tmp)
-    tmp.replace(cache)
-    return m, info
+    with replacing(cache) as tmp:
+        torch.save({"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}, tmp)
+    return models, info
 
 
-def _train_lwl(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[B.LWL, dict]:
+def _train_lwl(root: Path, manifest: dict, cfg: EvalConfig) -> tuple[dict[str, B.LWL], dict]:
     t0 = time.perf_counter()
-    X, y = _lwl_views(root, manifest, cfg.train_split, cfg)
+    X, t, r, K = _lwl_views(root, manifest, cfg.train_split, cfg)
     if not len(X):
         raise InputError(
             f"split {cfg.train_split}", f"of version {manifest['name']!r} is empty: LWL has nothing to train on", "Evaluate a version with training scenes."
         )
-    Xv, yv = _lwl_views(root, manifest, cfg.val_split, cfg) if manifest["splits"].get(cfg.val_split) else (None, None)
-    m, fit = B.train_lwl(X, y, Xv, yv, epochs=cfg.lwl_epochs, seed=cfg.seed)
-    return m, {"views": len(X), "val_views": 0 if Xv is None else len(Xv), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t0, 1)}
+    val = None
+    if manifest["splits"].get(cfg.val_split):
+        Xv, tv, rv, _ = _lwl_views(root, manifest, cfg.val_split, cfg)
+        val = (Xv, success(tv, rv, *HEADLINE_THRESHOLD)) if len(Xv) else None
+    features = time.perf_counter() - t0
+    models, info = {}, {"views": len(X), "val_views": 0 if val is None else len(val[0]), "feature_seconds": round(features, 1), "variants": {}}
+    for name, th in LWL_LABELS.items():
+        t1 = time.perf_counter()
+        y = success(t, r, *th).reshape(-1)
+        models[name], fit = B.train_lwl(X, y, val, K, epochs=cfg.lwl_epochs, seed=cfg.seed)
+        info["variants"][name] = {"label_threshold": threshold_key(*th), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t1, 1)}
+    return models, info | {"seconds": round(time.perf_counter() - t0, 1)}
 
 
 def train_prior(root: Path, manifest: dict, cfg: EvalConfig) -> dict[int, np.ndarray]:
@@ -213,7 +255,7 @@ def _score_all(L: _Level, w: int, scorers: dict) -> tuple[dict, dict]:
                 scores[f"fif_{k}"] = s
         elif name == "max_visibility":
             scores[name] = B.max_visibility(L.xyz, x, L.grid, L.K)
-        elif name == "lwl":
+        elif isinstance(fn, B.LWL):
             scores[name] = B.lwl_scores(fn, L.xyz, x, L.grid, L.K)
         elif name == "prior":
             g = fn.get(L.level, fn.get(0))
@@ -265,7 +307,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     names = []
     test_ids = set(manifest["splits"][cfg.split])
     for ck in checkpoints:
-        s = ActLocScorer.load(ck)
+        s = ActLocScorer.load(ck, cfg.device)
         leaked = sorted(test_ids & s.seen_scenes)
         if leaked:
             raise InputError(
@@ -278,7 +320,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         scorers[name] = s
     lwl, lwl_info = train_lwl_on(root, manifest, cfg)
     fif_choice = choose_fif(root, manifest, cfg)
-    scorers |= {"lwl": lwl, "fif": None, "max_visibility": None, "prior": train_prior(root, manifest, cfg)}
+    scorers |= lwl | {"fif": None, "max_visibility": None, "prior": train_prior(root, manifest, cfg)}
     ths = cfg.thresholds
     per: dict[int, dict] = {}  # level -> {"scores": {method: [grids]}, "t": [...], "r": [...], "scene": [...]}
     secs: dict[str, list[float]] = {}
@@ -313,6 +355,8 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         "lwl": lwl_info,
         "fif": fif_choice,
         "max_reproj_error_px": cfg.max_reproj_error_px,
+        "inputs": {name: s.inputs() for name, s in scorers.items() if isinstance(s, ActLocScorer)},
+        "provenance": provenance.record(root, version, checkpoints),
     }
     for lvl, acc in per.items():
         t, r = np.stack(acc["t"]), np.stack(acc["r"])

@@ -2,6 +2,10 @@
 
 Every method scores the H x W grid of a waypoint; its argmax cell's stored localization error decides
 success at each threshold. Failed localizations are NaN errors and never succeed.
+
+Ties: where several cells share the best score (integer visibility counts, an all-zero FIF grid on a sparse map), the
+method picks one of them uniformly at random, and a hit is its expectation: the share of the tied cells that succeed.
+No fixed cell (cell 0 looks up and behind) is favoured, and the figure does not depend on a seed.
 """
 
 from __future__ import annotations
@@ -11,10 +15,18 @@ import numpy as np
 from pipeline.contract import THRESHOLDS, success, threshold_key
 
 
-def argmax_cells(scores: np.ndarray) -> np.ndarray:
-    """(N, H, W) -> (N,) flat index of the best cell (NaN scores never win; ties: the first)."""
-    s = np.where(np.isnan(scores), -np.inf, scores).reshape(len(scores), -1)
-    return s.argmax(axis=1)
+def best_cells(scores: np.ndarray) -> np.ndarray:
+    """(N, H, W) -> (N, H*W) bool: the cells sharing the best score of each waypoint (NaN scores never win)."""
+    s = np.where(np.isnan(scores), -np.inf, np.asarray(scores, np.float64)).reshape(len(scores), -1)
+    return s == s.max(axis=1, keepdims=True)
+
+
+def argmax_cells(scores: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(N, H, W) -> (N,) flat index of a best cell; among ties one drawn uniformly (seeded), never a fixed one."""
+    best = best_cells(scores)
+    rng = np.random.default_rng(seed)
+    pick = rng.random(best.shape) * best  # the largest draw among the tied cells (non-tied cells score 0)
+    return pick.argmax(axis=1)
 
 
 def selection_success(scores: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOLDS) -> dict[str, float]:
@@ -33,11 +45,11 @@ def random_expectation(t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOL
 
 # ------------------------------------------------------------------------ per waypoint, and uncertainty
 def selection_hits(scores: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, threshold: tuple[float, float]) -> np.ndarray:
-    """(N,) 1.0 where the argmax viewpoint of waypoint n succeeds at ``threshold``: the per-waypoint form of selection_success."""
-    idx = argmax_cells(scores)
-    t = t_err.reshape(len(t_err), -1)[np.arange(len(idx)), idx]
-    r = r_err.reshape(len(r_err), -1)[np.arange(len(idx)), idx]
-    return success(t, r, *threshold).astype(np.float64)
+    """(N,) whether the argmax viewpoint of waypoint n succeeds at ``threshold`` (with ties, the share of the tied
+    cells that do): the per-waypoint form of selection_success."""
+    best = best_cells(scores)
+    ok = success(t_err, r_err, *threshold).reshape(len(t_err), -1)
+    return (ok & best).sum(1) / best.sum(1)
 
 
 def random_hits(t_err: np.ndarray, r_err: np.ndarray, threshold: tuple[float, float]) -> np.ndarray:

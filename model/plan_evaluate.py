@@ -4,13 +4,15 @@ Every planner picks one LocMap cell per path waypoint from the same map (the lan
 the stored errors of that cell decide success. Two rules: the paper's 5 m / 10°, and the released benchmark's
 (≤ 0.25 m, ≤ 2° and ≤ 30° of rotation from the previous frame). Planners:
 
-- ``actloc_dp``: the model's P(success) with the exact Viterbi planner under the 30° limit (this project's planner);
+- ``actloc_dp``: the model's P(success) with the exact Viterbi planner under the scoring rule (a frame that turns
+  more than 30° is lost, every move allowed; this project's planner);
 - ``actloc_greedy``: the released planner (argmax P - 0.02·d, cell steps d);
 - ``actloc_mahalanobis``: the paper's M = C + λ·D, D Mahalanobis (σ_pitch, σ_yaw of PlanConfig), λ tuned on val;
 - ``forward_facing``: the yaw nearest the path tangent, pitch 0°;
 - ``lwl_local``: LWL scoring only the cells within 30° of the previous viewpoint (the paper restricts its sampling to
   a neighbourhood of the previous view), capped at as many views as fit in ActLoc's time per waypoint;
-- ``oracle``: the best sequence under the 30° limit from the stored errors (success at the released rule).
+- ``oracle``: the most any planner can get from the stored errors: at the released rule the DP over hits (a turn past
+  30° loses its frame only), at 5 m / 10° (no turn limit) any successful cell per frame, each computed on its own.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from storage.versions import load_version, shard_dirs
 
 from . import baselines as B
 from . import planning as P
+from . import provenance
 from .evaluate import ActLocScorer, EvalConfig, _Level, shared_map, train_lwl_on
 from .metrics import interval, paired_difference, scene_bootstrap
 
@@ -55,6 +58,7 @@ class PlanEvalConfig:
     max_reproj_error_px: float = EvalConfig.max_reproj_error_px
     bootstrap_reps: int = 2000
     seed: int = 0
+    device: str = "cpu"  # where ActLoc runs
 
 
 @dataclass
@@ -155,6 +159,7 @@ def plan_path(
         secs["lwl_local"] = (time.perf_counter() - t0) / n
     hits = success(L.t_err, L.r_err, *RULE).astype(np.float64)
     cells["oracle"] = P.viterbi(hits, tables["turn"], pc.max_turn_deg)
+    cells["oracle_coarse"] = success(L.t_err, L.r_err, *COARSE).reshape(n, -1).argmax(1)  # 5 m / 10 deg has no turn rule
     secs["oracle"] = 0.0
     return cells, secs
 
@@ -193,7 +198,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     test = list(split_paths(root, manifest, cfg.split, cfg))
     if not test:
         raise InputError(f"version {version}", f"has no paths in split {cfg.split!r}", "Build it with paths (actloc build --paths N).")
-    actloc = ActLocScorer.load(checkpoint) if checkpoint else None
+    actloc = ActLocScorer.load(checkpoint, cfg.device) if checkpoint else None
     if actloc is not None:
         leaked = sorted(set(manifest["splits"][cfg.split]) & actloc.seen_scenes)
         if leaked:
@@ -203,7 +208,8 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     lwl_manifest = load_version(lwl_root, cfg.lwl_version) if cfg.lwl_version else manifest
     if set(lwl_manifest["splits"].get(ev.train_split, [])) & set(manifest["splits"][cfg.split]):
         raise InputError("--lwl-version", f"{lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}", "Train LWL on a version without them.")
-    lwl, lwl_info = train_lwl_on(lwl_root, lwl_manifest, ev) if lwl_manifest["splits"].get(ev.train_split) else (None, {})
+    lwl_models, lwl_info = train_lwl_on(lwl_root, lwl_manifest, ev) if lwl_manifest["splits"].get(ev.train_split) else ({}, {})
+    lwl = lwl_models.get("lwl")  # LWL-local: LWL as its reference trains it
     tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
     lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam
     frames: dict[str, dict[str, list]] = {}
@@ -218,8 +224,12 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         budget = s.get("lwl_budget_views")  # measured on the first path, kept for the rest
         scene_of += [L.scene_id] * len(L.waypoints)
         row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
+        coarse_oracle = cells.pop("oracle_coarse")
         for name, c in cells.items():
             o = frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
+            if name == "oracle":  # each rule's oracle on its own (errors: of the 5 m / 10 deg one, as they are averaged there)
+                oc = frame_outcomes(coarse_oracle, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
+                o |= {k: oc[k] for k in ("coarse", "t", "r")}
             for k, v in o.items():
                 frames.setdefault(name, {}).setdefault(k, []).append(v)
             secs.setdefault(name, []).append(s[name])
@@ -268,6 +278,8 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         "mahalanobis": tuned | {"covariance_deg": [cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg]},
         "lwl": lwl_info,
         "config": {"max_turn_deg": cfg.plan.max_turn_deg, "greedy_lambda": cfg.plan.lam, "viterbi_lambda": cfg.plan.viterbi_lam},
+        "provenance": provenance.record(root, version, [checkpoint] if checkpoint else [])
+        | {"lwl_dataset": provenance.record(lwl_root, lwl_manifest["name"]) | {"cache_key": lwl_info.get("cache_key")}},
     }
 
 

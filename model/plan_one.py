@@ -50,7 +50,7 @@ def main(
     prob = predictor(xyz)
     g = predictor.grid
     turn = P.turn_angles(g)
-    cells = P.viterbi(prob, turn, plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam)
+    cells = P.viterbi(prob, turn, plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam, hard=True)  # a robot's camera turns <= the limit
     ms = 1000 * (time.perf_counter() - t0) / len(xyz)
     r, c = np.divmod(cells, g.cols)
     table = pa.table({

@@ -4,16 +4,17 @@ by success at the released rule, ActLoc's planner beside forward-facing."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from pipeline import atomic
 from pipeline.contract import success
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
+from . import provenance
 from .plan_evaluate import COARSE_KEY, RULE, RULE_KEY
 from .report import pct, signed_points
 
@@ -48,7 +49,8 @@ def markdown(res: dict) -> str:
     lines += ["", "## Per scene", "", f"| scene | {' | '.join(res['methods'])} |", "|---|" + "---|" * len(res["methods"])]
     for sc, row in res["per_scene"].items():
         lines.append(f"| {sc} | " + " | ".join(f"{pct(row[m][RULE_KEY])} / {pct(row[m][COARSE_KEY])}" for m in res["methods"]) + " |")
-    lines += ["", f"(per scene: {RULE_KEY} / {COARSE_KEY})"]
+    lines += ["", f"(per scene: {RULE_KEY} / {COARSE_KEY})", ""]
+    lines += provenance.markdown(res.get("provenance", {}))
     return "\n".join(lines) + "\n"
 
 
@@ -125,6 +127,6 @@ def write(res: dict, root: Path, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     pictures = topdown(res, root, out)
     md = markdown(res) + "".join(f"\n![{p}]({p})\n" for p in pictures)
-    (out / "plan_report.md").write_text(md)
-    (out / "plan_results.json").write_text(json.dumps(res, indent=1, default=float))
+    atomic.write_json(out / "plan_results.json", res, indent=1, default=float)
+    atomic.write_text(out / "plan_report.md", md)
     return out

@@ -7,9 +7,10 @@ angle between consecutive frames' orientations (roll 0), which is what the relea
 - ``greedy``: the released planner, argmax of P - λ·d with d = |Δrow| + min(|Δcol|, W - |Δcol|) (λ = 0.02).
 - ``mahalanobis``: the paper's form, argmax of P - λ·D with D the Mahalanobis distance of (Δpitch, Δyaw) to the
   previous viewpoint under a diagonal covariance (σ_pitch, σ_yaw) in degrees; λ is tuned on val.
-- ``viterbi``: exact dynamic programming over the whole path, maximising Σ P - λ·Σ D subject to the hard limit
-  (≤ ``max_turn_deg`` between consecutive frames); staying in the same cell is always allowed, so it is never
-  infeasible. With P = stored hits and λ = 0 it is the oracle.
+- ``viterbi``: exact dynamic programming over the whole path under the scoring rule itself: a frame counts only
+  when it turns ≤ ``max_turn_deg`` from the previous one, so the reward of a frame is P·[turn ≤ limit], every
+  transition allowed (a planner may give up one frame to jump to a better region), minus λ·Σ D. With P = stored hits
+  and λ = 0 it is the oracle: the most frames any planner can get right under the rule.
 - ``forward_facing``: the yaw cell nearest the path tangent, pitch nearest 0°.
 """
 
@@ -47,12 +48,6 @@ def turn_angles(grid: Grid) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Angle between rotations (..., 3, 3), degrees."""
-    tr = np.einsum("...ij,...ij->...", Ra, Rb)
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
-
-
 def cell_steps(grid: Grid) -> np.ndarray:
     """(H*W, H*W) the released planner's d = |Δrow| + min(|Δcol|, W - |Δcol|)."""
     r, c = np.divmod(np.arange(grid.rows * grid.cols), grid.cols)
@@ -87,24 +82,36 @@ def greedy(P: np.ndarray, distance: np.ndarray, lam: float, start: int | None = 
     return out
 
 
-def viterbi(P: np.ndarray, turn: np.ndarray, max_turn_deg: float = MAX_TURN_DEG, distance: np.ndarray | None = None, lam: float = 0.0) -> np.ndarray:
-    """The sequence maximising Σ_t P[t, c_t] - λ Σ_t distance[c_{t-1}, c_t] with turn[c_{t-1}, c_t] <= max_turn_deg."""
+def viterbi(
+    P: np.ndarray, turn: np.ndarray, max_turn_deg: float = MAX_TURN_DEG, distance: np.ndarray | None = None, lam: float = 0.0, hard: bool = False
+) -> np.ndarray:
+    """The sequence maximising Σ_t P[t, c_t]·[turn[c_{t-1}, c_t] <= max_turn_deg] - λ Σ_t distance[c_{t-1}, c_t]
+    (the first frame has no previous one and always counts). ``hard``: no turn past the limit at all, for a camera
+    that physically cannot turn faster (``actloc plan``); staying put is always allowed, so it is never infeasible."""
     S = _flat(P)
     T, n = S.shape
-    step = np.where(turn <= max_turn_deg + 1e-9, 0.0, -np.inf)  # (from, to)
-    if distance is not None and lam:
-        step = step - lam * distance
+    allowed = turn <= max_turn_deg + 1e-9  # (from, to)
+    cost = lam * distance if distance is not None and lam else 0.0
+    if hard:
+        cost = cost + np.where(allowed, 0.0, np.inf)
     value = S[0].copy()
     back = np.zeros((T, n), np.int64)
     for t in range(1, T):
-        cand = value[:, None] + step  # (from, to)
+        cand = value[:, None] + S[t][None, :] * allowed - cost  # (from, to)
         back[t] = np.argmax(cand, axis=0)
-        value = cand[back[t], np.arange(n)] + S[t]
+        value = cand[back[t], np.arange(n)]
     out = np.empty(T, np.int64)
     out[-1] = int(np.argmax(value))
     for t in range(T - 1, 0, -1):
         out[t - 1] = back[t, out[t]]
     return out
+
+
+def rule_score(P: np.ndarray, cells: np.ndarray, turn: np.ndarray, max_turn_deg: float = MAX_TURN_DEG) -> float:
+    """Σ_t P[t, c_t]·[turn ≤ limit]: what ``viterbi`` maximises (with λ = 0), for any planner's cells."""
+    S, cells = _flat(P), np.asarray(cells)
+    ok = np.concatenate([[True], turn[cells[:-1], cells[1:]] <= max_turn_deg + 1e-9])
+    return float((S[np.arange(len(cells)), cells] * ok).sum())
 
 
 def forward_facing(tangents: np.ndarray, grid: Grid) -> np.ndarray:

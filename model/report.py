@@ -9,7 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import atomic
 from pipeline.contract import HEADLINE, threshold_key
+
+from . import provenance
 
 # The paper's HM3D test results (SuperPoint features, RTX 4090): reference only.
 _PAPER_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
@@ -219,16 +222,7 @@ def markdown(res: dict) -> str:
                 "Nothing here shows that it uses the map."
             )
             lines += ["", verdict]
-    lwl = res.get("lwl") or {}
-    if lwl.get("views"):
-        stop = f", early-stopped at epoch {lwl['best_epoch'] + 1} of {lwl['epochs_run']} on {lwl['val_views']} val views" if lwl.get("val_views") else ""
-        lines += ["", f"LWL trained on {lwl['views']} train views ({100 * lwl['positives']:.1f} % positive, balanced in the loss){stop}."]
-    fif = res.get("fif") or {}
-    if fif.get("chosen_on"):
-        tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())
-        lines += ["", f"FIF scores with its `{fif['variant']}` function, chosen on the `{fif['chosen_on']}` split at {HEADLINE} ({tried})."]
-    lines.append("")
-    lines.append(f"Every method sees the same landmarks: those with reprojection error below {res.get('max_reproj_error_px', 0.5)} px.")
+    lines += _baselines(res) + inputs_section(res)
     ps = PAPER["success"]
     pth = [t for t in ths if t in ps["actloc"]]
     lines += [
@@ -260,7 +254,55 @@ def markdown(res: dict) -> str:
     lines += [f"## Per scene (success at {key}, %)", "", "| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     lines += [f"| `{sc}` | " + " | ".join(pct(v.get(m, {}).get(key)) for m in cols) + " |" for sc, v in base["per_scene"].items()]
     lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
+    lines += provenance.markdown(res.get("provenance", {}))
     return "\n".join(lines) + "\n"
+
+
+def _baselines(res: dict) -> list[str]:
+    """How LWL was trained and which FIF variant was chosen, on what."""
+    lines = []
+    lwl = res.get("lwl") or {}
+    for name, v in lwl.get("variants", {}).items():
+        stop = ""
+        if v.get("val_selection_success") is not None:
+            stop = f"; epoch {v['best_epoch'] + 1} of {v['epochs_run']} kept by val selection success"
+            stop += f" ({pct(v['val_selection_success'])} % on {lwl['val_views']} val views)"
+        pos = f"{100 * v['positives']:.1f} % positive, balanced in the loss"
+        lines += ["", f"`{name}`: LWL trained on {lwl['views']} train views labelled at {v['label_threshold']} ({pos}){stop}."]
+    if lwl.get("variants"):
+        lines += ["", "LWL as its reference trains it: each channel standardised over occupied bins, dropout 0.5 on the input and each "
+                  "hidden layer, 1 px / 2 cm noise on the bins' means in training."]  # fmt: skip
+    fif = res.get("fif") or {}
+    if fif.get("chosen_on"):
+        tried = ", ".join(f"{k} {pct(v)} %" for k, v in fif["success"].items())
+        lines += ["", f"FIF scores with its `{fif['variant']}` variant, chosen on the `{fif['chosen_on']}` split at {HEADLINE} ({tried}; "
+                  "`pose_*`: the 6x6 pose information of the FIF paper, the others the 3x3 position information of bearings)."]  # fmt: skip
+    return lines
+
+
+def inputs_section(res: dict) -> list[str]:
+    """What each method sees, exactly: the report's claim that the comparison is fair, spelled out."""
+    px = res.get("max_reproj_error_px", 0.5)
+    a = (res.get("inputs") or {}).get("actloc")
+    lines = ["", "## What each method sees", "",
+             f"Every method reads the same map at each sparsity level: its landmarks with reprojection error < {px} px and its cameras. A landmark is "
+             "*visible* from a candidate view when it is >= 0.1 m deep in front of the camera, within 8 m and projects inside the label camera's image "
+             "(`pipeline.geometry.in_view`, one rule for every method).", "",
+             "- max-visibility: the number of visible landmarks per cell.",
+             "- FIF: the visible landmarks' camera-frame positions (Fisher information of their observations).",
+             "- LWL: the visible landmarks' pixels and camera-frame points, binned 30 x 30 per view.",
+             "- prior: no map; the train split's success rate per cell (one LocMap for every waypoint).",
+             "- random: nothing (its exact expectation).",
+             "- ties in a method's scores are split evenly among the tied cells (no fixed cell is favoured)."]  # fmt: skip
+    if a:
+        lines.append(
+            f"- ActLoc: the landmarks in a {' x '.join(f'{v:g}' for v in a['crop_m'])} m box around the waypoint (xyz and RGB), "
+            f"at most {a['max_landmarks']} of them "
+            f"({a['subsample']} subsample), the {a['max_cameras']} map cameras nearest the waypoint (centre and orientation)"
+            + (", and the number of visible landmarks per cell (log-scaled), from every landmark of the level" if a["visibility"] else "")
+            + "."
+        )
+    return lines + [""]
 
 
 def write(res: dict, reports: Path, tolerance: float) -> Path:
@@ -273,6 +315,6 @@ def write(res: dict, reports: Path, tolerance: float) -> Path:
     res["regressions"] = regressions(prev, res, tolerance) if prev else []
     res["report"] = str(out)
     res["charts"] = _charts(res, out)
-    (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
-    (out / "report.md").write_text(markdown(res))
+    atomic.write_json(out / "results.json", res, indent=1, default=float)
+    atomic.write_text(out / "report.md", markdown(res))
     return out

@@ -84,6 +84,26 @@ def train_config(**params) -> TrainConfig:
     return TrainConfig(**params)
 
 
+RECIPE_FIELDS = ("levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "max_landmarks", "max_cameras", "rotate", "density")
+RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed")
+
+
+def read_recipe(path: Path) -> tuple[dict, str | None]:
+    """The training settings of a recipe file (benchmarks/results/recipe.json: the protocol's choice, made on val
+    before the test split is scored), checked: only model and optimisation settings, never data or paths; and the
+    run name it was chosen under (training it again with --resume reuses that run)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        settings = dict(doc["train"])
+    except FileNotFoundError:
+        raise InputError("--recipe", f"{path} does not exist", "Give a recipe file (benchmarks/results/recipe.json, written by benchmarks.recipe).") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        raise InputError("--recipe", f"{path} is not a recipe (JSON with a 'train' object)", "Rewrite it with python -m benchmarks.recipe.") from None
+    if bad := sorted(set(settings) - set(RECIPE_FIELDS)):
+        raise InputError("--recipe", f"{path} sets {bad}, which a recipe may not", f"Use only {', '.join(RECIPE_FIELDS)}.")
+    return settings, doc.get("name")
+
+
 def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     """The reader settings a model was trained with (inference uses the same threshold, cap and subsampling)."""
     base = dict(threshold=tuple(cfg.threshold), levels=tuple(cfg.levels), max_landmarks=cfg.max_landmarks, subsample=cfg.subsample, seed=cfg.seed)
@@ -246,8 +266,9 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     model = ActLoc(mcfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, collate_fn=collate, generator=gen, num_workers=cfg.workers, drop_last=False)
-    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate, num_workers=cfg.workers)
+    pin = device.type == "cuda"
+    loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, collate_fn=collate, generator=gen, num_workers=cfg.workers, pin_memory=pin)
+    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=collate, num_workers=cfg.workers, pin_memory=pin)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg.epochs * len(loader), cfg.warmup))
     weights = class_weights(train_ds, cfg)
     history: list[dict] = []
@@ -257,8 +278,10 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["generator"])
-        torch.set_rng_state(ck["torch_rng"])
+        gen.set_state(ck["generator"].cpu())  # RNG states are CPU byte tensors; the checkpoint may load onto a GPU
+        torch.set_rng_state(ck["torch_rng"].cpu())
+        if device.type == "cuda" and ck.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state(ck["cuda_rng"].cpu(), device)
         start, best, history = ck["epoch"] + 1, ck["best"], ck["history"]
         best_key = tuple(ck["best_key"]) if ck.get("best_key") else None
         prev_best_epoch = ck["meta"].get("best_epoch")
@@ -314,7 +337,8 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         meta |= {"epochs_done": epoch + 1, "best_val_selection_success": best, "metrics": history}
         state = {
             "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
-            "torch_rng": torch.get_rng_state(), "epoch": epoch, "best": best, "best_key": best_key, "history": history,
+            "torch_rng": torch.get_rng_state(), "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+            "epoch": epoch, "best": best, "best_key": best_key, "history": history,
             "train_config": config_dict(cfg), "model_config": asdict(mcfg), "meta": dict(meta),
         }  # fmt: skip
         if improved:

@@ -14,8 +14,6 @@ from functools import lru_cache
 
 import numpy as np
 
-WORLD_UP = np.array([0.0, 0.0, 1.0])
-
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -104,87 +102,46 @@ def pose_from_view(position, yaw_deg: float, pitch_deg: float, roll_deg: float =
     return R, t
 
 
-VIEW_RANGE_M = 8.0  # what a view "sees" for the visibility count: points nearer than this ...
-VIEW_MIN_DEPTH_M = 0.1  # ... and at least this far in front of the camera
-DIRECTION_BIN_DEG = 0.5  # frustum_counts' direction histogram
+VIEW_RANGE_M = 8.0  # what a view "sees": points nearer than this ...
+VIEW_MIN_DEPTH_M = 0.1  # ... and at least this deep in front of the camera, projecting inside the image
 
 
-def _direction_bins(deg: float) -> np.ndarray:
-    """Unit vectors of the centres of a (elevation, azimuth) histogram, row-major, elevation from -90."""
-    el = np.radians(-90.0 + deg * (np.arange(round(180 / deg)) + 0.5))[:, None]
-    az = np.radians(-180.0 + deg * (np.arange(round(360 / deg)) + 0.5))[None, :]
-    return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), axis=-1).reshape(-1, 3)
+def in_view(pc: np.ndarray, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    """Which camera-frame points (..., 3) a view sees: at least VIEW_MIN_DEPTH_M deep, within ``max_range``, projecting
+    inside the image. The one visibility rule of every method (max-visibility, FIF, LWL, ActLoc's visibility input),
+    so no method sees a landmark another does not. Compared without a division: x/z inside [a, b) is a z <= x < b z."""
+    x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
+    ok = z > VIEW_MIN_DEPTH_M
+    ok &= (K.fx * x >= (-0.5 - K.cx) * z) & (K.fx * x < (K.width - 0.5 - K.cx) * z)
+    ok &= (K.fy * y >= (-0.5 - K.cy) * z) & (K.fy * y < (K.height - 0.5 - K.cy) * z)
+    if np.isfinite(max_range):
+        ok &= (pc**2).sum(axis=-1) <= max_range**2
+    return ok
 
 
-def _bins_in_view(dirs: np.ndarray, K: Intrinsics, yaw: float, pitch: float) -> np.ndarray:
-    R, _ = pose_from_view((0.0, 0.0, 0.0), yaw, pitch)
-    pc = dirs @ R.T
-    z = pc[:, 2]
-    zs = np.where(z > 1e-9, z, 1.0)
-    u, v = K.fx * pc[:, 0] / zs + K.cx, K.fy * pc[:, 1] / zs + K.cy
-    return np.flatnonzero((z > 1e-9) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5))
-
-
-def _runs(bins: np.ndarray, n_az: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Histogram bins (flat) -> runs of consecutive azimuths per elevation band: (band, first azimuth, length), a
-    run through azimuth 0 kept whole (first near the end, length past it)."""
-    el, az = np.divmod(np.sort(bins), n_az)
-    out = []
-    for e in np.unique(el):
-        a = az[el == e]
-        if len(a) == n_az:
-            out.append((e, 0, n_az))
-            continue
-        cut = np.flatnonzero(np.diff(a) != 1) + 1
-        runs = [(r[0], len(r)) for r in np.split(a, cut)]
-        if len(runs) > 1 and runs[0][0] == 0 and runs[-1][0] + runs[-1][1] == n_az:  # wraps through azimuth 0
-            runs = [(runs[-1][0], runs[-1][1] + runs[0][1])] + runs[1:-1]
-        out += [(e, a0, n) for a0, n in runs]
-    b, a0, n = (np.array(x, np.int64) for x in zip(*out, strict=True)) if out else (np.zeros(0, np.int64),) * 3
-    return b, a0, n
+def pixels(pc: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """(n, 2) pixel coordinates of camera-frame points (n, 3) in front of the camera."""
+    return np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy])
 
 
 @lru_cache(maxsize=16)
-def _cell_runs(grid: Grid, K: Intrinsics, deg: float) -> tuple[np.ndarray, ...]:
-    """The runs of histogram bins each cell's image holds, concatenated: (cell, band, first azimuth, length); once
-    per grid and camera. A row's cells differ by a turn about the vertical, a shift of whole azimuth bins when the
-    yaw step is a multiple of the bin: one projection per row."""
-    dirs, n_az = _direction_bins(deg), round(360 / deg)
-    step = grid.yaw_step_deg / deg
-    whole = abs(step - round(step)) < 1e-9
-    parts = []
-    for i, pitch in enumerate(grid.pitches()):
-        first = _runs(_bins_in_view(dirs, K, float(grid.yaws()[0]), float(pitch)), n_az)
-        for j, yaw in enumerate(grid.yaws()):
-            if whole:
-                b, a, n = first[0], (first[1] + j * round(step)) % n_az, first[2]
-            else:
-                b, a, n = _runs(_bins_in_view(dirs, K, float(yaw), float(pitch)), n_az)
-            parts.append((np.full(len(b), i * grid.cols + j), b, a, n))
-    return tuple(np.concatenate(x) for x in zip(*parts, strict=True))
+def cam_from_world_rotations(grid: Grid) -> np.ndarray:
+    """(H*W, 3, 3) cam_from_world rotation of every cell, row-major."""
+    return np.stack([pose_from_view((0.0, 0.0, 0.0), y, p)[0] for _, _, y, p in grid.cells()])
 
 
 def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
-    """(rows, cols): how many points each LocMap cell's view at ``position`` holds in its image,
-    nearer than ``max_range``: the max-visibility baseline's score and ActLoc's visibility input.
-
-    The points are binned once by direction (0.5 deg bins); a cell's image holds runs of bins along each elevation
-    band, summed from prefix sums, so a waypoint costs one pass over the points and a few hundred sums per cell at
-    any grid (a projection per cell cost 0.6 s on a 60k-point map). A point within a quarter degree of an image edge
-    may be counted as its bin's centre is."""
+    """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
+    baseline's score and ActLoc's visibility input. Exact; one matrix product per grid row over the points in range."""
     d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
-    dist = np.linalg.norm(d, axis=1)
-    keep = (dist <= max_range) & (dist > VIEW_MIN_DEPTH_M)
-    d, dist = d[keep], dist[keep]
-    deg = DIRECTION_BIN_DEG
-    n_el, n_az = round(180 / deg), round(360 / deg)
-    el = np.clip(((np.degrees(np.arcsin(np.clip(d[:, 2] / dist, -1, 1))) + 90.0) / deg).astype(np.int64), 0, n_el - 1)
-    az = np.clip(((np.degrees(np.arctan2(d[:, 1], d[:, 0])) + 180.0) / deg).astype(np.int64), 0, n_az - 1)
-    hist = np.bincount(el * n_az + az, minlength=n_el * n_az).astype(np.float64).reshape(n_el, n_az)
-    prefix = np.zeros((n_el, 2 * n_az + 1))
-    np.cumsum(np.concatenate([hist, hist], axis=1), axis=1, out=prefix[:, 1:])  # twice round: runs through 0
-    cell, b, a, n = _cell_runs(grid, K, deg)
-    return np.bincount(cell, weights=prefix[b, a + n] - prefix[b, a], minlength=grid.rows * grid.cols).reshape(grid.rows, grid.cols)
+    d = d[np.einsum("ij,ij->i", d, d) <= max_range**2]
+    R = cam_from_world_rotations(grid)
+    out = np.zeros(grid.rows * grid.cols, np.int64)
+    for i in range(grid.rows):  # one row at a time bounds the memory at cols x points
+        cells = slice(i * grid.cols, (i + 1) * grid.cols)
+        pc = (d @ R[cells].reshape(-1, 3).T).reshape(len(d), grid.cols, 3)  # one BLAS product for the row
+        out[cells] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
+    return out.reshape(grid.rows, grid.cols)
 
 
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:

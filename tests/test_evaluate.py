@@ -41,15 +41,49 @@ def test_oracle_reaches_the_upper_bound_and_random_is_the_mean():
     assert selection_success(nan_scores, t, r)["0.25m/2deg"] == worst  # NaN scores never win
 
 
+def test_ties_are_split_evenly_and_favour_no_fixed_cell():
+    from model.metrics import argmax_cells, selection_hits
+
+    t = np.full((2, 2, 3), 9.0)
+    r = np.full((2, 2, 3), 9.0)
+    t[:, 1, 2] = r[:, 1, 2] = 0.0  # only the last cell localizes
+    flat = np.zeros((2, 2, 3))  # every cell tied (an all-zero FIF grid)
+    np.testing.assert_allclose(selection_hits(flat, t, r, (0.25, 2.0)), [1 / 6, 1 / 6])  # the tied cells' share, not cell 0's miss
+    two = flat.copy()
+    two[:, 0, 0] = two[:, 1, 2] = 5.0  # two tied best cells, one good
+    np.testing.assert_allclose(selection_hits(two, t, r, (0.25, 2.0)), [0.5, 0.5])
+    picks = argmax_cells(np.zeros((500, 2, 3)))
+    assert set(np.unique(picks)) == set(range(6))  # a tie is drawn among the tied cells
+    assert set(np.unique(argmax_cells(np.repeat(two, 250, axis=0)))) == {0, 5}
+
+
 def test_fif_prefers_well_spread_landmarks():
     rng = np.random.default_rng(0)
     spread = np.column_stack([rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(2, 6, 200)])
     line = np.column_stack([np.zeros(200), np.zeros(200), np.linspace(2, 6, 200)])  # all on the optical axis
-    Fs, Fl = B.fisher_information(spread), B.fisher_information(line)
-    for name, f in B.FIF_SCORES.items():
-        if name != "trace":
+    for name, (info, f) in B.FIF_SCORES.items():
+        Fs, Fl = info(spread), info(line)
+        if not name.endswith("trace"):
             assert f(Fs) > f(Fl) + 1e-6, name
-    assert B.FIF_SCORES["min_eig"](Fl) == pytest.approx(0.0, abs=1e-9)
+    assert B.FIF_SCORES["min_eig"][1](B.fisher_information(line)) == pytest.approx(0.0, abs=1e-9)
+    assert B.FIF_SCORES["pose_min_eig"][1](B.pose_information(line)) == pytest.approx(0.0, abs=1e-9)  # roll about the axis is unseen
+
+
+def test_pose_information_is_the_projection_jacobians_gram_matrix():
+    """Against finite differences of the normalised projection under a small pose change (translation, rotation)."""
+    rng = np.random.default_rng(1)
+    pc = np.column_stack([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 5), rng.uniform(2, 4, 5)])
+    eps, F = 1e-6, np.zeros((6, 6))
+    for p in pc:
+        J = np.zeros((2, 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            w = d[3:]
+            q = p + d[:3] + np.cross(w, p)
+            J[:, k] = (q[:2] / q[2] - p[:2] / p[2]) / eps
+        F += J.T @ J
+    np.testing.assert_allclose(B.pose_information(pc), F, rtol=1e-4, atol=1e-6)
 
 
 def test_projection_and_max_visibility_count_only_the_frustum():
@@ -259,17 +293,32 @@ def test_the_prior_is_the_training_splits_success_per_cell(small_version):
         assert prior[lvl].shape == (3, 6) and 0 < prior[lvl].mean() < 1
 
 
-def test_lwl_trains_as_its_reference_standardised_balanced_early_stopped():
+def test_lwl_trains_as_its_reference_standardised_per_channel_and_picked_by_val_selection():
+    """Features laid out as LWL's (5 channels x bins), a third of the bins empty: the standardisation is per channel
+    over occupied bins only (the reference's), the kept epoch is the best by val selection success, and the rare
+    class is found (balanced loss)."""
     rng = np.random.default_rng(0)
-    X = rng.normal(3.0, 5.0, (1200, 40)).astype(np.float32)
-    y = X[:, 0] > 3.0 + 5.0 * 1.28  # ~10 % positives, on raw features far from zero mean / unit scale
-    m, info = B.train_lwl(X[:900], y[:900], X[900:], y[900:], epochs=300, patience=5, lr=1e-3)
-    assert info["epochs_run"] < 300 and 0 <= info["best_epoch"] < info["epochs_run"]  # stopped early, kept its best epoch
-    np.testing.assert_allclose(m.mean.numpy(), X[:900].mean(0), rtol=1e-5, atol=1e-5)
+    n, bins = 1800, 2
+    f = rng.normal([0.5, 0.5, 0.0, 0.0, 3.0], [0.2, 0.2, 1.0, 1.0, 0.5], (n, bins * bins, 5)).astype(np.float32)
+    f[..., 4] = np.abs(f[..., 4]) + 0.2  # depth > 0 where a bin is occupied
+    f[rng.random((n, bins * bins)) < 0.33] = 0.0  # empty bins
+    X = np.transpose(f, (0, 2, 1)).reshape(n, -1)  # channel-major, as lwl_features lays them out
+    y = X[:, 4 * bins * bins] > 3.6  # depth of bin 0: rare positives
+    val_ok = y[1200:].reshape(-1, 6)  # 100 val waypoints of 6 views each
+    m, info = B.train_lwl(X[:1200], y[:1200], (X[1200:], val_ok), epochs=300, patience=5, lr=1e-3)
+    occ = f[:1200, :, 4] > 0
+    np.testing.assert_allclose(m.mean.numpy(), f[:1200][occ].mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(m.std.numpy(), f[:1200][occ].std(0), rtol=1e-3, atol=1e-4)
+    assert info["epochs_run"] < 300 and info["val_selection_success"] == max(info["val_history"])
+    assert info["val_history"][info["best_epoch"]] == info["val_selection_success"]
+    assert info["val_selection_success"] == pytest.approx(B.val_selection_success(m, X[1200:], val_ok))  # the kept weights
     with torch.inference_mode():
-        pred = m(torch.from_numpy(X[900:])).numpy() > 0
-    yv = y[900:]
+        pred = m(torch.from_numpy(X[1200:])).numpy() > 0
+        empty = m.standardise(torch.zeros(1, X.shape[1]))
+    yv = y[1200:]
     assert (pred[yv]).mean() > 0.7 and (~pred[~yv]).mean() > 0.7  # balanced: the rare class is found too
+    assert torch.count_nonzero(empty) == 0  # an empty bin stays at 0 after the standardisation
+    assert isinstance(m.net[0], torch.nn.Dropout) and m.net[0].p == 0.5  # dropout on the input too
 
 
 def test_lwl_is_trained_once_per_version_and_settings(small_version):
@@ -282,6 +331,13 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version):
     m1, info1 = train_lwl_on(root, manifest, cfg)
     m2, info2 = train_lwl_on(root, manifest, cfg)
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
-    assert all(torch.equal(a, b) for a, b in zip(m1.state_dict().values(), m2.state_dict().values(), strict=True))
+    assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
+    for k in m1:
+        assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
     _, info3 = train_lwl_on(root, manifest, EvalConfig(levels=(0,), lwl_epochs=2, seed=7))
     assert "cached" not in info3  # other settings train again
+    # a shard rebuilt under the same version name (another shard id) trains it again
+    first = manifest["splits"]["train"][0]
+    changed = dict(manifest, shards=[dict(e, shard_id="f" * 16) if e["scene_id"] == first else e for e in manifest["shards"]])
+    _, info4 = train_lwl_on(root, changed, cfg)
+    assert "cached" not in info4

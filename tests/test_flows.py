@@ -283,7 +283,6 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
     for name, v in m.items():
         assert v["success"]["0.25m/2deg/30deg"] <= m["oracle"]["success"]["0.25m/2deg/30deg"] + 1e-9, name
         assert v["success"]["0.25m/2deg/30deg"] <= v["success"]["5m/10deg"] + 1e-9, name
-    assert m["actloc_dp"]["violations_30deg"] == 0 and m["oracle"]["violations_30deg"] == 0
     assert set(res["paired"]) == set(m) - {"actloc_dp"}
     assert (tmp_path / "rep" / "plan_report.md").exists() and list((tmp_path / "rep").glob("topdown_*.png"))
     measured = json.loads((tmp_path / "rep" / "plan_results.json").read_text())

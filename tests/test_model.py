@@ -179,7 +179,9 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     rng = np.random.default_rng(3)
     K, grid = Intrinsics(), Grid()
     xyz, x = rng.uniform(-5, 5, (3000, 3)), np.array([0.3, -0.2, 1.1])
-    for g in (grid, Grid(12, 36), Grid(4, 7)):  # 7 columns: a yaw step of no whole number of direction bins
+    from model.baselines import project
+
+    for g in (grid, Grid(12, 36), Grid(4, 7)):
         slow = np.zeros((g.rows, g.cols))
         for i, j, yaw, pitch in g.cells():  # one projection per cell, the definition
             R, t = pose_from_view(x, yaw, pitch)
@@ -188,8 +190,9 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
             u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
             ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
             slow[i, j] = ok.sum()
-        fast = frustum_counts(xyz, x, g, K)  # 0.5 deg direction bins: only points at an image edge may differ
-        assert np.abs(fast - slow).max() <= 0.03 * slow.max() and np.abs(fast - slow).sum() <= 0.01 * slow.sum(), g
+        np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), slow)  # exact: the one visibility rule
+        seen_by_lwl = np.array([[len(project(xyz, x, yaw, pitch, K).uv) for _, _, yaw, pitch in g.cells()]]).reshape(g.rows, g.cols)
+        np.testing.assert_array_equal(seen_by_lwl, slow)  # FIF and LWL see exactly what max-visibility counts
     assert frustum_counts(xyz[:0], x, grid, K).sum() == 0
     err = np.where(rng.random(len(xyz)) < 0.3, 2.0, 0.1)  # 30 % fail the 0.5 px filter and are not counted
     vis = visibility_input(xyz, err, x, grid, K)

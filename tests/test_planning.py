@@ -24,7 +24,8 @@ def test_turn_angles_are_the_rotation_between_known_views():
     assert np.allclose(np.diag(turn), 0.0, atol=1e-5)
 
 
-def test_viterbi_finds_the_best_feasible_sequence_of_a_hand_built_grid():
+def test_viterbi_finds_the_best_sequence_under_the_scoring_rule_of_a_hand_built_grid():
+    """Brute force over every sequence of 3 frames: a frame counts only when it turns <= 30 degrees."""
     rng = np.random.default_rng(0)
     P = rng.random((3, G.rows, G.cols))
     turn = planning.turn_angles(G)
@@ -32,23 +33,53 @@ def test_viterbi_finds_the_best_feasible_sequence_of_a_hand_built_grid():
     for lam in (0.0, 0.05):
         got = planning.viterbi(P, turn, 30.0, dist, lam)
         S = P.reshape(3, -1)
-        ok = np.where(turn <= 30.0 + 1e-9, 0.0, -np.inf) - lam * dist
-        total = S[0][:, None, None] + ok[:, :, None] + S[1][None, :, None] + ok[None, :, :] + S[2][None, None, :]
-        best = np.unravel_index(np.argmax(total), total.shape)
-        assert tuple(got) == tuple(best)
-        assert np.all(planning.turns_along(got, turn) <= 30.0 + 1e-9)
+        ok = turn <= 30.0 + 1e-9
+        total = S[0][:, None, None] + (S[1][None, :] * ok)[:, :, None] - lam * dist[:, :, None]
+        total = total + (S[2][None, :] * ok)[None, :, :] - lam * dist[None, :, :]
+        assert planning.rule_score(P, got, turn) - lam * dist[got[:-1], got[1:]].sum() == pytest.approx(total.max())
 
 
-def test_viterbi_trades_a_good_cell_for_staying_within_the_limit():
+def test_the_oracle_gives_up_a_frame_to_jump_when_that_pays():
+    """The counterexample of the hard-limit oracle: 6 frames, the good cell moves 100 degrees after the first. A
+    planner that jumps loses one frame (5 hits); one that never breaks the limit gets 3 at best."""
+    P = np.zeros((6, G.rows, G.cols))
+    a, far = _cell(0, 0), _cell(100, 0)
+    P[0].flat[a] = 1.0
+    for t in range(1, 6):
+        P[t].flat[far] = 1.0
+    turn = planning.turn_angles(G)
+    greedy = planning.greedy(P, planning.cell_steps(G), 0.0)
+    got = planning.viterbi(P, turn, 30.0)
+    assert planning.rule_score(P, greedy, turn) == 5.0
+    assert planning.rule_score(P, got, turn) == 5.0 and got[0] == a and np.all(got[2:] == far)  # frame 1 is given up
+    for seed in range(20):  # and no planner beats it, on random hits
+        H = (np.random.default_rng(seed).random((8, G.rows, G.cols)) > 0.9).astype(float)
+        best = planning.rule_score(H, planning.viterbi(H, turn, 30.0), turn)
+        assert best >= planning.rule_score(H, planning.greedy(H, planning.cell_steps(G), 0.02), turn)
+        assert best >= planning.rule_score(H, H.reshape(8, -1).argmax(1), turn)
+
+
+def test_viterbi_stays_within_the_limit_when_a_jump_costs_more_than_it_gains():
     P = np.zeros((3, G.rows, G.cols))
     a, far = _cell(0, 0), _cell(100, 0)
     P[0].flat[a] = 1.0
-    P[1].flat[far] = 1.0  # 100 degrees away: unreachable in one step
+    P[1].flat[far] = 1.0  # 100 degrees away: jumping there loses frame 1 and jumping back loses frame 2
     P[2].flat[a] = 1.0
     got = planning.viterbi(P, planning.turn_angles(G), 30.0)
     assert got[0] == a and got[2] == a and got[1] != far
     greedy = planning.greedy(P, planning.cell_steps(G), 0.0)
     assert greedy[1] == far  # greedy with no smoothness jumps and breaks the rule
+
+
+def test_a_hard_limit_never_turns_past_it_even_where_a_jump_pays():
+    P = np.zeros((6, G.rows, G.cols))
+    a, far = _cell(0, 0), _cell(100, 0)
+    P[:2, a // G.cols, a % G.cols] = 1.0
+    P[2:, far // G.cols, far % G.cols] = 1.0  # the soft rule: a, a, a lost jump, far x 3 = 5; a hard limit gets 4 at best
+    turn = planning.turn_angles(G)
+    got = planning.viterbi(P, turn, 30.0, hard=True)
+    assert planning.turns_along(got, turn).max() <= 30.0 + 1e-9 and planning.rule_score(P, got, turn) == 4.0
+    assert planning.rule_score(P, got, turn) < planning.rule_score(P, planning.viterbi(P, turn, 30.0), turn)
 
 
 def test_greedy_released_planner_prefers_near_cells_on_ties():

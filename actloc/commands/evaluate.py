@@ -16,9 +16,13 @@ def run(args) -> int:
     p = get(args.preset)
     root, reg, out_dir = Path(args.root or p.root), Path(args.registry or p.registry), Path(args.out or p.reports)
     ckpts, version = registry.resolve(reg, args.model), versions.resolve(root, args.version)
-    cfg = evaluate.EvalConfig(split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs)
+    cfg = evaluate.EvalConfig(split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device)
     res = evaluate.evaluate(root, version, ckpts, cfg, progress=lambda it: bar("evaluate", "scene-level")(it))
     out = report.write(res, out_dir, cfg.regression_tolerance)
+    if args.log:
+        from model import provenance
+
+        provenance.log_scoring(args.log, "selection", args.split, res["provenance"], out, args.recipe)
     human = [f"report {out / 'report.md'}"]
     for m, v in res["methods"].items():
         lo, hi = res["ci"].get(m, {}).get(HEADLINE, (float("nan"), float("nan")))
@@ -55,6 +59,9 @@ def register(sub) -> None:
     ev.add_argument("--out", type=Path, help=f"reports folder: the report goes to OUT/<version>/<UTC time>/ (default {d.reports})")
     ev.add_argument("--split", default="test", choices=["train", "val", "test"])
     ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
+    ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
+    ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
     ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run)

@@ -51,9 +51,14 @@ def run_evaluate(args) -> int:
         lwl_root=args.lwl_root,
         lwl_version=args.lwl_version,
         lwl_budget_views=args.lwl_budget_views,
+        device=args.device,
     )
     res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
     out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
+    if args.log:
+        from model import provenance
+
+        provenance.log_scoring(args.log, "planning", args.split, res["provenance"], out, args.recipe)
     keys = ("methods", "paths", "frames", "ci", "paired", "levels", "version")
     human = [f"planning report {out / 'plan_report.md'} ({res['paths']} paths, {res['frames']} frames)"]
     for m, v in res["methods"].items():
@@ -89,6 +94,9 @@ def register(sub) -> None:
     ev.add_argument("--lwl-version", help="version whose train split LWL trains on (default the evaluated version)")
     ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
+    ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
+    ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
+    ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run_evaluate)
     hm = ps.add_parser("heatmap", help="the paper's global score heatmap: dense places at 0.5 m, mean of the 5 best cells")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from actloc.common import add_common, bar, count, emit, nonnegative, percent_list, positive, positive_int
 from flows.presets import DEFAULT, PRESETS, get
@@ -33,7 +34,9 @@ def run(args) -> int:
     from model import train
 
     p = get(args.preset)
-    params = dict(p.train) | {"root": args.root or p.root, "version": args.version or p.version, "registry": args.registry or p.registry}
+    recipe, run_name = train.read_recipe(args.recipe) if args.recipe else ({}, None)
+    params = dict(p.train) | recipe | ({"name": run_name} if run_name else {})
+    params |= {"root": args.root or p.root, "version": args.version or p.version, "registry": args.registry or p.registry}
     params |= {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
     for cap in ("max_landmarks", "max_cameras"):
         if getattr(args, cap) is not None:
@@ -59,6 +62,7 @@ def register(sub) -> None:
     tr = sub.add_parser("train", help="train ActLoc on a dataset version into the model registry (defaults: the preset's)")
     tr.add_argument("--preset", default=d.name, help=f"named defaults: {', '.join(PRESETS)} (default {d.name}: {d.train})")
     tr.add_argument("--root", help=f"dataset root (default {d.root})")
+    tr.add_argument("--recipe", type=Path, help="a recipe file (JSON, its 'train' settings over the preset's; flags win): the protocol's choice")
     tr.add_argument("--version", help=f"dataset version (default: the preset's name, {d.version})")
     tr.add_argument("--split")
     tr.add_argument("--val-split")
