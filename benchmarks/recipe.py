@@ -84,7 +84,8 @@ def main() -> None:
         ref = f"random {100 * last['val_random']:.1f}, UB {100 * last['val_upper_bound']:.1f}"
         note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref}; {args.registry}/{run})"
         rows.append((f"val selection success, {name}", 100 * meta["best_val_selection_success"], note))
-        scores[name] = {"val_selection_success": meta["best_val_selection_success"], "run": run, "train": settings, "minutes": round(minutes, 1)}
+        every = {k: getattr(cfg, k) for k in train.RECIPE_FIELDS}  # all of them: the preset's own settings must not leak in
+        scores[name] = {"val_selection_success": meta["best_val_selection_success"], "run": run, "train": every, "minutes": round(minutes, 1)}
         print_table(rows, title, digits=1)
     best = max(scores, key=lambda k: scores[k]["val_selection_success"])
     recipe = {
