@@ -14,7 +14,7 @@ import time
 import torch
 
 from benchmarks.table import print_table
-from storage.dataset import SampleConfig, VersionDataset, collate
+from model.inputs import SampleConfig, VersionDataset, collate
 
 
 def _rate(ds: VersionDataset, workers: int, batch: int, epochs: int = 2) -> list[float]:

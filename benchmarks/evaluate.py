@@ -17,7 +17,7 @@ from benchmarks.model import _scene
 from benchmarks.table import print_table
 from model import baselines as B
 from model.actloc import ActLoc, ActLocConfig
-from model.evaluate import ActLocScorer, _Level, _score_all
+from model.methods import ActLocMethod, LearningWhereToLook, MapLevel, baselines, timed_scores
 from model.train import PRESETS, TrainConfig
 from pipeline.geometry import Grid, Intrinsics
 
@@ -29,17 +29,19 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     rows = []
-    lwl = B.LWL().eval()
+    lwl = LearningWhereToLook()
+    lwl.models = {"lwl": B.LWL().eval()}  # untrained weights: the time does not depend on them
+    fif, maxvis = (m for m in baselines(("fif", "max_visibility")))
     for n, grids in ((50_000, ((6, 18), (12, 36), (24, 72))), (10_000, ((6, 18),)), (150_000, ((6, 18),))):
         xyz, rgb, err, c, q = _scene(n, 80)
         for r, k in grids:
-            L = _Level("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
-            actloc = ActLocScorer(ActLoc(ActLocConfig(rows=r, cols=k, **PRESETS[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
+            L = MapLevel("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
+            actloc = ActLocMethod(ActLoc(ActLocConfig(rows=r, cols=k, **PRESETS[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
             seeing = ActLoc(ActLocConfig(rows=r, cols=k, visibility=True, **PRESETS[args.size]))  # + the per-cell landmark count
-            with_vis = ActLocScorer(seeing, TrainConfig(size=args.size, max_landmarks=args.cap, visibility=True))
-            scorers = {"actloc": actloc, "actloc_visibility": with_vis, "lwl": lwl, "fif": None, "max_visibility": None}
-            _score_all(L, 0, scorers)  # warm
-            _, secs = _score_all(L, 0, scorers)
+            with_vis = ActLocMethod(seeing, TrainConfig(size=args.size, max_landmarks=args.cap, visibility=True), name="actloc_visibility")
+            methods = [actloc, with_vis, lwl, fif, maxvis]
+            timed_scores(methods, L, 0)  # warm
+            _, secs = timed_scores(methods, L, 0)
             for m, s in secs.items():
                 rows.append((f"{m}, {r}x{k}, {n // 1000}k landmarks", 1000 * s, "ms per waypoint"))
     by = {name: v for name, v, _ in rows}

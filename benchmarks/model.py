@@ -17,8 +17,8 @@ import torch
 
 from benchmarks.table import print_table
 from model.actloc import ActLoc, ActLocConfig, parameter_count
+from model.inputs import SampleConfig, collate, model_inputs
 from model.train import PRESETS
-from storage.dataset import SampleConfig, collate, model_inputs
 
 
 def _scene(n: int, m: int = 300, seed: int = 0):
@@ -72,8 +72,8 @@ def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5)
 def camera_cap_effect(ckpt: str, root: str, version: str, caps: list[int | None]) -> list[tuple[str, float, str]]:
     """Selection success on the held-out scenes (val and test) with the map's cameras capped at inference."""
     from model import registry
+    from model.inputs import VersionDataset
     from model.train import sample_config, train_config, validate
-    from storage.dataset import VersionDataset
 
     model, ck = registry.load(ckpt)
     tc = train_config(**ck["train_config"])
@@ -89,8 +89,8 @@ def camera_cap_effect(ckpt: str, root: str, version: str, caps: list[int | None]
 
 def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, str]]) -> list[tuple[str, float, str]]:
     from model import registry
+    from model.inputs import VersionDataset
     from model.train import sample_config, train_config, validate
-    from storage.dataset import VersionDataset
 
     model, ck = registry.load(ckpt)
     tc = train_config(**ck["train_config"])

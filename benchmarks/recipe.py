@@ -18,7 +18,7 @@ import torch
 
 from benchmarks.table import print_table
 from model import train
-from model.evaluate import EvalConfig, _split_levels, train_prior
+from model.methods import FitData, train_prior
 from model.metrics import selection_success
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
@@ -42,11 +42,10 @@ MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or 
 
 def prior_on_val(root: str, version: str) -> float:
     """The floor: the train split's per-cell success map, scored on the val split."""
-    m = load_version(root, version)
-    cfg = EvalConfig(levels=LEVELS)
-    prior = train_prior(root, m, cfg)
+    data = FitData(Path(root), load_version(root, version), LEVELS)
+    prior = train_prior(data)
     s, t, r = [], [], []
-    for L in _split_levels(root, m, "val", LEVELS, cfg):
+    for L in data.levels_of("val"):
         s += [prior[L.level]] * len(L.waypoints)
         t.append(L.t_err)
         r.append(L.r_err)

@@ -6,7 +6,7 @@ Two token streams per waypoint: map landmarks [xyz - x, rgb/255] (6-D) and map c
 masked mean pooling of each stream, concatenation and an MLP head give logits over the LocMap
 grid: (B, classes, H, W). classes = 2 (localizes well / not) or 4 (error levels, the paper's appendix).
 Ours, beyond the released model (``visibility``): a per-cell input, the log-count of the map's landmarks in each
-cell's view (storage.dataset.visibility_input), read by a small convolution (circular in yaw) whose logits are
+cell's view (model.inputs.visibility_input), read by a small convolution (circular in yaw) whose logits are
 added to the head's. The token streams see at most a few hundred landmarks and pool them into one vector, so they
 cannot tell how densely each direction is mapped; the count can, from one direction histogram per waypoint.
 All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
@@ -155,7 +155,7 @@ class ActLoc(nn.Module):
         self.visibility = VisibilityHead(cfg) if cfg.visibility else None
 
     def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
-        """A batch as ``storage.dataset.collate`` makes it -> logits (B, classes, rows, cols).
+        """A batch as ``model.inputs.collate`` makes it -> logits (B, classes, rows, cols).
 
         Reads ``landmarks`` (B, N, 6), ``landmark_mask`` (B, N) bool, ``cameras`` (B, M, 7) and ``camera_mask`` (B, M)
         bool; masks are True on real tokens; with ``cfg.visibility`` also ``visibility`` (B, rows, cols). Other keys

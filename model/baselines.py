@@ -39,8 +39,11 @@ def project(xyz: np.ndarray, x: np.ndarray, yaw: float, pitch: float, K: Intrins
     return View(pixels(pc, K), pc)
 
 
-def views(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics):
-    for i, j, yaw, pitch in grid.cells():
+def views(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics, cells: np.ndarray | None = None):
+    """(row, col, View) of every cell (or of the flat ``cells``), row-major."""
+    every = grid.cells()
+    for c in range(len(every)) if cells is None else cells:
+        i, j, yaw, pitch = every[c]
         yield i, j, project(xyz, x, yaw, pitch, K)
 
 
@@ -87,14 +90,16 @@ FIF_SCORES = {  # variant -> (information matrix, score of it)
 }
 
 
-def fif(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> dict[str, np.ndarray]:
-    """Every FIF variant at once (one projection per cell); the evaluation reports the one chosen on val."""
-    out = {k: np.zeros((grid.rows, grid.cols), np.float64) for k in FIF_SCORES}
-    for i, j, v in views(xyz, x, grid, K):
-        F = {fn: fn(v.pc) for fn in {fn for fn, _ in FIF_SCORES.values()}}
+def fif(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics, cells: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Every FIF variant at once (one projection per cell): (rows, cols) grids, or (len(cells),) for the flat ``cells``."""
+    n = grid.rows * grid.cols if cells is None else len(cells)
+    out = {k: np.zeros(n, np.float64) for k in FIF_SCORES}
+    forms = {fn for fn, _ in FIF_SCORES.values()}
+    for at, (_, _, v) in enumerate(views(xyz, x, grid, K, cells)):
+        F = {fn: fn(v.pc) for fn in forms}
         for k, (fn, score) in FIF_SCORES.items():
-            out[k][i, j] = score(F[fn])
-    return out
+            out[k][at] = score(F[fn])
+    return {k: g.reshape(grid.rows, grid.cols) for k, g in out.items()} if cells is None else out
 
 
 # ------------------------------------------------------------------------------------------------- LWL
@@ -226,21 +231,12 @@ def val_selection_success(m: LWL, features: np.ndarray, ok: np.ndarray, chunk: i
     return float(((best & ok).sum(1) / best.sum(1)).mean())
 
 
-def view_features(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
-    """(cells, 5 * bins^2) LWL's input of every cell's view at ``x``, row-major."""
-    return np.stack([lwl_features(v, K) for _, _, v in views(xyz, x, grid, K)])
+def view_features(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics, cells: np.ndarray | None = None) -> np.ndarray:
+    """(cells, 5 * bins^2) LWL's input of every cell's view at ``x`` (or of the flat ``cells``), row-major."""
+    return np.stack([lwl_features(v, K) for _, _, v in views(xyz, x, grid, K, cells)])
 
 
-def lwl_apply(m: LWL, feats: np.ndarray, grid: Grid) -> np.ndarray:
-    """LWL's score of each view, one view at a time, as LWL is used (rows of ``view_features``)."""
+def lwl_apply(m: LWL, feats: np.ndarray) -> np.ndarray:
+    """LWL's score of each view (rows of ``view_features``), one view at a time, as LWL is used."""
     with torch.inference_mode():
-        return np.array([float(m(torch.from_numpy(f)[None])[0]) for f in feats], np.float32).reshape(grid.rows, grid.cols)
-
-
-def lwl_scores(m: LWL, xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics) -> np.ndarray:
-    """One viewpoint at a time, as LWL is used: project, bin, run the MLP."""
-    out = np.zeros((grid.rows, grid.cols), np.float32)
-    with torch.inference_mode():
-        for i, j, v in views(xyz, x, grid, K):
-            out[i, j] = float(m(torch.from_numpy(lwl_features(v, K))[None])[0])
-    return out
+        return np.array([float(m(torch.from_numpy(f)[None])[0]) for f in feats], np.float32)

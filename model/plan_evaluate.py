@@ -9,8 +9,9 @@ the stored errors of that cell decide success. Two rules: the paper's 5 m / 10°
 - ``actloc_greedy``: the released planner (argmax P - 0.02·d, cell steps d);
 - ``actloc_mahalanobis``: the paper's M = C + λ·D, D Mahalanobis (σ_pitch, σ_yaw of PlanConfig), λ tuned on val;
 - ``forward_facing``: the yaw nearest the path tangent, pitch 0°;
-- ``lwl_local``: LWL scoring only the cells within 30° of the previous viewpoint (the paper restricts its sampling to
-  a neighbourhood of the previous view), capped at as many views as fit in ActLoc's time per waypoint;
+- ``<method>_local`` for every registered method (model.methods; ``lwl_local``, ``fif_local``, ...): the method
+  scoring only the cells within 30° of the previous viewpoint (the paper restricts LWL's sampling to a neighbourhood
+  of the previous view), the nearest ``budget`` of them: as many views as LWL scores in ActLoc's time per waypoint;
 - ``oracle``: the most any planner can get from the stored errors: at the released rule the DP over hits (a turn past
   30° loses its frame only), at 5 m / 10° (no turn limit) any successful cell per frame, each computed on its own.
 """
@@ -23,7 +24,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from pipeline.contract import success
 from pipeline.errors import InputError
@@ -31,16 +31,16 @@ from pipeline.geometry import Grid
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
-from . import baselines as B
+from . import methods as M
 from . import planning as P
 from . import provenance
-from .evaluate import ActLocScorer, EvalConfig, _Level, shared_map, train_lwl_on
+from .evaluate import EvalConfig
 from .metrics import interval, paired_difference, scene_bootstrap
 
 COARSE = (5.0, 10.0)
 RULE = (0.25, 2.0)
 COARSE_KEY, RULE_KEY = "5m/10deg", "0.25m/2deg/30deg"
-PLANNERS = ("actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "lwl_local", "oracle")
+ACTLOC_PLANNERS = ("actloc_dp", "actloc_greedy", "actloc_mahalanobis")
 REFERENCE = "actloc_dp"
 
 
@@ -55,7 +55,8 @@ class PlanEvalConfig:
     lwl_root: str | None = None  # LWL's training version (default: the evaluated one), e.g. the benchmark's
     lwl_version: str | None = None
     lwl_budget_views: int | None = None  # LWL-local's views per waypoint; None: as many as it scores in ActLoc's time (measured once)
-    max_reproj_error_px: float = EvalConfig.max_reproj_error_px
+    max_reproj_error_px: float = M.MAX_REPROJ_ERROR_PX
+    methods: tuple[str, ...] | None = None  # registered methods with a local planner (default: all)
     bootstrap_reps: int = 2000
     seed: int = 0
     device: str = "cpu"  # where ActLoc runs
@@ -63,7 +64,7 @@ class PlanEvalConfig:
 
 @dataclass
 class _Path:
-    level: _Level  # the map at one sparsity level, ``waypoints`` = this path's points, t_err/r_err their LocMap errors
+    level: M.MapLevel  # the map at one sparsity level, ``waypoints`` = this path's points, t_err/r_err their LocMap errors
     path: int
     tangents: np.ndarray
 
@@ -78,41 +79,44 @@ def split_paths(root: Path, manifest: dict, split: str, cfg: PlanEvalConfig):
         for lvl in cfg.levels:
             if lvl not in a.levels:
                 continue
-            li, ci = shared_map(a, lvl, cfg.max_reproj_error_px)
             t, r = a.path_errors(lvl)
             for pid in np.unique(p["path"]):
                 m = np.flatnonzero(p["path"] == pid)
                 m = m[np.argsort(p["step"][m])]
-                L = _Level(a.scene_id, lvl, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], p["xyz"][m], t[m], r[m], a.grid, a.intrinsics)
-                yield _Path(L, int(pid), p["tangent"][m])
+                yield _Path(M.map_level(a, lvl, p["xyz"][m], t[m], r[m], cfg.max_reproj_error_px), int(pid), p["tangent"][m])
 
 
-def lwl_local(model: B.LWL, L: _Level, turn: np.ndarray, max_turn_deg: float, budget_views: int | None) -> np.ndarray:
-    """LWL along a path: at each waypoint only the views within ``max_turn_deg`` of the previous choice (all at the
-    first), the nearest ``budget_views`` of them when a time budget applies; the best-scoring one is taken."""
-    cells = L.grid.cells()
-    out = np.empty(len(L.waypoints), np.int64)
-    prev = None
-    with torch.inference_mode():
-        for w, x in enumerate(L.waypoints):
-            cand = np.arange(len(cells)) if prev is None else np.flatnonzero(turn[prev] <= max_turn_deg + 1e-9)
-            if budget_views and prev is not None and len(cand) > budget_views:
-                cand = cand[np.argsort(turn[prev, cand], kind="stable")[:budget_views]]
-            feats = np.stack([B.lwl_features(B.project(L.xyz, x, cells[c][2], cells[c][3], L.K), L.K) for c in cand])
-            prev = int(cand[int(np.argmax(model(torch.from_numpy(feats)).numpy()))])
-            out[w] = prev
+def local_planner(method: M.Method, L: M.MapLevel, turn: np.ndarray, max_turn_deg: float, budget_views: int | None) -> dict[str, np.ndarray]:
+    """A method along a path: at each waypoint only the views within ``max_turn_deg`` of the previous choice (all at
+    the first), the nearest ``budget_views`` of them when a time budget applies; its best-scoring one is taken. One
+    sequence per row the method reports."""
+    n_cells = L.grid.rows * L.grid.cols
+    rows = method.reported()
+    out = {name: np.empty(len(L.waypoints), np.int64) for name in rows}
+    prev: dict[str, int | None] = dict.fromkeys(rows)
+    for w in range(len(L.waypoints)):
+        cands = {}
+        for name in rows:
+            c = np.arange(n_cells) if prev[name] is None else np.flatnonzero(turn[prev[name]] <= max_turn_deg + 1e-9)
+            if budget_views and prev[name] is not None and len(c) > budget_views:
+                c = c[np.argsort(turn[prev[name], c], kind="stable")[:budget_views]]
+            cands[name] = c
+        union = np.unique(np.concatenate(list(cands.values())))
+        scores = method.score_cells(L, w, union)  # {row: (len(union),)}
+        for name, row in rows.items():
+            pos = np.searchsorted(union, cands[name])
+            prev[name] = int(cands[name][int(np.argmax(scores[row][pos]))])
+            out[name][w] = prev[name]
     return out
 
 
-def _lwl_seconds_per_view(lwl: B.LWL, L: _Level, repeats: int = 31) -> float:
+def _seconds_per_view(lwl: M.Method, L: M.MapLevel, repeats: int = 31) -> float:
     """LWL's cost of one view (projection, features, the MLP), the median of ``repeats`` timings: one timing on a
     busy machine moves the budget, and with it LWL's success, by tens of views."""
     times = []
     for k in range(repeats):
         t0 = time.perf_counter()
-        feats = B.lwl_features(B.project(L.xyz, L.waypoints[k % len(L.waypoints)], 0.0, 0.0, L.K), L.K)
-        with torch.inference_mode():
-            lwl(torch.from_numpy(feats)[None])
+        lwl.score_cells(L, k % len(L.waypoints), np.array([k % (L.grid.rows * L.grid.cols)]))
         times.append(time.perf_counter() - t0)
     return max(float(np.median(times)), 1e-6)
 
@@ -128,16 +132,16 @@ def frame_outcomes(cells: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, turn
 
 
 def plan_path(
-    pth: _Path, actloc: ActLocScorer | None, lwl: B.LWL | None, cfg: PlanEvalConfig, tables: dict, lam: float, budget: int | None = None
+    pth: _Path, actloc: M.ActLocMethod | None, others: list[M.Method], cfg: PlanEvalConfig, tables: dict, lam: float, budget: int | None = None
 ) -> tuple[dict, dict]:
-    """Every planner's cells for one path and its planning seconds per waypoint. LWL-local scores ``budget`` views per
-    waypoint; None: as many as it scores in ActLoc's time on this path (the count is returned as lwl_budget_views)."""
+    """Every planner's cells for one path and its planning seconds per waypoint. The local planners score ``budget``
+    views per waypoint; None: as many as LWL scores in ActLoc's time on this path (returned as lwl_budget_views)."""
     L, pc = pth.level, cfg.plan
     n = len(L.waypoints)
     cells, secs = {}, {}
     if actloc is not None:
         t0 = time.perf_counter()
-        prob = np.stack([actloc(L, w) for w in range(n)])
+        prob = np.stack([actloc.probabilities(L, w) for w in range(n)])
         infer = (time.perf_counter() - t0) / n
         for name, fn in (
             ("actloc_dp", lambda: P.viterbi(prob, tables["turn"], pc.max_turn_deg, tables["steps"], pc.viterbi_lam)),
@@ -150,13 +154,16 @@ def plan_path(
     t0 = time.perf_counter()
     cells["forward_facing"] = P.forward_facing(pth.tangents, L.grid)
     secs["forward_facing"] = (time.perf_counter() - t0) / n
-    if lwl is not None:
-        if budget is None and "actloc_dp" in secs:  # as many views as LWL can score in ActLoc's time per waypoint (at least one)
-            budget = max(1, int(secs["actloc_dp"] / _lwl_seconds_per_view(lwl, L)))
-        secs["lwl_budget_views"] = budget
+    lwl = next((m for m in others if m.name == "lwl"), None)
+    if budget is None and lwl is not None and "actloc_dp" in secs:  # as many views as LWL scores in ActLoc's time (at least one)
+        budget = max(1, int(secs["actloc_dp"] / _seconds_per_view(lwl, L)))
+    secs["lwl_budget_views"] = budget
+    for m in others:
         t0 = time.perf_counter()
-        cells["lwl_local"] = lwl_local(lwl, L, tables["turn"], pc.max_turn_deg, budget)
-        secs["lwl_local"] = (time.perf_counter() - t0) / n
+        got = local_planner(m, L, tables["turn"], pc.max_turn_deg, budget)
+        for name, c in got.items():
+            cells[f"{name}_local"] = c
+            secs[f"{name}_local"] = (time.perf_counter() - t0) / n / len(got)
     hits = success(L.t_err, L.r_err, *RULE).astype(np.float64)
     cells["oracle"] = P.viterbi(hits, tables["turn"], pc.max_turn_deg)
     cells["oracle_coarse"] = success(L.t_err, L.r_err, *COARSE).reshape(n, -1).argmax(1)  # 5 m / 10 deg has no turn rule
@@ -175,7 +182,7 @@ def tables(grid: Grid, plan: P.PlanConfig) -> dict:
     return _tables(grid.rows, grid.cols, plan.sigma_pitch_deg, plan.sigma_yaw_deg)
 
 
-def tune_lambda(paths: list[_Path], actloc: ActLocScorer, cfg: PlanEvalConfig) -> dict:
+def tune_lambda(paths: list[_Path], actloc: M.ActLocMethod, cfg: PlanEvalConfig) -> dict:
     """λ of the Mahalanobis planner by success at the released rule on the val split's paths."""
     if not paths:
         return {"lambda": cfg.plan.mahalanobis_lam, "tuned_on": None, "success": {}}
@@ -183,7 +190,7 @@ def tune_lambda(paths: list[_Path], actloc: ActLocScorer, cfg: PlanEvalConfig) -
     for pth in paths:
         L = pth.level
         tb = tables(L.grid, cfg.plan)
-        prob = np.stack([actloc(L, w) for w in range(len(L.waypoints))])
+        prob = np.stack([actloc.probabilities(L, w) for w in range(len(L.waypoints))])
         for lam in cfg.lambdas:
             c = P.greedy(prob, tb["maha"], lam)
             got[lam].append(frame_outcomes(c, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)["rule"])
@@ -198,18 +205,20 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     test = list(split_paths(root, manifest, cfg.split, cfg))
     if not test:
         raise InputError(f"version {version}", f"has no paths in split {cfg.split!r}", "Build it with paths (actloc build --paths N).")
-    actloc = ActLocScorer.load(checkpoint, cfg.device) if checkpoint else None
+    actloc = M.ActLocMethod.load(checkpoint, cfg.device) if checkpoint else None
     if actloc is not None:
-        leaked = sorted(set(manifest["splits"][cfg.split]) & actloc.seen_scenes)
-        if leaked:
-            raise InputError(checkpoint, f"was trained or validated on {len(leaked)} {cfg.split} scenes of {version!r}", "Use the version it was trained on.")
+        M.check_unseen(actloc, checkpoint, manifest, cfg.split)
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
     lwl_root = Path(cfg.lwl_root or root)
     lwl_manifest = load_version(lwl_root, cfg.lwl_version) if cfg.lwl_version else manifest
     if set(lwl_manifest["splits"].get(ev.train_split, [])) & set(manifest["splits"][cfg.split]):
         raise InputError("--lwl-version", f"{lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}", "Train LWL on a version without them.")
-    lwl_models, lwl_info = train_lwl_on(lwl_root, lwl_manifest, ev) if lwl_manifest["splits"].get(ev.train_split) else ({}, {})
-    lwl = lwl_models.get("lwl")  # LWL-local: LWL as its reference trains it
+    others, fits = [], {}
+    if lwl_manifest["splits"].get(ev.train_split):  # the registered methods, fitted on the LWL version's train/val splits
+        others = M.baselines(cfg.methods)
+        data = ev.fit_data(lwl_root, lwl_manifest)
+        fits = {m.name: m.fit(data) for m in others}
+    lwl_info = fits.get("lwl", {})
     tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
     lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam
     frames: dict[str, dict[str, list]] = {}
@@ -220,7 +229,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     for pth in progress(test) if progress else test:
         L = pth.level
         tb = tables(L.grid, cfg.plan)
-        cells, s = plan_path(pth, actloc, lwl, cfg, tb, lam, budget)
+        cells, s = plan_path(pth, actloc, others, cfg, tb, lam, budget)
         budget = s.get("lwl_budget_views")  # measured on the first path, kept for the rest
         scene_of += [L.scene_id] * len(L.waypoints)
         row = {"scene": L.scene_id, "level": L.level, "path": pth.path, "frames": len(L.waypoints), "methods": {}}
@@ -277,6 +286,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         "per_path": per_path,
         "mahalanobis": tuned | {"covariance_deg": [cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg]},
         "lwl": lwl_info,
+        "fits": {k: v for k, v in fits.items() if v and k != "lwl"},
         "config": {"max_turn_deg": cfg.plan.max_turn_deg, "greedy_lambda": cfg.plan.lam, "viterbi_lambda": cfg.plan.viterbi_lam},
         "provenance": provenance.record(root, version, [checkpoint] if checkpoint else [])
         | {"lwl_dataset": provenance.record(lwl_root, lwl_manifest["name"]) | {"cache_key": lwl_info.get("cache_key")}},

@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.inputs import collate, inference_item
 from pipeline.atomic import write_json
 from pipeline.contract import read_waypoints
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
-from pipeline.sfm import load_cameras, load_landmarks
-from pipeline.sparsify import check_map
-from storage.dataset import collate, inference_item
+from pipeline.map_files import check_map, load_cameras, load_landmarks
 
 from . import registry
-from .train import p_good, resolve_device, sample_config, train_config, view_camera
+from .inputs import view_camera
+from .train import p_good, resolve_device, sample_config, train_config
 
 
 class Predictor:

@@ -281,28 +281,16 @@ def _baselines(res: dict) -> list[str]:
 
 
 def inputs_section(res: dict) -> list[str]:
-    """What each method sees, exactly: the report's claim that the comparison is fair, spelled out."""
+    """What each method sees, exactly (each registered method says it): the report's claim that the comparison is
+    fair, spelled out."""
     px = res.get("max_reproj_error_px", 0.5)
-    a = (res.get("inputs") or {}).get("actloc")
     lines = ["", "## What each method sees", "",
              f"Every method reads the same map at each sparsity level: its landmarks with reprojection error < {px} px and its cameras. A landmark is "
              "*visible* from a candidate view when it is >= 0.1 m deep in front of the camera, within 8 m and projects inside the label camera's image "
-             "(`pipeline.geometry.in_view`, one rule for every method).", "",
-             "- max-visibility: the number of visible landmarks per cell.",
-             "- FIF: the visible landmarks' camera-frame positions (Fisher information of their observations).",
-             "- LWL: the visible landmarks' pixels and camera-frame points, binned 30 x 30 per view.",
-             "- prior: no map; the train split's success rate per cell (one LocMap for every waypoint).",
-             "- random: nothing (its exact expectation).",
-             "- ties in a method's scores are split evenly among the tied cells (no fixed cell is favoured)."]  # fmt: skip
-    if a:
-        lines.append(
-            f"- ActLoc: the landmarks in a {' x '.join(f'{v:g}' for v in a['crop_m'])} m box around the waypoint (xyz and RGB), "
-            f"at most {a['max_landmarks']} of them "
-            f"({a['subsample']} subsample), the {a['max_cameras']} map cameras nearest the waypoint (centre and orientation)"
-            + (", and the number of visible landmarks per cell (log-scaled), from every landmark of the level" if a["visibility"] else "")
-            + "."
-        )
-    return lines + [""]
+             "(`pipeline.geometry.in_view`, one rule for every method). Ties in a method's scores are split evenly among the tied cells (no fixed "
+             "cell is favoured).", ""]  # fmt: skip
+    lines += [f"- {m}: {s}." for m, s in res.get("sees", {}).items()]
+    return lines + ["- random: nothing (its exact expectation).", ""]
 
 
 def write(res: dict, reports: Path, tolerance: float) -> Path:

@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from model.inputs import SampleConfig, VersionDataset, collate
 from pipeline.atomic import write_json
 from pipeline.errors import InputError
-from pipeline.geometry import Grid, Intrinsics
-from storage.dataset import SampleConfig, VersionDataset, collate
+from pipeline.geometry import Intrinsics
 from storage.layout import code_version
 from storage.versions import load_version
 
@@ -55,7 +55,7 @@ class TrainConfig:
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
     max_cameras: int | None = None  # cap on map cameras (the nearest to the waypoint); None: all, as the released model
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
-    density: bool = False  # landmarks carry how many the cap merged into each (storage.dataset.SampleConfig.density)
+    density: bool = False  # landmarks carry how many the cap merged into each (model.inputs.SampleConfig.density)
     visibility: bool = False  # the per-cell landmark count in view as an input (ActLocConfig.visibility)
     selection_loss: float = 0.0  # weight of selection_loss beside the per-cell cross-entropy (0: the paper's loss alone)
     epochs: int = 10
@@ -221,12 +221,6 @@ def validate(model: ActLoc, loader: DataLoader, cfg: TrainConfig, weights: torch
 def _lr_lambda(total: int, warmup: float):
     w = max(1, int(total * warmup))
     return lambda step: (step + 1) / w if step < w else 0.5 * (1 + math.cos(math.pi * (step - w) / max(1, total - w)))
-
-
-def view_camera(mcfg: ActLocConfig) -> tuple[Grid, Intrinsics]:
-    """The grid and camera a model scores, for the inputs it reads (the visibility input needs both)."""
-    cam = Intrinsics(*mcfg.camera) if mcfg.camera else Intrinsics()
-    return Grid(mcfg.rows, mcfg.cols), cam
 
 
 def run_dir(cfg: TrainConfig) -> Path:

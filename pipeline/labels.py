@@ -47,6 +47,7 @@ from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import Grid, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .malloc import keep_freed_memory
+from .map_files import check_map
 from .meshes import load_scene
 
 log = logging.getLogger(__name__)
@@ -216,7 +217,7 @@ def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: La
 
 def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
     """What labelling needs, checked before any work: a scene file, a map that passed its gate, sane settings."""
-    sparsify.check_map(map_dir)
+    check_map(map_dir)
     if not Path(scene_path).is_file():
         raise InputError(scene_path, "is not a scene file", "Pass the mesh the map was built from (--scene).")
     if cfg.waypoints < 1:

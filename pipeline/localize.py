@@ -16,7 +16,7 @@ import torch
 
 from .contract import STATUS_FEW_MATCHES, STATUS_OK, STATUS_PNP_FAILED
 from .geometry import Intrinsics, camera_center, rotation_error_deg
-from .sfm import load_landmarks
+from .map_files import load_landmarks
 
 
 @dataclass(frozen=True)

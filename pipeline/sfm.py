@@ -28,7 +28,7 @@ import pycolmap
 from . import features
 from .capture import CapturedImage
 from .errors import InputError, StageFailed
-from .geometry import Intrinsics, camera_center, quat_from_rotation, rotation_from_quat
+from .geometry import Intrinsics, quat_from_rotation, rotation_from_quat
 
 log = logging.getLogger(__name__)
 
@@ -505,16 +505,3 @@ def build_map(
     if reasons:
         raise StageFailed("sfm", f"{mapper} map: {s.reason}")
     return s
-
-
-def load_landmarks(map_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(Path(map_dir) / "landmarks.npz") as z:
-        return {k: z[k] for k in z.files}
-
-
-def load_cameras(map_dir: Path) -> dict[str, np.ndarray]:
-    """Registered map cameras; adds 'center' (world) computed from the stored cam_from_world."""
-    with np.load(Path(map_dir) / "cameras.npz") as z:
-        d = {k: z[k] for k in z.files}
-    d["center"] = np.array([camera_center(rotation_from_quat(q), t) for q, t in zip(d["qvec"], d["tvec"], strict=True)]).reshape(-1, 3)
-    return d

@@ -13,22 +13,10 @@ import pycolmap
 from . import features
 from .capture import load_capture
 from .errors import InputError
+from .map_files import check_map
 from .sfm import camera_arrays, landmark_arrays
 
 DEFAULT_LEVELS = tuple(range(0, 100, 10))
-
-
-def check_map(map_dir: Path) -> dict:
-    """The map's summary; InputError when the folder is no map or the map failed its quality gate."""
-    map_dir = Path(map_dir)
-    summary = map_dir / "summary.json"
-    if not summary.exists() or not (map_dir / "landmarks.npz").exists():
-        raise InputError(map_dir, "is not a map folder (no summary.json / landmarks.npz)", "Build one with `actloc map build --scene SCENE --out DIR`.")
-    s = json.loads(summary.read_text())
-    if not s.get("passed", False):
-        reason = s.get("reason", "unknown")
-        raise InputError(map_dir, f"map failed its quality gate ({reason})", "Rebuild it with more mapping points (--points) or use another scene.")
-    return s
 
 
 def _source(map_dir: Path) -> Path:

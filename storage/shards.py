@@ -31,8 +31,7 @@ import zarr
 from pipeline.capture import load_capture
 from pipeline.contract import PATHS_DIR, PATHS_FILE, STATUSES, THRESHOLDS, WAYPOINTS_FILE, success, threshold_key, viewpoint_files
 from pipeline.errors import InputError
-from pipeline.sfm import load_cameras, load_landmarks
-from pipeline.sparsify import check_map
+from pipeline.map_files import check_map, load_cameras, load_landmarks
 
 from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, code_version, content_id, scenes_dir, sha256_file
 

@@ -227,7 +227,7 @@ def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tm
 
 
 def test_every_method_sees_the_same_filtered_landmarks(small_version):
-    from model.evaluate import _levels
+    from model.methods import shard_levels as _levels
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
 
@@ -278,14 +278,15 @@ def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
 
 
 def test_the_prior_is_the_training_splits_success_per_cell(small_version):
-    from model.evaluate import EvalConfig, train_prior
+    from model.evaluate import EvalConfig
+    from model.methods import train_prior
     from pipeline.contract import success
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
 
     root, name = small_version
     manifest = load_version(root, name)
-    prior = train_prior(root, manifest, EvalConfig(levels=(0, 50)))
+    prior = train_prior(EvalConfig(levels=(0, 50)).fit_data(root, manifest))
     for lvl in (0, 50):
         grids = [success(*ShardArrays(d).locmap_errors(lvl), 0.25, 2.0) for d in shard_dirs(root, manifest, "train")]
         expect = np.concatenate(grids).mean(axis=0)
@@ -322,22 +323,23 @@ def test_lwl_trains_as_its_reference_standardised_per_channel_and_picked_by_val_
 
 
 def test_lwl_is_trained_once_per_version_and_settings(small_version):
-    from model.evaluate import EvalConfig, train_lwl_on
+    from model.evaluate import EvalConfig
+    from model.lwl_training import train_lwl_on
     from storage.versions import load_version
 
     root, name = small_version
     manifest = load_version(root, name)
     cfg = EvalConfig(levels=(0,), lwl_epochs=1, seed=7)
-    m1, info1 = train_lwl_on(root, manifest, cfg)
-    m2, info2 = train_lwl_on(root, manifest, cfg)
+    m1, info1 = train_lwl_on(cfg.fit_data(root, manifest))
+    m2, info2 = train_lwl_on(cfg.fit_data(root, manifest))
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
     assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
     for k in m1:
         assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
-    _, info3 = train_lwl_on(root, manifest, EvalConfig(levels=(0,), lwl_epochs=2, seed=7))
+    _, info3 = train_lwl_on(EvalConfig(levels=(0,), lwl_epochs=2, seed=7).fit_data(root, manifest))
     assert "cached" not in info3  # other settings train again
     # a shard rebuilt under the same version name (another shard id) trains it again
     first = manifest["splits"]["train"][0]
     changed = dict(manifest, shards=[dict(e, shard_id="f" * 16) if e["scene_id"] == first else e for e in manifest["shards"]])
-    _, info4 = train_lwl_on(root, changed, cfg)
+    _, info4 = train_lwl_on(cfg.fit_data(root, changed))
     assert "cached" not in info4

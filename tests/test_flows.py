@@ -279,7 +279,8 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
     n = len(ShardArrays(Path(shards["room0"]["shard"])).paths["xyz"])
     assert res["paths"] == 1 and res["frames"] == 2 * n  # room0's path at two sparsity levels
     m = res["methods"]
-    assert set(m) == {"actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "lwl_local", "oracle"}
+    local = {f"{r}_local" for r in ("lwl", "lwl_0.25m2deg", "fif", "max_visibility", "prior")}  # every registered method's local planner
+    assert set(m) == {"actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "oracle"} | local
     for name, v in m.items():
         assert v["success"]["0.25m/2deg/30deg"] <= m["oracle"]["success"]["0.25m/2deg/30deg"] + 1e-9, name
         assert v["success"]["0.25m/2deg/30deg"] <= v["success"]["5m/10deg"] + 1e-9, name
@@ -292,6 +293,43 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
     assert p.returncode == 0, p.stderr
     one = json.loads((tmp_path / "one" / "plan_results.json").read_text())
     assert one["lwl_budget_views"] == 1 and one["lwl_budget_given"] and "at most 1 views" in (tmp_path / "one" / "plan_report.md").read_text()
+
+
+def test_a_registered_method_is_scored_by_both_evaluations(path_build, tmp_path, monkeypatch):
+    """Adding a method is one registry entry: a toy that always looks up (the top row, tied) shows in `actloc evaluate`
+    with the success its tied cells earn, and in `actloc plan evaluate` as a local planner."""
+    from model import methods as M
+    from model import train
+    from pipeline.contract import success
+
+    from .test_inputs import cli
+
+    class LookUp(M.Method):
+        sees = "nothing: it always looks up"
+
+        def score(self, L, w):
+            g = np.zeros((L.grid.rows, L.grid.cols))
+            g[0] = 1.0
+            return {self.name: g}
+
+    monkeypatch.setitem(M.REGISTRY, "look_up", LookUp)
+    monkeypatch.setattr(LookUp, "name", "look_up")
+    root, _, shards = path_build
+    cfg = train.TrainConfig(root=str(root), version="held-out", size="tiny", epochs=1, levels=(0,), registry=str(tmp_path / "models"), val_split="train")
+    ckpt = train.main(cfg)["checkpoint"]
+    code, out, err = cli(["evaluate", "--root", str(root), "--version", "held-out", "--model", ckpt, "--levels", "0", "--lwl-epochs", "1",
+                          "--out", str(tmp_path / "rep"), "--json"])  # fmt: skip
+    assert code == 0, err[-2000:]
+    res = json.loads(out.strip().splitlines()[-1])
+    t, r = ShardArrays(Path(shards["room0"]["shard"])).locmap_errors(0)
+    expect = success(t[:, 0], r[:, 0], 0.25, 2.0).mean()  # the top row's cells, tied: the share of them that localize
+    assert res["methods"]["look_up"]["0.25m/2deg"] == pytest.approx(expect) and "look_up" in res["paired"]
+    assert "- look_up: nothing: it always looks up." in (Path(res["report"]) / "report.md").read_text()
+    code, out, err = cli(["plan", "evaluate", "--root", str(root), "--version", "held-out", "--model", ckpt, "--levels", "0",
+                          "--lwl-epochs", "1", "--lwl-budget-views", "3", "--out", str(tmp_path / "plan"), "--json"])  # fmt: skip
+    assert code == 0, err[-2000:]
+    plan = json.loads(out.strip().splitlines()[-1])["methods"]
+    assert "look_up_local" in plan and plan["look_up_local"]["success"]["5m/10deg"] <= plan["oracle"]["success"]["5m/10deg"]
 
 
 @pytest.mark.slow

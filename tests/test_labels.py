@@ -17,9 +17,9 @@ from pipeline.errors import InputError
 from pipeline.geometry import Grid, pose_from_view, rotation_from_quat
 from pipeline.labels import SCHEMA, LabelConfig, summarize
 from pipeline.localize import LocalizeConfig, MapIndex, localize, pose_errors
+from pipeline.map_files import check_map
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
-from pipeline.sparsify import check_map
 
 from .conftest import ROOT, actloc
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from model.actloc import ActLoc, ActLocConfig, masked_mean
-from storage.dataset import SampleConfig, model_inputs
+from model.inputs import SampleConfig, model_inputs
 
 TINY = dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0)
 
@@ -104,7 +104,7 @@ def test_camera_cap_keeps_the_nearest_cameras():
 
 
 def test_voxel_cap_spreads_landmarks_over_space():
-    from storage.dataset import voxel_subsample
+    from model.inputs import voxel_subsample
 
     rng = np.random.default_rng(0)
     dense = rng.normal([0, 0, 0], 0.05, (5000, 3))  # a dense blob (a textured poster) ...
@@ -119,7 +119,7 @@ def test_voxel_cap_spreads_landmarks_over_space():
 def test_density_feature_says_how_many_landmarks_each_kept_one_stands_for():
     """Capped at 300, a 5000-landmark poster and 200 spread landmarks look alike to the model unless each kept landmark
     says how many it stands for: the counts add up to the crop, and the poster's are the large ones."""
-    from storage.dataset import voxel_subsample, voxel_subsample_counts
+    from model.inputs import voxel_subsample, voxel_subsample_counts
 
     rng = np.random.default_rng(0)
     xyz = np.concatenate([rng.normal([1, 0, 0], 0.05, (5000, 3)), rng.uniform(-3, 3, (200, 3))])
@@ -173,8 +173,8 @@ def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
 
 
 def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
+    from model.inputs import rotate_map, visibility_input
     from pipeline.geometry import Grid, Intrinsics, frustum_counts, pose_from_view
-    from storage.dataset import rotate_map, visibility_input
 
     rng = np.random.default_rng(3)
     K, grid = Intrinsics(), Grid()

@@ -11,11 +11,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from model.inputs import SampleConfig, VersionDataset, collate, model_inputs
 from pipeline.contract import success
 from pipeline.errors import InputError
-from pipeline.sfm import load_landmarks
+from pipeline.map_files import load_landmarks
 from storage import versions
-from storage.dataset import SampleConfig, VersionDataset, collate, model_inputs
 from storage.layout import SUCCESS, TMP_PREFIX
 from storage.reader import list_shards, open_arrays, read_success
 from storage.shards import write_shard
@@ -194,16 +194,17 @@ def test_dataset_cli(small_map, small_labels, tmp_path):
     assert r.returncode == 2 and "immutable" in r.stderr
 
 
-def test_reading_a_dataset_imports_no_pipeline_stage():
+def test_reading_a_dataset_or_a_map_imports_no_pipeline_stage():
     heavy = {"pycolmap", "trimesh", "cv2", "moderngl"}
-    code = f"import sys, storage.dataset, storage.versions; print(','.join(sorted({heavy!r} & set(sys.modules))))"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    assert r.stdout.strip() == "", f"storage.dataset pulls in {r.stdout.strip()}"
+    for mod in ("model.inputs, storage.versions", "model.methods, model.evaluate", "model.predict"):
+        code = f"import sys, {mod}; print(','.join(sorted({heavy!r} & set(sys.modules))))"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+        assert r.stdout.strip() == "", f"{mod} pulls in {r.stdout.strip()}"
 
 
 def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
     """Rolls are stored sorted: with (0, -90) the first stored roll is -90 degrees, and readers must not take it for roll 0."""
-    from model.evaluate import _levels
+    from model.methods import shard_levels as _levels
     from pipeline import labels
     from pipeline.geometry import Grid
     from pipeline.labels import LabelConfig
@@ -248,8 +249,8 @@ def test_publish_with_a_given_split(small_map, small_labels, tmp_path):
 
 
 def test_turning_the_map_about_the_waypoint_is_an_exact_yaw_shift():
+    from model.inputs import rotate_map
     from pipeline.geometry import pose_from_view, quat_from_rotation, rotation_from_quat
-    from storage.dataset import rotate_map
 
     rng = np.random.default_rng(0)
     x = np.array([1.0, -2.0, 1.3])

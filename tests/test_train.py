@@ -147,11 +147,11 @@ def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harnes
 
 
 def test_a_density_model_trains_saves_and_scores_with_its_seventh_feature(small_version, tmp_path):
-    from model.evaluate import ActLocScorer
+    from model.methods import ActLocMethod
 
     cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "density": True, "epochs": 1, "max_landmarks": 32})
     meta = main(cfg)
-    scorer = ActLocScorer.load(Path(meta["checkpoint"]))
+    scorer = ActLocMethod.load(Path(meta["checkpoint"]))
     assert scorer.sample.density and scorer.model.cfg.landmark_features == 7
 
 
@@ -199,14 +199,14 @@ def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_
 
 def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, small_map, tmp_path):
     """The checkpoint records the label views' camera, which inference needs to count landmarks per cell."""
-    from model.evaluate import ActLocScorer
+    from model.inputs import VersionDataset, visibility_input
+    from model.methods import ActLocMethod
     from model.predict import Predictor
     from pipeline.geometry import Grid
-    from storage.dataset import VersionDataset, visibility_input
 
     cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "visibility": True, "epochs": 1, "max_landmarks": 32})
     meta = main(cfg)
-    scorer = ActLocScorer.load(Path(meta["checkpoint"]))
+    scorer = ActLocMethod.load(Path(meta["checkpoint"]))
     cam = VersionDataset(*small_version).camera
     assert scorer.sample.visibility and scorer.model.cfg.camera == (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
     predict = Predictor(Path(meta["checkpoint"]), small_map[0])

@@ -1,4 +1,6 @@
-"""Training reader: a torch Dataset over one version and split, yielding model-ready samples.
+"""ActLoc's inputs: a torch Dataset over one version and split yielding model-ready samples, and the same
+featurisation for inference (voxel subsampling, rotation, the visibility input, collate). The model side owns it:
+storage keeps the readers it builds on, and a new input idea changes this file, not storage.
 
 Per sample (one waypoint at one sparsity level), as the released model's inputs (docs/architecture.md): landmarks with
 reprojection error < 0.5 px, shifted by -x (translation only), cropped to |dx|,|dy| <= 4 m,
@@ -18,9 +20,8 @@ import torch
 from pipeline.contract import HEADLINE_THRESHOLD, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics, frustum_counts
-
-from .reader import ShardArrays
-from .versions import load_version, shard_dirs
+from storage.reader import ShardArrays
+from storage.versions import load_version, shard_dirs
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,12 @@ def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig =
     from the token streams, and exactly what the max-visibility baseline scores from the same landmarks."""
     keep = np.asarray(err) < cfg.max_reproj_error_px
     return (np.log1p(frustum_counts(np.asarray(xyz)[keep], x, grid, K)) / VISIBILITY_SCALE).astype(np.float32)
+
+
+def view_camera(mcfg) -> tuple[Grid, Intrinsics]:
+    """The grid and camera a model (its ActLocConfig) scores, for the inputs it reads (the visibility input needs both)."""
+    cam = Intrinsics(*mcfg.camera) if mcfg.camera else Intrinsics()
+    return Grid(mcfg.rows, mcfg.cols), cam
 
 
 def inference_item(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None) -> dict:

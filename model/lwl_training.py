@@ -1,0 +1,91 @@
+"""LWL trained on a version, as its reference trains it (model.baselines.train_lwl), at each threshold of
+LWL_LABELS, and cached by what its weights depend on."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.contract import HEADLINE_THRESHOLD, success, threshold_key
+from pipeline.errors import InputError
+from pipeline.geometry import Intrinsics
+
+from . import baselines as B
+from . import methods, provenance
+
+LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LWL at its reference's threshold, and at ours
+
+
+def lwl_views(data: methods.FitData, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, Intrinsics | None]:
+    """LWL's inputs for every view of a split at every evaluated level, cell-major per waypoint, and each view's
+    errors (t, r): one feature pass serves both LWL variants and the val selection that picks their epochs."""
+    feats, t, r, K = [], [], [], None
+    for L in data.levels_of(split):
+        K = L.K
+        for w in range(len(L.waypoints)):
+            feats.append(B.view_features(L.xyz, L.waypoints[w], L.grid, L.K))
+            t.append(L.t_err[w].reshape(-1))
+            r.append(L.r_err[w].reshape(-1))
+    if not feats:
+        return np.zeros((0, 5 * B.LWL_BINS**2), np.float32), np.zeros((0, 0)), np.zeros((0, 0)), K
+    return np.concatenate(feats), np.stack(t), np.stack(r), K
+
+
+def cache_key(data: methods.FitData) -> str:
+    """What LWL's weights depend on: its code, its settings and the content of the shards it trains and stops on
+    (their ids and _SUCCESS.json hashes), so a rebuilt map under the same version name, or changed code, trains it
+    again."""
+    m = data.manifest
+    used = set(m["splits"].get(data.train_split, [])) | set(m["splits"].get(data.val_split, []))
+    shards = sorted((e["scene_id"], e["shard_id"], e["success_sha256"]) for e in m["shards"] if e["scene_id"] in used)
+    splits = {k: sorted(m["splits"].get(k, [])) for k in (data.train_split, data.val_split)}
+    code = provenance.code_sha256(B, lwl_views, train, methods.shared_map)
+    key = [code, shards, splits, list(data.levels), data.lwl_epochs, data.max_reproj_error_px, data.seed, LWL_LABELS]
+    return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
+
+
+def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
+    """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ by ``cache_key``, so the selection and
+    planning evaluations (and the next night's) train it once."""
+    from pipeline.atomic import replacing
+
+    cache = Path(data.root) / "cache" / "lwl" / f"{cache_key(data)}.pt"
+    if cache.exists():
+        saved = torch.load(cache, weights_only=False)
+        models = {}
+        for name, state in saved["models"].items():
+            models[name] = B.LWL(saved["bins"])
+            models[name].load_state_dict(state)
+            models[name].eval()
+        return models, saved["info"] | {"cached": True}
+    models, info = train(data)
+    info["cache_key"] = cache.stem
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(cache) as tmp:
+        torch.save({"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}, tmp)
+    return models, info
+
+
+def train(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
+    t0 = time.perf_counter()
+    X, t, r, K = lwl_views(data, data.train_split)
+    if not len(X):
+        name = data.manifest["name"]
+        raise InputError(f"split {data.train_split}", f"of version {name!r} is empty: LWL has nothing to train on", "Evaluate a version with training scenes.")
+    val = None
+    if data.has_val:
+        Xv, tv, rv, _ = lwl_views(data, data.val_split)
+        val = (Xv, success(tv, rv, *HEADLINE_THRESHOLD)) if len(Xv) else None
+    models, info = {}, {"views": len(X), "val_views": 0 if val is None else len(val[0]), "feature_seconds": round(time.perf_counter() - t0, 1)}
+    info["variants"] = {}
+    for name, th in LWL_LABELS.items():
+        t1 = time.perf_counter()
+        y = success(t, r, *th).reshape(-1)
+        models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed)
+        info["variants"][name] = {"label_threshold": threshold_key(*th), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t1, 1)}
+    return models, info | {"seconds": round(time.perf_counter() - t0, 1)}

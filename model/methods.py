@@ -1,0 +1,348 @@
+"""Every method that scores a LocMap, in one registry: the selection evaluation, the planning evaluation and the
+benchmarks iterate it, so adding a method is one class and one ``@register`` (docs/architecture.md).
+
+A method sees one ``MapLevel`` (a shard's map at one sparsity level, with the landmark filter every method shares)
+and scores one waypoint of it: an H x W grid per row it reports (``score``). It may first ``fit`` on the version's
+train and val splits (never the evaluated split) and say what it learnt (the dict goes into results.json).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, success
+from pipeline.geometry import Grid, Intrinsics
+from storage.reader import ShardArrays
+from storage.versions import shard_dirs
+
+MAX_REPROJ_ERROR_PX = 0.5  # every method sees only these landmarks, as ActLoc's reader does (the paper filters "following LWL")
+
+
+@dataclass
+class MapLevel:
+    """One shard at one sparsity level: the map every method sees and the stored errors that score it."""
+
+    scene_id: str
+    level: int
+    xyz: np.ndarray
+    rgb: np.ndarray
+    err: np.ndarray
+    center: np.ndarray
+    q: np.ndarray
+    waypoints: np.ndarray
+    t_err: np.ndarray  # (n, H, W), roll 0
+    r_err: np.ndarray
+    grid: Grid
+    K: Intrinsics
+    name: str = ""  # the scene as a person knows it (source file stem), for titles
+
+    def with_grid(self, grid: Grid) -> MapLevel:
+        return replace(self, grid=grid)
+
+
+def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the landmarks (below the reprojection-error filter) and cameras of a level: what every method sees."""
+    li, ci = a.subsets(level)
+    return li[a.err[li] < max_reproj_error_px], ci
+
+
+def map_level(a: ShardArrays, level: int, waypoints: np.ndarray, t: np.ndarray, r: np.ndarray, max_reproj_error_px: float) -> MapLevel:
+    li, ci = shared_map(a, level, max_reproj_error_px)
+    return MapLevel(a.scene_id, level, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], waypoints, t, r, a.grid, a.intrinsics, a.name)
+
+
+def shard_levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> Iterator[MapLevel]:
+    """The shard at each of ``levels`` it was labelled at (others are skipped)."""
+    a = ShardArrays(shard)
+    for lvl in levels:
+        if lvl in a.levels:
+            yield map_level(a, lvl, a.waypoints, *a.locmap_errors(lvl), max_reproj_error_px)
+
+
+def split_levels(root: Path, manifest: dict, split: str, levels: tuple[int, ...], max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> Iterator[MapLevel]:
+    """Every shard of a split at each of ``levels``, with the landmark filter every method shares."""
+    for shard in shard_dirs(root, manifest, split):
+        yield from shard_levels(shard, tuple(levels), max_reproj_error_px)
+
+
+@dataclass(frozen=True)
+class FitData:
+    """What a method may learn from: a version's train and val splits at the evaluated levels."""
+
+    root: Path
+    manifest: dict
+    levels: tuple[int, ...]
+    train_split: str = "train"
+    val_split: str = "val"
+    max_reproj_error_px: float = MAX_REPROJ_ERROR_PX
+    lwl_epochs: int = 300
+    seed: int = 0
+
+    def levels_of(self, split: str, levels: tuple[int, ...] | None = None) -> Iterator[MapLevel]:
+        yield from split_levels(self.root, self.manifest, split, self.levels if levels is None else levels, self.max_reproj_error_px)
+
+    @property
+    def has_val(self) -> bool:
+        return bool(self.manifest["splits"].get(self.val_split))
+
+
+class Method:
+    """A LocMap scorer. ``score`` returns {row: grid}; most methods report one row, their own name. ``sees`` says in
+    words what of the map it reads (the report's "what each method sees")."""
+
+    name: str = ""
+    sees: str = ""
+
+    def fit(self, data: FitData) -> dict:
+        return {}
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def score_cells(self, L: MapLevel, w: int, cells: np.ndarray) -> dict[str, np.ndarray]:
+        """{row: (len(cells),)} the scores of some cells only (flat indices): the local planners ask for the views
+        near the previous one. Methods that score views one at a time override it to score only those."""
+        return {k: g.reshape(-1)[cells] for k, g in self.score(L, w).items()}
+
+    def reported(self) -> dict[str, str]:
+        """{name in the results: score row}: rows not listed stay in the per-level figures only (FIF's variants)."""
+        return {self.name: self.name}
+
+    def at_grid(self, rows: int, cols: int) -> Method:
+        """The method at another grid (for the latency table); most need nothing new."""
+        return self
+
+
+REGISTRY: dict[str, Callable[[], Method]] = {}
+
+
+def register(name: str) -> Callable:
+    """Class decorator: the method under ``name`` in every evaluation."""
+
+    def deco(cls):
+        REGISTRY[name] = cls
+        cls.name = name
+        return cls
+
+    return deco
+
+
+def baselines(names: tuple[str, ...] | None = None) -> list[Method]:
+    """Fresh instances of the registered methods (all, or ``names`` in order)."""
+    unknown = [n for n in names or () if n not in REGISTRY]
+    if unknown:
+        from pipeline.errors import InputError
+
+        raise InputError("--methods", f"names {unknown}", f"Use registered methods: {', '.join(REGISTRY)}.")
+    return [REGISTRY[n]() for n in (names or REGISTRY)]
+
+
+# --------------------------------------------------------------------------------------------- the baselines
+@register("lwl")
+class LearningWhereToLook(Method):
+    sees = "the visible landmarks' pixels and camera-frame points, binned 30 x 30 per view"
+
+    def fit(self, data: FitData) -> dict:
+        from .lwl_training import train_lwl_on
+
+        self.models, info = train_lwl_on(data)
+        return info
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        from . import baselines as B
+
+        feats = B.view_features(L.xyz, L.waypoints[w], L.grid, L.K)
+        return {name: B.lwl_apply(m, feats).reshape(L.grid.rows, L.grid.cols) for name, m in self.models.items()}
+
+    def score_cells(self, L: MapLevel, w: int, cells: np.ndarray) -> dict[str, np.ndarray]:
+        from . import baselines as B
+
+        feats = B.view_features(L.xyz, L.waypoints[w], L.grid, L.K, cells)
+        return {name: B.lwl_apply(m, feats) for name, m in self.models.items()}
+
+    def reported(self) -> dict[str, str]:
+        return {k: k for k in self.models}
+
+
+@register("fif")
+class FisherInformationField(Method):
+    sees = "the visible landmarks' camera-frame positions (Fisher information of their observations)"
+
+    def fit(self, data: FitData) -> dict:
+        """The variant (information form and score) by selection success on val (level 0, the headline threshold)."""
+        from . import baselines as B
+        from .metrics import selection_success
+
+        split = data.val_split if data.has_val else data.train_split
+        scores: dict[str, list] = {}
+        t, r = [], []
+        for L in data.levels_of(split, (0,)):
+            for w in range(len(L.waypoints)):
+                for k, g in B.fif(L.xyz, L.waypoints[w], L.grid, L.K).items():
+                    scores.setdefault(k, []).append(g)
+                t.append(L.t_err[w])
+                r.append(L.r_err[w])
+        if not scores:
+            self.variant = next(iter(B.FIF_SCORES))
+            return {"variant": self.variant, "chosen_on": None, "success": {}}
+        T, R = np.stack(t), np.stack(r)
+        got = {k: selection_success(np.stack(v), T, R, (HEADLINE_THRESHOLD,))[HEADLINE] for k, v in scores.items()}
+        self.variant = max(got, key=got.get)
+        return {"variant": self.variant, "chosen_on": split, "success": got}
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        from . import baselines as B
+
+        return {f"fif_{k}": s for k, s in B.fif(L.xyz, L.waypoints[w], L.grid, L.K).items()}
+
+    def score_cells(self, L: MapLevel, w: int, cells: np.ndarray) -> dict[str, np.ndarray]:
+        from . import baselines as B
+
+        return {f"fif_{k}": s for k, s in B.fif(L.xyz, L.waypoints[w], L.grid, L.K, cells).items()}
+
+    def reported(self) -> dict[str, str]:
+        return {"fif": f"fif_{getattr(self, 'variant', 'min_eig')}"}
+
+
+@register("max_visibility")
+class MaxVisibility(Method):
+    sees = "the number of visible landmarks per cell"
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        from . import baselines as B
+
+        return {self.name: B.max_visibility(L.xyz, L.waypoints[w], L.grid, L.K)}
+
+
+@register("prior")
+class Prior(Method):
+    """The floor every learned method must clear: the train split's success rate per cell (headline threshold), per
+    sparsity level, the same grid for every waypoint. It knows which directions tend to work but nothing of the map;
+    a model that does not beat it does not use the map."""
+
+    sees = "no map; the train split's success rate per cell (one LocMap for every waypoint)"
+
+    def fit(self, data: FitData) -> dict:
+        self.grids = train_prior(data)
+        return {}
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        g = self.grids.get(L.level, self.grids.get(0))
+        ok = g is not None and g.shape == (L.grid.rows, L.grid.cols)  # the latency table's other grids: no prior there
+        return {self.name: g if ok else np.zeros((L.grid.rows, L.grid.cols))}
+
+
+def train_prior(data: FitData) -> dict[int, np.ndarray]:
+    sums: dict[int, np.ndarray] = {}
+    counts: dict[int, int] = {}
+    for L in data.levels_of(data.train_split):
+        ok = success(L.t_err, L.r_err, *HEADLINE_THRESHOLD).astype(np.float64)
+        sums[L.level] = sums.get(L.level, 0.0) + ok.sum(axis=0)
+        counts[L.level] = counts.get(L.level, 0) + len(ok)
+    return {lvl: sums[lvl] / counts[lvl] for lvl in sums}
+
+
+# ----------------------------------------------------------------------------------------------------- ActLoc
+class ActLocMethod(Method):
+    """A trained checkpoint with the reader settings it was trained with, on a device. Not in the registry: one
+    instance per checkpoint evaluated (``actloc``, ablations as ``actloc_<variant>``)."""
+
+    def __init__(self, model, cfg, seen_scenes: frozenset[str] = frozenset(), name: str = "actloc"):
+        import torch  # noqa: F401  (the model is a torch module)
+
+        from .inputs import view_camera
+        from .train import sample_config
+
+        self.model, self.cfg, self.name = model.eval(), cfg, name
+        self.device = next(model.parameters()).device
+        self.seen_scenes = seen_scenes  # the scenes it was trained and validated on (unknown, empty, for older checkpoints)
+        self.sample = sample_config(cfg)
+        self.variant = model.cfg.variant
+        self.view = view_camera(model.cfg)  # grid and camera of the visibility input
+
+    @classmethod
+    def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
+        from . import registry
+        from .train import resolve_device, train_config
+
+        model, ck = registry.load(Path(checkpoint), resolve_device(device))
+        meta = ck.get("meta", {})
+        seen = frozenset(meta.get("train_scenes", [])) | frozenset(meta.get("val_scenes", []))
+        return cls(model, train_config(**ck["train_config"]), seen, name)
+
+    @property
+    def sees(self) -> str:
+        s = self.sample
+        vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
+        box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
+        return (f"the landmarks in a {box} m box around the waypoint (xyz and RGB), at most {s.max_landmarks} of them ({s.subsample} "
+                f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}")  # fmt: skip
+
+    def inputs(self) -> dict:
+        s = self.sample
+        return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
+                "max_cameras": s.max_cameras, "visibility": s.visibility}  # fmt: skip
+
+    def at_grid(self, rows: int, cols: int) -> ActLocMethod:
+        """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
+        from .actloc import ActLoc
+
+        return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
+
+    def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
+        import torch
+
+        from .inputs import collate, inference_item
+        from .train import p_good
+
+        rng = np.random.default_rng([self.sample.seed, w])
+        b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *self.view)])
+        b = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in b.items()}
+        with torch.inference_mode():
+            return p_good(self.model(b), self.cfg)[0].float().cpu().numpy()
+
+    __call__ = probabilities
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        return {self.name: self.probabilities(L, w)}
+
+
+def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: str) -> None:
+    """The leak check: a checkpoint is never scored on scenes it was trained or validated on."""
+    from pipeline.errors import InputError
+
+    ids = set(manifest["splits"].get(split, []))
+    leaked = sorted(ids & method.seen_scenes)
+    if leaked:
+        raise InputError(
+            checkpoint,
+            f"was trained or validated on {len(leaked)} of the {len(ids)} {split} scenes of version {manifest['name']!r} ({', '.join(leaked[:3])})",
+            "Evaluate it on the version it was trained on, or train on this version.",
+        )
+
+
+def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu") -> list[ActLocMethod]:
+    """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>."""
+    out: list[ActLocMethod] = []
+    for ck in checkpoints:
+        m = ActLocMethod.load(ck, device)
+        check_unseen(m, ck, manifest, split)
+        names = [o.name for o in out]
+        m.name = "actloc" if not names else f"actloc_{m.variant}" if f"actloc_{m.variant}" not in names else f"actloc_{len(names)}"
+        out.append(m)
+    return out
+
+
+def timed_scores(methods: list[Method], L: MapLevel, w: int) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Every method's rows for one waypoint, and the seconds each method took."""
+    scores, secs = {}, {}
+    for m in methods:
+        t0 = time.perf_counter()
+        scores |= m.score(L, w)
+        secs[m.name] = time.perf_counter() - t0
+    return scores, secs
