@@ -174,25 +174,41 @@ def _per_level(res: dict, lvls: list[str], key: str) -> list[str]:
 
 
 def markdown(res: dict) -> str:
-    ths = res["thresholds"]
-    head = "| method | " + " | ".join(ths) + " | ms/waypoint |"
-    sep = "|---" * (len(ths) + 2) + "|"
-    lines = [
-        f"# Evaluation of {', '.join(Path(c).parent.name for c in res['checkpoints']) or '(no ActLoc checkpoint)'} on `{res['version']}` / {res['split']}",
-        "",
-    ]
+    """The report, one function per section."""
+    sections = (_header, _selection, _paired, _baselines, inputs_section, _paper, _sparsity, _latency, _per_scene)
+    lines = [line for section in sections for line in section(res)]
+    lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
+    lines += provenance.markdown(res.get("provenance", {}))
+    return "\n".join(lines) + "\n"
+
+
+def _key(res: dict) -> str:
+    return HEADLINE if HEADLINE in res["thresholds"] else res["thresholds"][0]
+
+
+def _base(res: dict) -> dict:
+    return res["levels"][min(res["levels"], key=int)]
+
+
+def _header(res: dict) -> list[str]:
+    runs = ", ".join(Path(c).parent.name for c in res["checkpoints"]) or "(no ActLoc checkpoint)"
+    lines = [f"# Evaluation of {runs} on `{res['version']}` / {res['split']}", ""]
     if res.get("regressions"):
         lines += ["**Regressions against the previous report:**", ""] + [f"- {r}" for r in res["regressions"]] + [""]
     elif res.get("previous"):
         lines += [f"No regression against the previous report ({res['previous']}).", ""]
-    base = res["levels"][min(res["levels"], key=int)]
-    lines += [f"## Selection success, % (ours: {base['waypoints']} test waypoints, SIFT, this CPU)", "", head, sep]
-    ci = res.get("ci", {})
+    return lines
+
+
+def _selection(res: dict) -> list[str]:
+    ths, base, ci = res["thresholds"], _base(res), res.get("ci", {})
 
     def cell(m: str, v: dict, t: str) -> str:
         lo_hi = ci.get(m, {}).get(t)
         return pct(v.get(t)) + (f" [{pct(lo_hi[0])}, {pct(lo_hi[1])}]" if lo_hi else "")
 
+    lines = [f"## Selection success, % (ours: {base['waypoints']} test waypoints, SIFT, this CPU)", ""]
+    lines += ["| method | " + " | ".join(ths) + " | ms/waypoint |", "|---" * (len(ths) + 2) + "|"]
     for m, v in res["methods"].items():
         lines.append(f"| {m} | " + " | ".join(cell(m, v, t) for t in ths) + f" | {res['ms_per_waypoint'].get(m, float('nan')):.1f} |")
     lines.append("| upper bound | " + " | ".join(cell("upper_bound", res["upper_bound"], t) for t in ths) + " | |")
@@ -200,62 +216,63 @@ def markdown(res: dict) -> str:
     lines += ["", f"Brackets: 95 % intervals, bootstrap over the {n_scenes} test scenes, then waypoints within them."]
     if n_scenes < 5:
         lines += [f"With {n_scenes} test scene(s) the intervals cannot show how results vary between scenes: read them as a lower bound."]
-    paired = res.get("paired", {})
-    if paired:
-        lines += [
-            "",
-            "### ActLoc minus each method, paired on the same waypoints (points; > 0: ActLoc better)",
-            "",
-            head.replace(" ms/waypoint |", ""),
-            sep[:-4],
-        ]
-        for m, v in paired.items():
-            row = [signed_points(d) if (d := v.get(t)) else "–" for t in ths]
-            lines.append(f"| {m} | " + " | ".join(row) + " |")
-        d = paired.get("prior", {}).get(HEADLINE)
-        if d:
-            gap = f"{signed_points(d, ' points')} at {HEADLINE}"
-            verdict = (
-                f"ActLoc beats the prior (the training split's success per cell, one LocMap for every waypoint) by {gap}: it uses the map."
-                if d["low"] > 0
-                else f"**ActLoc does not beat the prior** (the training split's success per cell, one LocMap for every waypoint): {gap}. "
-                "Nothing here shows that it uses the map."
-            )
-            lines += ["", verdict]
-    lines += _baselines(res) + inputs_section(res)
+    return lines
+
+
+def _paired(res: dict) -> list[str]:
+    ths, paired = res["thresholds"], res.get("paired", {})
+    if not paired:
+        return []
+    lines = ["", "### ActLoc minus each method, paired on the same waypoints (points; > 0: ActLoc better)", ""]
+    lines += ["| method | " + " | ".join(ths) + " |", "|---" * (len(ths) + 1) + "|"]
+    lines += [f"| {m} | " + " | ".join(signed_points(d) if (d := v.get(t)) else "–" for t in ths) + " |" for m, v in paired.items()]
+    d = paired.get("prior", {}).get(HEADLINE)
+    if d:
+        gap = f"{signed_points(d, ' points')} at {HEADLINE}"
+        what = "(the training split's success per cell, one LocMap for every waypoint)"
+        verdict = (
+            f"ActLoc beats the prior {what} by {gap}: it uses the map."
+            if d["low"] > 0
+            else f"**ActLoc does not beat the prior** {what}: {gap}. Nothing here shows that it uses the map."
+        )
+        lines += ["", verdict]
+    return lines
+
+
+def _paper(res: dict) -> list[str]:
     ps = PAPER["success"]
-    pth = [t for t in ths if t in ps["actloc"]]
-    lines += [
-        "",
-        "## For reference: the paper's numbers (HM3D, SuperPoint, RTX 4090) — not ours",
-        "",
-        "| method | " + " | ".join(pth) + " |",
-        "|---" * (len(pth) + 1) + "|",
-    ]
+    pth = [t for t in res["thresholds"] if t in ps["actloc"]]
+    lines = ["", "## For reference: the paper's numbers (HM3D, SuperPoint, RTX 4090) — not ours", ""]
+    lines += ["| method | " + " | ".join(pth) + " |", "|---" * (len(pth) + 1) + "|"]
     lines += [f"| {m} (paper) | " + " | ".join(pct(v[t]) for t in pth) + " |" for m, v in ps.items()]
-    lines += ["", "Paper latency per waypoint: ActLoc 108 ms at every grid; LWL 8.3 s (6×18), 27.5 s (12×36), 104 s (24×72).", ""]
-    if len(res["levels"]) > 1:
-        key = HEADLINE if HEADLINE in ths else ths[0]
-        lvls = sorted(res["levels"], key=int)
-        lines += [f"## Success at {key} vs sparsity, %", "", "| method | " + " | ".join(f"{lv} %" for lv in lvls) + " |", "|---" * (len(lvls) + 1) + "|"]
-        for m in res["methods"]:
-            lines.append(f"| {m} | " + " | ".join(pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
-        lines.append("| upper bound | " + " | ".join(pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |")
-        lines.append("")
-        lines += _per_level(res, lvls, key)
-    if res.get("latency_vs_grid"):
-        lat = res["latency_vs_grid"]
-        ms = list(next(iter(lat.values())))
-        lines += ["## ms per waypoint vs grid size (this CPU, one scene)", "", "| grid | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
-        lines += [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat]
-        lines.append("")
-    key = HEADLINE if HEADLINE in ths else ths[0]
+    return lines + ["", "Paper latency per waypoint: ActLoc 108 ms at every grid; LWL 8.3 s (6×18), 27.5 s (12×36), 104 s (24×72).", ""]
+
+
+def _sparsity(res: dict) -> list[str]:
+    if len(res["levels"]) <= 1:
+        return []
+    key, lvls = _key(res), sorted(res["levels"], key=int)
+    lines = [f"## Success at {key} vs sparsity, %", "", "| method | " + " | ".join(f"{lv} %" for lv in lvls) + " |", "|---" * (len(lvls) + 1) + "|"]
+    for m in res["methods"]:
+        lines.append(f"| {m} | " + " | ".join(pct(res["levels"][lv]["methods"].get(m, {}).get(key)) for lv in lvls) + " |")
+    lines += ["| upper bound | " + " | ".join(pct(res["levels"][lv]["upper_bound"][key]) for lv in lvls) + " |", ""]
+    return lines + _per_level(res, lvls, key)
+
+
+def _latency(res: dict) -> list[str]:
+    lat = res.get("latency_vs_grid")
+    if not lat:
+        return []
+    ms = list(next(iter(lat.values())))
+    lines = ["## ms per waypoint vs grid size (this CPU, one scene)", "", "| grid | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
+    return lines + [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat] + [""]
+
+
+def _per_scene(res: dict) -> list[str]:
+    key, base = _key(res), _base(res)
     cols = list(next(iter(base["per_scene"].values()), {}))
-    lines += [f"## Per scene (success at {key}, %)", "", "| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    lines += [f"| `{sc}` | " + " | ".join(pct(v.get(m, {}).get(key)) for m in cols) + " |" for sc, v in base["per_scene"].items()]
-    lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
-    lines += provenance.markdown(res.get("provenance", {}))
-    return "\n".join(lines) + "\n"
+    lines = [f"## Per scene (success at {key}, %)", "", "| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    return lines + [f"| `{sc}` | " + " | ".join(pct(v.get(m, {}).get(key)) for m in cols) + " |" for sc, v in base["per_scene"].items()]
 
 
 def _baselines(res: dict) -> list[str]:

@@ -242,6 +242,60 @@ def _existing_run(out: Path, cfg: TrainConfig, resume: bool, device) -> dict | N
     return ck
 
 
+def _restore(ck: dict, model, opt, sched, gen: torch.Generator, device: torch.device) -> tuple:
+    """A run's state from its last checkpoint: (next epoch, best, history, best key, best epoch)."""
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    gen.set_state(ck["generator"].cpu())  # RNG states are CPU byte tensors; the checkpoint may load onto a GPU
+    torch.set_rng_state(ck["torch_rng"].cpu())
+    if device.type == "cuda" and ck.get("cuda_rng") is not None:
+        torch.cuda.set_rng_state(ck["cuda_rng"].cpu(), device)
+    best_key = tuple(ck["best_key"]) if ck.get("best_key") else None
+    return ck["epoch"] + 1, ck["best"], ck["history"], best_key, ck["meta"].get("best_epoch")
+
+
+def _run_meta(cfg: TrainConfig, mcfg: ActLocConfig, model: ActLoc, weights: torch.Tensor, device: torch.device) -> dict:
+    splits = load_version(cfg.root, cfg.version)["splits"]
+    return {
+        "dataset_version": cfg.version,
+        "train_scenes": list(splits.get(cfg.split, [])),  # evaluation refuses a test split that overlaps these
+        "val_scenes": list(splits.get(cfg.val_split, [])),
+        "root": str(Path(cfg.root).resolve()),
+        "train_config": config_dict(cfg),
+        "model_config": asdict(mcfg),
+        "code_version": code_version(),
+        "parameters": parameter_count(model),
+        "class_weights": weights.tolist(),
+        "device": str(device),
+    }
+
+
+def train_epoch(model: ActLoc, batches, opt, sched, weights: torch.Tensor, cfg: TrainConfig, device: torch.device) -> dict:
+    """One pass over the training batches; the epoch's loss, accuracy, throughput and learning rate."""
+    model.train()
+    t0, seen, total, correct, cells = time.perf_counter(), 0, 0.0, 0.0, 0
+    for batch in batches:
+        b = _batch_to(batch, device)
+        y = targets(batch, cfg).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            logits = model(b)
+        loss = torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device))
+        if cfg.selection_loss:
+            loss = loss + cfg.selection_loss * selection_loss(logits.float(), b["label"], cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        seen += len(y)
+        total += float(loss.detach()) * y.numel()
+        correct += float((logits.argmax(1) == y).sum())
+        cells += y.numel()
+    secs = time.perf_counter() - t0
+    return {"train_loss": total / cells, "train_accuracy": correct / cells, "samples_per_s": seen / secs, "lr": sched.get_last_lr()[0]}
+
+
 def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, on_epoch=None) -> dict:
     """Train into the registry; returns meta.json's content. ``resume`` continues from last.pt of the same run folder."""
     torch.manual_seed(cfg.seed)
@@ -269,58 +323,16 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     start, best, best_key, prev_best_epoch = 0, -1.0, None, None
     out.mkdir(parents=True, exist_ok=True)
     if ck is not None:
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        gen.set_state(ck["generator"].cpu())  # RNG states are CPU byte tensors; the checkpoint may load onto a GPU
-        torch.set_rng_state(ck["torch_rng"].cpu())
-        if device.type == "cuda" and ck.get("cuda_rng") is not None:
-            torch.cuda.set_rng_state(ck["cuda_rng"].cpu(), device)
-        start, best, history = ck["epoch"] + 1, ck["best"], ck["history"]
-        best_key = tuple(ck["best_key"]) if ck.get("best_key") else None
-        prev_best_epoch = ck["meta"].get("best_epoch")
-    splits = load_version(cfg.root, cfg.version)["splits"]
-    meta = {
-        "dataset_version": cfg.version,
-        "train_scenes": list(splits.get(cfg.split, [])),  # evaluation refuses a test split that overlaps these
-        "val_scenes": list(splits.get(cfg.val_split, [])),
-        "root": str(Path(cfg.root).resolve()),
-        "train_config": config_dict(cfg),
-        "model_config": asdict(mcfg),
-        "code_version": code_version(),
-        "parameters": parameter_count(model),
-        "class_weights": weights.tolist(),
-        "device": str(device),
-    }
+        start, best, history, best_key, prev_best_epoch = _restore(ck, model, opt, sched, gen, device)
+    meta = _run_meta(cfg, mcfg, model, weights, device)
     if prev_best_epoch is not None:
         meta["best_epoch"] = prev_best_epoch
     if start:  # resumed (a finished run resumes to nothing and reports what it has)
         meta |= {"epochs_done": start, "best_val_selection_success": best, "metrics": history}
     for epoch in range(start, cfg.epochs):
         train_ds.set_epoch(epoch)
-        model.train()
-        t0, seen, total, correct, cells = time.perf_counter(), 0, 0.0, 0.0, 0
-        batches = progress(loader, epoch) if progress else loader
-        for batch in batches:
-            b = _batch_to(batch, device)
-            y = targets(batch, cfg).to(device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                logits = model(b)
-            loss = torch.nn.functional.cross_entropy(logits.float(), y, weight=weights.to(device))
-            if cfg.selection_loss:
-                loss = loss + cfg.selection_loss * selection_loss(logits.float(), b["label"], cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            sched.step()
-            seen += len(y)
-            total += float(loss.detach()) * y.numel()
-            correct += float((logits.argmax(1) == y).sum())
-            cells += y.numel()
-        train_s = time.perf_counter() - t0
+        row = {"epoch": epoch} | train_epoch(model, progress(loader, epoch) if progress else loader, opt, sched, weights, cfg, device)
         val = validate(model, val_loader, cfg, weights, device)
-        row = {"epoch": epoch, "train_loss": total / cells, "train_accuracy": correct / cells, "samples_per_s": seen / train_s, "lr": sched.get_last_lr()[0]}
         row |= {f"val_{k}": v for k, v in val.items()}
         history.append(row)
         key = (val["selection_success"], -val["loss"])  # ties (a saturated selection) go to the lower validation loss
