@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from pathlib import Path
 
@@ -83,9 +84,19 @@ def train(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
         val = (Xv, success(tv, rv, *HEADLINE_THRESHOLD)) if len(Xv) else None
     models, info = {}, {"views": len(X), "val_views": 0 if val is None else len(val[0]), "feature_seconds": round(time.perf_counter() - t0, 1)}
     info["variants"] = {}
-    for name, th in LWL_LABELS.items():
-        t1 = time.perf_counter()
-        y = success(t, r, *th).reshape(-1)
-        models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed)
-        info["variants"][name] = {"label_threshold": threshold_key(*th), "positives": float(np.mean(y)), **fit, "seconds": round(time.perf_counter() - t1, 1)}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads, len(os.sched_getaffinity(0))))  # big matrix products: every core (scoring runs one view at a time, on one)
+    try:
+        for name, th in LWL_LABELS.items():
+            t1 = time.perf_counter()
+            y = success(t, r, *th).reshape(-1)
+            models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed)
+            info["variants"][name] = {
+                "label_threshold": threshold_key(*th),
+                "positives": float(np.mean(y)),
+                **fit,
+                "seconds": round(time.perf_counter() - t1, 1),
+            }
+    finally:
+        torch.set_num_threads(threads)
     return models, info | {"seconds": round(time.perf_counter() - t0, 1)}
