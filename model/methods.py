@@ -97,6 +97,7 @@ class Method:
 
     name: str = ""
     sees: str = ""
+    learns: bool = False  # True: ``fit`` learns from a version's data and the method cannot score without it
 
     def fit(self, data: FitData) -> dict:
         return {}
@@ -142,10 +143,16 @@ def baselines(names: tuple[str, ...] | None = None) -> list[Method]:
     return [REGISTRY[n]() for n in (names or REGISTRY)]
 
 
+def model_free() -> list[str]:
+    """The registered methods that score a map without training data (``actloc predict --method``)."""
+    return [n for n, cls in REGISTRY.items() if not cls.learns]
+
+
 # --------------------------------------------------------------------------------------------- the baselines
 @register("lwl")
 class LearningWhereToLook(Method):
     sees = "the visible landmarks' pixels and camera-frame points, binned 30 x 30 per view"
+    learns = True
 
     def fit(self, data: FitData) -> dict:
         from .lwl_training import train_lwl_on
@@ -226,6 +233,7 @@ class Prior(Method):
     a model that does not beat it does not use the map."""
 
     sees = "no map; the train split's success rate per cell (one LocMap for every waypoint)"
+    learns = True
 
     def fit(self, data: FitData) -> dict:
         self.grids = train_prior(data)

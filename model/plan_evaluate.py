@@ -40,7 +40,6 @@ from .metrics import interval, paired_difference, scene_bootstrap
 COARSE = (5.0, 10.0)
 RULE = (0.25, 2.0)
 COARSE_KEY, RULE_KEY = "5m/10deg", "0.25m/2deg/30deg"
-ACTLOC_PLANNERS = ("actloc_dp", "actloc_greedy", "actloc_mahalanobis")
 REFERENCE = "actloc_dp"
 
 

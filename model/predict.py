@@ -12,11 +12,12 @@ from model.inputs import collate, inference_item
 from pipeline.atomic import write_json
 from pipeline.contract import read_waypoints
 from pipeline.errors import InputError
-from pipeline.geometry import Grid
+from pipeline.geometry import Grid, Intrinsics
 from pipeline.map_files import check_map, load_cameras, load_landmarks
 
 from . import registry
 from .inputs import view_camera
+from .metrics import argmax_cells
 from .train import p_good, resolve_device, sample_config, train_config
 
 
@@ -93,13 +94,51 @@ def off_map(waypoints: np.ndarray, landmarks: np.ndarray, margin_m: float = MAP_
     return ((waypoints < lo) | (waypoints > hi)).any(axis=1)
 
 
+class MethodPredictor:
+    """A registered method that needs no training data (model.methods; max_visibility, fif) on one map's arrays: the
+    same LocMap files as a checkpoint's, its scores scaled per waypoint to [0, 1] in the pictures only."""
+
+    def __init__(self, name: str, map_dir: Path, grid: Grid | None = None, camera: Intrinsics | None = None):
+        from . import methods
+
+        [self.method] = methods.baselines((name,))
+        if self.method.learns:
+            fix = f"Use `actloc evaluate` (it fits {name} on a version's train split), or a method that needs no data: {', '.join(methods.model_free())}."
+            raise InputError("--method", f"{name} learns from a dataset version, which predict does not have", fix)
+        lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
+        keep = lm["error"] < methods.MAX_REPROJ_ERROR_PX  # the landmark filter every method shares
+        self.grid, self.camera = grid or Grid(), camera or Intrinsics()
+        self.xyz = lm["xyz"]
+        self.level = methods.MapLevel("map", 0, lm["xyz"][keep], lm["rgb"][keep], lm["error"][keep], cams["center"], cams["qvec"],
+                                      np.zeros((0, 3)), np.zeros(0), np.zeros(0), self.grid, self.camera)  # fmt: skip
+        self.row = next(iter(self.method.reported().values()))
+
+    def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
+        from dataclasses import replace
+
+        L = replace(self.level, waypoints=np.asarray(waypoints, np.float64))
+        return np.stack([self.method.score(L, w)[self.row] for w in range(len(L.waypoints))]).astype(np.float32)
+
+
 def main(
-    checkpoint: Path, map_dir: Path, waypoints_file: Path, out: Path, batch_size: int = 16, pngs: bool = True, device: str = "cpu", allow_off_map: bool = False
+    checkpoint: Path | None,
+    map_dir: Path,
+    waypoints_file: Path,
+    out: Path,
+    batch_size: int = 16,
+    pngs: bool = True,
+    device: str = "cpu",
+    allow_off_map: bool = False,
+    method: str | None = None,
 ) -> dict:
-    """Predict and write the LocMaps; waypoints off the map are refused unless ``allow_off_map`` (then flagged)."""
+    """Predict and write the LocMaps (of a checkpoint, or of a registered ``method`` that needs no training data);
+    waypoints off the map are refused unless ``allow_off_map`` (then flagged)."""
     out = Path(out)
+    if (checkpoint is None) == (method is None):
+        raise InputError("--model/--method", "give exactly one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
     wp = read_waypoints(waypoints_file, np.float32)
-    registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
+    if checkpoint is not None:
+        registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
     check_map(map_dir)
     outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
     if outside.any() and not allow_off_map:
@@ -107,31 +146,29 @@ def main(
         what = f"{len(rows)} of {len(wp)} waypoints lie off the map (more than {MAP_MARGIN_M:g} m outside its landmarks' box): rows {rows[:10]}"
         fix = "Give waypoints inside the mapped space (same frame and units as the map), or pass --allow-off-map to flag them."
         raise InputError(waypoints_file, what, fix)
+    pred = Predictor(checkpoint, map_dir, device) if checkpoint is not None else MethodPredictor(method, map_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    pred = Predictor(checkpoint, map_dir, device)
     prob = pred(wp, batch_size)
     seconds = time.perf_counter() - t0
-    np.save(out / "locmaps.npy", prob)
-    np.save(out / "waypoints.npy", wp)
-    import zarr
-
-    g = zarr.open_group(out / "locmaps.zarr", mode="w", zarr_format=3)
-    g.create_array("p_good", data=prob, chunks=(min(len(prob), 256), *prob.shape[1:]))
-    g.create_array("waypoints", data=wp)
-    g.attrs.update({"grid": [pred.grid.rows, pred.grid.cols], "checkpoint": str(checkpoint), "map": str(map_dir)})
+    _write(out, prob, wp, outside, pred.grid, {"checkpoint": str(checkpoint) if checkpoint else None, "method": method or "actloc", "map": str(map_dir)})
     if pngs:
-        t_m, r_deg = pred.train_cfg.threshold
-        good = f"P(within {t_m:g} m and {r_deg:g}°)"
+        if checkpoint is not None:
+            t_m, r_deg = pred.train_cfg.threshold
+            label, shown = f"P(within {t_m:g} m and {r_deg:g}°)", prob
+        else:
+            lo, hi = prob.min(axis=(1, 2), keepdims=True), prob.max(axis=(1, 2), keepdims=True)
+            label, shown = f"{method} score (scaled to [0, 1])", (prob - lo) / np.where(hi > lo, hi - lo, 1.0)
         (out / "png").mkdir(exist_ok=True)
-        for i, p in enumerate(prob):
+        for i, p in enumerate(shown):
             where = f"waypoint {i} at ({wp[i, 0]:.2f}, {wp[i, 1]:.2f}, {wp[i, 2]:.2f})" + (" OFF THE MAP" if outside[i] else "")
-            heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=good)
-    best = [np.unravel_index(int(np.argmax(p)), p.shape) for p in prob]
+            heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=label)
+    best = [np.unravel_index(int(c), prob.shape[1:]) for c in argmax_cells(prob)]  # ties: one of the tied cells, never a fixed one
     yaws, pitches = pred.grid.yaws(), pred.grid.pitches()
     summary = {
         "waypoints": len(wp),
         "grid": [pred.grid.rows, pred.grid.cols],
+        "method": method or "actloc",
         "out": str(out),
         "best_viewpoint": [
             {"yaw_deg": float(yaws[c]), "pitch_deg": float(pitches[r]), "p": float(prob[i][r, c]), "off_map": bool(outside[i])} for i, (r, c) in enumerate(best)
@@ -141,3 +178,14 @@ def main(
     }
     write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary
+
+
+def _write(out: Path, prob: np.ndarray, wp: np.ndarray, outside: np.ndarray, grid: Grid, attrs: dict) -> None:
+    import zarr
+
+    np.save(out / "locmaps.npy", prob)
+    np.save(out / "waypoints.npy", wp)
+    g = zarr.open_group(out / "locmaps.zarr", mode="w", zarr_format=3)
+    g.create_array("p_good", data=prob, chunks=(min(len(prob), 256), *prob.shape[1:]))
+    g.create_array("waypoints", data=wp)
+    g.attrs.update({"grid": [grid.rows, grid.cols], "off_map": outside.tolist(), **attrs})

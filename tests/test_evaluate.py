@@ -343,3 +343,28 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version):
     changed = dict(manifest, shards=[dict(e, shard_id="f" * 16) if e["scene_id"] == first else e for e in manifest["shards"]])
     _, info4 = train_lwl_on(cfg.fit_data(root, changed))
     assert "cached" not in info4
+
+
+def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_map, tmp_path):
+    """`actloc predict --method max_visibility`: the registry's method on a map folder, the same files as a
+    checkpoint's; a method that learns from a dataset is refused before any work."""
+    from model.methods import MAX_REPROJ_ERROR_PX
+    from pipeline.geometry import Grid, Intrinsics, frustum_counts
+    from pipeline.map_files import load_landmarks
+
+    from .test_inputs import cli
+
+    wp = tmp_path / "wp.txt"
+    np.savetxt(wp, [[1.0, 1.0, 1.2], [2.0, 1.5, 0.8]])
+    code, out, err = cli(["predict", "--method", "max_visibility", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "p"), "--json"])
+    assert code == 0, err[-2000:]
+    s = json.loads(out.strip().splitlines()[-1])
+    got = np.load(tmp_path / "p" / "locmaps.npy")
+    lm = load_landmarks(small_map[0])
+    seen = lm["xyz"][lm["error"] < MAX_REPROJ_ERROR_PX]
+    np.testing.assert_array_equal(got[1], frustum_counts(seen, np.loadtxt(wp)[1], Grid(), Intrinsics()))
+    assert s["method"] == "max_visibility" and len(list((tmp_path / "p" / "png").glob("*.png"))) == 2
+    code, _, err = cli(["predict", "--method", "lwl", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "q"), "--json"])
+    assert code == 2 and "learns from a dataset" in err and not (tmp_path / "q").exists()
+    code, _, err = cli(["predict", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r"), "--json"])
+    assert code == 2 and "--model/--method" in err
