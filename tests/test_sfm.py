@@ -13,6 +13,7 @@ from pipeline import features, mapping
 from pipeline.capture import CapturedImage, load_capture
 from pipeline.errors import InputError, StageFailed
 from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
+from pipeline.map_files import load_cameras, load_landmarks
 from pipeline.mapping import MapConfig
 from pipeline.meshes import load_scene
 from pipeline.render import Renderer
@@ -21,8 +22,6 @@ from pipeline.sfm import (
     covisibility_pairs,
     drop_misplaced,
     incremental_gate,
-    load_cameras,
-    load_landmarks,
     spatial_pairs,
     triangulate,
     triangulated_gate,
