@@ -298,10 +298,9 @@ class _Watch:
             return f"{stage} task failed in Dask before Prefect could record it ({type(exc).__name__}: {exc})"
         return None
 
-    def deaths(self, wait_s: float = 60.0) -> str:
+    def deaths(self, wait_s: float = 10.0) -> str:
         """How the cluster's workers died, as their nannies logged it (a signal names a crash in native code). A nanny
-        is reachable only while its worker is registered, so a worker being restarted is waited for (a loaded machine
-        takes tens of seconds to start one; this runs only once a task has failed)."""
+        is reachable only while its worker is registered, so a worker being restarted is waited for a little."""
         if self.client is None:
             return "no Dask client to ask how"
         deadline = time.monotonic() + wait_s
