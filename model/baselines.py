@@ -222,13 +222,12 @@ def train_lwl(
 
 def val_selection_success(m: LWL, features: np.ndarray, ok: np.ndarray, chunk: int = 8192) -> float:
     """Share of val waypoints whose best-scored view succeeds (ties: the tied views' share, as model.metrics scores)."""
-    from .metrics import best_cells
+    from .metrics import tied_hits
 
     m.eval()
     with torch.inference_mode():
         s = np.concatenate([m(torch.from_numpy(np.asarray(features[k : k + chunk], np.float32))).numpy() for k in range(0, len(features), chunk)])
-    best = best_cells(s.reshape(ok.shape[0], 1, -1))
-    return float(((best & ok).sum(1) / best.sum(1)).mean())
+    return float(tied_hits(s.reshape(ok.shape[0], 1, -1), ok).mean())
 
 
 def view_features(xyz: np.ndarray, x: np.ndarray, grid: Grid, K: Intrinsics, cells: np.ndarray | None = None) -> np.ndarray:

@@ -302,17 +302,27 @@ class ActLocMethod(Method):
 
         return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
 
-    def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys) -> dict:
+        """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` seeds waypoint i's subsample."""
         import torch
 
         from .inputs import collate, inference_item
+
+        items = [inference_item(xyz, rgb, err, center, q, x, self.sample, np.random.default_rng([self.sample.seed, k]), *self.view)
+                 for x, k in zip(waypoints, keys, strict=True)]  # fmt: skip
+        return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
+
+    def run(self, batch: dict) -> np.ndarray:
+        """(B, H, W) P(success) of a ``batch``: the one place a checkpoint is run (evaluation, planning, predict)."""
+        import torch
+
         from .train import p_good
 
-        rng = np.random.default_rng([self.sample.seed, w])
-        b = collate([inference_item(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w], self.sample, rng, *self.view)])
-        b = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in b.items()}
         with torch.inference_mode():
-            return p_good(self.model(b), self.cfg)[0].float().cpu().numpy()
+            return p_good(self.model(batch), self.cfg).float().cpu().numpy()
+
+    def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
+        return self.run(self.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w]))[0]
 
     __call__ = probabilities
 

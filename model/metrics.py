@@ -47,8 +47,14 @@ def random_expectation(t_err: np.ndarray, r_err: np.ndarray, thresholds=THRESHOL
 def selection_hits(scores: np.ndarray, t_err: np.ndarray, r_err: np.ndarray, threshold: tuple[float, float]) -> np.ndarray:
     """(N,) whether the argmax viewpoint of waypoint n succeeds at ``threshold`` (with ties, the share of the tied
     cells that do): the per-waypoint form of selection_success."""
+    return tied_hits(scores, success(t_err, r_err, *threshold))
+
+
+def tied_hits(scores: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(N,) the share of each waypoint's best-scored cells that succeed (``ok``: (N, ...) bool per cell): 0 or 1
+    without a tie, the tied cells' share with one."""
     best = best_cells(scores)
-    ok = success(t_err, r_err, *threshold).reshape(len(t_err), -1)
+    ok = np.asarray(ok, bool).reshape(len(best), -1)
     return (ok & best).sum(1) / best.sum(1)
 
 

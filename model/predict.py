@@ -6,9 +6,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from model.inputs import collate, inference_item
 from pipeline.atomic import write_json
 from pipeline.contract import read_waypoints
 from pipeline.errors import InputError
@@ -16,37 +14,32 @@ from pipeline.geometry import Grid, Intrinsics
 from pipeline.map_files import check_map, load_cameras, load_landmarks
 
 from . import registry
-from .inputs import view_camera
 from .metrics import argmax_cells
-from .train import p_good, resolve_device, sample_config, train_config
 
 
 class Predictor:
-    """A checkpoint plus one map's arrays; predicts LocMaps for batches of waypoints."""
+    """A checkpoint (model.methods.ActLocMethod) plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
     def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None):
-        self.device = resolve_device(device)
-        self.model, ck = registry.load(Path(checkpoint), self.device)
-        self.train_cfg = tc = train_config(**ck["train_config"])
-        self.sample = sample_config(tc, max_landmarks=tc.max_landmarks if max_landmarks is None else max_landmarks)
+        from dataclasses import replace
+
+        from .methods import ActLocMethod
+
+        self.actloc = ActLocMethod.load(Path(checkpoint), device)
+        if max_landmarks is not None:
+            self.actloc.sample = replace(self.actloc.sample, max_landmarks=max_landmarks)
+        self.model, self.train_cfg, self.sample = self.actloc.model, self.actloc.cfg, self.actloc.sample
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
         self.xyz, self.rgb, self.err = lm["xyz"], lm["rgb"], lm["error"]
         self.center, self.q = cams["center"], cams["qvec"]
-        self.grid, self.camera = view_camera(self.model.cfg)
+        self.grid, self.camera = self.actloc.view
 
     def inputs(self, waypoints: np.ndarray) -> dict:
-        items = []
-        for i, x in enumerate(waypoints):
-            rng = np.random.default_rng([self.sample.seed, i])
-            items.append(inference_item(self.xyz, self.rgb, self.err, self.center, self.q, x, self.sample, rng, self.grid, self.camera))
-        return {k: v.to(self.device) for k, v in collate(items).items()}
+        """One batch's inputs; waypoint i of the batch is seeded by i."""
+        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)))
 
-    @torch.no_grad()
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
-        out = []
-        for s in range(0, len(waypoints), batch_size):
-            b = self.inputs(waypoints[s : s + batch_size])
-            out.append(p_good(self.model(b), self.train_cfg).cpu().numpy())
+        out = [self.actloc.run(self.inputs(waypoints[s : s + batch_size])) for s in range(0, len(waypoints), batch_size)]
         return np.concatenate(out).astype(np.float32)
 
 
