@@ -50,6 +50,10 @@ def int_list(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 0,30,60, got {text!r}") from None
 
 
+def name_list(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
 def _checked(convert, ok, what: str):
     """An argparse type: ``convert`` the text, then ``ok`` or a usage error (exit 2) that says what is expected."""
 

@@ -447,10 +447,17 @@ def _publish(root: Path, name: str, shards: list[str], notes: str, config: dict,
     return False
 
 
-def _splits_by_seed(scenes: list[_Scene], val_seeds: tuple[int, ...], test_seeds: tuple[int, ...]) -> dict | None:
-    """The split the seeds fix (listed seeds in val / test, every other scene in train), or None when none is listed.
+def _fixed_splits(scenes: list[_Scene], p: dict) -> dict | None:
+    """The split the listed seeds or scene names fix (those in val / test, every other scene in train), or None when
+    none is listed.
 
     A fixed split keeps a benchmark's held-out homes when training homes are added (a seeded split would reshuffle)."""
+    val_seeds, test_seeds = tuple(p["val_seeds"]), tuple(p["test_seeds"])
+    val_names, test_names = tuple(p.get("val_scenes") or ()), tuple(p.get("test_scenes") or ())
+    if val_names or test_names:
+        if val_seeds or test_seeds:
+            raise InputError("val/test seeds and scenes", "are both given", "Hold scenes out either by seed or by name.")
+        return _splits_by_name(scenes, val_names, test_names)
     if not (val_seeds or test_seeds):
         return None
     if set(val_seeds) & set(test_seeds):
@@ -464,6 +471,19 @@ def _splits_by_seed(scenes: list[_Scene], val_seeds: tuple[int, ...], test_seeds
     splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     for s in scenes:
         splits[which.get(s.source["seed"], "train")].append(s.scene_id)
+    return splits
+
+
+def _splits_by_name(scenes: list[_Scene], val: tuple[str, ...], test: tuple[str, ...]) -> dict:
+    if set(val) & set(test):
+        raise InputError("val_scenes/test_scenes", f"share scenes {sorted(set(val) & set(test))}", "List each held-out scene once.")
+    which = {**{v: "val" for v in val}, **{t: "test" for t in test}}
+    if missing := sorted(set(which) - {s.label for s in scenes}):
+        fix = f"List names of the build's scenes ({', '.join(sorted(s.label for s in scenes)[:8])}), or give --split fractions."
+        raise InputError("val_scenes/test_scenes", f"name scenes {missing} that this build does not build", fix)
+    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for s in scenes:
+        splits[which.get(s.label, "train")].append(s.scene_id)
     return splits
 
 
@@ -653,7 +673,7 @@ def _publish_built(todo: list[_Scene], rootp: Path, report: dict, version: str |
         return
     notes = "; ".join(f"failed {f['scene']} ({f['source']}) at {f['stage']}: {f['reason']}" for f in failed)
     name = _version_name(version, [s.shard for s in ok])
-    splits = _splits_by_seed(todo, tuple(params["val_seeds"]), tuple(params["test_seeds"]))
+    splits = _fixed_splits(todo, params)
     if splits:  # a failed scene (in its report) leaves its split
         built = {s.scene_id for s in ok}
         splits = {k: [i for i in v if i in built] for k, v in splits.items()}
@@ -689,24 +709,27 @@ def build_dataset(
     split_seed: int | None = None,
     val_seeds: tuple[int, ...] | None = None,
     test_seeds: tuple[int, ...] | None = None,
+    val_scenes: tuple[str, ...] | None = None,
+    test_scenes: tuple[str, ...] | None = None,
 ) -> dict:
     """Build shards for procedural scenes (`scenes` seeds from `first_seed`, or the listed `seeds`) or user `meshes` (folder or glob), publish `version`.
 
     Unset parameters (None) come from the named `preset` (flows/presets.py).
     `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
     `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.paths.PathConfig.
-    `val_seeds`/`test_seeds`: procedural seeds held out as val / test, every other scene train (instead of `split`).
+    `val_seeds`/`test_seeds`: procedural seeds held out as val / test, every other scene train (instead of `split`);
+    `val_scenes`/`test_scenes` the same by scene name (a mesh's file stem).
     `fail_if`: all-failed (the default preset's: Failed only if no scene succeeded), any-failed (and then nothing is
     published; the benchmark presets'), never.
     """
     t0 = time.perf_counter()
     params = check_build({k: v for k, v in locals().items() if k != "t0"})
     p = params
-    if (split is not None or split_seed is not None) and val_seeds is None and test_seeds is None:
-        p["val_seeds"] = p["test_seeds"] = ()  # fractions asked for: the preset's held-out seeds give way
+    if (split is not None or split_seed is not None) and all(v is None for v in (val_seeds, test_seeds, val_scenes, test_scenes)):
+        p["val_seeds"] = p["test_seeds"] = p["val_scenes"] = p["test_scenes"] = ()  # fractions asked for: held-out scenes give way
     rootp = Path(p["root"]).resolve()
     todo = _scenes_to_build(p, meshes, up, unit_scale, overrides)
-    _splits_by_seed(todo, tuple(p["val_seeds"]), tuple(p["test_seeds"]))  # refuse a bad split before building anything
+    _fixed_splits(todo, p)  # refuse a bad split before building anything
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"
     get_run_logger().info("building %d scenes into %s (%s)", len(todo), rootp, where)
     progress = _Progress(todo, p["waypoints"])

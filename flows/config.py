@@ -12,10 +12,10 @@ from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from pipeline.labels import LabelConfig
 from pipeline.mapping import MapConfig
+from pipeline.meshes import MESH_SUFFIXES
 from pipeline.paths import PathConfig
 from pipeline.sfm import SfMConfig
 
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 log = logging.getLogger(__name__)
 RUNTIME_ONLY = {"workers", "chunk", "num_threads"}  # change speed, not data: left out of the shard address

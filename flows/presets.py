@@ -37,6 +37,9 @@ class Preset:
     # held-out homes when training homes are added
     val_seeds: tuple[int, ...] = ()
     test_seeds: tuple[int, ...] = ()
+    # the same for any scene by its name (a mesh's file stem, ``seed1004`` for a procedural one)
+    val_scenes: tuple[str, ...] = ()
+    test_scenes: tuple[str, ...] = ()
     # when the build as a whole fails: all-failed (publish what was built), any-failed (publish nothing unless every
     # scene was built: a benchmark must not train or score on a subset of its homes; rerun to resume), never
     fail_if: str = "all-failed"
@@ -95,9 +98,24 @@ PRESETS: dict[str, Preset] = {
         eval_levels=(0, 30, 60, 90),
     ),
 }
+# Real homes (issue 26): six of Sweet Home 3D's example homes (`actloc scene sweethome` writes them; the three reserved ones
+# never), labelled like the benchmark's. Two val, four test, drawn by rng(26) from the sorted names before any label existed.
+REAL_VAL = ("1BedroomApartmentWithRoundWall", "3BedroomHouseWithAttic")
+REAL_TEST = ("2BedroomApartmentWithBowWindow", "2BedroomHouseWithBasement", "3BedroomHouseWithMezzanine", "4BedroomHouse")
+PRESETS["realhomes"] = Preset(
+    "realhomes",
+    root="data/realhomes",
+    registry="models/benchmark",
+    waypoints=42,
+    sparsity=(0, 30, 60, 90),
+    val_scenes=REAL_VAL,
+    test_scenes=REAL_TEST,
+    fail_if="any-failed",
+    eval_levels=(0, 30, 60, 90),
+)
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")
-BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds", "fail_if")
+BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds", "val_scenes", "test_scenes", "fail_if")
 
 
 def get(name: str) -> Preset:

@@ -39,17 +39,32 @@ class EvalConfig:
     device: str = "cpu"  # where ActLoc runs (the baselines are numpy, or LWL's small MLP one view at a time: CPU)
     methods: tuple[str, ...] | None = None  # registered methods to compare (default: all of model.methods.REGISTRY)
     thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))
+    # where learned baselines train (default: the evaluated version): e.g. the procedural benchmark, for real homes
+    fit_root: str | None = None
+    fit_version: str | None = None
 
     def fit_data(self, root: Path, manifest: dict) -> M.FitData:
         return M.FitData(Path(root), manifest, tuple(self.levels), self.train_split, self.val_split, self.max_reproj_error_px, self.lwl_epochs, self.seed)
 
 
-def fitted_methods(root: Path, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
-    """ActLoc (one per checkpoint, leak-checked) and every registered method, fitted on the train/val splits; and
-    what each fit reports."""
+def fit_source(root: Path, manifest: dict, fit_root, fit_version: str | None, split: str, train_split: str = "train") -> tuple[Path, dict]:
+    """The dataset learned baselines train on: the evaluated one, or another version (refused when its train split
+    holds a scene this evaluation scores)."""
+    if not fit_version:
+        return Path(root), manifest
+    froot = Path(fit_root or root)
+    fman = load_version(froot, fit_version)
+    if clash := set(fman["splits"].get(train_split, [])) & set(manifest["splits"].get(split, [])):
+        raise InputError("--fit-version", f"{fman['name']!r} trains on {len(clash)} {split} scenes of {manifest['name']!r}", "Train on a version without them.")
+    return froot, fman
+
+
+def fitted_methods(fit: tuple[Path, dict], manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
+    """ActLoc (one per checkpoint, leak-checked against the evaluated ``manifest``) and every registered method,
+    fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``); and what each fit reports."""
     actlocs = M.actloc_methods(list(checkpoints), manifest, cfg.split, cfg.device)
     others = M.baselines(cfg.methods)
-    data = cfg.fit_data(root, manifest)
+    data = cfg.fit_data(*fit)
     return [*actlocs, *others], {m.name: m.fit(data) for m in others}
 
 
@@ -135,7 +150,8 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     manifest = load_version(root, version)
     if not shard_dirs(root, manifest, cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
-    methods, fits = fitted_methods(root, manifest, cfg, checkpoints)
+    fit = fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split)
+    methods, fits = fitted_methods(fit, manifest, cfg, checkpoints)
     rows = {name: row for m in methods for name, row in m.reported().items()}  # reported name -> score row
     variant_of = {name: fits[m.name]["variant"] for m in methods for name in m.reported() if "variant" in fits.get(m.name, {})}
     todo = list(M.split_levels(root, manifest, cfg.split, tuple(cfg.levels), cfg.max_reproj_error_px))
@@ -147,6 +163,8 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         "sees": {m.name: m.sees for m in methods},
         "provenance": provenance.record(root, version, checkpoints),
     }  # fmt: skip
+    if cfg.fit_version:
+        results["provenance"]["fit_dataset"] = provenance.record(fit[0], fit[1]["name"])
     for lvl, acc in per.items():
         results["levels"][str(lvl)] = _level_figures(acc, rows, variant_of, cfg)
     levels = list(cfg.levels)

@@ -34,7 +34,7 @@ from storage.versions import load_version, shard_dirs
 from . import methods as M
 from . import planning as P
 from . import provenance
-from .evaluate import EvalConfig
+from .evaluate import EvalConfig, fit_source
 from .metrics import interval, paired_difference, scene_bootstrap
 
 COARSE = (5.0, 10.0)
@@ -208,10 +208,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     if actloc is not None:
         M.check_unseen(actloc, checkpoint, manifest, cfg.split)
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
-    lwl_root = Path(cfg.lwl_root or root)
-    lwl_manifest = load_version(lwl_root, cfg.lwl_version) if cfg.lwl_version else manifest
-    if set(lwl_manifest["splits"].get(ev.train_split, [])) & set(manifest["splits"][cfg.split]):
-        raise InputError("--lwl-version", f"{lwl_manifest['name']!r} trains on {cfg.split} scenes of {version!r}", "Train LWL on a version without them.")
+    lwl_root, lwl_manifest = fit_source(root, manifest, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
     others, fits = [], {}
     if lwl_manifest["splits"].get(ev.train_split):  # the registered methods, fitted on the LWL version's train/val splits
         others = M.baselines(cfg.methods)

@@ -13,7 +13,7 @@ from . import gltf
 from .errors import InputError
 from .geometry import up_axis_to_z
 
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl", ".sh3d")  # .sh3d: a Sweet Home 3D home (pipeline.sweethome)
 PLANE_MARGIN, EXTENT_MARGIN = 1.15, 1.3  # how clearly geometry must say another up axis than the format's convention
 VERTEX_COLOR = "actloc_color"  # vertex colours of a surface with a material, kept where trimesh's copies keep them
 MAX_HEIGHT_M = 100.0  # taller is no indoor scene in metres: centimetres or millimetres
@@ -248,7 +248,7 @@ def geometric_up(meshes: list[trimesh.Trimesh], unit_scale: float = 1.0) -> str 
 
 
 def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> SceneMesh:
-    """Load a mesh file (glb/gltf/obj/ply/...) as a z-up, metric SceneMesh.
+    """Load a mesh file (glb/gltf/obj/ply/...) or a Sweet Home 3D home (.sh3d) as a z-up, metric SceneMesh.
 
     ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise, unless the geometry
     clearly says another axis (``geometric_up``: a y-up OBJ from Blender, a z-up glb), which then wins with a warning.
@@ -269,6 +269,12 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         raise InputError(path, "file is empty", "Re-export or re-download the mesh.")
     if not np.isfinite(unit_scale) or unit_scale <= 0:
         raise InputError("--unit-scale", f"must be a positive number, got {unit_scale}", "Use e.g. 1 for metres, 0.01 for centimetres.")
+    if path.suffix.lower() == ".sh3d":
+        if up != "auto" or unit_scale != 1.0:
+            raise InputError(path, "is a Sweet Home 3D home, which says its own up axis and units", "Leave --up and --unit-scale out for .sh3d files.")
+        from .sweethome import load_home
+
+        return load_home(path)
     if up != "auto":
         try:
             up_axis_to_z(up)

@@ -75,19 +75,30 @@ def test_presets_fill_only_what_is_not_given():
     assert presets.fill("benchmark", {}, presets.BUILD_FIELDS)["split"] == b.split and b.root != presets.DEFAULT.root
 
 
-def test_held_out_seeds_fix_the_split_and_bad_ones_are_refused():
-    from flows.build import _Scene, _splits_by_seed
+def test_held_out_seeds_or_names_fix_the_split_and_bad_ones_are_refused():
+    from flows.build import _fixed_splits, _Scene
     from pipeline.errors import InputError
 
+    def split(scenes, val=(), test=(), val_scenes=(), test_scenes=()):
+        return _fixed_splits(scenes, {"val_seeds": val, "test_seeds": test, "val_scenes": val_scenes, "test_scenes": test_scenes})
+
     scenes = [_Scene(f"seed{k}", {"kind": "procedural", "seed": k, "rooms": 4}, scene_id=f"id{k}") for k in (5, 1, 7, 3)]
-    assert _splits_by_seed(scenes, (7,), (3, 5)) == {"train": ["id1"], "val": ["id7"], "test": ["id5", "id3"]}
-    assert _splits_by_seed(scenes, (), ()) is None  # the seeded fractions then
+    assert split(scenes, (7,), (3, 5)) == {"train": ["id1"], "val": ["id7"], "test": ["id5", "id3"]}
+    assert split(scenes) is None  # the seeded fractions then
     with pytest.raises(InputError, match="share seeds"):
-        _splits_by_seed(scenes, (7,), (7, 3))
+        split(scenes, (7,), (7, 3))
     with pytest.raises(InputError, match=r"seeds \[9\]"):
-        _splits_by_seed(scenes, (9,), (3,))
+        split(scenes, (9,), (3,))
+    homes = [_Scene(n, {"kind": "mesh", "path": f"{n}.sh3d"}, scene_id=f"id-{n}") for n in ("flat", "house", "loft")]
     with pytest.raises(InputError, match="meshes"):
-        _splits_by_seed([_Scene("room0", {"kind": "mesh", "path": "room0.glb"})], (1,), ())
+        split(homes, (1,))
+    assert split(homes, val_scenes=("loft",), test_scenes=("flat",)) == {"train": ["id-house"], "val": ["id-loft"], "test": ["id-flat"]}
+    with pytest.raises(InputError, match=r"scenes \['villa'\]"):
+        split(homes, test_scenes=("villa",))
+    with pytest.raises(InputError, match="share scenes"):
+        split(homes, val_scenes=("flat",), test_scenes=("flat",))
+    with pytest.raises(InputError, match="both given"):
+        split(scenes, (7,), test_scenes=("seed3",))
 
 
 def test_the_benchmark_holds_out_six_test_homes_and_planning_scores_only_held_out_homes():

@@ -6,7 +6,7 @@ import json
 import os
 import sys
 
-from actloc.common import add_common, count, emit, fraction, int_list, percent_list, positive, positive_int
+from actloc.common import add_common, count, emit, fraction, int_list, name_list, percent_list, positive, positive_int
 from flows.presets import DEFAULT, PRESETS
 
 
@@ -41,6 +41,7 @@ def _local_prefect_env() -> None:
 
 PARAMS = ("preset", "root", "version", "scenes", "first_seed", "seeds", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points")
 PARAMS += ("sparsity", "grid", "paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed", "val_seeds", "test_seeds")
+PARAMS += ("val_scenes", "test_scenes")
 
 
 def run(args) -> int:
@@ -107,5 +108,7 @@ def register(sub) -> None:
     bd.add_argument("--split-seed", type=count, help=f"seed of the train/val/test scene split (default {d.split_seed})")
     bd.add_argument("--val-seeds", type=int_list, help="procedural seeds held out as val, e.g. 1007 (every other scene trains; instead of --split)")
     bd.add_argument("--test-seeds", type=int_list, help="procedural seeds held out as test, e.g. 1004,1006")
+    bd.add_argument("--val-scenes", type=name_list, help="scenes held out as val by name (a mesh's file stem), e.g. 4BedroomHouse")
+    bd.add_argument("--test-scenes", type=name_list, help="scenes held out as test by name, e.g. homeA,homeB")
     add_common(bd, scene=False)
     bd.set_defaults(fn=run, up=None, unit_scale=None)

@@ -16,7 +16,11 @@ def run(args) -> int:
     p = get(args.preset)
     root, reg, out_dir = Path(args.root or p.root), Path(args.registry or p.registry), Path(args.out or p.reports)
     ckpts, version = registry.resolve(reg, args.model), versions.resolve(root, args.version)
-    cfg = evaluate.EvalConfig(split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device)
+    fit_version = versions.resolve(Path(args.fit_root or root), args.fit_version) if args.fit_version else None
+    cfg = evaluate.EvalConfig(
+        split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device,
+        fit_root=args.fit_root, fit_version=fit_version,
+    )  # fmt: skip
     res = evaluate.evaluate(root, version, ckpts, cfg, progress=lambda it: bar("evaluate", "scene-level")(it))
     out = report.write(res, out_dir, cfg.regression_tolerance)
     if args.log:
@@ -62,6 +66,8 @@ def register(sub) -> None:
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
+    ev.add_argument("--fit-root", help="dataset root of --fit-version (default --root)")
+    ev.add_argument("--fit-version", help="train the learned baselines on this version's train/val splits (default: the evaluated one's)")
     ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run)

@@ -1,4 +1,4 @@
-"""`actloc scene generate`: a procedural indoor scene as GLB."""
+"""`actloc scene generate`: a procedural indoor scene as GLB; `actloc scene sweethome`: Sweet Home 3D's example homes."""
 
 from __future__ import annotations
 
@@ -16,6 +16,19 @@ def run_generate(args) -> int:
     return 0
 
 
+def run_sweethome(args) -> int:
+    from pipeline import sweethome
+    from pipeline.errors import InputError
+
+    available = sweethome.example_names()
+    names = args.name or [n for n in available if n not in sweethome.RESERVED]
+    if not names:
+        raise InputError("Sweet Home 3D", "no jar with example homes found", "Run `make setup` (it unpacks Debian's sweethome3d) or set ACTLOC_SWEETHOME3D.")
+    written = [str(sweethome.write_example(n, args.out / f"{n}.sh3d")) for n in names]
+    emit(args, {"homes": written}, "\n".join(f"wrote {w}" for w in written))
+    return 0
+
+
 def register(sub) -> None:
     scene = sub.add_parser("scene", help="procedural indoor scenes").add_subparsers(dest="scene_cmd", required=True)
     g = scene.add_parser("generate", help="generate a procedural scene as GLB")
@@ -25,3 +38,8 @@ def register(sub) -> None:
     g.add_argument("--out", type=Path, required=True)
     add_common(g, scene=False)
     g.set_defaults(fn=run_generate)
+    h = scene.add_parser("sweethome", help="Sweet Home 3D's example homes as self-contained .sh3d files (the reserved ones refused)")
+    h.add_argument("--name", action="append", help="one example home (repeat for more); default: every one not reserved")
+    h.add_argument("--out", type=Path, required=True)
+    add_common(h, scene=False)
+    h.set_defaults(fn=run_sweethome)
