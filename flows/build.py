@@ -380,6 +380,7 @@ class _Scene:
     work: Path | None = None
     status: str = "pending"  # pending | ok | skipped | failed
     stage: str = ""
+    name: str = ""  # the source's own name (a mesh's file stem, seedN), which held-out scenes are listed by
     reason: str = ""
     shard: str = ""
     plan: dict = field(default_factory=dict)
@@ -478,12 +479,13 @@ def _splits_by_name(scenes: list[_Scene], val: tuple[str, ...], test: tuple[str,
     if set(val) & set(test):
         raise InputError("val_scenes/test_scenes", f"share scenes {sorted(set(val) & set(test))}", "List each held-out scene once.")
     which = {**{v: "val" for v in val}, **{t: "test" for t in test}}
-    if missing := sorted(set(which) - {s.label for s in scenes}):
-        fix = f"List names of the build's scenes ({', '.join(sorted(s.label for s in scenes)[:8])}), or give --split fractions."
+    names = {s.name or s.label: s for s in scenes}
+    if missing := sorted(set(which) - set(names)):
+        fix = f"List names of the build's scenes ({', '.join(sorted(names)[:8])}), or give --split fractions."
         raise InputError("val_scenes/test_scenes", f"name scenes {missing} that this build does not build", fix)
     splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    for s in scenes:
-        splits[which.get(s.label, "train")].append(s.scene_id)
+    for n, s in names.items():
+        splits[which.get(n, "train")].append(s.scene_id)
     return splits
 
 
@@ -497,7 +499,7 @@ def _scenes_to_build(p: dict, meshes: str | None, up: str, unit_scale: float, ov
         s.map_cfg, s.label_cfg, s.path_cfg = cfgs
         s.config = shard_config(*cfgs)
         s.timeouts = stage_timeouts(*cfgs)
-        s.label = f"{i:03d}-{s.label}"
+        s.name, s.label = s.label, f"{i:03d}-{s.label}"
     return todo
 
 

@@ -89,7 +89,7 @@ def test_held_out_seeds_or_names_fix_the_split_and_bad_ones_are_refused():
         split(scenes, (7,), (7, 3))
     with pytest.raises(InputError, match=r"seeds \[9\]"):
         split(scenes, (9,), (3,))
-    homes = [_Scene(n, {"kind": "mesh", "path": f"{n}.sh3d"}, scene_id=f"id-{n}") for n in ("flat", "house", "loft")]
+    homes = [_Scene(f"00{i}-{n}", {"kind": "mesh", "path": f"{n}.sh3d"}, scene_id=f"id-{n}", name=n) for i, n in enumerate(("flat", "house", "loft"))]
     with pytest.raises(InputError, match="meshes"):
         split(homes, (1,))
     assert split(homes, val_scenes=("loft",), test_scenes=("flat",)) == {"train": ["id-house"], "val": ["id-loft"], "test": ["id-flat"]}
