@@ -156,10 +156,17 @@ class _Builder:
         self.contents = contents
         self.batches: dict[tuple, _Batch] = {}
 
-    def add(self, surface: Surface, tris: np.ndarray, tex_coords: np.ndarray) -> None:
-        """``tris`` (n, 3, 3) in plan centimetres (x, y down, z up); ``tex_coords`` (n, 3, 2) in centimetres."""
+    def add(self, surface: Surface, tris: np.ndarray, tex_coords: np.ndarray, facing) -> None:
+        """``tris`` (n, 3, 3) in plan centimetres (x, y down, z up), wound to face ``facing`` (a plan direction) once
+        in the world (the plan is left-handed); ``tex_coords`` (n, 3, 2) in centimetres."""
         if len(tris) == 0:
             return
+        world = plan_to_world(tris)
+        normal = np.cross(world[:, 1] - world[:, 0], world[:, 2] - world[:, 0])
+        flip = normal @ plan_to_world(np.asarray(facing, np.float64)) < 0
+        tris, tex_coords = np.array(tris, np.float64), np.array(tex_coords, np.float64)
+        tris[flip] = tris[flip][:, [0, 2, 1]]
+        tex_coords[flip] = tex_coords[flip][:, [0, 2, 1]]
         key = (surface.color, surface.texture, surface.size, surface.angle)
         b = self.batches.setdefault(key, _Batch(surface))
         b.vertices.append(np.asarray(tris, np.float64).reshape(-1, 3))
@@ -167,10 +174,10 @@ class _Builder:
         uv = np.asarray(tex_coords, np.float64).reshape(-1, 2) @ np.array([[c, -s], [s, c]])
         b.uv.append(uv / np.asarray(surface.size))
 
-    def quad(self, surface: Surface, corners: np.ndarray, tex: np.ndarray) -> None:
+    def quad(self, surface: Surface, corners: np.ndarray, tex: np.ndarray, facing) -> None:
         """A planar quad (4, 3) in order around it, with its texture coordinates (4, 2)."""
         idx = np.array([[0, 1, 2], [0, 2, 3]])
-        self.add(surface, corners[idx], tex[idx])
+        self.add(surface, corners[idx], tex[idx], facing)
 
     def parts(self) -> list[Part]:
         out = []
@@ -330,8 +337,9 @@ def _holes(a: np.ndarray, b: np.ndarray, thickness: float, openings: list[Openin
     return out
 
 
-def _side(builder: _Builder, surf: Surface, a, b, z_bot, top_a, top_b, holes, u_base: float = 0.0) -> None:
-    """One face of a wall segment a→b (plan), from z_bot to a top sloping from top_a to top_b, less its holes."""
+def _side(builder: _Builder, surf: Surface, a, b, z_bot, top_a, top_b, holes, facing, u_base: float = 0.0) -> None:
+    """One face of a wall segment a→b (plan), from z_bot to a top sloping from top_a to top_b, less its holes, seen
+    from the ``facing`` side (a plan direction)."""
     length = float(np.linalg.norm(b - a))
     if length < 1e-6:
         return
@@ -359,7 +367,7 @@ def _side(builder: _Builder, surf: Surface, a, b, z_bot, top_a, top_b, holes, u_
                 continue
             corners = np.array([[*pa, z0], [*pb, z0], [*pb, zb1], [*pa, za1]])
             tex = np.array([[u_base + ua, z0], [u_base + ub, z0], [u_base + ub, zb1], [u_base + ua, za1]])
-            builder.quad(surf, corners, tex)
+            builder.quad(surf, corners, tex, (*facing, 0.0))
 
 
 def _add_wall(builder: _Builder, w: Wall, joined: dict[str, Wall], openings: list[Opening]) -> None:
@@ -375,32 +383,31 @@ def _add_wall(builder: _Builder, w: Wall, joined: dict[str, Wall], openings: lis
     u_left = u_right = 0.0
     for i in range(k):
         holes = _holes(centre[i], centre[i + 1], w.thickness, openings)
-        for side, surf, u0 in ((left, left_s, u_left), (right, right_s, u_right)):
+        d = (centre[i + 1] - centre[i]) / max(seg_len[i], 1e-9)
+        for side, surf, u0, out in ((left, left_s, u_left, 1.0), (right, right_s, u_right, -1.0)):
             a, b = side[i], side[i + 1]
             # an opening's u on this side: its u on the centreline, shifted by where this side's segment starts
-            d = (centre[i + 1] - centre[i]) / max(seg_len[i], 1e-9)
             shift = float((centre[i] - a) @ d)
             side_holes = [(h0 + shift, h1 + shift, z0, z1) for h0, h1, z0, z1 in holes]
-            _side(builder, surf, a, b, z, tops[i], tops[i + 1], side_holes, u0)
+            _side(builder, surf, a, b, z, tops[i], tops[i + 1], side_holes, out * np.array([d[1], -d[0]]), u0)
         u_left += float(np.linalg.norm(left[i + 1] - left[i]))
         u_right += float(np.linalg.norm(right[i + 1] - right[i]))
         for h0, h1, z0, z1 in holes:  # the opening's reveals, across the wall's thickness
-            d = (centre[i + 1] - centre[i]) / max(seg_len[i], 1e-9)
             n = np.array([d[1], -d[0]]) * w.thickness / 2
             p0, p1 = centre[i] + d * h0, centre[i] + d * h1
             top_z = min(z1, tops[i])
-            for p in (p0, p1):
-                _side(builder, left_s, p + n, p - n, z0, top_z, top_z, [])
-            for zz in (z0, top_z) if z0 > z + 1e-3 else (top_z,):
+            for p, into in ((p0, d), (p1, -d)):
+                _side(builder, left_s, p + n, p - n, z0, top_z, top_z, [], into)
+            for zz, up in ((z0, 1.0), (top_z, -1.0)) if z0 > z + 1e-3 else ((top_z, -1.0),):
                 flat = np.array([[*(p0 + n), zz], [*(p1 + n), zz], [*(p1 - n), zz], [*(p0 - n), zz]])
-                builder.quad(left_s, flat, flat[:, :2])
+                builder.quad(left_s, flat, flat[:, :2], (0.0, 0.0, up))
         _baseboards(builder, w, left[i], left[i + 1], right[i], right[i + 1], z, holes, centre[i], seg_len[i])
     for i in range(k):  # the top
         quad = np.array([[*left[i], tops[i]], [*left[i + 1], tops[i + 1]], [*right[i + 1], tops[i + 1]], [*right[i], tops[i]]])
-        builder.quad(top_s, quad, quad[:, :2])
-    for idx, attr in ((0, "wallAtStart"), (k, "wallAtEnd")):  # ends that join nothing
+        builder.quad(top_s, quad, quad[:, :2], (0.0, 0.0, 1.0))
+    for idx, attr, outward in ((0, "wallAtStart", centre[0] - centre[1]), (k, "wallAtEnd", centre[k] - centre[k - 1])):  # ends that join nothing
         if not w.el.get(attr):
-            _side(builder, left_s, left[idx], right[idx], z, tops[idx], tops[idx], [])
+            _side(builder, left_s, left[idx], right[idx], z, tops[idx], tops[idx], [], outward)
 
 
 def _baseboards(builder: _Builder, w: Wall, la, lb, ra, rb, z, holes, c0, seg_len) -> None:
@@ -414,7 +421,7 @@ def _baseboards(builder: _Builder, w: Wall, la, lb, ra, rb, z, holes, c0, seg_le
         surf = Surface.of(bb, "color", "texture", DEFAULT_SURFACE)
         shift = float((c0 - a) @ d)
         doors = [(h0 + shift, h1 + shift, z0, z1) for h0, h1, z0, z1 in holes if z0 <= z + height]
-        _side(builder, surf, a + n, b + n, z, z + height, z + height, [(h0, h1, z, z + height) for h0, h1, _, _ in doors])
+        _side(builder, surf, a + n, b + n, z, z + height, z + height, [(h0, h1, z, z + height) for h0, h1, _, _ in doors], n)
 
 
 # --- rooms -------------------------------------------------------------------------------------------------------
@@ -433,15 +440,15 @@ def _add_room(builder: _Builder, el: ET.Element, level: Level) -> None:
     tris = _triangulate(pts)
     if len(tris) == 0:
         return
-    for visible, color, tex, z in (
-        ("floorVisible", "floorColor", "floorTexture", level.elevation),
-        ("ceilingVisible", "ceilingColor", "ceilingTexture", level.elevation + level.height),
+    for visible, color, tex, z, up in (
+        ("floorVisible", "floorColor", "floorTexture", level.elevation, 1.0),
+        ("ceilingVisible", "ceilingColor", "ceilingTexture", level.elevation + level.height, -1.0),
     ):
         if el.get(visible, "true") == "false":
             continue
         surf = Surface.of(el, color, tex)
         xyz = np.concatenate([pts, np.full((len(pts), 1), z)], axis=1)
-        builder.add(surf, xyz[tris], pts[tris])
+        builder.add(surf, xyz[tris], pts[tris], (0.0, 0.0, up))
 
 
 # --- furniture ---------------------------------------------------------------------------------------------------

@@ -26,11 +26,11 @@ v 0.5 2 0.5
 usemtl wood
 f 1 2 3
 f 1 3 4
-f 1 2 6
-f 1 6 5
+f 1 6 2
+f 1 5 6
 usemtl top
-f 5 6 7
-f 5 7 8
+f 5 7 6
+f 5 8 7
 usemtl glass
 f 5 6 9
 """
@@ -72,9 +72,11 @@ def hits(scene, origins, directions):
     return out
 
 
-def test_walls_rooms_and_an_opening_where_the_program_puts_them(tmp_path):
+def test_walls_rooms_and_an_opening_where_the_program_puts_them(tmp_path, caplog):
     write_home(tmp_path / "h.sh3d", home_xml())
     scene = load_scene(tmp_path / "h.sh3d")
+    FreeSpace(scene)
+    assert "winding" not in caplog.text  # every wall side, reveal, floor and ceiling faces the room it is seen from
     lo, hi = scene.bounds
     # plan (x, y down) cm -> world (x, -y) m; mitred corners reach the walls' outer faces
     assert np.allclose(lo, [-0.1, -3.1, 0.0], atol=1e-4) and np.allclose(hi, [4.1, 0.1, 2.5], atol=1e-4)
