@@ -34,6 +34,7 @@ RECIPE_RUN = $$($(BIN)/python -c "import json; print(json.load(open('$(RECIPE)')
 benchmark: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
 	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --recipe $(RECIPE) --resume
+	$(BIN)/python -m benchmarks.pretrained --run models/benchmark/$(RECIPE_RUN) --recipe $(RECIPE)
 	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
 	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \

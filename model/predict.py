@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.atomic import write_json
-from pipeline.contract import read_waypoints
+from pipeline.contract import read_waypoint_ids
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 from pipeline.map_files import check_map, load_cameras, load_landmarks
@@ -113,9 +113,24 @@ class MethodPredictor:
         return np.stack([self.method.score(L, w)[self.row] for w in range(len(L.waypoints))]).astype(np.float32)
 
 
+ESTIMATE = "estimate.txt"  # the ActLoc challenge's pose file: one chosen pose per waypoint, its inference.py's output
+
+
+def write_estimate(path: Path, ids: list[str], poses: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """``# id qw qx qy qz tx ty tz``: cam_from_world per waypoint in COLMAP's convention (x right, y down, z forward),
+    no roll, in the frame of the map's source model."""
+    from pipeline.atomic import write_text
+    from pipeline.geometry import quat_from_rotation
+
+    lines = ["# id qw qx qy qz tx ty tz"]
+    for i, (R, t) in zip(ids, poses, strict=True):
+        lines.append(" ".join([i, *(f"{v:.9g}" for v in (*quat_from_rotation(R), *t))]))
+    write_text(path, "\n".join(lines) + "\n")
+
+
 def main(
     checkpoint: Path | None,
-    map_dir: Path,
+    map_dir: Path | None,
     waypoints_file: Path,
     out: Path,
     batch_size: int = 16,
@@ -123,16 +138,32 @@ def main(
     device: str = "cpu",
     allow_off_map: bool = False,
     method: str | None = None,
+    colmap: Path | None = None,
+    up: str = "auto",
+    scale: float = 1.0,
 ) -> dict:
-    """Predict and write the LocMaps (of a checkpoint, or of a registered ``method`` that needs no training data);
-    waypoints off the map are refused unless ``allow_off_map`` (then flagged)."""
+    """Predict and write the LocMaps (of a checkpoint, the pretrained one by default, or of a registered ``method``
+    that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
+    ``allow_off_map`` (then flagged). ``colmap``: a COLMAP model instead of a map folder, imported into OUT/map.
+    Waypoints (and the estimate's poses) are in the frame of the map's source model."""
+    from pipeline import colmap_import
+
     out = Path(out)
-    if (checkpoint is None) == (method is None):
-        raise InputError("--model/--method", "give exactly one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
-    wp = read_waypoints(waypoints_file, np.float32)
+    if checkpoint is not None and method is not None:
+        raise InputError("--model/--method", "give at most one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
+    if (map_dir is None) == (colmap is None):
+        raise InputError("--map/--colmap", "give exactly one of them", "Pass a map folder (--map) or a COLMAP model folder (--colmap).")
+    if checkpoint is None and method is None:
+        checkpoint = registry.pretrained()
+    ids, wp = read_waypoint_ids(waypoints_file, np.float64)
     if checkpoint is not None:
         registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
+    if colmap is not None:
+        map_dir = out / "map"
+        colmap_import.import_colmap(colmap, map_dir, up=up, scale=scale)
     check_map(map_dir)
+    frame = colmap_import.world_from_colmap(map_dir)
+    wp = colmap_import.to_world(wp, frame).astype(np.float32)
     outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
     if outside.any() and not allow_off_map:
         rows = np.flatnonzero(outside).tolist()
@@ -158,6 +189,10 @@ def main(
             heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=label)
     best = [np.unravel_index(int(c), prob.shape[1:]) for c in argmax_cells(prob)]  # ties: one of the tied cells, never a fixed one
     yaws, pitches = pred.grid.yaws(), pred.grid.pitches()
+    from pipeline.geometry import pose_from_view
+
+    poses = [colmap_import.to_colmap(*pose_from_view(wp[i], yaws[c], pitches[r]), frame) for i, (r, c) in enumerate(best)]
+    write_estimate(out / ESTIMATE, ids, poses)
     summary = {
         "waypoints": len(wp),
         "grid": [pred.grid.rows, pred.grid.cols],
@@ -168,6 +203,8 @@ def main(
         ],
         "off_map": int(outside.sum()),
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),
+        "estimate": str(out / ESTIMATE),
+        "checkpoint": str(checkpoint) if checkpoint else None,
     }
     write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary

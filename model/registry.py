@@ -18,6 +18,16 @@ from pipeline.errors import InputError
 from .actloc import ActLoc, ActLocConfig
 
 CHECKPOINT_KEYS = ("model", "model_config", "train_config")
+# The benchmark's chosen model, committed (make benchmark refreshes it): what predict and plan use without --model.
+PRETRAINED = Path(__file__).resolve().parents[1] / "models" / "pretrained" / "actloc.pt"
+
+
+def pretrained() -> Path:
+    if not PRETRAINED.is_file():
+        raise InputError(
+            "--model", f"not given, and the pretrained model {PRETRAINED} is missing", "Pass --model CKPT, or run `make benchmark` (it refreshes it)."
+        )
+    return PRETRAINED
 
 
 def save(state: dict, path: Path) -> None:

@@ -56,10 +56,26 @@ def viewpoint_files(labels_dir: Path) -> list[Path]:
 
 
 def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
-    """(N, 3) waypoints from .npy, .txt/.csv (x y z per line) or .parquet (columns x, y, z; a label folder's file)."""
+    """(N, 3) waypoints from .npy, .txt/.csv (x y z per line, or the ActLoc challenge's ``id x y z``) or .parquet
+    (columns x, y, z; a label folder's file)."""
+    return read_waypoint_ids(path, dtype)[1]
+
+
+def _text_rows(path: Path) -> tuple[list[str] | None, np.ndarray]:
+    """Rows of a text file of waypoints, '#' comments and blank lines skipped; four columns: the first is an id."""
+    rows = [line.replace(",", " ").split() for line in Path(path).read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    if rows and all(len(r) == 4 for r in rows):
+        return [r[0] for r in rows], np.array([[float(v) for v in r[1:]] for r in rows])
+    if rows and not all(len(r) == 3 for r in rows):
+        raise ValueError(f"rows have {sorted({len(r) for r in rows})} columns, not 3 (x y z) or 4 (id x y z)")
+    return None, np.array([[float(v) for v in r] for r in rows]).reshape(-1, 3)
+
+
+def read_waypoint_ids(path: Path, dtype=np.float64) -> tuple[list[str], np.ndarray]:
+    """Waypoint ids (the file's first column where it has one, else row numbers) and (N, 3) positions."""
     from .errors import InputError
 
-    path = Path(path)
+    path, ids = Path(path), None
     if not path.is_file():
         raise InputError(path, "does not exist", "Pass a .npy, .txt/.csv or .parquet file of x y z waypoints.")
     try:
@@ -71,7 +87,7 @@ def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
             t = pq.read_table(path, columns=["x", "y", "z"])
             w = np.column_stack([t.column(c).to_numpy() for c in ("x", "y", "z")])
         else:
-            w = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
+            ids, w = _text_rows(path)
         w = np.asarray(w, dtype)
     except (ValueError, KeyError, OSError) as e:
         raise InputError(path, f"cannot be read as waypoints ({e})", "Pass a .npy, .txt/.csv (x y z per row) or .parquet (x, y, z) file.") from None
@@ -79,4 +95,4 @@ def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
         raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
     if bad := np.flatnonzero(~np.isfinite(w).all(axis=1)).tolist():
         raise InputError(path, f"has non-finite coordinates (NaN or inf) in rows {bad[:10]}", "Give every waypoint finite x y z (metres, z up).")
-    return w
+    return (ids if ids else [str(i) for i in range(len(w))]), w

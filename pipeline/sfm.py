@@ -233,10 +233,11 @@ def align_to_ground_truth(rec: pycolmap.Reconstruction, views: list[CapturedImag
     return np.array([np.linalg.norm(rec.find_image_with_name(n).projection_center() - gt[n]) for n in names])
 
 
-def landmark_arrays(rec: pycolmap.Reconstruction, database: Path) -> dict[str, np.ndarray]:
-    """Per-landmark arrays, with the mean (L2-normalised) descriptor of its track for 2D-3D matching."""
+def landmark_arrays(rec: pycolmap.Reconstruction, database: Path | None) -> dict[str, np.ndarray]:
+    """Per-landmark arrays, with the mean (L2-normalised) descriptor of its track for 2D-3D matching when the
+    ``database`` holding the tracks' descriptors is given."""
     ids = np.array(sorted(rec.points3D), dtype=np.int64)
-    db = pycolmap.Database.open(database)
+    db = pycolmap.Database.open(database) if database is not None else None
     try:
         desc_cache: dict[int, np.ndarray] = {}
 
@@ -256,11 +257,14 @@ def landmark_arrays(rec: pycolmap.Reconstruction, database: Path) -> dict[str, n
             xyz[k], rgb[k], err[k] = p.xyz, p.color, p.error
             els = p.track.elements
             tl[k] = len(els)
-            m = np.mean([desc(e.image_id)[e.point2D_idx] for e in els], axis=0)
-            D[k] = m / max(np.linalg.norm(m), 1e-12)
+            if db is not None:
+                m = np.mean([desc(e.image_id)[e.point2D_idx] for e in els], axis=0)
+                D[k] = m / max(np.linalg.norm(m), 1e-12)
     finally:
-        db.close()
-    return {"xyz": xyz, "rgb": rgb, "error": err, "track_len": tl, "point3D_id": ids, "descriptor": D.astype(np.float16)}
+        if db is not None:
+            db.close()
+    out = {"xyz": xyz, "rgb": rgb, "error": err, "track_len": tl, "point3D_id": ids}
+    return out | ({"descriptor": D.astype(np.float16)} if db is not None else {})
 
 
 def camera_arrays(rec: pycolmap.Reconstruction, views: list[CapturedImage]) -> dict[str, np.ndarray]:

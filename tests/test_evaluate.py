@@ -366,5 +366,5 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     assert s["method"] == "max_visibility" and len(list((tmp_path / "p" / "png").glob("*.png"))) == 2
     code, _, err = cli(["predict", "--method", "lwl", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "q"), "--json"])
     assert code == 2 and "learns from a dataset" in err and not (tmp_path / "q").exists()
-    code, _, err = cli(["predict", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r"), "--json"])
+    code, _, err = cli(["predict", "--model", str(wp), "--method", "fif", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r")])
     assert code == 2 and "--model/--method" in err

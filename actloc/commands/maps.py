@@ -6,7 +6,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from actloc.common import add_common, bar, count, emit, nonnegative, positive_int, scene_frame, sparsity_level
+from actloc.common import add_common, bar, count, emit, nonnegative, positive, positive_int, scene_frame, sparsity_level
 from flows.presets import DEFAULT
 
 
@@ -56,6 +56,15 @@ def run_sparsify(args) -> int:
     return 0
 
 
+def run_import(args) -> int:
+    from pipeline.colmap_import import import_colmap
+
+    s = import_colmap(args.colmap, args.out, args.database, args.up, args.scale)
+    desc = "with descriptors" if s["descriptors"] else "no descriptors (give --database to localize against it)"
+    emit(args, s | {"out": str(args.out)}, f"map {args.out}: {s['registered']} cameras, {s['landmarks']} landmarks, {desc}, up {s['up']}, {s['seconds']} s")
+    return 0
+
+
 def register(sub) -> None:
     m = sub.add_parser("map", help="SfM maps").add_subparsers(dest="map_cmd", required=True)
     b = m.add_parser("build", help="capture mapping images and build an SfM map aligned to the ground truth")
@@ -84,6 +93,15 @@ def register(sub) -> None:
     b.add_argument("--clearance", type=nonnegative, default=None, help="metres from geometry for mapping points (default 0.5)")
     add_common(b)
     b.set_defaults(fn=run_build)
+
+    im = m.add_parser("import", help="a COLMAP sparse model (bin or txt; any camera model) as a map folder: no mesh, no ground truth")
+    im.add_argument("--colmap", type=Path, required=True, help="the model folder (cameras, images, points3D; or its sparse/0)")
+    im.add_argument("--out", type=Path, required=True)
+    im.add_argument("--database", type=Path, help="the SfM database.db that made the model: landmark descriptors from it")
+    im.add_argument("--up", default="auto", help="the model's up axis (x, y, z, -y, ...); auto: opposite the cameras' mean image-down direction")
+    im.add_argument("--scale", type=positive, default=1.0, help="model units to metres (default 1: metric)")
+    add_common(im, scene=False)
+    im.set_defaults(fn=run_import)
 
     sp = m.add_parser("sparsify", help="remove a share of the mapping cameras and the landmarks they alone supported")
     sp.add_argument("--map", type=Path, required=True)

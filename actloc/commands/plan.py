@@ -19,7 +19,11 @@ def run(args) -> int:
         s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
-    flags = {"scene": "--scene", "map": "--map", "model": "--model", "start": "--from", "goal": "--to", "out": "--out"}
+    if args.model is None:
+        from model.registry import pretrained
+
+        args.model = pretrained()
+    flags = {"scene": "--scene", "map": "--map", "start": "--from", "goal": "--to", "out": "--out"}
     if missing := [flag for dest, flag in flags.items() if getattr(args, dest) is None]:
         from pipeline.errors import InputError
 
@@ -74,7 +78,7 @@ def register(sub) -> None:
     pl = sub.add_parser("plan", help="plan view directions along a path (or: plan evaluate, every planner on a version's test paths)")
     pl.add_argument("--scene", type=Path, help="the scene mesh (glb/gltf/obj/ply)")
     pl.add_argument("--map", type=Path, help="its map folder (actloc map build)")
-    pl.add_argument("--model", type=Path, help="checkpoint (best.pt)")
+    pl.add_argument("--model", type=Path, help="checkpoint (best.pt); default: the pretrained model (models/pretrained)")
     pl.add_argument("--from", dest="start", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="start point (its z is the flying height)")
     pl.add_argument("--to", dest="goal", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="goal point")
     pl.add_argument("--out", type=Path, help="output folder: viewpoints.parquet, path.png, summary.json")

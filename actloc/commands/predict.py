@@ -4,24 +4,30 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, emit, positive_int
+from actloc.common import add_common, emit, positive, positive_int
 
 
 def run(args) -> int:
     from model import predict
 
-    opts = dict(batch_size=args.batch_size, pngs=not args.no_png, device=args.device, allow_off_map=args.allow_off_map)
+    opts = dict(
+        batch_size=args.batch_size, pngs=not args.no_png, device=args.device, allow_off_map=args.allow_off_map, colmap=args.colmap, up=args.up, scale=args.scale
+    )
     s = predict.main(args.model, args.map, args.waypoints, args.out, method=args.method, **opts)
-    emit(args, s, f"LocMaps of {s['waypoints']} waypoints ({s['grid'][0]}x{s['grid'][1]}) in {s['out']}, {s['ms_per_waypoint']} ms/waypoint")
+    human = f"LocMaps of {s['waypoints']} waypoints ({s['grid'][0]}x{s['grid'][1]}) in {s['out']}, {s['ms_per_waypoint']} ms/waypoint; poses in {s['estimate']}"
+    emit(args, s, human)
     return 0
 
 
 def register(sub) -> None:
     pr = sub.add_parser("predict", help="LocMaps for waypoints of a map: probabilities (npy, zarr) and heatmap PNGs")
-    pr.add_argument("--model", type=Path, help="checkpoint (best.pt of a registry run)")
+    pr.add_argument("--model", type=Path, help="checkpoint (best.pt of a registry run); default: the pretrained model (models/pretrained)")
     pr.add_argument("--method", help="instead of --model: a registered method that needs no training data (max_visibility, fif)")
-    pr.add_argument("--map", type=Path, required=True, help="map folder (actloc map build)")
-    pr.add_argument("--waypoints", type=Path, required=True, help=".npy, .txt/.csv (x y z per row) or .parquet (x, y, z)")
+    pr.add_argument("--map", type=Path, help="map folder (actloc map build or map import)")
+    pr.add_argument("--colmap", type=Path, help="instead of --map: a COLMAP sparse model folder (bin or txt), imported into OUT/map")
+    pr.add_argument("--up", default="auto", help="with --colmap: the model's up axis (default auto: from its cameras)")
+    pr.add_argument("--scale", type=positive, default=1.0, help="with --colmap: model units to metres (default 1)")
+    pr.add_argument("--waypoints", type=Path, required=True, help=".npy, .txt/.csv (x y z, or the challenge's id x y z, per row) or .parquet (x, y, z)")
     pr.add_argument("--out", type=Path, required=True)
     pr.add_argument("--batch-size", type=positive_int, default=16)
     pr.add_argument("--device", default="cpu")

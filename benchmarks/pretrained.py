@@ -1,0 +1,43 @@
+"""Publish the benchmark's chosen model as the pretrained one (models/pretrained/): its best.pt and what made it.
+
+`make benchmark` runs this after training the recipe; predict and plan use the result when given no --model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from model.registry import PRETRAINED, read
+from pipeline.atomic import replacing, write_json
+
+
+def publish(run: Path, recipe: Path) -> Path:
+    """Copy ``run``/best.pt over the pretrained model and write its meta (training scenes, val figure, commit)."""
+    run = Path(run)
+    read(run / "best.pt")  # a file that is no checkpoint never becomes the pretrained model
+    m = json.loads((run / "meta.json").read_text())
+    meta = {
+        "source": str(run / "best.pt"),
+        "made_by": f"make benchmark: actloc train --preset benchmark --recipe {recipe}, then python -m benchmarks.pretrained",
+        "recipe": json.loads(Path(recipe).read_text()),
+        **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
+        **{k: m[k] for k in ("train_config", "model_config")},
+    }
+    PRETRAINED.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(PRETRAINED) as tmp:
+        tmp.write_bytes((run / "best.pt").read_bytes())
+    write_json(PRETRAINED.parent / "meta.json", meta, indent=1)
+    return PRETRAINED
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--run", type=Path, required=True, help="the registry run folder (holding best.pt and meta.json)")
+    ap.add_argument("--recipe", type=Path, required=True)
+    a = ap.parse_args()
+    print(f"pretrained model: {publish(a.run, a.recipe)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""Your own map: COLMAP models in (binary, text, any camera model, any frame), the ActLoc challenge's files out."""
+
+import json
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from model.registry import PRETRAINED
+from pipeline.colmap_import import import_colmap
+from pipeline.errors import InputError
+from pipeline.geometry import rotation_from_quat
+from pipeline.map_files import load_cameras, load_landmarks
+from tests.test_inputs import assert_bad_input, cli
+
+
+def parse_estimate(path):
+    """The challenge README's pose file: '#' comments, then ``<name> <qw> <qx> <qy> <qz> <tx> <ty> <tz>`` (cam_from_world)."""
+    poses = {}
+    for line in path.read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        parts = line.split()
+        assert len(parts) == 8, line
+        q, t = np.array(parts[1:5], float), np.array(parts[5:8], float)
+        poses[parts[0]] = (rotation_from_quat(q / np.linalg.norm(q)), t)
+    return poses
+
+
+def waypoints(tmp_path, xyz, ids=None):
+    p = tmp_path / "waypoints.txt"
+    rows = [f"{i} {x} {y} {z}" for i, (x, y, z) in zip(ids, xyz, strict=True)] if ids else [f"{x} {y} {z}" for x, y, z in xyz]
+    p.write_text("# challenge waypoints\n" + "\n".join(rows) + "\n")
+    return p
+
+
+def predict(map_or_colmap: list[str], wp, out):
+    code, stdout, err = cli(["predict", *map_or_colmap, "--waypoints", str(wp), "--out", str(out), "--no-png", "--json"])
+    assert code == 0, err[-2000:]
+    return json.loads(stdout.strip().splitlines()[-1]), np.load(out / "locmaps.npy")
+
+
+WP = [[1.0, 1.0, 1.2], [2.0, 1.5, 0.8], [3.0, 2.0, 1.5]]
+
+
+def test_a_colmap_model_imports_in_binary_and_text_and_predicts_as_its_map(small_map, tmp_path):
+    map_dir = small_map[0]
+    rec = pycolmap.Reconstruction(str(map_dir / "colmap"))
+    text = tmp_path / "text"
+    text.mkdir()
+    for cam in rec.cameras.values():  # another camera model: SIMPLE_RADIAL (f, cx, cy, k)
+        f, cx, cy = cam.focal_length_x, cam.principal_point_x, cam.principal_point_y
+        cam.model = pycolmap.CameraModelId.SIMPLE_RADIAL
+        cam.params = [f, cx, cy, 0.01]
+    rec.write_text(str(text))
+    wp = waypoints(tmp_path, WP, ids=["a", "b", "c"])
+    s0, want = predict(["--map", str(map_dir)], wp, tmp_path / "p0")
+    assert s0["checkpoint"] == str(PRETRAINED)  # no --model: the committed pretrained model
+    for src in (map_dir / "colmap", text):
+        s = import_colmap(src, tmp_path / f"map-{src.name}")
+        assert s["up"] == "auto" and np.allclose(s["world_from_colmap"], np.eye(4))  # our maps are z-up: auto finds it
+        a, b = load_landmarks(map_dir), load_landmarks(tmp_path / f"map-{src.name}")
+        np.testing.assert_allclose(b["xyz"], a["xyz"], atol=1e-5)
+        np.testing.assert_array_equal(b["track_len"], a["track_len"])
+        assert "descriptor" not in b  # no database given
+        ca, cb = load_cameras(map_dir), load_cameras(tmp_path / f"map-{src.name}")
+        np.testing.assert_allclose(cb["center"], ca["center"], atol=1e-6)
+        _, got = predict(["--map", str(tmp_path / f"map-{src.name}")], wp, tmp_path / f"p-{src.name}")
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    assert s["camera_models"] == ["SIMPLE_RADIAL"]
+    # straight from the COLMAP folder, nothing but the waypoints: the estimate file names each waypoint's chosen pose
+    s, got = predict(["--colmap", str(text)], wp, tmp_path / "p-direct")
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    poses = parse_estimate(tmp_path / "p-direct" / "estimate.txt")
+    assert list(poses) == ["a", "b", "c"]
+    for (R, t), w, best in zip(poses.values(), WP, s["best_viewpoint"], strict=True):
+        np.testing.assert_allclose(-R.T @ t, w, atol=1e-5)  # the camera stands on its waypoint
+        assert abs(R[0] @ [0, 0, 1]) < 1e-6  # no roll: the image's x axis is level
+        forward = R[2]
+        assert np.degrees(np.arcsin(forward[2])) == pytest.approx(best["pitch_deg"], abs=1e-4)
+        assert np.degrees(np.arctan2(forward[1], forward[0])) == pytest.approx(best["yaw_deg"], abs=1e-4)
+
+
+def test_a_model_in_another_frame_and_units_is_turned_upright_and_poses_go_back_to_it(small_map, tmp_path):
+    map_dir = small_map[0]
+    rec = pycolmap.Reconstruction(str(map_dir / "colmap"))
+    tilt = pycolmap.Rotation3d(np.array([np.sin(np.radians(10)), 0, 0, np.cos(np.radians(10))]))  # 20 degrees about x
+    to_y_down = pycolmap.Rotation3d(np.array([np.sqrt(0.5), 0, 0, np.sqrt(0.5)]))  # xyzw: 90 degrees about x, z up -> -y up (a y-down model)
+    for rot, name in ((to_y_down, "ydown"), (tilt, "tilted")):
+        r = pycolmap.Reconstruction(rec)
+        r.transform(pycolmap.Sim3d(0.5, rot, np.array([0.0, 0.0, 0.0])))  # and half-size units
+        (tmp_path / name).mkdir()
+        r.write(str(tmp_path / name))
+    wp = waypoints(tmp_path, WP)
+    _, want = predict(["--map", str(map_dir)], wp, tmp_path / "p0")
+    s = import_colmap(tmp_path / "ydown", tmp_path / "m1", up="-y", scale=2.0)
+    np.testing.assert_allclose(load_landmarks(tmp_path / "m1")["xyz"], load_landmarks(map_dir)["xyz"], atol=1e-4)
+    auto = import_colmap(tmp_path / "ydown", tmp_path / "m2", scale=2.0)
+    assert np.allclose(auto["world_from_colmap"], s["world_from_colmap"], atol=1e-9)  # auto found -y
+    tilted = import_colmap(tmp_path / "tilted", tmp_path / "m3", scale=2.0)
+    up = np.asarray(tilted["world_from_colmap"])[:3, :3].T @ [0, 0, 1.0] / 2.0
+    true_up = np.asarray(tilt.matrix()) @ [0, 0, 1.0]
+    assert np.degrees(np.arccos(up @ true_up)) < 1.0  # the cameras' image-down directions say where up is
+    # waypoints in the model's frame; the estimate's poses in it too (its units)
+    M = 0.5 * np.asarray(to_y_down.matrix())
+    wp_model = waypoints(tmp_path, (np.array(WP) @ M.T).tolist())
+    _, got = predict(["--colmap", str(tmp_path / "ydown"), "--up=-y", "--scale", "2"], wp_model, tmp_path / "p1")
+    np.testing.assert_allclose(got, want, atol=1e-5)  # the same map once upright and metric: the same LocMaps
+    poses = parse_estimate(tmp_path / "p1" / "estimate.txt")
+    for (R, t), w in zip(poses.values(), np.array(WP) @ M.T, strict=True):
+        np.testing.assert_allclose(-R.T @ t, w, atol=1e-5)
+        assert abs(R[0] @ (np.asarray(to_y_down.matrix()) @ [0, 0, 1.0])) < 1e-6  # level in the model's own up
+
+
+def test_bad_models_get_named_errors_before_any_work(small_map, tmp_path):
+    out = tmp_path / "out"
+    assert_bad_input(["map", "import", "--colmap", str(tmp_path / "nowhere"), "--out", str(out)], "nowhere")
+    (tmp_path / "empty").mkdir()
+    assert_bad_input(["map", "import", "--colmap", str(tmp_path / "empty"), "--out", str(out)], "no complete COLMAP model")
+    rec = pycolmap.Reconstruction(str(small_map[0] / "colmap"))
+    txt = tmp_path / "txt"
+    txt.mkdir()
+    rec.write_text(str(txt))
+    bad = tmp_path / "unknown-camera"
+    shutil.copytree(txt, bad)
+    lines = (bad / "cameras.txt").read_text().splitlines()
+    (bad / "cameras.txt").write_text("\n".join(line if line.startswith("#") else line.replace("PINHOLE", "NOT_A_MODEL") for line in lines))
+    assert_bad_input(["map", "import", "--colmap", str(bad), "--out", str(out)], "cannot be read as a COLMAP model")
+    nan = tmp_path / "nan"
+    shutil.copytree(txt, nan)
+    lines = (nan / "points3D.txt").read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if not line.startswith("#"))
+    parts = lines[k].split()
+    lines[k] = " ".join([parts[0], "nan", *parts[2:]])
+    (nan / "points3D.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match="non-finite|cannot be read"):
+        import_colmap(nan, out)
+    pointless = tmp_path / "pointless"
+    r = pycolmap.Reconstruction(rec)
+    for pid in list(r.point3D_ids()):
+        r.delete_point3D(pid)
+    pointless.mkdir()
+    r.write(str(pointless))
+    assert_bad_input(["map", "import", "--colmap", str(pointless), "--out", str(out)], "no 3D points")
+    (txt / "points3D.txt").write_text("")
+    assert_bad_input(["map", "import", "--colmap", str(txt), "--out", str(out)], "is empty")
+    assert not out.exists()  # nothing written by any of them
