@@ -8,6 +8,7 @@ argmax cell's stored error decides success at every threshold.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from storage.versions import load_version, shard_dirs
 from . import methods as M
 from . import provenance
 from .metrics import interval, oracle_hits, paired_difference, random_expectation, random_hits, scene_bootstrap, selection_hits, selection_success, upper_bound
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -47,9 +50,24 @@ class EvalConfig:
         return M.FitData(Path(root), manifest, tuple(self.levels), self.train_split, self.val_split, self.max_reproj_error_px, self.lwl_epochs, self.seed)
 
 
-def fit_source(root: Path, manifest: dict, fit_root, fit_version: str | None, split: str, train_split: str = "train") -> tuple[Path, dict]:
-    """The dataset learned baselines train on: the evaluated one, or another version (refused when its train split
-    holds a scene this evaluation scores)."""
+def fit_source(
+    root: Path, manifest: dict, fit_root, fit_version: str | None, split: str, train_split: str = "train", checkpoints: list[Path] = ()
+) -> tuple[Path, dict]:
+    """The dataset learned baselines train on: the evaluated one; another version when given; when the evaluated one
+    has nothing to train on (real homes, all test), the version the first checkpoint was trained on. Refused when its
+    train split holds a scene this evaluation scores."""
+    if not fit_version and not manifest["splits"].get(train_split):
+        if not checkpoints:
+            what = f"has no {train_split} scenes for the learned baselines (LWL, the prior, FIF's choice) to train on"
+            raise InputError(f"version {manifest['name']!r}", what, "Pass --fit-version (and --fit-root) of a version that has them, e.g. the benchmark.")
+        from .registry import read
+
+        meta = read(Path(checkpoints[0])).get("meta", {})
+        fit_root, fit_version = meta.get("root"), meta.get("dataset_version")
+        if not fit_version or not Path(fit_root or "").is_dir():
+            what = f"has no {train_split} scenes, and the checkpoint's training version ({fit_version} of {fit_root}) is not on this machine"
+            raise InputError(f"version {manifest['name']!r}", what, "Pass --fit-root and --fit-version of a version with train scenes.")
+        log.info("learned baselines train on the checkpoint's training version %s of %s", fit_version, fit_root)
     if not fit_version:
         return Path(root), manifest
     froot = Path(fit_root or root)
@@ -150,7 +168,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     manifest = load_version(root, version)
     if not shard_dirs(root, manifest, cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
-    fit = fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split)
+    fit = fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
     methods, fits = fitted_methods(fit, manifest, cfg, checkpoints)
     rows = {name: row for m in methods for name, row in m.reported().items()}  # reported name -> score row
     variant_of = {name: fits[m.name]["variant"] for m in methods for name in m.reported() if "variant" in fits.get(m.name, {})}
@@ -163,7 +181,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         "sees": {m.name: m.sees for m in methods},
         "provenance": provenance.record(root, version, checkpoints),
     }  # fmt: skip
-    if cfg.fit_version:
+    if fit[1] is not manifest:
         results["provenance"]["fit_dataset"] = provenance.record(fit[0], fit[1]["name"])
     for lvl, acc in per.items():
         results["levels"][str(lvl)] = _level_figures(acc, rows, variant_of, cfg)

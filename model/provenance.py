@@ -57,6 +57,8 @@ def markdown(p: dict) -> list[str]:
     commit = f"`{p['commit'][:12]}`{' (dirty tree)' if p.get('dirty') else ''}" if p.get("commit") else "unknown (not a git checkout)"
     lines = ["## Provenance", "", f"- code: commit {commit}", f"- dataset: version `{p['version']}` of `{p['root']}`, manifest sha256 `{p['manifest_sha256']}`"]
     lines += [f"- checkpoint `{c}`: sha256 `{s}`" for c, s in p.get("checkpoints", {}).items()]
+    if f := p.get("fit_dataset"):
+        lines.append(f"- learned baselines trained on: version `{f['version']}` of `{f['root']}`, manifest sha256 `{f['manifest_sha256']}`")
     return lines + [f"- command: `{p['command']}`", ""]
 
 

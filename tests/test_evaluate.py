@@ -261,6 +261,33 @@ def test_evaluation_refuses_a_model_trained_on_its_test_scenes(small_version, tm
     assert set(v2["splits"]["test"]) <= set(v1["splits"]["train"]) | set(v1["splits"]["val"])
 
 
+def test_homes_without_a_train_split_train_the_baselines_on_the_checkpoints_version(small_version, tmp_path):
+    """Your own homes, all test: the learned baselines train where the checkpoint was trained, and the report says so."""
+    import shutil
+
+    from model import train
+    from model.evaluate import EvalConfig, evaluate
+    from model.train import TrainConfig
+    from storage import versions
+
+    src, name = small_version
+    root = tmp_path / "root"
+    shutil.copytree(src, root)
+    v1 = versions.load_version(root, name)
+    test_shards = [e["path"] for e in v1["shards"] if e["scene_id"] in v1["splits"]["test"]]
+    hold = versions.publish(root, "hold", [root / p for p in test_shards], splits={"train": [], "val": [], "test": v1["splits"]["test"]})
+    meta = train.main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
+    cfg = EvalConfig(levels=(0,), lwl_epochs=1, methods=("lwl", "max_visibility"))
+    with pytest.raises(InputError, match="has no train scenes"):
+        evaluate(root, "hold", [], cfg)
+    res = evaluate(root, "hold", [meta["checkpoint"]], cfg)
+    assert res["provenance"]["fit_dataset"]["version"] == name and res["provenance"]["version"] == "hold"
+    assert {"actloc", "lwl", "max_visibility"} <= set(res["methods"]) and hold["splits"]["train"] == []
+    from model import provenance
+
+    assert f"learned baselines trained on: version `{name}`" in "\n".join(provenance.markdown(res["provenance"]))
+
+
 def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
     from model.metrics import interval, paired_difference, scene_bootstrap
 
