@@ -108,10 +108,44 @@ def _rotation_to_z(u: np.ndarray) -> np.ndarray:
     return np.eye(3) + V + V @ V / (1.0 + c)
 
 
+def landmark_arrays(rec, database: Path | None) -> dict[str, np.ndarray]:
+    """Per-landmark arrays, with the mean (L2-normalised) descriptor of its track for 2D-3D matching when the
+    ``database`` holding the tracks' descriptors is given."""
+    import pycolmap
+
+    ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    db = pycolmap.Database.open(database) if database is not None else None
+    try:
+        desc_cache: dict[int, np.ndarray] = {}
+
+        def desc(image_id: int) -> np.ndarray:
+            if image_id not in desc_cache:
+                d = np.asarray(db.read_descriptors(image_id).data, dtype=np.float32)
+                desc_cache[image_id] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            return desc_cache[image_id]
+
+        xyz = np.zeros((len(ids), 3), np.float32)
+        rgb = np.zeros((len(ids), 3), np.uint8)
+        err = np.zeros(len(ids), np.float32)
+        tl = np.zeros(len(ids), np.int32)
+        D = np.zeros((len(ids), 128), np.float32)
+        for k, pid in enumerate(ids):
+            p = rec.points3D[int(pid)]
+            xyz[k], rgb[k], err[k] = p.xyz, p.color, p.error
+            els = p.track.elements
+            tl[k] = len(els)
+            if db is not None:
+                m = np.mean([desc(e.image_id)[e.point2D_idx] for e in els], axis=0)
+                D[k] = m / max(np.linalg.norm(m), 1e-12)
+    finally:
+        if db is not None:
+            db.close()
+    out = {"xyz": xyz, "rgb": rgb, "error": err, "track_len": tl, "point3D_id": ids}
+    return out | ({"descriptor": D.astype(np.float16)} if db is not None else {})
+
+
 def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up: str = "auto", scale: float = 1.0) -> dict:
     """Write the map folder ``out`` from a COLMAP model (atomically: a killed import leaves the old map or none)."""
-    from .sfm import landmark_arrays
-
     t0 = time.perf_counter()
     if not np.isfinite(scale) or scale <= 0:
         raise InputError("--scale", f"must be a positive number, got {scale}", "Give the factor from model units to metres (1 if metric).")

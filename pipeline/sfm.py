@@ -27,6 +27,7 @@ import pycolmap
 
 from . import features
 from .capture import CapturedImage
+from .colmap_import import landmark_arrays
 from .errors import InputError, StageFailed
 from .geometry import Intrinsics, quat_from_rotation, rotation_from_quat
 
@@ -231,40 +232,6 @@ def align_to_ground_truth(rec: pycolmap.Reconstruction, views: list[CapturedImag
         raise StageFailed("sfm", "Sim3 alignment to the ground-truth camera centres failed")
     rec.transform(sim3)
     return np.array([np.linalg.norm(rec.find_image_with_name(n).projection_center() - gt[n]) for n in names])
-
-
-def landmark_arrays(rec: pycolmap.Reconstruction, database: Path | None) -> dict[str, np.ndarray]:
-    """Per-landmark arrays, with the mean (L2-normalised) descriptor of its track for 2D-3D matching when the
-    ``database`` holding the tracks' descriptors is given."""
-    ids = np.array(sorted(rec.points3D), dtype=np.int64)
-    db = pycolmap.Database.open(database) if database is not None else None
-    try:
-        desc_cache: dict[int, np.ndarray] = {}
-
-        def desc(image_id: int) -> np.ndarray:
-            if image_id not in desc_cache:
-                d = np.asarray(db.read_descriptors(image_id).data, dtype=np.float32)
-                desc_cache[image_id] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-            return desc_cache[image_id]
-
-        xyz = np.zeros((len(ids), 3), np.float32)
-        rgb = np.zeros((len(ids), 3), np.uint8)
-        err = np.zeros(len(ids), np.float32)
-        tl = np.zeros(len(ids), np.int32)
-        D = np.zeros((len(ids), 128), np.float32)
-        for k, pid in enumerate(ids):
-            p = rec.points3D[int(pid)]
-            xyz[k], rgb[k], err[k] = p.xyz, p.color, p.error
-            els = p.track.elements
-            tl[k] = len(els)
-            if db is not None:
-                m = np.mean([desc(e.image_id)[e.point2D_idx] for e in els], axis=0)
-                D[k] = m / max(np.linalg.norm(m), 1e-12)
-    finally:
-        if db is not None:
-            db.close()
-    out = {"xyz": xyz, "rgb": rgb, "error": err, "track_len": tl, "point3D_id": ids}
-    return out | ({"descriptor": D.astype(np.float16)} if db is not None else {})
 
 
 def camera_arrays(rec: pycolmap.Reconstruction, views: list[CapturedImage]) -> dict[str, np.ndarray]:

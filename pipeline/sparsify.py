@@ -12,9 +12,10 @@ import pycolmap
 
 from . import features
 from .capture import load_capture
+from .colmap_import import landmark_arrays
 from .errors import InputError
 from .map_files import check_map
-from .sfm import camera_arrays, landmark_arrays
+from .sfm import camera_arrays
 
 DEFAULT_LEVELS = tuple(range(0, 100, 10))
 
