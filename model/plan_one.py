@@ -46,28 +46,77 @@ def main(
     pts2, tan2 = paths.resample(line, cfg.spacing_m)
     xyz = np.column_stack([pts2, np.full(len(pts2), grid.z)])
     predictor = Predictor(Path(checkpoint), Path(map_dir))
+    summary = _plan(predictor, xyz, tan2, out, plan)
+    summary["length_m"] = round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def follow(
+    map_dir: Path | None, checkpoint: Path | None, waypoints_file: Path, out: Path, colmap: Path | None = None, up: str = "auto", scale: float = 1.0,
+    plan: P.PlanConfig = P.PlanConfig(),
+) -> dict:  # fmt: skip
+    """Plan the views along the given waypoints, in their order (the released ``demo_multi`` case): a map folder or a
+    COLMAP model (imported into OUT/map), waypoints in its frame; writes viewpoints.parquet, path.png and the
+    challenge's estimate.txt (the chosen poses in the model's frame)."""
+    from pipeline import colmap_import
+    from pipeline.contract import read_waypoint_ids
+
+    from . import registry
+    from .predict import ESTIMATE, write_estimate
+
+    out = Path(out)
+    if (map_dir is None) == (colmap is None):
+        raise InputError("--map/--colmap", "give exactly one of them", "Pass a map folder (--map) or a COLMAP model folder (--colmap).")
+    ids, wp = read_waypoint_ids(waypoints_file)
+    if len(wp) < 2:
+        raise InputError(waypoints_file, f"holds {len(wp)} waypoint", "A path needs at least two waypoints (or use `actloc predict`).")
+    checkpoint = Path(checkpoint) if checkpoint is not None else registry.pretrained()
+    registry.read(checkpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    if colmap is not None:
+        map_dir = out / "map"
+        colmap_import.import_colmap(colmap, map_dir, up=up, scale=scale)
+    from pipeline.map_files import check_map
+
+    check_map(map_dir)
+    frame = colmap_import.world_from_colmap(map_dir)
+    xyz = colmap_import.to_world(wp, frame)
+    step = np.diff(xyz[:, :2], axis=0)
+    tangents = np.vstack([step, step[-1:]])
+    summary = _plan(Predictor(checkpoint, Path(map_dir)), xyz, tangents, out, plan)
+    t = pq.read_table(out / "viewpoints.parquet")
+    from pipeline.geometry import pose_from_view
+
+    views = zip(xyz, t["yaw_deg"].to_numpy(), t["pitch_deg"].to_numpy(), strict=True)
+    poses = [colmap_import.to_colmap(*pose_from_view(w, y, p), frame) for w, y, p in views]
+    write_estimate(out / ESTIMATE, ids, poses)
+    summary |= {"length_m": round(float(np.sum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))), 3), "estimate": str(out / ESTIMATE)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path, plan: P.PlanConfig) -> dict:
+    """LocMaps along ``xyz`` and the Viterbi views under the turn limit; viewpoints.parquet and path.png."""
     t0 = time.perf_counter()
-    prob = predictor(xyz)
+    prob = predictor(np.asarray(xyz, np.float32))
     g = predictor.grid
     turn = P.turn_angles(g)
     cells = P.viterbi(prob, turn, plan.max_turn_deg, P.cell_steps(g), plan.viterbi_lam, hard=True)  # a robot's camera turns <= the limit
     ms = 1000 * (time.perf_counter() - t0) / len(xyz)
     r, c = np.divmod(cells, g.cols)
     table = pa.table({
-        "step": np.arange(len(xyz), dtype=np.int32), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "tx": tan2[:, 0], "ty": tan2[:, 1],
+        "step": np.arange(len(xyz), dtype=np.int32), "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "tx": tangents[:, 0], "ty": tangents[:, 1],
         "yaw_deg": g.yaws()[c].astype(np.float32), "pitch_deg": g.pitches()[r].astype(np.float32),
         "p_success": prob.reshape(len(xyz), -1)[np.arange(len(xyz)), cells].astype(np.float32),
     })  # fmt: skip
     pq.write_table(table, out / "viewpoints.parquet")
     _picture(predictor.xyz, xyz, g.yaws()[c], table.column("p_success").to_numpy(), out / "path.png")
     turns = P.turns_along(cells, turn)
-    summary = {
-        "waypoints": len(xyz), "length_m": round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3),
-        "mean_p_success": float(table.column("p_success").to_numpy().mean()), "max_turn_deg": float(turns.max()) if len(turns) else 0.0,
-        "ms_per_waypoint": round(ms, 2), "out": str(out),
+    return {
+        "waypoints": len(xyz), "mean_p_success": float(table.column("p_success").to_numpy().mean()),
+        "max_turn_deg": float(turns.max()) if len(turns) else 0.0, "ms_per_waypoint": round(ms, 2), "out": str(out),
     }  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return summary
 
 
 def _picture(landmarks: np.ndarray, xyz: np.ndarray, yaw_deg: np.ndarray, p: np.ndarray, path: Path) -> None:

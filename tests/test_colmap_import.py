@@ -146,3 +146,24 @@ def test_bad_models_get_named_errors_before_any_work(small_map, tmp_path):
     (txt / "points3D.txt").write_text("")
     assert_bad_input(["map", "import", "--colmap", str(txt), "--out", str(out)], "is empty")
     assert not out.exists()  # nothing written by any of them
+
+
+def test_plan_follows_given_waypoints_on_a_colmap_model_within_the_turn_limit(small_map, tmp_path):
+    from model.planning import MAX_TURN_DEG
+
+    line = np.column_stack([np.linspace(1.0, 3.5, 8), np.linspace(1.0, 2.0, 8), np.full(8, 1.2)])
+    wp = waypoints(tmp_path, line.tolist(), ids=[f"w{i}" for i in range(8)])
+    code, out, err = cli(["plan", "--colmap", str(small_map[0] / "colmap"), "--waypoints", str(wp), "--out", str(tmp_path / "plan"), "--json"])
+    assert code == 0, err[-2000:]
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["waypoints"] == 8 and s["max_turn_deg"] <= MAX_TURN_DEG + 1e-6 and (tmp_path / "plan" / "path.png").is_file()
+    poses = parse_estimate(tmp_path / "plan" / "estimate.txt")
+    assert list(poses) == [f"w{i}" for i in range(8)]
+    Rs = [R for R, _ in poses.values()]
+    for (R, t), w in zip(poses.values(), line, strict=True):
+        np.testing.assert_allclose(-R.T @ t, w, atol=1e-5)
+    turns = [np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1))) for a, b in zip(Rs[:-1], Rs[1:], strict=True)]
+    assert max(turns) <= MAX_TURN_DEG + 1e-4  # the camera never turns past the limit between waypoints
+    one = waypoints(tmp_path, line[:1].tolist())
+    code, _, err = cli(["plan", "--colmap", str(small_map[0] / "colmap"), "--waypoints", str(one), "--out", str(tmp_path / "p1")])
+    assert code == 2 and "at least two waypoints" in err

@@ -19,6 +19,13 @@ def run(args) -> int:
         s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
+    if args.waypoints is not None:  # follow the given waypoints (a map folder or a COLMAP model, no mesh)
+        from model import plan_one
+
+        up = args.up or "auto"
+        s = plan_one.follow(args.map, args.model, args.waypoints, args.out or Path("plan"), colmap=args.colmap, up=up, scale=args.scale)
+        emit(args, s, f"{s['waypoints']} viewpoints in {s['out']}/viewpoints.parquet (picture path.png), poses in {s['estimate']}")
+        return 0
     if args.model is None:
         from model.registry import pretrained
 
@@ -82,6 +89,9 @@ def register(sub) -> None:
     pl.add_argument("--from", dest="start", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="start point (its z is the flying height)")
     pl.add_argument("--to", dest="goal", type=finite, nargs=3, metavar=("X", "Y", "Z"), help="goal point")
     pl.add_argument("--out", type=Path, help="output folder: viewpoints.parquet, path.png, summary.json")
+    pl.add_argument("--waypoints", type=Path, help="instead of --scene/--from/--to: follow these waypoints in order (x y z or id x y z rows)")
+    pl.add_argument("--colmap", type=Path, help="with --waypoints, instead of --map: a COLMAP model folder (imported into OUT/map)")
+    pl.add_argument("--scale", type=positive, default=1.0, help="with --colmap: model units to metres (default 1)")
     add_common(pl)
     pl.set_defaults(fn=run, plan_command=None)
     ps = pl.add_subparsers(dest="plan_command")
