@@ -144,8 +144,9 @@ def landmark_arrays(rec, database: Path | None) -> dict[str, np.ndarray]:
     return out | ({"descriptor": D.astype(np.float16)} if db is not None else {})
 
 
-def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up: str = "auto", scale: float = 1.0) -> dict:
-    """Write the map folder ``out`` from a COLMAP model (atomically: a killed import leaves the old map or none)."""
+def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up: str = "auto", scale: float = 1.0, write_model: bool = False) -> dict:
+    """Write the map folder ``out`` from a COLMAP model (atomically: a killed import leaves the old map or none);
+    ``write_model``: also the model itself, turned into the world frame, as ``colmap/`` (binary), as a built map has."""
     t0 = time.perf_counter()
     if not np.isfinite(scale) or scale <= 0:
         raise InputError("--scale", f"must be a positive number, got {scale}", "Give the factor from model units to metres (1 if metric).")
@@ -188,6 +189,12 @@ def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up:
     try:
         np.savez(tmp / "landmarks.npz", **lm)
         np.savez(tmp / "cameras.npz", **cams)
+        if write_model:
+            import pycolmap
+
+            rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), np.zeros(3)))
+            (tmp / "colmap").mkdir()
+            rec.write(str(tmp / "colmap"))
         summary["seconds"] = round(time.perf_counter() - t0, 2)
         write_json(tmp / "summary.json", summary, indent=1)
         swap_in(tmp, out)

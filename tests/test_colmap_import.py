@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -167,3 +168,46 @@ def test_plan_follows_given_waypoints_on_a_colmap_model_within_the_turn_limit(sm
     one = waypoints(tmp_path, line[:1].tolist())
     code, _, err = cli(["plan", "--colmap", str(small_map[0] / "colmap"), "--waypoints", str(one), "--out", str(tmp_path / "p1")])
     assert code == 2 and "at least two waypoints" in err
+
+
+def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_version, tmp_path):
+    from storage.reader import ShardArrays, read_success
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    code, out, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--out", str(tmp_path / "challenge"), "--json"])
+    assert code == 0, err[-2000:]
+    scenes = json.loads(out.strip().splitlines()[-1])["scenes"]
+    one = tmp_path / "challenge" / Path(scenes[0]).name
+    assert (one / "scene_reconstruction" / "points3D.bin").is_file() and (one / "sampled_waypoints.txt").is_file()
+    errs = (one / "waypoint_1" / "pose_errors.txt").read_text().splitlines()
+    g = ShardArrays(shard_dirs(root, load_version(root, name))[0]).grid
+    assert errs[0] == "# image_name trans_e_m rot_e_deg" and len(errs) == 1 + g.rows * g.cols
+    code, out, err = cli(["dataset", "import-actloc", str(tmp_path / "challenge"), "--root", str(tmp_path / "imported"), "--name", "back", "--json"])
+    assert code == 0, err[-2000:]
+    orig = {ShardArrays(s).scene_id: ShardArrays(s) for s in shard_dirs(root, load_version(root, name))}
+    back = shard_dirs(tmp_path / "imported", load_version(tmp_path / "imported", "back"))
+    assert len(back) == len(orig) == len(scenes)
+    for shard in back:
+        b = ShardArrays(shard)
+        a = orig[read_success(shard)["config"]["scene"]]
+        assert b.grid == a.grid and b.levels == [0]
+        np.testing.assert_allclose(b.waypoints, a.waypoints, atol=1e-5)
+        np.testing.assert_allclose(b.xyz, a.xyz, atol=1e-5)
+        ta, ra = a.t_err[a.level_index(0), :, a.roll0], a.r_err[a.level_index(0), :, a.roll0]
+        tb, rb = b.t_err[0, :, b.roll0], b.r_err[0, :, b.roll0]
+        np.testing.assert_array_equal(np.isnan(tb), np.isnan(ta))  # a failed view comes back failed
+        np.testing.assert_allclose(tb, ta, rtol=1e-6, equal_nan=True)
+        np.testing.assert_allclose(rb, ra, rtol=1e-6, equal_nan=True)
+        for t_m, r_deg in ((0.25, 2.0), (0.05, 0.4)):
+            np.testing.assert_array_equal((tb <= t_m) & (rb <= r_deg), (ta <= t_m) & (ra <= r_deg))  # the same success per cell
+    from model import train
+    from model.train import TrainConfig
+
+    meta = train.main(
+        TrainConfig(root=str(tmp_path / "imported"), version="back", size="tiny", epochs=1, batch_size=4, levels=(0,), registry=str(tmp_path / "reg"))
+    )
+    assert Path(meta["checkpoint"]).is_file()  # it trains as one of our own versions does
+    # a scene without views is named before anything is published
+    (tmp_path / "bad" / "s1" / "scene_reconstruction").mkdir(parents=True)
+    assert_bad_input(["dataset", "import-actloc", str(tmp_path / "bad"), "--root", str(tmp_path / "r2"), "--name", "x"], "waypoint_")

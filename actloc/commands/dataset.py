@@ -33,6 +33,16 @@ def run(args) -> int:
         problems = versions.verify(root, args.name)
         emit(args, {"name": args.name, "ok": not problems, "problems": problems}, "\n".join(problems) or f"{args.name}: all checksums match")
         return 2 if problems else 0  # damaged input, as a reader of the damaged shard would say
+    elif op == "export":
+        from storage import challenge
+
+        scenes = challenge.export(root, versions.resolve(root, args.version), args.out, args.split, args.level)
+        emit(args, {"scenes": [str(s) for s in scenes], "format": args.format}, f"wrote {len(scenes)} scenes in the ActLoc challenge layout to {args.out}")
+    elif op == "import-actloc":
+        from storage import challenge
+
+        d = challenge.import_scenes(args.folder, root, args.name, up=args.up, split=tuple(args.split), seed=args.seed)
+        emit(args, d, f"published {d['version']}: {d['scenes']} scenes ({d['splits']}), sparsity level 0")
     elif op == "gc":
         removed = versions.gc(root, grace_s=args.grace, dry_run=args.dry_run)
         emit(args, {"removed": removed, "dry_run": args.dry_run}, "\n".join(removed) or "nothing to remove")
@@ -65,6 +75,18 @@ def register(sub) -> None:
     d.add_argument("a")
     d.add_argument("b")
     cmd("verify", "check every checksum of a version (exit 2 on problems)").add_argument("name")
+    e = cmd("export", "write a version's labels in the ActLoc challenge's layout (its evaluation scripts read our errors)")
+    e.add_argument("--format", choices=["actloc"], default="actloc")
+    e.add_argument("--version", default="latest")
+    e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--split", choices=["train", "val", "test"], help="only this split's scenes (default: all)")
+    e.add_argument("--level", type=int, default=0, help="sparsity level whose errors are written (default 0)")
+    im = cmd("import-actloc", "the ActLoc challenge's training data (reference SfM, views, pose_errors.txt) as shards and a version")
+    im.add_argument("folder", type=Path, help="its training_data folder, or one scene folder")
+    im.add_argument("--name", required=True, help="the version to publish")
+    im.add_argument("--up", default="auto", help="the SfM's up axis (default auto: from its cameras)")
+    im.add_argument("--split", type=float, nargs=3, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VAL", "TEST"))
+    im.add_argument("--seed", type=int, default=0, help="seed of the scene split")
     g = cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
     g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")
     g.add_argument("--dry-run", action="store_true")
