@@ -21,7 +21,7 @@ run: setup
 	$(BIN)/actloc build --preset $(PRESET) --version $(VERSION) $(ARGS)
 	$(BIN)/actloc dataset show --preset $(PRESET) $(VERSION)
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
-	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest
+	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest,pretrained
 
 # The benchmark (preset "benchmark" in flows/presets.py; the protocol: docs/protocol.md): build its dataset (resumes
 # when rerun), train the recipe chosen on its val homes (benchmarks/results/recipe.json, written by `make recipes`),

@@ -346,12 +346,16 @@ def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: 
 
 def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu") -> list[ActLocMethod]:
     """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>."""
+    from . import registry
+
     out: list[ActLocMethod] = []
     for ck in checkpoints:
         m = ActLocMethod.load(ck, device)
         check_unseen(m, ck, manifest, split)
         names = [o.name for o in out]
         m.name = "actloc" if not names else f"actloc_{m.variant}" if f"actloc_{m.variant}" not in names else f"actloc_{len(names)}"
+        if names and Path(ck).resolve() == registry.PRETRAINED.resolve():
+            m.name = "pretrained"  # the committed model beside the one just trained
         out.append(m)
     return out
 

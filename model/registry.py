@@ -75,5 +75,7 @@ def latest(registry: Path) -> Path:
 
 
 def resolve(registry: Path, model: str) -> list[Path]:
-    """``latest`` or comma-separated checkpoint paths -> checkpoint files (each checked to be a file)."""
-    return [latest(Path(registry))] if model == "latest" else [_check_file(m) for m in model.split(",") if m]
+    """Comma-separated checkpoint paths, ``latest`` (the registry's newest) or ``pretrained`` -> checkpoint files
+    (each checked to be a file)."""
+    named = {"latest": lambda: latest(Path(registry)), "pretrained": pretrained}
+    return [named[m]() if m in named else _check_file(m) for m in model.split(",") if m]

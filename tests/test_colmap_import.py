@@ -211,3 +211,17 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     # a scene without views is named before anything is published
     (tmp_path / "bad" / "s1" / "scene_reconstruction").mkdir(parents=True)
     assert_bad_input(["dataset", "import-actloc", str(tmp_path / "bad"), "--root", str(tmp_path / "r2"), "--name", "x"], "waypoint_")
+
+
+def test_the_pretrained_model_is_committed_with_its_meta_and_scored_beside_a_new_one():
+    from model import methods, registry
+
+    meta = json.loads((PRETRAINED.parent / "meta.json").read_text())
+    assert PRETRAINED.stat().st_size < 10e6 and meta["train_scenes"] and 0 < meta["best_val_selection_success"] <= 1
+    ck = registry.read(PRETRAINED)
+    assert sorted(ck["meta"]["train_scenes"]) == sorted(meta["train_scenes"])  # the meta describes this very file
+    both = registry.resolve(PRETRAINED.parent, "pretrained,pretrained")
+    manifest = {"name": "other", "splits": {"test": ["a-held-out-home"]}}
+    assert [m.name for m in methods.actloc_methods(both, manifest, "test")] == ["actloc", "pretrained"]
+    with pytest.raises(InputError, match="trained or validated on 1"):
+        methods.actloc_methods(both[:1], {"name": "bench", "splits": {"test": meta["train_scenes"][:1]}}, "test")
