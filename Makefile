@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark recipes planning realhomes test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark recipes planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -58,14 +58,6 @@ planning: setup
 	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model models/benchmark/$(RECIPE_RUN)/best.pt \
 	  --lwl-root data/benchmark --lwl-version benchmark --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
 	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
-
-# Real-home track (issue 26; preset "realhomes"): six of Sweet Home 3D's example homes (never the three reserved ones),
-# labelled like the benchmark's; ActLoc and the baselines trained on the benchmark (make benchmark first) scored on its
-# val and test homes.
-REAL_HOMES := data/sources/sweethome
-realhomes: setup
-	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
-	$(BIN)/actloc build --preset realhomes --version realhomes --meshes $(REAL_HOMES)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

@@ -98,8 +98,9 @@ PRESETS: dict[str, Preset] = {
         eval_levels=(0, 30, 60, 90),
     ),
 }
-# Real homes (issue 26): six of Sweet Home 3D's example homes (`actloc scene sweethome` writes them; the three reserved ones
-# never), labelled like the benchmark's. Two val, four test, drawn by rng(26) from the sorted names before any label existed.
+# Real homes: six of Sweet Home 3D's example homes (`actloc scene sweethome` writes them; the three reserved ones never),
+# labelled like the benchmark's: `actloc build --preset realhomes --meshes DIR`. Two val, four test, drawn by rng(26) from the
+# sorted names before any label existed. As the program ships them (flat colours, no textures) not every home maps yet.
 REAL_VAL = ("1BedroomApartmentWithRoundWall", "3BedroomHouseWithAttic")
 REAL_TEST = ("2BedroomApartmentWithBowWindow", "2BedroomHouseWithBasement", "3BedroomHouseWithMezzanine", "4BedroomHouse")
 PRESETS["realhomes"] = Preset(
