@@ -130,16 +130,30 @@ def cam_from_world_rotations(grid: Grid) -> np.ndarray:
     return np.stack([pose_from_view((0.0, 0.0, 0.0), y, p)[0] for _, _, y, p in grid.cells()])
 
 
+def half_diagonal_deg(K: Intrinsics) -> float:
+    """The largest angle between the optical axis and a ray through the image (its farthest corner)."""
+    xs = np.array([-0.5 - K.cx, K.width - 0.5 - K.cx]) / K.fx
+    ys = np.array([-0.5 - K.cy, K.height - 0.5 - K.cy]) / K.fy
+    return float(np.degrees(np.arctan(np.sqrt(np.max(xs**2) + np.max(ys**2)))))
+
+
 def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
     """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
-    baseline's score and ActLoc's visibility input. Exact; one matrix product per grid row over the points in range."""
+    baseline's score and ActLoc's visibility input. Exact; one matrix product per grid row over the points in range
+    whose elevation is within the image's half-diagonal of the row's pitch (two directions' elevations differ by at
+    most the angle between them, so no point the row sees is left out)."""
     d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
-    d = d[np.einsum("ij,ij->i", d, d) <= max_range**2]
+    r2 = np.einsum("ij,ij->i", d, d)
+    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
+    d, r = d[keep], np.sqrt(r2[keep])
+    elev = np.degrees(np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)))
+    band = half_diagonal_deg(K) + 1e-6
     R = cam_from_world_rotations(grid)
     out = np.zeros(grid.rows * grid.cols, np.int64)
-    for i in range(grid.rows):  # one row at a time bounds the memory at cols x points
+    for i, pitch in enumerate(grid.pitches()):  # one row at a time bounds the memory at cols x points
         cells = slice(i * grid.cols, (i + 1) * grid.cols)
-        pc = (d @ R[cells].reshape(-1, 3).T).reshape(len(d), grid.cols, 3)  # one BLAS product for the row
+        di = d[np.abs(elev - pitch) <= band]
+        pc = (di @ R[cells].reshape(-1, 3).T).reshape(len(di), grid.cols, 3)  # one BLAS product for the row
         out[cells] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
     return out.reshape(grid.rows, grid.cols)
 

@@ -181,17 +181,18 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     xyz, x = rng.uniform(-5, 5, (3000, 3)), np.array([0.3, -0.2, 1.1])
     from model.baselines import project
 
-    for g in (grid, Grid(12, 36), Grid(4, 7)):
+    wide = Intrinsics.from_fov(400, 240, 100.0)
+    for g, cam in ((grid, K), (Grid(12, 36), K), (Grid(4, 7), K), (grid, wide)):
         slow = np.zeros((g.rows, g.cols))
         for i, j, yaw, pitch in g.cells():  # one projection per cell, the definition
             R, t = pose_from_view(x, yaw, pitch)
             pc = xyz @ R.T + t
             z = np.where(pc[:, 2] > 0.1, pc[:, 2], 1.0)
-            u, v = K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy
-            ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5)
+            u, v = cam.fx * pc[:, 0] / z + cam.cx, cam.fy * pc[:, 1] / z + cam.cy
+            ok = (pc[:, 2] > 0.1) & (np.linalg.norm(pc, axis=1) <= 8.0) & (u >= -0.5) & (u < cam.width - 0.5) & (v >= -0.5) & (v < cam.height - 0.5)
             slow[i, j] = ok.sum()
-        np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), slow)  # exact: the one visibility rule
-        seen_by_lwl = np.array([[len(project(xyz, x, yaw, pitch, K).uv) for _, _, yaw, pitch in g.cells()]]).reshape(g.rows, g.cols)
+        np.testing.assert_array_equal(frustum_counts(xyz, x, g, cam), slow)  # exact: the one visibility rule
+        seen_by_lwl = np.array([[len(project(xyz, x, yaw, pitch, cam).uv) for _, _, yaw, pitch in g.cells()]]).reshape(g.rows, g.cols)
         np.testing.assert_array_equal(seen_by_lwl, slow)  # FIF and LWL see exactly what max-visibility counts
     assert frustum_counts(xyz[:0], x, grid, K).sum() == 0
     err = np.where(rng.random(len(xyz)) < 0.3, 2.0, 0.1)  # 30 % fail the 0.5 px filter and are not counted
