@@ -48,7 +48,7 @@ recipes: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
 	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root data/benchmark --version benchmark --recipes $(RECIPES)
 
-# Planning evaluation (issue 13; preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
+# Planning evaluation (preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
 # on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
 # the time budget measured here (ActLoc's ~15 ms per waypoint with its visibility input / LWL's ~1.5 ms per view),

@@ -35,7 +35,7 @@ from pipeline.contract import HEADLINE
 from pipeline.errors import StageFailed
 
 SETTINGS = {
-    "previous": (PREVIOUS, {"cluster_scale": 1.0, "probes": 4}),  # PREVIOUS: the map settings before issue 11
+    "previous": (PREVIOUS, {"cluster_scale": 1.0, "probes": 4}),  # PREVIOUS: the map settings compared against (benchmarks.mapping)
     "now": ({}, {}),
 }
 MAPPER_CHECK = {"mapper": "incremental"}  # today's settings but the mapper: labelled once, success only

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from benchmarks.table import print_grid
 
-PREVIOUS = {"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}  # the settings before issue 11
+PREVIOUS = {"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}  # the map settings compared against
 
 
 def map_one(seed: int, rooms: int, points: int, sfm: dict, tmp: str) -> dict:

@@ -59,7 +59,7 @@ BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
 
 PRESETS: dict[str, Preset] = {
     "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
-    # make benchmark (issue 12): >= 6 held-out test scenes x 42 waypoints per sparsity level; multi-room homes whose walls
+    # make benchmark: >= 6 held-out test scenes x 42 waypoints per sparsity level; multi-room homes whose walls
     # hide landmarks, a plain room, a corridor and a repeated tile in each; sparsity up to 90 %. Built in <= 2 h on 2 cores.
     "benchmark": Preset(
         "benchmark",
@@ -79,7 +79,7 @@ PRESETS: dict[str, Preset] = {
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),
-    # Planning evaluation (issue 13) on the benchmark's held-out homes: its val and test scenes, one OMPL path each, every
+    # Planning evaluation on the benchmark's held-out homes: its val and test scenes, one OMPL path each, every
     # 20 cm waypoint labelled at the benchmark's levels. The val homes tune the Mahalanobis planner's lambda; the six test
     # homes score the planners. LWL trains on the benchmark's train split. A version of its own, not paths inside the
     # benchmark's build: a path is ~55 waypoints (~4 min a home here), and a shard with paths has another address (its

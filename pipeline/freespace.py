@@ -324,6 +324,3 @@ def _sample_surface_even(mesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarra
     pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
     return pts, face
 
-
-def sample_free_space(scene: SceneMesh, n: int, cfg: FreeSpaceConfig = MAPPING, seed: int = 0) -> np.ndarray:
-    return FreeSpace(scene).sample(n, cfg, seed)

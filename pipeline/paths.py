@@ -238,13 +238,6 @@ def plan_paths(scene: SceneMesh, cfg: PathConfig = PathConfig()) -> tuple[pa.Tab
     return table, report
 
 
-def read_paths(path: Path) -> pa.Table:
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "does not exist", "Plan the scene's paths first (actloc paths build / the build flow's `paths`).")
-    return pq.read_table(path)
-
-
 def main(scene_path: Path, out: Path, cfg: PathConfig = PathConfig(), up: str = "auto", unit_scale: float = 1.0) -> dict:
     """Plan ``cfg.paths`` paths of a scene into ``out`` (paths.parquet, paths.json); returns the report."""
     out = Path(out)
