@@ -37,7 +37,7 @@ class ActLocConfig:
     cross_layers: int = 4
     head_hidden: int = 256
     dropout: float = 0.1  # residual and feed-forward
-    attention_dropout: float = 0.0  # on attention weights: > 0 forces SDPA's unfused kernel (much slower per layer: benchmarks.model)
+    attention_dropout: float = 0.0  # on attention weights: > 0 forces SDPA's unfused kernel, several times slower per layer
     landmark_features: int = 6
     camera_features: int = 7
     visibility: bool = False  # read the per-cell visibility input (batch key "visibility", (B, H, W))
