@@ -323,4 +323,3 @@ def _sample_surface_even(mesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarra
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
     return pts, face
-

@@ -625,13 +625,17 @@ def _piece_parts(el: ET.Element, model: Model, level: Level, contents: Contents)
 
 
 def _pieces(home: ET.Element):
-    """Every visible piece, door and window, in groups too."""
+    """Every visible piece, door and window, in groups too (a piece without a level of its own is on its group's)."""
 
-    def walk(el, visible=True):
+    def walk(el, visible=True, level=None):
         for c in el:
             if c.tag == "furnitureGroup":
-                yield from walk(c, visible and c.get("visible", "true") != "false")
+                yield from walk(c, visible and c.get("visible", "true") != "false", c.get("level", level))
             elif c.tag in ("pieceOfFurniture", "doorOrWindow", "light") and visible and c.get("visible", "true") != "false":
+                if level is not None and c.get("level") is None:
+                    c.set("level", level)
+                if _f(c, "pitch") or _f(c, "roll"):
+                    log.warning("piece %r is tilted (pitch/roll); it is drawn upright", c.get("name"))
                 yield c
 
     yield from walk(home)

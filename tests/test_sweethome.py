@@ -161,3 +161,19 @@ def test_an_example_home_is_self_contained_and_the_reserved_ones_are_refused(tmp
     assert 2.4 < hi[2] - lo[2] < 2.6 and 5 < hi[0] - lo[0] < 8  # one storey of a small flat
     pts = FreeSpace(full).sample(30, seed=0)
     assert len(pts) == 30 and np.all((pts[:, 2] > lo[2] + 0.5) & (pts[:, 2] < hi[2] - 0.5))
+
+
+def test_a_group_on_an_upper_level_puts_its_pieces_there_and_hidden_levels_are_left_out(tmp_path):
+    piece = "<pieceOfFurniture name='Box' model='box.obj' x='100' y='100' width='50' depth='50' height='40'/>"
+    levels = (
+        "<level id='l0' elevation='0' height='250'/><level id='l1' elevation='262' height='250'/>"
+        "<level id='roof' elevation='524' height='100' visible='false'/>"
+    )
+    group = f"<furnitureGroup name='g' level='l1' x='100' y='100' width='50' depth='50' height='40'>{piece}</furnitureGroup>"
+    hidden = "<pieceOfFurniture name='Hat' level='roof' model='box.obj' x='300' y='200' width='50' depth='50' height='40'/>"
+    xml = home_xml(pieces=group + hidden).replace("<home version='7000' wallHeight='250'>", f"<home version='7000' wallHeight='250'>{levels}")
+    write_home(tmp_path / "h.sh3d", xml)
+    scene = sweethome.load_home(tmp_path / "h.sh3d", catalogs=[])
+    boxes = [p for p in scene.parts if len(p.faces) <= 4 and abs(p.vertices[:, 0].mean() - 1.0) < 0.3]
+    assert boxes and abs(min(p.vertices[:, 2].min() for p in boxes) - 2.62) < 1e-4  # on level l1, not the ground
+    assert scene.bounds[1][2] < 5.24  # nothing of the hidden roof level
