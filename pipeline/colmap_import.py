@@ -77,6 +77,27 @@ def check_model(rec, folder: Path) -> None:
             raise InputError(folder, f"image {im.name!r} has a non-finite pose", "Deregister or fix it, then export again.")
 
 
+def check_database(rec, database: Path) -> None:
+    """The database made this model: each registered image is in it under its id and name, with a descriptor for
+    every 2D point the model has (else the landmarks would take other images' descriptors)."""
+    import pycolmap
+
+    try:
+        db = pycolmap.Database.open(str(database))
+    except Exception as e:
+        raise InputError(database, f"cannot be opened as a COLMAP database ({e})", "Pass the database.db the model was made from.") from None
+    try:
+        for im in rec.images.values():
+            if not im.has_pose:
+                continue
+            ok = db.exists_image(im.image_id) and db.read_image(im.image_id).name == im.name
+            if not ok or not db.exists_descriptors(im.image_id) or db.num_descriptors_for_image(im.image_id) < im.num_points2D():
+                what = f"does not hold the descriptors of the model's image {im.name!r} (id {im.image_id})"
+                raise InputError(database, what, "Pass the database.db this model was reconstructed from, or leave --database out.")
+    finally:
+        db.close()
+
+
 def up_rotation(rec, up: str) -> np.ndarray:
     """The rotation taking the model's up to +z (the least rotation doing so, for ``auto``)."""
     if up != "auto":
@@ -153,6 +174,8 @@ def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up:
     if database is not None and not Path(database).is_file():
         raise InputError(database, "does not exist", "Pass the SfM database.db that made the model, or leave --database out.")
     rec = read_model(colmap_dir)
+    if database is not None:
+        check_database(rec, Path(database))
     R = up_rotation(rec, up)
     lm = landmark_arrays(rec, database)
     lm["xyz"] = (scale * lm["xyz"].astype(np.float64) @ R.T).astype(np.float32)

@@ -225,3 +225,18 @@ def test_the_pretrained_model_is_committed_with_its_meta_and_scored_beside_a_new
     assert [m.name for m in methods.actloc_methods(both, manifest, "test")] == ["actloc", "pretrained"]
     with pytest.raises(InputError, match="trained or validated on 1"):
         methods.actloc_methods(both[:1], {"name": "bench", "splits": {"test": meta["train_scenes"][:1]}}, "test")
+
+
+def test_a_database_gives_the_landmarks_their_descriptors_and_a_wrong_one_is_refused(small_map, tmp_path):
+    map_dir = small_map[0]
+    db = map_dir / "sfm_work" / "database.db"
+    s = import_colmap(map_dir / "colmap", tmp_path / "m", database=db)
+    assert s["descriptors"]
+    np.testing.assert_array_equal(load_landmarks(tmp_path / "m")["descriptor"], load_landmarks(map_dir)["descriptor"])
+    wrong = tmp_path / "wrong.db"
+    shutil.copy(db, wrong)
+    d = pycolmap.Database.open(str(wrong))
+    d.clear_descriptors()
+    d.close()
+    assert_bad_input(["map", "import", "--colmap", str(map_dir / "colmap"), "--database", str(wrong), "--out", str(tmp_path / "w")], "descriptors")
+    assert not (tmp_path / "w").exists()
