@@ -580,9 +580,20 @@ def _rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
 def piece_transform(el: ET.Element, bounds: np.ndarray, level: Level) -> np.ndarray:
     """4x4 from a model's coordinates to world metres: the program's modelRotation, the model's box fitted to the
-    piece's width × height × depth and centred, mirrored, turned by ``angle`` and set on its elevation."""
+    piece's width × height × depth and centred, mirrored, tilted by ``pitch`` (about its width) or ``roll`` (about its
+    depth), turned by ``angle`` and set on its elevation (a tilted piece's lowest point there)."""
     R = np.eye(4)
     if el.get("modelRotation"):
         R[:3, :3] = np.array([float(v) for v in el.get("modelRotation").split()]).reshape(3, 3)
@@ -594,12 +605,16 @@ def piece_transform(el: ET.Element, bounds: np.ndarray, level: Level) -> np.ndar
     S = np.diag([w / size[0] * (-1 if el.get("modelMirrored") == "true" else 1), h / size[1], d / size[2], 1.0])
     C = np.eye(4)
     C[:3, 3] = -(lo + hi) / 2
+    tilt = np.eye(4)
+    tilt[:3, :3] = _rot_x(-_f(el, "pitch")) @ _rot_z(-_f(el, "roll"))
+    box = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).reshape(3, -1).T * [w, h, d]
+    height_in_plan = np.ptp(box @ tilt[:3, :3].T, axis=0)[1]  # the program's heightInPlan
     turn = np.eye(4)
     turn[:3, :3] = _rot_y(-_f(el, "angle"))
     T = np.eye(4)
-    T[:3, 3] = [_f(el, "x"), level.elevation + _f(el, "elevation") + h / 2, _f(el, "y")]
+    T[:3, 3] = [_f(el, "x"), level.elevation + _f(el, "elevation") + height_in_plan / 2, _f(el, "y")]
     to_world = np.array([[CM, 0, 0, 0], [0, 0, -CM, 0], [0, CM, 0, 0], [0, 0, 0, 1.0]])  # the program's 3D (x, elevation, y) -> z-up
-    return to_world @ T @ turn @ S @ C @ R
+    return to_world @ T @ turn @ tilt @ S @ C @ R
 
 
 def _piece_parts(el: ET.Element, model: Model, level: Level, contents: Contents) -> list[Part]:
@@ -634,8 +649,6 @@ def _pieces(home: ET.Element):
             elif c.tag in ("pieceOfFurniture", "doorOrWindow", "light") and visible and c.get("visible", "true") != "false":
                 if level is not None and c.get("level") is None:
                     c.set("level", level)
-                if _f(c, "pitch") or _f(c, "roll"):
-                    log.warning("piece %r is tilted (pitch/roll); it is drawn upright", c.get("name"))
                 yield c
 
     yield from walk(home)

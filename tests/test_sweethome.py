@@ -177,3 +177,15 @@ def test_a_group_on_an_upper_level_puts_its_pieces_there_and_hidden_levels_are_l
     boxes = [p for p in scene.parts if len(p.faces) <= 4 and abs(p.vertices[:, 0].mean() - 1.0) < 0.3]
     assert boxes and abs(min(p.vertices[:, 2].min() for p in boxes) - 2.62) < 1e-4  # on level l1, not the ground
     assert scene.bounds[1][2] < 5.24  # nothing of the hidden roof level
+
+
+def test_a_tilted_piece_spans_its_height_in_plan_from_its_elevation():
+    """The program's own figures for a ramp of the example homes: 557 cm deep, 0.1 cm thick, pitched 2.869 rad, lists
+    depthInPlan 536.5 and heightInPlan 149.9 cm."""
+    el = sweethome.ET.fromstring("<p x='0' y='0' elevation='30' angle='0' pitch='2.869321' width='267' depth='557' height='0.1'/>")
+    M = sweethome.piece_transform(el, np.array([[0, 1.0], [0, 1.0], [0, 1.0]]), sweethome.Level(elevation=12.0))
+    corners = np.array(np.meshgrid([0, 1.0], [0, 1.0], [0, 1.0])).reshape(3, -1).T
+    w = (np.c_[corners, np.ones(8)] @ M.T)[:, :3]
+    ext = np.ptp(w, axis=0) * 100
+    assert ext[0] == pytest.approx(267, abs=1e-3) and ext[1] == pytest.approx(536.5084, abs=1e-2) and ext[2] == pytest.approx(149.88475, abs=1e-2)
+    assert w[:, 2].min() == pytest.approx(0.42, abs=1e-6)  # its lowest point on its elevation, above its level's
