@@ -60,11 +60,15 @@ def catalog_archives() -> list[Path]:
 
 
 class Contents:
-    """Named files of a home: its own zip's entries first, then the catalogs'."""
+    """Named files of a home: its own zip's entries first, then the catalogs' (``zips`` in that order)."""
 
-    def __init__(self, home: zipfile.ZipFile | None, catalogs: list[Path]):
-        self.zips = ([home] if home is not None else []) + [zipfile.ZipFile(c) for c in catalogs]
+    def __init__(self, zips: list[zipfile.ZipFile]):
+        self.zips = zips
         self._names = [set(z.namelist()) for z in self.zips]
+
+    @classmethod
+    def of(cls, home: zipfile.ZipFile | None, catalogs: list[Path]) -> Contents:
+        return cls(([home] if home is not None else []) + [zipfile.ZipFile(c) for c in catalogs])
 
     def find(self, name: str) -> tuple[zipfile.ZipFile, str] | None:
         name = name.split("!/", 1)[-1].lstrip("/")  # jar:file:...!/path, the form a catalog model may be saved in
@@ -384,12 +388,15 @@ def _add_wall(builder: _Builder, w: Wall, joined: dict[str, Wall], openings: lis
     for i in range(k):
         holes = _holes(centre[i], centre[i + 1], w.thickness, openings)
         d = (centre[i + 1] - centre[i]) / max(seg_len[i], 1e-9)
-        for side, surf, u0, out in ((left, left_s, u_left, 1.0), (right, right_s, u_right, -1.0)):
+        sides = ((left, left_s, u_left, 1.0, "leftSideBaseboard"), (right, right_s, u_right, -1.0, "rightSideBaseboard"))
+        for side, surf, u0, out, board in sides:
             a, b = side[i], side[i + 1]
             # an opening's u on this side: its u on the centreline, shifted by where this side's segment starts
             shift = float((centre[i] - a) @ d)
             side_holes = [(h0 + shift, h1 + shift, z0, z1) for h0, h1, z0, z1 in holes]
-            _side(builder, surf, a, b, z, tops[i], tops[i + 1], side_holes, out * np.array([d[1], -d[0]]), u0)
+            facing = out * np.array([d[1], -d[0]])
+            _side(builder, surf, a, b, z, tops[i], tops[i + 1], side_holes, facing, u0)
+            _baseboard(builder, w.el, board, a, b, z, side_holes, facing)
         u_left += float(np.linalg.norm(left[i + 1] - left[i]))
         u_right += float(np.linalg.norm(right[i + 1] - right[i]))
         for h0, h1, z0, z1 in holes:  # the opening's reveals, across the wall's thickness
@@ -401,7 +408,6 @@ def _add_wall(builder: _Builder, w: Wall, joined: dict[str, Wall], openings: lis
             for zz, up in ((z0, 1.0), (top_z, -1.0)) if z0 > z + 1e-3 else ((top_z, -1.0),):
                 flat = np.array([[*(p0 + n), zz], [*(p1 + n), zz], [*(p1 - n), zz], [*(p0 - n), zz]])
                 builder.quad(left_s, flat, flat[:, :2], (0.0, 0.0, up))
-        _baseboards(builder, w, left[i], left[i + 1], right[i], right[i + 1], z, holes, centre[i], seg_len[i])
     for i in range(k):  # the top
         quad = np.array([[*left[i], tops[i]], [*left[i + 1], tops[i + 1]], [*right[i + 1], tops[i + 1]], [*right[i], tops[i]]])
         builder.quad(top_s, quad, quad[:, :2], (0.0, 0.0, 1.0))
@@ -410,18 +416,15 @@ def _add_wall(builder: _Builder, w: Wall, joined: dict[str, Wall], openings: lis
             _side(builder, left_s, left[idx], right[idx], z, tops[idx], tops[idx], [], outward)
 
 
-def _baseboards(builder: _Builder, w: Wall, la, lb, ra, rb, z, holes, c0, seg_len) -> None:
-    for attr, a, b, sign in (("leftSideBaseboard", la, lb, 1.0), ("rightSideBaseboard", ra, rb, -1.0)):
-        bb = next((e for e in w.el.findall("baseboard") if e.get("attribute") == attr), None)
-        if bb is None:
-            continue
-        d = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-        n = np.array([d[1], -d[0]]) * sign * _f(bb, "thickness", 1.0)
-        height = _f(bb, "height", 10.0)
-        surf = Surface.of(bb, "color", "texture", DEFAULT_SURFACE)
-        shift = float((c0 - a) @ d)
-        doors = [(h0 + shift, h1 + shift, z0, z1) for h0, h1, z0, z1 in holes if z0 <= z + height]
-        _side(builder, surf, a + n, b + n, z, z + height, z + height, [(h0, h1, z, z + height) for h0, h1, _, _ in doors], n)
+def _baseboard(builder: _Builder, wall: ET.Element, attr: str, a, b, z: float, holes, facing: np.ndarray) -> None:
+    """A side's baseboard (``attr``): a strip its thickness out from the side a→b, cut where a door reaches the floor."""
+    bb = next((e for e in wall.findall("baseboard") if e.get("attribute") == attr), None)
+    if bb is None:
+        return
+    n = facing * _f(bb, "thickness", 1.0)
+    height = _f(bb, "height", 10.0)
+    doors = [(h0, h1, z, z + height) for h0, h1, z0, _ in holes if z0 <= z + height]
+    _side(builder, Surface.of(bb, "color", "texture", DEFAULT_SURFACE), a + n, b + n, z, z + height, z + height, doors, facing)
 
 
 # --- rooms -------------------------------------------------------------------------------------------------------
@@ -535,9 +538,7 @@ def _load_model(contents: Contents, name: str, defaults: str) -> Model | None:
         if not objs:
             log.warning("model %s holds no OBJ (%s); the piece is left out", name, ", ".join(inner.namelist()[:3]))
             return None
-        sub = Contents(None, [])
-        sub.zips, sub._names = [inner], [set(inner.namelist())]
-        contents, entry, data = sub, objs[0], inner.read(objs[0])
+        contents, entry, data = Contents([inner]), objs[0], inner.read(objs[0])
         folder = entry.rsplit("/", 1)[0] + "/" if "/" in entry else ""
     elif not entry.lower().endswith(".obj") and b"\nv " not in data[:65536]:
         log.warning("model %s is not an OBJ; only OBJ models are read, the piece is left out", name)
@@ -689,7 +690,7 @@ def load_home(path: str | Path, catalogs: list[Path] | None = None) -> SceneMesh
     """A Sweet Home 3D home as a z-up, metric SceneMesh (see the module's docstring)."""
     path = Path(path)
     root, z = read_home_xml(path)
-    contents = Contents(z, catalog_archives() if catalogs is None else catalogs)
+    contents = Contents.of(z, catalog_archives() if catalogs is None else catalogs)
     try:
         return _build(path, root, contents)
     finally:
@@ -769,7 +770,7 @@ def write_example(name: str, out: Path, catalogs: list[Path] | None = None) -> P
         hint = f"Use another example; never build, train, tune or score on {', '.join(RESERVED)}."
         raise InputError(name, "is reserved as the project's external check", hint)
     catalogs = catalog_archives() if catalogs is None else catalogs
-    contents = Contents(None, catalogs)
+    contents = Contents.of(None, catalogs)
     try:
         xml = contents.read(f"{EXAMPLES}{name}.xml")
         if xml is None:
