@@ -46,7 +46,7 @@ def main(
     pts2, tan2 = paths.resample(line, cfg.spacing_m)
     xyz = np.column_stack([pts2, np.full(len(pts2), grid.z)])
     predictor = Predictor(Path(checkpoint), Path(map_dir))
-    summary = _plan(predictor, xyz, tan2, out, plan)
+    summary, _ = _plan(predictor, xyz, tan2, out, plan)
     summary["length_m"] = round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
@@ -59,45 +59,34 @@ def follow(
     """Plan the views along the given waypoints, in their order (the released ``demo_multi`` case): a map folder or a
     COLMAP model (imported into OUT/map), waypoints in its frame; writes viewpoints.parquet, path.png and the
     challenge's estimate.txt (the chosen poses in the model's frame)."""
-    from pipeline import colmap_import
+    from pipeline.colmap_import import to_world
     from pipeline.contract import read_waypoint_ids
 
     from . import registry
-    from .predict import ESTIMATE, write_estimate
+    from .predict import ESTIMATE, check_source, source_map, write_estimate
 
     out = Path(out)
-    if (map_dir is None) == (colmap is None):
-        raise InputError("--map/--colmap", "give exactly one of them", "Pass a map folder (--map) or a COLMAP model folder (--colmap).")
+    check_source(map_dir, colmap)
     ids, wp = read_waypoint_ids(waypoints_file)
     if len(wp) < 2:
         raise InputError(waypoints_file, f"holds {len(wp)} waypoint", "A path needs at least two waypoints (or use `actloc predict`).")
     checkpoint = Path(checkpoint) if checkpoint is not None else registry.pretrained()
     registry.read(checkpoint)
     out.mkdir(parents=True, exist_ok=True)
-    if colmap is not None:
-        map_dir = out / "map"
-        colmap_import.import_colmap(colmap, map_dir, up=up, scale=scale)
-    from pipeline.map_files import check_map
-
-    check_map(map_dir)
-    frame = colmap_import.world_from_colmap(map_dir)
-    xyz = colmap_import.to_world(wp, frame)
+    map_dir, frame = source_map(map_dir, colmap, out, up, scale)
+    xyz = to_world(wp, frame)
     step = np.diff(xyz[:, :2], axis=0)
     tangents = np.vstack([step, step[-1:]])
-    summary = _plan(Predictor(checkpoint, Path(map_dir)), xyz, tangents, out, plan)
-    t = pq.read_table(out / "viewpoints.parquet")
-    from pipeline.geometry import pose_from_view
-
-    views = zip(xyz, t["yaw_deg"].to_numpy(), t["pitch_deg"].to_numpy(), strict=True)
-    poses = [colmap_import.to_colmap(*pose_from_view(w, y, p), frame) for w, y, p in views]
-    write_estimate(out / ESTIMATE, ids, poses)
+    summary, t = _plan(Predictor(checkpoint, map_dir), xyz, tangents, out, plan)
+    write_estimate(out / ESTIMATE, ids, xyz, t["yaw_deg"].to_numpy(), t["pitch_deg"].to_numpy(), frame)
     summary |= {"length_m": round(float(np.sum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))), 3), "estimate": str(out / ESTIMATE)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
-def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path, plan: P.PlanConfig) -> dict:
-    """LocMaps along ``xyz`` and the Viterbi views under the turn limit; viewpoints.parquet and path.png."""
+def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path, plan: P.PlanConfig) -> tuple[dict, pa.Table]:
+    """LocMaps along ``xyz`` and the Viterbi views under the turn limit; viewpoints.parquet and path.png; the summary
+    and the viewpoints table."""
     t0 = time.perf_counter()
     prob = predictor(np.asarray(xyz, np.float32))
     g = predictor.grid
@@ -116,7 +105,7 @@ def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path
     return {
         "waypoints": len(xyz), "mean_p_success": float(table.column("p_success").to_numpy().mean()),
         "max_turn_deg": float(turns.max()) if len(turns) else 0.0, "ms_per_waypoint": round(ms, 2), "out": str(out),
-    }  # fmt: skip
+    }, table  # fmt: skip
 
 
 def _picture(landmarks: np.ndarray, xyz: np.ndarray, yaw_deg: np.ndarray, p: np.ndarray, path: Path) -> None:

@@ -116,15 +116,33 @@ class MethodPredictor:
 ESTIMATE = "estimate.txt"  # the ActLoc challenge's pose file: one chosen pose per waypoint, its inference.py's output
 
 
-def write_estimate(path: Path, ids: list[str], poses: list[tuple[np.ndarray, np.ndarray]]) -> None:
-    """``# id qw qx qy qz tx ty tz``: cam_from_world per waypoint in COLMAP's convention (x right, y down, z forward),
-    no roll, in the frame of the map's source model."""
+def check_source(map_dir: Path | None, colmap: Path | None) -> None:
+    if (map_dir is None) == (colmap is None):
+        raise InputError("--map/--colmap", "give exactly one of them", "Pass a map folder (--map) or a COLMAP model folder (--colmap).")
+
+
+def source_map(map_dir: Path | None, colmap: Path | None, out: Path, up: str = "auto", scale: float = 1.0) -> tuple[Path, np.ndarray]:
+    """The map folder to predict on (a COLMAP model is imported into OUT/map first; ``check_source`` first), checked,
+    and its ``world_from_colmap``: waypoints come in and poses go out in the frame of the map's source model."""
+    from pipeline import colmap_import
+
+    if colmap is not None:
+        map_dir = Path(out) / "map"
+        colmap_import.import_colmap(colmap, map_dir, up=up, scale=scale)
+    check_map(map_dir)
+    return Path(map_dir), colmap_import.world_from_colmap(map_dir)
+
+
+def write_estimate(path: Path, ids: list[str], xyz: np.ndarray, yaw_deg, pitch_deg, frame: np.ndarray) -> None:
+    """``# id qw qx qy qz tx ty tz``: each waypoint's chosen view as cam_from_world in COLMAP's convention (x right,
+    y down, z forward), no roll, in the frame (``world_from_colmap``) of the map's source model."""
     from pipeline.atomic import write_text
-    from pipeline.geometry import quat_from_rotation
+    from pipeline.colmap_import import pose_line, to_colmap
+    from pipeline.geometry import pose_from_view
 
     lines = ["# id qw qx qy qz tx ty tz"]
-    for i, (R, t) in zip(ids, poses, strict=True):
-        lines.append(" ".join([i, *(f"{v:.9g}" for v in (*quat_from_rotation(R), *t))]))
+    for i, x, y, p in zip(ids, xyz, yaw_deg, pitch_deg, strict=True):
+        lines.append(pose_line(i, *to_colmap(*pose_from_view(x, y, p), frame)))
     write_text(path, "\n".join(lines) + "\n")
 
 
@@ -146,24 +164,19 @@ def main(
     that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
     ``allow_off_map`` (then flagged). ``colmap``: a COLMAP model instead of a map folder, imported into OUT/map.
     Waypoints (and the estimate's poses) are in the frame of the map's source model."""
-    from pipeline import colmap_import
+    from pipeline.colmap_import import to_world
 
     out = Path(out)
     if checkpoint is not None and method is not None:
         raise InputError("--model/--method", "give at most one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
-    if (map_dir is None) == (colmap is None):
-        raise InputError("--map/--colmap", "give exactly one of them", "Pass a map folder (--map) or a COLMAP model folder (--colmap).")
+    check_source(map_dir, colmap)
     if checkpoint is None and method is None:
         checkpoint = registry.pretrained()
     ids, wp = read_waypoint_ids(waypoints_file, np.float64)
     if checkpoint is not None:
         registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
-    if colmap is not None:
-        map_dir = out / "map"
-        colmap_import.import_colmap(colmap, map_dir, up=up, scale=scale)
-    check_map(map_dir)
-    frame = colmap_import.world_from_colmap(map_dir)
-    wp = colmap_import.to_world(wp, frame).astype(np.float32)
+    map_dir, frame = source_map(map_dir, colmap, out, up, scale)
+    wp = to_world(wp, frame).astype(np.float32)
     outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
     if outside.any() and not allow_off_map:
         rows = np.flatnonzero(outside).tolist()
@@ -189,10 +202,7 @@ def main(
             heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=label)
     best = [np.unravel_index(int(c), prob.shape[1:]) for c in argmax_cells(prob)]  # ties: one of the tied cells, never a fixed one
     yaws, pitches = pred.grid.yaws(), pred.grid.pitches()
-    from pipeline.geometry import pose_from_view
-
-    poses = [colmap_import.to_colmap(*pose_from_view(wp[i], yaws[c], pitches[r]), frame) for i, (r, c) in enumerate(best)]
-    write_estimate(out / ESTIMATE, ids, poses)
+    write_estimate(out / ESTIMATE, ids, wp, [yaws[c] for _, c in best], [pitches[r] for r, _ in best], frame)
     summary = {
         "waypoints": len(wp),
         "grid": [pred.grid.rows, pred.grid.cols],

@@ -20,7 +20,7 @@ import numpy as np
 
 from .atomic import building, swap_in, write_json
 from .errors import InputError
-from .geometry import quat_from_rotation, rotation_from_quat, up_axis_to_z
+from .geometry import camera_center, quat_from_rotation, up_axis_to_z
 
 log = logging.getLogger(__name__)
 
@@ -177,18 +177,18 @@ def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up:
     if database is not None:
         check_database(rec, Path(database))
     R = up_rotation(rec, up)
-    lm = landmark_arrays(rec, database)
-    lm["xyz"] = (scale * lm["xyz"].astype(np.float64) @ R.T).astype(np.float32)
-    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
-    q, t = [], []
-    for im in ims:
-        T = im.cam_from_world()
-        q.append(quat_from_rotation(np.asarray(T.rotation.matrix()) @ R.T))
-        t.append(scale * np.asarray(T.translation))
-    centers = np.array([-rotation_from_quat(qq).T @ tt for qq, tt in zip(q, t, strict=True)])
-    cams = {"name": np.array([im.name for im in ims]), "qvec": np.array(q).reshape(-1, 4), "tvec": np.array(t).reshape(-1, 3), "gt_center": centers}
     world_from_colmap = np.eye(4)
     world_from_colmap[:3, :3] = scale * R
+    lm = landmark_arrays(rec, database)
+    lm["xyz"] = to_world(lm["xyz"], world_from_colmap).astype(np.float32)
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    poses = [from_colmap(np.asarray(im.cam_from_world().rotation.matrix()), np.asarray(im.cam_from_world().translation), world_from_colmap) for im in ims]
+    cams = {
+        "name": np.array([im.name for im in ims]),
+        "qvec": np.array([quat_from_rotation(Rc) for Rc, _ in poses]).reshape(-1, 4),
+        "tvec": np.array([tc for _, tc in poses]).reshape(-1, 3),
+        "gt_center": np.array([camera_center(Rc, tc) for Rc, tc in poses]).reshape(-1, 3),
+    }
     err = lm["error"]
     summary = {
         "passed": True,
@@ -237,8 +237,24 @@ def to_world(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
+def _similarity(T: np.ndarray) -> tuple[float, np.ndarray]:
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    return s, T[:3, :3] / s
+
+
 def to_colmap(R: np.ndarray, t: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A cam_from_world pose in the map's world frame as cam_from_world of the source model (its units)."""
-    s = np.cbrt(np.linalg.det(T[:3, :3]))
-    Rm = T[:3, :3] / s
+    s, Rm = _similarity(T)
     return R @ Rm, (t + R @ T[:3, 3]) / s
+
+
+def from_colmap(R: np.ndarray, t: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A cam_from_world pose of the source model as cam_from_world in the map's world frame (``to_colmap``'s inverse)."""
+    s, Rm = _similarity(T)
+    Rw = R @ Rm.T
+    return Rw, s * t - Rw @ T[:3, 3]
+
+
+def pose_line(name: str, R: np.ndarray, t: np.ndarray) -> str:
+    """``name qw qx qy qz tx ty tz``: a cam_from_world pose as COLMAP's text files and the ActLoc challenge write it."""
+    return " ".join([name, *(f"{v:.9g}" for v in (*quat_from_rotation(R), *t))])

@@ -95,6 +95,12 @@ def world_from_cam_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 
     return R
 
 
+def view_angles(R: np.ndarray) -> tuple[float, float]:
+    """(yaw, pitch) in degrees of a cam_from_world rotation's optical axis: ``pose_from_view``'s inverse."""
+    f = np.asarray(R)[2]
+    return float(np.degrees(np.arctan2(f[1], f[0]))), float(np.degrees(np.arcsin(np.clip(f[2], -1.0, 1.0))))
+
+
 def pose_from_view(position, yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``cam_from_world`` (R, t) of a camera at ``position`` looking at (yaw, pitch)."""
     R = world_from_cam_rotation(yaw_deg, pitch_deg, roll_deg).T

@@ -27,9 +27,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline import colmap_import
 from pipeline.contract import STATUS_OK, STATUS_PNP_FAILED, VIEWPOINTS_DIR, WAYPOINTS_FILE, chunk_name
 from pipeline.errors import InputError
-from pipeline.geometry import Grid, Intrinsics, pose_from_view, quat_from_rotation, rotation_from_quat
+from pipeline.geometry import Grid, Intrinsics, camera_center, pose_from_view, rotation_from_quat, view_angles
 
 log = logging.getLogger(__name__)
 
@@ -83,8 +84,7 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
             poses, cams, errs = [], [], ["# image_name trans_e_m rot_e_deg"]
             for r, c, yaw, pitch in g.cells():
                 name = f"waypoint_{i + 1:05d}_x{pitch:g}_y{yaw:g}.jpg"
-                R, t = pose_from_view(w, yaw, pitch)
-                poses.append(" ".join([name, *(f"{v:.9g}" for v in (*quat_from_rotation(R), *t))]))
+                poses.append(colmap_import.pose_line(name, *pose_from_view(w, yaw, pitch)))
                 cams.append(f"{name} PINHOLE {K.width} {K.height} " + " ".join(f"{v:.9g}" for v in K.colmap_params()))
                 te, re_ = float(t_err[i, r, c]), float(r_err[i, r, c])
                 errs.append(f"{name} {te:.9g} {re_:.9g}" if np.isfinite(te) and np.isfinite(re_) else f"{name} inf inf")
@@ -134,8 +134,6 @@ def waypoint_folders(scene: Path) -> list[str]:
 
 def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", split=(0.8, 0.1, 0.1), seed: int = 0) -> dict:
     """Every scene under ``folder`` as a shard of ``root``, published as ``version``."""
-    from pipeline import colmap_import
-
     from .layout import sha256_file
     from .shards import write_shard
     from .versions import publish
@@ -165,32 +163,21 @@ def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", spli
 def _capture(map_dir: Path, K: Intrinsics) -> None:
     """capture/capture.json for an imported map: its registered images as the mapping views (no images on disk), and
     the intrinsics of the labelled views."""
+    from pipeline.capture import CapturedImage
     from pipeline.map_files import load_cameras
 
     cams = load_cameras(map_dir)
-    views = []
-    for name, q, t, c in zip(cams["name"], cams["qvec"], cams["tvec"], cams["center"], strict=True):
-        f = rotation_from_quat(q)[2]
-        views.append(
-            {
-                "name": str(name),
-                "position": c.tolist(),
-                "yaw_deg": float(np.degrees(np.arctan2(f[1], f[0]))),
-                "pitch_deg": float(np.degrees(np.arcsin(np.clip(f[2], -1, 1)))),
-                "qvec": list(map(float, q)),
-                "tvec": list(map(float, t)),
-            }
-        )
+    views = [
+        asdict(CapturedImage(str(name), c.tolist(), *view_angles(rotation_from_quat(q)), list(map(float, q)), list(map(float, t))))
+        for name, q, t, c in zip(cams["name"], cams["qvec"], cams["tvec"], cams["center"], strict=True)
+    ]
     (map_dir / "capture").mkdir(exist_ok=True)
     (map_dir / "capture" / "capture.json").write_text(json.dumps({"intrinsics": K.to_dict(), "images": views}))
 
 
 def _labels(scene: Path, wp_dirs: list[str], T: np.ndarray, out: Path) -> tuple[Grid, Intrinsics]:
     """A label folder (waypoints.parquet, one viewpoint chunk, summary.json, config.json) from the scene's files."""
-    from pipeline import colmap_import
-
     s = np.cbrt(np.linalg.det(T[:3, :3]))
-    Rm = T[:3, :3] / s
     waypoints, views, K = [], [], None
     for w, name in enumerate(wp_dirs):
         pose_file = _find(scene, f"{name}/{POSES}")
@@ -202,11 +189,10 @@ def _labels(scene: Path, wp_dirs: list[str], T: np.ndarray, out: Path) -> tuple[
             K = Intrinsics(int(width), int(height), float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5)  # COLMAP's centre is ours + 0.5
         centers = []
         for img, (q, t) in poses.items():
-            R = rotation_from_quat(q / np.linalg.norm(q)) @ Rm.T  # cam_from_world in our upright frame
-            centers.append(colmap_import.to_world((-rotation_from_quat(q / np.linalg.norm(q)).T @ t)[None], T)[0])
-            f = R[2]
+            R, tw = colmap_import.from_colmap(rotation_from_quat(q / np.linalg.norm(q)), t, T)  # cam_from_world in our upright frame
+            centers.append(camera_center(R, tw))
             te, re_ = errs.get(img, (np.nan, np.nan))
-            views.append((w, float(np.degrees(np.arctan2(f[1], f[0]))), float(np.degrees(np.arcsin(np.clip(f[2], -1, 1)))), te, re_))
+            views.append((w, *view_angles(R), te, re_))
         c = np.array(centers)
         if np.ptp(c, axis=0).max() > 1e-3 * max(1.0, s):
             raise InputError(pose_file, "holds views at different positions", "A waypoint's views share one camera centre.")
