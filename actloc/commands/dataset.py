@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from actloc.common import add_common, emit, json_object
+from actloc.common import add_common, count, emit, fraction, json_object
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -80,12 +80,12 @@ def register(sub) -> None:
     e.add_argument("--version", default="latest")
     e.add_argument("--out", type=Path, required=True)
     e.add_argument("--split", choices=["train", "val", "test"], help="only this split's scenes (default: all)")
-    e.add_argument("--level", type=int, default=0, help="sparsity level whose errors are written (default 0)")
+    e.add_argument("--level", type=count, default=0, help="sparsity level whose errors are written (default 0)")
     im = cmd("import-actloc", "the ActLoc challenge's training data (reference SfM, views, pose_errors.txt) as shards and a version")
     im.add_argument("folder", type=Path, help="its training_data folder, or one scene folder")
     im.add_argument("--name", required=True, help="the version to publish")
     im.add_argument("--up", default="auto", help="the SfM's up axis (default auto: from its cameras)")
-    im.add_argument("--split", type=float, nargs=3, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VAL", "TEST"))
+    im.add_argument("--split", type=fraction, nargs=3, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VAL", "TEST"))
     im.add_argument("--seed", type=int, default=0, help="seed of the scene split")
     g = cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
     g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")

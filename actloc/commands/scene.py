@@ -20,8 +20,7 @@ def run_sweethome(args) -> int:
     from pipeline import sweethome
     from pipeline.errors import InputError
 
-    available = sweethome.example_names()
-    names = args.name or [n for n in available if n not in sweethome.RESERVED]
+    names = args.name or [n for n in sweethome.example_names() if n not in sweethome.RESERVED]
     if not names:
         raise InputError("Sweet Home 3D", "no jar with example homes found", "Run `make setup` (it unpacks Debian's sweethome3d) or set ACTLOC_SWEETHOME3D.")
     written = [str(sweethome.write_example(n, args.out / f"{n}.sh3d")) for n in names]
