@@ -453,39 +453,26 @@ def _fixed_splits(scenes: list[_Scene], p: dict) -> dict | None:
     none is listed.
 
     A fixed split keeps a benchmark's held-out homes when training homes are added (a seeded split would reshuffle)."""
-    val_seeds, test_seeds = tuple(p["val_seeds"]), tuple(p["test_seeds"])
-    val_names, test_names = tuple(p.get("val_scenes") or ()), tuple(p.get("test_scenes") or ())
-    if val_names or test_names:
-        if val_seeds or test_seeds:
-            raise InputError("val/test seeds and scenes", "are both given", "Hold scenes out either by seed or by name.")
-        return _splits_by_name(scenes, val_names, test_names)
-    if not (val_seeds or test_seeds):
+    seeds = tuple(p["val_seeds"]), tuple(p["test_seeds"])
+    names = tuple(p.get("val_scenes") or ()), tuple(p.get("test_scenes") or ())
+    if any(names) and any(seeds):
+        raise InputError("val/test seeds and scenes", "are both given", "Hold scenes out either by seed or by name.")
+    if not any(names) and not any(seeds):
         return None
-    if set(val_seeds) & set(test_seeds):
-        raise InputError("val_seeds/test_seeds", f"share seeds {sorted(set(val_seeds) & set(test_seeds))}", "List each held-out seed once.")
-    if any("seed" not in s.source for s in scenes):
-        raise InputError("val_seeds/test_seeds", "split procedural scenes by seed; this build has meshes", "Use --split fractions for meshes.")
-    which = {**{v: "val" for v in val_seeds}, **{t: "test" for t in test_seeds}}
-    if missing := sorted(set(which) - {s.source["seed"] for s in scenes}):
-        fix = "List seeds of the build's scenes, or give split fractions (--split) instead."
-        raise InputError("val_seeds/test_seeds", f"name seeds {missing} that this build does not build", fix)
-    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    for s in scenes:
-        splits[which.get(s.source["seed"], "train")].append(s.scene_id)
-    return splits
-
-
-def _splits_by_name(scenes: list[_Scene], val: tuple[str, ...], test: tuple[str, ...]) -> dict:
-    if set(val) & set(test):
-        raise InputError("val_scenes/test_scenes", f"share scenes {sorted(set(val) & set(test))}", "List each held-out scene once.")
+    what, (val, test) = ("scenes", names) if any(names) else ("seeds", seeds)
+    flags = f"val_{what}/test_{what}"
+    if shared := sorted(set(val) & set(test)):
+        raise InputError(flags, f"share {what} {shared}", f"List each held-out {what[:-1]} once.")
+    if what == "seeds" and any("seed" not in s.source for s in scenes):
+        raise InputError(flags, "split procedural scenes by seed; this build has meshes", "Use --split fractions for meshes.")
+    keys = [s.name or s.label if what == "scenes" else s.source["seed"] for s in scenes]
     which = {**{v: "val" for v in val}, **{t: "test" for t in test}}
-    names = {s.name or s.label: s for s in scenes}
-    if missing := sorted(set(which) - set(names)):
-        fix = f"List names of the build's scenes ({', '.join(sorted(names)[:8])}), or give --split fractions."
-        raise InputError("val_scenes/test_scenes", f"name scenes {missing} that this build does not build", fix)
+    if missing := sorted(set(which) - set(keys)):
+        fix = f"List {what} of the build's scenes ({', '.join(map(str, sorted(keys)[:8]))}), or give --split fractions."
+        raise InputError(flags, f"name {what} {missing} that this build does not build", fix)
     splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    for n, s in names.items():
-        splits[which.get(n, "train")].append(s.scene_id)
+    for k, s in zip(keys, scenes, strict=True):
+        splits[which.get(k, "train")].append(s.scene_id)
     return splits
 
 
