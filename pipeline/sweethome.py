@@ -256,10 +256,8 @@ class Wall:
         """Centreline, left and right side polylines (k, 2), with straight walls' ends mitred into the walls they join."""
         if self.arc:
             return self._arc_sides()
-        d = self.direction
-        n = np.array([d[1], -d[0]]) * self.thickness / 2  # the program's left side: left of start -> end on the plan
         centre = np.stack([self.start, self.end])
-        left, right = centre + n, centre - n
+        left, right = self._straight_lines()
         for end_idx, attr in ((0, "wallAtStart"), (1, "wallAtEnd")):
             other = joined.get(self.el.get(attr) or "")
             if other is None or other.arc:
@@ -274,8 +272,9 @@ class Wall:
         return centre, left, right
 
     def _straight_lines(self) -> tuple[np.ndarray, np.ndarray]:
+        """Left and right side lines of the straight wall, unjoined."""
         d = self.direction
-        n = np.array([d[1], -d[0]]) * self.thickness / 2
+        n = np.array([d[1], -d[0]]) * self.thickness / 2  # the program's left side: left of start -> end on the plan
         c = np.stack([self.start, self.end])
         return c + n, c - n
 
