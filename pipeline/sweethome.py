@@ -11,6 +11,11 @@ The geometry follows the program's own rules where they change what a camera see
 stands in them; floors and ceilings of rooms at their level's elevation and height; each piece's model rotated by its
 ``modelRotation``, fitted to its width × height × depth, mirrored, turned by its angle and set on its elevation.
 Glass (materials more than half transparent) is left out, so windows show what lies behind them.
+
+A home's surfaces hold no light of their own (unlike a scan's or our generator's textures), so they are lit at load
+time the way the program lights its 3D view: three white directional lights from above, a grey one from below and a
+little ambient light, diffuse, on each vertex (``lit``). The light is fixed to the home, not to the camera, so every
+view of a surface sees it shaded alike, as SfM needs.
 """
 
 from __future__ import annotations
@@ -44,6 +49,10 @@ OBJ_LOADER = "com/eteks/sweethome3d/j3d/OBJLoader.class"  # its constant pool ho
 EXAMPLES = "com/eteks/sweethome3d/io/resources/examples/"
 # The project's external check: never build, train, tune or score on these (see README).
 RESERVED = ("Studio", "2BedroomApartment", "3BedroomApartment")
+# The program's 3D view lights (com/eteks/sweethome3d/swing/HomeComponent3D): directions the light travels, in the
+# world frame (the program's Java3D (x, y up, z) is our (x, -z, y)), and their colours; then the ambient light.
+LIGHTS = (((1.5, 1.0, -0.8), 1.0), ((-1.5, 1.0, -0.8), 1.0), ((0.0, -1.0, -0.8), 1.0), ((0.0, 0.0, 1.0), 0.7))
+AMBIENT = 0.2
 CATALOG_ENV = "ACTLOC_SWEETHOME3D"  # extra catalog files or folders, separated by ':'
 CATALOG_DIRS = (Path(__file__).resolve().parents[1] / ".venv/share/sweethome3d/usr/share/sweethome3d", Path("/usr/share/sweethome3d"))
 
@@ -747,7 +756,21 @@ def _build(path: Path, root: ET.Element, contents: Contents) -> SceneMesh:
         raise InputError(path, "holds no walls, rooms or furniture", "Pass a home with at least walls and rooms.")
     rooms, placed = len(list(root.iter("room"))), len(pieces) - left_out
     log.info("%s: %d walls, %d rooms, %d pieces, %d triangles", path, len(walls), rooms, placed, sum(len(p.faces) for p in parts))
-    return SceneMesh(parts, source=str(path), up="z")
+    return SceneMesh([lit(p) for p in parts], source=str(path), up="z")
+
+
+def lit(part: Part) -> Part:
+    """The part with the program's lights baked into its vertex colours (a texture is multiplied by them when drawn).
+
+    One-sided, as the surfaces are wound to face where they are seen from."""
+    normals = trimesh.Trimesh(part.vertices, part.faces, process=False).vertex_normals
+    shade = np.full(len(part.vertices), AMBIENT)
+    for direction, strength in LIGHTS:
+        d = np.asarray(direction) / np.linalg.norm(direction)
+        shade += strength * np.clip(-(normals @ d), 0.0, None)
+    base = part.colors.astype(np.float64) / 255.0 if part.colors is not None else np.asarray(part.base_color, np.float64)
+    colors = np.clip(np.broadcast_to(base, (len(shade), 3)) * shade[:, None], 0.0, 1.0)
+    return Part(part.vertices, part.faces, uv=part.uv, texture=part.texture, colors=np.round(colors * 255).astype(np.uint8), base_color=part.base_color)
 
 
 # --- the program's example homes ------------------------------------------------------------------------------------

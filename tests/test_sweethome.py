@@ -189,3 +189,25 @@ def test_a_tilted_piece_spans_its_height_in_plan_from_its_elevation():
     ext = np.ptp(w, axis=0) * 100
     assert ext[0] == pytest.approx(267, abs=1e-3) and ext[1] == pytest.approx(536.5084, abs=1e-2) and ext[2] == pytest.approx(149.88475, abs=1e-2)
     assert w[:, 2].min() == pytest.approx(0.42, abs=1e-6)  # its lowest point on its elevation, above its level's
+
+
+def test_a_home_is_lit_by_lights_fixed_to_it_as_the_program_draws_it(tmp_path):
+    from pipeline.geometry import Intrinsics
+    from pipeline.render import Renderer
+
+    write_home(tmp_path / "h.sh3d", home_xml())
+    scene = load_scene(tmp_path / "h.sh3d")
+
+    def centre(position, yaw, pitch):
+        rgb, _ = r.render_view(np.asarray(position, float), yaw, pitch)
+        return rgb[rgb.shape[0] // 2 - 2 : rgb.shape[0] // 2 + 2, rgb.shape[1] // 2 - 2 : rgb.shape[1] // 2 + 2].reshape(-1, 3).mean(axis=0)
+
+    with Renderer(scene, Intrinsics(width=64, height=64)) as r:
+        floor, ceiling = centre([2.0, -1.5, 1.2], 90, -89), centre([2.0, -1.5, 1.2], 90, 89)
+        east, north = centre([2.0, -1.5, 1.2], 0, 0), centre([2.0, -1.5, 1.2], 90, 0)
+        east_near = centre([3.5, -1.0, 1.0], 0, 0)
+    # the grey floor (128) takes the three lights from above, the white ceiling (255) only the grey one from below
+    assert 180 < floor[0] < 255 and np.ptp(floor) < 2
+    assert 200 < ceiling[0] < 250 and ceiling[0] > floor[0]
+    # walls of one colour (green) facing east and north are shaded apart; a wall looks the same from anywhere
+    assert east[1] < north[1] - 5 and np.allclose(east, east_near, atol=2)
