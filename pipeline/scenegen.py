@@ -87,14 +87,16 @@ class _Builder:
                 for n, (i, j) in enumerate(corners):
                     q[n, a] = hi[a] if i else lo[a]
                     q[n, b] = hi[b] if j else lo[b]
+                outward = (1 if axis != 1 else -1) * (1 if side else -1) > 0  # winding gives e_a x e_b
                 if uv_fit:
                     uv = np.array(corners, float)
                 else:
                     uv = np.stack([q[:, a], q[:, b]], 1) / tile
+                if not outward:  # seen from outside, e_a points left on this face: u runs the other way, or it reads mirrored
+                    uv[:, 0] = 1.0 - uv[:, 0] if uv_fit else -uv[:, 0]
                 base = len(verts) * 4
                 verts.append(q)
                 uvs.append(uv)
-                outward = (1 if axis != 1 else -1) * (1 if side else -1) > 0  # winding gives e_a x e_b
                 faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]] if outward else [[base, base + 2, base + 1], [base, base + 3, base + 2]]
         V = np.concatenate(verts)
         if R is not None:

@@ -111,3 +111,19 @@ def test_hard_zones_plain_room_repeated_tile_and_tiled_walls():
     assert not any(n.startswith("wall_") and n != "wall_tile" for n in tiled.geometry)  # every textured wall is the tile
     uv = tiled.geometry["wall_tile"].visual.uv
     assert uv.max() - uv.min() > 5  # metric UVs: the tile repeats across each wall
+
+
+def test_every_box_face_reads_unmirrored_from_outside():
+    """Seen from outside a face, a texture's u runs right and v up: (grad u, grad v, outward normal) is right-handed
+    (a poster reads as drawn, not mirrored)."""
+    b = scenegen._Builder()
+    for name, fit in (("fit", True), ("metric", False)):
+        b.material(name, tile_m=0.5)
+        b.box(name, (0.0, 0.0, 0.0), (1.0, 0.5, 2.0), scenegen._rot_z(30.0), (3.0, 1.0, 0.0), uv_fit=fit)
+        V, UV, F = b.chunks[name][0]
+        for f in F:
+            p, uv = V[f], UV[f]
+            E, D = np.stack([p[1] - p[0], p[2] - p[0]]), np.stack([uv[1] - uv[0], uv[2] - uv[0]])
+            grad = E.T @ np.linalg.solve(E @ E.T, D)  # columns: the gradients of u and v in the face's plane
+            outward = np.cross(E[0], E[1])  # faces are wound counter-clockwise seen from outside
+            assert np.cross(grad[:, 0], grad[:, 1]) @ outward > 0, (name, outward)
