@@ -30,11 +30,12 @@ SNAP_DEG = 2.0  # an estimated up this close to an axis of the model is that axi
 
 
 def find_model(path: Path) -> tuple[Path, str]:
-    """The folder holding cameras/images/points3D (.bin or .txt): ``path`` itself or its ``sparse/0``; and the format."""
+    """The folder holding cameras/images/points3D (.bin or .txt): ``path`` itself, its ``sparse/0`` (COLMAP's) or its
+    ``reference_sfm`` (hloc's, the ActLoc challenge's); and the format."""
     path = Path(path)
     if not path.is_dir():
         raise InputError(path, "is not a folder", "Pass the COLMAP model folder (with cameras, images and points3D .bin or .txt).")
-    for d in (path, path / "sparse" / "0", path / "sparse", path / "0"):
+    for d in (path, path / "sparse" / "0", path / "sparse", path / "0", path / "reference_sfm"):
         for ext in (".bin", ".txt"):
             if all((d / f"{n}{ext}").is_file() for n in MODEL_FILES):
                 return d, ext[1:]

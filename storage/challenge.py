@@ -1,16 +1,19 @@
 """The ActLoc challenge's layout (rvp-group/actloc_benchmark) in and out of our shards.
 
-Per scene, the challenge ships a reference SfM (``scene_reconstruction/``: a COLMAP model, with its ``database.db``)
-and per waypoint the views it localized: ``img_name_to_colmap_Tcw.txt`` (``name qw qx qy qz tx ty tz``, the view's
-cam_from_world), ``img_nm_to_colmap_cam.txt`` (``name PINHOLE w h fx fy cx cy``) and ``pose_errors.txt`` (``#
-image_name trans_e_m rot_e_deg``); ``sampled_waypoints.txt`` lists the waypoints. Its training data splits the files
-into ``raw_images/<scene>/...`` and ``sfm_and_localization_results/<scene>/...``; ``export`` writes both into one
-scene folder, and ``import_scenes`` reads either.
+Its training data splits each scene in two halves of one folder: ``raw_images/<scene>/`` holds the views (per
+waypoint ``waypoint_<n>/`` with the images, ``img_name_to_colmap_Tcw.txt`` (``name qw qx qy qz tx ty tz``, the view's
+cam_from_world) and ``img_nm_to_colmap_cam.txt`` (``name PINHOLE w h fx fy cx cy``)), ``sampled_viewpoints.txt`` and the
+mesh; ``sfm_and_localization_results/<scene>/`` the reference SfM (``scene_reconstruction/reference_sfm/``, a COLMAP
+model, with its ``database.db``) and per waypoint ``waypoint_<n>/scene_reconstruction/pose_errors.txt`` (``#
+image_name trans_e_m rot_e_deg``). ``export`` writes that layout; ``import_scenes`` reads it, and one scene folder
+holding both halves' files flat (the files one level up) as well.
 
 A view's yaw and pitch come from its pose (after the import turns the model upright), its LocMap cell is the grid's
 cell there (the grid itself from the views: 6 x 18 at the challenge's -60..40 degrees); a view that is not in
-``pose_errors.txt``, or whose errors are not finite, failed. Only sparsity level 0 comes in: the other levels' labels
-would need the query images localized again against each sparsified map.
+``pose_errors.txt``, or whose errors are not finite, failed. Level 0 is the challenge's own ``pose_errors.txt``. The
+other sparsity levels need the views localized again against each sparsified map: our sparsifier and localizer do it
+where the scene has the SfM database with the model's descriptors (one COLMAP's SIFT wrote; hloc's databases hold
+none) and every view's image; without them level 0 comes in alone, and the import says why.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import logging
 import re
 import shutil
 import tempfile
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,15 +31,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import colmap_import
-from pipeline.contract import STATUS_OK, STATUS_PNP_FAILED, VIEWPOINTS_DIR, WAYPOINTS_FILE, chunk_name
+from pipeline.contract import MAPS_DIR, STATUS_OK, STATUS_PNP_FAILED, VIEWPOINTS_DIR, WAYPOINTS_FILE, chunk_name
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics, camera_center, pose_from_view, rotation_from_quat, view_angles
 
 log = logging.getLogger(__name__)
 
-POSES, CAMERAS, ERRORS, WAYPOINTS = "img_name_to_colmap_Tcw.txt", "img_nm_to_colmap_cam.txt", "pose_errors.txt", "sampled_waypoints.txt"
-SFM = "scene_reconstruction"
-RESULTS = "sfm_and_localization_results"  # the training data's second half, beside raw_images/
+POSES, CAMERAS, ERRORS, WAYPOINTS = "img_name_to_colmap_Tcw.txt", "img_nm_to_colmap_cam.txt", "pose_errors.txt", "sampled_viewpoints.txt"
+SFM, REFERENCE = "scene_reconstruction", "reference_sfm"
+RAW, RESULTS = "raw_images", "sfm_and_localization_results"  # the training data's two halves
+DATABASE = "database.db"
+FEATURES = "features.json"  # ours, beside an exported model: the SIFT its descriptors came from (COLMAP's without it)
+RELOCALIZED_LEVELS = (0, 30, 60, 90)  # what ``sparsity="auto"`` imports where the views can be localized again
 ON_GRID_DEG = 1.0  # a view's yaw/pitch must be this close to its cell's
 
 
@@ -58,8 +64,10 @@ def _waypoint_index(name: str) -> int:
 
 
 def export(root: Path, version: str, out: Path, split: str | None = None, level: int = 0) -> list[Path]:
-    """Write each scene of ``version`` (or of one split) in the challenge's layout: our ground-truth view poses,
-    intrinsics and errors at one sparsity level (a failed view: ``inf inf``). Returns the scene folders."""
+    """Write each scene of ``version`` (or of one split) in the challenge's layout under ``out``: raw_images/ (our
+    ground-truth view poses and intrinsics, the waypoints, the mesh where it is a glb still on disk) and
+    sfm_and_localization_results/ (the map's model, errors at one sparsity level; a failed view: ``inf inf``).
+    Returns the scenes' results folders."""
     from .reader import ShardArrays
     from .versions import load_version, shard_dirs
 
@@ -68,32 +76,45 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
     for shard in shard_dirs(Path(root), manifest, split):
         a = ShardArrays(shard)
         k = a.level_index(level)
-        scene = Path(out) / a.scene_id
-        if scene.exists():
-            shutil.rmtree(scene)
-        (scene / SFM).mkdir(parents=True)
+        raw, res = Path(out) / RAW / a.scene_id, Path(out) / RESULTS / a.scene_id
+        for d in (raw, res):
+            if d.exists():
+                shutil.rmtree(d)
+        (res / SFM / REFERENCE).mkdir(parents=True)
+        raw.mkdir(parents=True)
         for f in (shard / "colmap").iterdir():
-            shutil.copy(f, scene / SFM / f.name)
+            shutil.copy(f, res / SFM / REFERENCE / f.name)
+        if (shard / FEATURES).exists():
+            shutil.copy(shard / FEATURES, res / SFM / REFERENCE / FEATURES)
+        mesh = Path(pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py())
+        if mesh.suffix.lower() == ".glb" and mesh.is_file():  # its parser finds the mesh as <name after the first dash>.glb
+            shutil.copy(mesh, raw / f"{a.scene_id.split('-', 1)[-1]}.glb")
         wp = a.waypoints
-        (scene / WAYPOINTS).write_text("# id x y z\n" + "".join(f"{i + 1} {x:.6f} {y:.6f} {z:.6f}\n" for i, (x, y, z) in enumerate(wp)))
+        (raw / WAYPOINTS).write_text("# id x y z\n" + "".join(f"{i + 1} {x:.6f} {y:.6f} {z:.6f}\n" for i, (x, y, z) in enumerate(wp)))
         K, g = a.intrinsics, a.grid
         t_err, r_err = a.t_err[k, :, a.roll0], a.r_err[k, :, a.roll0]
         for i, w in enumerate(wp):
-            d = scene / f"waypoint_{i + 1}"
-            d.mkdir()
+            views, errors = raw / f"waypoint_{i + 1}", res / f"waypoint_{i + 1}" / SFM
+            views.mkdir()
+            errors.mkdir(parents=True)
             poses, cams, errs = [], [], ["# image_name trans_e_m rot_e_deg"]
             for r, c, yaw, pitch in g.cells():
-                name = f"waypoint_{i + 1:05d}_x{pitch:g}_y{yaw:g}.jpg"
+                name = view_name(i + 1, yaw, pitch)
                 poses.append(colmap_import.pose_line(name, *pose_from_view(w, yaw, pitch)))
                 cams.append(f"{name} PINHOLE {K.width} {K.height} " + " ".join(f"{v:.9g}" for v in K.colmap_params()))
                 te, re_ = float(t_err[i, r, c]), float(r_err[i, r, c])
                 errs.append(f"{name} {te:.9g} {re_:.9g}" if np.isfinite(te) and np.isfinite(re_) else f"{name} inf inf")
-            (d / POSES).write_text("\n".join(poses) + "\n")
-            (d / CAMERAS).write_text("\n".join(cams) + "\n")
-            (d / ERRORS).write_text("\n".join(errs) + "\n")
-        written.append(scene)
+            (views / POSES).write_text("\n".join(poses) + "\n")
+            (views / CAMERAS).write_text("\n".join(cams) + "\n")
+            (errors / ERRORS).write_text("\n".join(errs) + "\n")
+        written.append(res)
         log.info("exported %s: %d waypoints x %d views", a.scene_id, len(wp), g.rows * g.cols)
     return written
+
+
+def view_name(waypoint: int, yaw: float, pitch: float) -> str:
+    """An exported view's image name (the challenge's: its pitch and yaw in the name)."""
+    return f"waypoint_{waypoint:05d}_x{pitch:g}_y{yaw:g}.jpg"
 
 
 # --- import -----------------------------------------------------------------------------------------------------
@@ -115,14 +136,15 @@ def scene_folders(folder: Path) -> list[Path]:
 
 
 def _halves(scene: Path) -> list[Path]:
-    """A scene's folders: itself, and its twin in the other half of the training data (raw_images/ holds the view
-    poses, sfm_and_localization_results/ the errors)."""
+    """A scene's folders: itself, and its twin in the other half of the training data (raw_images/ holds the views,
+    sfm_and_localization_results/ the model and the errors)."""
     data = scene.parent.parent
-    return [scene, *(p for p in (data / "raw_images" / scene.name, data / RESULTS / scene.name) if p.is_dir() and p != scene)]
+    return [scene, *(p for p in (data / RAW / scene.name, data / RESULTS / scene.name) if p.is_dir() and p != scene)]
 
 
-def _find(scene: Path, rel: str) -> Path | None:
-    return next((h / rel for h in _halves(scene) if (h / rel).exists()), None)
+def _find(scene: Path, *rels: str) -> Path | None:
+    """The first of ``rels`` that exists in either half of the scene."""
+    return next((h / r for r in rels for h in _halves(scene) if (h / r).exists()), None)
 
 
 def waypoint_folders(scene: Path) -> list[str]:
@@ -132,32 +154,95 @@ def waypoint_folders(scene: Path) -> list[str]:
     return names
 
 
-def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", split=(0.8, 0.1, 0.1), seed: int = 0) -> dict:
-    """Every scene under ``folder`` as a shard of ``root``, published as ``version``."""
+@dataclass
+class _View:
+    waypoint: int  # 0-based, in folder order
+    folder: str  # its waypoint folder's name
+    name: str  # its image's name
+    R: np.ndarray  # cam_from_world in our upright frame
+    t: np.ndarray
+    t_err: float  # the challenge's errors (NaN: failed)
+    r_err: float
+
+
+@dataclass
+class _Plan:
+    """What one scene's import reads, decided before any scene is imported."""
+
+    scene: Path
+    names: list[str]
+    model: Path
+    fmt: str
+    database: Path | None  # only one holding the model's descriptors
+    levels: tuple[int, ...]
+    why_level_0: str  # why only level 0 comes in ('' when the others do)
+
+
+def plan_scene(scene: Path, sparsity: str | tuple[int, ...] = "auto") -> _Plan:
+    """The scene's files and the levels it can give: ``auto`` gives RELOCALIZED_LEVELS where the views can be
+    localized again, else level 0; levels asked for that cannot be made are an error (before any work)."""
+    names = waypoint_folders(scene)  # a scene without views is named, not half imported
+    model, fmt = colmap_import.find_model(scene / SFM)
+    database, why = _find(scene, f"{SFM}/{REFERENCE}/{DATABASE}", f"{SFM}/{DATABASE}"), ""
+    if database is None:
+        why = f"no {DATABASE} beside its model"
+    else:
+        try:
+            colmap_import.check_database(colmap_import.read_model(model), database)
+        except InputError as e:  # hloc's databases hold keypoints and matches, no descriptors
+            database, why = None, f"its {DATABASE} does not hold the model's descriptors ({e.problem})"
+    if not why:
+        missing = next((f"{n}/{v}" for n in names for v in _view_names(scene, n) if _find(scene, f"{n}/{v}") is None), None)
+        why = f"the view image {missing} is not there" if missing else ""
+    levels = tuple(sorted(set(RELOCALIZED_LEVELS if sparsity == "auto" else sparsity) | {0}))
+    if why and sparsity != "auto" and levels != (0,):
+        raise InputError(
+            scene, f"cannot give sparsity levels {', '.join(map(str, levels[1:]))}: {why}",
+            "Those levels need the SfM database with the model's SIFT descriptors and every view's image; import level 0 alone (--sparsity 0).",
+        )  # fmt: skip
+    return _Plan(scene, names, model, fmt, database, (0,) if why else levels, why)
+
+
+def _view_names(scene: Path, folder: str) -> list[str]:
+    return [r[0] for r in _rows(_find(scene, f"{folder}/{POSES}"), 8)]
+
+
+def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", split=(0.8, 0.1, 0.1), seed: int = 0, sparsity="auto") -> dict:
+    """Every scene under ``folder`` as a shard of ``root``, published as ``version``; ``sparsity``: ``auto`` or the
+    levels (see ``plan_scene``)."""
     from .layout import sha256_file
     from .shards import write_shard
     from .versions import publish
 
-    shards = []
-    for scene in scene_folders(folder):
-        names = waypoint_folders(scene)  # before any work: a scene without views is named, not half imported
-        model, fmt = colmap_import.find_model(scene / SFM)
+    plans = [plan_scene(s, sparsity) for s in scene_folders(folder)]
+    shards, levels = [], {}
+    for p in plans:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            summary = colmap_import.import_colmap(model, tmp / "map", database=_find(scene, f"{SFM}/database.db"), up=up, write_model=True)
-            grid, K = _labels(scene, names, np.asarray(summary["world_from_colmap"]), tmp / "labels")
+            summary = colmap_import.import_colmap(p.model, tmp / "map", database=p.database, up=up, write_model=True)
+            T = np.asarray(summary["world_from_colmap"])
+            waypoints, views, K = _read_views(p.scene, p.names, T)
             _capture(tmp / "map", K)
-            config = {"source": "actloc-challenge", "scene": scene.name, "grid": asdict(grid), "intrinsics": K.to_dict(), "levels": [0]}
+            errors = {0: _challenge_errors(views)}
+            if len(p.levels) > 1:
+                errors |= _relocalize(p, views, tmp / "map", K, tmp / "labels" / MAPS_DIR)  # where a label folder keeps them
+            grid = _labels(p.scene, waypoints, views, errors, tmp / "labels")
+            config = {"source": "actloc-challenge", "scene": p.scene.name, "grid": asdict(grid), "intrinsics": K.to_dict(), "levels": list(p.levels)}
             # the scene's address: its name and the content of its model and view files (a shared model stays two scenes)
-            files = [model / f"{n}.{fmt}" for n in colmap_import.MODEL_FILES] + [_find(scene, f"{n}/{f}") for n in names for f in (POSES, ERRORS)]
+            files = [p.model / f"{n}.{p.fmt}" for n in colmap_import.MODEL_FILES] + [_find(p.scene, f"{n}/{POSES}") for n in p.names]
+            files += [_find(p.scene, f"{n}/{SFM}/{ERRORS}", f"{n}/{ERRORS}") for n in p.names]
             ident = tmp / "scene.json"
-            ident.write_text(json.dumps({"scene": scene.name, "files": [sha256_file(f) for f in files if f is not None]}))
+            ident.write_text(json.dumps({"scene": p.scene.name, "files": [sha256_file(f) for f in files if f is not None]}))
             shards.append(write_shard(Path(root), ident, tmp / "map", tmp / "labels", config, check_scene=False))
-        log.info("imported %s: %d waypoints (sparsity level 0 only: other levels need the query images localized again)", scene.name, len(names))
-    m = publish(
-        Path(root), version, shards, split=split, seed=seed, notes=f"imported from the ActLoc challenge layout at {Path(folder).resolve()} (level 0 only)"
-    )
-    return {"version": m["name"], "scenes": len(shards), "splits": {k: len(v) for k, v in m["splits"].items()}}
+        levels[p.scene.name] = list(p.levels)
+        if p.why_level_0:
+            log.info("imported %s: %d waypoints, sparsity level 0 only: %s", p.scene.name, len(p.names), p.why_level_0)
+        else:
+            log.info("imported %s: %d waypoints, sparsity levels %s (levels > 0 localized again here)", p.scene.name, len(p.names), p.levels)
+    notes = f"imported from the ActLoc challenge layout at {Path(folder).resolve()}; levels: " + ", ".join(f"{k} {v}" for k, v in levels.items())
+    m = publish(Path(root), version, shards, split=split, seed=seed, notes=notes)
+    why = {p.scene.name: p.why_level_0 for p in plans if p.why_level_0}
+    return {"version": m["name"], "scenes": len(shards), "splits": {k: len(v) for k, v in m["splits"].items()}, "levels": levels, "level_0_only": why}
 
 
 def _capture(map_dir: Path, K: Intrinsics) -> None:
@@ -175,14 +260,15 @@ def _capture(map_dir: Path, K: Intrinsics) -> None:
     (map_dir / "capture" / "capture.json").write_text(json.dumps({"intrinsics": K.to_dict(), "images": views}))
 
 
-def _labels(scene: Path, wp_dirs: list[str], T: np.ndarray, out: Path) -> tuple[Grid, Intrinsics]:
-    """A label folder (waypoints.parquet, one viewpoint chunk, summary.json, config.json) from the scene's files."""
+def _read_views(scene: Path, wp_dirs: list[str], T: np.ndarray) -> tuple[np.ndarray, list[_View], Intrinsics]:
+    """The waypoints (their views' common centre), every view with its pose and the challenge's errors, and the
+    views' intrinsics."""
     s = np.cbrt(np.linalg.det(T[:3, :3]))
     waypoints, views, K = [], [], None
     for w, name in enumerate(wp_dirs):
         pose_file = _find(scene, f"{name}/{POSES}")
         poses = {r[0]: (np.array(r[1:5], float), np.array(r[5:8], float)) for r in _rows(pose_file, 8)}
-        errs_file = _find(scene, f"{name}/{ERRORS}")
+        errs_file = _find(scene, f"{name}/{SFM}/{ERRORS}", f"{name}/{ERRORS}")
         errs = {r[0]: (float(r[1]), float(r[2])) for r in _rows(errs_file, 3)} if errs_file else {}  # a view not listed failed
         if K is None and (cams := _find(scene, f"{name}/{CAMERAS}")):
             _, _, width, height, fx, fy, cx, cy = _rows(cams, 8)[0]
@@ -191,44 +277,98 @@ def _labels(scene: Path, wp_dirs: list[str], T: np.ndarray, out: Path) -> tuple[
         for img, (q, t) in poses.items():
             R, tw = colmap_import.from_colmap(rotation_from_quat(q / np.linalg.norm(q)), t, T)  # cam_from_world in our upright frame
             centers.append(camera_center(R, tw))
-            te, re_ = errs.get(img, (np.nan, np.nan))
-            views.append((w, *view_angles(R), te, re_))
+            views.append(_View(w, name, img, R, tw, *errs.get(img, (np.nan, np.nan))))
         c = np.array(centers)
         if np.ptp(c, axis=0).max() > 1e-3 * max(1.0, s):
             raise InputError(pose_file, "holds views at different positions", "A waypoint's views share one camera centre.")
         waypoints.append(c.mean(axis=0))
-    v = np.array(views, dtype=np.float64)
-    v[:, 1] = (np.round(v[:, 1], 6) + 180.0) % 360.0 - 180.0  # yaw in [-180, 180): atan2's +180 is the grid's -180
-    pitches, yaws = np.unique(np.round(v[:, 2], 3)), np.unique(np.round(v[:, 1], 3))
+    return np.array(waypoints), views, K or Intrinsics()
+
+
+def _challenge_errors(views: list[_View]) -> dict[str, np.ndarray]:
+    te, re_ = np.array([v.t_err for v in views], np.float64), np.array([v.r_err for v in views], np.float64)
+    ok = np.isfinite(te) & np.isfinite(re_)
+    n = np.full(len(views), -1, np.int32)
+    return {"status": np.where(ok, STATUS_OK, STATUS_PNP_FAILED), "t_err_m": np.where(ok, te, np.nan), "r_err_deg": np.where(ok, re_, np.nan),
+            "n_features": n, "n_matches": n, "n_inliers": n}  # fmt: skip
+
+
+def _relocalize(p: _Plan, views: list[_View], map_dir: Path, K: Intrinsics, maps: Path) -> dict[int, dict[str, np.ndarray]]:
+    """Each level > 0: the map sparsified as our builds do (its database beside it), every view's image localized
+    against it as our labels are."""
+    import cv2
+
+    from pipeline import features, sparsify
+    from pipeline.localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
+
+    (map_dir / "sfm_work").mkdir(exist_ok=True)
+    shutil.copy(p.database, map_dir / "sfm_work" / DATABASE)
+    if (p.model / FEATURES).exists():
+        shutil.copy(p.model / FEATURES, map_dir / FEATURES)
+    cfg, levels = LocalizeConfig(), [lvl for lvl in p.levels if lvl]
+    indexes = {}
+    for lvl in levels:
+        d = maps / f"sparsity-{lvl:02d}"
+        sparsify.main(map_dir, lvl, d)
+        indexes[lvl] = MapIndex.load(d, K, cfg.device, cfg.clusters, cfg.cluster_scale)
+    sift = features.Extractor(features.load(map_dir))
+    cols = {lvl: {k: [] for k in ("status", "t_err_m", "r_err_deg", "n_features", "n_matches", "n_inliers")} for lvl in levels}
+    for w in sorted({v.waypoint for v in views}):  # a waypoint's images at a time: the dataset is never held whole
+        group = [v for v in views if v.waypoint == w]
+        feats = []
+        for v in group:
+            path = _find(p.scene, f"{v.folder}/{v.name}")
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None or bgr.shape[:2] != (K.height, K.width):
+                got = "unreadable" if bgr is None else f"{bgr.shape[1]} x {bgr.shape[0]}"
+                raise InputError(path, f"is {got}, not a {K.width} x {K.height} image as {CAMERAS} says", "Import the views as the challenge ships them.")
+            feats.append(sift.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+        for lvl, index in indexes.items():
+            matches = index.match_many([d for _, d in feats], cfg.ratio, cfg.probes)
+            for v, (kp, _), (qi, li) in zip(group, feats, matches, strict=True):
+                res = solve_pnp(index, kp, qi, li, cfg)
+                dt, dr = pose_errors(res, v.R, v.t)
+                for k, val in (("status", res.status), ("t_err_m", dt), ("r_err_deg", dr), ("n_features", res.n_features),
+                               ("n_matches", res.n_matches), ("n_inliers", res.n_inliers)):  # fmt: skip
+                    cols[lvl][k].append(val)
+    return {lvl: {k: np.asarray(v) for k, v in c.items()} for lvl, c in cols.items()}
+
+
+def _labels(scene: Path, waypoints: np.ndarray, views: list[_View], errors: dict[int, dict[str, np.ndarray]], out: Path) -> Grid:
+    """A label folder (waypoints.parquet, one viewpoint chunk, summary.json, config.json): every view at every level."""
+    from pipeline.labels import SCHEMA
+
+    yaw_pitch = np.array([view_angles(v.R) for v in views], dtype=np.float64)
+    yaw = (np.round(yaw_pitch[:, 0], 6) + 180.0) % 360.0 - 180.0  # yaw in [-180, 180): atan2's +180 is the grid's -180
+    pitch = yaw_pitch[:, 1]
+    pitches, yaws = np.unique(np.round(pitch, 3)), np.unique(np.round(yaw, 3))
     rows = len(np.unique(np.round(pitches)))
     grid = Grid(
         rows, int(round(360.0 / np.median(np.diff(np.sort(yaws))))) if len(yaws) > 1 else 1, float(np.round(pitches.max())), float(np.round(yaws.min()))
     )
-    row = np.rint((grid.pitch_top_deg - v[:, 2]) / grid.pitch_step_deg).astype(int)
-    col = np.rint(((v[:, 1] - grid.yaw_start_deg) % 360.0) / grid.yaw_step_deg).astype(int) % grid.cols
-    off = np.abs(grid.pitches()[np.clip(row, 0, grid.rows - 1)] - v[:, 2]) + np.abs((grid.yaws()[col] - v[:, 1] + 180) % 360 - 180)
+    row = np.rint((grid.pitch_top_deg - pitch) / grid.pitch_step_deg).astype(int)
+    col = np.rint(((yaw - grid.yaw_start_deg) % 360.0) / grid.yaw_step_deg).astype(int) % grid.cols
+    off = np.abs(grid.pitches()[np.clip(row, 0, grid.rows - 1)] - pitch) + np.abs((grid.yaws()[col] - yaw + 180) % 360 - 180)
     if (off > ON_GRID_DEG).any() or (row < 0).any() or (row >= grid.rows).any():
         raise InputError(
             scene, f"has views off a regular yaw x pitch grid (by up to {off.max():.1f} degrees)", "Import views taken on the challenge's 20 degree grid."
         )
-    te, re_ = v[:, 3], v[:, 4]
-    ok = np.isfinite(te) & np.isfinite(re_)
-    out.mkdir(parents=True)
-    (out / VIEWPOINTS_DIR).mkdir()
-    wpa = np.array(waypoints)
-    pq.write_table(pa.table({"waypoint": np.arange(len(wpa), dtype=np.int32), "x": wpa[:, 0], "y": wpa[:, 1], "z": wpa[:, 2]}), out / WAYPOINTS_FILE)
-    n = len(v)
+    (out / VIEWPOINTS_DIR).mkdir(parents=True)
+    pq.write_table(pa.table({"waypoint": np.arange(len(waypoints), dtype=np.int32), **dict(zip("xyz", waypoints.T, strict=True))}), out / WAYPOINTS_FILE)
+    n, levels = len(views), sorted(errors)
+    rep = lambda a: np.tile(a, len(levels))  # noqa: E731  one block of rows per level
     pq.write_table(
         pa.table({
-            "waypoint": v[:, 0].astype(np.int32), "row": row.astype(np.int16), "col": col.astype(np.int16),
-            "yaw_deg": grid.yaws()[col].astype(np.float32), "pitch_deg": grid.pitches()[row].astype(np.float32),
-            "roll_deg": np.zeros(n, np.float32), "sparsity": np.zeros(n, np.int16),
-            "status": np.where(ok, STATUS_OK, STATUS_PNP_FAILED), "n_features": np.full(n, -1, np.int32), "n_matches": np.full(n, -1, np.int32),
-            "n_inliers": np.full(n, -1, np.int32),
-            "t_err_m": np.where(ok, te, np.nan).astype(np.float32), "r_err_deg": np.where(ok, re_, np.nan).astype(np.float32),
-        }),
+            "waypoint": rep(np.array([v.waypoint for v in views], np.int32)), "row": rep(row.astype(np.int16)), "col": rep(col.astype(np.int16)),
+            "yaw_deg": rep(grid.yaws()[col].astype(np.float32)), "pitch_deg": rep(grid.pitches()[row].astype(np.float32)),
+            "roll_deg": np.zeros(n * len(levels), np.float32), "sparsity": np.repeat(np.array(levels, np.int16), n),
+            **{k: np.concatenate([np.asarray(errors[lvl][k]) for lvl in levels]).astype(dt)
+               for k, dt in (("status", object), ("n_features", np.int32), ("n_matches", np.int32), ("n_inliers", np.int32),
+                             ("t_err_m", np.float32), ("r_err_deg", np.float32))},
+        }, schema=SCHEMA),
         out / VIEWPOINTS_DIR / chunk_name(0),
     )  # fmt: skip
-    (out / "summary.json").write_text(json.dumps({"grid": [grid.rows, grid.cols], "sparsity_levels": [0], "waypoints": len(wpa), "source": str(scene)}))
+    summary = {"grid": [grid.rows, grid.cols], "sparsity_levels": levels, "waypoints": len(waypoints), "source": str(scene)}
+    (out / "summary.json").write_text(json.dumps(summary))
     (out / "config.json").write_text(json.dumps({"scene": "", "rolls": [0.0], "grid": asdict(grid)}))
-    return grid, K or Intrinsics()
+    return grid

@@ -170,6 +170,26 @@ def test_plan_follows_given_waypoints_on_a_colmap_model_within_the_turn_limit(sm
     assert code == 2 and "at least two waypoints" in err
 
 
+def challenge_scene(data, scene):
+    """A scene of the challenge's training data read by the paths its data parser documents (raw_images/ and
+    sfm_and_localization_results/ halves; the model in scene_reconstruction/reference_sfm, each waypoint's errors in
+    waypoint_<n>/scene_reconstruction/pose_errors.txt, the mesh as <name after the first dash>.glb)."""
+    raw, res = data / "raw_images" / scene, data / "sfm_and_localization_results" / scene
+    rec = pycolmap.Reconstruction(str(res / "scene_reconstruction" / "reference_sfm"))
+    wps = [line.split() for line in (raw / "sampled_viewpoints.txt").read_text().splitlines() if line.strip() and not line.startswith("#")]
+    out = {"points3D": rec.num_points3D(), "waypoints": np.array([r[-3:] for r in wps], float), "mesh": raw / f"{scene.split('-', 1)[-1]}.glb"}
+    out["views"] = []
+    for i in range(1, len(wps) + 1):
+        gt = parse_estimate(raw / f"waypoint_{i}" / "img_name_to_colmap_Tcw.txt")
+        errs = {}
+        for line in (res / f"waypoint_{i}" / "scene_reconstruction" / "pose_errors.txt").read_text().splitlines():
+            if line.strip() and not line.startswith("#"):
+                name, te, re_ = line.split()
+                errs[name] = (float(te), float(re_))
+        out["views"].append({name: (*gt[name], *errs[name]) for name in gt})
+    return out
+
+
 def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_version, tmp_path):
     from storage.reader import ShardArrays, read_success
     from storage.versions import load_version, shard_dirs
@@ -178,13 +198,14 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     code, out, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--out", str(tmp_path / "challenge"), "--json"])
     assert code == 0, err[-2000:]
     scenes = json.loads(out.strip().splitlines()[-1])["scenes"]
-    one = tmp_path / "challenge" / Path(scenes[0]).name
-    assert (one / "scene_reconstruction" / "points3D.bin").is_file() and (one / "sampled_waypoints.txt").is_file()
-    errs = (one / "waypoint_1" / "pose_errors.txt").read_text().splitlines()
     g = ShardArrays(shard_dirs(root, load_version(root, name))[0]).grid
-    assert errs[0] == "# image_name trans_e_m rot_e_deg" and len(errs) == 1 + g.rows * g.cols
+    first = challenge_scene(tmp_path / "challenge", Path(scenes[0]).name)
+    assert first["points3D"] > 0 and first["mesh"].is_file() and len(first["views"]) == len(first["waypoints"])
+    assert all(len(v) == g.rows * g.cols for v in first["views"])
     code, out, err = cli(["dataset", "import-actloc", str(tmp_path / "challenge"), "--root", str(tmp_path / "imported"), "--name", "back", "--json"])
     assert code == 0, err[-2000:]
+    said = json.loads(out.strip().splitlines()[-1])
+    assert set(said["level_0_only"]) == {Path(s).name for s in scenes} and all("database.db" in why for why in said["level_0_only"].values())
     orig = {ShardArrays(s).scene_id: ShardArrays(s) for s in shard_dirs(root, load_version(root, name))}
     back = shard_dirs(tmp_path / "imported", load_version(tmp_path / "imported", "back"))
     assert len(back) == len(orig) == len(scenes)
@@ -240,3 +261,54 @@ def test_a_database_gives_the_landmarks_their_descriptors_and_a_wrong_one_is_ref
     d.close()
     assert_bad_input(["map", "import", "--colmap", str(map_dir / "colmap"), "--database", str(wrong), "--out", str(tmp_path / "w")], "descriptors")
     assert not (tmp_path / "w").exists()
+
+
+def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map, small_version, tmp_path):
+    """Our export plus what the challenge ships beside it (the SfM database, the views' images): level 50 comes back
+    localized again against our sparsified map, as our own labels of the same map at 50 % were."""
+    import cv2
+
+    from pipeline.geometry import Intrinsics
+    from pipeline.meshes import load_scene
+    from pipeline.render import Renderer
+    from storage.reader import ShardArrays, open_arrays, read_success
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    data = tmp_path / "challenge"
+    code, out, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--split", "train", "--out", str(data), "--json"])
+    assert code == 0, err[-2000:]
+    scene = Path(json.loads(out.strip().splitlines()[-1])["scenes"][0]).name
+    for other in {Path(s).name for s in json.loads(out.strip().splitlines()[-1])["scenes"]} - {scene}:
+        shutil.rmtree(data / "raw_images" / other)
+        shutil.rmtree(data / "sfm_and_localization_results" / other)
+    # asked for levels it cannot make (no database yet): named before anything is written
+    assert_bad_input(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "r0"), "--name", "x", "--sparsity", "0,50"], "database.db")
+    assert not (tmp_path / "r0" / "versions").exists()
+    shutil.copy(small_map[0] / "sfm_work" / "database.db", data / "sfm_and_localization_results" / scene / "scene_reconstruction" / "reference_sfm")
+    views = challenge_scene(data, scene)["views"]
+    assert_bad_input(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "r0"), "--name", "x", "--sparsity", "0,50"], "is not there")
+    cams = (data / "raw_images" / scene / "waypoint_1" / "img_nm_to_colmap_cam.txt").read_text().split()
+    K = Intrinsics(int(cams[2]), int(cams[3]), float(cams[4]), float(cams[5]), float(cams[6]) - 0.5, float(cams[7]) - 0.5)  # COLMAP's centre: ours + 0.5
+    with Renderer(load_scene(small_map[0].parent / "scene.glb"), K) as r:
+        for i, wp_views in enumerate(views, start=1):
+            for img, (R, t, *_errors) in wp_views.items():
+                rgb, _ = r.render(R, t)
+                cv2.imwrite(str(data / "raw_images" / scene / f"waypoint_{i}" / img), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
+    code, out, err = cli(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "imported"), "--name", "back", "--sparsity", "0,50", "--json"])
+    assert code == 0, err[-2000:]
+    assert json.loads(out.strip().splitlines()[-1])["levels"] == {scene: [0, 50]}
+    (shard,) = shard_dirs(tmp_path / "imported", load_version(tmp_path / "imported", "back"))
+    b = ShardArrays(shard)
+    a = next(ShardArrays(s) for s in shard_dirs(root, load_version(root, name)) if ShardArrays(s).scene_id == read_success(shard)["config"]["scene"])
+    assert b.levels == [0, 50]
+    ok = {x: (s.t_err[s.level_index(50), :, s.roll0] <= 0.25) & (s.r_err[s.level_index(50), :, s.roll0] <= 2.0) for x, s in (("ours", a), ("back", b))}
+    # the same map, the same sparsifier and localizer; only the JPEG round trip of the images differs
+    n_inliers = {x: (open_arrays(s.path)["viewpoints/n_inliers"], s) for x, s in (("ours", a), ("back", b))}
+    inliers = {(x, lv): arr[s.level_index(lv), :, s.roll0].astype(float) for x, (arr, s) in n_inliers.items() for lv in (0, 50)}
+    # localized against the sparsified map, not the whole one: the inlier counts follow ours at 50 %, not at 0 %
+    assert np.median(np.abs(inliers["back", 50] - inliers["ours", 50])) < np.median(np.abs(inliers["back", 50] - inliers["ours", 0]))
+    assert (ok["ours"] == ok["back"]).mean() >= 0.9, (ok["ours"].mean(), ok["back"].mean())
+    assert ok["back"].any() and not ok["back"].all()
+    level0 = {x: (s.t_err[s.level_index(0), :, s.roll0] <= 0.25) & (s.r_err[s.level_index(0), :, s.roll0] <= 2.0) for x, s in (("ours", a), ("back", b))}
+    np.testing.assert_array_equal(level0["back"], level0["ours"])  # level 0 is the challenge's own pose_errors.txt

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from actloc.common import add_common, count, emit, fraction, json_object
+from actloc.common import add_common, count, emit, fraction, json_object, percent_list
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -41,8 +41,11 @@ def run(args) -> int:
     elif op == "import-actloc":
         from storage import challenge
 
-        d = challenge.import_scenes(args.folder, root, args.name, up=args.up, split=tuple(args.split), seed=args.seed)
-        emit(args, d, f"published {d['version']}: {d['scenes']} scenes ({d['splits']}), sparsity level 0")
+        d = challenge.import_scenes(args.folder, root, args.name, up=args.up, split=tuple(args.split), seed=args.seed, sparsity=args.sparsity)
+        lines = [f"published {d['version']}: {d['scenes']} scenes ({d['splits']})"]
+        why = d["level_0_only"]
+        lines += [f"  {s}: sparsity levels {','.join(map(str, lv))}" + (f" ({why[s]})" if s in why else "") for s, lv in d["levels"].items()]
+        emit(args, d, "\n".join(lines))
     elif op == "gc":
         removed = versions.gc(root, grace_s=args.grace, dry_run=args.dry_run)
         emit(args, {"removed": removed, "dry_run": args.dry_run}, "\n".join(removed) or "nothing to remove")
@@ -87,6 +90,11 @@ def register(sub) -> None:
     im.add_argument("--up", default="auto", help="the SfM's up axis (default auto: from its cameras)")
     im.add_argument("--split", type=fraction, nargs=3, default=[0.8, 0.1, 0.1], metavar=("TRAIN", "VAL", "TEST"))
     im.add_argument("--seed", type=int, default=0, help="seed of the scene split")
+    im.add_argument(
+        "--sparsity", type=lambda t: "auto" if t == "auto" else percent_list(t), default="auto",
+        help="levels, e.g. 0,30,60,90; levels > 0 localize the views' images again against our sparsified maps and need the SfM "
+        "database with the model's descriptors (default auto: 0,30,60,90 where the scene allows it, else 0 alone)",
+    )  # fmt: skip
     g = cmd("gc", "remove unreferenced shards and crashed writers' leftovers")
     g.add_argument("--grace", type=float, default=3600.0, help="seconds a folder must be untouched before removal")
     g.add_argument("--dry-run", action="store_true")
