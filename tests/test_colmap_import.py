@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -285,7 +286,14 @@ def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map
     # asked for levels it cannot make (no database yet): named before anything is written
     assert_bad_input(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "r0"), "--name", "x", "--sparsity", "0,50"], "database.db")
     assert not (tmp_path / "r0" / "versions").exists()
-    shutil.copy(small_map[0] / "sfm_work" / "database.db", data / "sfm_and_localization_results" / scene / "scene_reconstruction" / "reference_sfm")
+    db = data / "sfm_and_localization_results" / scene / "scene_reconstruction" / "reference_sfm" / "database.db"
+    shutil.copy(small_map[0] / "sfm_work" / "database.db", db)
+    with sqlite3.connect(db) as con:  # as hloc writes one: keypoints and matches, no descriptors
+        con.execute("DELETE FROM descriptors")
+    code, out, err = cli(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "r1"), "--name", "x", "--json"])
+    assert code == 0, err[-2000:]
+    assert "descriptors" in json.loads(out.strip().splitlines()[-1])["level_0_only"][scene]
+    shutil.copy(small_map[0] / "sfm_work" / "database.db", db)
     views = challenge_scene(data, scene)["views"]
     assert_bad_input(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "r0"), "--name", "x", "--sparsity", "0,50"], "is not there")
     cams = (data / "raw_images" / scene / "waypoint_1" / "img_nm_to_colmap_cam.txt").read_text().split()
