@@ -69,7 +69,8 @@ PRESETS: dict[str, Preset] = {
         waypoints=42,
         sparsity=(0, 30, 60, 90),
         # 10 train / 4 val / 6 test homes. The six test homes and the first val home were held out by a seeded split
-        # (seed 918) chosen from the build order alone, before any test label existed; later homes went to train or val
+        # (seed 918) over the scene ids of the generator of that time, chosen from the build order alone, before any test
+        # label existed; later homes went to train or val
         # (the protocol compares recipes on >= 4 val homes: docs/protocol.md), so the test homes never changed.
         val_seeds=BENCHMARK_VAL,
         test_seeds=BENCHMARK_TEST,

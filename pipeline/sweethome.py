@@ -627,25 +627,38 @@ def piece_transform(el: ET.Element, bounds: np.ndarray, level: Level) -> np.ndar
 
 
 def _piece_parts(el: ET.Element, model: Model, level: Level, contents: Contents) -> list[Part]:
+    """A piece's surfaces in the world. The home's overrides win over the model's MTL: a texture of the whole piece, a
+    colour of the whole piece, or a material's colour or texture. A texture is drawn with the model's own texture
+    coordinates (a picture in its frame, a rug's top); a surface without any is drawn in the texture's mean colour."""
     M = piece_transform(el, model.bounds, level)
     color = _color(el.get("color"))
     overrides = {m.get("name"): m for m in el.findall("material")}
-    piece_tex = Surface.of(el, "color", "texture") if el.find("texture") is not None else None
+    piece_tex = _texture_image(el, contents)
     out = []
     for mesh, name in zip(model.meshes, model.materials, strict=True):
         m = mesh.copy()
         m.apply_transform(M)
         p = _part_from_trimesh(m)
-        if piece_tex is not None and piece_tex.texture:
-            img = _image(contents, piece_tex.texture)
-            if img is not None:
+        mat = overrides.get(name)
+        img = piece_tex if piece_tex is not None else (_texture_image(mat, contents) if mat is not None else None)
+        if img is not None:
+            uv = getattr(m.visual, "uv", None)
+            if uv is not None and len(uv) == len(p.vertices):
+                p = Part(p.vertices, p.faces, uv=np.asarray(uv, np.float32), texture=img, base_color=(1.0, 1.0, 1.0))
+            else:
                 p = Part(p.vertices, p.faces, base_color=tuple(float(c) for c in img.reshape(-1, 3).mean(axis=0) / 255.0))
         elif color is not None:
             p = Part(p.vertices, p.faces, base_color=color)
-        elif name in overrides and overrides[name].get("color"):
-            p = Part(p.vertices, p.faces, base_color=_color(overrides[name].get("color")))
+        elif mat is not None and mat.get("color"):
+            p = Part(p.vertices, p.faces, base_color=_color(mat.get("color")))
         out.append(p)
     return out
+
+
+def _texture_image(el: ET.Element, contents: Contents) -> np.ndarray | None:
+    """The image of a piece's or a material's own texture (its ``texture`` element, the attribute absent or 'texture')."""
+    tex = next((t for t in el.findall("texture") if t.get("attribute") in (None, "texture") and t.get("image")), None)
+    return None if tex is None else _image(contents, tex.get("image"))
 
 
 def _pieces(home: ET.Element):
@@ -795,12 +808,22 @@ def write_example(name: str, out: Path, catalogs: list[Path] | None = None) -> P
     contents = Contents.of(None, catalogs)
     try:
         xml = contents.read(f"{EXAMPLES}{name}.xml")
-        if xml is None:
-            hint = "Run `make setup` (it unpacks Debian's sweethome3d package) or set ACTLOC_SWEETHOME3D to its jar."
-            raise InputError(name, f"is not an example home of the Sweet Home 3D jar ({', '.join(map(str, catalogs)) or 'none found'})", hint)
-        root = _parse(Path(name), xml)
-        names = {el.get(a) for el in root.iter() for a in ("model", "image") if el.get(a)}
-        files: dict[str, bytes] = {}
+    finally:
+        contents.close()
+    if xml is None:
+        hint = "Run `make setup` (it unpacks Debian's sweethome3d package) or set ACTLOC_SWEETHOME3D to its jar."
+        raise InputError(name, f"is not an example home of the Sweet Home 3D jar ({', '.join(map(str, catalogs)) or 'none found'})", hint)
+    return write_home(xml, out, {}, catalogs, source=Path(name))
+
+
+def write_home(xml: bytes, out: Path, files: dict[str, bytes], catalogs: list[Path], source: Path | None = None) -> Path:
+    """A self-contained .sh3d (written whole or not at all): Home.xml, ``files``, and every model (with its MTL and
+    images) and image the XML names that the catalogs hold."""
+    root = _parse(source or Path(out), xml)
+    names = {el.get(a) for el in root.iter() for a in ("model", "image") if el.get(a)} - set(files)
+    files = dict(files)
+    contents = Contents.of(None, catalogs)
+    try:
         for n in sorted(names):
             hit = contents.find(n)
             if hit is None:
@@ -819,6 +842,7 @@ def write_example(name: str, out: Path, catalogs: list[Path] | None = None) -> P
                                     files[img] = data
     finally:
         contents.close()
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with replacing(out) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("Home.xml", xml)

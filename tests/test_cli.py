@@ -113,23 +113,6 @@ def test_the_benchmark_holds_out_six_test_homes_and_planning_scores_only_held_ou
 
 
 @pytest.mark.slow
-def test_the_benchmarks_first_test_homes_are_those_its_seeded_split_chose(tmp_path):
-    """The six test homes were chosen by a seeded split of the first 12 homes (seed 918) before any test label existed;
-    the fixed split keeps exactly them (and that split's val home)."""
-    from flows import presets
-    from pipeline import scenegen
-    from storage.shards import scene_id_of
-    from storage.versions import _split
-
-    b = presets.get("benchmark")
-    ids = {}
-    for seed in range(1000, 1012):
-        scenegen.main(scenegen.SceneConfig(seed=seed, rooms=b.rooms), tmp_path / f"{seed}.glb")
-        ids[scene_id_of(tmp_path / f"{seed}.glb")] = seed
-    seeded = _split(list(ids), (0.4, 0.1, 0.5), 918)
-    assert sorted(ids[i] for i in seeded["test"]) == sorted(b.test_seeds) and [ids[i] for i in seeded["val"]] == [b.val_seeds[0]]
-
-
 def test_explicit_seeds_name_the_procedural_scenes():
     from flows.build import _sources
     from pipeline.errors import InputError

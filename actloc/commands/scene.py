@@ -1,4 +1,5 @@
-"""`actloc scene generate`: a procedural indoor scene as GLB; `actloc scene sweethome`: Sweet Home 3D's example homes."""
+"""`actloc scene generate`: a procedural indoor scene (GLB, or a Sweet Home 3D home furnished from its catalog);
+`actloc scene sweethome`: Sweet Home 3D's example homes."""
 
 from __future__ import annotations
 
@@ -9,9 +10,18 @@ from actloc.common import add_common, count, emit, positive_int
 
 
 def run_generate(args) -> int:
-    from pipeline import scenegen
+    from pipeline import homegen, scenegen
+    from pipeline.errors import InputError
 
-    info = scenegen.main(scenegen.SceneConfig(seed=args.seed, rooms=args.rooms, tiled_walls=args.tiled_walls), args.out)
+    if args.generator == "catalog":
+        if args.tiled_walls:
+            raise InputError("--tiled-walls", "is a setting of the procedural generator", "Leave it out with --generator catalog.")
+        d = homegen.main(homegen.HomeConfig(seed=args.seed, rooms=args.rooms or homegen.HomeConfig.rooms), args.out)
+        emit(args, d, f"wrote {d['path']}: {d['rooms']} rooms ({', '.join(d['kinds'])}), {d['pieces']} pieces")
+        return 0
+    if args.out.suffix.lower() not in (".glb", ".gltf"):
+        raise InputError(args.out, "does not end in .glb", "Name the scene SCENE.glb (or pass --generator catalog for a .sh3d home).")
+    info = scenegen.main(scenegen.SceneConfig(seed=args.seed, rooms=args.rooms or scenegen.SceneConfig.rooms, tiled_walls=args.tiled_walls), args.out)
     emit(args, asdict(info), f"wrote {info.path}: {info.rooms} rooms, {info.triangles} triangles")
     return 0
 
@@ -30,9 +40,13 @@ def run_sweethome(args) -> int:
 
 def register(sub) -> None:
     scene = sub.add_parser("scene", help="procedural indoor scenes").add_subparsers(dest="scene_cmd", required=True)
-    g = scene.add_parser("generate", help="generate a procedural scene as GLB")
+    g = scene.add_parser("generate", help="generate a procedural scene: GLB, or a Sweet Home 3D home furnished from its catalog")
+    g.add_argument(
+        "--generator", choices=("procedural", "catalog"), default="procedural",
+        help="procedural: our textured GLB scenes (default); catalog: a .sh3d home of plain paint, catalog floors and furniture",
+    )  # fmt: skip
     g.add_argument("--seed", type=count, default=0)
-    g.add_argument("--rooms", type=positive_int, default=4, help=">= 3 adds the hard zones: a corridor, a plain room, a wall of one repeated tile")
+    g.add_argument("--rooms", type=positive_int, help="default 4 (procedural: >= 3 adds a corridor, a plain room, a repeated tile) or 5 (catalog)")
     g.add_argument("--tiled-walls", action="store_true", help="every wall the same repeated tile (folds incremental SfM)")
     g.add_argument("--out", type=Path, required=True)
     add_common(g, scene=False)
