@@ -7,6 +7,7 @@ Shading is unlit (albedo only), like Habitat's textured-mesh renders: textureles
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,6 +221,22 @@ class Renderer:
             prog["K"].value = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
             prog["size"].value = (float(W), float(H))
             prog["nearfar"].value = (near, far)
+        ctx.__exit__(None, None, None)  # made current by its creation: from here on current only while drawing
+
+    @contextmanager
+    def _current(self):
+        """This renderer's context current on this thread for the block, and none after.
+
+        OpenGL draws into whatever context is current on the calling thread. Left current, a context goes on
+        receiving calls meant for another renderer: one made later in the process, or one used from another thread,
+        drew into the wrong context (another scene's buffers under the same names: wrong pixels, reads past a
+        buffer's end). Released while current, a context is only marked for deletion and stays the thread's
+        current one. Each use makes its own context current and leaves none."""
+        self.ctx.__enter__()
+        try:
+            yield
+        finally:
+            self.ctx.__exit__(None, None, None)
 
     def _set_pose(self, R: np.ndarray, t: np.ndarray, progs: tuple) -> None:
         for prog in progs:
@@ -234,12 +251,13 @@ class Renderer:
         """``render`` for many (R, t) poses, the same pixels: up to ``batch`` frames are drawn, each into its own
         framebuffer, before the first is read back, which spares llvmpipe a flush and a wait per frame."""
         out = []
-        for s in range(0, len(poses), self.batch):
-            part = poses[s : s + self.batch]
-            targets = self._frame_targets(len(part), depth)
-            for target, (R, t) in zip(targets, part, strict=True):
-                self._draw(target, R, t, depth)
-            out += [self._read(target, depth) for target in targets]
+        with self._current():
+            for s in range(0, len(poses), self.batch):
+                part = poses[s : s + self.batch]
+                targets = self._frame_targets(len(part), depth)
+                for target, (R, t) in zip(targets, part, strict=True):
+                    self._draw(target, R, t, depth)
+                out += [self._read(target, depth) for target in targets]
         return out
 
     def _frame_targets(self, n: int, depth: bool) -> list[_Target]:
@@ -308,7 +326,7 @@ class Renderer:
         return self.render(R, t, depth=depth)
 
     def release(self) -> None:
-        self.ctx.release()
+        self.ctx.release()  # not current anywhere (see _current): destroyed at once
 
     def __enter__(self) -> Renderer:
         return self

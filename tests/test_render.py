@@ -171,3 +171,25 @@ def test_batched_frames_are_the_frames_of_single_renders(procedural_scene, sampl
         assert np.array_equal(a, b) and np.array_equal(da, db)
     assert all(np.array_equal(a, b) for (a, _), (b, _) in zip(single, rgb_only, strict=False))
     assert len({a.tobytes() for a, _ in single}) == len(poses)  # distinct views: a stale frame would show
+
+
+def test_renderers_made_and_released_in_turn_or_used_from_other_threads_draw_their_own_scene(procedural_scene, marker_room):
+    """A renderer draws its own scene whatever other renderers did in this process before (made, drew, released)
+    and on whichever thread it is called from: each use makes its own GL context current."""
+    import threading
+
+    K = Intrinsics.from_fov(64, 64, 60.0)
+    pos = np.array([0.0, 0.0, 1.5])
+    a = Renderer(load_scene(marker_room), K)
+    alone = a.render_view(pos, 0, 0)[0].copy()
+    b = Renderer(load_scene(procedural_scene), K)
+    other = b.render_view(pos, 90, -10)[0]
+    b.release()
+    assert np.abs(a.render_view(pos, 0, 0)[0].astype(int) - alone).max() == 0
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("rgb", a.render_view(pos, 0, 0)[0]))
+    t.start()
+    t.join()
+    assert np.abs(out["rgb"].astype(int) - alone).max() == 0
+    assert np.abs(other.astype(int) - alone).max() > 0  # the two scenes look different: the check can tell them apart
+    a.release()

@@ -202,7 +202,7 @@ def test_a_home_is_lit_by_lights_fixed_to_it_as_the_program_draws_it(tmp_path):
         rgb, _ = r.render_view(np.asarray(position, float), yaw, pitch)
         return rgb[rgb.shape[0] // 2 - 2 : rgb.shape[0] // 2 + 2, rgb.shape[1] // 2 - 2 : rgb.shape[1] // 2 + 2].reshape(-1, 3).mean(axis=0)
 
-    with Renderer(scene, Intrinsics(width=64, height=64)) as r:
+    with Renderer(scene, Intrinsics.from_fov(64, 64, 60.0)) as r:
         floor, ceiling = centre([2.0, -1.5, 1.2], 90, -89), centre([2.0, -1.5, 1.2], 90, 89)
         east, north = centre([2.0, -1.5, 1.2], 0, 0), centre([2.0, -1.5, 1.2], 90, 0)
         east_near = centre([3.5, -1.0, 1.0], 0, 0)
