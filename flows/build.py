@@ -22,7 +22,8 @@ from prefect.artifacts import create_markdown_artifact, create_progress_artifact
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from flows.config import check_build, find_meshes, jsonable, mesh_labels, scene_configs, shard_config
+from flows.config import check_build, deep_merge, find_meshes, jsonable, mesh_labels, scene_configs, shard_config
+from flows.presets import get as get_preset
 from flows.report import build_markdown
 from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
@@ -717,6 +718,7 @@ def build_dataset(
     if (split is not None or split_seed is not None) and all(v is None for v in (val_seeds, test_seeds, val_scenes, test_scenes)):
         p["val_seeds"] = p["test_seeds"] = p["val_scenes"] = p["test_scenes"] = ()  # fractions asked for: held-out scenes give way
     rootp = Path(p["root"]).resolve()
+    overrides = deep_merge(get_preset(preset).overrides, overrides or {})
     todo = _scenes_to_build(p, meshes, up, unit_scale, overrides)
     _fixed_splits(todo, p)  # refuse a bad split before building anything
     where = f"scheduler {scheduler}" if scheduler else f"{p['workers']} local Dask workers"

@@ -21,6 +21,15 @@ log = logging.getLogger(__name__)
 RUNTIME_ONLY = {"workers", "chunk", "num_threads"}  # change speed, not data: left out of the shard address
 
 
+def deep_merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` laid on it key by key (nested dicts merged, other values replaced): a preset's
+    overrides under the command line's."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def apply_overrides(cfg, overrides: dict, where: str = "overrides"):
     """``replace`` on nested frozen dataclasses from a nested dict; lists become tuples where the field is a tuple."""
     if not overrides:

@@ -43,6 +43,8 @@ class Preset:
     # when the build as a whole fails: all-failed (publish what was built), any-failed (publish nothing unless every
     # scene was built: a benchmark must not train or score on a subset of its homes; rerun to resume), never
     fail_if: str = "all-failed"
+    # pipeline overrides ({"map": {...}, "labels": {...}}, as `actloc build --set` gives them; --set wins key by key)
+    overrides: dict = field(default_factory=dict)
     # training (model.train.TrainConfig fields) and evaluation
     train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
     eval_levels: tuple[int, ...] = (0, 50)
@@ -114,6 +116,9 @@ PRESETS["realhomes"] = Preset(
     test_scenes=REAL_TEST,
     fail_if="any-failed",
     eval_levels=(0, 30, 60, 90),
+    # homes drawn in the program are plainer than ours: one mapping point per 2 m2 of floor, not 5 (at 5 only two of
+    # the six homes pass the map's gate; benchmarks.generator_vs_real maps every home it compares the same way)
+    overrides={"map": {"capture": {"area_per_point_m2": 2.0}}},
 )
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")

@@ -98,6 +98,18 @@ def test_overrides_apply_and_name_bad_keys():
         scene_configs(0, 8, 4, [0], [3, 6], "auto", 1.0, {"sfmm": {}})
 
 
+def test_a_presets_overrides_reach_the_map_config_and_the_command_line_wins_key_by_key():
+    from flows.config import deep_merge
+    from flows.presets import get
+
+    real = get("realhomes").overrides
+    merged = deep_merge(real, {"map": {"capture": {"points": 30}}, "labels": {"chunk": 3}})
+    m, lab, _ = scene_configs(0, 24, 4, [0], [3, 6], "auto", 1.0, merged)
+    assert m.capture.area_per_point_m2 == 2.0 and m.capture.points == 30 and lab.chunk == 3
+    m, _, _ = scene_configs(0, 24, 4, [0], [3, 6], "auto", 1.0, deep_merge(real, {"map": {"capture": {"area_per_point_m2": 4.0}}}))
+    assert m.capture.area_per_point_m2 == 4.0 and get("default").overrides == {}
+
+
 def test_shard_address_ignores_runtime_settings_only():
     base = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, None))
     more_workers = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, {"labels": {"workers": 7, "chunk": 3}}))
