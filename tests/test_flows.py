@@ -105,7 +105,7 @@ def test_a_presets_overrides_reach_the_map_config_and_the_command_line_wins_key_
     real = get("realhomes").overrides
     merged = deep_merge(real, {"map": {"capture": {"points": 30}}, "labels": {"chunk": 3}})
     m, lab, _ = scene_configs(0, 24, 4, [0], [3, 6], "auto", 1.0, merged)
-    assert m.capture.area_per_point_m2 == 2.0 and m.capture.points == 30 and lab.chunk == 3
+    assert m.capture.area_per_point_m2 == 1.0 and m.capture.points == 30 and lab.chunk == 3
     m, _, _ = scene_configs(0, 24, 4, [0], [3, 6], "auto", 1.0, deep_merge(real, {"map": {"capture": {"area_per_point_m2": 4.0}}}))
     assert m.capture.area_per_point_m2 == 4.0 and get("default").overrides == {}
 
