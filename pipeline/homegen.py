@@ -319,39 +319,55 @@ def _free(taken: list[tuple[float, float]], lo: float, hi: float) -> bool:
 def _furnish(home: _Home, rng: np.random.Generator, cfg: HomeConfig, kind: str, r, openings: dict[int, list[tuple[float, float]]], height: float) -> int:
     """Pieces for the room's kind against its walls, a lamp, a table or rug in the middle, pictures and clutter;
     returns how many."""
-    x0, y0, x1, y1 = r
-    lengths = {0: x1 - x0, 2: x1 - x0, 1: y1 - y0, 3: y1 - y0}
-    start = {0: x0, 2: x0, 1: y0, 3: y0}
-    taken = {s: [(a - start[s], b - start[s]) for a, b in openings[s]] for s in range(4)}
-    tall = {s: list(taken[s]) for s in range(4)}  # where no picture hangs: openings and pieces reaching eye height
-    placed: list[tuple] = []
+    room = _Room(home, rng, r, openings)
+    n = sum(room.against_a_wall(str(rng.choice(options))) for options in AGAINST_WALLS[kind])
+    n += sum(room.against_a_wall(str(rng.choice(EXTRAS[kind]))) for _ in range(int(rng.integers(*cfg.extras_per_room))))
+    lamp = home.pieces["eTeks#pendantLamp"]
+    home.piece(lamp.id, room.cx, room.cy, 0.0, elevation=height - lamp.height)
+    n += 1 + room.middle(kind, cfg.rug_prob)
+    return n + room.pictures(int(rng.integers(cfg.pictures_per_room[0], cfg.pictures_per_room[1] + 1)) if kind != "bathroom" else 0)
 
-    def against_a_wall(pid: str) -> int:
+
+class _Room:
+    """One room being furnished: which stretches of each wall (0 north, 1 east, 2 south, 3 west; cm from the west or
+    north end) are taken, which of them reach eye height, and the pieces' footprints on the floor."""
+
+    def __init__(self, home: _Home, rng: np.random.Generator, r, openings: dict[int, list[tuple[float, float]]]):
+        x0, y0, x1, y1 = r
+        self.home, self.rng, self.r = home, rng, r
+        self.lengths = {0: x1 - x0, 2: x1 - x0, 1: y1 - y0, 3: y1 - y0}
+        start = {0: x0, 2: x0, 1: y0, 3: y0}
+        self.taken = {s: [(a - start[s], b - start[s]) for a, b in openings[s]] for s in range(4)}
+        self.tall = {s: list(self.taken[s]) for s in range(4)}  # where no picture hangs: openings and pieces at eye height
+        self.placed: list[tuple] = []
+        self.cx, self.cy = (x0 + x1) / 2, (y0 + y1) / 2
+
+    def against_a_wall(self, pid: str) -> int:
         """Stand the piece, its back to a wall where it fits; returns how many pieces that put in the room."""
-        p = home.pieces[pid]
+        home, rng, p = self.home, self.rng, self.home.pieces[pid]
         for side in map(int, rng.permutation(4)):
-            length = lengths[side]
-            if p.width + 2 * GAP_CM > length or p.depth > 0.45 * lengths[(side + 1) % 4]:
+            length = self.lengths[side]
+            if p.width + 2 * GAP_CM > length or p.depth > 0.45 * self.lengths[(side + 1) % 4]:
                 continue
             u = float(rng.uniform(p.width / 2 + GAP_CM, length - p.width / 2 - GAP_CM))
-            if not _free(taken[side], u - p.width / 2, u + p.width / 2):
+            if not _free(self.taken[side], u - p.width / 2, u + p.width / 2):
                 continue
-            x, y, angle = _on_side(r, side, u, p.depth / 2 + GAP_CM)
+            x, y, angle = _on_side(self.r, side, u, p.depth / 2 + GAP_CM)
             fp = _footprint(x, y, p.width, p.depth, angle)
-            if any(_overlap(fp, q) for q in placed):
+            if any(_overlap(fp, q) for q in self.placed):
                 continue
             home.piece(pid, x, y, angle, elevation=p.elevation)
-            taken[side].append((u - p.width / 2, u + p.width / 2))
+            self.taken[side].append((u - p.width / 2, u + p.width / 2))
             if p.height > 110 or pid in KITCHEN_ROW:
-                tall[side].append((u - p.width / 2, u + p.width / 2))
-            placed.append(fp)
+                self.tall[side].append((u - p.width / 2, u + p.width / 2))
+            self.placed.append(fp)
             n = 1
             if pid == "eTeks#tvUnit":
                 home.piece("eTeks#flatTV", x, y, angle, elevation=p.height)
                 n += 1
             if pid in KITCHEN_ROW and rng.random() < 0.7:
                 up = home.pieces["eTeks#kitchenUpperCabinet"]
-                ux, uy, _ = _on_side(r, side, u, up.depth / 2 + GAP_CM)
+                ux, uy, _ = _on_side(self.r, side, u, up.depth / 2 + GAP_CM)
                 home.piece(up.id, ux, uy, angle)
                 n += 1
             if pid in HOLD_CLUTTER and rng.random() < 0.7:
@@ -360,53 +376,53 @@ def _furnish(home: _Home, rng: np.random.Generator, cfg: HomeConfig, kind: str, 
             return n
         return 0
 
-    n = sum(against_a_wall(str(rng.choice(options))) for options in AGAINST_WALLS[kind])
-    n += sum(against_a_wall(str(rng.choice(EXTRAS[kind]))) for _ in range(int(rng.integers(*cfg.extras_per_room))))
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    lamp = home.pieces["eTeks#pendantLamp"]
-    home.piece(lamp.id, cx, cy, 0.0, elevation=height - lamp.height)
-    n += 1
-    if kind in ("kitchen", "living") and min(x1 - x0, y1 - y0) > 300:
-        tid = str(rng.choice(TABLES))
-        t = home.pieces[tid]
-        fp = _footprint(cx, cy, t.width + 100, t.depth + 100, 0.0)
-        if not any(_overlap(fp, q) for q in placed):
+    def middle(self, kind: str, rug_prob: float) -> int:
+        """A table with chairs and something on it (kitchens and living rooms that have the room), else maybe a rug."""
+        home, rng, (x0, y0, x1, y1), cx, cy = self.home, self.rng, self.r, self.cx, self.cy
+        if kind in ("kitchen", "living") and min(x1 - x0, y1 - y0) > 300:
+            tid = str(rng.choice(TABLES))
+            t = home.pieces[tid]
+            fp = _footprint(cx, cy, t.width + 100, t.depth + 100, 0.0)
+            if any(_overlap(fp, q) for q in self.placed):
+                return 0
             home.piece(tid, cx, cy, 0.0)
             chair = str(rng.choice(CHAIRS))
             sides = ((0, -1, 0.0), (0, 1, math.pi), (-1, 0, 1.5 * math.pi), (1, 0, 0.5 * math.pi))  # each chair faces the table
             for dx, dy, a in sides[: int(rng.integers(2, 5))]:
                 off = (t.width if dx else t.depth) / 2 + 15
                 home.piece(chair, cx + dx * off, cy + dy * off, a)
-            top = str(rng.choice(ON_TOP))
-            home.piece(top, cx, cy, float(rng.uniform(0, 2 * math.pi)), elevation=t.height)
-            n += 6
-            placed.append(fp)
-    elif kind in ("living", "bedroom", "office") and rng.random() < cfg.rug_prob:
-        w, d = float(rng.uniform(120, 220)), float(rng.uniform(90, 160))
-        if w < x1 - x0 - 80 and d < y1 - y0 - 80:
-            img = home.image(textures.rug(rng), "rug")
-            inner = f"<texture attribute='texture' name='rug' image='{img}' width='{w:.0f}' height='{d:.0f}'/>"
-            home.piece("eTeks#texturableBox", cx, cy, 0.0, elevation=0.0, size=(w, d, 1.0), inner=inner)
-            n += 1
-    wanted = int(rng.integers(cfg.pictures_per_room[0], cfg.pictures_per_room[1] + 1)) if kind != "bathroom" else 0
-    for _ in range(wanted * PLACE_TRIES):  # a picture hangs where no opening or tall piece is
-        if wanted == 0:
-            break
-        side = int(rng.integers(4))
-        w, h = float(rng.uniform(40, 110)), float(rng.uniform(30, 80))
-        if w + 40 > lengths[side]:
-            continue
-        u = float(rng.uniform(w / 2 + 20, lengths[side] - w / 2 - 20))
-        if not _free(tall[side], u - w / 2, u + w / 2):
-            continue
-        tall[side].append((u - w / 2, u + w / 2))
-        x, y, angle = _on_side(r, side, u, 1.1 + 0.5)
-        img = home.image(textures.poster(rng), "picture")
-        inner = f"<material name='Picture'><texture name='picture' image='{img}' width='{w:.0f}' height='{h:.0f}'/></material>"
-        home.piece("eTeks#frame", x, y, angle, elevation=float(rng.uniform(120, 160)), size=(w, 2.2, h), inner=inner)
-        n += 1
-        wanted -= 1
-    return n
+            home.piece(str(rng.choice(ON_TOP)), cx, cy, float(rng.uniform(0, 2 * math.pi)), elevation=t.height)
+            self.placed.append(fp)
+            return 6
+        if kind in ("living", "bedroom", "office") and rng.random() < rug_prob:
+            w, d = float(rng.uniform(120, 220)), float(rng.uniform(90, 160))
+            if w < x1 - x0 - 80 and d < y1 - y0 - 80:
+                img = home.image(textures.rug(rng), "rug")
+                inner = f"<texture attribute='texture' name='rug' image='{img}' width='{w:.0f}' height='{d:.0f}'/>"
+                home.piece("eTeks#texturableBox", cx, cy, 0.0, elevation=0.0, size=(w, d, 1.0), inner=inner)
+                return 1
+        return 0
+
+    def pictures(self, wanted: int) -> int:
+        """Pictures in the catalog's frame where no opening or tall piece is; returns how many were hung."""
+        home, rng, hung = self.home, self.rng, 0
+        for _ in range(wanted * PLACE_TRIES):
+            if hung == wanted:
+                break
+            side = int(rng.integers(4))
+            w, h = float(rng.uniform(40, 110)), float(rng.uniform(30, 80))
+            if w + 40 > self.lengths[side]:
+                continue
+            u = float(rng.uniform(w / 2 + 20, self.lengths[side] - w / 2 - 20))
+            if not _free(self.tall[side], u - w / 2, u + w / 2):
+                continue
+            self.tall[side].append((u - w / 2, u + w / 2))
+            x, y, angle = _on_side(self.r, side, u, 1.1 + 0.5)
+            img = home.image(textures.poster(rng), "picture")
+            inner = f"<material name='Picture'><texture name='picture' image='{img}' width='{w:.0f}' height='{h:.0f}'/></material>"
+            home.piece("eTeks#frame", x, y, angle, elevation=float(rng.uniform(120, 160)), size=(w, 2.2, h), inner=inner)
+            hung += 1
+        return hung
 
 
 def _footprint(x: float, y: float, w: float, d: float, angle: float) -> tuple[float, float, float, float]:

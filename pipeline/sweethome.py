@@ -53,6 +53,7 @@ RESERVED = ("Studio", "2BedroomApartment", "3BedroomApartment")
 # world frame (the program's Java3D (x, y up, z) is our (x, -z, y)), and their colours; then the ambient light.
 LIGHTS = (((1.5, 1.0, -0.8), 1.0), ((-1.5, 1.0, -0.8), 1.0), ((0.0, -1.0, -0.8), 1.0), ((0.0, 0.0, 1.0), 0.7))
 AMBIENT = 0.2
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # the date written homes' entries carry
 CATALOG_ENV = "ACTLOC_SWEETHOME3D"  # extra catalog files or folders, separated by ':'
 CATALOG_DIRS = (Path(__file__).resolve().parents[1] / ".venv/share/sweethome3d/usr/share/sweethome3d", Path("/usr/share/sweethome3d"))
 
@@ -845,7 +846,6 @@ def write_home(xml: bytes, out: Path, files: dict[str, bytes], catalogs: list[Pa
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with replacing(out) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr("Home.xml", xml)
-        for n, data in files.items():
-            z.writestr(n, data)
+        for n, data in {"Home.xml": xml, **files}.items():  # a fixed date: the same home is the same bytes (its scene id)
+            z.writestr(zipfile.ZipInfo(n, date_time=ZIP_DATE), data, compress_type=zipfile.ZIP_DEFLATED)
     return out

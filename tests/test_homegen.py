@@ -1,6 +1,7 @@
 """Procedural Sweet Home 3D homes furnished from the program's catalog: deterministic, loadable, furnished, open."""
 
 import zipfile
+from pathlib import Path
 
 import numpy as np
 
@@ -9,9 +10,14 @@ from pipeline.freespace import WAYPOINTS, FreeSpace
 from tests.test_inputs import assert_bad_input
 
 
-def test_same_seed_same_home_other_seed_other_home(tmp_path):
-    a, b, c = (homegen.main(homegen.HomeConfig(seed=s), tmp_path / f"{k}.sh3d") for k, s in (("a", 3), ("b", 3), ("c", 4)))
-    read = lambda r: zipfile.ZipFile(r["path"]).read("Home.xml")  # noqa: E731
+def test_same_seed_same_home_other_seed_other_home(tmp_path, monkeypatch):
+    import time
+
+    a = homegen.main(homegen.HomeConfig(seed=3), tmp_path / "a.sh3d")
+    later = time.time() + 3600.0
+    monkeypatch.setattr(time, "time", lambda: later)  # written an hour later: the zip's entries must not date it
+    b, c = (homegen.main(homegen.HomeConfig(seed=s), tmp_path / f"{k}.sh3d") for k, s in (("b", 3), ("c", 4)))
+    read = lambda r: Path(r["path"]).read_bytes()  # noqa: E731  the file itself: its bytes are its scene id
     assert read(a) == read(b) and read(a) != read(c)
     assert a["rooms"] == 5 and "living" in a["kinds"] and "bathroom" in a["kinds"] and a["pieces"] >= 25
 
