@@ -237,64 +237,14 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
         raise InputError("--rooms", f"must be >= 1, got {cfg.rooms}", "Ask for at least one room.")
     rng = np.random.default_rng(cfg.seed)
     b = _Builder()
-    cols, rows = _grid_shape(cfg.rooms)
-    widths = rng.uniform(*cfg.room_size, cols)
-    depths = rng.uniform(*cfg.room_size, rows)
     hard = cfg.rooms >= 3
     hard_rng = np.random.default_rng([cfg.seed, 3])  # the hard zones draw apart: scenes of < 3 rooms stay as they were
-    cells = [(r, c) for r in range(rows) for c in range(cols)][: cfg.rooms]
-    corridor: list[tuple[int, int]] = []
-    if hard and cfg.corridor:  # a row of open cells between the rows of rooms
-        k = max(1, rows // 2)
-        depths = np.insert(depths, k, hard_rng.uniform(*cfg.corridor_width))
-        cells = [(r + (r >= k), c) for r, c in cells]
-        corridor = [(k, c) for c in range(cols)]
-        rows += 1
-    cells += corridor
+    cells, corridor, widths, depths = _grid(cfg, rng, hard_rng, hard)
     X = np.concatenate([[0], np.cumsum(widths)])
     Y = np.concatenate([[0], np.cumsum(depths)])
     H = float(rng.uniform(*cfg.wall_height))
     index = {cell: k for k, cell in enumerate(cells)}
-
-    # Doors: the corridor's cells open into each other; a random spanning tree over adjacent rooms, plus maybe one
-    # extra edge (a loop).
-    adj = [(index[a], index[(a[0] + dr, a[1] + dc)], a, (dr, dc)) for a in cells for dr, dc in ((0, 1), (1, 0)) if (a[0] + dr, a[1] + dc) in index]
-    order = rng.permutation(len(adj))
-    parent = list(range(len(cells)))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    doors, spare = [], []
-    opened = {(a, d) for _, _, a, d in adj if a in corridor and (a[0] + d[0], a[1] + d[1]) in corridor}
-    for i, j, a, d in adj:
-        if (a, d) in opened:
-            parent[find(i)] = find(j)
-    for k in order:
-        i, j, a, d = adj[k]
-        if (a, d) in opened:
-            continue
-        if find(i) != find(j):
-            parent[find(i)] = find(j)
-            doors.append((a, d))
-        else:
-            spare.append((a, d))
-    if spare and rng.random() < cfg.extra_door_prob:
-        doors.append(spare[0])
-    # A door on an edge: key (cell_a, direction) -> (offset of the door centre along the edge, width).
-    door_at: dict[tuple, tuple[float, float]] = {}
-    for a, d in doors:
-        length = widths[a[1]] if d == (1, 0) else depths[a[0]]
-        dw = float(rng.uniform(*cfg.door_width))
-        dw = min(dw, length - 1.2)  # a corridor's side is short
-        door_at[(a, d)] = (float(rng.uniform(0.5 + dw / 2, length - 0.5 - dw / 2)), dw)
-    for a, d in opened:  # no wall at all
-        length = widths[a[1]] if d == (1, 0) else depths[a[0]]
-        door_at[(a, d)] = (length / 2, length + 1.0)
-
+    door_at = _doors(cfg, rng, cells, corridor, index, widths, depths)
     rooms_only = [k for k, cell in enumerate(cells) if cell not in corridor]
     plain_k = int(hard_rng.choice(rooms_only)) if hard and cfg.plain_room else -1
     tile_k = int(hard_rng.choice([k for k in rooms_only if k != plain_k] or rooms_only)) if hard and cfg.tile_wall else -1
@@ -330,67 +280,131 @@ def generate(cfg: SceneConfig) -> tuple[trimesh.Scene, SceneInfo]:
         plain_all = k == plain_k or (r, c) in corridor
         occupied: dict[str, list[tuple[float, float]]] = {s: [] for s in sides}
         open_sides: set[str] = set()
-        band = min(cfg.wall_band, H)
-        for side, (deg, (ox, oy), length, key) in sides.items():
-            R = _rot_z(deg)
-            o = (ox, oy, 0.0)
+        walls = _Walls(b, cfg, paint, tile_mat, outside, t, H, min(cfg.wall_band, H))
+        for side, spec in sides.items():
             finish = None if side == plain_side else finishes[int(rng.integers(len(finishes)))]
             if plain_all:
                 finish = None
             if cfg.tiled_walls or (k == tile_k and side == tile_side):
                 finish = "tile"
-            # Wall slab behind the inner face: local y in [-t, 0]; the edge is full length incl. corners.
-            half = length / 2 + t
-            door = door_at.get(key)
-            spans = [(-half, half)]
-            if door is not None:
-                # door offset is measured from the edge start (min x or min y), convert to centred local x
-                dx = door[0] - (length + 2 * t) / 2
-                if side in ("N", "W"):  # these frames run in the opposite direction along the edge
-                    dx = -dx
-                lo_d, hi_d = dx - door[1] / 2, dx + door[1] / 2
-                spans = [(x0, x1) for x0, x1 in ((-half, lo_d), (hi_d, half)) if x1 - x0 > 1e-3]
-                if door[1] < length + 2 * t:  # a doorway, not an open side: a lintel above it
-                    b.box(paint, (lo_d, -t, cfg.door_height), (hi_d, 0, H), R, o)
-                else:
-                    open_sides.add(side)
-                occupied[side].append((lo_d - 0.25, hi_d + 0.25))
-            for n, (x0, x1) in enumerate(spans):
-                if finish == "tile":  # metric UVs: the same tile, exactly repeated
-                    b.box(tile_mat, (x0, -t, 0), (x1, 0, band), R, o)
-                elif finish is None:
-                    b.box(paint, (x0, -t, 0), (x1, 0, band), R, o)
-                else:  # one texture per wall span: nothing repeats that the finish does not repeat by design
-                    fn, name = finish
-                    tex = fn(np.random.default_rng(rng.integers(1 << 31)), int(band * WALL_PPM), max(int((x1 - x0) * WALL_PPM), 8), WALL_PPM)
-                    b.box(b.material(f"wall_{name}_{k}{side}{n}", tex), (x0, -t, 0), (x1, 0, band), R, o, uv_fit=True)
-                b.box(paint, (x0, -t, band), (x1, 0, H), R, o)
-            if door is None:
-                nb = (r - 1, c) if side == "S" else (r + 1, c) if side == "N" else (r, c - 1) if side == "W" else (r, c + 1)
-                if nb not in index:  # exterior: close the shell from outside
-                    b.box(outside, (-half - t, -2 * t, 0), (half + t, -t, H + 0.05), R, o)
-        rects_placed: list[tuple[float, float, float, float]] = []
+            nb = {"S": (r - 1, c), "N": (r + 1, c), "W": (r, c - 1), "E": (r, c + 1)}[side]
+            if walls.side(rng, f"{k}{side}", side, spec, finish, door_at.get(spec[3]), occupied[side], exterior=nb not in index):
+                open_sides.add(side)
         kind = kinds[k % len(kinds)] if k < len(kinds) else str(rng.choice(kinds))
         if (r, c) in corridor:
             kind = "corridor"
         room_kinds.append("plain" if k == plain_k else kind)
-        _furnish(
-            b,
-            rng,
-            cfg,
-            kind,
-            {q: v for q, v in sides.items() if q not in open_sides},
-            occupied,
-            rects_placed,
-            (ix0, iy0, ix1, iy1),
-            H,
-            plain_side,
-            k != plain_k,
-        )
+        free_sides = {q: v for q, v in sides.items() if q not in open_sides}
+        _furnish(b, rng, cfg, kind, free_sides, occupied, [], (ix0, iy0, ix1, iy1), H, plain_side, k != plain_k)
     info = SceneInfo(path="", triangles=0, rooms=len(rooms_only), room_rects=rects, room_kinds=room_kinds, wall_height=H, seed=cfg.seed)
     scene = b.scene()
     info.triangles = int(sum(len(g.faces) for g in scene.geometry.values()))
     return scene, info
+
+
+def _grid(cfg: SceneConfig, rng, hard_rng, hard: bool) -> tuple[list, list, np.ndarray, np.ndarray]:
+    """The grid's (row, col) cells of the rooms and the corridor's, and the column widths and row depths."""
+    cols, rows = _grid_shape(cfg.rooms)
+    widths = rng.uniform(*cfg.room_size, cols)
+    depths = rng.uniform(*cfg.room_size, rows)
+    cells = [(r, c) for r in range(rows) for c in range(cols)][: cfg.rooms]
+    corridor: list[tuple[int, int]] = []
+    if hard and cfg.corridor:  # a row of open cells between the rows of rooms
+        k = max(1, rows // 2)
+        depths = np.insert(depths, k, hard_rng.uniform(*cfg.corridor_width))
+        cells = [(r + (r >= k), c) for r, c in cells]
+        corridor = [(k, c) for c in range(cols)]
+    return cells + corridor, corridor, widths, depths
+
+
+def _doors(cfg: SceneConfig, rng, cells, corridor, index, widths, depths) -> dict[tuple, tuple[float, float]]:
+    """Doors: the corridor's cells open into each other; a random spanning tree over adjacent rooms, plus maybe one
+    extra edge (a loop). Key (cell_a, direction) -> (offset of the door centre along the edge, width)."""
+    adj = [(index[a], index[(a[0] + dr, a[1] + dc)], a, (dr, dc)) for a in cells for dr, dc in ((0, 1), (1, 0)) if (a[0] + dr, a[1] + dc) in index]
+    order = rng.permutation(len(adj))
+    parent = list(range(len(cells)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    doors, spare = [], []
+    opened = {(a, d) for _, _, a, d in adj if a in corridor and (a[0] + d[0], a[1] + d[1]) in corridor}
+    for i, j, a, d in adj:
+        if (a, d) in opened:
+            parent[find(i)] = find(j)
+    for k in order:
+        i, j, a, d = adj[k]
+        if (a, d) in opened:
+            continue
+        if find(i) != find(j):
+            parent[find(i)] = find(j)
+            doors.append((a, d))
+        else:
+            spare.append((a, d))
+    if spare and rng.random() < cfg.extra_door_prob:
+        doors.append(spare[0])
+    door_at: dict[tuple, tuple[float, float]] = {}
+    for a, d in doors:
+        length = widths[a[1]] if d == (1, 0) else depths[a[0]]
+        dw = float(rng.uniform(*cfg.door_width))
+        dw = min(dw, length - 1.2)  # a corridor's side is short
+        door_at[(a, d)] = (float(rng.uniform(0.5 + dw / 2, length - 0.5 - dw / 2)), dw)
+    for a, d in opened:  # no wall at all
+        length = widths[a[1]] if d == (1, 0) else depths[a[0]]
+        door_at[(a, d)] = (length / 2, length + 1.0)
+    return door_at
+
+
+@dataclass
+class _Walls:
+    """What every wall side of one room is built of."""
+
+    b: _Builder
+    cfg: SceneConfig
+    paint: str
+    tile_mat: str | None
+    outside: str
+    t: float  # half the wall's thickness
+    H: float
+    band: float  # height of the finish (paint above it)
+
+    def side(self, rng, name: str, side: str, spec, finish, door, occupied: list, exterior: bool) -> bool:
+        """One side's wall slab behind the room's inner face (local y in [-t, 0], the edge full length with its
+        corners), cut by its door, with its finish; the shell closed from outside on an exterior side without a door.
+        Returns whether the side is open (no wall at all)."""
+        b, t, H, band, paint = self.b, self.t, self.H, self.band, self.paint
+        deg, (ox, oy), length, _ = spec
+        R, o = _rot_z(deg), (ox, oy, 0.0)
+        half = length / 2 + t
+        spans, is_open = [(-half, half)], False
+        if door is not None:
+            # door offset is measured from the edge start (min x or min y), convert to centred local x
+            dx = door[0] - (length + 2 * t) / 2
+            if side in ("N", "W"):  # these frames run in the opposite direction along the edge
+                dx = -dx
+            lo_d, hi_d = dx - door[1] / 2, dx + door[1] / 2
+            spans = [(x0, x1) for x0, x1 in ((-half, lo_d), (hi_d, half)) if x1 - x0 > 1e-3]
+            if door[1] < length + 2 * t:  # a doorway, not an open side: a lintel above it
+                b.box(paint, (lo_d, -t, self.cfg.door_height), (hi_d, 0, H), R, o)
+            else:
+                is_open = True
+            occupied.append((lo_d - 0.25, hi_d + 0.25))
+        for n, (x0, x1) in enumerate(spans):
+            if finish == "tile":  # metric UVs: the same tile, exactly repeated
+                b.box(self.tile_mat, (x0, -t, 0), (x1, 0, band), R, o)
+            elif finish is None:
+                b.box(paint, (x0, -t, 0), (x1, 0, band), R, o)
+            else:  # one texture per wall span: nothing repeats that the finish does not repeat by design
+                fn, kind = finish
+                tex = fn(np.random.default_rng(rng.integers(1 << 31)), int(band * WALL_PPM), max(int((x1 - x0) * WALL_PPM), 8), WALL_PPM)
+                b.box(b.material(f"wall_{kind}_{name}{n}", tex), (x0, -t, 0), (x1, 0, band), R, o, uv_fit=True)
+            b.box(paint, (x0, -t, band), (x1, 0, H), R, o)
+        if door is None and exterior:
+            b.box(self.outside, (-half - t, -2 * t, 0), (half + t, -t, H + 0.05), R, o)
+        return is_open
 
 
 def _wall_finishes(rng, cfg: SceneConfig) -> list[tuple]:
