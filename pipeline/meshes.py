@@ -247,14 +247,8 @@ def geometric_up(meshes: list[trimesh.Trimesh], unit_scale: float = 1.0) -> str 
     return "xyz"[k] if median <= 0.5 * (lo[k] + hi[k]) else f"-{'xyz'[k]}"
 
 
-def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> SceneMesh:
-    """Load a mesh file (glb/gltf/obj/ply/...) or a Sweet Home 3D home (.sh3d) as a z-up, metric SceneMesh.
-
-    ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise, unless the geometry
-    clearly says another axis (``geometric_up``: a y-up OBJ from Blender, a z-up glb), which then wins with a warning.
-    ``unit_scale`` multiplies coordinates into metres (e.g. 0.01 for centimetres).
-    """
-    path = Path(path)
+def _check_mesh_file(path: Path, unit_scale: float) -> Path:
+    """The file exists, is not empty and has a suffix this loader reads; the unit scale is a positive number."""
     if not path.exists():
         raise InputError(path, "file not found", "Check the path, or generate a scene with `actloc scene generate`.")
     if path.is_dir():
@@ -269,6 +263,17 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
         raise InputError(path, "file is empty", "Re-export or re-download the mesh.")
     if not np.isfinite(unit_scale) or unit_scale <= 0:
         raise InputError("--unit-scale", f"must be a positive number, got {unit_scale}", "Use e.g. 1 for metres, 0.01 for centimetres.")
+    return path
+
+
+def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> SceneMesh:
+    """Load a mesh file (glb/gltf/obj/ply/...) or a Sweet Home 3D home (.sh3d) as a z-up, metric SceneMesh.
+
+    ``up='auto'`` means y-up for glTF/GLB (the glTF convention, also HM3D's) and z-up otherwise, unless the geometry
+    clearly says another axis (``geometric_up``: a y-up OBJ from Blender, a z-up glb), which then wins with a warning.
+    ``unit_scale`` multiplies coordinates into metres (e.g. 0.01 for centimetres).
+    """
+    path = _check_mesh_file(Path(path), unit_scale)
     if path.suffix.lower() == ".sh3d":
         if up != "auto" or unit_scale != 1.0:
             raise InputError(path, "is a Sweet Home 3D home, which says its own up axis and units", "Leave --up and --unit-scale out for .sh3d files.")

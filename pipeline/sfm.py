@@ -447,6 +447,17 @@ def build_map(
     np.savez(out / "landmarks.npz", **landmark_arrays(rec, database))
     np.savez(out / "cameras.npz", **camera_arrays(rec, views))
     lap("export")
+    s = _summary(rec, views, cfg, database, mapper, why, attempt, n_pairs, times, time.perf_counter() - t0)
+    (out / "summary.json").write_text(json.dumps(asdict(s), indent=1))
+    shutil.rmtree(work / "models", ignore_errors=True)
+    shutil.rmtree(work / "triangulated", ignore_errors=True)
+    if not s.passed:
+        raise StageFailed("sfm", f"{mapper} map: {s.reason}")
+    return s
+
+
+def _summary(rec, views, cfg: SfMConfig, database: Path, mapper: str, why: str, attempt: dict | None, n_pairs: int, times: dict, seconds: float) -> SfMSummary:
+    """The map's summary and its gate: incremental's own gate for an incremental map, the triangulated gate else."""
     st = _stats(rec, len(views), cfg, database)
     inc = mapper == "incremental"
     s = SfMSummary(
@@ -456,7 +467,7 @@ def build_map(
         mean_reproj_error_px=st["mean_reproj_error_px"],
         align_median_m=attempt["align_median_m"] if inc else 0.0,
         align_max_m=attempt["kept_align_max_m"] if inc else 0.0,
-        seconds=round(time.perf_counter() - t0, 2),
+        seconds=round(seconds, 2),
         models=attempt["models"] if inc else 1,
         pairs=n_pairs,
         stage_seconds={k: round(v, 2) for k, v in times.items()},
@@ -470,9 +481,4 @@ def build_map(
     )
     reasons = attempt["reasons"] if inc else triangulated_gate(st, cfg)
     s.passed, s.reason = not reasons, "; ".join(reasons)
-    (out / "summary.json").write_text(json.dumps(asdict(s), indent=1))
-    shutil.rmtree(work / "models", ignore_errors=True)
-    shutil.rmtree(work / "triangulated", ignore_errors=True)
-    if reasons:
-        raise StageFailed("sfm", f"{mapper} map: {s.reason}")
     return s
