@@ -18,7 +18,7 @@ import torch
 from benchmarks.table import print_table
 from model.actloc import ActLoc, ActLocConfig, parameter_count
 from model.inputs import SampleConfig, collate, model_inputs
-from model.train import PRESETS
+from model.train import MODEL_SIZES
 
 
 def _scene(n: int, m: int = 300, seed: int = 0):
@@ -54,7 +54,7 @@ def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int =
 
 
 def train_speed(size: str, n: int, grid=(6, 18), batch: int = 8, steps: int = 5) -> float:
-    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[size]))
+    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **MODEL_SIZES[size]))
     opt = torch.optim.AdamW(m.parameters(), 1e-4)
     lm, cam = torch.randn(batch, n, 6), torch.randn(batch, 300, 7)
     lmm, camm = torch.ones(batch, n, dtype=torch.bool), torch.ones(batch, 300, dtype=torch.bool)
@@ -110,7 +110,7 @@ def main() -> None:
     ap.add_argument("--cap", type=int, default=128, help="landmark cap per waypoint (0: none); the training default")
     ap.add_argument("--cameras", type=int, default=80, help="map cameras (80: a default one-room scene)")
     ap.add_argument("--max-cameras", type=int, default=64, help="camera cap for the 300-camera rows (0: none)")
-    ap.add_argument("--size", default="full", choices=sorted(PRESETS))
+    ap.add_argument("--size", default="full", choices=sorted(MODEL_SIZES))
     ap.add_argument("--model")
     ap.add_argument("--root")
     ap.add_argument("--version")
@@ -120,10 +120,10 @@ def main() -> None:
     rows = []
     base = _scene(50_000, args.cameras)
     for grid in ((6, 18), (12, 36), (24, 72)):
-        m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[args.size])).eval()
+        m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **MODEL_SIZES[args.size])).eval()
         note = f"ms ({parameter_count(m) / 1e6:.2f} M params, cap {cap})"
         rows.append((f"1 waypoint, {grid[0]}x{grid[1]}, 50k landmarks", 1000 * latency(m, base, cap), note))
-    m = ActLoc(ActLocConfig(**PRESETS[args.size])).eval()
+    m = ActLoc(ActLocConfig(**MODEL_SIZES[args.size])).eval()
     for n in (10_000, 50_000, 150_000):
         rows.append((f"1 waypoint, 6x18, {n // 1000}k landmarks", 1000 * latency(m, _scene(n, args.cameras), cap), f"ms ({args.cameras} cameras)"))
     for c in (256, 512):
@@ -131,7 +131,7 @@ def main() -> None:
     rows.append(("1 waypoint, 6x18, 50k landmarks, 300 cameras", 1000 * latency(m, _scene(50_000, 300), cap), "ms (the camera stream grows with the map)"))
     big, cc = _scene(150_000, 300), args.max_cameras or None
     for grid in ((6, 18), (12, 36), (24, 72)):
-        g = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **PRESETS[args.size])).eval()
+        g = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], **MODEL_SIZES[args.size])).eval()
         for cams, note in ((None, "all 300 cameras"), (cc, f"camera cap {cc}")):
             rows.append((f"1 waypoint, {grid[0]}x{grid[1]}, 150k landmarks, 300 cameras", 1000 * latency(g, big, cap, cameras=cams), f"ms ({note})"))
     rows.append(("1 waypoint, 6x18, 50k landmarks, no cap", 1000 * latency(m, base, None, repeat=3), "ms (for the cap's cost)"))

@@ -31,7 +31,7 @@ from storage.versions import load_version
 from . import registry
 from .actloc import ActLoc, ActLocConfig, parameter_count
 
-PRESETS = {  # model sizes; "full" is the released architecture
+MODEL_SIZES = {  # model sizes; "full" is the released architecture
     "tiny": dict(dim=32, heads=4, ffn=64, self_layers=1, cross_layers=1, head_hidden=32, dropout=0.0),
     "small": dict(dim=64, heads=4, ffn=128, self_layers=2, cross_layers=2, head_hidden=128),
     "medium": dict(dim=128, heads=4, ffn=256, self_layers=3, cross_layers=2, head_hidden=256),
@@ -131,13 +131,13 @@ def resolve_device(device: str) -> torch.device:
 
 def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | None = None) -> ActLocConfig:
     """``camera``: the label views' camera (VersionDataset.camera), which the visibility input needs at inference."""
-    if cfg.size not in PRESETS:
-        raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(PRESETS)}.")
+    if cfg.size not in MODEL_SIZES:
+        raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(MODEL_SIZES)}.")
     extra = {"landmark_features": 7} if cfg.density else {}
     if cfg.visibility:
         cam = camera or Intrinsics()
         extra |= {"visibility": True, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}
-    return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**PRESETS[cfg.size], **extra, **cfg.model_overrides})
+    return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**MODEL_SIZES[cfg.size], **extra, **cfg.model_overrides})
 
 
 def targets(batch: dict, cfg: TrainConfig) -> torch.Tensor:
