@@ -18,13 +18,13 @@ from benchmarks.table import print_table
 from model import baselines as B
 from model.actloc import ActLoc, ActLocConfig
 from model.methods import ActLocMethod, LearningWhereToLook, MapLevel, baselines, timed_scores
-from model.train import PRESETS, TrainConfig
+from model.train import MODEL_SIZES, TrainConfig
 from pipeline.geometry import Grid, Intrinsics
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--size", default="full", choices=sorted(PRESETS))
+    ap.add_argument("--size", default="full", choices=sorted(MODEL_SIZES))
     ap.add_argument("--cap", type=int, default=128)
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -36,8 +36,8 @@ def main() -> None:
         xyz, rgb, err, c, q = _scene(n, 80)
         for r, k in grids:
             L = MapLevel("synthetic", 0, xyz, rgb, err, c, q, np.array([[15.0, 15.0, 1.2]]), np.zeros((1, r, k)), np.zeros((1, r, k)), Grid(r, k), Intrinsics())
-            actloc = ActLocMethod(ActLoc(ActLocConfig(rows=r, cols=k, **PRESETS[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
-            seeing = ActLoc(ActLocConfig(rows=r, cols=k, visibility=True, **PRESETS[args.size]))  # + the per-cell landmark count
+            actloc = ActLocMethod(ActLoc(ActLocConfig(rows=r, cols=k, **MODEL_SIZES[args.size])), TrainConfig(size=args.size, max_landmarks=args.cap))
+            seeing = ActLoc(ActLocConfig(rows=r, cols=k, visibility=True, **MODEL_SIZES[args.size]))  # + the per-cell landmark count
             with_vis = ActLocMethod(seeing, TrainConfig(size=args.size, max_landmarks=args.cap, visibility=True), name="actloc_visibility")
             methods = [actloc, with_vis, lwl, fif, maxvis]
             timed_scores(methods, L, 0)  # warm
