@@ -19,6 +19,10 @@ from pipeline.sfm import SfMConfig
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 log = logging.getLogger(__name__)
 RUNTIME_ONLY = {"workers", "chunk", "num_threads"}  # change speed, not data: left out of the shard address
+# Map quality gates decide whether a map is kept, never what it holds: left out too, so a shard built under one gate is
+# found under another (its map_summary.json keeps the figures the gate judged)
+GATES = {"min_landmarks", "min_mean_track_length", "max_mean_reproj_error_px", "min_image_observations", "min_image_features"}
+GATES |= {"min_observed_fraction", "max_align_median_m", "min_registered_fraction"}
 
 
 def deep_merge(base: dict, over: dict) -> dict:
@@ -143,7 +147,7 @@ def check_writable(folder: Path, what: str) -> None:
 
 def _strip(d):
     if isinstance(d, dict):
-        return {k: _strip(v) for k, v in d.items() if k not in RUNTIME_ONLY}
+        return {k: _strip(v) for k, v in d.items() if k not in RUNTIME_ONLY | GATES}
     return d
 
 

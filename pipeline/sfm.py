@@ -69,9 +69,10 @@ class SfMConfig:
     min_image_observations: int = 20  # an image "sees the map" with this many triangulated observations
     min_image_features: int = 100  # images with fewer keypoints look at blank paint: nothing the map could hold
     # Quality gate: share of the images with features that see the map. A broken triangulation (wrong poses or
-    # intrinsics, failed matching) leaves nearly none; homes with plain rooms and one tile on every wall leave
-    # 65-95 % (benchmarks.mapping), since the ratio test rightly rejects the matches of repeated texture.
-    min_observed_fraction: float = 0.5
+    # intrinsics, failed matching) leaves nearly none; our procedural homes leave 65-95 % (benchmarks.mapping), homes
+    # drawn in Sweet Home 3D 29-46 % (plain paint, catalog textures that repeat every 30-40 cm: the ratio test rightly
+    # rejects their matches), and their maps are right (the poses are the ground truth). 20 % tells the two apart.
+    min_observed_fraction: float = 0.2
 
     @property
     def features(self) -> features.FeatureConfig:

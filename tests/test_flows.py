@@ -114,8 +114,10 @@ def test_shard_address_ignores_runtime_settings_only():
     base = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, None))
     more_workers = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, {"labels": {"workers": 7, "chunk": 3}}))
     more_waypoints = shard_config(*scene_configs(0, 8, 5, [0, 50], [3, 6], "auto", 1.0, None))
-    assert base == more_workers
-    assert base != more_waypoints
+    stricter_gate = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, {"map": {"sfm": {"min_landmarks": 900}}}))
+    more_features = shard_config(*scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, {"map": {"sfm": {"max_features": 1024}}}))
+    assert base == more_workers == stricter_gate  # a gate decides whether a map is kept, not what it holds
+    assert base != more_waypoints and base != more_features
     assert "num_threads" not in json.dumps(base)
 
 
