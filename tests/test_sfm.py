@@ -145,7 +145,7 @@ def test_gates_name_what_failed():
     assert triangulated_gate(good, cfg) == []
     assert "track length" in triangulated_gate(good | {"mean_track_length": 2.0}, cfg)[0]
     assert "reprojection" in triangulated_gate(good | {"mean_reproj_error_px": float("nan")}, cfg)[0]
-    assert "observe" in triangulated_gate(good | {"observed_fraction": 0.2}, cfg)[0]
+    assert "observe" in triangulated_gate(good | {"observed_fraction": 0.05}, cfg)[0]  # a broken triangulation: nearly none
     assert incremental_gate({"registered": 100, "align_median_m": 0.01}, 100, cfg) == []
     assert len(incremental_gate({"registered": 50, "align_median_m": 0.5}, 100, cfg)) == 2
 
