@@ -22,11 +22,12 @@ from prefect.artifacts import create_markdown_artifact, create_progress_artifact
 from prefect.settings import PREFECT_API_URL, temporary_settings
 from prefect_dask import DaskTaskRunner
 
-from flows.config import check_build, deep_merge, find_meshes, jsonable, mesh_labels, scene_configs, shard_config
+from flows.config import check_build, deep_merge, jsonable, scene_configs, shard_config
 from flows.presets import get as get_preset
 from flows.report import build_markdown
 from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, chunk_name
 from pipeline.errors import InputError, StageFailed
+from pipeline.mesh_sources import find_meshes, mesh_labels
 from storage import leases
 from storage.layout import code_version
 

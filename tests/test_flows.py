@@ -17,9 +17,10 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from flows.config import apply_overrides, find_meshes, scene_configs, shard_config
+from flows.config import apply_overrides, scene_configs, shard_config
 from pipeline.errors import InputError
 from pipeline.mapping import MapConfig
+from pipeline.mesh_sources import find_meshes
 from storage.reader import ShardArrays, open_arrays
 from storage.versions import load_version, show
 
@@ -143,7 +144,7 @@ def test_find_meshes(tmp_path):
 
 
 def test_find_meshes_skips_semantic_and_basis_duplicates_and_names_scenes_apart(tmp_path):
-    from flows.config import mesh_labels
+    from pipeline.mesh_sources import mesh_labels
 
     names = [
         "hm3d/00800-TEEsavR23oF/TEEsavR23oF.glb",

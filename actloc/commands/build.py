@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 
 from actloc.common import add_common, count, emit, fraction, int_list, name_list, percent_list, positive, positive_int
@@ -31,14 +30,6 @@ def parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def _local_prefect_env() -> None:
-    """No server configured: Prefect runs a temporary one; keep it quiet and offline."""
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DO_NOT_TRACK", "1")
-    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")  # Dask's INFO lines drown the build's own logs
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")  # a first start migrates its database: slow on a busy machine
-
-
 PARAMS = ("preset", "root", "version", "scenes", "first_seed", "seeds", "rooms", "meshes", "up", "unit_scale", "waypoints", "mapping_points")
 PARAMS += ("sparsity", "grid", "paths", "workers", "scheduler", "fail_if", "keep_work", "split", "split_seed", "val_seeds", "test_seeds")
 PARAMS += ("val_scenes", "test_scenes")
@@ -56,7 +47,9 @@ def run(args) -> int:
     if rc is not None:
         return rc
     lifeline.interrupt_on_term()
-    _local_prefect_env()
+    from flows.environment import local_prefect_env
+
+    local_prefect_env()
     from flows.build import BuildFailed, build_dataset
     from flows.report import build_markdown
 
