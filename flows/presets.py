@@ -116,8 +116,8 @@ PRESETS["realhomes"] = Preset(
     test_scenes=REAL_TEST,
     fail_if="any-failed",
     eval_levels=(0, 30, 60, 90),
-    # homes drawn in the program are plainer than ours: one mapping point per 1 m2 of floor, not 5 (at 5 two of the
-    # six homes pass the map's gate, at 1 four); homes trained on for this track are mapped the same way
+    # homes drawn in the program are plainer than ours: one mapping point per 1 m2 of floor, not 5 (five of the six
+    # homes pass the map's gate there); homes trained on for this track are mapped the same way
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}}},
 )
 DEFAULT = PRESETS["default"]
