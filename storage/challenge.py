@@ -24,6 +24,7 @@ import re
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
+from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -313,8 +314,8 @@ def _relocalize(p: _Plan, views: list[_View], map_dir: Path, K: Intrinsics, maps
         indexes[lvl] = MapIndex.load(d, K, cfg.device, cfg.clusters, cfg.cluster_scale)
     sift = features.Extractor(features.load(map_dir))
     cols = {lvl: {k: [] for k in ("status", "t_err_m", "r_err_deg", "n_features", "n_matches", "n_inliers")} for lvl in levels}
-    for w in sorted({v.waypoint for v in views}):  # a waypoint's images at a time: the dataset is never held whole
-        group = [v for v in views if v.waypoint == w]
+    for _, same in groupby(views, key=lambda v: v.waypoint):  # a waypoint's images at a time (views come in waypoint order)
+        group = list(same)
         feats = []
         for v in group:
             path = _find(p.scene, f"{v.folder}/{v.name}")
