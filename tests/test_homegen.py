@@ -56,3 +56,5 @@ def _room_rects(xml: str):
 def test_bad_home_parameters_are_named(tmp_path):
     assert_bad_input(["scene", "generate", "--generator", "catalog", "--rooms", "0", "--out", str(tmp_path / "x.sh3d")], "--rooms")
     assert_bad_input(["scene", "generate", "--generator", "catalog", "--out", str(tmp_path / "x.glb")], ".sh3d")
+    assert_bad_input(["scene", "generate", "--generator", "catalog", "--tiled-walls", "--out", str(tmp_path / "x.sh3d")], "--tiled-walls")
+    assert_bad_input(["scene", "generate", "--out", str(tmp_path / "x.sh3d")], ".glb")  # the procedural generator writes GLB
