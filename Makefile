@@ -31,8 +31,13 @@ run: setup
 BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
 RECIPE_RUN = $$($(BIN)/python -c "import json; print(json.load(open('$(RECIPE)'))['name'])")
+# The real track: Sweet Home 3D's example homes that are not reserved (preset realhomes: 2 val, 4 test), scored with the
+# same model and baselines trained on the same train split; both tracks side by side in $(BENCH_OUT)/tracks.md.
+REAL_HOMES := data/sources/sweethome
 benchmark: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
+	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
+	$(BIN)/actloc build --preset realhomes --meshes $(REAL_HOMES) --version realhomes
 	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --recipe $(RECIPE) --resume
 	$(BIN)/python -m benchmarks.pretrained --run models/benchmark/$(RECIPE_RUN) --recipe $(RECIPE)
 	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
@@ -40,6 +45,11 @@ benchmark: setup
 	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
 	  echo "report: $(BENCH_OUT)/report.md"
+	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
+	  --fit-root data/benchmark --fit-version benchmark --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
+	@last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
+	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
+	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md
 
 # The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
 # homes (never the test homes); the winner goes to $(RECIPE), the candidates' figures to $(BENCH_OUT)/recipes.txt.

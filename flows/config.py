@@ -11,8 +11,8 @@ from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from pipeline.labels import LabelConfig
 from pipeline.mapping import MapConfig
-from pipeline.paths import PathConfig
 from pipeline.sfm import SfMConfig
+from pipeline.trajectories import PathConfig
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 log = logging.getLogger(__name__)

@@ -13,26 +13,19 @@ from model import registry as model_registry
 from storage import versions
 
 
-@task(name="evaluate-methods")
-def evaluate_task(root: str, version: str, checkpoints: list[str], cfg) -> dict:
-    from model.evaluate import evaluate
+@task(name="evaluate-and-report")
+def evaluate_task(root: str, version: str, checkpoints: list[str], cfg, reports: str) -> tuple[dict, str, dict | None]:
+    """Every method, the report folder and the planning table (when the split has paths): model.report's one way.
+    The results as their results.json holds them (plain JSON for Prefect), with the planning summary."""
+    import json
 
-    return evaluate(Path(root), version, [Path(c) for c in checkpoints], cfg)
+    from model.report import evaluate_and_write
 
-
-@task(name="write-report")
-def report_task(results: dict, reports: str, tolerance: float) -> str:
-    from model.report import write
-
-    return str(write(results, Path(reports), tolerance))
-
-
-@task(name="evaluate-planning")
-def planning_task(root: str, version: str, checkpoint: str, levels: tuple[int, ...], lwl_epochs: int, out: str) -> dict | None:
-    """The planning table, when the version's test scenes have paths (built with `paths`); None otherwise."""
-    from model import plan_report
-
-    return plan_report.beside_selection(Path(root), version, Path(checkpoint), Path(out), levels=levels, lwl_epochs=lwl_epochs)
+    res, out = evaluate_and_write(Path(root), version, [Path(c) for c in checkpoints], cfg, Path(reports))
+    plain = json.loads((out / "results.json").read_text())
+    if "planning" in res:
+        plain["planning"] = res["planning"]
+    return plain, str(out), res.get("planning_results")
 
 
 @flow(name="evaluate", log_prints=True)
@@ -61,23 +54,16 @@ def evaluate_model(
     kw = {"thresholds": tuple(tuple(t) for t in thresholds)} if thresholds else {}
     cfg = EvalConfig(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs, **kw)
     log.info("evaluating %s on %s/%s", ", ".join(map(str, ckpts)), name, split)
-    res = evaluate_task(root, name, [str(c) for c in ckpts], cfg)
-    out = report_task(res, reports, cfg.regression_tolerance)
-    import json
-
-    res = json.loads((Path(out) / "results.json").read_text())
+    res, out, plan = evaluate_task(root, name, [str(c) for c in ckpts], cfg, reports)
     create_markdown_artifact(markdown(res), key="evaluation-report", description=f"evaluation of {name}")
     create_table_artifact(
         [{"method": m, **{k: round(100 * v, 2) for k, v in s.items()}, "ms_per_waypoint": res["ms_per_waypoint"].get(m)} for m, s in res["methods"].items()],
         key="evaluation-success",
     )
-    plan = planning_task(root, name, str(ckpts[0]), tuple(levels), lwl_epochs, out)
     if plan is not None:
-        from model.plan_report import SUMMARY_KEYS
         from model.plan_report import markdown as plan_markdown
 
         create_markdown_artifact(plan_markdown(plan), key="planning-report", description=f"planning evaluation of {name}")
-        res["planning"] = {k: plan[k] for k in SUMMARY_KEYS}
     for r in res["regressions"]:
         log.warning("regression: %s", r)
     log.info("report in %s", out)

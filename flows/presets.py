@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 
+from pipeline.contract import DEFAULT_LEVELS, GRID_SHAPE
 from pipeline.errors import InputError
 
 
@@ -27,8 +28,8 @@ class Preset:
     rooms: int = 4  # >= 3: a corridor, a plain room and a wall of one repeated tile
     waypoints: int = 6  # per scene
     mapping_points: int = 24  # per scene, 10 images each
-    sparsity: tuple[int, ...] = (0, 50)
-    grid: tuple[int, int] = (6, 18)
+    sparsity: tuple[int, ...] = DEFAULT_LEVELS
+    grid: tuple[int, int] = GRID_SHAPE
     paths: int = 0  # OMPL paths per scene, every waypoint labelled (planning evaluation)
     workers: int = 2  # local Dask workers, one core each
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train/val/test fractions of the scenes
@@ -46,8 +47,8 @@ class Preset:
     # pipeline overrides ({"map": {...}, "labels": {...}}, as `actloc build --set` gives them; --set wins key by key)
     overrides: dict = field(default_factory=dict)
     # training (model.train.TrainConfig fields) and evaluation
-    train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": (0, 50)})
-    eval_levels: tuple[int, ...] = (0, 50)
+    train: dict = field(default_factory=lambda: {"epochs": 15, "size": "small", "levels": DEFAULT_LEVELS})
+    eval_levels: tuple[int, ...] = DEFAULT_LEVELS
     lwl_epochs: int = 300  # at most (early stopping on val), as LWL's reference
 
     @property
@@ -116,9 +117,11 @@ PRESETS["realhomes"] = Preset(
     test_scenes=REAL_TEST,
     fail_if="any-failed",
     eval_levels=(0, 30, 60, 90),
-    # homes drawn in the program are plainer than ours: one mapping point per 1 m2 of floor, not 5 (five of the six
-    # homes pass the map's gate there); homes trained on for this track are mapped the same way
-    overrides={"map": {"capture": {"area_per_point_m2": 1.0}}},
+    # homes drawn in the program are plainer than ours: one mapping point per 1 m2 of floor, not 5; homes trained on for
+    # this track are mapped the same way. The map's landmark floor (500) was set for our procedural homes' thousands of
+    # landmarks: a plain real home's correct map can hold fewer (the basement house: 409), and a sparse map is what makes
+    # a real home hard, not a reason to leave it out. A gate, so the shards keep their addresses.
+    overrides={"map": {"capture": {"area_per_point_m2": 1.0}, "sfm": {"min_landmarks": 300}}},
 )
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")

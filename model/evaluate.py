@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
+from pipeline.contract import DEFAULT_LEVELS, GRID_SHAPE, HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.versions import load_version, shard_dirs
@@ -32,9 +32,9 @@ class EvalConfig:
     train_split: str = "train"  # learned baselines are trained here
     val_split: str = "val"  # their epochs and variants are chosen here, never on the test split
     max_reproj_error_px: float = M.MAX_REPROJ_ERROR_PX
-    levels: tuple[int, ...] = (0, 50)  # selection success against sparsity
+    levels: tuple[int, ...] = DEFAULT_LEVELS  # selection success against sparsity
     lwl_epochs: int = 300  # at most: val selection success decides
-    latency_grids: tuple[tuple[int, int], ...] = ((6, 18), (12, 36), (24, 72))
+    latency_grids: tuple[tuple[int, int], ...] = tuple((GRID_SHAPE[0] * k, GRID_SHAPE[1] * k) for k in (1, 2, 4))  # the paper's table
     heatmaps: int = 2  # sample waypoints with prediction vs ground truth
     regression_tolerance: float = 0.02  # absolute drop in success that is flagged
     bootstrap_reps: int = 2000  # draws of the scene-then-waypoint bootstrap behind every interval

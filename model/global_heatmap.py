@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import paths
+from pipeline import trajectories
 from pipeline.freespace import FreeSpace
 from pipeline.meshes import SceneMesh
 
 
 def dense_waypoints(scene: SceneMesh, height_m: float = 0.5, spacing_m: float = 0.25, clearance_m: float = 0.3) -> np.ndarray:
     """Free-space places on a ``spacing_m`` lattice at ``height_m`` above the floor, inside the building."""
-    grid = paths.free_grid(FreeSpace(scene), paths.PathConfig(height_m=height_m, clearance_m=clearance_m))
+    grid = trajectories.free_grid(FreeSpace(scene), trajectories.PathConfig(height_m=height_m, clearance_m=clearance_m))
     step = max(int(round(spacing_m / grid.cell)), 1)
     keep = np.zeros_like(grid.mask)
     keep[::step, ::step] = True

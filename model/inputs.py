@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.contract import HEADLINE_THRESHOLD, success
+from pipeline.contract import HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics, frustum_counts
 from storage.reader import ShardArrays
@@ -28,7 +28,7 @@ from storage.versions import load_version, shard_dirs
 class SampleConfig:
     threshold: tuple[float, float] = HEADLINE_THRESHOLD
     levels: tuple[int, ...] = (0,)  # sparsity levels to draw samples from (sparsified maps as augmentation)
-    max_reproj_error_px: float = 0.5
+    max_reproj_error_px: float = MAX_REPROJ_ERROR_PX
     crop_half_extent_m: tuple[float, float, float] = (4.0, 4.0, 2.0)
     max_landmarks: int | None = None  # cap per sample, seeded per sample
     subsample: str = "voxel"  # voxel: one landmark per occupied voxel, the voxel as small as the cap allows; random: a subset

@@ -15,12 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, success
+from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.geometry import Grid, Intrinsics
 from storage.reader import ShardArrays
 from storage.versions import shard_dirs
-
-MAX_REPROJ_ERROR_PX = 0.5  # every method sees only these landmarks, as ActLoc's reader does (the paper filters "following LWL")
 
 
 @dataclass

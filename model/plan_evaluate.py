@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.contract import success
+from pipeline.contract import COARSE_THRESHOLD, HEADLINE_THRESHOLD, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
@@ -37,8 +37,7 @@ from . import provenance
 from .evaluate import EvalConfig, fit_source
 from .metrics import interval, paired_difference, scene_bootstrap
 
-COARSE = (5.0, 10.0)
-RULE = (0.25, 2.0)
+COARSE, RULE = COARSE_THRESHOLD, HEADLINE_THRESHOLD
 COARSE_KEY, RULE_KEY = "5m/10deg", "0.25m/2deg/30deg"
 REFERENCE = "actloc_dp"
 
@@ -250,7 +249,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
             "success": {COARSE_KEY: float(ok.mean()), RULE_KEY: float(f["rule"].mean())},
             "t_err_m": float(np.nanmean(f["t"][ok])) if ok.any() else float("nan"),
             "r_err_deg": float(np.nanmean(f["r"][ok])) if ok.any() else float("nan"),
-            "violations_30deg": int(f["broke"].sum()),
+            "turns_over_limit": int(f["broke"].sum()),  # frames turning more than config.max_turn_deg
             "ms_per_waypoint": round(1000 * float(np.mean(secs[m])), 3),
         }
         ci[m] = {k: list(interval(f[src].astype(np.float64), draws)) for k, src in ((COARSE_KEY, "coarse"), (RULE_KEY, "rule"))}

@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import paths
+from pipeline import trajectories
 from pipeline.errors import InputError
 from pipeline.freespace import FreeSpace
 from pipeline.meshes import load_scene
@@ -27,7 +27,7 @@ def main(
     start: tuple[float, float, float],
     goal: tuple[float, float, float],
     out: Path,
-    cfg: paths.PathConfig = paths.PathConfig(),
+    cfg: trajectories.PathConfig = trajectories.PathConfig(),
     plan: P.PlanConfig = P.PlanConfig(),
     up: str = "auto",
     unit_scale: float = 1.0,
@@ -35,15 +35,15 @@ def main(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene = load_scene(Path(scene_path), up=up, unit_scale=unit_scale)
-    grid = paths.free_grid(FreeSpace(scene), cfg, cfg.seed, z=start[2])
+    grid = trajectories.free_grid(FreeSpace(scene), cfg, cfg.seed, z=start[2])
     for name, p in (("--from", start), ("--to", goal)):
         if not grid.valid(np.asarray(p[:2]))[0]:
             why = f"{cfg.clearance_m} m from every surface, inside the building"
             raise InputError(name, f"{tuple(p)} is not in the free space ({why})", "Pick a point in the open.")
-    line = paths.plan_lines(grid, [(np.asarray(start[:2], float), np.asarray(goal[:2], float))], cfg)[0]
+    line = trajectories.plan_lines(grid, [(np.asarray(start[:2], float), np.asarray(goal[:2], float))], cfg)[0]
     if line is None:
         raise InputError("--to", f"{tuple(goal)} cannot be reached from {tuple(start)} in {cfg.time_s} s ({cfg.planner})", "Check that a door connects them.")
-    pts2, tan2 = paths.resample(line, cfg.spacing_m)
+    pts2, tan2 = trajectories.resample(line, cfg.spacing_m)
     xyz = np.column_stack([pts2, np.full(len(pts2), grid.z)])
     predictor = Predictor(Path(checkpoint), Path(map_dir))
     summary, _ = _plan(predictor, xyz, tan2, out, plan)

@@ -27,13 +27,13 @@ def markdown(res: dict) -> str:
         "from a bootstrap over test scenes then frames. Rules: the paper's 5 m / 10 deg; the released benchmark's 0.25 m / 2 deg and "
         f"<= {res['config']['max_turn_deg']:.0f} deg from the previous frame. Errors are means over frames within 5 m / 10 deg.",
         "",
-        f"| planner | {COARSE_KEY} | {RULE_KEY} | t err (m) | r err (deg) | frames > 30 deg | ms / waypoint |",
+        f"| planner | {COARSE_KEY} | {RULE_KEY} | t err (m) | r err (deg) | frames > {res['config']['max_turn_deg']:.0f} deg | ms / waypoint |",
         "|---|---|---|---|---|---|---|",
     ]
     for m, v in res["methods"].items():
         ci = res["ci"][m]
         cells = [f"{pct(v['success'][k])} [{pct(ci[k][0])}, {pct(ci[k][1])}]" for k in (COARSE_KEY, RULE_KEY)]
-        lines.append(f"| {m} | {' | '.join(cells)} | {v['t_err_m']:.3f} | {v['r_err_deg']:.2f} | {v['violations_30deg']} | {v['ms_per_waypoint']:.1f} |")
+        lines.append(f"| {m} | {' | '.join(cells)} | {v['t_err_m']:.3f} | {v['r_err_deg']:.2f} | {v['turns_over_limit']} | {v['ms_per_waypoint']:.1f} |")
     if res.get("paired"):
         lines += ["", f"Paired on the same frames: {res['reference']} minus each planner (points, 95 % interval; > 0: {res['reference']} is better).", ""]
         lines += [f"| planner | {COARSE_KEY} | {RULE_KEY} |", "|---|---|---|"]

@@ -10,16 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import atomic
-from pipeline.contract import HEADLINE, threshold_key
+from pipeline.contract import HEADLINE, MAX_REPROJ_ERROR_PX, PAPER_THRESHOLDS, threshold_key
 
 from . import provenance
 
 # The paper's HM3D test results (SuperPoint features, RTX 4090): reference only.
-_PAPER_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 
 
 def _paper_row(*values: float) -> dict[str, float]:
-    return {threshold_key(*t): v for t, v in zip(_PAPER_THRESHOLDS, values, strict=True)}
+    return {threshold_key(*t): v for t, v in zip(PAPER_THRESHOLDS, values, strict=True)}
 
 
 PAPER = {
@@ -300,7 +299,7 @@ def _baselines(res: dict) -> list[str]:
 def inputs_section(res: dict) -> list[str]:
     """What each method sees, exactly (each registered method says it): the report's claim that the comparison is
     fair, spelled out."""
-    px = res.get("max_reproj_error_px", 0.5)
+    px = res.get("max_reproj_error_px", MAX_REPROJ_ERROR_PX)
     lines = ["", "## What each method sees", "",
              f"Every method reads the same map at each sparsity level: its landmarks with reprojection error < {px} px and its cameras. A landmark is "
              "*visible* from a candidate view when it is >= 0.1 m deep in front of the camera, within 8 m and projects inside the label camera's image "
@@ -323,3 +322,17 @@ def write(res: dict, reports: Path, tolerance: float) -> Path:
     atomic.write_json(out / "results.json", res, indent=1, default=float)
     atomic.write_text(out / "report.md", markdown(res))
     return out
+
+
+def evaluate_and_write(root: Path, version: str, checkpoints: list[Path], cfg, reports: Path, progress=None, plan_progress=None) -> tuple[dict, Path]:
+    """The whole evaluation, as `actloc evaluate` and the evaluate flow both run it: every method on the split, the
+    report folder, and the planning table beside it when the split's scenes have paths (``res["planning"]``)."""
+    from . import evaluate, plan_report
+
+    res = evaluate.evaluate(Path(root), version, [Path(c) for c in checkpoints], cfg, progress=progress)
+    out = write(res, Path(reports), cfg.regression_tolerance)
+    plan = plan_report.beside_selection(Path(root), version, Path(checkpoints[0]), out, cfg.split, cfg.levels, cfg.lwl_epochs, plan_progress)
+    if plan is not None:
+        res["planning"] = {k: plan[k] for k in plan_report.SUMMARY_KEYS}
+        res["planning_results"] = plan
+    return res, out

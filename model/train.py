@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 
 from model.inputs import SampleConfig, VersionDataset, collate
 from pipeline.atomic import write_json
+from pipeline.contract import DEFAULT_LEVELS, HEADLINE_THRESHOLD, THRESHOLDS
 from pipeline.errors import InputError
 from pipeline.geometry import Intrinsics
 from storage.layout import code_version
@@ -37,7 +38,7 @@ MODEL_SIZES = {  # model sizes; "full" is the released architecture
     "medium": dict(dim=128, heads=4, ffn=256, self_layers=3, cross_layers=2, head_hidden=256),
     "full": {},
 }
-LEVEL_THRESHOLDS = ((0.1, 1.0), (0.25, 2.0), (0.5, 5.0))  # 4-class labels: within the first, second, third, none
+LEVEL_THRESHOLDS = THRESHOLDS[1:4]  # 4-class labels: within the first, second, third, none
 
 
 @dataclass(frozen=True)
@@ -46,8 +47,8 @@ class TrainConfig:
     version: str = "default"
     split: str = "train"
     val_split: str = "val"
-    threshold: tuple[float, float] = (0.25, 2.0)
-    levels: tuple[int, ...] = (0, 50)  # sparsified maps as augmentation
+    threshold: tuple[float, float] = HEADLINE_THRESHOLD
+    levels: tuple[int, ...] = DEFAULT_LEVELS  # sparsified maps as augmentation
     size: str = "small"
     variant: str = "full"
     classes: int = 2

@@ -21,6 +21,7 @@ import numpy as np
 from .atomic import building, swap_in, write_json
 from .errors import InputError
 from .geometry import camera_center, quat_from_rotation, up_axis_to_z
+from .map_files import DESCRIPTOR_DIM
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +151,7 @@ def landmark_arrays(rec, database: Path | None) -> dict[str, np.ndarray]:
         rgb = np.zeros((len(ids), 3), np.uint8)
         err = np.zeros(len(ids), np.float32)
         tl = np.zeros(len(ids), np.int32)
-        D = np.zeros((len(ids), 128), np.float32)
+        D = np.zeros((len(ids), DESCRIPTOR_DIM), np.float32)
         for k, pid in enumerate(ids):
             p = rec.points3D[int(pid)]
             xyz[k], rgb[k], err[k] = p.xyz, p.color, p.error

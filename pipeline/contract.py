@@ -15,6 +15,12 @@ import numpy as np
 # Success thresholds (metres, degrees): the paper's four plus the benchmark's fine one.
 THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 0.4), (0.1, 1.0), (0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 HEADLINE_THRESHOLD: tuple[float, float] = (0.25, 2.0)  # the paper's headline and the default training label
+COARSE_THRESHOLD: tuple[float, float] = (5.0, 10.0)  # the loosest: the view localizes at all (planning's rule-free figure)
+PAPER_THRESHOLDS = THRESHOLDS[1:]  # the four the paper reports
+GRID_SHAPE: tuple[int, int] = (6, 18)  # the LocMap grid, pitch rows x yaw columns (20 degree cells), the paper's
+DEFAULT_LEVELS: tuple[int, ...] = (0, 50)  # sparsity levels of the embedded default: the full map and half of it
+# landmarks every reader keeps (ActLoc's input and every baseline's map; the paper filters "following LWL")
+MAX_REPROJ_ERROR_PX = 0.5
 
 
 def threshold_key(t_m: float, r_deg: float) -> str:

@@ -27,6 +27,7 @@ import pycolmap
 from .errors import InputError
 from .geometry import Intrinsics
 from .malloc import keep_freed_memory
+from .map_files import DESCRIPTOR_DIM
 
 EXTRACTORS = ("opencv", "colmap")
 FILE = "features.json"
@@ -92,7 +93,7 @@ class Extractor:
         if self.cfg.extractor == "opencv":
             kps, desc = self._opencv(gray)
             if desc is None:
-                return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
+                return np.zeros((0, 4), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.uint8)
             xy = _colmap_xy(kps)
             shape = np.array([(k.size / 2, np.radians(k.angle)) for k in kps], np.float32)
             return np.hstack([xy, shape]), root_sift_u8(desc)
@@ -105,7 +106,7 @@ class Extractor:
         if self.cfg.extractor == "opencv":  # positions only: no per-keypoint Python loop over scale and angle
             kps, desc = self._opencv(gray)
             if desc is None:
-                return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+                return np.zeros((0, 2)), np.zeros((0, DESCRIPTOR_DIM), np.float32)
             return _colmap_xy(kps).astype(np.float64), unit(root_sift_u8(desc))
         kp, desc = self.extract_gray(gray)
         return np.asarray(kp[:, :2], np.float64), unit(desc)

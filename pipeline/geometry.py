@@ -14,6 +14,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .contract import GRID_SHAPE
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -48,8 +50,8 @@ class Intrinsics:
 class Grid:
     """The LocMap grid: row i looks at pitch ``pitch_max - i*step``, column j at yaw ``-180 + j*step``."""
 
-    rows: int = 6
-    cols: int = 18
+    rows: int = GRID_SHAPE[0]
+    cols: int = GRID_SHAPE[1]
     pitch_top_deg: float = 60.0
     yaw_start_deg: float = -180.0
 

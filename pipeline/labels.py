@@ -226,7 +226,7 @@ def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
         raise InputError("--sparsity", f"has levels {bad} outside 0..99 %", "Give percentages of the map to remove, e.g. 0,30,60.")
 
 
-def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
+def sample_and_sparsify(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
     """Sample the waypoints and build the sparsified maps into ``out``; returns {level: map folder}.
 
     Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
@@ -253,10 +253,10 @@ def plan(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
     return map_dirs
 
 
-def plan_paths(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, path_cfg) -> list[int]:
-    """Plan the scene's paths (pipeline.paths) into ``out`` and make their points the folder's waypoints, labelled
+def sample_path_waypoints(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, path_cfg) -> list[int]:
+    """Plan the scene's paths (pipeline.trajectories) into ``out`` and make their points the folder's waypoints, labelled
     like any other (every cell, every level, the maps of the scene's label folder); returns its chunk ids."""
-    from . import paths
+    from . import trajectories
 
     scene_path, out = Path(scene_path), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -264,7 +264,7 @@ def plan_paths(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, pat
     (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
     (out / TIMING_DIR).mkdir(exist_ok=True)
     if not (out / WAYPOINTS_FILE).exists():
-        report = paths.main(scene_path, out, path_cfg, up=cfg.up, unit_scale=cfg.unit_scale)
+        report = trajectories.main(scene_path, out, path_cfg, up=cfg.up, unit_scale=cfg.unit_scale)
         t = pq.read_table(out / PATHS_FILE)
         if t.num_rows == 0:
             why = "; ".join(p.get("failed", "") for p in report["paths"])
@@ -385,7 +385,7 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         for _ in range(cfg.workers):
             pool.submit(_noop)
     try:
-        map_dirs = plan(scene_path, map_dir, out, cfg)
+        map_dirs = sample_and_sparsify(scene_path, map_dir, out, cfg)
         points = _waypoints(out)
         todo = _chunk_ids(out, len(points), cfg, pending_only=True)  # resume
         n_todo = sum(len(points[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)

@@ -11,6 +11,8 @@ import numpy as np
 from .errors import InputError
 from .geometry import camera_center, rotation_from_quat
 
+DESCRIPTOR_DIM = 128  # SIFT: the columns of landmarks.npz's descriptor and of every query's
+
 
 def check_map(map_dir: Path) -> dict:
     """The map's summary; InputError when the folder is no map or the map failed its quality gate."""

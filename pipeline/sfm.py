@@ -1,5 +1,5 @@
-"""SfM with pycolmap: SIFT (features.py), pairing from the capture, then one of two mappers to the same contract:
-incremental mapping with fixed intrinsics, Sim3-aligned to the ground-truth frame (misplaced images dropped), or
+"""SfM with pycolmap: SIFT (features.py), pairs from the capture (pairs.py) matched (matching.py), then one of two
+mappers to the same contract: incremental mapping with fixed intrinsics, Sim3-aligned to the ground-truth frame (misplaced images dropped), or
 triangulation from the capture's ground-truth poses (hloc's way with reference poses; immune to repeated textures
 folding the map). ``auto`` runs incremental and falls back to triangulation when the incremental map fails its gate.
 
@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from . import features
+from . import features, matching
 from .capture import CapturedImage
 from .colmap_import import landmark_arrays
 from .errors import InputError, StageFailed
-from .geometry import Intrinsics, quat_from_rotation, rotation_from_quat
+from .geometry import Intrinsics, quat_from_rotation
 
 log = logging.getLogger(__name__)
 
@@ -102,105 +102,8 @@ class SfMSummary:
     incremental: dict | None = None  # auto's failed incremental attempt, when it fell back
 
 
-def spatial_pairs(views: list[CapturedImage], cfg: SfMConfig) -> list[tuple[str, str]]:
-    """Pairs of views that can overlap: near in space, looking in similar directions; the k best per image."""
-    C = np.array([v.position for v in views])
-    F = np.array([rotation_from_quat(v.qvec)[2] for v in views])  # forward axis in world = row 2 of cam_from_world
-    pairs = set()
-    cos_max = np.cos(np.radians(cfg.spatial_max_angle_deg))
-    for i in range(len(views)):
-        d = np.linalg.norm(C - C[i], axis=1)
-        cos = F @ F[i]
-        ok = (d <= cfg.spatial_max_distance_m) & (cos >= cos_max)
-        ok[i] = False
-        idx = np.flatnonzero(ok)
-        score = d[idx] + 2.0 * (1 - cos[idx])  # metres plus a penalty for turning away
-        for j in idx[np.argsort(score)[: cfg.spatial_neighbors]]:
-            pairs.add((min(i, int(j)), max(i, int(j))))
-    return [(views[i].name, views[j].name) for i, j in sorted(pairs)]
-
-
-def covisibility_pairs(views: list[CapturedImage], depths: np.ndarray, stride: int, K: Intrinsics, cfg: SfMConfig, samples: int = 256) -> list[tuple[str, str]]:
-    """Pairs whose ground-truth surfaces overlap: points of image i, reprojected into j, unoccluded in j's depth.
-
-    Like pairing from poses, but walls block it: two views of the same wood texture in adjacent
-    rooms are never paired, which would otherwise register whole sweeps metres off.
-    """
-    rng = np.random.default_rng(cfg.seed)
-    R = np.array([rotation_from_quat(v.qvec) for v in views])
-    t = np.array([v.tvec for v in views])
-    C = np.einsum("nji,nj->ni", R, -t)
-    h, w = depths.shape[1:]
-    vv, uu = np.mgrid[0:h, 0:w]
-    pix = np.stack([uu * stride + stride // 2, vv * stride + stride // 2], -1).reshape(-1, 2).astype(float)
-    Kinv = np.linalg.inv(K.K)
-    overlap = np.zeros((len(views), len(views)), np.float32)
-    for i in range(len(views)):
-        d = depths[i].reshape(-1)
-        ok = np.flatnonzero(np.isfinite(d) & (d < 1e4))
-        if len(ok) == 0:
-            continue
-        sel = rng.choice(ok, size=min(samples, len(ok)), replace=False)
-        rays = (Kinv @ np.column_stack([pix[sel], np.ones(len(sel))]).T).T * d[sel, None]
-        P = (rays - t[i]) @ R[i]  # world points: R^T (x - t)
-        near = np.flatnonzero(np.linalg.norm(C - C[i], axis=1) <= cfg.spatial_max_distance_m)
-        near = near[near != i]
-        X = np.einsum("nab,mb->nma", R[near], P) + t[near][:, None]
-        z = X[..., 2]
-        u = K.fx * X[..., 0] / np.maximum(z, 1e-6) + K.cx
-        v = K.fy * X[..., 1] / np.maximum(z, 1e-6) + K.cy
-        ui, vi = np.round((u - stride // 2) / stride).astype(int), np.round((v - stride // 2) / stride).astype(int)
-        inside = (z > 0.05) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-        dj = np.full(z.shape, np.nan, np.float32)
-        idx = np.nonzero(inside)
-        dj[idx] = depths[near[idx[0]], vi[idx], ui[idx]]
-        visible = inside & (np.abs(dj - z) < 0.05 + 0.03 * z)
-        overlap[i, near] = visible.mean(1)
-    score = np.minimum(overlap, overlap.T)
-    pairs = set()
-    for i in range(len(views)):
-        cand = np.flatnonzero(score[i] >= cfg.min_covisibility)
-        for j in cand[np.argsort(-score[i, cand])[: cfg.spatial_neighbors]]:
-            pairs.add((min(i, int(j)), max(i, int(j))))
-    return [(views[i].name, views[j].name) for i, j in sorted(pairs)]
-
-
 def extract_features(database: Path, image_dir: Path, names: list[str], K: Intrinsics, cfg: SfMConfig) -> None:
     features.extract_to_database(database, image_dir, names, K, cfg.features, cfg.num_threads)
-
-
-def match(
-    database: Path, work: Path, views: list[CapturedImage], cfg: SfMConfig, covis: tuple[np.ndarray, int, Intrinsics] | None = None, verify: bool = True
-) -> int:
-    """Match the pairs of the configured pairing; ``verify=False`` leaves two-view verification to the known poses."""
-    mopts = pycolmap.FeatureMatchingOptions()
-    mopts.num_threads = cfg.num_threads
-    mopts.skip_geometric_verification = not verify
-    vopts = pycolmap.TwoViewGeometryOptions()
-    vopts.detect_watermark = False  # renders have no watermarks; the check drops valid rotation-only pairs
-    vopts.min_num_inliers = cfg.min_pair_inliers if verify else cfg.min_known_pose_inliers  # also drops pairs with fewer raw matches
-    if cfg.pairing in ("spatial", "covisibility"):
-        if cfg.pairing == "covisibility":
-            if covis is None:
-                raise ValueError("covisibility pairing needs the capture's depth maps (capture/depths.npy)")
-            pairs = covisibility_pairs(views, covis[0], covis[1], covis[2], cfg)
-        else:
-            pairs = spatial_pairs(views, cfg)
-        path = work / "pairs.txt"
-        path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-        popts = pycolmap.ImportedPairingOptions()
-        popts.match_list_path = str(path)
-        pycolmap.match_image_pairs(database, matching_options=mopts, pairing_options=popts, verification_options=vopts, device=pycolmap.Device.cpu)
-        return len(pairs)
-    if cfg.pairing == "sequential":
-        popts = pycolmap.SequentialPairingOptions()
-        popts.overlap = cfg.sequential_overlap
-        pycolmap.match_sequential(database, matching_options=mopts, pairing_options=popts, verification_options=vopts, device=pycolmap.Device.cpu)
-        return len(views) * cfg.sequential_overlap
-    if cfg.pairing == "exhaustive":
-        pycolmap.match_exhaustive(database, matching_options=mopts, verification_options=vopts, device=pycolmap.Device.cpu)
-        return len(views) * (len(views) - 1) // 2
-    raise ValueError(f"unknown pairing {cfg.pairing!r}; use covisibility, spatial, sequential or exhaustive")
 
 
 def reconstruct(database: Path, image_dir: Path, work: Path, cfg: SfMConfig) -> tuple[pycolmap.Reconstruction, int]:
@@ -309,15 +212,6 @@ def triangulate(database: Path, image_dir: Path, work: Path, views: list[Capture
     return pycolmap.triangulate_points(rec, database, image_dir, out, options=opts)
 
 
-def _clear_matches(database: Path) -> None:
-    db = pycolmap.Database.open(database)
-    try:
-        db.clear_matches()
-        db.clear_two_view_geometries()
-    finally:
-        db.close()
-
-
 def _stats(rec: pycolmap.Reconstruction, n_images: int, cfg: SfMConfig, database: Path) -> dict:
     """Model statistics; ``observed_fraction`` is over the images that have features (blank walls have none)."""
     db = pycolmap.Database.open(database)
@@ -416,7 +310,7 @@ def build_map(
     features.save(out, cfg.features)
     lap("extract")
     log.info("matching (%s pairing)", cfg.pairing)
-    n_pairs = match(database, work, views, cfg, None if depths is None else (*depths, K), verify=cfg.mapper != "triangulate")
+    n_pairs = matching.match(database, work, views, cfg, None if depths is None else (*depths, K), verify=cfg.mapper != "triangulate")
     lap("match")
     rec, attempt, mapper = None, None, cfg.mapper
     why = f"map.sfm.mapper={cfg.mapper}"
@@ -429,8 +323,8 @@ def build_map(
                 mapper, rec = "triangulate", None
                 why = f"auto: incremental SfM failed its gate ({'; '.join(attempt['reasons'])}); triangulated from the capture's poses instead"
                 log.warning("%s", why)
-                _clear_matches(database)  # match again as triangulate does: the same map as mapper=triangulate
-                match(database, work, views, cfg, None if depths is None else (*depths, K), verify=False)
+                matching.clear_matches(database)  # match again as triangulate does: the same map as mapper=triangulate
+                matching.match(database, work, views, cfg, None if depths is None else (*depths, K), verify=False)
                 lap("rematch")
             else:
                 mapper, why = "incremental", "auto: incremental SfM passed its gate"

@@ -76,20 +76,21 @@ def test_presets_fill_only_what_is_not_given():
 
 
 def test_held_out_seeds_or_names_fix_the_split_and_bad_ones_are_refused():
-    from flows.build import _fixed_splits, _Scene
+    from flows.build import _fixed_splits
+    from flows.dag import SceneRun
     from pipeline.errors import InputError
 
     def split(scenes, val=(), test=(), val_scenes=(), test_scenes=()):
         return _fixed_splits(scenes, {"val_seeds": val, "test_seeds": test, "val_scenes": val_scenes, "test_scenes": test_scenes})
 
-    scenes = [_Scene(f"seed{k}", {"kind": "procedural", "seed": k, "rooms": 4}, scene_id=f"id{k}") for k in (5, 1, 7, 3)]
+    scenes = [SceneRun(f"seed{k}", {"kind": "procedural", "seed": k, "rooms": 4}, scene_id=f"id{k}") for k in (5, 1, 7, 3)]
     assert split(scenes, (7,), (3, 5)) == {"train": ["id1"], "val": ["id7"], "test": ["id5", "id3"]}
     assert split(scenes) is None  # the seeded fractions then
     with pytest.raises(InputError, match="share seeds"):
         split(scenes, (7,), (7, 3))
     with pytest.raises(InputError, match=r"seeds \[9\]"):
         split(scenes, (9,), (3,))
-    homes = [_Scene(f"00{i}-{n}", {"kind": "mesh", "path": f"{n}.sh3d"}, scene_id=f"id-{n}", name=n) for i, n in enumerate(("flat", "house", "loft"))]
+    homes = [SceneRun(f"00{i}-{n}", {"kind": "mesh", "path": f"{n}.sh3d"}, scene_id=f"id-{n}", name=n) for i, n in enumerate(("flat", "house", "loft"))]
     with pytest.raises(InputError, match="meshes"):
         split(homes, (1,))
     assert split(homes, val_scenes=("loft",), test_scenes=("flat",)) == {"train": ["id-house"], "val": ["id-loft"], "test": ["id-flat"]}

@@ -180,6 +180,17 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert full["fif"]["chosen_on"] == "val" and full["fif"]["variant"] in B.FIF_SCORES  # tuned on val, never on test
     assert full["levels"]["0"]["methods"]["fif"]["_variant"] == full["fif"]["variant"]
 
+    # the tracks report: two evaluations side by side, each column its own report's figures and paired differences
+    from model import tracks
+    from model.report import pct, signed_points
+
+    a, b = (r.parent / "results.json" for r in reports)
+    md = tracks.main([f"one={a}", f"two={b}", "--out", str(tmp_path / "tracks.md")]).read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| lwl |"))  # the first level's table: level 0
+    v, (lo, hi), d = res["methods"]["lwl"]["0.25m/2deg"], res["ci"]["lwl"]["0.25m/2deg"], res["paired"]["lwl"]["0.25m/2deg"]
+    assert row == f"| lwl | {pct(v)} [{pct(lo)}, {pct(hi)}] | {pct(v)} [{pct(lo)}, {pct(hi)}] | {signed_points(d)} | {signed_points(d)} |", row
+    assert "## Sparsity 0 %" in md and "| actloc |" in md and f"ActLoc = {ckpt}" in md
+
     # a damaged copy of the dataset is refused before anything is scored: a label chunk deleted (it would read as 0 m
     # error, every method at 100 %), or a few bytes of one overwritten (they would decode quietly into other numbers)
     import shutil

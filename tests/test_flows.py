@@ -125,7 +125,7 @@ def test_shard_address_ignores_runtime_settings_only():
 def test_only_unexpected_errors_are_retried():
     from prefect.states import Failed
 
-    from flows.build import _transient
+    from flows.dag import _transient
     from pipeline.errors import StageFailed
 
     assert not _transient(None, None, Failed(data=InputError("x.glb", "cannot be read", "Fix it.")))
@@ -358,7 +358,7 @@ def test_killed_build_resumes_and_equals_a_clean_build(tmp_path, server, mesh_di
     def recorded(task: str) -> int:  # results Prefect has persisted (its cache): a stage counts as done only from here on
         return len(list((root / ".prefect-cache").glob(f"{task}-*")))
 
-    while recorded("build-map") < 2 or recorded("plan-labels") < 2 or not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
+    while recorded("build-map") < 2 or recorded("sample-waypoints") < 2 or not list(root.glob("work/*/labels/viewpoints/chunk-*.parquet")):
         assert p.poll() is None, "the build ended before it could be killed"
         assert time.monotonic() < deadline, "no label chunk appeared in time"
         time.sleep(0.2)
@@ -440,7 +440,7 @@ def test_server_stop_returns_when_a_process_that_ignores_term_is_gone(tmp_path):
 # ------------------------------------------------------------------------------------- fail, don't hang
 BLOCK_FLOWS = """
 import sys
-sys.modules["flows.build"] = None  # this worker cannot import the flow's module: its tasks cannot even be unpickled
+sys.modules["flows.dag"] = None  # this worker cannot import the tasks' module: they cannot even be unpickled
 """
 
 
@@ -566,9 +566,9 @@ def test_killing_actloc_build_leaves_no_process_behind(tmp_path, mesh_dir, sig):
 def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue():
     from distributed import Client, LocalCluster
 
-    from flows.build import _Watch
+    from flows.watch import Watch
 
-    class Job:  # what _Watch reads of a PrefectDaskFuture
+    class Job:  # what Watch reads of a PrefectDaskFuture
         def __init__(self, f):
             self.wrapped_future = f
 
@@ -576,7 +576,7 @@ def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue()
         queued = [Job(client.submit(time.sleep, 1.0, pure=False)) for _ in range(4)]  # the last waits ~3 s, then runs 1 s
         stuck = Job(client.submit(time.sleep, 8.0, pure=False))
         jobs = {j: (None, "chunk", 2.5) for j in [*queued, stuck]}
-        watch = _Watch(type("Runner", (), {"client": client})(), start_timeout_s=60.0)
+        watch = Watch(type("Runner", (), {"client": client})(), start_timeout_s=60.0)
         settled = []
         while jobs:
             j = watch.next(jobs, poll_s=0.05)

@@ -16,16 +16,9 @@ from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
 from pipeline.map_files import load_cameras, load_landmarks
 from pipeline.mapping import MapConfig
 from pipeline.meshes import load_scene
+from pipeline.pairs import covisibility_pairs, spatial_pairs
 from pipeline.render import Renderer
-from pipeline.sfm import (
-    SfMConfig,
-    covisibility_pairs,
-    drop_misplaced,
-    incremental_gate,
-    spatial_pairs,
-    triangulate,
-    triangulated_gate,
-)
+from pipeline.sfm import SfMConfig, drop_misplaced, incremental_gate, triangulate, triangulated_gate
 
 from .conftest import actloc, box_room, colored, export_z_up
 

@@ -168,15 +168,15 @@ def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_
     import pyarrow.parquet as pq
 
     from model import planning
-    from pipeline import paths
+    from pipeline import trajectories
     from pipeline.freespace import FreeSpace
     from pipeline.geometry import Grid
     from pipeline.meshes import load_scene
 
     ckpt = main(_cfg(small_version, tmp_path, epochs=1))["checkpoint"]
     scene = small_map[0].parent / "scene.glb"
-    grid = paths.free_grid(FreeSpace(load_scene(scene)), paths.PathConfig())
-    a, b = paths.key_locations(grid, 2, seed=0)  # the two rooms' far ends
+    grid = trajectories.free_grid(FreeSpace(load_scene(scene)), trajectories.PathConfig())
+    a, b = trajectories.key_locations(grid, 2, seed=0)  # the two rooms' far ends
     ends = [*map(str, a), str(grid.z), *map(str, b), str(grid.z)]
     out = actloc("plan", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--from", *ends[:3], "--to", *ends[3:], "--out", tmp_path / "p", "--json")
     assert out.returncode == 0, out.stderr[-2000:]

@@ -21,8 +21,7 @@ def run(args) -> int:
         split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device,
         fit_root=args.fit_root, fit_version=fit_version,
     )  # fmt: skip
-    res = evaluate.evaluate(root, version, ckpts, cfg, progress=lambda it: bar("evaluate", "scene-level")(it))
-    out = report.write(res, out_dir, cfg.regression_tolerance)
+    res, out = report.evaluate_and_write(root, version, ckpts, cfg, out_dir, lambda it: bar("evaluate", "scene-level")(it), lambda it: bar("plan", "path")(it))
     if args.log:
         from model import provenance
 
@@ -35,12 +34,8 @@ def run(args) -> int:
         human.append(f"  {m:<16} {100 * v.get(HEADLINE, float('nan')):5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] at {HEADLINE}{vs}, "
                      f"{res['ms_per_waypoint'].get(m, 0):.1f} ms/waypoint")  # fmt: skip
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
-    from model import plan_report
-
-    plan = plan_report.beside_selection(root, version, ckpts[0], out, args.split, cfg.levels, cfg.lwl_epochs, lambda it: bar("plan", "path")(it))
-    if plan is not None:  # the planning table beside the selection report
-        res["planning"] = {k: plan[k] for k in plan_report.SUMMARY_KEYS}
-        human.append(f"  planning: {out / 'plan_report.md'} ({plan['paths']} paths)")
+    if "planning" in res:  # the planning table beside the selection report
+        human.append(f"  planning: {out / 'plan_report.md'} ({res['planning']['paths']} paths)")
     keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired")
     emit(
         args,

@@ -75,7 +75,7 @@ def run_evaluate(args) -> int:
     for m, v in res["methods"].items():
         s = v["success"]
         human.append(f"  {m:<20} {100 * s['5m/10deg']:5.1f} % at 5m/10deg, {100 * s['0.25m/2deg/30deg']:5.1f} % at 0.25m/2deg/30deg, "
-                     f"{v['violations_30deg']} frames > 30 deg, {v['ms_per_waypoint']:.1f} ms/waypoint")  # fmt: skip
+                     f"{v['turns_over_limit']} frames > {res['config']['max_turn_deg']:.0f} deg, {v['ms_per_waypoint']:.1f} ms/waypoint")  # fmt: skip
     emit(args, {k: res[k] for k in keys} | {"report": str(out)}, "\n".join(human))
     return 0
 

@@ -144,7 +144,7 @@ def plan_lines(grid: FreeGrid, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: 
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "in.pkl", Path(tmp) / "out.pkl"
         src.write_bytes(pickle.dumps((grid, pairs, cfg)))
-        cmd = [sys.executable, "-m", "pipeline.paths", str(src), str(dst)]
+        cmd = [sys.executable, "-m", "pipeline.trajectories", str(src), str(dst)]
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60 + 3 * cfg.time_s * len(pairs))
         if r.returncode or not dst.exists():
             raise RuntimeError(f"OMPL planning process failed ({r.returncode}): {r.stderr[-2000:]}")
@@ -206,7 +206,7 @@ def resample(polyline: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarr
     return pts, tangent
 
 
-def plan_paths(scene: SceneMesh, cfg: PathConfig = PathConfig()) -> tuple[pa.Table, dict]:
+def plan_trajectories(scene: SceneMesh, cfg: PathConfig = PathConfig()) -> tuple[pa.Table, dict]:
     """The scene's paths table and a report (per path: length or why it failed)."""
     space = FreeSpace(scene)
     grid = free_grid(space, cfg, cfg.seed)
@@ -242,7 +242,7 @@ def main(scene_path: Path, out: Path, cfg: PathConfig = PathConfig(), up: str = 
     """Plan ``cfg.paths`` paths of a scene into ``out`` (paths.parquet, paths.json); returns the report."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    table, report = plan_paths(load_scene(Path(scene_path), up=up, unit_scale=unit_scale), cfg)
+    table, report = plan_trajectories(load_scene(Path(scene_path), up=up, unit_scale=unit_scale), cfg)
     pq.write_table(table, out / PATHS_FILE)
     report |= {"config": asdict(cfg), "scene": str(scene_path)}
     (out / "paths.json").write_text(json.dumps(report, indent=1))

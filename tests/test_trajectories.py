@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline import paths
+from pipeline import trajectories
 from pipeline.freespace import FreeSpace
 from pipeline.meshes import load_scene
 
@@ -9,8 +9,8 @@ from pipeline.meshes import load_scene
 @pytest.fixture(scope="module")
 def planned(procedural_scene):
     scene = load_scene(procedural_scene)
-    cfg = paths.PathConfig(paths=2, seed=3)
-    table, report = paths.plan_paths(scene, cfg)
+    cfg = trajectories.PathConfig(paths=2, seed=3)
+    table, report = trajectories.plan_trajectories(scene, cfg)
     return scene, cfg, table, report
 
 
@@ -43,22 +43,22 @@ def test_paths_cross_the_home_at_20_cm_and_never_through_a_wall(planned):
 
 def test_paths_are_seeded(planned, procedural_scene):
     scene, cfg, table, _ = planned
-    again, _ = paths.plan_paths(scene, cfg)
+    again, _ = trajectories.plan_trajectories(scene, cfg)
     assert again.equals(table)
 
 
 def test_a_blocked_goal_has_no_path():
-    grid = paths.FreeGrid(np.zeros(2), 0.1, 1.0, np.ones((40, 40), bool))
+    grid = trajectories.FreeGrid(np.zeros(2), 0.1, 1.0, np.ones((40, 40), bool))
     grid.mask[:, 20] = False  # a wall across the whole room at y = 2 m
-    cfg = paths.PathConfig(time_s=0.3)
+    cfg = trajectories.PathConfig(time_s=0.3)
     a, b = np.array([1.0, 0.5]), np.array([1.0, 3.5])
-    assert paths.plan_lines(grid, [(a, b), (a, np.array([3.0, 1.0]))], cfg)[0] is None
-    line = paths.plan_lines(grid, [(a, np.array([3.0, 1.0]))], cfg)[0]
+    assert trajectories.plan_lines(grid, [(a, b), (a, np.array([3.0, 1.0]))], cfg)[0] is None
+    line = trajectories.plan_lines(grid, [(a, np.array([3.0, 1.0]))], cfg)[0]
     assert line is not None and np.allclose(line[0], a) and np.allclose(line[-1], [3.0, 1.0])
 
 
 def test_resample_by_arc_length_keeps_the_corner():
-    pts, tan = paths.resample(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.5]]), 0.2)
+    pts, tan = trajectories.resample(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.5]]), 0.2)
     assert len(pts) == 9  # 0, 0.2, ..., 1.4 and the end at 1.5
     np.testing.assert_allclose(pts[5], [1.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(pts[-1], [1.0, 0.5])
@@ -75,8 +75,8 @@ def test_the_free_slice_of_an_upper_storey(tmp_path):
     upper = box_room(size=(4, 5, 2.6))
     upper.apply_translation((0.5, 0, 3.2))
     space = FreeSpace(load_scene(export_z_up(trimesh.util.concatenate([lower, upper]), tmp_path / "two_storeys.ply")))
-    cfg = paths.PathConfig()
-    down, up = paths.free_grid(space, cfg, z=1.0), paths.free_grid(space, cfg, z=4.2)
+    cfg = trajectories.PathConfig()
+    down, up = trajectories.free_grid(space, cfg, z=1.0), trajectories.free_grid(space, cfg, z=4.2)
     xy = up.centres()
     assert down.mask.sum() > up.mask.sum() > 0
     assert np.all(np.abs(xy[:, 0] - 0.5) < 2.0) and np.all(np.abs(xy[:, 1]) < 2.5)  # inside the upper room
