@@ -3,7 +3,14 @@ train split and scored on the val split (selection success at 0.25 m/2 deg over 
 its CPU training minutes. The winner is written to benchmarks/results/recipe.json, the file `make benchmark` trains
 from; the candidates' val figures go to benchmarks/results/recipes.txt. The test split is never read here.
 
+With ``--val-track NAME=ROOT:VERSION`` (repeatable: the procedural val homes, the real val homes) each candidate's
+best checkpoint is also scored on each track's val split, and the recipe is chosen by the mean over those tracks
+(each track weighs the same, whatever its number of homes); the training version's own val split then only picks
+each candidate's epoch.
+
     .venv/bin/python -m benchmarks.recipe --root data/benchmark --version benchmark [--recipes 1,6] [--epochs 15]
+    .venv/bin/python -m benchmarks.recipe --root R --version V --val-track procedural=data/benchmark:heldout \
+        --val-track real=data/realhomes:realhomes
 """
 
 from __future__ import annotations
@@ -36,13 +43,16 @@ RECIPES = {
     "small, no rotations, 64 cameras, density": {"rotate": False, "density": True},
     "small, no rotations, 64 cameras, visibility": {"rotate": False, "visibility": True},
     "small, no rotations, 64 cameras, visibility, selection loss": {"rotate": False, "visibility": True, "selection_loss": 1.0},
+    "small, no rotations, 64 cameras, visibility, redraw": {"rotate": False, "visibility": True, "redraw": True},
+    "small, no rotations, 64 cameras, visibility, reliability": {"rotate": False, "visibility": True, "reliability": True},
+    "small, no rotations, 64 cameras, visibility, reliability, redraw": {"rotate": False, "visibility": True, "reliability": True, "redraw": True},
 }
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 
 
-def prior_on_val(root: str, version: str) -> float:
+def prior_on_val(root: str, version: str, levels: tuple[int, ...] = LEVELS) -> float:
     """The floor: the train split's per-cell success map, scored on the val split."""
-    data = FitData(Path(root), load_version(root, version), LEVELS)
+    data = FitData(Path(root), load_version(root, version), levels)
     prior = train_prior(data)
     s, t, r = [], [], []
     for L in data.levels_of("val"):
@@ -50,6 +60,31 @@ def prior_on_val(root: str, version: str) -> float:
         t.append(L.t_err)
         r.append(L.r_err)
     return selection_success(np.stack(s), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
+
+
+def parse_track(text: str) -> tuple[str, str, str]:
+    name, sep, where = text.partition("=")
+    root, sep2, version = where.rpartition(":")
+    if not sep or not sep2 or not name or not root or not version:
+        raise InputError("--val-track", f"is {text!r}", "Give NAME=ROOT:VERSION, e.g. real=data/realhomes:realhomes.")
+    return name, root, version
+
+
+def track_success(checkpoint: Path, root: str, version: str, levels: tuple[int, ...]) -> float:
+    """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``."""
+    from model.methods import ActLocMethod, check_unseen, split_levels
+
+    manifest = load_version(root, version)
+    m = ActLocMethod.load(checkpoint)
+    check_unseen(m, checkpoint, manifest, "val")
+    p, t, r = [], [], []
+    for L in split_levels(Path(root), manifest, "val", levels):
+        p.append(m.run(m.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, range(len(L.waypoints)), L.track)))
+        t.append(L.t_err)
+        r.append(L.r_err)
+    if not p:
+        raise InputError(f"--val-track {root}:{version}", f"has no val waypoints at levels {list(levels)}", "Give a version with a val split at those levels.")
+    return selection_success(np.concatenate(p), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
 
 
 def main() -> None:
@@ -60,20 +95,27 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--registry", default="models/benchmark")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    ap.add_argument("--levels", default=",".join(map(str, LEVELS)), help="sparsity levels to train and choose on (default %(default)s)")
+    ap.add_argument("--val-track", action="append", default=[], help="NAME=ROOT:VERSION: choose on these versions' val splits (repeatable)")
     args = ap.parse_args()
+    tracks = [parse_track(t) for t in args.val_track]
+    levels = tuple(int(v) for v in args.levels.split(","))
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     manifest = load_version(args.root, args.version)
     val_homes = manifest["splits"].get("val", [])
+    if tracks:
+        val_homes = [h for _, root, version in tracks for h in load_version(root, version)["splits"].get("val", [])]
     if len(val_homes) < MIN_VAL_HOMES:
         raise InputError(f"version {args.version}", f"has {len(val_homes)} val homes", f"The protocol compares recipes on >= {MIN_VAL_HOMES}: add val seeds.")
     names = list(RECIPES)
     if args.recipes:
         names = [names[int(i)] for i in args.recipes.split(",")]
-    title = f"ActLoc recipes on {args.version} (train -> {len(val_homes)} val homes), {args.epochs} epochs"
-    rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version), f"% at {HEADLINE}")]
+    where = ", ".join(f"{n} ({r}:{v})" for n, r, v in tracks) if tracks else "its val split"
+    title = f"ActLoc recipes trained on {args.version}, chosen on {where} ({len(val_homes)} val homes), {args.epochs} epochs"
+    rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version, levels), f"% at {HEADLINE}")]
     scores: dict[str, dict] = {}
     for name in names:
-        settings = BASE | RECIPES[name] | {"epochs": args.epochs}
+        settings = BASE | RECIPES[name] | {"epochs": args.epochs, "levels": levels}
         run = f"recipe-{list(RECIPES).index(name)}"
         cfg = train.train_config(root=args.root, version=args.version, registry=args.registry, name=run, **settings)
         t0 = time.perf_counter()
@@ -83,13 +125,22 @@ def main() -> None:
         ref = f"random {100 * last['val_random']:.1f}, UB {100 * last['val_upper_bound']:.1f}"
         note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref}; {args.registry}/{run})"
         rows.append((f"val selection success, {name}", 100 * meta["best_val_selection_success"], note))
+        chosen_by = meta["best_val_selection_success"]
+        per_track = {}
+        for tname, troot, tversion in tracks:
+            per_track[tname] = track_success(Path(meta["checkpoint"]), troot, tversion, levels)
+            rows.append((f"  {tname} val selection success, {name}", 100 * per_track[tname], f"% ({troot}:{tversion})"))
+        if tracks:
+            chosen_by = float(np.mean(list(per_track.values())))
+            rows.append((f"  mean over the val tracks, {name}", 100 * chosen_by, "% (what the choice compares)"))
         every = {k: getattr(cfg, k) for k in train.RECIPE_FIELDS}  # all of them: the preset's own settings must not leak in
-        scores[name] = {"val_selection_success": meta["best_val_selection_success"], "run": run, "train": every, "minutes": round(minutes, 1)}
+        scores[name] = {"val_selection_success": chosen_by, "run": run, "train": every, "minutes": round(minutes, 1), "tracks": per_track}
         print_table(rows, title, digits=1)
     best = max(scores, key=lambda k: scores[k]["val_selection_success"])
     recipe = {
         "recipe": best, "name": scores[best]["run"], "train": scores[best]["train"],
-        "chosen_on": {"version": args.version, "split": "val", "homes": sorted(val_homes), "metric": f"selection success at {HEADLINE}"},
+        "chosen_on": {"version": args.version, "split": "val", "homes": sorted(val_homes), "metric": f"selection success at {HEADLINE}",
+                      "tracks": {n: f"{r}:{v}" for n, r, v in tracks}},
         "candidates": {k: v["val_selection_success"] for k, v in scores.items()},
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)

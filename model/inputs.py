@@ -36,6 +36,10 @@ class SampleConfig:
     rotate: bool = False  # exact augmentation: the map turned about the vertical through the waypoint by k grid columns
     density: bool = False  # a 7th landmark feature: how many landmarks of the crop the kept one stands for (log2 / 8)
     visibility: bool = False  # a (rows, cols) input: how many landmarks each cell's view holds (visibility_input)
+    # two more landmark features: its reprojection error (/ the filter's bound) and its track length (log2 / 8): how far
+    # the map trusts it, which SfM knows and the positions alone do not say
+    reliability: bool = False
+    redraw: bool = False  # training: a new subsample per sample each epoch (else every epoch sees the same one)
     seed: int = 0
 
 
@@ -78,8 +82,14 @@ def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, 
         size *= grow
 
 
-def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None):
-    """Landmark (n, 6; 7 with ``density``) and camera (m, 7) features for waypoint x, float32."""
+def landmark_features(cfg: SampleConfig) -> int:
+    """Features per landmark token: offset xyz and RGB, then density, then reliability (error, track length)."""
+    return 6 + int(cfg.density) + 2 * int(cfg.reliability)
+
+
+def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None, track=None):
+    """Landmark (n, ``landmark_features(cfg)``) and camera (m, 7) features for waypoint x, float32; ``track``: the
+    landmarks' track lengths, needed with ``cfg.reliability``."""
     d = np.asarray(xyz, np.float32) - np.asarray(x, np.float32)
     keep = (np.asarray(err) < cfg.max_reproj_error_px) & np.all(np.abs(d) <= np.asarray(cfg.crop_half_extent_m, np.float32), axis=1)
     idx = np.flatnonzero(keep)
@@ -95,6 +105,11 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
     feats = [d[idx], np.asarray(rgb, np.float32)[idx] / 255.0]
     if cfg.density:
         feats.append((np.log2(counts) / 8.0).astype(np.float32)[:, None])
+    if cfg.reliability:
+        if track is None:
+            raise ValueError("reliability features need the landmarks' track lengths")
+        rel_err = np.asarray(err, np.float32)[idx] / np.float32(cfg.max_reproj_error_px)
+        feats += [rel_err[:, None], (np.log2(np.maximum(np.asarray(track, np.float32)[idx], 1.0)) / 8.0)[:, None]]
     lm = np.concatenate(feats, axis=1)
     dc, q = np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)
     if cfg.max_cameras is not None and len(dc) > cfg.max_cameras:
@@ -121,9 +136,9 @@ def view_camera(mcfg) -> tuple[Grid, Intrinsics]:
     return Grid(mcfg.rows, mcfg.cols), cam
 
 
-def inference_item(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None) -> dict:
+def inference_item(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None, track=None) -> dict:
     """One waypoint's model inputs as tensors, for ``collate``; the grid and camera are needed with ``cfg.visibility``."""
-    lm, cams = model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg, rng)
+    lm, cams = model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg, rng, track)
     item = {"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}
     if cfg.visibility:
         item["visibility"] = torch.from_numpy(visibility_input(xyz, err, x, grid, K, cfg))
@@ -163,7 +178,8 @@ class VersionDataset(torch.utils.data.Dataset):
         return cams.pop()
 
     def set_epoch(self, epoch: int) -> None:
-        """With ``rotate``: a new turn per sample each epoch (seeded: the same run draws the same turns)."""
+        """With ``rotate``: a new turn per sample each epoch; with ``redraw``: a new subsample (seeded: the same run
+        draws the same)."""
         self._epoch = epoch
 
     def __len__(self) -> int:
@@ -183,7 +199,7 @@ class VersionDataset(torch.utils.data.Dataset):
         s = self._scene(k)
         li, ci = s.subsets(lvl)
         x = s.waypoints[w]
-        rng = np.random.default_rng([self.cfg.seed, k, w, lvl])
+        rng = np.random.default_rng([self.cfg.seed, k, w, lvl, *([self._epoch] if self.cfg.redraw else [])])
         xyz, center, q = s.xyz[li], s.center[ci], s.q[ci]
         t, r, status = s.locmap_errors(lvl, w) + (s.locmap_status(lvl, w),)
         shift = 0
@@ -191,7 +207,7 @@ class VersionDataset(torch.utils.data.Dataset):
             shift = int(np.random.default_rng([self.cfg.seed, k, w, lvl, self._epoch]).integers(t.shape[1]))
             xyz, center, q = rotate_map(xyz, center, q, x, shift * 360.0 / t.shape[1])
             t, r, status = (np.roll(a, shift, axis=1) for a in (t, r, status))
-        lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng)
+        lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng, s.track_len[li] if self.cfg.reliability else None)
         extra = {}
         if self.cfg.visibility:
             if (k, w, lvl) not in self._visibility:

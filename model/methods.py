@@ -38,6 +38,7 @@ class MapLevel:
     grid: Grid
     K: Intrinsics
     name: str = ""  # the scene as a person knows it (source file stem), for titles
+    track: np.ndarray | None = None  # the landmarks' track lengths (what ActLoc's reliability input reads)
 
     def with_grid(self, grid: Grid) -> MapLevel:
         return replace(self, grid=grid)
@@ -51,7 +52,7 @@ def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float = MAX_REPR
 
 def map_level(a: ShardArrays, level: int, waypoints: np.ndarray, t: np.ndarray, r: np.ndarray, max_reproj_error_px: float) -> MapLevel:
     li, ci = shared_map(a, level, max_reproj_error_px)
-    return MapLevel(a.scene_id, level, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], waypoints, t, r, a.grid, a.intrinsics, a.name)
+    return MapLevel(a.scene_id, level, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], waypoints, t, r, a.grid, a.intrinsics, a.name, a.track_len[li])
 
 
 def shard_levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> Iterator[MapLevel]:
@@ -300,13 +301,14 @@ class ActLocMethod(Method):
 
         return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys) -> dict:
-        """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` seeds waypoint i's subsample."""
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None) -> dict:
+        """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` seeds waypoint i's subsample;
+        ``track``: the landmarks' track lengths (with the reliability input)."""
         import torch
 
         from .inputs import collate, inference_item
 
-        items = [inference_item(xyz, rgb, err, center, q, x, self.sample, np.random.default_rng([self.sample.seed, k]), *self.view)
+        items = [inference_item(xyz, rgb, err, center, q, x, self.sample, np.random.default_rng([self.sample.seed, k]), *self.view, track=track)
                  for x, k in zip(waypoints, keys, strict=True)]  # fmt: skip
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
 
@@ -320,7 +322,7 @@ class ActLocMethod(Method):
             return p_good(self.model(batch), self.cfg).float().cpu().numpy()
 
     def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
-        return self.run(self.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w]))[0]
+        return self.run(self.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track))[0]
 
     __call__ = probabilities
 

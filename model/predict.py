@@ -30,13 +30,13 @@ class Predictor:
             self.actloc.sample = replace(self.actloc.sample, max_landmarks=max_landmarks)
         self.model, self.train_cfg, self.sample = self.actloc.model, self.actloc.cfg, self.actloc.sample
         lm, cams = load_landmarks(Path(map_dir)), load_cameras(Path(map_dir))
-        self.xyz, self.rgb, self.err = lm["xyz"], lm["rgb"], lm["error"]
+        self.xyz, self.rgb, self.err, self.track = lm["xyz"], lm["rgb"], lm["error"], lm["track_len"]
         self.center, self.q = cams["center"], cams["qvec"]
         self.grid, self.camera = self.actloc.view
 
     def inputs(self, waypoints: np.ndarray) -> dict:
         """One batch's inputs; waypoint i of the batch is seeded by i."""
-        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)))
+        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)), self.track)
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
         out = [self.actloc.run(self.inputs(waypoints[s : s + batch_size])) for s in range(0, len(waypoints), batch_size)]

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from model.inputs import SampleConfig, VersionDataset, collate
+from model.inputs import SampleConfig, VersionDataset, collate, landmark_features
 from pipeline.atomic import write_json
 from pipeline.contract import DEFAULT_LEVELS, HEADLINE_THRESHOLD, THRESHOLDS
 from pipeline.errors import InputError
@@ -58,6 +58,8 @@ class TrainConfig:
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)
     density: bool = False  # landmarks carry how many the cap merged into each (model.inputs.SampleConfig.density)
     visibility: bool = False  # the per-cell landmark count in view as an input (ActLocConfig.visibility)
+    reliability: bool = False  # landmarks carry their reprojection error and track length (model.inputs.SampleConfig)
+    redraw: bool = False  # a new landmark subsample per training sample each epoch (model.inputs.SampleConfig.redraw)
     selection_loss: float = 0.0  # weight of selection_loss beside the per-cell cross-entropy (0: the paper's loss alone)
     epochs: int = 10
     batch_size: int = 8
@@ -86,7 +88,7 @@ def train_config(**params) -> TrainConfig:
 
 
 RECIPE_FIELDS = ("levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "max_landmarks", "max_cameras", "rotate", "density")
-RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed")
+RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed", "reliability", "redraw")
 
 
 def read_recipe(path: Path) -> tuple[dict, str | None]:
@@ -112,6 +114,8 @@ def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     base["rotate"] = cfg.rotate
     base["density"] = cfg.density
     base["visibility"] = cfg.visibility
+    base["reliability"] = cfg.reliability
+    base["redraw"] = cfg.redraw
     return SampleConfig(**(base | overrides))
 
 
@@ -134,7 +138,8 @@ def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | No
     """``camera``: the label views' camera (VersionDataset.camera), which the visibility input needs at inference."""
     if cfg.size not in MODEL_SIZES:
         raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(MODEL_SIZES)}.")
-    extra = {"landmark_features": 7} if cfg.density else {}
+    n = landmark_features(sample_config(cfg))
+    extra = {"landmark_features": n} if n != 6 else {}
     if cfg.visibility:
         cam = camera or Intrinsics()
         extra |= {"visibility": True, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}

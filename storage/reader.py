@@ -116,6 +116,10 @@ class ShardArrays:
         return self._group["landmarks/error"][:]
 
     @cached_property
+    def track_len(self) -> np.ndarray:
+        return self._group["landmarks/track_len"][:]
+
+    @cached_property
     def center(self) -> np.ndarray:
         return self._group["cameras/center"][:]
 

@@ -73,3 +73,30 @@ def test_recipes_are_not_compared_on_fewer_than_four_val_homes(small_version, mo
     with pytest.raises(InputError, match="val homes"):
         recipe.main()
     assert not (tmp_path / "recipe.json").exists()
+
+
+def test_a_recipe_is_chosen_by_the_mean_over_its_val_tracks(small_version, monkeypatch, tmp_path):
+    from benchmarks import recipe
+    from storage.reader import read_success
+    from storage.versions import load_version, publish, shard_dirs
+
+    root, name = small_version
+    [test_shard] = shard_dirs(root, load_version(root, name), "test")
+    track = f"track-{tmp_path.name}"  # a version whose val home the candidates never saw: the session version's test home
+    publish(root, track, [test_shard], splits={"train": [], "val": [read_success(test_shard)["scene_id"]], "test": []})
+    monkeypatch.setattr(recipe, "MIN_VAL_HOMES", 2)
+    which = list(recipe.RECIPES).index("small, no rotations, 64 cameras, visibility, reliability")
+    argv = ["recipe", "--root", str(root), "--version", name, "--recipes", str(which), "--epochs", "1", "--levels", "0,50",
+            "--registry", str(tmp_path / "m"), "--out", str(tmp_path), "--val-track", f"a={root}:{track}", "--val-track", f"b={root}:{track}"]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    recipe.main()
+    chosen = json.loads((tmp_path / "recipe.json").read_text())
+    [(cand, score)] = chosen["candidates"].items()
+    ckpt = tmp_path / "m" / chosen["name"] / "best.pt"
+    alone = recipe.track_success(ckpt, str(root), track, (0, 50))
+    assert score == pytest.approx(alone) and chosen["chosen_on"]["tracks"] == {"a": f"{root}:{track}", "b": f"{root}:{track}"}
+    assert chosen["train"]["reliability"] and chosen["train"]["levels"] == [0, 50]
+    table = (tmp_path / "recipes.txt").read_text()
+    assert "a val selection success" in table and "mean over the val tracks" in table
+    with pytest.raises(InputError, match="NAME=ROOT:VERSION"):
+        recipe.parse_track("no-equals-sign")

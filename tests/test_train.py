@@ -216,3 +216,50 @@ def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, s
     vis = predict.inputs(wp)["visibility"].numpy()
     assert vis.shape == (2, 3, 6) and vis.max() > 0
     np.testing.assert_allclose(vis[1], visibility_input(predict.xyz, predict.err, wp[1], Grid(3, 6), cam))
+
+
+def test_redraw_draws_a_new_subsample_each_epoch_and_the_same_one_again_for_the_same_epoch(small_version):
+    from model.inputs import SampleConfig, VersionDataset
+
+    def landmarks(redraw: bool, epoch: int, cap: int | None = 16) -> list[np.ndarray]:
+        ds = VersionDataset(*small_version, cfg=SampleConfig(max_landmarks=cap, redraw=redraw))
+        ds.set_epoch(epoch)
+        return [ds[i]["landmarks"].numpy() for i in range(len(ds))]
+
+    fixed0, fixed1 = landmarks(False, 0), landmarks(False, 1)
+    assert all(np.array_equal(a, b) for a, b in zip(fixed0, fixed1, strict=True))  # without redraw: every epoch alike
+    new0, new1, again1 = landmarks(True, 0), landmarks(True, 1), landmarks(True, 1)
+    capped = [i for i, a in enumerate(landmarks(False, 0, cap=None)) if len(a) > 16]  # more landmarks in the crop than the cap
+    assert capped, "the small version should have samples above the cap"
+    assert any(not np.array_equal(new0[i], new1[i]) for i in capped), "redraw gave epoch 1 the subsample of epoch 0"
+    assert all(np.array_equal(a, b) for a, b in zip(new1, again1, strict=True))  # seeded: the same epoch draws the same
+
+
+def test_a_reliability_model_reads_each_landmarks_error_and_track_length_in_training_evaluation_and_predict(small_version, small_map, tmp_path):
+    from model.inputs import SampleConfig, model_inputs
+    from model.methods import ActLocMethod, split_levels
+    from model.predict import Predictor
+    from pipeline.map_files import load_landmarks
+    from storage.versions import load_version
+
+    lm = load_landmarks(small_map[0])
+    x = lm["xyz"][:50].mean(0)
+    cfg = SampleConfig(reliability=True)
+    feats, _ = model_inputs(lm["xyz"], lm["rgb"], lm["error"], np.zeros((1, 3)), np.ones((1, 4)), x, cfg, track=lm["track_len"])
+    plain, _ = model_inputs(lm["xyz"], lm["rgb"], lm["error"], np.zeros((1, 3)), np.ones((1, 4)), x, SampleConfig())
+    keep = (lm["error"] < 0.5) & np.all(np.abs(lm["xyz"] - x) <= np.array([4.0, 4.0, 2.0]), axis=1)
+    assert feats.shape == (plain.shape[0], 8) and np.array_equal(feats[:, :6], plain)
+    np.testing.assert_allclose(feats[:, 6], lm["error"][keep] / 0.5, rtol=1e-6)
+    np.testing.assert_allclose(feats[:, 7], np.log2(lm["track_len"][keep]) / 8, rtol=1e-6)
+    with pytest.raises(ValueError, match="track lengths"):
+        model_inputs(lm["xyz"], lm["rgb"], lm["error"], np.zeros((1, 3)), np.ones((1, 4)), x, cfg)
+
+    meta = main(TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "reliability": True, "epochs": 1, "max_landmarks": 32}))
+    scorer = ActLocMethod.load(Path(meta["checkpoint"]))
+    assert scorer.sample.reliability and scorer.model.cfg.landmark_features == 8
+    root, name = small_version
+    L = next(split_levels(root, load_version(root, name), "test", (0,)))
+    assert L.track is not None and len(L.track) == len(L.xyz)
+    p = scorer.score(L, 0)["actloc"]
+    assert p.shape == (L.grid.rows, L.grid.cols) and np.isfinite(p).all()
+    assert np.isfinite(Predictor(Path(meta["checkpoint"]), small_map[0])(np.array([[1.0, 1.0, 1.2]]))).all()
