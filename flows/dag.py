@@ -249,14 +249,14 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("prepare", prepare_scene, cached=False, keep=_prepared, timeout=lambda m, lab, p: 600.0,
           args=lambda s, _: [dict(label=s.label, source=s.source, root=str(s.root))]),
-    # incremental SfM on a tiled 240-image home took 1.6 s per image here, triangulation 0.1 s
+    # a wide margin over what SfM costs per mapping image (incremental mapping the most; benchmarks.foundation)
     Stage("map", build_map, after=("prepare",), timeout=lambda m, lab, p: 300.0 + 5.0 * m.capture.points * m.capture.yaw_steps,
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, scene_id=s.scene_id, out=s.folder("map"), cfg=s.map_cfg)],
           output=lambda kw: Path(kw["out"]) / "summary.json", stopped=lambda kw: Path(kw["out"]), timings={"map": "seconds"}),
     Stage("waypoints", sample_waypoints, after=("map",), timeout=lambda m, lab, p: 300.0 + 120.0 * _levels(lab),
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, map_dir=s.folder("map"), out=s.folder("labels"), cfg=s.label_cfg)],
           output=lambda kw: Path(kw["out"]) / WAYPOINTS_FILE, keep=_keep(map_dirs=lambda r: r["map_dirs"]), timings={"plan": "seconds"}),
-    # labels take ~0.05 s per view and map level
+    # a wide margin over what a label view costs per map level (render, extract, match, PnP; benchmarks.labels)
     Stage("chunk", label_chunk, after=("waypoints",), timeout=lambda m, lab, p: 120.0 + 1.0 * _views(lab) * _levels(lab),
           args=lambda s, res: _chunks(s, res, s.folder("labels"), ""),
           output=lambda kw: Path(kw["out"]) / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"]), timings=CHUNK_TIMINGS),

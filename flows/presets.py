@@ -61,9 +61,9 @@ BENCHMARK_VAL = (1007, 1012, 1018, 1019)  # the benchmark's held-out homes (proc
 BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
 
 PRESETS: dict[str, Preset] = {
-    "default": Preset("default"),  # the embedded default: make run, about 5 minutes on 2 cores
+    "default": Preset("default"),  # the embedded default: make run, minutes on a laptop
     # make benchmark: >= 6 held-out test scenes x 42 waypoints per sparsity level; multi-room homes whose walls
-    # hide landmarks, a plain room, a corridor and a repeated tile in each; sparsity up to 90 %. Built in <= 2 h on 2 cores.
+    # hide landmarks, a plain room, a corridor and a repeated tile in each; sparsity up to 90 %.
     "benchmark": Preset(
         "benchmark",
         root="data/benchmark",
@@ -71,22 +71,20 @@ PRESETS: dict[str, Preset] = {
         seeds=tuple(range(1000, 1020)),  # not the default's or the tests' scenes
         waypoints=42,
         sparsity=(0, 30, 60, 90),
-        # 10 train / 4 val / 6 test homes. The six test homes and the first val home were held out by a seeded split
-        # (seed 918) over the scene ids of the generator of that time, chosen from the build order alone, before any test
-        # label existed; later homes went to train or val
-        # (the protocol compares recipes on >= 4 val homes: docs/protocol.md), so the test homes never changed.
+        # 10 train / 4 val / 6 test homes, held out by seed: the test homes were drawn before any test label existed and
+        # never change when homes are added (the protocol compares recipes on >= 4 val homes: docs/protocol.md).
         val_seeds=BENCHMARK_VAL,
         test_seeds=BENCHMARK_TEST,
         fail_if="any-failed",  # a home lost to a failure stops `make benchmark` before training (a rerun resumes)
-        # won on val (benchmarks.recipe; benchmarks/results/recipes.txt): the visibility input, 82.7 % against 80.4 % without.
-        # 15 epochs over the 10 training homes: the optimisation steps of the 30 epochs over 5 homes that recipe was chosen with
+        # the recipe chosen on val (benchmarks.recipe; its figures: benchmarks/results/recipes.txt, which compares the
+        # candidates at these 15 epochs)
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),
     ),
     # Planning evaluation on the benchmark's held-out homes: its val and test scenes, one OMPL path each, every
     # 20 cm waypoint labelled at the benchmark's levels. The val homes tune the Mahalanobis planner's lambda; the six test
     # homes score the planners. LWL trains on the benchmark's train split. A version of its own, not paths inside the
-    # benchmark's build: a path is ~55 waypoints (~4 min a home here), and a shard with paths has another address (its
+    # benchmark's build: a path is some 50 waypoints to label, and a shard with paths has another address (its
     # homes would be rebuilt). More held-out homes (seeds no benchmark split holds) can be added to test_seeds.
     "planning": Preset(
         "planning",
@@ -119,7 +117,7 @@ PRESETS["realhomes"] = Preset(
     eval_levels=(0, 30, 60, 90),
     # homes drawn in the program are plainer than ours: one mapping point per 1 m2 of floor, not 5; homes trained on for
     # this track are mapped the same way. The map's landmark floor (500) was set for our procedural homes' thousands of
-    # landmarks: a plain real home's correct map can hold fewer (the basement house: 409), and a sparse map is what makes
+    # landmarks: a plain real home's correct map can hold fewer (the basement house's does), and a sparse map is what makes
     # a real home hard, not a reason to leave it out. A gate, so the shards keep their addresses.
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}, "sfm": {"min_landmarks": 300}}},
 )

@@ -81,7 +81,7 @@ class LabelConfig:
     sparsity: tuple[int, ...] = (0,)
     workers: int = 2
     chunk: int = 2  # waypoints per task and per Parquet file
-    render_samples: int = 0  # MSAA for label views: 4x costs 2x per frame on llvmpipe and moves no label
+    render_samples: int = 0  # MSAA for label views: it costs render time and moves no label (benchmarks.labels measures both)
     up: str = "auto"
     unit_scale: float = 1.0
     free_space: FreeSpaceConfig = WAYPOINTS

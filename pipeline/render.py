@@ -108,7 +108,7 @@ CHUNK_TRIANGLES = 4096  # parts with more triangles are drawn in pieces of CHUNK
 CHUNK_M = 2.0
 
 
-BATCH = 18  # frames drawn before the first is read back: llvmpipe then rasterises them in one go (0.8x per frame)
+BATCH = 18  # frames drawn before the first is read back: llvmpipe then rasterises them in one go (benchmarks.foundation)
 
 
 @dataclass
