@@ -46,6 +46,7 @@ RECIPES = {
     "small, no rotations, 64 cameras, visibility, redraw": {"rotate": False, "visibility": True, "redraw": True},
     "small, no rotations, 64 cameras, visibility, reliability": {"rotate": False, "visibility": True, "reliability": True},
     "small, no rotations, 64 cameras, visibility, reliability, redraw": {"rotate": False, "visibility": True, "reliability": True, "redraw": True},
+    "small, no rotations, 64 cameras, visibility, cell readout": {"rotate": False, "visibility": True, "readout": "cells"},
 }
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 

@@ -9,6 +9,9 @@ Ours, beyond the released model (``visibility``): a per-cell input, the log-coun
 cell's view (model.inputs.visibility_input), read by a small convolution (circular in yaw) whose logits are
 added to the head's. The token streams see at most a few hundred landmarks and pool them into one vector, so they
 cannot tell how densely each direction is mapped; the count can, from one direction histogram per waypoint.
+Ours too (``readout="cells"``): instead of mean-pooling each stream into one vector for an MLP that must map it to
+every cell at once, one query per cell, its viewing direction embedded, cross-attends to the landmark and camera
+tokens and a per-cell MLP reads its logits: a cell can look at what lies in its direction.
 All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
 tokens change nothing. Variants: full, cameras (cameras only), landmarks (landmarks only).
 """
@@ -17,11 +20,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 VARIANTS = ("full", "cameras", "landmarks")
+READOUTS = ("mean", "cells")
 
 
 @dataclass(frozen=True)
@@ -43,10 +48,14 @@ class ActLocConfig:
     visibility: bool = False  # read the per-cell visibility input (batch key "visibility", (B, H, W))
     visibility_channels: int = 16
     camera: tuple[float, ...] = ()  # the label views' (width, height, fx, fy, cx, cy) the visibility input assumes
+    readout: str = "mean"  # mean: pooled streams -> MLP over every cell (the released head); cells: CellReadout
+    readout_layers: int = 2
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise ValueError(f"variant {self.variant!r}: use one of {VARIANTS}")
+        if self.readout not in READOUTS:
+            raise ValueError(f"readout {self.readout!r}: use one of {READOUTS}")
         if self.dim % self.heads:
             raise ValueError(f"dim {self.dim} is not divisible by heads {self.heads}")
 
@@ -133,6 +142,36 @@ class VisibilityHead(nn.Module):
         return self.net(torch.stack([vis, pitch], dim=1))
 
 
+def cell_directions(rows: int, cols: int) -> torch.Tensor:
+    """(rows * cols, 4): each LocMap cell's viewing direction as (cos yaw, sin yaw, cos pitch, sin pitch), the grid of
+    pipeline.geometry.Grid (row i at pitch 60 - i * step, column j at yaw -180 + j * 360 / cols)."""
+    from pipeline.geometry import Grid
+
+    g = Grid(rows, cols)
+    pitch, yaw = np.radians(g.pitches()), np.radians(g.yaws())
+    P, Y = np.meshgrid(pitch, yaw, indexing="ij")
+    d = np.stack([np.cos(Y), np.sin(Y), np.cos(P), np.sin(P)], axis=-1).reshape(-1, 4)
+    return torch.from_numpy(d.astype(np.float32))
+
+
+class CellReadout(nn.Module):
+    """One query per cell from its viewing direction, cross-attending to the streams' tokens; logits per cell."""
+
+    def __init__(self, cfg: ActLocConfig):
+        super().__init__()
+        self.rows, self.cols, self.classes = cfg.rows, cfg.cols, cfg.classes
+        self.register_buffer("directions", cell_directions(cfg.rows, cfg.cols), persistent=False)
+        self.query = nn.Sequential(nn.Linear(4, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
+        self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.readout_layers))
+        self.out = nn.Sequential(nn.Linear(cfg.dim, cfg.head_hidden), nn.ReLU(), nn.LayerNorm(cfg.head_hidden), nn.Linear(cfg.head_hidden, cfg.classes))
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        q = self.query(self.directions).unsqueeze(0).expand(tokens.shape[0], -1, -1)
+        for layer in self.layers:
+            q = layer(q, tokens, mask)
+        return self.out(q).transpose(1, 2).reshape(-1, self.classes, self.rows, self.cols)
+
+
 class ActLoc(nn.Module):
     def __init__(self, cfg: ActLocConfig = ActLocConfig()):
         super().__init__()
@@ -146,12 +185,15 @@ class ActLoc(nn.Module):
             self.l_from_c = nn.ModuleList(Block(cfg) for _ in range(cfg.cross_layers))
             self.c_from_l = nn.ModuleList(Block(cfg) for _ in range(cfg.cross_layers))
         streams = int(self.use_landmarks) + int(self.use_cameras)
-        self.head = nn.Sequential(
-            nn.Linear(streams * cfg.dim, cfg.head_hidden),
-            nn.ReLU(),
-            nn.LayerNorm(cfg.head_hidden),
-            nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
-        )
+        if cfg.readout == "cells":
+            self.readout = CellReadout(cfg)
+        else:
+            self.head = nn.Sequential(
+                nn.Linear(streams * cfg.dim, cfg.head_hidden),
+                nn.ReLU(),
+                nn.LayerNorm(cfg.head_hidden),
+                nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
+            )
         self.visibility = VisibilityHead(cfg) if cfg.visibility else None
 
     def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -169,11 +211,16 @@ class ActLoc(nn.Module):
         if self.cfg.variant == "full":
             for a, b in zip(self.l_from_c, self.c_from_l, strict=True):
                 lm, cam = a(lm, cam, cam_mask), b(cam, lm, lm_mask)  # both read the other's previous state
-        if lm is not None:
-            pooled.append(masked_mean(lm, landmark_mask))
-        if cam is not None:
-            pooled.append(masked_mean(cam, camera_mask))
-        logits = self.head(torch.cat(pooled, dim=-1)).view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
+        if self.cfg.readout == "cells":
+            streams = [(x, m) for x, m in ((lm, landmark_mask), (cam, camera_mask)) if x is not None]
+            tokens, mask = torch.cat([x for x, _ in streams], dim=1), torch.cat([m for _, m in streams], dim=1)
+            logits = self.readout(tokens, _attendable(mask))
+        else:
+            if lm is not None:
+                pooled.append(masked_mean(lm, landmark_mask))
+            if cam is not None:
+                pooled.append(masked_mean(cam, camera_mask))
+            logits = self.head(torch.cat(pooled, dim=-1)).view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
         if self.visibility is not None:
             logits = logits + self.visibility(data["visibility"])
         return logits

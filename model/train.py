@@ -60,6 +60,7 @@ class TrainConfig:
     visibility: bool = False  # the per-cell landmark count in view as an input (ActLocConfig.visibility)
     reliability: bool = False  # landmarks carry their reprojection error and track length (model.inputs.SampleConfig)
     redraw: bool = False  # a new landmark subsample per training sample each epoch (model.inputs.SampleConfig.redraw)
+    readout: str = "mean"  # mean: the released pooled head; cells: per-cell direction queries (model.actloc.CellReadout)
     selection_loss: float = 0.0  # weight of selection_loss beside the per-cell cross-entropy (0: the paper's loss alone)
     epochs: int = 10
     batch_size: int = 8
@@ -88,7 +89,7 @@ def train_config(**params) -> TrainConfig:
 
 
 RECIPE_FIELDS = ("levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "max_landmarks", "max_cameras", "rotate", "density")
-RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed", "reliability", "redraw")
+RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed", "reliability", "redraw", "readout")
 
 
 def read_recipe(path: Path) -> tuple[dict, str | None]:
@@ -139,7 +140,7 @@ def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | No
     if cfg.size not in MODEL_SIZES:
         raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(MODEL_SIZES)}.")
     n = landmark_features(sample_config(cfg))
-    extra = {"landmark_features": n} if n != 6 else {}
+    extra = ({"landmark_features": n} if n != 6 else {}) | ({"readout": cfg.readout} if cfg.readout != "mean" else {})
     if cfg.visibility:
         cam = camera or Intrinsics()
         extra |= {"visibility": True, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}

@@ -26,18 +26,20 @@ def _batch(b=3, n=40, m=12, seed=0, pad_lm=0, pad_cam=0):
     return lm, lm_mask, cam, cam_mask
 
 
+@pytest.mark.parametrize("readout", ["mean", "cells"])
 @pytest.mark.parametrize("variant", ["full", "cameras", "landmarks"])
 @pytest.mark.parametrize("grid", [(6, 18), (12, 36), (24, 72)])
 @pytest.mark.parametrize("classes", [2, 4])
-def test_output_shape_for_every_variant_and_grid(variant, grid, classes):
-    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], classes=classes, variant=variant, **TINY)).eval()
+def test_output_shape_for_every_variant_and_grid(variant, grid, classes, readout):
+    m = ActLoc(ActLocConfig(rows=grid[0], cols=grid[1], classes=classes, variant=variant, readout=readout, **TINY)).eval()
     out = m(_inputs(*_batch()))
     assert out.shape == (3, classes, *grid) and torch.isfinite(out).all()
 
 
+@pytest.mark.parametrize("readout", ["mean", "cells"])
 @pytest.mark.parametrize("variant", ["full", "cameras", "landmarks"])
-def test_padding_changes_nothing(variant):
-    m = ActLoc(ActLocConfig(variant=variant, **TINY)).eval()
+def test_padding_changes_nothing(variant, readout):
+    m = ActLoc(ActLocConfig(variant=variant, readout=readout, **TINY)).eval()
     lm, lmm, cam, camm = _batch()
     ref = m(_inputs(lm, lmm, cam, camm))
     lm2, lmm2, cam2, camm2 = _batch(pad_lm=17, pad_cam=5)
@@ -46,8 +48,9 @@ def test_padding_changes_nothing(variant):
     torch.testing.assert_close(m(_inputs(lm2, lmm2, cam2, camm2)), ref, rtol=1e-4, atol=1e-5)
 
 
-def test_token_order_changes_nothing():
-    m = ActLoc(ActLocConfig(**TINY)).eval()
+@pytest.mark.parametrize("readout", ["mean", "cells"])
+def test_token_order_changes_nothing(readout):
+    m = ActLoc(ActLocConfig(readout=readout, **TINY)).eval()
     lm, lmm, cam, camm = _batch()
     ref = m(_inputs(lm, lmm, cam, camm))
     out = m(_inputs(lm[:, torch.randperm(40)], lmm, cam[:, torch.randperm(12)], camm))
@@ -136,9 +139,10 @@ def test_density_feature_says_how_many_landmarks_each_kept_one_stands_for():
     assert np.all(uncapped[:, 6] == 0.0)
 
 
-def test_tiny_model_overfits_a_tiny_batch():
+@pytest.mark.parametrize("readout", ["mean", "cells"])
+def test_tiny_model_overfits_a_tiny_batch(readout):
     torch.manual_seed(0)
-    m = ActLoc(ActLocConfig(rows=6, cols=18, **{**TINY, "dim": 64, "ffn": 128}))
+    m = ActLoc(ActLocConfig(rows=6, cols=18, readout=readout, **{**TINY, "dim": 64, "ffn": 128}))
     lm, lmm, cam, camm = _batch(b=4, n=30, m=8, seed=1)
     y = (torch.rand(4, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
@@ -149,7 +153,9 @@ def test_tiny_model_overfits_a_tiny_batch():
         opt.step()
     m.eval()
     acc = (m(_inputs(lm, lmm, cam, camm)).argmax(1) == y).float().mean().item()
-    assert acc >= 0.95, acc
+    # the pooled head maps one vector to every cell and memorises random labels outright; the cell readout must reach
+    # each cell's label through attention over the tokens: far above the 60 % majority class is what shows it learns
+    assert acc >= (0.95 if readout == "mean" else 0.85), acc
 
 
 def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
@@ -200,3 +206,19 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     np.testing.assert_allclose(vis, np.log1p(frustum_counts(xyz[err < 0.5], x, grid, K)) / 8.0, rtol=1e-6)
     turned, _, _ = rotate_map(xyz, np.zeros((0, 3)), np.zeros((0, 4)), x, 3 * 20.0)  # 3 columns of 20 deg
     np.testing.assert_allclose(visibility_input(turned, err, x, grid, K), np.roll(vis, 3, axis=1), atol=0.02)
+
+
+def test_the_cell_readout_queries_each_cell_by_its_viewing_direction():
+    """Cell (i, j)'s query is its direction: the same yaw and pitch as pipeline.geometry.Grid's cell (i, j)."""
+    from model.actloc import cell_directions
+    from pipeline.geometry import Grid
+
+    d = cell_directions(6, 18).reshape(6, 18, 4).numpy()
+    g = Grid(6, 18)
+    yaw, pitch = np.degrees(np.arctan2(d[..., 1], d[..., 0])), np.degrees(np.arctan2(d[..., 3], d[..., 2]))
+    np.testing.assert_allclose(pitch[:, 0], g.pitches(), atol=1e-4)
+    np.testing.assert_allclose(((yaw[0] + 180) % 360) - 180, ((g.yaws() + 180) % 360) - 180, atol=1e-4)
+    m = ActLoc(ActLocConfig(readout="cells", **TINY)).eval()
+    lm, lmm, cam, camm = _batch(b=1)
+    out = m(_inputs(lm, lmm, cam, camm))[0, 1]
+    assert out.std() > 0  # the same tokens read differently from different directions
