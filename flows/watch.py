@@ -52,7 +52,8 @@ class Watch:
 
     ``jobs`` maps a Prefect future (``wrapped_future``: its Dask future) to ``(scene, stage, timeout_s)``. A job
     that Dask saw lose its worker, or that waits on a cluster with no worker, and has not started within
-    ``start_timeout_s`` is settled as lost; every job is settled when it runs past its timeout, counted from when
+    ``start_timeout_s`` of its last loss is settled as lost (a task that kills each worker it runs on is Dask's to
+    fail, with KilledWorker, once its retries are spent); every job is settled when it runs past its timeout, counted from when
     a worker took it (a job queued behind hundreds of others is not late; without a Dask client to ask, from its
     submission).
     """
@@ -65,6 +66,7 @@ class Watch:
         self.lost: dict = {}  # future -> reason
         self.began: dict = {}  # future -> when a worker took it
         self.excused: dict = {}  # task key -> worker losses this watch caused itself (it killed a timed-out task's worker under them)
+        self.losses: dict = {}  # future -> worker losses seen so far (the start timeout counts from the last)
         self._checked = 0.0
         self._ended = threading.Event()  # set by a Dask future's done callback
         self._hooked: set = set()
@@ -109,6 +111,9 @@ class Watch:
             if key not in view["held"] and view["busy"]:  # requeued after its worker died, behind busy workers: not lost
                 self.since[fut] = now
                 continue
+            if lost > self.losses.get(fut, 0):  # a worker died under it again: Dask is still spending its retries
+                self.losses[fut] = lost
+                self.since[fut] = now
             waited = now - self.since.setdefault(fut, now)
             if waited > self.start_timeout_s:
                 if _has_started(fut):
