@@ -27,6 +27,9 @@ SETTINGS = (
     "density",
     "visibility",
     "selection_loss",
+    "reliability",
+    "redraw",
+    "readout",
 )
 
 
@@ -76,6 +79,9 @@ def register(sub) -> None:
     tr.add_argument("--rotate", action="store_const", const=True, help="exact augmentation: turn each sample's map by k yaw columns")
     tr.add_argument("--density", action="store_const", const=True, help="landmarks carry how many the cap merged into each (a 7th feature)")
     tr.add_argument("--visibility", action="store_const", const=True, help="the landmark count in each cell's view as a per-cell input")
+    tr.add_argument("--reliability", action="store_const", const=True, help="landmarks carry their reprojection error and track length")
+    tr.add_argument("--redraw", action="store_const", const=True, help="a new landmark subsample per sample each epoch")
+    tr.add_argument("--readout", choices=["mean", "cells"], help="mean: the released pooled head; cells: a query per cell by its direction")
     tr.add_argument("--selection-loss", type=nonnegative, help="weight of a per-waypoint ranking loss over the cells (0: none)")
     tr.add_argument("--epochs", type=positive_int)
     tr.add_argument("--batch-size", type=positive_int)
