@@ -240,7 +240,8 @@ def _existing_run(out: Path, cfg: TrainConfig, resume: bool, device) -> dict | N
     if not (out / "last.pt").exists():
         return None
     ck = registry.read(out / "last.pt", device)
-    now, then = config_dict(cfg), ck["train_config"]
+    # a setting added after the run was saved held its default then (a field is added with today's behaviour as default)
+    now, then = config_dict(cfg), config_dict(train_config(**ck["train_config"]))
     if then != now:
         changed = ", ".join(f"{k} {then.get(k)!r} -> {v!r}" for k, v in now.items() if then.get(k) != v)
         raise InputError(out, f"holds a run trained with other settings ({changed}); a run is never overwritten", "Pass --name NEW for a new run.")
