@@ -25,6 +25,7 @@ import torch
 
 from benchmarks.table import print_table
 from model import train
+from model.inputs import SampleConfig, VersionDataset
 from model.methods import FitData, train_prior
 from model.metrics import selection_success
 from pipeline.atomic import write_json, write_text
@@ -122,6 +123,8 @@ def main() -> None:
         t0 = time.perf_counter()
         meta = train.main(cfg, resume=True)  # a candidate trained before is reused (same settings), never overwritten
         minutes = (time.perf_counter() - t0) / 60
+        samples = len(VersionDataset(args.root, args.version, "train", SampleConfig(levels=levels)))
+        minutes = max(minutes, sum(samples / m["samples_per_s"] for m in meta["metrics"]) / 60)  # a reused run: its own epochs
         last = meta["metrics"][meta["best_epoch"]]
         ref = f"random {100 * last['val_random']:.1f}, UB {100 * last['val_upper_bound']:.1f}"
         note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref}; {args.registry}/{run})"
