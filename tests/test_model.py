@@ -145,17 +145,18 @@ def test_tiny_model_overfits_a_tiny_batch(readout):
     m = ActLoc(ActLocConfig(rows=6, cols=18, readout=readout, **{**TINY, "dim": 64, "ffn": 128}))
     lm, lmm, cam, camm = _batch(b=4, n=30, m=8, seed=1)
     y = (torch.rand(4, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    for _ in range(300):
+    # a decaying rate: at a constant 3e-3 the cell readout's attention oscillates (0.80-0.90 by thread count)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 400)
+    for _ in range(400):
         loss = torch.nn.functional.cross_entropy(m(_inputs(lm, lmm, cam, camm)), y)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     m.eval()
     acc = (m(_inputs(lm, lmm, cam, camm)).argmax(1) == y).float().mean().item()
-    # the pooled head maps one vector to every cell and memorises random labels outright; the cell readout must reach
-    # each cell's label through attention over the tokens: far above the 60 % majority class is what shows it learns
-    assert acc >= (0.95 if readout == "mean" else 0.85), acc
+    assert acc >= 0.95, acc
 
 
 def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
