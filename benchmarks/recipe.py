@@ -116,6 +116,7 @@ def main() -> None:
     title = f"ActLoc recipes trained on {args.version}, chosen on {where} ({len(val_homes)} val homes), {args.epochs} epochs"
     rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version, levels), f"% at {HEADLINE}")]
     scores: dict[str, dict] = {}
+    samples = len(VersionDataset(args.root, args.version, "train", SampleConfig(levels=levels)))  # per epoch, every candidate
     for name in names:
         settings = BASE | RECIPES[name] | {"epochs": args.epochs, "levels": levels}
         run = f"recipe-{list(RECIPES).index(name)}"
@@ -123,7 +124,6 @@ def main() -> None:
         t0 = time.perf_counter()
         meta = train.main(cfg, resume=True)  # a candidate trained before is reused (same settings), never overwritten
         minutes = (time.perf_counter() - t0) / 60
-        samples = len(VersionDataset(args.root, args.version, "train", SampleConfig(levels=levels)))
         minutes = max(minutes, sum(samples / m["samples_per_s"] for m in meta["metrics"]) / 60)  # a reused run: its own epochs
         last = meta["metrics"][meta["best_epoch"]]
         ref = f"random {100 * last['val_random']:.1f}, UB {100 * last['val_upper_bound']:.1f}"

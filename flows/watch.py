@@ -61,7 +61,7 @@ class Watch:
     def __init__(self, runner, start_timeout_s: float, grace_s: float = 0.0):
         self.client = getattr(runner, "client", None)
         self.start_timeout_s, self.grace_s = start_timeout_s, grace_s
-        self.since: dict = {}  # future -> when it was first seen lost by a worker or workerless
+        self.since: dict = {}  # future -> when it was last seen losing a worker, or first seen workerless
         self.started: set = set()
         self.lost: dict = {}  # future -> reason
         self.began: dict = {}  # future -> when a worker took it
