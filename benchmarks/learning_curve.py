@@ -1,0 +1,260 @@
+"""The learning curve: what training homes buy. The chosen ActLoc recipe and LWL trained on nested subsets of a
+version's train homes (5, 10, 20, 40 by default), each scored on the same test tracks at every level, with
+max-visibility and the upper bound as flat references (they learn nothing). Writes ``learning_curve.json``, ``.md``
+and ``.png`` under ``--out``, and what a log-linear fit of the curve predicts at ``--predict-at`` homes (the
+paper's 90).
+
+Each subset is a published version of its own (``VERSION-train{K}``: the first K homes of one seeded order of the
+train split, so every subset holds the smaller ones; the val split unchanged, it picks ActLoc's epoch and LWL's
+stopping point), so a subset's model and its LWL are trained on exactly the same homes. Everything resumes: a
+subset version, a trained run (``--registry``/curve-K) and a scored track (``--reports``) found again are reused.
+Every test scoring is appended to ``--log``.
+
+    .venv/bin/python -m benchmarks.learning_curve --root /work/datasets/catalog --version catalog46 \
+        --recipe benchmarks/results/catalog/recipe.json \
+        --test-track procedural=data/benchmark:heldout --test-track real=data/realhomes:realhomes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.recipe import parse_track
+from model.report import signed_points
+from pipeline.atomic import write_json, write_text
+from pipeline.contract import HEADLINE
+from pipeline.errors import InputError
+from storage.layout import sha256_file
+from storage.versions import load_version, publish, shard_dirs
+
+SIZES = (5, 10, 20, 40)
+METHODS = ("actloc", "lwl", "max_visibility")  # max-visibility learns nothing: a flat reference line
+PAIRED = ("lwl", "max_visibility")
+
+
+def nested_subsets(train_ids: list[str], sizes: tuple[int, ...], seed: int = 0) -> dict[int, list[str]]:
+    """The first K homes of one seeded order of ``train_ids``, for each K: each subset holds every smaller one."""
+    ids = sorted(train_ids)
+    if too_many := [k for k in sizes if k > len(ids) or k < 1]:
+        raise InputError("--sizes", f"asks for {too_many} training homes of {len(ids)}", f"Give sizes from 1 to {len(ids)}.")
+    order = [ids[i] for i in np.random.default_rng(seed).permutation(len(ids))]
+    return {k: sorted(order[:k]) for k in sizes}
+
+
+def subset_version(root: Path, version: str, train: list[str]) -> str:
+    """``VERSION-train{K}``: the version's shards of ``train`` and of its val split, published once and reused."""
+    manifest = load_version(root, version)
+    name = f"{version}-train{len(train)}"
+    splits = {"train": sorted(train), "val": sorted(manifest["splits"].get("val", [])), "test": []}
+    try:
+        have = load_version(root, name)
+    except InputError:
+        have = None
+    if have is not None:
+        if {k: sorted(have["splits"].get(k, [])) for k in splits} != splits:
+            raise InputError(f"version {name!r}", "exists with other homes than this curve's subset", "Remove it or pass another --seed.")
+        return name
+    by_scene = {e["scene_id"]: root / e["path"] for e in manifest["shards"]}
+    shards = [by_scene[s] for s in splits["train"] + splits["val"]]
+    publish(root, name, shards, splits=splits, notes=f"learning curve: {len(train)} train homes of {version}", config=manifest.get("config"))
+    return name
+
+
+def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Path:
+    """The recipe trained on one subset version (a run trained before with the same settings is reused)."""
+    from model import train
+
+    k = load_version(root, version)["splits"]["train"]
+    cfg = train.train_config(root=str(root), version=version, registry=str(registry), name=f"curve-{version}-{len(k)}", **settings)
+    return Path(train.main(cfg, resume=True)["checkpoint"])
+
+
+def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log) -> dict:
+    """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
+    from model import evaluate, provenance
+
+    name, troot, tversion = track
+    cache = reports / f"{fit[1]}--{name}.json"
+    if cache.exists():
+        doc = json.loads(cache.read_text())
+        if doc.get("checkpoint_sha256") == sha256_file(checkpoint) and doc.get("levels") == list(levels):
+            return doc
+    cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
+                              latency_grids=(), heatmaps=0)  # fmt: skip
+    res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg)
+    if log:
+        provenance.log_scoring(log, "learning curve", "test", res["provenance"], cache, None)
+    doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
+    doc |= {"levels": list(levels), "track": name, "fit_version": fit[1], "levels_figures": figures(res)}
+    write_json(cache, doc, indent=1)
+    return doc
+
+
+def figures(res: dict, key: str = HEADLINE) -> dict:
+    """Per level: each method's success and interval, the upper bound's, ActLoc's paired differences; at ``key``."""
+    out = {}
+    for lvl, lv in res["levels"].items():
+        row = {m: {"success": lv["methods"][m][key], "ci": lv["ci"][m][key]} for m in METHODS if m in lv["methods"]}
+        row["upper_bound"] = {"success": lv["upper_bound"][key], "ci": lv["ci"]["upper_bound"][key]}
+        row["paired"] = {m: lv["paired"][m][key] for m in PAIRED if m in lv["paired"]}
+        out[lvl] = row | {"waypoints": lv["waypoints"], "scenes": lv["scenes"]}
+    return out
+
+
+def log_fit(ks, ys, at: float) -> dict:
+    """Least squares of success = a + b ln(homes): the value at ``at`` homes and the points per doubling."""
+    ks, ys = np.asarray(ks, float), np.asarray(ys, float)
+    if len(ks) < 2:
+        return {"at": at, "predicted": float("nan"), "per_doubling": float("nan")}
+    b, a = np.polyfit(np.log(ks), ys, 1)
+    return {"at": at, "predicted": float(np.clip(a + b * np.log(at), 0.0, 1.0)), "per_doubling": float(b * np.log(2))}
+
+
+def summarize(scored: dict[int, dict[str, dict]], predict_at: float) -> dict:
+    """{track: {level: {"sizes": [...], method: [(success, ci)...], "paired": {m: [...]}, "fit": {method: log_fit}}}}."""
+    out: dict = {}
+    for k in sorted(scored):
+        for track, doc in scored[k].items():
+            for lvl, row in doc["levels_figures"].items():
+                t = out.setdefault(track, {}).setdefault(lvl, {"sizes": [], "paired": {m: [] for m in PAIRED}})
+                t["sizes"].append(k)
+                for m in (*METHODS, "upper_bound"):
+                    t.setdefault(m, []).append(row.get(m))
+                for m in PAIRED:
+                    t["paired"][m].append(row["paired"].get(m))
+    for levels in out.values():
+        for t in levels.values():
+            t["fit"] = {m: log_fit(t["sizes"], [v["success"] for v in t[m]], predict_at) for m in ("actloc", "lwl")}
+    return out
+
+
+def _pct(v: dict | None) -> str:
+    return "–" if not v else f"{100 * v['success']:.1f} [{100 * v['ci'][0]:.1f}, {100 * v['ci'][1]:.1f}]"
+
+
+def _diff(d: dict | None) -> str:
+    return "–" if not d else signed_points(d)
+
+
+def markdown(summary: dict, title: str) -> str:
+    lines = [f"# {title}", "", f"Selection success at {HEADLINE} on each track's test split (95 % interval, bootstrap over scenes then",
+             "waypoints); paired: ActLoc minus the method on the same waypoints, in points. LWL is trained on the same homes as",
+             "ActLoc at each size; max-visibility and the upper bound learn nothing.", ""]  # fmt: skip
+    for track, levels in summary.items():
+        for lvl, t in levels.items():
+            lines += [f"## {track}, sparsity {lvl} %", "", "| train homes | ActLoc | LWL | max-visibility | upper bound | ActLoc − LWL | ActLoc − max-vis |",
+                      "|---|---|---|---|---|---|---|"]  # fmt: skip
+            for i, k in enumerate(t["sizes"]):
+                cells = [_pct(t[m][i]) for m in (*METHODS, "upper_bound")] + [_diff(t["paired"][m][i]) for m in PAIRED]
+                lines.append(f"| {k} | " + " | ".join(cells) + " |")
+            f = t["fit"]
+            lines += ["", f"Log-linear fit: ActLoc {100 * f['actloc']['per_doubling']:+.1f} points per doubling of homes, "
+                      f"{100 * f['actloc']['predicted']:.1f} % predicted at {f['actloc']['at']:g} homes; LWL "
+                      f"{100 * f['lwl']['per_doubling']:+.1f} per doubling, {100 * f['lwl']['predicted']:.1f} %.", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tracks = list(summary)
+    levels = list(dict.fromkeys(lvl for t in summary.values() for lvl in t))
+    fig, axes = plt.subplots(len(tracks), len(levels), figsize=(3.2 * len(levels), 2.9 * len(tracks)), squeeze=False, sharex=True)
+    style = {"actloc": ("C0", "o", "ActLoc"), "lwl": ("C1", "s", "LWL")}
+    style |= {"max_visibility": ("C2", None, "max-visibility"), "upper_bound": ("k", None, "upper bound")}
+    for i, track in enumerate(tracks):
+        for j, lvl in enumerate(levels):
+            ax, t = axes[i][j], summary[track].get(lvl)
+            if t is None:
+                ax.set_visible(False)
+                continue
+            ks = np.asarray(t["sizes"])
+            for m, (colour, marker, label) in style.items():
+                y = np.array([100 * v["success"] for v in t[m]])
+                lo = np.array([100 * v["ci"][0] for v in t[m]])
+                hi = np.array([100 * v["ci"][1] for v in t[m]])
+                if marker:  # trained: points with intervals
+                    ax.errorbar(ks, y, yerr=[y - lo, hi - y], color=colour, marker=marker, capsize=3, label=label)
+                else:  # flat references: the mean over the sizes (the same test homes each time)
+                    ax.axhline(float(y.mean()), color=colour, ls="--" if m == "max_visibility" else ":", label=label)
+            ax.set_xscale("log")
+            ax.set_xticks(ks, [str(k) for k in ks])
+            ax.set(title=f"{track}, {lvl} %", ylim=(0, 100))
+            if j == 0:
+                ax.set_ylabel(f"success at {HEADLINE} (%)")
+            if i == len(tracks) - 1:
+                ax.set_xlabel("training homes")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, seed: int = 0, levels=None,
+        lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
+        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90) -> dict:  # fmt: skip
+    """The whole curve (see the module docstring); returns the summary it writes."""
+    root = Path(root)
+    manifest = load_version(root, version)
+    levels = tuple(levels or settings.get("levels") or (0,))
+    for name, troot, tversion in tracks:  # before any training: every track has test homes
+        if not shard_dirs(Path(troot), load_version(troot, tversion), "test"):
+            raise InputError(f"--test-track {name}={troot}:{tversion}", "has no test split", "Give a version with test homes.")
+    subsets = nested_subsets(manifest["splits"].get("train", []), tuple(sizes), seed)
+    reports.mkdir(parents=True, exist_ok=True)
+    scored: dict[int, dict[str, dict]] = {}
+    for k, ids in subsets.items():
+        sub = subset_version(root, version, ids)
+        ckpt = train_subset(root, sub, settings, registry)
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log) for t in tracks}
+    summary = summarize(scored, predict_at)
+    title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, sizes))} homes of {version}"
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "learning_curve.json", {"version": version, "root": str(root), "settings": settings, "subsets": subsets, "summary": summary}, indent=1)
+    write_text(out / "learning_curve.md", markdown(summary, title))
+    plot(summary, out / "learning_curve.png", title)
+    return summary
+
+
+def main() -> None:
+    import torch
+
+    from model.train import read_recipe
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--root", type=Path, required=True, help="dataset root of the training homes")
+    ap.add_argument("--version", required=True, help="version whose train split the subsets are drawn from")
+    ap.add_argument("--recipe", type=Path, default=Path("benchmarks/results/recipe.json"), help="the chosen recipe (default %(default)s)")
+    ap.add_argument("--test-track", action="append", default=[], required=True, help="NAME=ROOT:VERSION: score on its test split (repeatable)")
+    ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="training homes per point (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="the order the subsets are drawn in")
+    ap.add_argument("--levels", help="sparsity levels to score (default: the recipe's)")
+    ap.add_argument("--lwl-epochs", type=int, default=300)
+    ap.add_argument("--registry", type=Path, default=Path("models/curve"))
+    ap.add_argument("--reports", type=Path, default=Path("reports/learning_curve"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    ap.add_argument("--log", type=Path, default=Path("benchmarks/results/test_log.tsv"))
+    ap.add_argument("--predict-at", type=float, default=90)
+    args = ap.parse_args()
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    settings, _ = read_recipe(args.recipe)
+    sizes = tuple(int(s) for s in args.sizes.split(","))
+    levels = tuple(int(v) for v in args.levels.split(",")) if args.levels else None
+    tracks = [parse_track(t) for t in args.test_track]
+    run(args.root, args.version, settings, tracks, sizes, seed=args.seed, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
+        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at)  # fmt: skip
+    print((args.out / "learning_curve.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

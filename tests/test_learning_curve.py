@@ -1,0 +1,58 @@
+"""The learning curve: nested subsets published as versions, ActLoc and LWL trained on the same homes, resumable."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from benchmarks import learning_curve as lc
+from pipeline.errors import InputError
+from storage.versions import load_version
+
+
+def test_subsets_are_nested_and_seeded():
+    ids = [f"s{i:02d}" for i in range(12)]
+    a = lc.nested_subsets(ids, (2, 5, 12), seed=3)
+    assert set(a[2]) <= set(a[5]) <= set(a[12]) == set(ids)
+    assert a == lc.nested_subsets(list(reversed(ids)), (2, 5, 12), seed=3)  # the order given does not matter
+    assert a[5] != lc.nested_subsets(ids, (5,), seed=4)[5]
+    with pytest.raises(InputError, match="13"):
+        lc.nested_subsets(ids, (2, 13))
+
+
+def test_log_fit_recovers_a_log_linear_curve():
+    ks = [5, 10, 20, 40]
+    f = lc.log_fit(ks, [0.5 + 0.03 * np.log(k) for k in ks], at=90)
+    assert f["predicted"] == pytest.approx(0.5 + 0.03 * np.log(90))
+    assert f["per_doubling"] == pytest.approx(0.03 * np.log(2))
+
+
+def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, tmp_path):
+    root0, version = small_version
+    root = tmp_path / "store"
+    shutil.copytree(root0, root)
+    settings = {"size": "tiny", "epochs": 1, "levels": (0, 50), "max_cameras": 16}
+    kw = dict(levels=(0, 50), lwl_epochs=2, registry=tmp_path / "models", reports=tmp_path / "reports", out=tmp_path / "out", log=tmp_path / "log.tsv")
+    summary = lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw)
+    one, two = (load_version(root, f"{version}-train{k}") for k in (1, 2))
+    assert set(one["splits"]["train"]) < set(two["splits"]["train"]) <= set(load_version(root, version)["splits"]["train"])
+    assert one["splits"]["val"] == two["splits"]["val"] == load_version(root, version)["splits"]["val"]
+    for k, sub in ((1, one), (2, two)):
+        meta = json.loads((tmp_path / "models" / f"curve-{sub['name']}-{k}" / "meta.json").read_text())
+        assert meta["dataset_version"] == sub["name"]
+    t = summary["test"]["0"]
+    assert t["sizes"] == [1, 2]
+    assert t["max_visibility"][0] == t["max_visibility"][1]  # learns nothing: the same on the same test homes
+    assert all(0 <= v["success"] <= u["success"] for v, u in zip(t["actloc"], t["upper_bound"], strict=True))
+    for name in ("learning_curve.json", "learning_curve.md", "learning_curve.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    assert "| 2 |" in (tmp_path / "out" / "learning_curve.md").read_text()
+    assert len((tmp_path / "log.tsv").read_text().splitlines()) == 1 + 2  # header, one scoring per subset
+    best = tmp_path / "models" / f"curve-{version}-train1-1" / "best.pt"
+    before = best.stat().st_mtime_ns
+    assert lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw) == json.loads(json.dumps(summary))
+    assert best.stat().st_mtime_ns == before  # resumed: nothing trained again
+    assert len((tmp_path / "log.tsv").read_text().splitlines()) == 3  # nor scored again
