@@ -4,8 +4,8 @@ max-visibility and the upper bound as flat references (they learn nothing). Writ
 and ``.png`` under ``--out``, and what a log-linear fit of the curve predicts at ``--predict-at`` homes (the
 paper's 90).
 
-Each subset is a published version of its own (``VERSION-train{K}``: the first K homes of one seeded order of the
-train split, so every subset holds the smaller ones; the val split unchanged, it picks ActLoc's epoch and LWL's
+Each subset is a published version of its own (``VERSION-train{K}``: the train split's first K homes by name, so
+every subset holds the smaller ones; the val split unchanged, it picks ActLoc's epoch and LWL's
 stopping point), so a subset's model and its LWL are trained on exactly the same homes. Everything resumes: a
 subset version, a trained run (``--registry``/curve-K) and a scored track (``--reports``) found again are reused.
 Every test scoring is appended to ``--log``.
@@ -37,13 +37,21 @@ METHODS = ("actloc", "lwl", "max_visibility")  # max-visibility learns nothing: 
 PAIRED = ("lwl", "max_visibility")
 
 
-def nested_subsets(train_ids: list[str], sizes: tuple[int, ...], seed: int = 0) -> dict[int, list[str]]:
-    """The first K homes of one seeded order of ``train_ids``, for each K: each subset holds every smaller one."""
-    ids = sorted(train_ids)
-    if too_many := [k for k in sizes if k > len(ids) or k < 1]:
-        raise InputError("--sizes", f"asks for {too_many} training homes of {len(ids)}", f"Give sizes from 1 to {len(ids)}.")
-    order = [ids[i] for i in np.random.default_rng(seed).permutation(len(ids))]
+def nested_subsets(names: dict[str, str], sizes: tuple[int, ...]) -> dict[int, list[str]]:
+    """The first K train homes by name (``names``: scene id -> name), for each K: each subset holds every smaller one.
+
+    By name, not by a draw: a generator's homes are named by seed (catalog101, ...), so a subset is the same whether it
+    is drawn from 12 homes or 46, and the curve extends when homes are added."""
+    order = sorted(names, key=lambda i: (names[i], i))
+    if bad := [k for k in sizes if k > len(order) or k < 1]:
+        raise InputError("--sizes", f"asks for {bad} training homes of {len(order)}", f"Give sizes from 1 to {len(order)}.")
     return {k: sorted(order[:k]) for k in sizes}
+
+
+def train_names(root: Path, manifest: dict) -> dict[str, str]:
+    from storage.reader import ShardArrays, read_success
+
+    return {read_success(p)["scene_id"]: ShardArrays(p).name for p in shard_dirs(root, manifest, "train")}
 
 
 def subset_version(root: Path, version: str, train: list[str]) -> str:
@@ -57,7 +65,7 @@ def subset_version(root: Path, version: str, train: list[str]) -> str:
         have = None
     if have is not None:
         if {k: sorted(have["splits"].get(k, [])) for k in splits} != splits:
-            raise InputError(f"version {name!r}", "exists with other homes than this curve's subset", "Remove it or pass another --seed.")
+            raise InputError(f"version {name!r}", "exists with other homes than this curve's subset", f"Remove {root}/versions/{name}.json (its shards stay).")
         return name
     by_scene = {e["scene_id"]: root / e["path"] for e in manifest["shards"]}
     shards = [by_scene[s] for s in splits["train"] + splits["val"]]
@@ -200,7 +208,7 @@ def plot(summary: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, seed: int = 0, levels=None,
+def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
         out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90) -> dict:  # fmt: skip
     """The whole curve (see the module docstring); returns the summary it writes."""
@@ -210,7 +218,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     for name, troot, tversion in tracks:  # before any training: every track has test homes
         if not shard_dirs(Path(troot), load_version(troot, tversion), "test"):
             raise InputError(f"--test-track {name}={troot}:{tversion}", "has no test split", "Give a version with test homes.")
-    subsets = nested_subsets(manifest["splits"].get("train", []), tuple(sizes), seed)
+    subsets = nested_subsets(train_names(root, manifest), tuple(sizes))
     reports.mkdir(parents=True, exist_ok=True)
     scored: dict[int, dict[str, dict]] = {}
     for k, ids in subsets.items():
@@ -237,7 +245,6 @@ def main() -> None:
     ap.add_argument("--recipe", type=Path, default=Path("benchmarks/results/recipe.json"), help="the chosen recipe (default %(default)s)")
     ap.add_argument("--test-track", action="append", default=[], required=True, help="NAME=ROOT:VERSION: score on its test split (repeatable)")
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="training homes per point (default %(default)s)")
-    ap.add_argument("--seed", type=int, default=0, help="the order the subsets are drawn in")
     ap.add_argument("--levels", help="sparsity levels to score (default: the recipe's)")
     ap.add_argument("--lwl-epochs", type=int, default=300)
     ap.add_argument("--registry", type=Path, default=Path("models/curve"))
@@ -251,7 +258,7 @@ def main() -> None:
     sizes = tuple(int(s) for s in args.sizes.split(","))
     levels = tuple(int(v) for v in args.levels.split(",")) if args.levels else None
     tracks = [parse_track(t) for t in args.test_track]
-    run(args.root, args.version, settings, tracks, sizes, seed=args.seed, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
+    run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
         reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at)  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
 

@@ -13,14 +13,15 @@ from pipeline.errors import InputError
 from storage.versions import load_version
 
 
-def test_subsets_are_nested_and_seeded():
-    ids = [f"s{i:02d}" for i in range(12)]
-    a = lc.nested_subsets(ids, (2, 5, 12), seed=3)
-    assert set(a[2]) <= set(a[5]) <= set(a[12]) == set(ids)
-    assert a == lc.nested_subsets(list(reversed(ids)), (2, 5, 12), seed=3)  # the order given does not matter
-    assert a[5] != lc.nested_subsets(ids, (5,), seed=4)[5]
+def test_subsets_are_nested_by_name_and_extend_when_homes_are_added():
+    names = {f"id{i}": f"home{100 + (7 * i) % 12}" for i in range(12)}
+    a = lc.nested_subsets(names, (2, 5, 12))
+    assert set(a[2]) <= set(a[5]) <= set(a[12]) == set(names)
+    assert sorted(names[i] for i in a[2]) == ["home100", "home101"]
+    more = names | {f"new{i}": f"home{200 + i}" for i in range(5)}  # homes built later sort after
+    assert lc.nested_subsets(more, (2, 5)) == {k: a[k] for k in (2, 5)}
     with pytest.raises(InputError, match="13"):
-        lc.nested_subsets(ids, (2, 13))
+        lc.nested_subsets(names, (2, 13))
 
 
 def test_log_fit_recovers_a_log_linear_curve():
