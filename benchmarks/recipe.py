@@ -72,16 +72,18 @@ def parse_track(text: str) -> tuple[str, str, str]:
     return name, root, version
 
 
-def track_success(checkpoint: Path, root: str, version: str, levels: tuple[int, ...]) -> float:
-    """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``."""
+def track_success(checkpoint: Path, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1) -> float:
+    """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
+    ``draws`` x ``turns`` test-time averaging (``ActLocMethod.predict``)."""
     from model.methods import ActLocMethod, check_unseen, split_levels
 
     manifest = load_version(root, version)
     m = ActLocMethod.load(checkpoint)
+    m.draws, m.turns = draws, turns
     check_unseen(m, checkpoint, manifest, "val")
     p, t, r = [], [], []
     for L in split_levels(Path(root), manifest, "val", levels):
-        p.append(m.run(m.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, range(len(L.waypoints)), L.track)))
+        p.append(m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, range(len(L.waypoints)), L.track))
         t.append(L.t_err)
         r.append(L.r_err)
     if not p:

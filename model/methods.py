@@ -271,6 +271,7 @@ class ActLocMethod(Method):
         self.sample = sample_config(cfg)
         self.variant = model.cfg.variant
         self.view = view_camera(model.cfg)  # grid and camera of the visibility input
+        self.draws, self.turns = 1, 1  # test-time averaging (``predict``): none unless asked for
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
@@ -301,19 +302,23 @@ class ActLocMethod(Method):
 
         return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None) -> dict:
-        """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` seeds waypoint i's subsample;
-        ``track``: the landmarks' track lengths (with the reliability input)."""
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0) -> dict:
+        """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
+        waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
+        waypoint's world turned about its vertical by that many yaw columns (``rotate_map``)."""
         import torch
 
-        from .inputs import collate, inference_item
+        from .inputs import collate, inference_item, rotate_map
 
-        items = [inference_item(xyz, rgb, err, center, q, x, self.sample, np.random.default_rng([self.sample.seed, k]), *self.view, track=track)
-                 for x, k in zip(waypoints, keys, strict=True)]  # fmt: skip
+        items = []
+        for x, k in zip(waypoints, keys, strict=True):
+            pts, cen, quat = rotate_map(xyz, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (xyz, center, q)
+            rng = np.random.default_rng([self.sample.seed, *np.atleast_1d(k).tolist()])
+            items.append(inference_item(pts, rgb, err, cen, quat, x, self.sample, rng, *self.view, track=track))
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
 
     def run(self, batch: dict) -> np.ndarray:
-        """(B, H, W) P(success) of a ``batch``: the one place a checkpoint is run (evaluation, planning, predict)."""
+        """(B, H, W) P(success) of a ``batch``: the one place a checkpoint is run."""
         import torch
 
         from .train import p_good
@@ -321,8 +326,21 @@ class ActLocMethod(Method):
         with torch.inference_mode():
             return p_good(self.model(batch), self.cfg).float().cpu().numpy()
 
+    def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None) -> np.ndarray:
+        """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
+        averaging, the mean over ``draws`` landmark subsamples (draw j > 0 seeded by (key, j)) times ``turns`` turns of
+        the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw."""
+        total = None
+        for j in range(self.draws):
+            ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
+            for s in range(self.turns):
+                shift = s * self.model.cfg.cols // self.turns
+                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift)), -shift, axis=2)
+                total = p if total is None else total + p
+        return total / (self.draws * self.turns)
+
     def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
-        return self.run(self.batch(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track))[0]
+        return self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track)[0]
 
     __call__ = probabilities
 

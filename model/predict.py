@@ -35,11 +35,15 @@ class Predictor:
         self.grid, self.camera = self.actloc.view
 
     def inputs(self, waypoints: np.ndarray) -> dict:
-        """One batch's inputs; waypoint i of the batch is seeded by i."""
+        """One batch's model inputs (no test-time averaging); waypoint i of the batch is seeded by i."""
         return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)), self.track)
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
-        out = [self.actloc.run(self.inputs(waypoints[s : s + batch_size])) for s in range(0, len(waypoints), batch_size)]
+        """LocMaps of ``waypoints``; waypoint i of each batch is seeded by i."""
+        a, out = self.actloc, []
+        for s in range(0, len(waypoints), batch_size):
+            part = waypoints[s : s + batch_size]
+            out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, range(len(part)), self.track))
         return np.concatenate(out).astype(np.float32)
 
 
@@ -105,6 +109,10 @@ class MethodPredictor:
         self.level = methods.MapLevel("map", 0, lm["xyz"][keep], lm["rgb"][keep], lm["error"][keep], cams["center"], cams["qvec"],
                                       np.zeros((0, 3)), np.zeros(0), np.zeros(0), self.grid, self.camera)  # fmt: skip
         self.row = next(iter(self.method.reported().values()))
+
+    def inputs(self, waypoints: np.ndarray) -> dict:
+        """One batch's model inputs (no test-time averaging); waypoint i of the batch is seeded by i."""
+        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)), self.track)
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
         from dataclasses import replace

@@ -223,3 +223,36 @@ def test_the_cell_readout_queries_each_cell_by_its_viewing_direction():
     lm, lmm, cam, camm = _batch(b=1)
     out = m(_inputs(lm, lmm, cam, camm))[0, 1]
     assert out.std() > 0  # the same tokens read differently from different directions
+
+
+def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw():
+    """A stub whose P(good) is the visibility input (exactly turned with the world): averaged over turns, each rolled
+    back, it must give the unturned answer; rolled the wrong way, it would not."""
+    import torch
+
+    from model.actloc import ActLocConfig
+    from model.methods import ActLocMethod
+    from model.train import TrainConfig
+
+    class VisibilityEcho(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.cfg, self.bias = ActLocConfig(rows=6, cols=18), torch.nn.Parameter(torch.zeros(()))
+
+        def forward(self, batch):
+            v = 8 * (batch["visibility"] - 0.5) + self.bias
+            return torch.stack([-v, v], dim=1)
+
+    rng = np.random.default_rng(5)
+    xyz = np.vstack([rng.uniform([2, -1, 0], [4, 1, 3], (3500, 3)), rng.uniform([-5, -5, 0], [5, 5, 3], (500, 3))]).astype(np.float32)  # a wall at +x
+    rgb, err = np.zeros((4000, 3), np.uint8), np.full(4000, 0.1, np.float32)
+    center, q = rng.uniform(-2, 2, (5, 3)).astype(np.float32), np.tile(np.array([1, 0, 0, 0], np.float32), (5, 1))
+    wp = np.array([[0.3, -0.2, 1.1], [-1.0, 1.5, 1.4]])
+    m = ActLocMethod(VisibilityEcho(), TrainConfig(visibility=True, max_landmarks=64))
+    once = m.predict(xyz, rgb, err, center, q, wp, [0, 1])
+    m.turns = 3  # 0, 6 and 12 columns
+    np.testing.assert_allclose(m.predict(xyz, rgb, err, center, q, wp, [0, 1]), once, atol=0.01)
+    turned = m.run(m.batch(xyz, rgb, err, center, q, wp, [0, 1], shift=6))
+    assert np.abs(turned - once).max() > 0.2 and np.abs(np.roll(turned, -6, axis=2) - once).max() < 0.01
+    a, b = (m.batch(xyz, rgb, err, center, q, wp[:1], [k])["landmarks"] for k in (0, (0, 1)))
+    assert not torch.equal(a, b)  # a second draw is another subsample of the 4000 landmarks

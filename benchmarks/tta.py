@@ -1,0 +1,59 @@
+"""Test-time averaging, chosen on val: one checkpoint's val selection success on each val track with ``draws``
+landmark subsamples x ``turns`` yaw turns of the world averaged (``ActLocMethod.predict``), and what it costs per
+waypoint as a ratio to a single pass, measured side by side in this run. The test split is never read.
+
+    .venv/bin/python -m benchmarks.tta --model models/catalog/recipe-6/best.pt --settings 1x1,4x1,1x3,4x3 \\
+        --val-track procedural=data/benchmark:heldout-val --val-track real=data/realhomes:realhomes
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.recipe import LEVELS, parse_track, track_success
+from benchmarks.table import print_table
+from pipeline.contract import HEADLINE
+from pipeline.errors import InputError
+
+
+def parse_settings(text: str) -> list[tuple[int, int]]:
+    try:
+        out = [tuple(int(v) for v in s.split("x")) for s in text.split(",")]
+    except ValueError:
+        out = []
+    if not out or any(len(s) != 2 or min(s) < 1 for s in out):
+        raise InputError("--settings", f"is {text!r}", "Give DRAWSxTURNS pairs, e.g. 1x1,4x1,1x3.")
+    return out  # type: ignore[return-value]
+
+
+def main() -> None:
+    import torch
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, required=True, help="a checkpoint (best.pt)")
+    ap.add_argument("--val-track", action="append", default=[], required=True, help="NAME=ROOT:VERSION (repeatable)")
+    ap.add_argument("--settings", default="1x1,4x1,1x3,4x3", help="DRAWSxTURNS pairs (default %(default)s)")
+    ap.add_argument("--levels", default=",".join(map(str, LEVELS)))
+    args = ap.parse_args()
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    tracks, settings = [parse_track(t) for t in args.val_track], parse_settings(args.settings)
+    levels = tuple(int(v) for v in args.levels.split(","))
+    rows, base = [], None
+    for draws, turns in settings:
+        t0 = time.perf_counter()
+        per = {name: track_success(args.model, root, version, levels, draws, turns) for name, root, version in tracks}
+        secs = time.perf_counter() - t0
+        base = base or secs / (draws * turns)  # the single pass's time (the first setting, per pass)
+        for name, v in per.items():
+            rows.append((f"{name} val, {draws} draws x {turns} turns", 100 * v, f"% at {HEADLINE}"))
+        rows.append((f"mean over the val tracks, {draws} draws x {turns} turns", 100 * float(np.mean(list(per.values()))), f"% ({secs / base:.1f}x a pass)"))
+    print_table(rows, f"Test-time averaging of {args.model} on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}", digits=1)
+
+
+if __name__ == "__main__":
+    main()
