@@ -31,6 +31,26 @@ def parse_settings(text: str) -> list[tuple[int, int]]:
     return out  # type: ignore[return-value]
 
 
+def latency(checkpoint: Path, track: tuple[str, str, str], level: int, settings, waypoints: int = 16) -> dict[tuple[int, int], float]:
+    """ms per waypoint of ``predict`` (one waypoint per call, as evaluation runs it) for each setting, side by side on
+    the same waypoints of one val home, after a warm-up."""
+    from model.methods import ActLocMethod, split_levels
+    from storage.versions import load_version
+
+    _, root, version = track
+    L = next(iter(split_levels(Path(root), load_version(root, version), "val", (level,))))
+    m = ActLocMethod.load(checkpoint)
+    out = {}
+    for draws, turns in dict.fromkeys(settings):
+        m.draws, m.turns = draws, turns
+        m.probabilities(L, 0)  # warm
+        t0 = time.perf_counter()
+        for w in range(min(waypoints, len(L.waypoints))):
+            m.probabilities(L, w)
+        out[draws, turns] = 1000 * (time.perf_counter() - t0) / min(waypoints, len(L.waypoints))
+    return out
+
+
 def main() -> None:
     import torch
 
@@ -43,15 +63,14 @@ def main() -> None:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     tracks, settings = [parse_track(t) for t in args.val_track], parse_settings(args.settings)
     levels = tuple(int(v) for v in args.levels.split(","))
-    rows, base = [], None
+    ms = latency(args.model, tracks[0], levels[0], [(1, 1), *settings])
+    rows = []
     for draws, turns in settings:
-        t0 = time.perf_counter()
         per = {name: track_success(args.model, root, version, levels, draws, turns) for name, root, version in tracks}
-        secs = time.perf_counter() - t0
-        base = base or secs / (draws * turns)  # the single pass's time (the first setting, per pass)
         for name, v in per.items():
             rows.append((f"{name} val, {draws} draws x {turns} turns", 100 * v, f"% at {HEADLINE}"))
-        rows.append((f"mean over the val tracks, {draws} draws x {turns} turns", 100 * float(np.mean(list(per.values()))), f"% ({secs / base:.1f}x a pass)"))
+        cost = f"{ms[draws, turns]:.0f} ms/waypoint, {ms[draws, turns] / ms[1, 1]:.1f}x a single pass"
+        rows.append((f"mean over the val tracks, {draws} draws x {turns} turns", 100 * float(np.mean(list(per.values()))), f"% ({cost})"))
     print_table(rows, f"Test-time averaging of {args.model} on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}", digits=1)
 
 

@@ -288,13 +288,14 @@ class ActLocMethod(Method):
         s = self.sample
         vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
         box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
+        tta = f"; its answer averaged over {self.draws} subsample draws x {self.turns} yaw turns of the map" if self.draws * self.turns > 1 else ""
         return (f"the landmarks in a {box} m box around the waypoint (xyz and RGB), at most {s.max_landmarks} of them ({s.subsample} "
-                f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}")  # fmt: skip
+                f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}{tta}")  # fmt: skip
 
     def inputs(self) -> dict:
         s = self.sample
         return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
-                "max_cameras": s.max_cameras, "visibility": s.visibility}  # fmt: skip
+                "max_cameras": s.max_cameras, "visibility": s.visibility, "test_draws": self.draws, "test_turns": self.turns}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:
         """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
@@ -362,13 +363,15 @@ def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: 
         )
 
 
-def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu") -> list[ActLocMethod]:
-    """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>."""
+def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu", tta: tuple[int, int] = (1, 1)) -> list[ActLocMethod]:
+    """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>; ``tta``: its
+    test-time averaging, (draws, turns)."""
     from . import registry
 
     out: list[ActLocMethod] = []
     for ck in checkpoints:
         m = ActLocMethod.load(ck, device)
+        m.draws, m.turns = tta
         check_unseen(m, ck, manifest, split)
         names = [o.name for o in out]
         m.name = "actloc" if not names else f"actloc_{m.variant}" if f"actloc_{m.variant}" not in names else f"actloc_{len(names)}"

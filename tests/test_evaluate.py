@@ -406,3 +406,18 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     assert code == 2 and "learns from a dataset" in err and not (tmp_path / "q").exists()
     code, _, err = cli(["predict", "--model", str(wp), "--method", "fif", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r")])
     assert code == 2 and "--model/--method" in err
+
+
+def test_test_time_averaging_reaches_the_evaluation_and_its_report(small_version, tmp_path):
+    from model import evaluate
+    from model.train import TrainConfig, main
+
+    root, name = small_version
+    meta = main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, registry=str(tmp_path / "m"), levels=(0, 50)))
+    cfg = evaluate.EvalConfig(levels=(0, 50), methods=("max_visibility",), latency_grids=(), heatmaps=0, tta=(2, 3))
+    res = evaluate.evaluate(root, name, [meta["checkpoint"]], cfg)
+    assert res["inputs"]["actloc"]["test_draws"] == 2 and res["inputs"]["actloc"]["test_turns"] == 3
+    assert "2 subsample draws x 3 yaw turns" in res["sees"]["actloc"]
+    plain = evaluate.evaluate(root, name, [meta["checkpoint"]], evaluate.EvalConfig(levels=(0, 50), methods=("max_visibility",), latency_grids=(), heatmaps=0))
+    assert plain["inputs"]["actloc"]["test_turns"] == 1 and "yaw turns" not in plain["sees"]["actloc"]
+    assert plain["methods"]["max_visibility"] == res["methods"]["max_visibility"]  # the baselines are untouched

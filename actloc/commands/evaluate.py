@@ -19,7 +19,7 @@ def run(args) -> int:
     fit_version = versions.resolve(Path(args.fit_root or root), args.fit_version) if args.fit_version else None
     cfg = evaluate.EvalConfig(
         split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device,
-        fit_root=args.fit_root, fit_version=fit_version,
+        fit_root=args.fit_root, fit_version=fit_version, tta=tuple(args.tta),
     )  # fmt: skip
     res, out = report.evaluate_and_write(root, version, ckpts, cfg, out_dir, lambda it: bar("evaluate", "scene-level")(it), lambda it: bar("plan", "path")(it))
     if args.log:
@@ -58,6 +58,8 @@ def register(sub) -> None:
     ev.add_argument("--out", type=Path, help=f"reports folder: the report goes to OUT/<version>/<UTC time>/ (default {d.reports})")
     ev.add_argument("--split", default="test", choices=["train", "val", "test"])
     ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
+    ev.add_argument("--tta", nargs=2, type=positive_int, default=(1, 1), metavar=("DRAWS", "TURNS"),
+                    help="ActLoc's test-time averaging: landmark subsample draws x yaw turns of the map, rolled back (default 1 1: none)")  # fmt: skip
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
