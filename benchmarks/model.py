@@ -2,6 +2,7 @@
 an RTX 4090, preprocessing included).
 
     .venv/bin/python -m benchmarks.model [--cap 1024] [--max-cameras 64] [--size full] [--model CKPT --root ROOT --version NAME]
+    .venv/bin/python -m benchmarks.model --recipe benchmarks/results/catalog/recipe.json  # the chosen model end to end
 
 Synthetic scenes (landmarks uniform in a 30 x 30 x 3 m floor, 300 map cameras) stand in for scene size; with
 --model/--root/--version the landmark cap's effect on validation selection success is measured on real data.
@@ -105,8 +106,30 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
     return rows
 
 
+def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150_000, cameras: int = 300, repeat: int = 5) -> list[tuple[str, float, str]]:
+    """A recipe's model end to end, as evaluation, planning and predict run it (``ActLocMethod.predict``: the crop and
+    cap, the nearest cameras, the visibility input's frustum counts over every landmark, the forward pass, the
+    test-time turns), one waypoint per call, at the paper's three grids; untrained weights time the same."""
+    from model.methods import ActLocMethod
+    from model.train import model_config, train_config
+
+    cfg = train_config(**settings)
+    xyz, rgb, err, c, q = _scene(n, cameras)
+    x = np.array([[15.0, 15.0, 1.2]])
+    rows = []
+    for grid in ((6, 18), (12, 36), (24, 72)):
+        m = ActLocMethod(ActLoc(model_config(cfg, *grid)).eval(), cfg)
+        for k in turns:
+            m.turns = k
+            ms = 1000 * _time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0]), repeat)
+            rows.append((f"recipe, 1 waypoint, {grid[0]}x{grid[1]}, {n // 1000}k landmarks, {cameras} cameras, {k} turns", ms,
+                         f"ms ({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility})"))  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--recipe", help="a recipe file: time only its model end to end (ActLocMethod.predict) at the three grids")
     ap.add_argument("--cap", type=int, default=128, help="landmark cap per waypoint (0: none); the training default")
     ap.add_argument("--cameras", type=int, default=80, help="map cameras (80: a default one-room scene)")
     ap.add_argument("--max-cameras", type=int, default=64, help="camera cap for the 300-camera rows (0: none)")
@@ -117,6 +140,11 @@ def main() -> None:
     args = ap.parse_args()
     cap = args.cap or None
     torch.set_num_threads(2)
+    if args.recipe:
+        from model.train import read_recipe
+
+        print_table(recipe_latency(read_recipe(args.recipe)[0]), f"ActLoc's recipe {args.recipe} on this CPU (2 threads)", digits=1)
+        return
     rows = []
     base = _scene(50_000, args.cameras)
     for grid in ((6, 18), (12, 36), (24, 72)):

@@ -256,3 +256,11 @@ def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw():
     assert np.abs(turned - once).max() > 0.2 and np.abs(np.roll(turned, -6, axis=2) - once).max() < 0.01
     a, b = (m.batch(xyz, rgb, err, center, q, wp[:1], [k])["landmarks"] for k in (0, (0, 1)))
     assert not torch.equal(a, b)  # a second draw is another subsample of the 4000 landmarks
+
+
+def test_the_recipe_latency_check_times_the_chosen_model_end_to_end_at_every_grid():
+    from benchmarks.model import recipe_latency
+
+    rows = recipe_latency({"size": "tiny", "visibility": True, "max_cameras": 8}, turns=(1, 2), n=2000, cameras=20, repeat=1)
+    assert [r[0].split(", ")[2] for r in rows] == ["6x18", "6x18", "12x36", "12x36", "24x72", "24x72"]
+    assert all(ms > 0 for _, ms, _ in rows) and "visibility True" in rows[0][2]
