@@ -3,7 +3,9 @@
 A refactor that must not change what the pipeline computes is checked this way: build the embedded default before
 and after into two roots, then
 
-    .venv/bin/python -m benchmarks.same_shards ROOT_BEFORE ROOT_AFTER
+    .venv/bin/python -m benchmarks.same_shards ROOT_BEFORE ROOT_AFTER [--common]
+
+(``--common``: only the addresses both hold, e.g. some homes of a root built again into a fresh one.)
 
 Two files may differ and are then compared field by field instead: ``map_summary.json`` in its timings only (how
 long SfM took) and ``scenes.parquet`` in its ``source`` only (the scene file's path, under each root). Exit 0 when
@@ -41,15 +43,19 @@ def shards(root: Path) -> dict[str, dict]:
     return {f"{p.parent.parent.name}/{p.parent.name}": json.loads(p.read_text()) for p in sorted(Path(root).glob("scenes/*/*/_SUCCESS.json"))}
 
 
-def compare(a: Path, b: Path) -> bool:
+def compare(a: Path, b: Path, common: bool = False) -> bool:
+    """``common``: compare only the addresses both roots hold (a second build of some of a root's homes)."""
     A, B = shards(a), shards(b)
     print(f"{a}: {sorted(A)}")
     print(f"{b}: {sorted(B)}")
-    if sorted(A) != sorted(B):
-        print("DIFFERENT shard addresses")
+    keys = sorted(set(A) & set(B)) if common else sorted(A)
+    if not keys or (not common and sorted(A) != sorted(B)):
+        print("DIFFERENT shard addresses" if keys or not common else "no shard address in common")
         return False
+    if common:
+        print(f"{len(keys)} addresses in common; {len(A) - len(keys)} only in {a}, {len(B) - len(keys)} only in {b}")
     same = True
-    for k in A:
+    for k in keys:
         fa, fb = A[k]["files"], B[k]["files"]
         diff = sorted(f for f in set(fa) | set(fb) if fa.get(f) != fb.get(f))
         real = [f for f in diff if not (f in fa and f in fb and _same_despite(a / "scenes" / k / f, b / "scenes" / k / f, Path(f).name))]
@@ -59,4 +65,5 @@ def compare(a: Path, b: Path) -> bool:
 
 
 if __name__ == "__main__":
-    sys.exit(0 if compare(Path(sys.argv[1]), Path(sys.argv[2])) else 1)
+    args = [a for a in sys.argv[1:] if a != "--common"]
+    sys.exit(0 if compare(Path(args[0]), Path(args[1]), common="--common" in sys.argv) else 1)

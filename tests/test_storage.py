@@ -339,3 +339,26 @@ def test_gc_deletes_nothing_while_a_build_holds_the_root(small_map, small_labels
     (tmp_path / "leases" / "dead.json").write_text(json.dumps({"what": "build", "host": socket.gethostname(), "pid": int(dead.stdout)}))
     assert versions.gc(tmp_path, grace_s=0) == [str(shard)]  # a dead holder's lease holds nothing
     assert not (tmp_path / "leases" / "dead.json").exists()
+
+
+def test_same_shards_tells_a_second_build_of_some_homes_from_a_changed_one(small_version, tmp_path, capsys):
+    import json
+    import shutil
+
+    from benchmarks.same_shards import compare
+
+    root, _ = small_version
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(root, a)
+    shutil.copytree(root, b)
+    assert compare(a, b)
+    one = sorted(b.glob("scenes/*/*/_SUCCESS.json"))[0]
+    shutil.rmtree(one.parent.parent)  # b holds one home fewer: not the same build, but the same shards in common
+    assert not compare(a, b) and compare(a, b, common=True)
+    two = sorted(b.glob("scenes/*/*/_SUCCESS.json"))[0]
+    doc = json.loads(two.read_text())
+    f = next(k for k in doc["files"] if k.endswith(".parquet") and "scenes" not in k)
+    doc["files"][f] = "0" * 64  # a label file that differs
+    two.write_text(json.dumps(doc))
+    assert not compare(a, b, common=True)
+    assert "DIFFER" in capsys.readouterr().out
