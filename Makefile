@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark recipes planning test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark catalog recipes planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -50,6 +50,14 @@ benchmark: setup
 	@last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
 	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md
+
+# The catalog generator's homes (preset catalog): seeds 101..146, 4-7 rooms each, written once as .sh3d files and built
+# like the real homes (resumes when rerun; a home that fails the map's gate is named in the version's notes).
+CATALOG_HOMES := data/sources/catalog
+catalog: setup
+	@mkdir -p $(CATALOG_HOMES); for s in $$(seq 101 146); do f=$(CATALOG_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
+	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
+	$(BIN)/actloc build --preset catalog --meshes $(CATALOG_HOMES) --version catalog46
 
 # The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
 # homes (never the test homes); the winner goes to $(RECIPE), the candidates' figures to $(BENCH_OUT)/recipes.txt.

@@ -121,6 +121,23 @@ PRESETS["realhomes"] = Preset(
     # a real home hard, not a reason to leave it out. A gate, so the shards keep their addresses.
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}, "sfm": {"min_landmarks": 300}}},
 )
+# Homes of the catalog generator (`actloc scene generate --generator catalog`, pipeline/homegen.py: furnished from Sweet
+# Home 3D's catalog, plain paint, rooms of varied size), labelled like the real homes: the training homes for both
+# tracks (`make catalog` writes seeds 101..146 and builds them). catalog110 and catalog111 pick a run's epoch; the recipe
+# is chosen on the procedural and real val tracks (docs/protocol.md). A home that fails the map's gate is left out and
+# named in the version's notes (a training set, not a benchmark's fixed homes).
+CATALOG_SEEDS = tuple(range(101, 147))
+CATALOG_VAL = ("catalog110", "catalog111")
+PRESETS["catalog"] = Preset(
+    "catalog",
+    root="data/catalog",
+    registry="models/catalog",
+    waypoints=42,
+    sparsity=(0, 30, 60, 90),
+    val_scenes=CATALOG_VAL,
+    eval_levels=(0, 30, 60, 90),
+    overrides={"map": {"capture": {"area_per_point_m2": 1.0}}},
+)
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")
 BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds", "val_scenes", "test_scenes", "fail_if")
