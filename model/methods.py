@@ -303,19 +303,25 @@ class ActLocMethod(Method):
 
         return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0) -> dict:
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
         waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
-        waypoint's world turned about its vertical by that many yaw columns (``rotate_map``)."""
+        waypoint's world turned about its vertical by that many yaw columns (``rotate_map``); ``visibility``: each
+        waypoint's visibility input in the unturned world, when known (a turn rolls it by ``shift`` columns instead of
+        counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge)."""
         import torch
 
-        from .inputs import collate, inference_item, rotate_map
+        from .inputs import collate, inference_item, rotate_map, visibility_input
 
-        items = []
-        for x, k in zip(waypoints, keys, strict=True):
+        items, plain = [], replace(self.sample, visibility=False)
+        for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
             pts, cen, quat = rotate_map(xyz, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (xyz, center, q)
             rng = np.random.default_rng([self.sample.seed, *np.atleast_1d(k).tolist()])
-            items.append(inference_item(pts, rgb, err, cen, quat, x, self.sample, rng, *self.view, track=track))
+            item = inference_item(pts, rgb, err, cen, quat, x, plain, rng, track=track)
+            if self.sample.visibility:
+                vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, self.sample)
+                item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)
+            items.append(item)
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
 
     def run(self, batch: dict) -> np.ndarray:
@@ -330,13 +336,18 @@ class ActLocMethod(Method):
     def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None) -> np.ndarray:
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
         averaging, the mean over ``draws`` landmark subsamples (draw j > 0 seeded by (key, j)) times ``turns`` turns of
-        the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw."""
-        total = None
+        the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw. The visibility
+        input is counted once per waypoint and rolled with each turn."""
+        from .inputs import visibility_input
+
+        total, vis = None, None
+        if self.sample.visibility and self.draws * self.turns > 1:  # counted once per waypoint, rolled for each turn
+            vis = [visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints]
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
-                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift)), -shift, axis=2)
+                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis)), -shift, axis=2)
                 total = p if total is None else total + p
         return total / (self.draws * self.turns)
 

@@ -225,7 +225,7 @@ def test_the_cell_readout_queries_each_cell_by_its_viewing_direction():
     assert out.std() > 0  # the same tokens read differently from different directions
 
 
-def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw():
+def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw(monkeypatch):
     """A stub whose P(good) is the visibility input (exactly turned with the world): averaged over turns, each rolled
     back, it must give the unturned answer; rolled the wrong way, it would not."""
     import torch
@@ -251,7 +251,13 @@ def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw():
     m = ActLocMethod(VisibilityEcho(), TrainConfig(visibility=True, max_landmarks=64))
     once = m.predict(xyz, rgb, err, center, q, wp, [0, 1])
     m.turns = 3  # 0, 6 and 12 columns
-    np.testing.assert_allclose(m.predict(xyz, rgb, err, center, q, wp, [0, 1]), once, atol=0.01)
+    import model.inputs as inputs
+
+    counted = []
+    real = inputs.visibility_input
+    monkeypatch.setattr(inputs, "visibility_input", lambda *a, **k: counted.append(1) or real(*a, **k))
+    np.testing.assert_allclose(m.predict(xyz, rgb, err, center, q, wp, [0, 1]), once, atol=1e-6)  # the count rolled with each turn
+    assert len(counted) == len(wp)  # counted once per waypoint, not once per turn
     turned = m.run(m.batch(xyz, rgb, err, center, q, wp, [0, 1], shift=6))
     assert np.abs(turned - once).max() > 0.2 and np.abs(np.roll(turned, -6, axis=2) - once).max() < 0.01
     a, b = (m.batch(xyz, rgb, err, center, q, wp[:1], [k])["landmarks"] for k in (0, (0, 1)))
