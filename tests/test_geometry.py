@@ -79,3 +79,16 @@ def test_up_axis_conversion():
 
 def test_threshold_keys():
     assert threshold_key(0.25, 2) == "0.25m/2deg" and threshold_key(5, 10) == "5m/10deg"
+
+
+def test_frustum_counts_equal_one_projection_per_cell_near_the_poles_and_off_centre():
+    """The azimuth window is a bound, never a guess: steep pitches, an off-centre camera and points on every side."""
+    from pipeline.geometry import Grid, Intrinsics, frustum_counts, in_view, pose_from_view
+
+    rng = np.random.default_rng(11)
+    xyz = rng.normal(0, 3, (6000, 3))
+    x = np.array([0.2, -0.1, 0.3])
+    off = Intrinsics(400, 240, 210.0, 210.0, 120.0, 60.0)  # principal point far from the centre, 87 deg wide
+    for g, K in ((Grid(9, 12, pitch_top_deg=85.0), Intrinsics()), (Grid(5, 7, pitch_top_deg=30.0, yaw_start_deg=-170.0), off), (Grid(24, 72), off)):
+        slow = np.array([in_view((xyz - x) @ pose_from_view(x, yaw, pitch)[0].T, K).sum() for _, _, yaw, pitch in g.cells()]).reshape(g.rows, g.cols)
+        np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), slow)
