@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark catalog recipes planning test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark catalog curve recipes planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -58,6 +58,17 @@ catalog: setup
 	@mkdir -p $(CATALOG_HOMES); for s in $$(seq 101 146); do f=$(CATALOG_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
 	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
 	$(BIN)/actloc build --preset catalog --meshes $(CATALOG_HOMES) --version catalog46
+
+# The learning curve (benchmarks/learning_curve.py): the catalog recipe and LWL trained on the first 5, 10, 20, 40 catalog
+# homes, each scored on the procedural and real test tracks; resumes. CATALOG_ROOT/CURVE_VERSION/PROC_TRACK override
+# where the data is.
+CATALOG_ROOT ?= data/catalog
+CURVE_VERSION ?= catalog46
+PROC_TRACK ?= data/benchmark:benchmark
+curve: setup
+	OMP_NUM_THREADS=1 $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) \
+	  --recipe $(BENCH_OUT)/catalog/recipe.json --test-track procedural=$(PROC_TRACK) --test-track real=data/realhomes:realhomes \
+	  --out $(BENCH_OUT) --log $(BENCH_OUT)/test_log.tsv
 
 # The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
 # homes (never the test homes); the winner goes to $(RECIPE), the candidates' figures to $(BENCH_OUT)/recipes.txt.
