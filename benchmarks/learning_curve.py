@@ -82,18 +82,19 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
     return Path(train.main(cfg, resume=True)["checkpoint"])
 
 
-def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log) -> dict:
+def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1)) -> dict:
     """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
     from model import evaluate, provenance
 
     name, troot, tversion = track
-    cache = reports / f"{fit[1]}--{name}.json"
+    suffix = "" if tuple(tta) == (1, 1) else f"--tta{tta[0]}x{tta[1]}"
+    cache = reports / f"{fit[1]}--{name}{suffix}.json"
     if cache.exists():
         doc = json.loads(cache.read_text())
         if doc.get("checkpoint_sha256") == sha256_file(checkpoint) and doc.get("levels") == list(levels):
             return doc
     cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
-                              latency_grids=(), heatmaps=0)  # fmt: skip
+                              latency_grids=(), heatmaps=0, tta=tuple(tta))  # fmt: skip
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg)
     if log:
         provenance.log_scoring(log, "learning curve", "test", res["provenance"], cache, None)
@@ -210,7 +211,7 @@ def plot(summary: dict, path: Path, title: str) -> None:
 
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
-        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90) -> dict:  # fmt: skip
+        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1)) -> dict:  # fmt: skip
     """The whole curve (see the module docstring); returns the summary it writes."""
     root = Path(root)
     manifest = load_version(root, version)
@@ -224,9 +225,10 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     for k, ids in subsets.items():
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
-        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log) for t in tracks}
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta) for t in tracks}
     summary = summarize(scored, predict_at)
     title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, sizes))} homes of {version}"
+    title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "learning_curve.json", {"version": version, "root": str(root), "settings": settings, "subsets": subsets, "summary": summary}, indent=1)
     write_text(out / "learning_curve.md", markdown(summary, title))
@@ -252,6 +254,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--log", type=Path, default=Path("benchmarks/results/test_log.tsv"))
     ap.add_argument("--predict-at", type=float, default=90)
+    ap.add_argument("--tta", type=int, nargs=2, default=(1, 1), metavar=("DRAWS", "TURNS"), help="ActLoc's test-time averaging (benchmarks.tta)")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     settings, _ = read_recipe(args.recipe)
@@ -259,7 +262,7 @@ def main() -> None:
     levels = tuple(int(v) for v in args.levels.split(",")) if args.levels else None
     tracks = [parse_track(t) for t in args.test_track]
     run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
-        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at)  # fmt: skip
+        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta))  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
 
 
