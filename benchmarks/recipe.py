@@ -72,18 +72,23 @@ def parse_track(text: str) -> tuple[str, str, str]:
     return name, root, version
 
 
-def track_success(checkpoint: Path, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1) -> float:
+def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1) -> float:
     """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
-    ``draws`` x ``turns`` test-time averaging (``ActLocMethod.predict``)."""
+    ``draws`` x ``turns`` test-time averaging (``ActLocMethod.predict``); several checkpoints (a list: a seed
+    ensemble) are scored by the mean of their answers."""
     from model.methods import ActLocMethod, check_unseen, split_levels
 
     manifest = load_version(root, version)
-    m = ActLocMethod.load(checkpoint)
-    m.draws, m.turns = draws, turns
-    check_unseen(m, checkpoint, manifest, "val")
+    members = []
+    for ck in checkpoint if isinstance(checkpoint, list | tuple) else [checkpoint]:
+        m = ActLocMethod.load(ck)
+        m.draws, m.turns = draws, turns
+        check_unseen(m, ck, manifest, "val")
+        members.append(m)
     p, t, r = [], [], []
     for L in split_levels(Path(root), manifest, "val", levels):
-        p.append(m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, range(len(L.waypoints)), L.track))
+        keys = range(len(L.waypoints))
+        p.append(np.mean([m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, keys, L.track) for m in members], axis=0))
         t.append(L.t_err)
         r.append(L.r_err)
     if not p:

@@ -1,4 +1,4 @@
-"""Test-time averaging, chosen on val: one checkpoint's val selection success on each val track with ``draws``
+"""Test-time averaging, chosen on val: one checkpoint's (or a seed ensemble's) val selection success on each val track with ``draws``
 landmark subsamples x ``turns`` yaw turns of the world averaged (``ActLocMethod.predict``), and what it costs per
 waypoint as a ratio to a single pass, measured side by side in this run. The test split is never read.
 
@@ -55,23 +55,26 @@ def main() -> None:
     import torch
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, required=True, help="a checkpoint (best.pt)")
+    ap.add_argument("--model", required=True, help="a checkpoint (best.pt); several comma-separated: a seed ensemble (the mean of their answers)")
     ap.add_argument("--val-track", action="append", default=[], required=True, help="NAME=ROOT:VERSION (repeatable)")
     ap.add_argument("--settings", default="1x1,4x1,1x3,4x3", help="DRAWSxTURNS pairs (default %(default)s)")
     ap.add_argument("--levels", default=",".join(map(str, LEVELS)))
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     tracks, settings = [parse_track(t) for t in args.val_track], parse_settings(args.settings)
+    models = [Path(m) for m in args.model.split(",") if m]
     levels = tuple(int(v) for v in args.levels.split(","))
-    ms = latency(args.model, tracks[0], levels[0], [(1, 1), *settings])
+    ms = latency(models[0], tracks[0], levels[0], [(1, 1), *settings])  # per member
     rows = []
     for draws, turns in settings:
-        per = {name: track_success(args.model, root, version, levels, draws, turns) for name, root, version in tracks}
+        per = {name: track_success(models, root, version, levels, draws, turns) for name, root, version in tracks}
         for name, v in per.items():
             rows.append((f"{name} val, {draws} draws x {turns} turns", 100 * v, f"% at {HEADLINE}"))
-        cost = f"{ms[draws, turns]:.0f} ms/waypoint, {ms[draws, turns] / ms[1, 1]:.1f}x a single pass"
+        each = len(models) * ms[draws, turns]
+        cost = f"{each:.0f} ms/waypoint, {each / ms[1, 1]:.1f}x a single pass"
         rows.append((f"mean over the val tracks, {draws} draws x {turns} turns", 100 * float(np.mean(list(per.values()))), f"% ({cost})"))
-    print_table(rows, f"Test-time averaging of {args.model} on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}", digits=1)
+    title = f"Test-time averaging of {args.model} ({len(models)} model(s)) on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}"
+    print_table(rows, title, digits=1)
 
 
 if __name__ == "__main__":

@@ -94,6 +94,7 @@ def test_a_recipe_is_chosen_by_the_mean_over_its_val_tracks(small_version, monke
     [(cand, score)] = chosen["candidates"].items()
     ckpt = tmp_path / "m" / chosen["name"] / "best.pt"
     alone = recipe.track_success(ckpt, str(root), track, (0, 50))
+    assert recipe.track_success([ckpt, ckpt], str(root), track, (0, 50)) == pytest.approx(alone)  # an ensemble of one model twice
     assert score == pytest.approx(alone) and chosen["chosen_on"]["tracks"] == {"a": f"{root}:{track}", "b": f"{root}:{track}"}
     assert chosen["train"]["reliability"] and chosen["train"]["levels"] == [0, 50]
     table = (tmp_path / "recipes.txt").read_text()
