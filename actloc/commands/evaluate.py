@@ -25,7 +25,8 @@ def run(args) -> int:
     if args.log:
         from model import provenance
 
-        provenance.log_scoring(args.log, "selection", args.split, res["provenance"], out, args.recipe)
+        what = "selection" if tuple(args.tta) == (1, 1) else f"selection, tta {args.tta[0]}x{args.tta[1]}"  # a setting of its own
+        provenance.log_scoring(args.log, what, args.split, res["provenance"], out, args.recipe)
     human = [f"report {out / 'report.md'}"]
     for m, v in res["methods"].items():
         lo, hi = res["ci"].get(m, {}).get(HEADLINE, (float("nan"), float("nan")))
