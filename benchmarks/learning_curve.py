@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -75,11 +76,13 @@ def subset_version(root: Path, version: str, train: list[str]) -> str:
 
 def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Path:
     """The recipe trained on one subset version (a run trained before with the same settings is reused)."""
+    from actloc.common import bar
     from model import train
 
     k = load_version(root, version)["splits"]["train"]
     cfg = train.train_config(root=str(root), version=version, registry=str(registry), name=f"curve-{version}-{len(k)}", **settings)
-    return Path(train.main(cfg, resume=True)["checkpoint"])
+    progress = lambda loader, epoch: bar(f"{len(k)} homes, epoch {epoch + 1}/{cfg.epochs}", "batch")(loader)  # noqa: E731
+    return Path(train.main(cfg, resume=True, progress=progress)["checkpoint"])
 
 
 def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1)) -> dict:
@@ -95,7 +98,9 @@ def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, 
             return doc
     cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
                               latency_grids=(), heatmaps=0, tta=tuple(tta))  # fmt: skip
-    res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg)
+    from actloc.common import bar
+
+    res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
     if log:
         provenance.log_scoring(log, "learning curve", "test", res["provenance"], cache, None)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
@@ -223,6 +228,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     reports.mkdir(parents=True, exist_ok=True)
     scored: dict[int, dict[str, dict]] = {}
     for k, ids in subsets.items():
+        print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
         scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta) for t in tracks}
