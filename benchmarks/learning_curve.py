@@ -4,10 +4,11 @@ max-visibility and the upper bound as flat references (they learn nothing). Writ
 and ``.png`` under ``--out``, and what a log-linear fit of the curve predicts at ``--predict-at`` homes (the
 paper's 90).
 
-Each subset is a published version of its own (``VERSION-train{K}``: the train split's first K homes by name, so
-every subset holds the smaller ones; the val split unchanged, it picks ActLoc's epoch and LWL's
+Each subset is a published version of its own (``train{K}-{digest}``: the train split's first K homes by name, so
+every subset holds the smaller ones, named by the shards it holds; the val split unchanged, it picks ActLoc's epoch and LWL's
 stopping point), so a subset's model and its LWL are trained on exactly the same homes. Everything resumes: a
-subset version, a trained run (``--registry``/curve-K) and a scored track (``--reports``) found again are reused.
+subset version, a trained run (``--registry``/curve-train{K}-{digest}) and a scored track (``--reports``) found again
+are reused, also when the subset is drawn again from a bigger version (homes added: the curve grows while a build runs).
 Every test scoring is appended to ``--log``.
 
     .venv/bin/python -m benchmarks.learning_curve --root /work/datasets/catalog --version catalog46 \
@@ -56,21 +57,26 @@ def train_names(root: Path, manifest: dict) -> dict[str, str]:
 
 
 def subset_version(root: Path, version: str, train: list[str]) -> str:
-    """``VERSION-train{K}``: the version's shards of ``train`` and of its val split, published once and reused."""
+    """``train{K}-{digest}``: the version's shards of ``train`` and of its val split, published once and reused. Named
+    by what it holds (the digest of its train and val shards), not by the version it was drawn from, so the same homes
+    drawn from a version of 12 homes and from one of 46 are the same subset: its model and its LWL are reused."""
+    import hashlib
+
     manifest = load_version(root, version)
-    name = f"{version}-train{len(train)}"
     splits = {"train": sorted(train), "val": sorted(manifest["splits"].get("val", [])), "test": []}
+    by_scene = {e["scene_id"]: e for e in manifest["shards"]}
+    held = [f"{split}:{s}:{by_scene[s]['shard_id']}" for split in ("train", "val") for s in splits[split]]
+    name = f"train{len(train)}-{hashlib.sha256(chr(10).join(held).encode()).hexdigest()[:10]}"
     try:
         have = load_version(root, name)
     except InputError:
         have = None
     if have is not None:
-        if {k: sorted(have["splits"].get(k, [])) for k in splits} != splits:
-            raise InputError(f"version {name!r}", "exists with other homes than this curve's subset", f"Remove {root}/versions/{name}.json (its shards stay).")
+        if sorted(f"{e['scene_id']}:{e['shard_id']}" for e in have["shards"]) != sorted(h.split(":", 1)[1] for h in held):
+            raise InputError(f"version {name!r}", "exists with other shards than this curve's subset", f"Remove {root}/versions/{name}.json (its shards stay).")
         return name
-    by_scene = {e["scene_id"]: root / e["path"] for e in manifest["shards"]}
-    shards = [by_scene[s] for s in splits["train"] + splits["val"]]
-    publish(root, name, shards, splits=splits, notes=f"learning curve: {len(train)} train homes of {version}", config=manifest.get("config"))
+    shards = [root / by_scene[s]["path"] for s in splits["train"] + splits["val"]]
+    publish(root, name, shards, splits=splits, notes=f"learning curve: {len(train)} train homes (first drawn from {version})", config=manifest.get("config"))
     return name
 
 
@@ -80,7 +86,7 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
     from model import train
 
     k = load_version(root, version)["splits"]["train"]
-    cfg = train.train_config(root=str(root), version=version, registry=str(registry), name=f"curve-{version}-{len(k)}", **settings)
+    cfg = train.train_config(root=str(root), version=version, registry=str(registry), name=f"curve-{version}", **settings)
     progress = lambda loader, epoch: bar(f"{len(k)} homes, epoch {epoch + 1}/{cfg.epochs}", "batch")(loader)  # noqa: E731
     return Path(train.main(cfg, resume=True, progress=progress)["checkpoint"])
 

@@ -38,11 +38,15 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     settings = {"size": "tiny", "epochs": 1, "levels": (0, 50), "max_cameras": 16}
     kw = dict(levels=(0, 50), lwl_epochs=2, registry=tmp_path / "models", reports=tmp_path / "reports", out=tmp_path / "out", log=tmp_path / "log.tsv")
     summary = lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw)
-    one, two = (load_version(root, f"{version}-train{k}") for k in (1, 2))
+    from storage.versions import list_versions
+
+    names = {int(v.split("-")[0][5:]): v for v in list_versions(root) if v.startswith("train")}
+    assert sorted(names) == [1, 2]
+    one, two = (load_version(root, names[k]) for k in (1, 2))
     assert set(one["splits"]["train"]) < set(two["splits"]["train"]) <= set(load_version(root, version)["splits"]["train"])
     assert one["splits"]["val"] == two["splits"]["val"] == load_version(root, version)["splits"]["val"]
-    for k, sub in ((1, one), (2, two)):
-        meta = json.loads((tmp_path / "models" / f"curve-{sub['name']}-{k}" / "meta.json").read_text())
+    for sub in (one, two):
+        meta = json.loads((tmp_path / "models" / f"curve-{sub['name']}" / "meta.json").read_text())
         assert meta["dataset_version"] == sub["name"]
     t = summary["test"]["0"]
     assert t["sizes"] == [1, 2]
@@ -52,8 +56,14 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
         assert (tmp_path / "out" / name).stat().st_size > 0
     assert "| 2 |" in (tmp_path / "out" / "learning_curve.md").read_text()
     assert len((tmp_path / "log.tsv").read_text().splitlines()) == 1 + 2  # header, one scoring per subset
-    best = tmp_path / "models" / f"curve-{version}-train1-1" / "best.pt"
+    best = tmp_path / "models" / f"curve-{names[1]}" / "best.pt"
     before = best.stat().st_mtime_ns
     assert lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw) == json.loads(json.dumps(summary))
     assert best.stat().st_mtime_ns == before  # resumed: nothing trained again
     assert len((tmp_path / "log.tsv").read_text().splitlines()) == 3  # nor scored again
+    from storage.versions import publish, shard_dirs
+
+    base = load_version(root, version)
+    publish(root, "v1again", shard_dirs(root, base), splits={k: base["splits"][k] for k in ("train", "val", "test")})
+    lc.run(root, "v1again", settings, [("test", str(root), version)], (1, 2), **kw)  # the same homes from another version
+    assert best.stat().st_mtime_ns == before and len([v for v in list_versions(root) if v.startswith("train")]) == 2
