@@ -93,6 +93,7 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
 
 def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1)) -> dict:
     """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
+    from actloc.common import bar
     from model import evaluate, provenance
 
     name, troot, tversion = track
@@ -104,11 +105,9 @@ def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, 
             return doc
     cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
                               latency_grids=(), heatmaps=0, tta=tuple(tta))  # fmt: skip
-    from actloc.common import bar
-
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
     if log:
-        provenance.log_scoring(log, "learning curve", "test", res["provenance"], cache, None)
+        provenance.log_scoring(log, f"learning curve{suffix.replace('--', ', ')}", "test", res["provenance"], cache, None)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
     doc |= {"levels": list(levels), "track": name, "fit_version": fit[1], "levels_figures": figures(res)}
     write_json(cache, doc, indent=1)
