@@ -107,7 +107,8 @@ def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, 
                               latency_grids=(), heatmaps=0, tta=tuple(tta))  # fmt: skip
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
     if log:
-        provenance.log_scoring(log, f"learning curve{suffix.replace('--', ', ')}", "test", res["provenance"], cache, None)
+        what = "learning curve" if tuple(tta) == (1, 1) else f"learning curve, tta {tta[0]}x{tta[1]}"  # as actloc evaluate names it
+        provenance.log_scoring(log, what, "test", res["provenance"], cache, None)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
     doc |= {"levels": list(levels), "track": name, "fit_version": fit[1], "levels_figures": figures(res)}
     write_json(cache, doc, indent=1)

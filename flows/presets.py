@@ -8,7 +8,7 @@ values that differ from them. Light on purpose: no stage or Prefect import, so `
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 from pipeline.contract import DEFAULT_LEVELS, GRID_SHAPE
 from pipeline.errors import InputError
@@ -126,16 +126,15 @@ PRESETS["realhomes"] = Preset(
 # tracks (`make catalog` writes seeds 101..146 and builds them). catalog110 and catalog111 pick a run's epoch; the recipe
 # is chosen on the procedural and real val tracks (docs/protocol.md). A home that fails the map's gate is left out and
 # named in the version's notes (a training set, not a benchmark's fixed homes).
-CATALOG_SEEDS = tuple(range(101, 147))
 CATALOG_VAL = ("catalog110", "catalog111")
-PRESETS["catalog"] = Preset(
-    "catalog",
+PRESETS["catalog"] = replace(
+    PRESETS["realhomes"],  # labelled and mapped like the real homes; its own splits, failure rule and landmark floor
+    name="catalog",
     root="data/catalog",
     registry="models/catalog",
-    waypoints=42,
-    sparsity=(0, 30, 60, 90),
     val_scenes=CATALOG_VAL,
-    eval_levels=(0, 30, 60, 90),
+    test_scenes=(),
+    fail_if="all-failed",
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}}},
 )
 DEFAULT = PRESETS["default"]

@@ -110,10 +110,6 @@ class MethodPredictor:
                                       np.zeros((0, 3)), np.zeros(0), np.zeros(0), self.grid, self.camera)  # fmt: skip
         self.row = next(iter(self.method.reported().values()))
 
-    def inputs(self, waypoints: np.ndarray) -> dict:
-        """One batch's model inputs (no test-time averaging); waypoint i of the batch is seeded by i."""
-        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)), self.track)
-
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
         from dataclasses import replace
 

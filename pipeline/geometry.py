@@ -173,20 +173,20 @@ def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_ran
     axis = np.degrees(np.arctan2(R[:, 2, 1], R[:, 2, 0]))  # each view's optical axis (cam_from_world's third row), in azimuth
     out = np.zeros(grid.rows * grid.cols, np.int64)
     for i, pitch in enumerate(grid.pitches()):
-        cells = range(i * grid.cols, (i + 1) * grid.cols)
+        cells = slice(i * grid.cols, (i + 1) * grid.cols)
         row = np.abs(elev - pitch) <= band
         di, ai = d[row], azim[row]
         half = azimuth_halfwidth_deg(float(pitch), band)
         if half >= 180.0:  # near a pole every azimuth may be in view: one product for the row
-            pc = (di @ R[cells.start : cells.stop].reshape(-1, 3).T).reshape(len(di), grid.cols, 3)
-            out[cells.start : cells.stop] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
+            pc = (di @ R[cells].reshape(-1, 3).T).reshape(len(di), grid.cols, 3)
+            out[cells] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
             continue
         order = np.argsort(ai, kind="stable")
         ai = np.concatenate([ai[order] - 360.0, ai[order], ai[order] + 360.0])  # any window narrower than 360 deg is one slice
         di = np.concatenate([di[order]] * 3)
-        lo = np.searchsorted(ai, axis[cells.start : cells.stop] - half, side="left")
-        hi = np.searchsorted(ai, axis[cells.start : cells.stop] + half, side="right")
-        for c, a, b in zip(cells, lo, hi, strict=True):
+        lo = np.searchsorted(ai, axis[cells] - half, side="left")
+        hi = np.searchsorted(ai, axis[cells] + half, side="right")
+        for c, a, b in zip(range(cells.start, cells.stop), lo, hi, strict=True):
             out[c] = in_view(di[a:b] @ R[c].T, K, np.inf).sum()
     return out.reshape(grid.rows, grid.cols)
 
