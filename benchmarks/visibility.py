@@ -1,6 +1,6 @@
-"""The one visibility rule, timed: ``geometry.frustum_counts`` (each cell projects only the points within the image's
-half-diagonal of its axis, in elevation and in azimuth) beside the previous count (elevation bands per row only) and
-the plain one (every point in range for every row), on a dense map, at the paper's three grids, the three
+"""The one visibility rule, timed: ``frustum.frustum_counts`` (per point, the arcs of yaw that see it in closed form)
+beside the count before it (each cell projects the points in its elevation band and azimuth window), elevation bands
+alone and the plain count (every point in range for every row), on a dense map, at the paper's three grids, the four
 alternating per waypoint. Prints each, their ratios, and checks that the counts are identical.
 Run: python -m benchmarks.visibility [--points 150000]"""
 
@@ -11,16 +11,59 @@ import time
 
 import numpy as np
 
+from pipeline.frustum import frustum_counts
 from pipeline.geometry import (
     VIEW_MIN_DEPTH_M,
     VIEW_RANGE_M,
     Grid,
     Intrinsics,
     cam_from_world_rotations,
-    frustum_counts,
     half_diagonal_deg,
     in_view,
 )
+
+
+def azimuth_halfwidth_deg(pitch_deg: float, band_deg: float) -> float:
+    """How far in azimuth from a view's axis (at ``pitch_deg``) a direction can lie and still be within ``band_deg`` of
+    it, over directions whose elevation is within ``band_deg`` of the pitch: 180 when nothing bounds it (near a pole).
+    From the haversine of the angle between two directions, hav(g) = hav(de) + cos(e1) cos(e2) hav(da)."""
+    worst = abs(pitch_deg) + band_deg  # the band's elevation farthest from the horizon
+    if worst >= 90.0:
+        return 180.0
+    hav = np.sin(np.radians(band_deg) / 2) ** 2 / (np.cos(np.radians(worst)) * np.cos(np.radians(pitch_deg)))
+    return 180.0 if hav >= 1.0 else float(np.degrees(2 * np.arcsin(np.sqrt(hav)))) + 1e-6
+
+
+def azimuth_windows(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    """The count before the closed form: each cell projects the points within the image's half-diagonal of its axis,
+    in elevation (the row's band) and in azimuth (``azimuth_halfwidth_deg``, bisection in the band sorted by azimuth)."""
+    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
+    r2 = np.einsum("ij,ij->i", d, d)
+    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
+    d, r = d[keep], np.sqrt(r2[keep])
+    elev = np.degrees(np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)))
+    azim = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+    band = half_diagonal_deg(K) + 1e-6
+    R = cam_from_world_rotations(grid)
+    axis = np.degrees(np.arctan2(R[:, 2, 1], R[:, 2, 0]))  # each view's optical axis (cam_from_world's third row), in azimuth
+    out = np.zeros(grid.rows * grid.cols, np.int64)
+    for i, pitch in enumerate(grid.pitches()):
+        cells = slice(i * grid.cols, (i + 1) * grid.cols)
+        row = np.abs(elev - pitch) <= band
+        di, ai = d[row], azim[row]
+        half = azimuth_halfwidth_deg(float(pitch), band)
+        if half >= 180.0:  # near a pole every azimuth may be in view: one product for the row
+            pc = (di @ R[cells].reshape(-1, 3).T).reshape(len(di), grid.cols, 3)
+            out[cells] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
+            continue
+        order = np.argsort(ai, kind="stable")
+        ai = np.concatenate([ai[order] - 360.0, ai[order], ai[order] + 360.0])  # any window narrower than 360 deg is one slice
+        di = np.concatenate([di[order]] * 3)
+        lo = np.searchsorted(ai, axis[cells] - half, side="left")
+        hi = np.searchsorted(ai, axis[cells] + half, side="right")
+        for c, a, b in zip(range(cells.start, cells.stop), lo, hi, strict=True):
+            out[c] = in_view(di[a:b] @ R[c].T, K, np.inf).sum()
+    return out.reshape(grid.rows, grid.cols)
 
 
 def every_row(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, bands: bool = False) -> np.ndarray:
@@ -48,7 +91,8 @@ def main() -> None:
     wps = rng.uniform([1, 1, 0.8], [19, 11, 2.0], size=(a.waypoints, 3))
     K = Intrinsics()
     ways = {"every row": lambda w, g: every_row(xyz, w, g, K), "elevation bands": lambda w, g: every_row(xyz, w, g, K, bands=True),
-            "bands and azimuth windows (today)": lambda w, g: frustum_counts(xyz, w, g, K)}  # fmt: skip
+            "bands and azimuth windows": lambda w, g: azimuth_windows(xyz, w, g, K),
+            "closed form (today)": lambda w, g: frustum_counts(xyz, w, g, K)}  # fmt: skip
     for grid in (Grid(6, 18), Grid(12, 36), Grid(24, 72)):
         secs = dict.fromkeys(ways, 0.0)
         for w in wps:
@@ -59,8 +103,9 @@ def main() -> None:
                 secs[name] += time.perf_counter() - t0
             assert all(np.array_equal(counts[0], c) for c in counts[1:]), "the counts differ"
         ms = {k: 1000 * v / len(wps) for k, v in secs.items()}
-        today = ms["bands and azimuth windows (today)"]
-        ratios = f"today {ms['elevation bands'] / today:.2f}x faster than bands alone, {ms['every row'] / today:.2f}x than every row"
+        today = ms["closed form (today)"]
+        ratios = f"today {ms['bands and azimuth windows'] / today:.2f}x faster than azimuth windows, {ms['elevation bands'] / today:.2f}x than bands alone"
+        ratios += f", {ms['every row'] / today:.2f}x than every row"
         print(f"{a.points} landmarks, {grid.rows}x{grid.cols}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in ms.items()) + f"; {ratios}; identical counts")
 
 

@@ -20,8 +20,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from pipeline.frustum import frustum_counts
 from pipeline.geometry import VIEW_RANGE_M as MAX_RANGE_M
-from pipeline.geometry import Grid, Intrinsics, frustum_counts, in_view, pixels, pose_from_view
+from pipeline.geometry import Grid, Intrinsics, in_view, pixels, pose_from_view
 
 
 @dataclass

@@ -19,7 +19,8 @@ import torch
 
 from pipeline.contract import HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.errors import InputError
-from pipeline.geometry import Grid, Intrinsics, frustum_counts
+from pipeline.frustum import frustum_counts
+from pipeline.geometry import Grid, Intrinsics
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
@@ -72,7 +73,12 @@ def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, 
     perm = rng.permutation(len(xyz))
     p = xyz[perm] - xyz.min(axis=0)
     size = start_m
+    head = p[: 8 * cap]  # random landmarks (p is permuted): the (x, y) columns they occupy bound the voxels from below
     while True:
+        h = np.floor(head[:, :2] / size).astype(np.int64)
+        if len(np.unique((h[:, 0] << 21) | h[:, 1])) > cap:  # more voxels than the cap still: the next size, no full sort
+            size *= grow
+            continue
         k = np.floor(p / size).astype(np.int64)
         key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # < 2^21 voxels per axis for any crop of 8 m
         _, first, counts = np.unique(key, return_index=True, return_counts=True)

@@ -145,52 +145,6 @@ def half_diagonal_deg(K: Intrinsics) -> float:
     return float(np.degrees(np.arctan(np.sqrt(np.max(xs**2) + np.max(ys**2)))))
 
 
-def azimuth_halfwidth_deg(pitch_deg: float, band_deg: float) -> float:
-    """How far in azimuth from a view's axis (at ``pitch_deg``) a direction can lie and still be within ``band_deg`` of
-    it, over directions whose elevation is within ``band_deg`` of the pitch: 180 when nothing bounds it (near a pole).
-    From the haversine of the angle between two directions, hav(g) = hav(de) + cos(e1) cos(e2) hav(da)."""
-    worst = abs(pitch_deg) + band_deg  # the band's elevation farthest from the horizon
-    if worst >= 90.0:
-        return 180.0
-    hav = np.sin(np.radians(band_deg) / 2) ** 2 / (np.cos(np.radians(worst)) * np.cos(np.radians(pitch_deg)))
-    return 180.0 if hav >= 1.0 else float(np.degrees(2 * np.arcsin(np.sqrt(hav)))) + 1e-6
-
-
-def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
-    """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
-    baseline's score and ActLoc's visibility input. Exact: each cell projects only the points in range that could be in
-    its image, those within the image's half-diagonal of its axis in elevation (the row's band: two directions'
-    elevations differ by at most the angle between them) and in azimuth (``azimuth_halfwidth_deg``; the band sorted by
-    azimuth, each cell's window found by bisection), so no point a view sees is left out."""
-    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
-    r2 = np.einsum("ij,ij->i", d, d)
-    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
-    d, r = d[keep], np.sqrt(r2[keep])
-    elev = np.degrees(np.arcsin(np.clip(d[:, 2] / r, -1.0, 1.0)))
-    azim = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
-    band = half_diagonal_deg(K) + 1e-6
-    R = cam_from_world_rotations(grid)
-    axis = np.degrees(np.arctan2(R[:, 2, 1], R[:, 2, 0]))  # each view's optical axis (cam_from_world's third row), in azimuth
-    out = np.zeros(grid.rows * grid.cols, np.int64)
-    for i, pitch in enumerate(grid.pitches()):
-        cells = slice(i * grid.cols, (i + 1) * grid.cols)
-        row = np.abs(elev - pitch) <= band
-        di, ai = d[row], azim[row]
-        half = azimuth_halfwidth_deg(float(pitch), band)
-        if half >= 180.0:  # near a pole every azimuth may be in view: one product for the row
-            pc = (di @ R[cells].reshape(-1, 3).T).reshape(len(di), grid.cols, 3)
-            out[cells] = in_view(pc, K, np.inf).sum(axis=0)  # in range already: a rotation keeps the distance
-            continue
-        order = np.argsort(ai, kind="stable")
-        ai = np.concatenate([ai[order] - 360.0, ai[order], ai[order] + 360.0])  # any window narrower than 360 deg is one slice
-        di = np.concatenate([di[order]] * 3)
-        lo = np.searchsorted(ai, axis[cells] - half, side="left")
-        hi = np.searchsorted(ai, axis[cells] + half, side="right")
-        for c, a, b in zip(range(cells.start, cells.stop), lo, hi, strict=True):
-            out[c] = in_view(di[a:b] @ R[c].T, K, np.inf).sum()
-    return out.reshape(grid.rows, grid.cols)
-
-
 def camera_center(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return -R.T @ t
 

@@ -387,7 +387,8 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     """`actloc predict --method max_visibility`: the registry's method on a map folder, the same files as a
     checkpoint's; a method that learns from a dataset is refused before any work."""
     from model.methods import MAX_REPROJ_ERROR_PX
-    from pipeline.geometry import Grid, Intrinsics, frustum_counts
+    from pipeline.frustum import frustum_counts
+    from pipeline.geometry import Grid, Intrinsics
     from pipeline.map_files import load_landmarks
 
     from .test_inputs import cli

@@ -81,14 +81,53 @@ def test_threshold_keys():
     assert threshold_key(0.25, 2) == "0.25m/2deg" and threshold_key(5, 10) == "5m/10deg"
 
 
+def _one_projection_per_cell(xyz, x, g, K):
+    from pipeline.geometry import in_view, pose_from_view
+
+    return np.array([in_view((xyz - x) @ pose_from_view(x, yaw, pitch)[0].T, K).sum() for _, _, yaw, pitch in g.cells()]).reshape(g.rows, g.cols)
+
+
 def test_frustum_counts_equal_one_projection_per_cell_near_the_poles_and_off_centre():
-    """The azimuth window is a bound, never a guess: steep pitches, an off-centre camera and points on every side."""
-    from pipeline.geometry import Grid, Intrinsics, frustum_counts, in_view, pose_from_view
+    """The closed form is exact, never a guess: steep pitches (over a pole), an off-centre and a wide camera, a view
+    straight up, and points on every side."""
+    from pipeline.frustum import frustum_counts
+    from pipeline.geometry import Grid, Intrinsics
 
     rng = np.random.default_rng(11)
     xyz = rng.normal(0, 3, (6000, 3))
     x = np.array([0.2, -0.1, 0.3])
     off = Intrinsics(400, 240, 210.0, 210.0, 120.0, 60.0)  # principal point far from the centre, 87 deg wide
-    for g, K in ((Grid(9, 12, pitch_top_deg=85.0), Intrinsics()), (Grid(5, 7, pitch_top_deg=30.0, yaw_start_deg=-170.0), off), (Grid(24, 72), off)):
-        slow = np.array([in_view((xyz - x) @ pose_from_view(x, yaw, pitch)[0].T, K).sum() for _, _, yaw, pitch in g.cells()]).reshape(g.rows, g.cols)
-        np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), slow)
+    wide = Intrinsics.from_fov(320, 240, 110.0)
+    cases = ((Grid(9, 12, pitch_top_deg=85.0), Intrinsics()), (Grid(5, 7, pitch_top_deg=30.0, yaw_start_deg=-170.0), off), (Grid(24, 72), off),
+             (Grid(12, 36), Intrinsics()), (Grid(7, 13, pitch_top_deg=90.0), wide))  # fmt: skip
+    for g, K in cases:
+        np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), _one_projection_per_cell(xyz, x, g, K))
+
+
+def test_frustum_counts_decide_points_on_an_image_edge_as_the_rule_does():
+    """Points made on a cell's image border or corner, at the minimum depth, on the horizon (the -30 deg row's top
+    edge is level) and straight up or down: where the closed form's rounding could tip a point, the rule decides."""
+    from pipeline.frustum import frustum_counts
+    from pipeline.geometry import Grid, Intrinsics, world_from_cam_rotation
+
+    rng = np.random.default_rng(3)
+    x = np.array([0.2, -0.1, 1.3])
+    for g, K in ((Grid(6, 18), Intrinsics()), (Grid(24, 72), Intrinsics()), (Grid(24, 72), Intrinsics(400, 240, 210.0, 210.0, 120.0, 60.0)),
+                 (Grid(9, 12, pitch_top_deg=85.0), Intrinsics.from_fov(320, 240, 110.0))):  # fmt: skip
+        cells, pts = g.cells(), []
+        for _ in range(1500):
+            _, _, yaw, pitch = cells[rng.integers(len(cells))]
+            u, v = rng.uniform(-0.5, K.width - 0.5), rng.uniform(-0.5, K.height - 0.5)
+            edge = rng.integers(5)
+            u = {0: -0.5, 1: K.width - 0.5}.get(edge, u)
+            v = {2: -0.5, 3: K.height - 0.5}.get(edge, v)
+            if edge == 4:  # a corner
+                u, v = rng.choice([-0.5, K.width - 0.5]), rng.choice([-0.5, K.height - 0.5])
+            depth = rng.choice([rng.uniform(0.11, 5.0), 0.1, 0.1 + 1e-9])
+            pts.append(x + world_from_cam_rotation(yaw, pitch) @ (np.array([(u - K.cx) / K.fx, (v - K.cy) / K.fy, 1.0]) * depth))
+        ring = x + 3 * np.c_[np.cos(np.linspace(0, 2 * np.pi, 300)), np.sin(np.linspace(0, 2 * np.pi, 300)), np.zeros(300)]
+        poles = x + np.array([[0, 0, 2.0], [0, 0, -1.0], [1e-12, 0, 2.0], [0, 1e-9, -1.0]])
+        xyz = np.vstack([pts, ring, poles])
+        counts = frustum_counts(xyz, x, g, K)
+        np.testing.assert_array_equal(counts, _one_projection_per_cell(xyz, x, g, K))
+        assert counts.sum() > len(pts)  # the edge points are seen (by their own cell at least, when not on an open edge)

@@ -181,7 +181,8 @@ def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
 
 def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     from model.inputs import rotate_map, visibility_input
-    from pipeline.geometry import Grid, Intrinsics, frustum_counts, pose_from_view
+    from pipeline.frustum import frustum_counts
+    from pipeline.geometry import Grid, Intrinsics, pose_from_view
 
     rng = np.random.default_rng(3)
     K, grid = Intrinsics(), Grid()

@@ -1,0 +1,141 @@
+"""How many points each LocMap cell's view sees, counted per point instead of per view.
+
+For a point at azimuth a and elevation e and a row of views at pitch p, whether the view at yaw y sees it depends
+only on u = a - y, and each of ``in_view``'s five tests (depth, two image columns, two image rows) is a half-plane
+in (cos u, sin u): the yaws that see the point are a union of at most two arcs, found in closed form. Each arc adds
+one to a run of cells (a difference array), so a row costs O(points) instead of O(points x cells). The closed form
+is exact up to rounding; every cell within ``_margin`` of an arc's end, and every point where the closed form does
+not hold (its view of the row wraps over a pole, or a test is degenerate), is projected and tested by ``in_view``
+itself, so the counts are those of one projection per cell, bit for bit (tests/test_geometry.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, half_diagonal_deg, in_view
+
+_EPS = 1e-14  # a bound on the rounding of the closed form's O(1) inputs
+
+
+def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
+    baseline's score and ActLoc's visibility input. A row looks only at the points within the image's half-diagonal
+    of its pitch in elevation (two directions' elevations differ by at most the angle between them)."""
+    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
+    r2 = np.einsum("ij,ij->i", d, d)
+    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
+    d, r = d[keep], np.sqrt(r2[keep])
+    se, ce = d[:, 2] / r, np.hypot(d[:, 0], d[:, 1]) / r
+    elev = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    az = np.arctan2(d[:, 1], d[:, 0]) - np.radians(grid.yaw_start_deg)
+    band = half_diagonal_deg(K) + 1e-6
+    R = cam_from_world_rotations(grid)
+    out = np.zeros((grid.rows, grid.cols), np.int64)
+    for i, pitch in enumerate(grid.pitches()):
+        row = np.flatnonzero(np.abs(elev - pitch) <= band)
+        cells = R[i * grid.cols : (i + 1) * grid.cols]
+        out[i] = _row_counts(d[row], az[row], se[row], ce[row], VIEW_MIN_DEPTH_M / r[row], float(pitch), grid, K, cells)
+    return out
+
+
+def _exact(d: np.ndarray, cells: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """(n, cols) ``in_view`` of every point in every view of the row: the rule itself (in range already)."""
+    pc = (d @ cells.reshape(-1, 3).T).reshape(len(d), len(cells), 3)
+    return in_view(pc, K, np.inf)
+
+
+def _c_bounds(se, ce, m, sp: float, cp: float, K: Intrinsics):
+    """The depth and image-row tests as bounds on cos u: lo <= cos u <= hi, with the bounds' rounding (err), points no
+    yaw can show (none) and points a test cannot decide alone (degenerate: a row whose top or bottom edge is level,
+    a point on it)."""
+    ya, yb = (-0.5 - K.cy) / K.fy, (K.height - 0.5 - K.cy) / K.fy
+    lo = (m - sp * se) / (cp * ce)  # depth: cp ce cos u + sp se > m, and cp ce > 0
+    hi = np.full(len(se), 2.0)
+    none, degenerate = np.zeros(len(se), bool), np.zeros(len(se), bool)
+    scale = cp
+    # the rows' tests, each as c ce cos u >= Q: y >= ya z and y < yb z (camera frame over r, y down); c is the row's
+    for c, Q in ((sp - ya * cp, (cp + ya * sp) * se), (yb * cp - sp, -(cp + yb * sp) * se)):
+        if abs(c) < 1e-9:  # the edge is level: Q alone decides, unless the point is on it
+            degenerate |= np.abs(Q) <= 2e-9
+            none |= Q > 2e-9
+            continue
+        scale = min(scale, abs(c))
+        t = Q / (c * ce)
+        lo, hi = (np.maximum(lo, t), hi) if c > 0 else (lo, np.minimum(hi, t))
+    err = 2.5 * _EPS / (scale * ce)  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
+    none |= (lo > 1 + err) | (hi < -1 - err) | (lo > hi + 2 * err)
+    return lo, hi, err, none, degenerate
+
+
+def _x_root(t: float, k: np.ndarray, cp: float) -> tuple[np.ndarray, np.ndarray]:
+    """The u in front of the camera where the image column x/z equals t, and its rounding. There x/z = -sin u / D with
+    D = cp cos u + k > 0, which falls monotonically when cos(p + e) > 0: one root. Squared, the test is a quadratic in
+    cos u whose larger root has D > 0 (its discriminant is >= 1 there, so the root is well conditioned)."""
+    den = 1.0 + t * t * cp * cp
+    sq = np.sqrt(np.maximum(den - t * t * k * k, 0.0))
+    return np.arctan2(-t * (k + cp * sq) / den, (sq - t * t * cp * k) / den), _EPS * (1 + abs(t)) * (1 + np.abs(k))
+
+
+def _margin(err: np.ndarray) -> np.ndarray:
+    """How far (radians) a closed-form arc end may be from the true one: arccos moves at most sqrt(2 delta) for an
+    argument off by delta (at its ends), with room to spare."""
+    return 1e-7 + 2.0 * np.sqrt(err)
+
+
+def _arcs(se, ce, m, pitch: float, K: Intrinsics):
+    """(2, n) ends of the at most two arcs of u = azimuth - yaw that see each point, their margin, and the points the
+    closed form leaves to ``in_view`` (exact)."""
+    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+    polar = (cp * ce - sp * se <= 1e-6) | (ce < 1e-9)  # cos(p + e) <= 0: the point's circle of yaws wraps a pole
+    ce = np.maximum(ce, 1e-9)  # (a point straight up or down is polar)
+    lo, hi, err, none, degenerate = _c_bounds(se, ce, m, sp, cp, K)
+    exact = ~none & (polar | degenerate)
+    k = sp * se / ce
+    right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
+    x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
+    x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
+    u1, u2 = np.arccos(np.clip(hi, -1.0, 1.0)), np.arccos(np.clip(lo, -1.0, 1.0))  # lo <= cos u <= hi: u1 <= |u| <= u2
+    merged = hi >= 1.0  # no upper bound on cos u: one arc through u = 0
+    a = np.stack([np.where(merged, np.maximum(-u2, x1), np.maximum(u1, x1)), np.maximum(-u2, x1)])
+    b = np.stack([np.minimum(u2, x2), np.minimum(-u1, x2)])
+    eta = _margin(np.maximum(err, np.maximum(ex1, ex2)))
+    live = ~none & ~exact
+    valid = np.stack([live, live & ~merged]) & (b - a >= -2 * eta)
+    return a, b, eta, valid, exact
+
+
+def _row_counts(d, az, se, ce, m, pitch: float, grid: Grid, K: Intrinsics, cells: np.ndarray) -> np.ndarray:
+    cols = grid.cols
+    out = np.zeros(cols, np.int64)
+    if np.cos(np.radians(pitch)) < 1e-9:  # looking straight up or down: every yaw is the same circle
+        return _exact(d, cells, K).sum(axis=0)
+    a, b, eta, valid, exact = _arcs(se, ce, m, pitch, K)
+    step = np.radians(grid.yaw_step_deg)
+    ep = eta / step
+    exact |= ep > 0.25  # a margin near a cell's width: project every cell
+    valid &= ~exact
+    # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units
+    p_lo, p_hi = (az - b) / step, (az - a) / step
+    s_lo, s_hi = np.ceil(p_lo + ep).astype(np.int64), np.floor(p_hi - ep).astype(np.int64)
+    n = np.where(valid, np.clip(s_hi - s_lo + 1, 0, cols), 0)  # cells surely inside each arc
+    start = s_lo % cols
+    diff = np.bincount(start.ravel(), n.ravel() > 0, 2 * cols + 1) - np.bincount((start + n).ravel(), n.ravel() > 0, 2 * cols + 1)
+    run = np.cumsum(diff)[: 2 * cols]
+    out += (run[:cols] + run[cols:]).astype(np.int64)
+    # cells within the margin of an arc's end: the rule decides, replacing what the runs counted there
+    near = []
+    for p in (p_lo, p_hi):
+        j = np.rint(p)
+        hit = valid & (np.abs(j - p) <= ep)
+        near.append((np.broadcast_to(np.arange(len(d)), hit.shape)[hit], j[hit].astype(np.int64) % cols))
+    pts, col = np.concatenate([x[0] for x in near]), np.concatenate([x[1] for x in near])
+    if len(pts):
+        key = np.unique(pts * cols + col)
+        pts, col = key // cols, key % cols
+        who, idx = np.unique(pts, return_inverse=True)
+        seen = _exact(d[who], cells, K)[idx, col]  # the same product as one projection per cell: the same rounding
+        ran = ((col[None] - start[:, pts]) % cols < n[:, pts]).sum(axis=0)
+        out += np.bincount(col, seen.astype(np.int64) - ran, cols).astype(np.int64)
+    if exact.any():
+        out += _exact(d[exact], cells, K).sum(axis=0)
+    return out
