@@ -241,7 +241,8 @@ def _existing_run(out: Path, cfg: TrainConfig, resume: bool, device) -> dict | N
         return None
     ck = registry.read(out / "last.pt", device)
     # a setting added after the run was saved held its default then (a field is added with today's behaviour as default)
-    now, then = config_dict(cfg), config_dict(train_config(**ck["train_config"]))
+    # where the registry is named from (relative or absolute, or moved) does not change what the run trained
+    now, then = ({k: v for k, v in config_dict(c).items() if k != "registry"} for c in (cfg, train_config(**ck["train_config"])))
     if then != now:
         changed = ", ".join(f"{k} {then.get(k)!r} -> {v!r}" for k, v in now.items() if then.get(k) != v)
         raise InputError(out, f"holds a run trained with other settings ({changed}); a run is never overwritten", "Pass --name NEW for a new run.")

@@ -51,7 +51,7 @@ def test_selection_loss_ranks_the_cells_that_localize_and_skips_waypoints_with_n
     assert float(selection_loss(torch.zeros(1, 2, 2, 2), label[1:], cfg)) == 0.0
 
 
-def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
+def test_train_writes_registry_and_resume_continues(small_version, tmp_path, monkeypatch):
     cfg = _cfg(small_version, tmp_path)
     meta = main(cfg)
     run = tmp_path / "models" / "v1-tiny-full-c2-s0"
@@ -73,7 +73,9 @@ def test_train_writes_registry_and_resume_continues(small_version, tmp_path):
         main(longer)  # nor overwrites the run
     with pytest.raises(InputError, match="--resume"):
         main(cfg)  # the same settings again: refused unless resumed
-    assert (run / "best.pt").read_bytes() == before
+    monkeypatch.chdir(tmp_path)
+    again = main(TrainConfig(**{**cfg.__dict__, "registry": "models"}), resume=True)  # the registry named relatively: the same run
+    assert again["epochs_done"] == 2 and (run / "best.pt").read_bytes() == before
 
 
 def test_resume_equals_an_uninterrupted_run(small_version, tmp_path):
