@@ -20,21 +20,25 @@ _EPS = 1e-14  # a bound on the rounding of the closed form's O(1) inputs
 def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
     """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
     baseline's score and ActLoc's visibility input. A row looks only at the points within the image's half-diagonal
-    of its pitch in elevation (two directions' elevations differ by at most the angle between them)."""
+    of its pitch in elevation (two directions' elevations differ by at most the angle between them): sorted by
+    elevation, each row's points are one slice."""
     d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
     r2 = np.einsum("ij,ij->i", d, d)
     keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
     d, r = d[keep], np.sqrt(r2[keep])
-    se, ce = d[:, 2] / r, np.hypot(d[:, 0], d[:, 1]) / r
-    elev = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
+    h = np.hypot(d[:, 0], d[:, 1])
+    order = np.argsort(np.arctan2(d[:, 2], h), kind="stable")
+    d, r, h = d[order], r[order], h[order]
+    elev = np.degrees(np.arctan2(d[:, 2], h))
+    se, ce, m = d[:, 2] / r, h / r, VIEW_MIN_DEPTH_M / r
     az = np.arctan2(d[:, 1], d[:, 0]) - np.radians(grid.yaw_start_deg)
     band = half_diagonal_deg(K) + 1e-6
     R = cam_from_world_rotations(grid)
     out = np.zeros((grid.rows, grid.cols), np.int64)
     for i, pitch in enumerate(grid.pitches()):
-        row = np.flatnonzero(np.abs(elev - pitch) <= band)
+        a, b = int(np.searchsorted(elev, pitch - band, side="left")), int(np.searchsorted(elev, pitch + band, side="right"))
         cells = R[i * grid.cols : (i + 1) * grid.cols]
-        out[i] = _row_counts(d[row], az[row], se[row], ce[row], VIEW_MIN_DEPTH_M / r[row], float(pitch), grid, K, cells)
+        out[i] = _row_counts(d[a:b], az[a:b], se[a:b], ce[a:b], m[a:b], float(pitch), grid, K, cells)
     return out
 
 
@@ -83,59 +87,58 @@ def _margin(err: np.ndarray) -> np.ndarray:
 
 
 def _arcs(se, ce, m, pitch: float, K: Intrinsics):
-    """(2, n) ends of the at most two arcs of u = azimuth - yaw that see each point, their margin, and the points the
-    closed form leaves to ``in_view`` (exact)."""
+    """The arcs of u = azimuth - yaw that see the points, as flat arrays (the point each belongs to, its ends, their
+    margin), and the points the closed form leaves to ``in_view`` (exact)."""
     sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
     polar = (cp * ce - sp * se <= 1e-6) | (ce < 1e-9)  # cos(p + e) <= 0: the point's circle of yaws wraps a pole
     ce = np.maximum(ce, 1e-9)  # (a point straight up or down is polar)
     lo, hi, err, none, degenerate = _c_bounds(se, ce, m, sp, cp, K)
     exact = ~none & (polar | degenerate)
-    k = sp * se / ce
+    live = np.flatnonzero(~none & ~exact)
+    lo, hi, err, k = lo[live], hi[live], err[live], sp * se[live] / ce[live]
     right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
     x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
     x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
     u1, u2 = np.arccos(np.clip(hi, -1.0, 1.0)), np.arccos(np.clip(lo, -1.0, 1.0))  # lo <= cos u <= hi: u1 <= |u| <= u2
-    merged = hi >= 1.0  # no upper bound on cos u: one arc through u = 0
-    a = np.stack([np.where(merged, np.maximum(-u2, x1), np.maximum(u1, x1)), np.maximum(-u2, x1)])
-    b = np.stack([np.minimum(u2, x2), np.minimum(-u1, x2)])
     eta = _margin(np.maximum(err, np.maximum(ex1, ex2)))
-    live = ~none & ~exact
-    valid = np.stack([live, live & ~merged]) & (b - a >= -2 * eta)
-    return a, b, eta, valid, exact
+    two = hi < 1.0  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
+    a = np.concatenate([np.maximum(np.where(two, u1, -u2), x1), np.maximum(-u2[two], x1[two])])
+    b = np.concatenate([np.minimum(u2, x2), np.minimum(-u1[two], x2[two])])
+    pts, eta = np.concatenate([live, live[two]]), np.concatenate([eta, eta[two]])
+    ok = b - a >= -2 * eta  # an arc emptier than its margin: none
+    return pts[ok], a[ok], b[ok], eta[ok], exact
 
 
 def _row_counts(d, az, se, ce, m, pitch: float, grid: Grid, K: Intrinsics, cells: np.ndarray) -> np.ndarray:
     cols = grid.cols
-    out = np.zeros(cols, np.int64)
     if np.cos(np.radians(pitch)) < 1e-9:  # looking straight up or down: every yaw is the same circle
         return _exact(d, cells, K).sum(axis=0)
-    a, b, eta, valid, exact = _arcs(se, ce, m, pitch, K)
+    pts, a, b, eta, exact = _arcs(se, ce, m, pitch, K)
     step = np.radians(grid.yaw_step_deg)
     ep = eta / step
-    exact |= ep > 0.25  # a margin near a cell's width: project every cell
-    valid &= ~exact
-    # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units
-    p_lo, p_hi = (az - b) / step, (az - a) / step
-    s_lo, s_hi = np.ceil(p_lo + ep).astype(np.int64), np.floor(p_hi - ep).astype(np.int64)
-    n = np.where(valid, np.clip(s_hi - s_lo + 1, 0, cols), 0)  # cells surely inside each arc
+    wide = ep > 0.25  # a margin near a cell's width: project every cell
+    if wide.any():
+        exact[pts[wide]] = True
+    keep = ~exact[pts]
+    pts, a, b, ep = pts[keep], a[keep], b[keep], ep[keep]
+    # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units. A run
+    # holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the cells within the
+    # margin of an end are the rule's to decide. The two never share a cell: a point's two arcs lie on either side of
+    # u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera, short of u = +-180.
+    p_lo, p_hi = (az[pts] - b) / step, (az[pts] - a) / step
+    s_lo = np.floor(p_lo + ep).astype(np.int64) + 1
+    n = np.clip(np.ceil(p_hi - ep).astype(np.int64) - s_lo, 0, cols)  # the cells strictly inside: s_lo .. s_lo + n - 1
     start = s_lo % cols
-    diff = np.bincount(start.ravel(), n.ravel() > 0, 2 * cols + 1) - np.bincount((start + n).ravel(), n.ravel() > 0, 2 * cols + 1)
+    diff = np.bincount(start, n > 0, 2 * cols + 1) - np.bincount(start + n, n > 0, 2 * cols + 1)
     run = np.cumsum(diff)[: 2 * cols]
-    out += (run[:cols] + run[cols:]).astype(np.int64)
-    # cells within the margin of an arc's end: the rule decides, replacing what the runs counted there
-    near = []
-    for p in (p_lo, p_hi):
-        j = np.rint(p)
-        hit = valid & (np.abs(j - p) <= ep)
-        near.append((np.broadcast_to(np.arange(len(d)), hit.shape)[hit], j[hit].astype(np.int64) % cols))
-    pts, col = np.concatenate([x[0] for x in near]), np.concatenate([x[1] for x in near])
-    if len(pts):
-        key = np.unique(pts * cols + col)
-        pts, col = key // cols, key % cols
-        who, idx = np.unique(pts, return_inverse=True)
-        seen = _exact(d[who], cells, K)[idx, col]  # the same product as one projection per cell: the same rounding
-        ran = ((col[None] - start[:, pts]) % cols < n[:, pts]).sum(axis=0)
-        out += np.bincount(col, seen.astype(np.int64) - ran, cols).astype(np.int64)
+    out = (run[:cols] + run[cols:]).astype(np.int64)
+    j = np.concatenate([np.rint(p_lo), np.rint(p_hi)])
+    near = np.abs(j - np.concatenate([p_lo, p_hi])) <= np.concatenate([ep, ep])
+    if near.any():
+        key = np.unique(np.concatenate([pts, pts])[near] * cols + j[near].astype(np.int64) % cols)  # a tiny arc: one cell
+        ids, idx = np.unique(key // cols, return_inverse=True)
+        seen = _exact(d[ids], cells, K)[idx, key % cols]  # the same product as one projection per cell: the same rounding
+        out += np.bincount(key % cols, seen, cols).astype(np.int64)
     if exact.any():
         out += _exact(d[exact], cells, K).sum(axis=0)
     return out
