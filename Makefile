@@ -23,33 +23,44 @@ run: setup
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest,pretrained
 
-# The benchmark (preset "benchmark" in flows/presets.py; the protocol: docs/protocol.md): build its dataset (resumes
-# when rerun), train the recipe chosen on its val homes (benchmarks/results/recipe.json, written by `make recipes`),
-# score its 6 held-out test homes once, log the scoring (benchmarks/results/test_log.tsv) and copy the report into
-# benchmarks/results/ (committed). One torch thread: on a busy 2-core machine two threads make the per-view
+# The benchmark (the protocol: docs/protocol.md). ActLoc and LWL train on the catalog generator's homes (make catalog,
+# preset catalog) and are scored on two test tracks: the procedural benchmark's 6 test homes (preset benchmark,
+# version heldout: its 4 val and 6 test homes only) and the 4 test homes of Sweet Home 3D's non-reserved examples
+# (preset realhomes). Builds all three (each resumes when rerun), runs the learning curve (make curve: the recipe
+# chosen on both val tracks, $(CATALOG_RECIPE), and LWL on the first 5/10/20/40 catalog homes, each scored on both
+# tracks), then scores the curve's largest point against every baseline on each track (LWL trained on the same
+# homes), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/ and
+# $(BENCH_OUT)/realhomes/test/ (committed), writes both tracks side by side ($(BENCH_OUT)/tracks.md) and publishes
+# the model as the pretrained one. One torch thread: on a busy 2-core machine two threads make the per-view
 # baselines' tiny MLP calls ~25x slower.
 BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
-RECIPE_RUN = $$($(BIN)/python -c "import json; print(json.load(open('$(RECIPE)'))['name'])")
-# The real track: Sweet Home 3D's example homes that are not reserved (preset realhomes: 2 val, 4 test), scored with the
-# same model and baselines trained on the same train split; both tracks side by side in $(BENCH_OUT)/tracks.md.
+CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
 REAL_HOMES := data/sources/sweethome
-benchmark: setup
-	$(BIN)/actloc build --preset benchmark --version benchmark
+HELDOUT_SEEDS := 1004,1006,1007,1008,1009,1010,1011,1012,1018,1019
+CATALOG_ROOT ?= data/catalog
+CURVE_VERSION ?= catalog46
+PROC_TRACK ?= data/benchmark:heldout
+BENCH_SIZE ?= 40
+# the curve's BENCH_SIZE-home point: "RUN_FOLDER SUBSET_VERSION" (its model, and the homes its LWL trains on)
+BENCH_POINT = $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) --point-of $(BENCH_SIZE)
+benchmark: setup catalog
+	$(BIN)/actloc build --preset benchmark --version heldout --seeds $(HELDOUT_SEEDS)
 	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
 	$(BIN)/actloc build --preset realhomes --meshes $(REAL_HOMES) --version realhomes
-	OMP_NUM_THREADS=1 $(BIN)/actloc train --preset benchmark --recipe $(RECIPE) --resume
-	$(BIN)/python -m benchmarks.pretrained --run models/benchmark/$(RECIPE_RUN) --recipe $(RECIPE)
-	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
-	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
-	@last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
-	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/ && cp "$$last"plan_* $(BENCH_OUT)/ 2>/dev/null; \
-	  echo "report: $(BENCH_OUT)/report.md"
-	OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model models/benchmark/$(RECIPE_RUN)/best.pt --out reports \
-	  --fit-root data/benchmark --fit-version benchmark --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
-	@last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
+	$(MAKE) curve
+	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
+	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --version heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
+	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
+	  last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
+	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/; \
+	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model $$1/best.pt --fit-root $(CATALOG_ROOT) --fit-version $$2 \
+	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
+	  last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
-	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md
+	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
+	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE); \
+	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
 
 # The catalog generator's homes (preset catalog): seeds 101..146, 4-7 rooms each, written once as .sh3d files and built
 # like the real homes (resumes when rerun; a home that fails the map's gate is named in the version's notes).
@@ -61,13 +72,10 @@ catalog: setup
 
 # The learning curve (benchmarks/learning_curve.py): the catalog recipe and LWL trained on the first 5, 10, 20, 40 catalog
 # homes, each scored on the procedural and real test tracks; resumes. CATALOG_ROOT/CURVE_VERSION/PROC_TRACK override
-# where the data is.
-CATALOG_ROOT ?= data/catalog
-CURVE_VERSION ?= catalog46
-PROC_TRACK ?= data/benchmark:benchmark
+# where the data is (make benchmark builds all three first).
 curve: setup
 	OMP_NUM_THREADS=1 $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) \
-	  --recipe $(BENCH_OUT)/catalog/recipe.json --test-track procedural=$(PROC_TRACK) --test-track real=data/realhomes:realhomes \
+	  --recipe $(CATALOG_RECIPE) --test-track procedural=$(PROC_TRACK) --test-track real=data/realhomes:realhomes \
 	  --out $(BENCH_OUT) --log $(BENCH_OUT)/test_log.tsv
 
 # The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
@@ -84,9 +92,10 @@ recipes: setup
 # fixed so the report repeats. It does not bind on the 6x18 grid: a view has at most 9 cells within 30 degrees.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
-	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model models/benchmark/$(RECIPE_RUN)/best.pt \
-	  --lwl-root data/benchmark --lwl-version benchmark --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
-	  --log $(BENCH_OUT)/test_log.tsv --recipe $(RECIPE)
+	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
+	  OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model $$1/best.pt \
+	  --lwl-root $(CATALOG_ROOT) --lwl-version $$2 --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
+	  --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

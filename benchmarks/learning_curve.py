@@ -220,6 +220,18 @@ def plot(summary: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def point(root: Path, version: str, k: int, registry: Path = Path("models/curve")) -> tuple[Path, str]:
+    """The run folder of the curve's ``k``-home point and its subset version (the homes it and its LWL trained on):
+    ``make benchmark``'s model is the curve's largest point. Refused before the curve trained it."""
+    root = Path(root)
+    ids = nested_subsets(train_names(root, load_version(root, version)), (k,))[k]
+    sub = subset_version(root, version, ids)
+    run_dir = Path(registry) / f"curve-{sub}"
+    if not (run_dir / "best.pt").exists():
+        raise InputError(str(run_dir), f"holds no trained run of the curve's {k}-home point", f"Run the curve first (make curve, --sizes with {k}).")
+    return run_dir, sub
+
+
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
         out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1)) -> dict:  # fmt: skip
@@ -257,7 +269,8 @@ def main() -> None:
     ap.add_argument("--root", type=Path, required=True, help="dataset root of the training homes")
     ap.add_argument("--version", required=True, help="version whose train split the subsets are drawn from")
     ap.add_argument("--recipe", type=Path, default=Path("benchmarks/results/recipe.json"), help="the chosen recipe (default %(default)s)")
-    ap.add_argument("--test-track", action="append", default=[], required=True, help="NAME=ROOT:VERSION: score on its test split (repeatable)")
+    ap.add_argument("--test-track", action="append", default=[], help="NAME=ROOT:VERSION: score on its test split (repeatable)")
+    ap.add_argument("--point-of", type=int, metavar="K", help="print the K-home point's run folder and subset version, train nothing")
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="training homes per point (default %(default)s)")
     ap.add_argument("--levels", help="sparsity levels to score (default: the recipe's)")
     ap.add_argument("--lwl-epochs", type=int, default=300)
@@ -268,6 +281,15 @@ def main() -> None:
     ap.add_argument("--predict-at", type=float, default=90)
     ap.add_argument("--tta", type=int, nargs=2, default=(1, 1), metavar=("DRAWS", "TURNS"), help="ActLoc's test-time averaging (benchmarks.tta)")
     args = ap.parse_args()
+    if args.point_of is not None:
+        try:
+            print(*point(args.root, args.version, args.point_of, args.registry))
+        except InputError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+        return
+    if not args.test_track:
+        ap.error("--test-track is required (NAME=ROOT:VERSION)")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     settings, _ = read_recipe(args.recipe)
     sizes = tuple(int(s) for s in args.sizes.split(","))

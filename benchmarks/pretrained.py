@@ -1,6 +1,6 @@
 """Publish the benchmark's chosen model as the pretrained one (models/pretrained/): its best.pt and what made it.
 
-`make benchmark` runs this after training the recipe; predict and plan use the result when given no --model."""
+`make benchmark` runs this on the learning curve's largest point; predict and plan use the result when given no --model."""
 
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ def publish(run: Path, recipe: Path) -> Path:
     m = json.loads((run / "meta.json").read_text())
     meta = {
         "source": str(run / "best.pt"),
-        "made_by": f"make benchmark: actloc train --preset benchmark --recipe {recipe}, then python -m benchmarks.pretrained",
+        "made_by": f"make benchmark: the recipe {recipe} trained on {m['dataset_version']} (the learning curve's largest point), "
+        f"then python -m benchmarks.pretrained --run {run}",
         "recipe": json.loads(Path(recipe).read_text()),
         **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
         **{k: m[k] for k in ("train_config", "model_config")},

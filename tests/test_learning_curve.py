@@ -31,7 +31,7 @@ def test_log_fit_recovers_a_log_linear_curve():
     assert f["per_doubling"] == pytest.approx(0.03 * np.log(2))
 
 
-def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, tmp_path):
+def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, tmp_path, monkeypatch):
     root0, version = small_version
     root = tmp_path / "store"
     shutil.copytree(root0, root)
@@ -67,3 +67,15 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     publish(root, "v1again", shard_dirs(root, base), splits={k: base["splits"][k] for k in ("train", "val", "test")})
     lc.run(root, "v1again", settings, [("test", str(root), version)], (1, 2), **kw)  # the same homes from another version
     assert best.stat().st_mtime_ns == before and len([v for v in list_versions(root) if v.startswith("train")]) == 2
+    run_dir, sub = lc.point(root, "v1again", 2, tmp_path / "models")  # make benchmark's model: the largest point's run
+    assert sub == names[2] and (run_dir / "best.pt").exists() and json.loads((run_dir / "meta.json").read_text())["dataset_version"] == sub
+    with pytest.raises(InputError, match="no trained run"):
+        lc.point(root, version, 1, tmp_path / "elsewhere")  # a registry the curve never trained in
+    from benchmarks import pretrained
+
+    monkeypatch.setattr(pretrained, "PRETRAINED", tmp_path / "pretrained" / "best.pt")  # not the shipped model
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"train": settings}))
+    shipped = pretrained.publish(run_dir, recipe)  # make benchmark's last step: the largest point becomes the pretrained model
+    meta = json.loads((shipped.parent / "meta.json").read_text())
+    assert shipped.read_bytes() == (run_dir / "best.pt").read_bytes() and meta["dataset_version"] == sub and sub in meta["made_by"]
