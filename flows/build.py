@@ -165,18 +165,29 @@ class _Progress:
         update_progress_artifact(self.id, 100.0)
 
 
+def scenes_to_open(todo: list[SceneRun], limit: int) -> list[SceneRun]:
+    """The scenes to start now, in order, so that at most ``limit`` started scenes are unfinished: the build works on a
+    few homes at a time (one more than it has threads, so a scene in a one-task stage leaves no thread idle) and
+    finishes them in order, instead of mapping every home before labelling any. A build stopped midway then holds whole
+    homes (shards) for most of the work it did, not dozens of maps."""
+    busy = sum(s.tasks > 0 and s.status == "pending" for s in todo)
+    return [s for s in todo if s.tasks == 0 and s.status == "pending"][: max(0, limit - busy)]
+
+
 def _run_dag(runner: DaskTaskRunner, todo: list[SceneRun], rootp: Path, progress: _Progress) -> None:
     """Walk every scene's DAG (flows/dag.py) and settle each task as it ends: a failed, lost or timed-out task fails
     its scene only."""
     log = get_run_logger()
     cache = rootp / CACHE_DIR
     jobs: dict = {}
+    order = {id(s): i for i, s in enumerate(todo)}
 
     def submit(s: SceneRun, st: dag.Stage, kw: dict) -> None:
         t = st.task.with_options(result_storage=cache, refresh_cache=dag.refresh(s, st, kw)) if st.cached else st.task
         # The stage's timeout is enforced here, by the driver: Prefect's own (timeout_seconds) cannot interrupt a task
         # in a Dask worker thread and only warns, once per task.
-        jobs[runner.submit(t, parameters=kw)] = (s, st, s.timeouts[st.name] + GRACE_S, kw)  # seconds once a worker has it
+        with dask.annotate(priority=-order[id(s)]):  # among the open scenes, the earliest's tasks first
+            jobs[runner.submit(t, parameters=kw)] = (s, st, s.timeouts[st.name] + GRACE_S, kw)  # seconds once a worker has it
         s.tasks += 1
 
     def fail(s: SceneRun, st: dag.Stage, reason: str, kw: dict) -> None:
@@ -187,12 +198,22 @@ def _run_dag(runner: DaskTaskRunner, todo: list[SceneRun], rootp: Path, progress
         if "ran past its" in reason and (st.stopped or st.output):  # removed once the cluster is closed
             s.stopped.append((st.stopped or st.output)(kw))
 
-    for s in todo:
-        for st, kws in dag.start(s):
-            for kw in kws:
-                submit(s, st, kw)
+    try:
+        limit = sum(runner.client.nthreads().values()) + 1
+    except Exception:  # no client to ask (the scheduler answers later or not at all): as for two threads
+        limit = 3
+
+    def fill() -> None:
+        for s in scenes_to_open(todo, limit):
+            for st, kws in dag.start(s):
+                for kw in kws:
+                    submit(s, st, kw)
+
     watch = Watch(runner, START_TIMEOUT_S, GRACE_S)
-    while jobs:
+    while True:
+        fill()  # a scene ended (or none started yet): open the next
+        if not jobs:
+            break
         fut = watch.next(jobs)
         s, st, _, kw = jobs.pop(fut)
         lost = watch.reason(fut, st.name, s.timeouts[st.name])

@@ -133,6 +133,23 @@ def test_only_unexpected_errors_are_retried():
     assert _transient(None, None, Failed(data=OSError("EGL context lost")))
 
 
+def test_a_build_opens_scenes_in_order_and_a_few_at_a_time():
+    """One more open scene than threads: the build finishes homes in order instead of mapping them all first."""
+    from flows.build import scenes_to_open
+    from flows.dag import SceneRun
+
+    todo = [SceneRun(f"{i:03d}-s{i}", {}) for i in range(6)]
+    assert [s.label for s in scenes_to_open(todo, 3)] == ["000-s0", "001-s1", "002-s2"]
+    for s in todo[:3]:
+        s.tasks = 1  # started
+    assert scenes_to_open(todo, 3) == []  # three open: none more
+    todo[1].status = "skipped"  # its shard existed
+    todo[2].status = "failed"
+    assert [s.label for s in scenes_to_open(todo, 3)] == ["003-s3", "004-s4"]  # the next in order, as many as ended
+    todo[0].status = "ok"
+    assert [s.label for s in scenes_to_open(todo, 1)] == ["003-s3"]
+
+
 def test_find_meshes(tmp_path):
     (tmp_path / "a").mkdir()
     for name in ("a/x.glb", "a/y.OBJ", "z.ply", "notes.txt"):
