@@ -39,7 +39,7 @@ CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
 REAL_HOMES := data/sources/sweethome
 HELDOUT_SEEDS := 1004,1006,1007,1008,1009,1010,1011,1012,1018,1019
 CATALOG_ROOT ?= data/catalog
-CURVE_VERSION ?= catalog46
+CURVE_VERSION ?= catalog52
 PROC_TRACK ?= data/benchmark:heldout
 BENCH_SIZE ?= 40
 # the curve's BENCH_SIZE-home point: "RUN_FOLDER SUBSET_VERSION" (its model, and the homes its LWL trains on)
@@ -62,13 +62,13 @@ benchmark: setup catalog
 	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE); \
 	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
 
-# The catalog generator's homes (preset catalog): seeds 101..146, 4-7 rooms each, written once as .sh3d files and built
+# The catalog generator's homes (preset catalog): seeds 101..152, 4-7 rooms each, written once as .sh3d files and built
 # like the real homes (resumes when rerun; a home that fails the map's gate is named in the version's notes).
 CATALOG_HOMES := data/sources/catalog
 catalog: setup
-	@mkdir -p $(CATALOG_HOMES); for s in $$(seq 101 146); do f=$(CATALOG_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
+	@mkdir -p $(CATALOG_HOMES); for s in $$(seq 101 152); do f=$(CATALOG_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
 	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
-	$(BIN)/actloc build --preset catalog --meshes $(CATALOG_HOMES) --version catalog46
+	$(BIN)/actloc build --preset catalog --meshes $(CATALOG_HOMES) --version catalog52
 
 # The learning curve (benchmarks/learning_curve.py): the catalog recipe and LWL trained on the first 5, 10, 20, 40 catalog
 # homes, each scored on the procedural and real test tracks; resumes. CATALOG_ROOT/CURVE_VERSION/PROC_TRACK override

@@ -11,7 +11,7 @@ subset version, a trained run (``--registry``/curve-train{K}-{digest}) and a sco
 are reused, also when the subset is drawn again from a bigger version (homes added: the curve grows while a build runs).
 Every test scoring is appended to ``--log``.
 
-    .venv/bin/python -m benchmarks.learning_curve --root /work/datasets/catalog --version catalog46 \
+    .venv/bin/python -m benchmarks.learning_curve --root /work/datasets/catalog --version catalog52 \
         --recipe benchmarks/results/catalog/recipe.json \
         --test-track procedural=data/benchmark:heldout --test-track real=data/realhomes:realhomes
 """

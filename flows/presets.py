@@ -123,7 +123,7 @@ PRESETS["realhomes"] = Preset(
 )
 # Homes of the catalog generator (`actloc scene generate --generator catalog`, pipeline/homegen.py: furnished from Sweet
 # Home 3D's catalog, plain paint, rooms of varied size), labelled like the real homes: the training homes for both
-# tracks (`make catalog` writes seeds 101..146 and builds them). catalog110 and catalog111 pick a run's epoch; the recipe
+# tracks (`make catalog` writes seeds 101..152 and builds them). catalog110 and catalog111 pick a run's epoch; the recipe
 # is chosen on the procedural and real val tracks (docs/protocol.md). A home that fails the map's gate is left out and
 # named in the version's notes (a training set, not a benchmark's fixed homes).
 CATALOG_VAL = ("catalog110", "catalog111")
