@@ -129,8 +129,8 @@ def figures(res: dict, key: str = HEADLINE) -> dict:
 def log_fit(ks, ys, at: float) -> dict:
     """Least squares of success = a + b ln(homes): the value at ``at`` homes and the points per doubling."""
     ks, ys = np.asarray(ks, float), np.asarray(ys, float)
-    if len(ks) < 2:
-        return {"at": at, "predicted": float("nan"), "per_doubling": float("nan")}
+    if len(ks) < 2:  # no line through one point (and no NaN in a JSON file)
+        return {"at": at, "predicted": None, "per_doubling": None}
     b, a = np.polyfit(np.log(ks), ys, 1)
     return {"at": at, "predicted": float(np.clip(a + b * np.log(at), 0.0, 1.0)), "per_doubling": float(b * np.log(2))}
 
@@ -173,6 +173,9 @@ def markdown(summary: dict, title: str) -> str:
                 cells = [_pct(t[m][i]) for m in (*METHODS, "upper_bound")] + [_diff(t["paired"][m][i]) for m in PAIRED]
                 lines.append(f"| {k} | " + " | ".join(cells) + " |")
             f = t["fit"]
+            if f["actloc"]["predicted"] is None:
+                lines += ["", "Log-linear fit: needs two sizes or more.", ""]
+                continue
             lines += ["", f"Log-linear fit: ActLoc {100 * f['actloc']['per_doubling']:+.1f} points per doubling of homes, "
                       f"{100 * f['actloc']['predicted']:.1f} % predicted at {f['actloc']['at']:g} homes; LWL "
                       f"{100 * f['lwl']['per_doubling']:+.1f} per doubling, {100 * f['lwl']['predicted']:.1f} %.", ""]  # fmt: skip
@@ -245,18 +248,19 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     subsets = nested_subsets(train_names(root, manifest), tuple(sizes))
     reports.mkdir(parents=True, exist_ok=True)
     scored: dict[int, dict[str, dict]] = {}
+    out.mkdir(parents=True, exist_ok=True)
     for k, ids in subsets.items():
         print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
         scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta) for t in tracks}
-    summary = summarize(scored, predict_at)
-    title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, sizes))} homes of {version}"
-    title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "learning_curve.json", {"version": version, "root": str(root), "settings": settings, "subsets": subsets, "summary": summary}, indent=1)
-    write_text(out / "learning_curve.md", markdown(summary, title))
-    plot(summary, out / "learning_curve.png", title)
+        summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
+        title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
+        title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
+        doc = {"version": version, "root": str(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
+        write_json(out / "learning_curve.json", doc, indent=1)
+        write_text(out / "learning_curve.md", markdown(summary, title))
+        plot(summary, out / "learning_curve.png", title)
     return summary
 
 

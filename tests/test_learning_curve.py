@@ -31,6 +31,16 @@ def test_log_fit_recovers_a_log_linear_curve():
     assert f["per_doubling"] == pytest.approx(0.03 * np.log(2))
 
 
+def test_a_curve_of_one_point_writes_strict_json_and_says_it_has_no_fit():
+    """The curve is written after every point: one point has no fit, and no NaN reaches the JSON file."""
+    fig = {"success": 0.5, "ci": [0.4, 0.6]}
+    row = {m: fig for m in (*lc.METHODS, "upper_bound")} | {"paired": {m: {"difference": 0.1, "low": 0.0, "high": 0.2} for m in lc.PAIRED}}
+    summary = lc.summarize({5: {"procedural": {"levels_figures": {"0": row}}}}, 90)
+    json.dumps(summary, allow_nan=False)
+    assert summary["procedural"]["0"]["fit"]["actloc"]["predicted"] is None
+    assert "needs two sizes" in lc.markdown(summary, "t") and "| 5 |" in lc.markdown(summary, "t")
+
+
 def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, tmp_path, monkeypatch):
     root0, version = small_version
     root = tmp_path / "store"
