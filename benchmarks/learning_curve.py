@@ -91,7 +91,8 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
     return Path(train.main(cfg, resume=True, progress=progress)["checkpoint"])
 
 
-def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1)) -> dict:
+def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1),
+                recipe: Path | None = None) -> dict:  # fmt: skip
     """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
     from actloc.common import bar
     from model import evaluate, provenance
@@ -108,7 +109,7 @@ def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, 
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
     if log:
         what = "learning curve" if tuple(tta) == (1, 1) else f"learning curve, tta {tta[0]}x{tta[1]}"  # as actloc evaluate names it
-        provenance.log_scoring(log, what, "test", res["provenance"], cache, None)
+        provenance.log_scoring(log, what, "test", res["provenance"], cache, recipe)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
     doc |= {"levels": list(levels), "track": name, "fit_version": fit[1], "levels_figures": figures(res)}
     write_json(cache, doc, indent=1)
@@ -237,8 +238,9 @@ def point(root: Path, version: str, k: int, registry: Path = Path("models/curve"
 
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
-        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1)) -> dict:  # fmt: skip
-    """The whole curve (see the module docstring); returns the summary it writes."""
+        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1), recipe: Path | None = None) -> dict:  # fmt: skip
+    """The whole curve (see the module docstring); returns the summary it writes. ``recipe``: the file ``settings``
+    came from, named in the scoring log."""
     root = Path(root)
     manifest = load_version(root, version)
     levels = tuple(levels or settings.get("levels") or (0,))
@@ -253,7 +255,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
         print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
-        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta) for t in tracks}
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe) for t in tracks}
         summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
         title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
         title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
@@ -300,7 +302,7 @@ def main() -> None:
     levels = tuple(int(v) for v in args.levels.split(",")) if args.levels else None
     tracks = [parse_track(t) for t in args.test_track]
     run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
-        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta))  # fmt: skip
+        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta), recipe=args.recipe)  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
 
 

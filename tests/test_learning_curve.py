@@ -46,7 +46,10 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     root = tmp_path / "store"
     shutil.copytree(root0, root)
     settings = {"size": "tiny", "epochs": 1, "levels": (0, 50), "max_cameras": 16}
-    kw = dict(levels=(0, 50), lwl_epochs=2, registry=tmp_path / "models", reports=tmp_path / "reports", out=tmp_path / "out", log=tmp_path / "log.tsv")
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"train": settings}))
+    kw = dict(levels=(0, 50), lwl_epochs=2, registry=tmp_path / "models", reports=tmp_path / "reports", out=tmp_path / "out", log=tmp_path / "log.tsv",
+              recipe=recipe)  # fmt: skip
     summary = lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw)
     from storage.versions import list_versions
 
@@ -65,7 +68,8 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     for name in ("learning_curve.json", "learning_curve.md", "learning_curve.png"):
         assert (tmp_path / "out" / name).stat().st_size > 0
     assert "| 2 |" in (tmp_path / "out" / "learning_curve.md").read_text()
-    assert len((tmp_path / "log.tsv").read_text().splitlines()) == 1 + 2  # header, one scoring per subset
+    log = (tmp_path / "log.tsv").read_text().splitlines()
+    assert len(log) == 1 + 2 and all(str(recipe) in line for line in log[1:])  # header, one scoring per subset, naming the recipe
     best = tmp_path / "models" / f"curve-{names[1]}" / "best.pt"
     before = best.stat().st_mtime_ns
     assert lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw) == json.loads(json.dumps(summary))
@@ -84,8 +88,6 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     from benchmarks import pretrained
 
     monkeypatch.setattr(pretrained, "PRETRAINED", tmp_path / "pretrained" / "best.pt")  # not the shipped model
-    recipe = tmp_path / "recipe.json"
-    recipe.write_text(json.dumps({"train": settings}))
     shipped = pretrained.publish(run_dir, recipe)  # make benchmark's last step: the largest point becomes the pretrained model
     meta = json.loads((shipped.parent / "meta.json").read_text())
     assert shipped.read_bytes() == (run_dir / "best.pt").read_bytes() and meta["dataset_version"] == sub and sub in meta["made_by"]
