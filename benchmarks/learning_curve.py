@@ -211,6 +211,7 @@ def plot(summary: dict, path: Path, title: str) -> None:
                     ax.axhline(float(y.mean()), color=colour, ls="--" if m == "max_visibility" else ":", label=label)
             ax.set_xscale("log")
             ax.set_xticks(ks, [str(k) for k in ks])
+            ax.minorticks_off()  # the log axis's minor labels (6x10^0, ...) overlap: the sizes are the ticks
             ax.set(title=f"{track}, {lvl} %", ylim=(0, 100))
             if j == 0:
                 ax.set_ylabel(f"success at {HEADLINE} (%)")
