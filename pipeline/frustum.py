@@ -27,9 +27,9 @@ def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_ran
     keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
     d, r = d[keep], np.sqrt(r2[keep])
     h = np.hypot(d[:, 0], d[:, 1])
-    order = np.argsort(np.arctan2(d[:, 2], h), kind="stable")
-    d, r, h = d[order], r[order], h[order]
-    elev = np.degrees(np.arctan2(d[:, 2], h))
+    el = np.arctan2(d[:, 2], h)
+    order = np.argsort(el, kind="stable")
+    d, r, h, elev = d[order], r[order], h[order], np.degrees(el[order])
     se, ce, m = d[:, 2] / r, h / r, VIEW_MIN_DEPTH_M / r
     az = np.arctan2(d[:, 1], d[:, 0]) - np.radians(grid.yaw_start_deg)
     band = half_diagonal_deg(K) + 1e-6
