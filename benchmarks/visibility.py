@@ -1,7 +1,8 @@
-"""The one visibility rule, timed: ``frustum.frustum_counts`` (per point, the arcs of yaw that see it in closed form)
-beside the count before it (each cell projects the points in its elevation band and azimuth window), elevation bands
-alone and the plain count (every point in range for every row), on a dense map, at the paper's three grids, the four
-alternating per waypoint. Prints each, their ratios, and checks that the counts are identical.
+"""The one visibility rule, timed: ``frustum.frustum_counts`` (per point, the arcs of yaw that see it in closed form,
+one compiled pass) beside the same closed form in numpy (the count before it), the count before that (each cell
+projects the points in its elevation band and azimuth window) and the plain count (every point in range for every
+row), on a dense map, at the paper's three grids, the four alternating per waypoint. Prints each, their ratios, and
+checks that the counts are identical.
 Run: python -m benchmarks.visibility [--points 150000]"""
 
 from __future__ import annotations
@@ -12,15 +13,7 @@ import time
 import numpy as np
 
 from pipeline.frustum import frustum_counts
-from pipeline.geometry import (
-    VIEW_MIN_DEPTH_M,
-    VIEW_RANGE_M,
-    Grid,
-    Intrinsics,
-    cam_from_world_rotations,
-    half_diagonal_deg,
-    in_view,
-)
+from pipeline.geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, half_diagonal_deg, in_view
 
 
 def azimuth_halfwidth_deg(pitch_deg: float, band_deg: float) -> float:
@@ -66,19 +59,145 @@ def azimuth_windows(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_ra
     return out.reshape(grid.rows, grid.cols)
 
 
-def every_row(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, bands: bool = False) -> np.ndarray:
-    """The plain count; with ``bands``, each row over the points in its elevation band (the count before azimuth windows)."""
+def every_row(xyz: np.ndarray, position, grid: Grid, K: Intrinsics) -> np.ndarray:
+    """The plain count: every point in range projected into every cell."""
     d = xyz - position
     r2 = np.einsum("ij,ij->i", d, d)
     d = d[(r2 <= VIEW_RANGE_M**2) & (r2 > VIEW_MIN_DEPTH_M**2)]
-    elev = np.degrees(np.arcsin(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1.0, 1.0)))
     R = cam_from_world_rotations(grid)
     out = np.zeros(grid.rows * grid.cols, np.int64)
-    for i, pitch in enumerate(grid.pitches()):
+    for i in range(grid.rows):
         cells = slice(i * grid.cols, (i + 1) * grid.cols)
-        di = d[np.abs(elev - pitch) <= half_diagonal_deg(K) + 1e-6] if bands else d
-        out[cells] = in_view((di @ R[cells].reshape(-1, 3).T).reshape(len(di), grid.cols, 3), K, np.inf).sum(axis=0)
+        out[cells] = in_view((d @ R[cells].reshape(-1, 3).T).reshape(len(d), grid.cols, 3), K, np.inf).sum(axis=0)
     return out.reshape(grid.rows, grid.cols)
+
+
+# The closed form as numpy wrote it before the compiled pass (pipeline/frustum.py at f873581): sorted by elevation,
+# each row's points one slice, every step a whole-array operation.
+_EPS = 1e-14  # a bound on the rounding of the closed form's O(1) inputs
+
+
+def numpy_closed_form(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
+    r2 = np.einsum("ij,ij->i", d, d)
+    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
+    d, r = d[keep], np.sqrt(r2[keep])
+    h = np.hypot(d[:, 0], d[:, 1])
+    el = np.arctan2(d[:, 2], h)
+    order = np.argsort(el, kind="stable")
+    d, r, h, elev = d[order], r[order], h[order], np.degrees(el[order])
+    se, ce, m = d[:, 2] / r, h / r, VIEW_MIN_DEPTH_M / r
+    az = np.arctan2(d[:, 1], d[:, 0]) - np.radians(grid.yaw_start_deg)
+    band = half_diagonal_deg(K) + 1e-6
+    R = cam_from_world_rotations(grid)
+    out = np.zeros((grid.rows, grid.cols), np.int64)
+    for i, pitch in enumerate(grid.pitches()):
+        a, b = int(np.searchsorted(elev, pitch - band, side="left")), int(np.searchsorted(elev, pitch + band, side="right"))
+        cells = R[i * grid.cols : (i + 1) * grid.cols]
+        out[i] = _row_counts(d[a:b], az[a:b], se[a:b], ce[a:b], m[a:b], float(pitch), grid, K, cells)
+    return out
+
+
+def _exact(d: np.ndarray, cells: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """(n, cols) ``in_view`` of every point in every view of the row: the rule itself (in range already)."""
+    pc = (d @ cells.reshape(-1, 3).T).reshape(len(d), len(cells), 3)
+    return in_view(pc, K, np.inf)
+
+
+def _c_bounds(se, ce, m, sp: float, cp: float, K: Intrinsics):
+    """The depth and image-row tests as bounds on cos u: lo <= cos u <= hi, with the bounds' rounding (err), points no
+    yaw can show (none) and points a test cannot decide alone (degenerate: a row whose top or bottom edge is level,
+    a point on it)."""
+    ya, yb = (-0.5 - K.cy) / K.fy, (K.height - 0.5 - K.cy) / K.fy
+    lo = (m - sp * se) / (cp * ce)  # depth: cp ce cos u + sp se > m, and cp ce > 0
+    hi = np.full(len(se), 2.0)
+    none, degenerate = np.zeros(len(se), bool), np.zeros(len(se), bool)
+    scale = cp
+    # the rows' tests, each as c ce cos u >= Q: y >= ya z and y < yb z (camera frame over r, y down); c is the row's
+    for c, Q in ((sp - ya * cp, (cp + ya * sp) * se), (yb * cp - sp, -(cp + yb * sp) * se)):
+        if abs(c) < 1e-9:  # the edge is level: Q alone decides, unless the point is on it
+            degenerate |= np.abs(Q) <= 2e-9
+            none |= Q > 2e-9
+            continue
+        scale = min(scale, abs(c))
+        t = Q / (c * ce)
+        lo, hi = (np.maximum(lo, t), hi) if c > 0 else (lo, np.minimum(hi, t))
+    err = 2.5 * _EPS / (scale * ce)  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
+    none |= (lo > 1 + err) | (hi < -1 - err) | (lo > hi + 2 * err)
+    return lo, hi, err, none, degenerate
+
+
+def _x_root(t: float, k: np.ndarray, cp: float) -> tuple[np.ndarray, np.ndarray]:
+    """The u in front of the camera where the image column x/z equals t, and its rounding. There x/z = -sin u / D with
+    D = cp cos u + k > 0, which falls monotonically when cos(p + e) > 0: one root. Squared, the test is a quadratic in
+    cos u whose larger root has D > 0 (its discriminant is >= 1 there, so the root is well conditioned)."""
+    den = 1.0 + t * t * cp * cp
+    sq = np.sqrt(np.maximum(den - t * t * k * k, 0.0))
+    return np.arctan2(-t * (k + cp * sq) / den, (sq - t * t * cp * k) / den), _EPS * (1 + abs(t)) * (1 + np.abs(k))
+
+
+def _margin(err: np.ndarray) -> np.ndarray:
+    """How far (radians) a closed-form arc end may be from the true one: arccos moves at most sqrt(2 delta) for an
+    argument off by delta (at its ends), with room to spare."""
+    return 1e-7 + 2.0 * np.sqrt(err)
+
+
+def _arcs(se, ce, m, pitch: float, K: Intrinsics):
+    """The arcs of u = azimuth - yaw that see the points, as flat arrays (the point each belongs to, its ends, their
+    margin), and the points the closed form leaves to ``in_view`` (exact)."""
+    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+    polar = (cp * ce - sp * se <= 1e-6) | (ce < 1e-9)  # cos(p + e) <= 0: the point's circle of yaws wraps a pole
+    ce = np.maximum(ce, 1e-9)  # (a point straight up or down is polar)
+    lo, hi, err, none, degenerate = _c_bounds(se, ce, m, sp, cp, K)
+    exact = ~none & (polar | degenerate)
+    live = np.flatnonzero(~none & ~exact)
+    lo, hi, err, k = lo[live], hi[live], err[live], sp * se[live] / ce[live]
+    right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
+    x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
+    x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
+    u1, u2 = np.arccos(np.clip(hi, -1.0, 1.0)), np.arccos(np.clip(lo, -1.0, 1.0))  # lo <= cos u <= hi: u1 <= |u| <= u2
+    eta = _margin(np.maximum(err, np.maximum(ex1, ex2)))
+    two = hi < 1.0  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
+    a = np.concatenate([np.maximum(np.where(two, u1, -u2), x1), np.maximum(-u2[two], x1[two])])
+    b = np.concatenate([np.minimum(u2, x2), np.minimum(-u1[two], x2[two])])
+    pts, eta = np.concatenate([live, live[two]]), np.concatenate([eta, eta[two]])
+    ok = b - a >= -2 * eta  # an arc emptier than its margin: none
+    return pts[ok], a[ok], b[ok], eta[ok], exact
+
+
+def _row_counts(d, az, se, ce, m, pitch: float, grid: Grid, K: Intrinsics, cells: np.ndarray) -> np.ndarray:
+    cols = grid.cols
+    if np.cos(np.radians(pitch)) < 1e-9:  # looking straight up or down: every yaw is the same circle
+        return _exact(d, cells, K).sum(axis=0)
+    pts, a, b, eta, exact = _arcs(se, ce, m, pitch, K)
+    step = np.radians(grid.yaw_step_deg)
+    ep = eta / step
+    wide = ep > 0.25  # a margin near a cell's width: project every cell
+    if wide.any():
+        exact[pts[wide]] = True
+    keep = ~exact[pts]
+    pts, a, b, ep = pts[keep], a[keep], b[keep], ep[keep]
+    # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units. A run
+    # holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the cells within the
+    # margin of an end are the rule's to decide. The two never share a cell: a point's two arcs lie on either side of
+    # u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera, short of u = +-180.
+    p_lo, p_hi = (az[pts] - b) / step, (az[pts] - a) / step
+    s_lo = np.floor(p_lo + ep).astype(np.int64) + 1
+    n = np.clip(np.ceil(p_hi - ep).astype(np.int64) - s_lo, 0, cols)  # the cells strictly inside: s_lo .. s_lo + n - 1
+    start = s_lo % cols
+    diff = np.bincount(start, n > 0, 2 * cols + 1) - np.bincount(start + n, n > 0, 2 * cols + 1)
+    run = np.cumsum(diff)[: 2 * cols]
+    out = (run[:cols] + run[cols:]).astype(np.int64)
+    j = np.concatenate([np.rint(p_lo), np.rint(p_hi)])
+    near = np.abs(j - np.concatenate([p_lo, p_hi])) <= np.concatenate([ep, ep])
+    if near.any():
+        key = np.unique(np.concatenate([pts, pts])[near] * cols + j[near].astype(np.int64) % cols)  # a tiny arc: one cell
+        ids, idx = np.unique(key // cols, return_inverse=True)
+        seen = _exact(d[ids], cells, K)[idx, key % cols]  # the same product as one projection per cell: the same rounding
+        out += np.bincount(key % cols, seen, cols).astype(np.int64)
+    if exact.any():
+        out += _exact(d[exact], cells, K).sum(axis=0)
+    return out
 
 
 def main() -> None:
@@ -90,9 +209,9 @@ def main() -> None:
     xyz = rng.uniform([0, 0, 0], [20, 12, 2.8], size=(a.points, 3))  # a 20 x 12 m storey, landmarks floor to ceiling
     wps = rng.uniform([1, 1, 0.8], [19, 11, 2.0], size=(a.waypoints, 3))
     K = Intrinsics()
-    ways = {"every row": lambda w, g: every_row(xyz, w, g, K), "elevation bands": lambda w, g: every_row(xyz, w, g, K, bands=True),
-            "bands and azimuth windows": lambda w, g: azimuth_windows(xyz, w, g, K),
-            "closed form (today)": lambda w, g: frustum_counts(xyz, w, g, K)}  # fmt: skip
+    ways = {"every row": lambda w, g: every_row(xyz, w, g, K), "bands and azimuth windows": lambda w, g: azimuth_windows(xyz, w, g, K),
+            "numpy closed form": lambda w, g: numpy_closed_form(xyz, w, g, K), "compiled (today)": lambda w, g: frustum_counts(xyz, w, g, K)}  # fmt: skip
+    frustum_counts(xyz[:10], wps[0], Grid(), K)  # numba's compile (or its on-disk cache) before the clock
     for grid in (Grid(6, 18), Grid(12, 36), Grid(24, 72)):
         secs = dict.fromkeys(ways, 0.0)
         for w in wps:
@@ -103,9 +222,9 @@ def main() -> None:
                 secs[name] += time.perf_counter() - t0
             assert all(np.array_equal(counts[0], c) for c in counts[1:]), "the counts differ"
         ms = {k: 1000 * v / len(wps) for k, v in secs.items()}
-        today = ms["closed form (today)"]
-        ratios = f"today {ms['bands and azimuth windows'] / today:.2f}x faster than azimuth windows, {ms['elevation bands'] / today:.2f}x than bands alone"
-        ratios += f", {ms['every row'] / today:.2f}x than every row"
+        today = ms["compiled (today)"]
+        ratios = f"today {ms['numpy closed form'] / today:.2f}x faster than the numpy closed form"
+        ratios += f", {ms['bands and azimuth windows'] / today:.2f}x than azimuth windows, {ms['every row'] / today:.2f}x than every row"
         print(f"{a.points} landmarks, {grid.rows}x{grid.cols}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in ms.items()) + f"; {ratios}; identical counts")
 
 

@@ -10,10 +10,12 @@ the error grids and the binary labels at the chosen threshold. Scenes are read l
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 
@@ -71,21 +73,58 @@ def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, 
     if len(xyz) <= cap:
         return np.arange(len(xyz)), np.ones(len(xyz), np.int64)
     perm = rng.permutation(len(xyz))
-    p = xyz[perm] - xyz.min(axis=0)
+    p = np.ascontiguousarray(xyz[perm] - xyz.min(axis=0))
     size = start_m
-    head = p[: 8 * cap]  # random landmarks (p is permuted): the (x, y) columns they occupy bound the voxels from below
     while True:
-        h = np.floor(head[:, :2] / size).astype(np.int64)
-        if len(np.unique((h[:, 0] << 21) | h[:, 1])) > cap:  # more voxels than the cap still: the next size, no full sort
-            size *= grow
-            continue
-        k = np.floor(p / size).astype(np.int64)
-        key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # < 2^21 voxels per axis for any crop of 8 m
-        _, first, counts = np.unique(key, return_index=True, return_counts=True)
+        # the voxel keys in p's dtype (a float32 crop divides in float32), counted until the cap is passed
+        first, counts = _voxels(p, p.dtype.type(size), cap)
         if len(first) <= cap:
             order = np.argsort(perm[first])
             return perm[first][order], counts[order]
         size *= grow
+
+
+@numba.njit(cache=True)
+def _voxels(p: np.ndarray, size, cap: int):
+    """The first point (in p's order) of each occupied voxel of edge ``size`` and how many points it holds; stops at
+    cap + 1 voxels (the size is too fine: only the count matters)."""
+    slot = numba.typed.Dict.empty(numba.types.int64, numba.types.int64)
+    first, counts = np.empty(cap + 1, np.int64), np.zeros(cap + 1, np.int64)
+    for i in range(len(p)):
+        k0, k1, k2 = int(math.floor(p[i, 0] / size)), int(math.floor(p[i, 1] / size)), int(math.floor(p[i, 2] / size))
+        key = (k0 << 42) | (k1 << 21) | k2  # < 2^21 voxels per axis for any crop of 8 m
+        if key in slot:
+            counts[slot[key]] += 1
+            continue
+        j = len(slot)
+        if j > cap:
+            return first, counts
+        slot[key], first[j], counts[j] = j, i, 1
+    return first[: len(slot)], counts[: len(slot)]
+
+
+def _crop(xyz: np.ndarray, err: np.ndarray, x: np.ndarray, half: np.ndarray, max_err) -> np.ndarray:
+    """Indices of the landmarks within ``half`` of x on every axis and under the error bound, in one pass (the float32
+    offsets and comparisons numpy would make)."""
+    xyz = np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3))
+    err = np.ascontiguousarray(err)
+    return _crop_kernel(xyz, err, np.asarray(x, np.float32), half, err.dtype.type(max_err))
+
+
+@numba.njit(cache=True)
+def _crop_kernel(xyz, err, x, half, max_err):
+    out, n = np.empty(len(xyz), np.int64), 0
+    for i in range(len(xyz)):
+        if not err[i] < max_err:
+            continue
+        inside = True
+        for a in range(3):
+            if not abs(np.float32(xyz[i, a]) - x[a]) <= half[a]:
+                inside = False
+                break
+        if inside:
+            out[n], n = i, n + 1
+    return out[:n]
 
 
 def landmark_features(cfg: SampleConfig) -> int:
@@ -96,19 +135,19 @@ def landmark_features(cfg: SampleConfig) -> int:
 def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None, track=None):
     """Landmark (n, ``landmark_features(cfg)``) and camera (m, 7) features for waypoint x, float32; ``track``: the
     landmarks' track lengths, needed with ``cfg.reliability``."""
-    d = np.asarray(xyz, np.float32) - np.asarray(x, np.float32)
-    keep = (np.asarray(err) < cfg.max_reproj_error_px) & np.all(np.abs(d) <= np.asarray(cfg.crop_half_extent_m, np.float32), axis=1)
-    idx = np.flatnonzero(keep)
+    idx = _crop(xyz, np.asarray(err), x, np.asarray(cfg.crop_half_extent_m, np.float32), cfg.max_reproj_error_px)
+    off = np.asarray(xyz)[idx].astype(np.float32) - np.asarray(x, np.float32)
     counts = np.ones(len(idx))
     if cfg.max_landmarks is not None and len(idx) > cfg.max_landmarks:
         rng = rng or np.random.default_rng(0)
         if cfg.subsample == "voxel":
-            kept, counts = voxel_subsample_counts(d[idx], cfg.max_landmarks, rng)
-            idx = idx[kept]
+            kept, counts = voxel_subsample_counts(off, cfg.max_landmarks, rng)
+            idx, off = idx[kept], off[kept]
         else:
             counts = np.full(cfg.max_landmarks, len(idx) / cfg.max_landmarks)
-            idx = np.sort(rng.choice(idx, cfg.max_landmarks, replace=False))
-    feats = [d[idx], np.asarray(rgb, np.float32)[idx] / 255.0]
+            pick = np.sort(rng.choice(len(idx), cfg.max_landmarks, replace=False))
+            idx, off = idx[pick], off[pick]
+    feats = [off, np.asarray(rgb, np.float32)[idx] / 255.0]
     if cfg.density:
         feats.append((np.log2(counts) / 8.0).astype(np.float32)[:, None])
     if cfg.reliability:
@@ -133,7 +172,7 @@ def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig =
     reprojection filter (not only the capped tokens): the density in each direction that the 128-landmark cap hides
     from the token streams, and exactly what the max-visibility baseline scores from the same landmarks."""
     keep = np.asarray(err) < cfg.max_reproj_error_px
-    return (np.log1p(frustum_counts(np.asarray(xyz)[keep], x, grid, K)) / VISIBILITY_SCALE).astype(np.float32)
+    return (np.log1p(frustum_counts(xyz, x, grid, K, keep=keep)) / VISIBILITY_SCALE).astype(np.float32)
 
 
 def view_camera(mcfg) -> tuple[Grid, Intrinsics]:

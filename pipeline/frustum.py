@@ -3,142 +3,286 @@
 For a point at azimuth a and elevation e and a row of views at pitch p, whether the view at yaw y sees it depends
 only on u = a - y, and each of ``in_view``'s five tests (depth, two image columns, two image rows) is a half-plane
 in (cos u, sin u): the yaws that see the point are a union of at most two arcs, found in closed form. Each arc adds
-one to a run of cells (a difference array), so a row costs O(points) instead of O(points x cells). The closed form
-is exact up to rounding; every cell within ``_margin`` of an arc's end, and every point where the closed form does
-not hold (its view of the row wraps over a pole, or a test is degenerate), is projected and tested by ``in_view``
-itself, so the counts are those of one projection per cell, bit for bit (tests/test_geometry.py)."""
+one to a run of cells, so a row costs O(points) instead of O(points x cells); one compiled pass (numba) walks every
+point once, in the rows within the image's half-diagonal of its elevation. The closed form is exact up to rounding;
+every cell within ``_margin`` of an arc's end, and every point where the closed form does not hold (its view of the
+row wraps over a pole, or a test is degenerate), is projected and tested by ``in_view`` itself, so the counts are
+those of one projection per cell, bit for bit (tests/test_geometry.py)."""
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from .geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, half_diagonal_deg, in_view
+from .geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, in_view
 
 _EPS = 1e-14  # a bound on the rounding of the closed form's O(1) inputs
+# Abramowitz & Stegun 4.4.46 (arccos on [0, 1] as sqrt(1 - x) times a polynomial) and 4.4.49 (arctan on [-1, 1]):
+# several times cheaper than libm's, within APPROX_RAD of the true angle (checked densely in tests/test_geometry.py);
+# the margins carry it, so the counts stay exact
+_ACOS = (1.5707963050, -0.2145988016, 0.0889789874, -0.0501743046, 0.0308918810, -0.0170881256, 0.0066700901, -0.0012624911)
+_ATAN = (-0.3333314528, 0.1999355085, -0.1420889944, 0.1065626393, -0.0752896400, 0.0429096138, -0.0161657367, 0.0028662257)
+APPROX_RAD = 5e-8
 
 
-def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, keep: np.ndarray | None = None) -> np.ndarray:
     """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
-    baseline's score and ActLoc's visibility input. A row looks only at the points within the image's half-diagonal
-    of its pitch in elevation (two directions' elevations differ by at most the angle between them): sorted by
-    elevation, each row's points are one slice."""
-    d = np.asarray(xyz, np.float64).reshape(-1, 3) - np.asarray(position, np.float64)
-    r2 = np.einsum("ij,ij->i", d, d)
-    keep = (r2 <= max_range**2) & (r2 > VIEW_MIN_DEPTH_M**2)  # nearer than the minimum depth: in no view
-    d, r = d[keep], np.sqrt(r2[keep])
-    h = np.hypot(d[:, 0], d[:, 1])
-    el = np.arctan2(d[:, 2], h)
-    order = np.argsort(el, kind="stable")
-    d, r, h, elev = d[order], r[order], h[order], np.degrees(el[order])
-    se, ce, m = d[:, 2] / r, h / r, VIEW_MIN_DEPTH_M / r
-    az = np.arctan2(d[:, 1], d[:, 0]) - np.radians(grid.yaw_start_deg)
-    band = half_diagonal_deg(K) + 1e-6
-    R = cam_from_world_rotations(grid)
-    out = np.zeros((grid.rows, grid.cols), np.int64)
-    for i, pitch in enumerate(grid.pitches()):
-        a, b = int(np.searchsorted(elev, pitch - band, side="left")), int(np.searchsorted(elev, pitch + band, side="right"))
-        cells = R[i * grid.cols : (i + 1) * grid.cols]
-        out[i] = _row_counts(d[a:b], az[a:b], se[a:b], ce[a:b], m[a:b], float(pitch), grid, K, cells)
+    baseline's score and ActLoc's visibility input; ``keep``: a mask of the points to count (instead of a copy)."""
+    xyz = np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3))
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    mask = np.ones(0, bool) if keep is None else np.ascontiguousarray(keep, bool)
+    if keep is not None and len(mask) != len(xyz):
+        raise ValueError(f"keep has {len(mask)} entries for {len(xyz)} points")
+    pos = np.asarray(position, np.float64).reshape(3)
+    pitch = grid.pitches().astype(np.float64)
+    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+    right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
+    band_lo, band_hi = _row_elevations(sp, cp, K)
+    tests, inv_scale = _row_tests(sp, cp, K)
+    with np.errstate(divide="ignore"):
+        inv_cp = 1.0 / cp
+    view = np.array([K.fx, K.fy, -0.5 - K.cx, K.width - 0.5 - K.cx, -0.5 - K.cy, K.height - 0.5 - K.cy])
+    out, near = _closed_form(
+        xyz, mask, pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M, band_lo, band_hi, sp, cp, inv_cp, tests, inv_scale,
+        math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg), grid.cols, right, left,
+        cam_from_world_rotations(grid), view,
+    )  # fmt: skip
+    if len(near):
+        _decide(out, xyz, pos, near, grid, K)
     return out
 
 
-def _exact(d: np.ndarray, cells: np.ndarray, K: Intrinsics) -> np.ndarray:
-    """(n, cols) ``in_view`` of every point in every view of the row: the rule itself (in range already)."""
+def _row_elevations(sp: np.ndarray, cp: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the least and greatest sine of elevation of a ray through its image (widened by 1e-9 for rounding): a
+    point outside them is in none of the row's views. The ray through (x, y) on the image plane (y down) has sine of
+    elevation (sp - y cp) / |(x, y, 1)|; its extremes lie at the corners, at x = 0 on the top and bottom edges, where
+    its derivative in y vanishes on the side edges, or at the zenith or nadir inside the image."""
+    xs = np.array([-0.5 - K.cx, K.width - 0.5 - K.cx]) / K.fx
+    ys = np.array([-0.5 - K.cy, K.height - 0.5 - K.cy]) / K.fy
+    lo, hi = np.empty(len(sp)), np.empty(len(sp))
+    for i, (s, c) in enumerate(zip(sp, cp, strict=True)):
+        pts = [(x, y) for x in xs for y in ys]
+        if xs[0] <= 0.0 <= xs[1]:
+            pts += [(0.0, y) for y in ys]
+        if abs(s) > 1e-12:
+            pts += [(x, y) for x in xs for y in [-c * (1 + x * x) / s] if ys[0] <= y <= ys[1]]
+            if xs[0] <= 0.0 <= xs[1] and ys[0] <= -c / s <= ys[1]:
+                pts.append((0.0, -c / s))  # the zenith (or nadir) is in view
+        v = np.array([(s - y * c) / np.sqrt(1 + x * x + y * y) for x, y in pts])
+        lo[i], hi[i] = max(v.min() - 1e-9, -1.0), min(v.max() + 1e-9, 1.0)
+    return lo, hi
+
+
+def _row_tests(sp: np.ndarray, cp: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, its two image-row tests as c ce cos u >= (Q / se) se: (rows, 2, [c, Q / se, 1 / c]), c = 0 where the
+    edge is level; and 1 / the smallest scale the bounds divide by (the rounding's)."""
+    ya, yb = (-0.5 - K.cy) / K.fy, (K.height - 0.5 - K.cy) / K.fy
+    tests = np.zeros((len(sp), 2, 3))
+    tests[:, 0, 0], tests[:, 0, 1] = sp - ya * cp, cp + ya * sp
+    tests[:, 1, 0], tests[:, 1, 1] = yb * cp - sp, -(cp + yb * sp)
+    level = np.abs(tests[:, :, 0]) < 1e-9
+    tests[:, :, 0][level] = 0.0
+    with np.errstate(divide="ignore"):
+        tests[:, :, 2] = np.where(level, 0.0, 1.0 / np.where(level, 1.0, tests[:, :, 0]))
+    scale = np.minimum(cp, np.where(level, np.inf, np.abs(tests[:, :, 0])).min(axis=1))
+    with np.errstate(divide="ignore"):
+        return tests, 1.0 / scale
+
+
+def _decide(out: np.ndarray, xyz: np.ndarray, pos: np.ndarray, near: np.ndarray, grid: Grid, K: Intrinsics) -> None:
+    """Adds what ``in_view`` itself says for the (row, point, column) triples the closed form left to it, on the same
+    matrix product as one projection per cell: the same rounding."""
+    n, cols = len(xyz), grid.cols
+    R = cam_from_world_rotations(grid)
+    near = np.unique(near)  # a cell reached from both ends of an arc, or from both arcs: once
+    for i in np.unique(near // (n * cols)):
+        key = near[near // (n * cols) == i] % (n * cols)
+        ids, idx = np.unique(key // cols, return_inverse=True)
+        seen = _project(xyz[ids], pos, R[i * cols : (i + 1) * cols], K)[idx, key % cols]
+        out[i] += np.bincount(key % cols, seen, cols).astype(np.int64)
+
+
+def _project(xyz: np.ndarray, pos: np.ndarray, cells: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """(n, cols) ``in_view`` of points in every view of a row: the rule itself (in range already)."""
+    d = np.asarray(xyz, np.float64) - pos
     pc = (d @ cells.reshape(-1, 3).T).reshape(len(d), len(cells), 3)
     return in_view(pc, K, np.inf)
 
 
-def _c_bounds(se, ce, m, sp: float, cp: float, K: Intrinsics):
-    """The depth and image-row tests as bounds on cos u: lo <= cos u <= hi, with the bounds' rounding (err), points no
-    yaw can show (none) and points a test cannot decide alone (degenerate: a row whose top or bottom edge is level,
-    a point on it)."""
-    ya, yb = (-0.5 - K.cy) / K.fy, (K.height - 0.5 - K.cy) / K.fy
-    lo = (m - sp * se) / (cp * ce)  # depth: cp ce cos u + sp se > m, and cp ce > 0
-    hi = np.full(len(se), 2.0)
-    none, degenerate = np.zeros(len(se), bool), np.zeros(len(se), bool)
-    scale = cp
-    # the rows' tests, each as c ce cos u >= Q: y >= ya z and y < yb z (camera frame over r, y down); c is the row's
-    for c, Q in ((sp - ya * cp, (cp + ya * sp) * se), (yb * cp - sp, -(cp + yb * sp) * se)):
-        if abs(c) < 1e-9:  # the edge is level: Q alone decides, unless the point is on it
-            degenerate |= np.abs(Q) <= 2e-9
-            none |= Q > 2e-9
+@numba.njit(cache=True)
+def _poly7(x: float, c) -> float:
+    """c[0] + c[1] x + ... + c[7] x^7 by Estrin's scheme (a shallower chain than Horner's)."""
+    x2 = x * x
+    return (c[0] + c[1] * x) + x2 * (c[2] + c[3] * x) + x2 * x2 * ((c[4] + c[5] * x) + x2 * (c[6] + c[7] * x))
+
+
+@numba.njit(cache=True)
+def acos_approx(x: float) -> float:
+    a = abs(x)
+    r = math.sqrt(1.0 - a) * _poly7(a, _ACOS)
+    return math.pi - r if x < 0 else r
+
+
+@numba.njit(cache=True)
+def atan2_approx(y: float, x: float) -> float:
+    ax, ay = abs(x), abs(y)
+    if ax == 0.0 and ay == 0.0:
+        return 0.0
+    t = ay / ax if ay <= ax else ax / ay
+    t2 = t * t
+    r = t * (1.0 + t2 * _poly7(t2, _ATAN))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0:
+        r = math.pi - r
+    return -r if y < 0 else r
+
+
+@numba.njit(cache=True)
+def _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth):
+    """Point p projected into every view of row i where the closed form does not hold: ``in_view``'s five tests on
+    each cell's rotation, a test within 1e-10 (relative) of its edge left to the rule itself (``near``)."""
+    fx, fy, x_lo, x_hi, y_lo, y_hi = view[0], view[1], view[2], view[3], view[4], view[5]
+    for j in range(cols):
+        Rc = R[i * cols + j]
+        x = Rc[0, 0] * dx + Rc[0, 1] * dy + Rc[0, 2] * dz
+        y = Rc[1, 0] * dx + Rc[1, 1] * dy + Rc[1, 2] * dz
+        z = Rc[2, 0] * dx + Rc[2, 1] * dy + Rc[2, 2] * dz
+        seen, sure = True, True
+        for a, b in ((z, min_depth), (fx * x, x_lo * z), (x_hi * z, fx * x), (fy * y, y_lo * z), (y_hi * z, fy * y)):
+            if abs(a - b) <= 1e-10 * (abs(a) + abs(b)):
+                sure = False
+            elif a < b:
+                seen = False
+                break
+        if not seen:
             continue
-        scale = min(scale, abs(c))
-        t = Q / (c * ce)
-        lo, hi = (np.maximum(lo, t), hi) if c > 0 else (lo, np.minimum(hi, t))
-    err = 2.5 * _EPS / (scale * ce)  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
-    none |= (lo > 1 + err) | (hi < -1 - err) | (lo > hi + 2 * err)
-    return lo, hi, err, none, degenerate
+        if sure:
+            out[i, j] += 1
+        else:
+            near = _grow(near, n_near)
+            near[n_near], n_near = (i * n + p) * cols + j, n_near + 1
+    return near, n_near
 
 
-def _x_root(t: float, k: np.ndarray, cp: float) -> tuple[np.ndarray, np.ndarray]:
+@numba.njit(cache=True)
+def _grow(buf: np.ndarray, n: int) -> np.ndarray:
+    if n < len(buf):
+        return buf
+    out = np.empty(2 * len(buf), buf.dtype)
+    out[:n] = buf[:n]
+    return out
+
+
+@numba.njit(cache=True)
+def _x_root(t: float, k: float, cp: float):
     """The u in front of the camera where the image column x/z equals t, and its rounding. There x/z = -sin u / D with
     D = cp cos u + k > 0, which falls monotonically when cos(p + e) > 0: one root. Squared, the test is a quadratic in
-    cos u whose larger root has D > 0 (its discriminant is >= 1 there, so the root is well conditioned)."""
-    den = 1.0 + t * t * cp * cp
-    sq = np.sqrt(np.maximum(den - t * t * k * k, 0.0))
-    return np.arctan2(-t * (k + cp * sq) / den, (sq - t * t * cp * k) / den), _EPS * (1 + abs(t)) * (1 + np.abs(k))
+    cos u whose larger root has D > 0 (its discriminant is >= 1 there, so the root is well conditioned); atan2 takes
+    its sine and cosine unnormalised."""
+    sq = math.sqrt(max(1.0 + t * t * cp * cp - t * t * k * k, 0.0))
+    return atan2_approx(-t * (k + cp * sq), sq - t * t * cp * k), _EPS * (1 + abs(t)) * (1 + abs(k))  # (over den > 0)
 
 
-def _margin(err: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True)
+def _margin(err: float) -> float:
     """How far (radians) a closed-form arc end may be from the true one: arccos moves at most sqrt(2 delta) for an
-    argument off by delta (at its ends), with room to spare."""
-    return 1e-7 + 2.0 * np.sqrt(err)
+    argument off by delta (at its ends), with room to spare; plus the approximate angles' error, twice (the point's
+    azimuth and the arc's end)."""
+    return 1e-7 + 2.0 * APPROX_RAD + 2.0 * math.sqrt(err)
 
 
-def _arcs(se, ce, m, pitch: float, K: Intrinsics):
-    """The arcs of u = azimuth - yaw that see the points, as flat arrays (the point each belongs to, its ends, their
-    margin), and the points the closed form leaves to ``in_view`` (exact)."""
-    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
-    polar = (cp * ce - sp * se <= 1e-6) | (ce < 1e-9)  # cos(p + e) <= 0: the point's circle of yaws wraps a pole
-    ce = np.maximum(ce, 1e-9)  # (a point straight up or down is polar)
-    lo, hi, err, none, degenerate = _c_bounds(se, ce, m, sp, cp, K)
-    exact = ~none & (polar | degenerate)
-    live = np.flatnonzero(~none & ~exact)
-    lo, hi, err, k = lo[live], hi[live], err[live], sp * se[live] / ce[live]
-    right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
-    x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
-    x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
-    u1, u2 = np.arccos(np.clip(hi, -1.0, 1.0)), np.arccos(np.clip(lo, -1.0, 1.0))  # lo <= cos u <= hi: u1 <= |u| <= u2
-    eta = _margin(np.maximum(err, np.maximum(ex1, ex2)))
-    two = hi < 1.0  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
-    a = np.concatenate([np.maximum(np.where(two, u1, -u2), x1), np.maximum(-u2[two], x1[two])])
-    b = np.concatenate([np.minimum(u2, x2), np.minimum(-u1[two], x2[two])])
-    pts, eta = np.concatenate([live, live[two]]), np.concatenate([eta, eta[two]])
-    ok = b - a >= -2 * eta  # an arc emptier than its margin: none
-    return pts[ok], a[ok], b[ok], eta[ok], exact
-
-
-def _row_counts(d, az, se, ce, m, pitch: float, grid: Grid, K: Intrinsics, cells: np.ndarray) -> np.ndarray:
-    cols = grid.cols
-    if np.cos(np.radians(pitch)) < 1e-9:  # looking straight up or down: every yaw is the same circle
-        return _exact(d, cells, K).sum(axis=0)
-    pts, a, b, eta, exact = _arcs(se, ce, m, pitch, K)
-    step = np.radians(grid.yaw_step_deg)
-    ep = eta / step
-    wide = ep > 0.25  # a margin near a cell's width: project every cell
-    if wide.any():
-        exact[pts[wide]] = True
-    keep = ~exact[pts]
-    pts, a, b, ep = pts[keep], a[keep], b[keep], ep[keep]
-    # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units. A run
-    # holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the cells within the
-    # margin of an end are the rule's to decide. The two never share a cell: a point's two arcs lie on either side of
-    # u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera, short of u = +-180.
-    p_lo, p_hi = (az[pts] - b) / step, (az[pts] - a) / step
-    s_lo = np.floor(p_lo + ep).astype(np.int64) + 1
-    n = np.clip(np.ceil(p_hi - ep).astype(np.int64) - s_lo, 0, cols)  # the cells strictly inside: s_lo .. s_lo + n - 1
-    start = s_lo % cols
-    diff = np.bincount(start, n > 0, 2 * cols + 1) - np.bincount(start + n, n > 0, 2 * cols + 1)
-    run = np.cumsum(diff)[: 2 * cols]
-    out = (run[:cols] + run[cols:]).astype(np.int64)
-    j = np.concatenate([np.rint(p_lo), np.rint(p_hi)])
-    near = np.abs(j - np.concatenate([p_lo, p_hi])) <= np.concatenate([ep, ep])
-    if near.any():
-        key = np.unique(np.concatenate([pts, pts])[near] * cols + j[near].astype(np.int64) % cols)  # a tiny arc: one cell
-        ids, idx = np.unique(key // cols, return_inverse=True)
-        seen = _exact(d[ids], cells, K)[idx, key % cols]  # the same product as one projection per cell: the same rounding
-        out += np.bincount(key % cols, seen, cols).astype(np.int64)
-    if exact.any():
-        out += _exact(d[exact], cells, K).sum(axis=0)
-    return out
+@numba.njit(cache=True)
+def _closed_form(xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view):
+    """Per row, how many points the views see, and the (row, point, column) triples the rule must decide: on an
+    arc's end, or too near an image edge when projected."""
+    n, rows = len(xyz), len(sp_row)
+    diff = np.zeros((rows, 2 * cols + 1), np.int64)  # each run as +1 at its start, -1 past its end (wrapped once)
+    out = np.zeros((rows, cols), np.int64)
+    near, n_near = np.empty(256, np.int64), 0
+    arc_a, arc_b = np.empty(2), np.empty(2)
+    for p in range(n):
+        if len(mask) and not mask[p]:
+            continue
+        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
+        r2 = dx * dx + dy * dy + dz * dz
+        if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
+            continue
+        r, h = math.sqrt(r2), math.sqrt(dx * dx + dy * dy)
+        se, ce0, m = dz / r, h / r, min_depth / r
+        inv_ce = 1.0 / max(ce0, 1e-9)  # (a point straight up or down is polar)
+        az = atan2_approx(dy, dx) - yaw0
+        for i in range(rows):
+            if not (band_lo[i] <= se <= band_hi[i]):  # farther in elevation than the image's half-diagonal of the axis
+                continue
+            sp, cp = sp_row[i], cp_row[i]
+            if cp < 1e-9:  # looking straight up or down: every yaw is the same circle
+                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
+                continue
+            polar = (cp * ce0 - sp * se <= 1e-6) or (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
+            # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
+            # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``)
+            lo, hi, none, degenerate = (m - sp * se) * inv_cp[i] * inv_ce, 2.0, False, False
+            for e in range(2):
+                c, Q = tests[i, e, 0], tests[i, e, 1] * se
+                if c == 0.0:  # the edge is level: Q alone decides, unless the point is on it
+                    degenerate |= abs(Q) <= 2e-9
+                    none |= Q > 2e-9
+                    continue
+                t = Q * tests[i, e, 2] * inv_ce
+                if c > 0:
+                    lo = max(lo, t)
+                else:
+                    hi = min(hi, t)
+            err = 2.5 * _EPS * inv_scale[i] * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1)
+            if none or lo > 1 + err or hi < -1 - err or lo > hi + 2 * err:
+                continue
+            if polar or degenerate:
+                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
+                continue
+            k = sp * se * inv_ce
+            x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
+            x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
+            u1 = acos_approx(max(hi, -1.0)) if hi < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
+            u2 = acos_approx(min(lo, 1.0)) if lo > -1.0 else math.pi
+            eta = _margin(max(err, max(ex1, ex2)))
+            if hi < 1.0:  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
+                arcs = 2
+                arc_a[0], arc_b[0], arc_a[1], arc_b[1] = max(u1, x1), min(u2, x2), max(-u2, x1), min(-u1, x2)
+            else:
+                arcs = 1
+                arc_a[0], arc_b[0] = max(-u2, x1), min(u2, x2)
+            live = 0
+            for j in range(arcs):
+                if arc_b[j] - arc_a[j] >= -2 * eta:  # an arc emptier than its margin: none
+                    arc_a[live], arc_b[live], live = arc_a[j], arc_b[j], live + 1
+            ep = eta * inv_step
+            if live and ep > 0.25:  # a margin near a cell's width: project every cell
+                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
+                continue
+            # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units.
+            # A run holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the
+            # cells within the margin of an end are the rule's to decide. The two never share a cell: a point's two
+            # arcs lie on either side of u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera.
+            for j in range(live):
+                p_lo, p_hi = (az - arc_b[j]) * inv_step, (az - arc_a[j]) * inv_step
+                s_lo = int(math.floor(p_lo + ep)) + 1
+                run = min(max(int(math.ceil(p_hi - ep)) - s_lo, 0), cols)  # the cells strictly inside
+                if run:
+                    start = s_lo % cols
+                    diff[i, start] += 1
+                    diff[i, start + run] -= 1
+                for e in (p_lo, p_hi):
+                    col = math.floor(e + 0.5)  # the nearest cell boundary (a tie is 0.5 away: never within ep)
+                    if abs(col - e) <= ep:  # a tiny arc, or an end on a cell: the rule decides that cell
+                        near = _grow(near, n_near)
+                        near[n_near], n_near = (i * n + p) * cols + int(col) % cols, n_near + 1
+    for i in range(rows):
+        run = 0
+        for j in range(2 * cols):
+            run += diff[i, j]
+            out[i, j % cols] += run
+    return out, near[:n_near]

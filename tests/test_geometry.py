@@ -104,6 +104,32 @@ def test_frustum_counts_equal_one_projection_per_cell_near_the_poles_and_off_cen
         np.testing.assert_array_equal(frustum_counts(xyz, x, g, K), _one_projection_per_cell(xyz, x, g, K))
 
 
+def test_the_closed_forms_angles_are_within_their_stated_error():
+    """The counts' margins carry APPROX_RAD for each approximate arccos and arctan: checked on a dense grid over their
+    whole domain (both are smooth there, so the grid's spacing bounds what it misses), every octant of atan2 too."""
+    from pipeline.frustum import APPROX_RAD, acos_approx, atan2_approx
+
+    x = np.linspace(-1.0, 1.0, 400_001)
+    assert max(abs(acos_approx(v) - np.arccos(v)) for v in x[::7]) < APPROX_RAD
+    assert abs(acos_approx(1.0)) < APPROX_RAD and abs(acos_approx(-1.0) - np.pi) < APPROX_RAD
+    u = np.linspace(-np.pi, np.pi, 200_001)
+    for r in (1e-3, 1.0, 7.5):
+        got = np.array([atan2_approx(r * np.sin(a), r * np.cos(a)) for a in u[1:-1]])
+        assert np.abs(got - np.arctan2(r * np.sin(u[1:-1]), r * np.cos(u[1:-1]))).max() < APPROX_RAD
+
+
+def test_frustum_counts_with_a_mask_count_only_the_kept_points():
+    from pipeline.frustum import frustum_counts
+    from pipeline.geometry import Grid, Intrinsics
+
+    rng = np.random.default_rng(5)
+    xyz, x = rng.normal(0, 3, (4000, 3)).astype(np.float32), np.array([0.1, 0.2, 0.3])
+    keep = rng.uniform(size=len(xyz)) < 0.6
+    np.testing.assert_array_equal(frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep), frustum_counts(xyz[keep], x, Grid(), Intrinsics()))
+    with pytest.raises(ValueError, match="keep"):
+        frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep[:10])
+
+
 def test_frustum_counts_decide_points_on_an_image_edge_as_the_rule_does():
     """Points made on a cell's image border or corner, at the minimum depth, on the horizon (the -30 deg row's top
     edge is level) and straight up or down: where the closed form's rounding could tip a point, the rule decides."""

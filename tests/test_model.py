@@ -119,6 +119,42 @@ def test_voxel_cap_spreads_landmarks_over_space():
     np.testing.assert_array_equal(voxel_subsample(xyz, 300, np.random.default_rng(1)), idx)
 
 
+def _voxel_reference(xyz, cap, rng, start_m=0.05, grow=1.25):
+    """The voxel subsample as first written: one np.unique per voxel size, from start_m up, until cap voxels fit."""
+    perm = rng.permutation(len(xyz))
+    p, size = xyz[perm] - xyz.min(axis=0), start_m
+    while True:
+        k = np.floor(p / size).astype(np.int64)
+        _, first, counts = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2], return_index=True, return_counts=True)
+        if len(first) <= cap:
+            order = np.argsort(perm[first])
+            return perm[first][order], counts[order]
+        size *= grow
+
+
+def test_voxel_subsample_and_crop_are_the_plain_definitions():
+    """The compiled subsample (stops counting at cap + 1 voxels) keeps the landmarks and counts of one np.unique per
+    voxel size, in float32 and float64; the one-pass crop keeps what the float32 box and error filter keep."""
+    from model.inputs import _crop, voxel_subsample_counts
+
+    rng = np.random.default_rng(4)
+    for trial in range(12):
+        dt = (np.float32, np.float64)[trial % 2]
+        xyz = rng.normal(0, rng.uniform(0.3, 3), (int(rng.integers(300, 6000)), 3)).astype(dt)
+        if trial % 3 == 0:
+            xyz = np.concatenate([xyz, rng.normal(1, 0.02, (2000, 3)).astype(dt)])  # a dense poster
+        cap = int(rng.choice([16, 128, 300]))
+        got, want = voxel_subsample_counts(xyz, cap, np.random.default_rng(trial)), _voxel_reference(xyz, cap, np.random.default_rng(trial))
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        err = rng.uniform(0, 1, len(xyz)).astype(dt)
+        err[::7] = np.nan
+        x, half = rng.uniform(-1, 1, 3), np.array([2.0, 1.5, 0.7], np.float32)
+        d = np.asarray(xyz, np.float32) - np.asarray(x, np.float32)
+        want_idx = np.flatnonzero((err < 0.3) & np.all(np.abs(d) <= half, axis=1))
+        np.testing.assert_array_equal(_crop(xyz, err, x, half, 0.3), want_idx)
+
+
 def test_density_feature_says_how_many_landmarks_each_kept_one_stands_for():
     """Capped at 300, a 5000-landmark poster and 200 spread landmarks look alike to the model unless each kept landmark
     says how many it stands for: the counts add up to the crop, and the poster's are the large ones."""
