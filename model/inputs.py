@@ -87,20 +87,28 @@ def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, 
 @numba.njit(cache=True)
 def _voxels(p: np.ndarray, size, cap: int):
     """The first point (in p's order) of each occupied voxel of edge ``size`` and how many points it holds; stops at
-    cap + 1 voxels (the size is too fine: only the count matters)."""
-    slot = numba.typed.Dict.empty(numba.types.int64, numba.types.int64)
-    first, counts = np.empty(cap + 1, np.int64), np.zeros(cap + 1, np.int64)
+    cap + 1 voxels (the size is too fine: only the count matters). The voxels seen so far sit in an open-addressing
+    table of at least 4 (cap + 1) slots, which the early stop keeps small."""
+    bits = 2
+    while (1 << bits) < 4 * (cap + 1):
+        bits += 1
+    mask = (1 << bits) - 1
+    keys, slot = np.full(1 << bits, -1, np.int64), np.empty(1 << bits, np.int64)
+    first, counts, found = np.empty(cap + 1, np.int64), np.zeros(cap + 1, np.int64), 0
     for i in range(len(p)):
         k0, k1, k2 = int(math.floor(p[i, 0] / size)), int(math.floor(p[i, 1] / size)), int(math.floor(p[i, 2] / size))
-        key = (k0 << 42) | (k1 << 21) | k2  # < 2^21 voxels per axis for any crop of 8 m
-        if key in slot:
-            counts[slot[key]] += 1
+        key = (k0 << 42) | (k1 << 21) | k2  # >= 0 (p is offset from its minimum); < 2^21 voxels per axis for any crop of 8 m
+        h = ((key * 0x9E3779B97F4A7C15) >> (64 - bits)) & mask  # Fibonacci hashing
+        while keys[h] != -1 and keys[h] != key:
+            h = (h + 1) & mask
+        if keys[h] == key:
+            counts[slot[h]] += 1
             continue
-        j = len(slot)
-        if j > cap:
+        if found > cap:
             return first, counts
-        slot[key], first[j], counts[j] = j, i, 1
-    return first[: len(slot)], counts[: len(slot)]
+        keys[h], slot[h], first[found], counts[found] = key, found, i, 1
+        found += 1
+    return first[:found], counts[:found]
 
 
 def _crop(xyz: np.ndarray, err: np.ndarray, x: np.ndarray, half: np.ndarray, max_err) -> np.ndarray:

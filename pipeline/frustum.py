@@ -4,10 +4,11 @@ For a point at azimuth a and elevation e and a row of views at pitch p, whether 
 only on u = a - y, and each of ``in_view``'s five tests (depth, two image columns, two image rows) is a half-plane
 in (cos u, sin u): the yaws that see the point are a union of at most two arcs, found in closed form. Each arc adds
 one to a run of cells, so a row costs O(points) instead of O(points x cells); one compiled pass (numba) walks every
-point once, in the rows within the image's half-diagonal of its elevation. The closed form is exact up to rounding;
-every cell within ``_margin`` of an arc's end, and every point where the closed form does not hold (its view of the
-row wraps over a pole, or a test is degenerate), is projected and tested by ``in_view`` itself, so the counts are
-those of one projection per cell, bit for bit (tests/test_geometry.py)."""
+point once, in the rows whose images reach its elevation. The closed form is exact up to rounding (its angles are
+polynomial approximations whose error the margins carry); every cell within ``_margin`` of an arc's end is tested by
+``in_view`` itself, and every point where the closed form does not hold (its view of the row wraps over a pole, or a
+test is degenerate) is projected into each cell of the row in the pass, a test within rounding of its edge again
+left to ``in_view``: the counts are those of one projection per cell, bit for bit (tests/test_geometry.py)."""
 
 from __future__ import annotations
 

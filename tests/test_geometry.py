@@ -118,7 +118,7 @@ def test_the_closed_forms_angles_are_within_their_stated_error():
         assert np.abs(got - np.arctan2(r * np.sin(u[1:-1]), r * np.cos(u[1:-1]))).max() < APPROX_RAD
 
 
-def test_frustum_counts_with_a_mask_count_only_the_kept_points():
+def test_frustum_counts_with_a_mask_count_only_the_kept_points_in_either_precision():
     from pipeline.frustum import frustum_counts
     from pipeline.geometry import Grid, Intrinsics
 
@@ -126,6 +126,7 @@ def test_frustum_counts_with_a_mask_count_only_the_kept_points():
     xyz, x = rng.normal(0, 3, (4000, 3)).astype(np.float32), np.array([0.1, 0.2, 0.3])
     keep = rng.uniform(size=len(xyz)) < 0.6
     np.testing.assert_array_equal(frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep), frustum_counts(xyz[keep], x, Grid(), Intrinsics()))
+    np.testing.assert_array_equal(frustum_counts(xyz, x, Grid(), Intrinsics()), frustum_counts(xyz.astype(np.float64), x, Grid(), Intrinsics()))
     with pytest.raises(ValueError, match="keep"):
         frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep[:10])
 
