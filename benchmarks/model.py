@@ -36,6 +36,17 @@ def _time(fn, repeat: int) -> float:
     return (time.perf_counter() - t0) / repeat
 
 
+def _median_time(fn, repeat: int) -> float:
+    """The median of ``repeat`` calls: on a shared machine a neighbour's burst moves the mean, not the median."""
+    fn()  # warm
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def latency(model: ActLoc, scene, cap: int | None, batch: int = 1, repeat: int = 10, cameras: int | None = None) -> float:
     """Seconds for preprocessing + forward of `batch` waypoints (``cameras``: the camera cap)."""
     xyz, rgb, err, c, q = scene
@@ -106,10 +117,11 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
     return rows
 
 
-def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150_000, cameras: int = 300, repeat: int = 5) -> list[tuple[str, float, str]]:
+def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150_000, cameras: int = 300, repeat: int = 15) -> list[tuple[str, float, str]]:
     """A recipe's model end to end, as evaluation, planning and predict run it (``ActLocMethod.predict``: the crop and
     cap, the nearest cameras, the visibility input's frustum counts over every landmark, the forward pass, the
-    test-time turns), one waypoint per call, at the paper's three grids; untrained weights time the same."""
+    test-time turns), one waypoint per call, at the paper's three grids, the median of ``repeat`` calls; untrained
+    weights time the same."""
     from model.methods import ActLocMethod
     from model.train import model_config, train_config
 
@@ -121,7 +133,7 @@ def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150
         m = ActLocMethod(ActLoc(model_config(cfg, *grid)).eval(), cfg)
         for k in turns:
             m.turns = k
-            ms = 1000 * _time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0]), repeat)
+            ms = 1000 * _median_time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0]), repeat)
             rows.append((f"recipe, 1 waypoint, {grid[0]}x{grid[1]}, {n // 1000}k landmarks, {cameras} cameras, {k} turns", ms,
                          f"ms ({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility})"))  # fmt: skip
     return rows
@@ -137,13 +149,18 @@ def main() -> None:
     ap.add_argument("--model")
     ap.add_argument("--root")
     ap.add_argument("--version")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (with --recipe: also timed with one, side by side)")
     args = ap.parse_args()
     cap = args.cap or None
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     if args.recipe:
         from model.train import read_recipe
 
-        print_table(recipe_latency(read_recipe(args.recipe)[0]), f"ActLoc's recipe {args.recipe} on this CPU (2 threads)", digits=1)
+        rows = []
+        for threads in dict.fromkeys((args.threads, 1)):
+            torch.set_num_threads(threads)
+            rows += [(f"{name}, {threads} torch thread{'s' * (threads > 1)}", ms, note) for name, ms, note in recipe_latency(read_recipe(args.recipe)[0])]
+        print_table(rows, f"ActLoc's recipe {args.recipe} on this CPU", digits=1)
         return
     rows = []
     base = _scene(50_000, args.cameras)

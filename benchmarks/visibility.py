@@ -1,8 +1,8 @@
 """The one visibility rule, timed: ``frustum.frustum_counts`` (per point, the arcs of yaw that see it in closed form,
 one compiled pass) beside the same closed form in numpy (the count before it), the count before that (each cell
 projects the points in its elevation band and azimuth window) and the plain count (every point in range for every
-row), on a dense map, at the paper's three grids, the four alternating per waypoint. Prints each, their ratios, and
-checks that the counts are identical.
+row), on a dense map, at the paper's three grids, the five (the compiled pass on one and on two threads) alternating
+per waypoint. Prints each, their ratios, and checks that the counts are identical.
 Run: python -m benchmarks.visibility [--points 150000]"""
 
 from __future__ import annotations
@@ -210,7 +210,8 @@ def main() -> None:
     wps = rng.uniform([1, 1, 0.8], [19, 11, 2.0], size=(a.waypoints, 3))
     K = Intrinsics()
     ways = {"every row": lambda w, g: every_row(xyz, w, g, K), "bands and azimuth windows": lambda w, g: azimuth_windows(xyz, w, g, K),
-            "numpy closed form": lambda w, g: numpy_closed_form(xyz, w, g, K), "compiled (today)": lambda w, g: frustum_counts(xyz, w, g, K)}  # fmt: skip
+            "numpy closed form": lambda w, g: numpy_closed_form(xyz, w, g, K), "compiled (today)": lambda w, g: frustum_counts(xyz, w, g, K),
+            "compiled, 2 threads": lambda w, g: frustum_counts(xyz, w, g, K, threads=2)}  # fmt: skip
     frustum_counts(xyz[:10], wps[0], Grid(), K)  # numba's compile (or its on-disk cache) before the clock
     for grid in (Grid(6, 18), Grid(12, 36), Grid(24, 72)):
         secs = dict.fromkeys(ways, 0.0)
@@ -225,6 +226,7 @@ def main() -> None:
         today = ms["compiled (today)"]
         ratios = f"today {ms['numpy closed form'] / today:.2f}x faster than the numpy closed form"
         ratios += f", {ms['bands and azimuth windows'] / today:.2f}x than azimuth windows, {ms['every row'] / today:.2f}x than every row"
+        ratios += f"; on 2 threads {today / ms['compiled, 2 threads']:.2f}x faster than on one"
         print(f"{a.points} landmarks, {grid.rows}x{grid.cols}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in ms.items()) + f"; {ratios}; identical counts")
 
 

@@ -62,6 +62,15 @@ def rotate_map(xyz: np.ndarray, center: np.ndarray, q_wxyz: np.ndarray, x: np.nd
     return xyz2.astype(np.asarray(xyz).dtype), c2.astype(np.asarray(center).dtype), q2.astype(np.asarray(q_wxyz).dtype)
 
 
+def turned_crop_candidates(xyz: np.ndarray, x: np.ndarray, half: tuple[float, float, float]) -> np.ndarray:
+    """Mask of the landmarks that can fall in the crop around x once the map turns about x's vertical (within the
+    box's circumscribed cylinder, with a millimetre for rounding): turning only these gives the crop of turning all,
+    in the same order, at a fraction of the cost."""
+    d = np.asarray(xyz, np.float64) - np.asarray(x, np.float64)
+    r = float(np.hypot(half[0], half[1])) + 1e-3
+    return (d[:, 0] ** 2 + d[:, 1] ** 2 <= r * r) & (np.abs(d[:, 2]) <= half[2] + 1e-3)
+
+
 def voxel_subsample(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25) -> np.ndarray:
     """Indices of at most ``cap`` landmarks spread over space: a random one per voxel of the finest grid that fits."""
     return voxel_subsample_counts(xyz, cap, rng, start_m, grow)[0]
@@ -180,7 +189,8 @@ def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig =
     reprojection filter (not only the capped tokens): the density in each direction that the 128-landmark cap hides
     from the token streams, and exactly what the max-visibility baseline scores from the same landmarks."""
     keep = np.asarray(err) < cfg.max_reproj_error_px
-    return (np.log1p(frustum_counts(xyz, x, grid, K, keep=keep)) / VISIBILITY_SCALE).astype(np.float32)
+    counts = frustum_counts(xyz, x, grid, K, keep=keep, threads=torch.get_num_threads())  # the cores torch may use
+    return (np.log1p(counts) / VISIBILITY_SCALE).astype(np.float32)
 
 
 def view_camera(mcfg) -> tuple[Grid, Intrinsics]:

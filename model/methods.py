@@ -311,13 +311,17 @@ class ActLocMethod(Method):
         counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge)."""
         import torch
 
-        from .inputs import collate, inference_item, rotate_map, visibility_input
+        from .inputs import collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
 
         items, plain = [], replace(self.sample, visibility=False)
         for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
-            pts, cen, quat = rotate_map(xyz, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (xyz, center, q)
+            pts, col, e, tr = xyz, rgb, err, track
+            if shift and (visibility is not None or not self.sample.visibility):  # only the crop's landmarks turn
+                near = turned_crop_candidates(xyz, x, self.sample.crop_half_extent_m)
+                pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
+            pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
             rng = np.random.default_rng([self.sample.seed, *np.atleast_1d(k).tolist()])
-            item = inference_item(pts, rgb, err, cen, quat, x, plain, rng, track=track)
+            item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr)
             if self.sample.visibility:
                 vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, self.sample)
                 item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)

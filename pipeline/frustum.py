@@ -12,7 +12,9 @@ left to ``in_view``: the counts are those of one projection per cell, bit for bi
 
 from __future__ import annotations
 
+import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -28,9 +30,12 @@ _ATAN = (-0.3333314528, 0.1999355085, -0.1420889944, 0.1065626393, -0.0752896400
 APPROX_RAD = 5e-8
 
 
-def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, keep: np.ndarray | None = None) -> np.ndarray:
+def frustum_counts(
+    xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M, keep: np.ndarray | None = None, threads: int = 1
+) -> np.ndarray:
     """(rows, cols): how many points each LocMap cell's view at ``position`` sees (``in_view``): the max-visibility
-    baseline's score and ActLoc's visibility input; ``keep``: a mask of the points to count (instead of a copy)."""
+    baseline's score and ActLoc's visibility input; ``keep``: a mask of the points to count (instead of a copy);
+    ``threads``: how many to count on (one inference's cores; a build's workers already fill theirs)."""
     xyz = np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3))
     if xyz.dtype not in (np.float32, np.float64):
         xyz = xyz.astype(np.float64)
@@ -46,14 +51,23 @@ def frustum_counts(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_ran
     with np.errstate(divide="ignore"):
         inv_cp = 1.0 / cp
     view = np.array([K.fx, K.fy, -0.5 - K.cx, K.width - 0.5 - K.cx, -0.5 - K.cy, K.height - 0.5 - K.cy])
-    out, near = _closed_form(
-        xyz, mask, pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M, band_lo, band_hi, sp, cp, inv_cp, tests, inv_scale,
-        math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg), grid.cols, right, left,
-        cam_from_world_rotations(grid), view,
-    )  # fmt: skip
+    args = (xyz, mask, pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M, band_lo, band_hi, sp, cp, inv_cp, tests, inv_scale,
+            math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg), grid.cols, right, left,
+            cam_from_world_rotations(grid), view)  # fmt: skip
+    threads = max(1, min(threads, len(xyz) // 20_000))  # a thread per 20k points at most: below, its start-up costs more
+    if threads == 1:
+        out, near = _closed_form(0, 1, *args)
+    else:  # every threads-th point in each (the pass holds no lock: numba releases the GIL)
+        parts = list(_pool(threads).map(lambda t: _closed_form(t, threads, *args), range(threads)))
+        out, near = sum(o for o, _ in parts), np.concatenate([nr for _, nr in parts])
     if len(near):
         _decide(out, xyz, pos, near, grid, K)
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _pool(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(threads, thread_name_prefix="frustum")
 
 
 def _row_elevations(sp: np.ndarray, cp: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -196,16 +210,18 @@ def _margin(err: float) -> float:
     return 1e-7 + 2.0 * APPROX_RAD + 2.0 * math.sqrt(err)
 
 
-@numba.njit(cache=True)
-def _closed_form(xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view):
-    """Per row, how many points the views see, and the (row, point, column) triples the rule must decide: on an
-    arc's end, or too near an image edge when projected."""
+@numba.njit(cache=True, nogil=True)
+def _closed_form(
+    first, step, xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view
+):
+    """Per row, how many of the points first, first + step, ... the views see, and the (row, point, column) triples
+    the rule must decide: on an arc's end, or too near an image edge when projected."""
     n, rows = len(xyz), len(sp_row)
     diff = np.zeros((rows, 2 * cols + 1), np.int64)  # each run as +1 at its start, -1 past its end (wrapped once)
     out = np.zeros((rows, cols), np.int64)
     near, n_near = np.empty(256, np.int64), 0
     arc_a, arc_b = np.empty(2), np.empty(2)
-    for p in range(n):
+    for p in range(first, n, step):
         if len(mask) and not mask[p]:
             continue
         dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]

@@ -118,7 +118,7 @@ def test_the_closed_forms_angles_are_within_their_stated_error():
         assert np.abs(got - np.arctan2(r * np.sin(u[1:-1]), r * np.cos(u[1:-1]))).max() < APPROX_RAD
 
 
-def test_frustum_counts_with_a_mask_count_only_the_kept_points_in_either_precision():
+def test_frustum_counts_with_a_mask_count_only_the_kept_points_in_either_precision_on_any_threads():
     from pipeline.frustum import frustum_counts
     from pipeline.geometry import Grid, Intrinsics
 
@@ -127,6 +127,8 @@ def test_frustum_counts_with_a_mask_count_only_the_kept_points_in_either_precisi
     keep = rng.uniform(size=len(xyz)) < 0.6
     np.testing.assert_array_equal(frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep), frustum_counts(xyz[keep], x, Grid(), Intrinsics()))
     np.testing.assert_array_equal(frustum_counts(xyz, x, Grid(), Intrinsics()), frustum_counts(xyz.astype(np.float64), x, Grid(), Intrinsics()))
+    many = rng.normal(0, 3, (60_000, 3))  # enough points for three threads, each every third point
+    np.testing.assert_array_equal(frustum_counts(many, x, Grid(12, 36), Intrinsics(), threads=3), frustum_counts(many, x, Grid(12, 36), Intrinsics()))
     with pytest.raises(ValueError, match="keep"):
         frustum_counts(xyz, x, Grid(), Intrinsics(), keep=keep[:10])
 
