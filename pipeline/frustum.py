@@ -210,6 +210,58 @@ def _margin(err: float) -> float:
     return 1e-7 + 2.0 * APPROX_RAD + 2.0 * math.sqrt(err)
 
 
+_NONE, _EVERY_CELL, _ARCS = 0, 1, 2
+
+
+@numba.njit(cache=True)
+def _row_arcs(se, ce0, m, inv_ce, sp, cp, inv_cp, tests, inv_scale, right, left, inv_step, arc_a, arc_b):
+    """What a point (its elevation's sine and cosine, min depth / range) is to a row of views (pitch sp, cp): in none,
+    to be projected into every cell (``_EVERY_CELL``: the closed form does not hold), or in the arcs of u = azimuth -
+    yaw written to arc_a / arc_b; with how many arcs and their margin in cells."""
+    if cp < 1e-9:  # looking straight up or down: every yaw is the same circle
+        return _EVERY_CELL, 0, 0.0
+    polar = (cp * ce0 - sp * se <= 1e-6) or (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
+    # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
+    # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``)
+    lo, hi, none, degenerate = (m - sp * se) * inv_cp * inv_ce, 2.0, False, False
+    for e in range(2):
+        c, Q = tests[e, 0], tests[e, 1] * se
+        if c == 0.0:  # the edge is level: Q alone decides, unless the point is on it
+            degenerate |= abs(Q) <= 2e-9
+            none |= Q > 2e-9
+            continue
+        t = Q * tests[e, 2] * inv_ce
+        if c > 0:
+            lo = max(lo, t)
+        else:
+            hi = min(hi, t)
+    err = 2.5 * _EPS * inv_scale * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
+    if none or lo > 1 + err or hi < -1 - err or lo > hi + 2 * err:
+        return _NONE, 0, 0.0
+    if polar or degenerate:
+        return _EVERY_CELL, 0, 0.0
+    k = sp * se * inv_ce
+    x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
+    x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
+    u1 = acos_approx(max(hi, -1.0)) if hi < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
+    u2 = acos_approx(min(lo, 1.0)) if lo > -1.0 else math.pi
+    eta = _margin(max(err, max(ex1, ex2)))
+    if hi < 1.0:  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
+        arcs = 2
+        arc_a[0], arc_b[0], arc_a[1], arc_b[1] = max(u1, x1), min(u2, x2), max(-u2, x1), min(-u1, x2)
+    else:
+        arcs = 1
+        arc_a[0], arc_b[0] = max(-u2, x1), min(u2, x2)
+    live = 0
+    for j in range(arcs):
+        if arc_b[j] - arc_a[j] >= -2 * eta:  # an arc emptier than its margin: none
+            arc_a[live], arc_b[live], live = arc_a[j], arc_b[j], live + 1
+    ep = eta * inv_step
+    if live and ep > 0.25:  # a margin near a cell's width: project every cell
+        return _EVERY_CELL, 0, 0.0
+    return _ARCS, live, ep
+
+
 @numba.njit(cache=True, nogil=True)
 def _closed_form(
     first, step, xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view
@@ -233,53 +285,11 @@ def _closed_form(
         inv_ce = 1.0 / max(ce0, 1e-9)  # (a point straight up or down is polar)
         az = atan2_approx(dy, dx) - yaw0
         for i in range(rows):
-            if not (band_lo[i] <= se <= band_hi[i]):  # farther in elevation than the image's half-diagonal of the axis
+            if not (band_lo[i] <= se <= band_hi[i]):  # outside the elevations the row's images reach
                 continue
-            sp, cp = sp_row[i], cp_row[i]
-            if cp < 1e-9:  # looking straight up or down: every yaw is the same circle
+            kind, live, ep = _row_arcs(se, ce0, m, inv_ce, sp_row[i], cp_row[i], inv_cp[i], tests[i], inv_scale[i], right, left, inv_step, arc_a, arc_b)
+            if kind == _EVERY_CELL:
                 near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
-                continue
-            polar = (cp * ce0 - sp * se <= 1e-6) or (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
-            # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
-            # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``)
-            lo, hi, none, degenerate = (m - sp * se) * inv_cp[i] * inv_ce, 2.0, False, False
-            for e in range(2):
-                c, Q = tests[i, e, 0], tests[i, e, 1] * se
-                if c == 0.0:  # the edge is level: Q alone decides, unless the point is on it
-                    degenerate |= abs(Q) <= 2e-9
-                    none |= Q > 2e-9
-                    continue
-                t = Q * tests[i, e, 2] * inv_ce
-                if c > 0:
-                    lo = max(lo, t)
-                else:
-                    hi = min(hi, t)
-            err = 2.5 * _EPS * inv_scale[i] * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1)
-            if none or lo > 1 + err or hi < -1 - err or lo > hi + 2 * err:
-                continue
-            if polar or degenerate:
-                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
-                continue
-            k = sp * se * inv_ce
-            x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
-            x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
-            u1 = acos_approx(max(hi, -1.0)) if hi < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
-            u2 = acos_approx(min(lo, 1.0)) if lo > -1.0 else math.pi
-            eta = _margin(max(err, max(ex1, ex2)))
-            if hi < 1.0:  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
-                arcs = 2
-                arc_a[0], arc_b[0], arc_a[1], arc_b[1] = max(u1, x1), min(u2, x2), max(-u2, x1), min(-u1, x2)
-            else:
-                arcs = 1
-                arc_a[0], arc_b[0] = max(-u2, x1), min(u2, x2)
-            live = 0
-            for j in range(arcs):
-                if arc_b[j] - arc_a[j] >= -2 * eta:  # an arc emptier than its margin: none
-                    arc_a[live], arc_b[live], live = arc_a[j], arc_b[j], live + 1
-            ep = eta * inv_step
-            if live and ep > 0.25:  # a margin near a cell's width: project every cell
-                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
-                continue
             # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units.
             # A run holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the
             # cells within the margin of an end are the rule's to decide. The two never share a cell: a point's two
