@@ -92,23 +92,24 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
 
 
 def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1),
-                recipe: Path | None = None) -> dict:  # fmt: skip
+                recipe: Path | None = None, count_weight: float = 0.0) -> dict:  # fmt: skip
     """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
     from actloc.common import bar
     from model import evaluate, provenance
+    from model.methods import test_time_label
 
     name, troot, tversion = track
-    suffix = "" if tuple(tta) == (1, 1) else f"--tta{tta[0]}x{tta[1]}"
+    suffix = ("" if tuple(tta) == (1, 1) else f"--tta{tta[0]}x{tta[1]}") + (f"--count{count_weight:g}" if count_weight else "")
     cache = reports / f"{fit[1]}--{name}{suffix}.json"
     if cache.exists():
         doc = json.loads(cache.read_text())
         if doc.get("checkpoint_sha256") == sha256_file(checkpoint) and doc.get("levels") == list(levels):
             return doc
     cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
-                              latency_grids=(), heatmaps=0, tta=tuple(tta))  # fmt: skip
+                              latency_grids=(), heatmaps=0, tta=tuple(tta), count_weight=count_weight)  # fmt: skip
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
     if log:
-        what = "learning curve" if tuple(tta) == (1, 1) else f"learning curve, tta {tta[0]}x{tta[1]}"  # as actloc evaluate names it
+        what = "learning curve" + test_time_label(tuple(tta), count_weight)  # as actloc evaluate names it
         provenance.log_scoring(log, what, "test", res["provenance"], cache, recipe)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
     doc |= {"levels": list(levels), "track": name, "fit_version": fit[1], "levels_figures": figures(res)}
@@ -239,7 +240,8 @@ def point(root: Path, version: str, k: int, registry: Path = Path("models/curve"
 
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
-        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1), recipe: Path | None = None) -> dict:  # fmt: skip
+        out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1), recipe: Path | None = None,
+        count_weight: float = 0.0) -> dict:  # fmt: skip
     """The whole curve (see the module docstring); returns the summary it writes. ``recipe``: the file ``settings``
     came from, named in the scoring log."""
     root = Path(root)
@@ -256,10 +258,11 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
         print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
-        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe) for t in tracks}
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe, count_weight) for t in tracks}
         summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
         title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
         title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
+        title += f" (ActLoc's odds times (1 + landmarks in view) ** {count_weight:g})" if count_weight else ""
         doc = {"version": version, "root": str(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
         write_json(out / "learning_curve.json", doc, indent=1)
         write_text(out / "learning_curve.md", markdown(summary, title))
@@ -287,6 +290,7 @@ def main() -> None:
     ap.add_argument("--log", type=Path, default=Path("benchmarks/results/test_log.tsv"))
     ap.add_argument("--predict-at", type=float, default=90)
     ap.add_argument("--tta", type=int, nargs=2, default=(1, 1), metavar=("DRAWS", "TURNS"), help="ActLoc's test-time averaging (benchmarks.tta)")
+    ap.add_argument("--count-weight", type=float, default=0.0, help="ActLoc's count weight, chosen on val (benchmarks.tta; default 0: none)")
     args = ap.parse_args()
     if args.point_of is not None:
         try:
@@ -303,7 +307,8 @@ def main() -> None:
     levels = tuple(int(v) for v in args.levels.split(",")) if args.levels else None
     tracks = [parse_track(t) for t in args.test_track]
     run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
-        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta), recipe=args.recipe)  # fmt: skip
+        reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta), recipe=args.recipe,
+        count_weight=args.count_weight)  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
 
 

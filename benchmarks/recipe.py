@@ -72,11 +72,11 @@ def parse_track(text: str) -> tuple[str, str, str]:
     return name, root, version
 
 
-def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1) -> float:
+def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1, count_weight: float = 0.0) -> float:
     """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
-    ``draws`` x ``turns`` test-time averaging (``ActLocMethod.predict``); several checkpoints (a list: a seed
-    ensemble) are scored by the mean of their answers."""
-    from model.methods import ActLocMethod, check_unseen, split_levels
+    ``draws`` x ``turns`` test-time averaging and ``count_weight`` (``ActLocMethod.predict``); several checkpoints (a
+    list: a seed ensemble) are scored by the mean of their answers (weighed by the count once, after the mean)."""
+    from model.methods import ActLocMethod, check_unseen, count_weighted, split_levels
 
     manifest = load_version(root, version)
     members = []
@@ -88,7 +88,10 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
     p, t, r = [], [], []
     for L in split_levels(Path(root), manifest, "val", levels):
         keys = range(len(L.waypoints))
-        p.append(np.mean([m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, keys, L.track) for m in members], axis=0))
+        mean = np.mean([m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, keys, L.track) for m in members], axis=0)
+        if count_weight:
+            mean = count_weighted(mean, members[0].visibility(L.xyz, L.err, L.waypoints), count_weight)
+        p.append(mean)
         t.append(L.t_err)
         r.append(L.r_err)
     if not p:

@@ -40,6 +40,7 @@ class EvalConfig:
     bootstrap_reps: int = 2000  # draws of the scene-then-waypoint bootstrap behind every interval
     seed: int = 0
     tta: tuple[int, int] = (1, 1)  # ActLoc's test-time averaging: landmark subsample draws, yaw turns (benchmarks.tta)
+    count_weight: float = 0.0  # ActLoc's odds times (1 + landmarks in view) ** this (methods.count_weighted; benchmarks.tta)
     device: str = "cpu"  # where ActLoc runs (the baselines are numpy, or LWL's small MLP one view at a time: CPU)
     methods: tuple[str, ...] | None = None  # registered methods to compare (default: all of model.methods.REGISTRY)
     thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))
@@ -81,7 +82,7 @@ def fit_source(
 def fitted_methods(fit: tuple[Path, dict], manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
     """ActLoc (one per checkpoint, leak-checked against the evaluated ``manifest``) and every registered method,
     fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``); and what each fit reports."""
-    actlocs = M.actloc_methods(list(checkpoints), manifest, cfg.split, cfg.device, tuple(cfg.tta))
+    actlocs = M.actloc_methods(list(checkpoints), manifest, cfg.split, cfg.device, tuple(cfg.tta), cfg.count_weight)
     others = M.baselines(cfg.methods)
     data = cfg.fit_data(*fit)
     return [*actlocs, *others], {m.name: m.fit(data) for m in others}

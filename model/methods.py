@@ -272,6 +272,7 @@ class ActLocMethod(Method):
         self.variant = model.cfg.variant
         self.view = view_camera(model.cfg)  # grid and camera of the visibility input
         self.draws, self.turns = 1, 1  # test-time averaging (``predict``): none unless asked for
+        self.count_weight = 0.0  # odds times ((1 + landmarks in view) / (1 + the most)) ** weight (``count_weighted``): none unless asked for
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
@@ -289,13 +290,15 @@ class ActLocMethod(Method):
         vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
         box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
         tta = f"; its answer averaged over {self.draws} subsample draws x {self.turns} yaw turns of the map" if self.draws * self.turns > 1 else ""
+        tta += f"; its odds times ((1 + landmarks in view) / (1 + the most any cell sees)) ** {self.count_weight:g}" if self.count_weight else ""
         return (f"the landmarks in a {box} m box around the waypoint (xyz and RGB), at most {s.max_landmarks} of them ({s.subsample} "
                 f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}{tta}")  # fmt: skip
 
     def inputs(self) -> dict:
         s = self.sample
         return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
-                "max_cameras": s.max_cameras, "visibility": s.visibility, "test_draws": self.draws, "test_turns": self.turns}  # fmt: skip
+                "max_cameras": s.max_cameras, "visibility": s.visibility, "test_draws": self.draws, "test_turns": self.turns,
+                "test_count_weight": self.count_weight}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:
         """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
@@ -341,19 +344,25 @@ class ActLocMethod(Method):
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
         averaging, the mean over ``draws`` landmark subsamples (draw j > 0 seeded by (key, j)) times ``turns`` turns of
         the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw. The visibility
-        input is counted once per waypoint and rolled with each turn."""
-        from .inputs import visibility_input
-
+        input is counted once per waypoint and rolled with each turn. With ``count_weight``, the answer's odds are then
+        weighed by the landmarks in each cell's view (``count_weighted``)."""
         total, vis = None, None
-        if self.sample.visibility and self.draws * self.turns > 1:  # counted once per waypoint, rolled for each turn
-            vis = [visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints]
+        if (self.sample.visibility and self.draws * self.turns > 1) or self.count_weight:  # counted once per waypoint
+            vis = self.visibility(xyz, err, waypoints)
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
                 p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis)), -shift, axis=2)
                 total = p if total is None else total + p
-        return total / (self.draws * self.turns)
+        p = total / (self.draws * self.turns)
+        return count_weighted(p, vis, self.count_weight) if self.count_weight else p
+
+    def visibility(self, xyz, err, waypoints: np.ndarray) -> np.ndarray:
+        """(B, H, W) the visibility input of each waypoint (``model.inputs.visibility_input``) on this model's grid."""
+        from .inputs import visibility_input
+
+        return np.stack([visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints])
 
     def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
         return self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track)[0]
@@ -362,6 +371,27 @@ class ActLocMethod(Method):
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         return {self.name: self.probabilities(L, w)}
+
+
+def count_weighted(p: np.ndarray, visibility: np.ndarray, weight: float) -> np.ndarray:
+    """(..., H, W) P(success) whose odds are multiplied by ((1 + n) / (1 + n_max)) ** ``weight``, n the landmarks in
+    the cell's view and n_max the most any cell of that waypoint sees (``visibility``: ``model.inputs.
+    visibility_input``, log1p(n) scaled). A test-time setting chosen on val (benchmarks.tta): 0 is the model's own
+    answer; as it grows, the argmax tends to max-visibility's, the model's answer breaking its ties. Relative to the best
+    cell, so no answer rises and none saturates at 1 (which would tie the argmax). It trusts the count as much as the
+    val homes say it should, where a handful of training homes taught the network less about it than counting knows."""
+    from .inputs import VISIBILITY_SCALE
+
+    v = visibility.astype(np.float64)
+    q = np.clip(p.astype(np.float64), 1e-12, 1 - 1e-12)
+    logit = np.log(q) - np.log1p(-q) + weight * VISIBILITY_SCALE * (v - v.max(axis=(-2, -1), keepdims=True))
+    return (1.0 / (1.0 + np.exp(-np.clip(logit, -700, 700)))).astype(np.float32)
+
+
+def test_time_label(tta: tuple[int, int] = (1, 1), count_weight: float = 0.0) -> str:
+    """How a scoring log names ActLoc's test-time settings ("" for none): each setting is a scoring of its own."""
+    out = "" if tuple(tta) == (1, 1) else f", tta {tta[0]}x{tta[1]}"
+    return out + (f", count weight {count_weight:g}" if count_weight else "")
 
 
 def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: str) -> None:
@@ -378,15 +408,17 @@ def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: 
         )
 
 
-def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu", tta: tuple[int, int] = (1, 1)) -> list[ActLocMethod]:
+def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu", tta: tuple[int, int] = (1, 1),
+                   count_weight: float = 0.0) -> list[ActLocMethod]:  # fmt: skip
     """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>; ``tta``: its
-    test-time averaging, (draws, turns)."""
+    test-time averaging, (draws, turns); ``count_weight``: see ``count_weighted``."""
     from . import registry
 
     out: list[ActLocMethod] = []
     for ck in checkpoints:
         m = ActLocMethod.load(ck, device)
         m.draws, m.turns = tta
+        m.count_weight = float(count_weight)
         check_unseen(m, ck, manifest, split)
         names = [o.name for o in out]
         m.name = "actloc" if not names else f"actloc_{m.variant}" if f"actloc_{m.variant}" not in names else f"actloc_{len(names)}"

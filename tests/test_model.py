@@ -332,3 +332,48 @@ def test_the_recipe_latency_check_times_the_chosen_model_end_to_end_at_every_gri
     rows = recipe_latency({"size": "tiny", "visibility": True, "max_cameras": 8}, turns=(1, 2), n=2000, cameras=20, repeat=1)
     assert [r[0].split(", ")[2] for r in rows] == ["6x18", "6x18", "12x36", "12x36", "24x72", "24x72"]
     assert all(ms > 0 for _, ms, _ in rows) and "visibility True" in rows[0][2]
+
+
+def test_a_count_weight_multiplies_the_odds_by_the_count_and_a_large_one_picks_max_visibilitys_cell():
+    """predict with a count weight is the model's answer, odds times ((1 + n) / (1 + n_max)) ** W; large W, max-vis's argmax."""
+    from model.baselines import max_visibility
+    from model.methods import ActLocMethod, count_weighted
+    from model.train import TrainConfig
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(6)
+    xyz = np.vstack([rng.uniform([1, -3, 0], [4, 3, 3], (3000, 3)), rng.uniform([-4, -4, 0], [4, 4, 3], (800, 3))]).astype(np.float32)
+    rgb, err = rng.integers(0, 255, (len(xyz), 3)).astype(np.uint8), np.full(len(xyz), 0.1, np.float32)
+    center, q = rng.uniform(-2, 2, (6, 3)).astype(np.float32), np.tile(np.array([1, 0, 0, 0], np.float32), (6, 1))
+    wp = np.array([[0.3, -0.2, 1.1], [-1.0, 1.5, 1.4], [0.0, 0.0, 2.0]])
+    m = ActLocMethod(ActLoc(ActLocConfig(rows=6, cols=18, visibility=True, **TINY)), TrainConfig(visibility=True, max_landmarks=64))
+    plain = m.predict(xyz, rgb, err, center, q, wp, [0, 1, 2])
+    counts = np.stack([max_visibility(xyz, x, *m.view) for x in wp])
+    for w in (0.1, 0.3):
+        m.count_weight = w
+        got = m.predict(xyz, rgb, err, center, q, wp, [0, 1, 2])
+        np.testing.assert_array_equal(got, count_weighted(plain, m.visibility(xyz, err, wp), w))
+        odds = lambda p: p.astype(np.float64) / (1 - p.astype(np.float64))  # noqa: E731
+        ok = (got > 1e-4) & (plain < 0.999)  # float32 answers near 0 or 1 keep few digits of their odds
+        assert ok.mean() > 0.3
+        best = counts.max(axis=(1, 2), keepdims=True)
+        np.testing.assert_allclose((odds(got) / odds(plain))[ok], (((1 + counts) / (1 + best)) ** w)[ok], rtol=2e-3)
+        assert (got <= plain + 1e-6).all() and np.isclose(got, plain, atol=1e-6).any(axis=(1, 2)).all()  # the best cell keeps its answer
+    m.count_weight = 1e4  # the top counts differ by < 0.1 %
+    big = m.predict(xyz, rgb, err, center, q, wp, [0, 1, 2]).reshape(len(wp), -1)
+    assert (np.sort(counts.reshape(len(wp), -1), axis=1)[:, -1] > np.sort(counts.reshape(len(wp), -1), axis=1)[:, -2]).all()  # unique maxima
+    np.testing.assert_array_equal(big.argmax(1), counts.reshape(len(wp), -1).argmax(1))
+    assert (plain.reshape(len(wp), -1).argmax(1) != big.argmax(1)).any()  # the weight changed a choice
+
+
+def test_test_time_settings_parse_a_count_weight_and_refuse_nonsense():
+    from benchmarks.tta import parse_settings
+    from pipeline.errors import InputError
+
+    assert parse_settings("1x1,2x3,1x1w0.5") == [(1, 1, 0.0), (2, 3, 0.0), (1, 1, 0.5)]
+    for bad in ("1x1w-1", "0x1", "1x1wnan", "1x", "1x1w"):
+        if bad == "1x1w":
+            assert parse_settings(bad) == [(1, 1, 0.0)]  # an empty weight is none
+            continue
+        with pytest.raises(InputError, match="--settings"):
+            parse_settings(bad)

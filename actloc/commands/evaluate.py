@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, percent_list, positive_int
+from actloc.common import add_common, bar, emit, nonnegative, percent_list, positive_int
 from flows.presets import DEFAULT, PRESETS, get
 
 
 def run(args) -> int:
     from model import evaluate, registry, report
+    from model.methods import test_time_label
     from pipeline.contract import HEADLINE
     from storage import versions
 
@@ -19,13 +20,13 @@ def run(args) -> int:
     fit_version = versions.resolve(Path(args.fit_root or root), args.fit_version) if args.fit_version else None
     cfg = evaluate.EvalConfig(
         split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device,
-        fit_root=args.fit_root, fit_version=fit_version, tta=tuple(args.tta),
+        fit_root=args.fit_root, fit_version=fit_version, tta=tuple(args.tta), count_weight=args.count_weight,
     )  # fmt: skip
     res, out = report.evaluate_and_write(root, version, ckpts, cfg, out_dir, lambda it: bar("evaluate", "scene-level")(it), lambda it: bar("plan", "path")(it))
     if args.log:
         from model import provenance
 
-        what = "selection" if tuple(args.tta) == (1, 1) else f"selection, tta {args.tta[0]}x{args.tta[1]}"  # a setting of its own
+        what = "selection" + test_time_label(tuple(args.tta), args.count_weight)  # a setting of its own
         provenance.log_scoring(args.log, what, args.split, res["provenance"], out, args.recipe)
     human = [f"report {out / 'report.md'}"]
     for m, v in res["methods"].items():
@@ -61,6 +62,8 @@ def register(sub) -> None:
     ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
     ev.add_argument("--tta", nargs=2, type=positive_int, default=(1, 1), metavar=("DRAWS", "TURNS"),
                     help="ActLoc's test-time averaging: landmark subsample draws x yaw turns of the map, rolled back (default 1 1: none)")  # fmt: skip
+    ev.add_argument("--count-weight", type=nonnegative, default=0.0, metavar="W",
+                    help="ActLoc's odds times (1 + landmarks in the cell's view) ** W, W chosen on val by benchmarks.tta (default 0: none)")  # fmt: skip
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
