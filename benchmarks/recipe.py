@@ -48,6 +48,11 @@ RECIPES = {
     "small, no rotations, 64 cameras, visibility, reliability": {"rotate": False, "visibility": True, "reliability": True},
     "small, no rotations, 64 cameras, visibility, reliability, redraw": {"rotate": False, "visibility": True, "reliability": True, "redraw": True},
     "small, no rotations, 64 cameras, visibility, cell readout": {"rotate": False, "visibility": True, "readout": "cells"},
+    "small, no rotations, 64 cameras, visibility, 256 landmarks": {"rotate": False, "visibility": True, "max_landmarks": 256},
+    "small, no rotations, 64 cameras, visibility, 512 landmarks": {"rotate": False, "visibility": True, "max_landmarks": 512},
+    # the plain recipe with other seeds: the members of a seed ensemble, which benchmarks.tta scores (--model a,b,c)
+    "small, no rotations, 64 cameras, visibility, seed 1": {"rotate": False, "visibility": True, "seed": 1},
+    "small, no rotations, 64 cameras, visibility, seed 2": {"rotate": False, "visibility": True, "seed": 2},
 }
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 

@@ -304,7 +304,7 @@ def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw(monkeypatch):
 def test_a_turn_crops_what_turning_the_whole_map_crops():
     """Test-time turns rotate only the landmarks the turned crop can hold: the model's inputs are those of turning every
     landmark, bit for bit, at turns that put box corners on the candidates' cylinder (45 deg), with reliability."""
-    from model.inputs import SampleConfig, inference_item, rotate_map, turned_crop_candidates
+    from model.inputs import SampleConfig, inference_item, turned_crop_candidates
 
     rng = np.random.default_rng(8)
     xyz = rng.uniform([-9, -9, -1], [9, 9, 4], (20_000, 3)).astype(np.float32)
@@ -312,15 +312,15 @@ def test_a_turn_crops_what_turning_the_whole_map_crops():
     center, q = rng.uniform(-3, 3, (40, 3)), rng.normal(size=(40, 4))
     cfg, x = SampleConfig(max_landmarks=128, max_cameras=16, reliability=True), np.array([0.4, -0.3, 1.2])
     for theta in (20.0, 45.0, 135.0, 300.0):
-        full = inference_item(*_turned(rotate_map, xyz, rgb, err, center, q, x, theta, None), x, cfg, np.random.default_rng(1), track=track)
+        full = inference_item(*_turned(xyz, rgb, err, center, q, x, theta, None), x, cfg, np.random.default_rng(1), track=track)
         near = turned_crop_candidates(xyz, x, cfg.crop_half_extent_m)
         assert near.mean() < 0.6
-        few = inference_item(*_turned(rotate_map, xyz, rgb, err, center, q, x, theta, near), x, cfg, np.random.default_rng(1), track=track[near])
+        few = inference_item(*_turned(xyz, rgb, err, center, q, x, theta, near), x, cfg, np.random.default_rng(1), track=track[near])
         for key in ("landmarks", "cameras"):
             assert torch.equal(full[key], few[key])
 
 
-def _turned(rotate_map, xyz, rgb, err, center, q, x, theta, near):
+def _turned(xyz, rgb, err, center, q, x, theta, near):
     sel = slice(None) if near is None else near
     pts, cen, quat = rotate_map(xyz[sel], center, q, x, theta)
     return pts, rgb[sel], err[sel], cen, quat
