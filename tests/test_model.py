@@ -321,6 +321,8 @@ def test_a_turn_crops_what_turning_the_whole_map_crops():
 
 
 def _turned(xyz, rgb, err, center, q, x, theta, near):
+    from model.inputs import rotate_map
+
     sel = slice(None) if near is None else near
     pts, cen, quat = rotate_map(xyz[sel], center, q, x, theta)
     return pts, rgb[sel], err[sel], cen, quat
