@@ -409,12 +409,13 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     assert code == 2 and "--model/--method" in err
 
 
-def test_test_time_averaging_reaches_the_evaluation_and_its_report(small_version, tmp_path):
+def test_test_time_settings_reach_the_evaluation_and_its_report(small_version, tmp_path):
+    """Averaging over draws and turns, and the count weight: a large one selects as max-visibility does."""
     from model import evaluate
     from model.train import TrainConfig, main
 
     root, name = small_version
-    meta = main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, registry=str(tmp_path / "m"), levels=(0, 50)))
+    meta = main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, registry=str(tmp_path / "m"), levels=(0, 50), visibility=True))
     cfg = evaluate.EvalConfig(levels=(0, 50), methods=("max_visibility",), latency_grids=(), heatmaps=0, tta=(2, 3))
     res = evaluate.evaluate(root, name, [meta["checkpoint"]], cfg)
     assert res["inputs"]["actloc"]["test_draws"] == 2 and res["inputs"]["actloc"]["test_turns"] == 3
@@ -422,16 +423,10 @@ def test_test_time_averaging_reaches_the_evaluation_and_its_report(small_version
     plain = evaluate.evaluate(root, name, [meta["checkpoint"]], evaluate.EvalConfig(levels=(0, 50), methods=("max_visibility",), latency_grids=(), heatmaps=0))
     assert plain["inputs"]["actloc"]["test_turns"] == 1 and "yaw turns" not in plain["sees"]["actloc"]
     assert plain["methods"]["max_visibility"] == res["methods"]["max_visibility"]  # the baselines are untouched
-
-
-def test_a_count_weight_reaches_the_evaluation_and_a_large_one_selects_as_max_visibility(small_version, tmp_path):
-    from model import evaluate
-    from model.train import TrainConfig, main
-
-    root, name = small_version
-    meta = main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, registry=str(tmp_path / "m"), levels=(0, 50), visibility=True))
+    assert plain["inputs"]["actloc"]["test_count_weight"] == 0 and "**" not in plain["sees"]["actloc"]
     cfg = dict(levels=(0, 50), methods=("max_visibility",), latency_grids=(), heatmaps=0)
-    res = evaluate.evaluate(root, name, [meta["checkpoint"]], evaluate.EvalConfig(**cfg, count_weight=1e4))
-    assert res["inputs"]["actloc"]["test_count_weight"] == 1e4 and "** 10000" in res["sees"]["actloc"]
-    for level in res["levels"].values():  # max-visibility's choices, where its count has one best cell
+    heavy = evaluate.evaluate(root, name, [meta["checkpoint"]], evaluate.EvalConfig(**cfg, count_weight=1e4))
+    assert heavy["inputs"]["actloc"]["test_count_weight"] == 1e4 and "** 10000" in heavy["sees"]["actloc"]
+    assert any(lv["methods"]["actloc"] != lv["methods"]["max_visibility"] for lv in plain["levels"].values())
+    for level in heavy["levels"].values():  # max-visibility's choices, where its count has one best cell
         assert level["methods"]["actloc"] == level["methods"]["max_visibility"]
