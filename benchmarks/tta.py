@@ -99,7 +99,7 @@ def main() -> None:
         each = len(models) * ms[draws, turns]
         cost = f"{each:.0f} ms/waypoint, {each / ms[1, 1]:.1f}x a single pass" + (", + one count" if weight else "")
         rows.append((f"mean over the val tracks, {what}", 100 * float(np.mean(list(per.values()))), f"% ({cost})"))
-    title = f"Test-time averaging of {args.model} ({len(models)} model(s)) on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}"
+    title = f"Test-time settings of {args.model} ({len(models)} model(s)) on {', '.join(n for n, _, _ in tracks)} val, levels {list(levels)}"
     print_table(rows, title, digits=1)
 
 
