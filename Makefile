@@ -28,8 +28,8 @@ run: setup
 # version heldout: its 4 val and 6 test homes only) and the 4 test homes of Sweet Home 3D's non-reserved examples
 # (preset realhomes). Builds all three (each resumes when rerun), runs the learning curve (make curve: the recipe
 # chosen on both val tracks, $(CATALOG_RECIPE), and LWL on the first 5/10/20/40 catalog homes, each scored on both
-# tracks), then scores the curve's largest point against every baseline on each track (LWL trained on the same
-# homes), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/ and
+# tracks, ActLoc with the count weight val chose: COUNT_WEIGHT), then scores the curve's largest point against every
+# baseline on each track (LWL trained on the same homes), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/ and
 # $(BENCH_OUT)/realhomes/test/ (committed), writes both tracks side by side ($(BENCH_OUT)/tracks.md) and publishes
 # the model as the pretrained one. One torch thread: on a busy 2-core machine two threads make the per-view
 # baselines' tiny MLP calls ~25x slower.
@@ -42,6 +42,9 @@ CATALOG_ROOT ?= data/catalog
 CURVE_VERSION ?= catalog52
 PROC_TRACK ?= data/benchmark:heldout
 BENCH_SIZE ?= 40
+# ActLoc's count weight (model.methods.count_weighted), chosen on both val tracks for the curve's 5/10/20-home models
+# (benchmarks/results/catalog/count_weight_val.txt); COUNT_WEIGHT=0 scores the network's own answer
+COUNT_WEIGHT ?= 16
 # the curve's BENCH_SIZE-home point: "RUN_FOLDER SUBSET_VERSION" (its model, and the homes its LWL trains on)
 BENCH_POINT = $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) --point-of $(BENCH_SIZE)
 benchmark: setup catalog
@@ -51,11 +54,11 @@ benchmark: setup catalog
 	$(MAKE) curve
 	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
 	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --version heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
-	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
+	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/; \
 	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model $$1/best.pt --fit-root $(CATALOG_ROOT) --fit-version $$2 \
-	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
+	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
 	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
@@ -76,7 +79,7 @@ catalog: setup
 curve: setup
 	OMP_NUM_THREADS=1 $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) \
 	  --recipe $(CATALOG_RECIPE) --test-track procedural=$(PROC_TRACK) --test-track real=data/realhomes:realhomes \
-	  --out $(BENCH_OUT) --log $(BENCH_OUT)/test_log.tsv
+	  --out $(BENCH_OUT) --log $(BENCH_OUT)/test_log.tsv --count-weight $(COUNT_WEIGHT)
 
 # The protocol's recipe choice: candidate recipes trained on the benchmark's train homes and compared on its 4 val
 # homes (never the test homes); the winner goes to $(RECIPE), the candidates' figures to $(BENCH_OUT)/recipes.txt.
