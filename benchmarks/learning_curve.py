@@ -262,7 +262,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
         summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
         title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
         title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
-        title += f" (ActLoc's odds times (1 + landmarks in view) ** {count_weight:g})" if count_weight else ""
+        title += f" (ActLoc's odds times ((1 + n) / (1 + n_max)) ** {count_weight:g})" if count_weight else ""
         doc = {"version": version, "root": str(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
         write_json(out / "learning_curve.json", doc, indent=1)
         write_text(out / "learning_curve.md", markdown(summary, title))
@@ -273,6 +273,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
 def main() -> None:
     import torch
 
+    from actloc.common import nonnegative
     from model.train import read_recipe
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -290,7 +291,7 @@ def main() -> None:
     ap.add_argument("--log", type=Path, default=Path("benchmarks/results/test_log.tsv"))
     ap.add_argument("--predict-at", type=float, default=90)
     ap.add_argument("--tta", type=int, nargs=2, default=(1, 1), metavar=("DRAWS", "TURNS"), help="ActLoc's test-time averaging (benchmarks.tta)")
-    ap.add_argument("--count-weight", type=float, default=0.0, help="ActLoc's count weight, chosen on val (benchmarks.tta; default 0: none)")
+    ap.add_argument("--count-weight", type=nonnegative, default=0.0, help="ActLoc's count weight, chosen on val (benchmarks.tta; default 0: none)")
     args = ap.parse_args()
     if args.point_of is not None:
         try:

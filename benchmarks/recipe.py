@@ -81,7 +81,7 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
     """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
     ``draws`` x ``turns`` test-time averaging and ``count_weight`` (``ActLocMethod.predict``); several checkpoints (a
     list: a seed ensemble) are scored by the mean of their answers (weighed by the count once, after the mean)."""
-    from model.methods import ActLocMethod, check_unseen, count_weighted, split_levels
+    from model.methods import ActLocMethod, check_unseen, count_weighted
 
     manifest = load_version(root, version)
     members = []
@@ -90,13 +90,23 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
         m.draws, m.turns = draws, turns
         check_unseen(m, ck, manifest, "val")
         members.append(m)
-    p, t, r = [], [], []
-    for L in split_levels(Path(root), manifest, "val", levels):
+
+    def answer(L) -> np.ndarray:
         keys = range(len(L.waypoints))
         mean = np.mean([m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, keys, L.track) for m in members], axis=0)
-        if count_weight:
-            mean = count_weighted(mean, members[0].visibility(L.xyz, L.err, L.waypoints), count_weight)
-        p.append(mean)
+        return count_weighted(mean, members[0].visibility(L.xyz, L.err, L.waypoints), count_weight) if count_weight else mean
+
+    return val_success(root, version, levels, answer, manifest)
+
+
+def val_success(root: str, version: str, levels: tuple[int, ...], answer, manifest: dict | None = None) -> float:
+    """Selection success at the headline threshold on a version's val split over ``levels``, of ``answer``: a
+    MapLevel -> (waypoints, H, W) scores (an ActLoc, max-visibility, ...)."""
+    from model.methods import split_levels
+
+    p, t, r = [], [], []
+    for L in split_levels(Path(root), manifest or load_version(root, version), "val", levels):
+        p.append(answer(L))
         t.append(L.t_err)
         r.append(L.r_err)
     if not p:

@@ -1,7 +1,7 @@
 """Test-time settings, chosen on val: one checkpoint's (or a seed ensemble's) val selection success on each val track with ``draws``
 landmark subsamples x ``turns`` yaw turns of the world averaged (``ActLocMethod.predict``), and what it costs per
 waypoint as a ratio to a single pass, measured side by side in this run; with a count weight ``wW``, the answer's odds
-times (1 + landmarks in each cell's view) ** W (``model.methods.count_weighted``), max-visibility's val figures
+times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view (``model.methods.count_weighted``), max-visibility's val figures
 beside as the reference it tends to. The test split is never read.
 
     .venv/bin/python -m benchmarks.tta --model models/catalog/recipe-6/best.pt --settings 1x1,4x1,1x3,1x1w0.5 \\
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.recipe import LEVELS, parse_track, track_success
+from benchmarks.recipe import LEVELS, parse_track, track_success, val_success
 from benchmarks.table import print_table
 from pipeline.contract import HEADLINE
 from pipeline.errors import InputError
@@ -40,18 +40,10 @@ def parse_settings(text: str) -> list[tuple[int, int, float]]:
 
 def max_visibility_success(root: str, version: str, levels: tuple[int, ...]) -> float:
     """Max-visibility's selection success on a version's val split: the reference a large count weight tends to."""
-    from model.methods import baselines, split_levels
-    from model.metrics import selection_success
-    from pipeline.contract import HEADLINE_THRESHOLD
-    from storage.versions import load_version
+    from model.methods import baselines
 
     (mv,) = baselines(("max_visibility",))
-    p, t, r = [], [], []
-    for L in split_levels(Path(root), load_version(root, version), "val", levels):
-        p.append(np.stack([mv.score(L, w)[mv.name] for w in range(len(L.waypoints))]))
-        t.append(L.t_err)
-        r.append(L.r_err)
-    return selection_success(np.concatenate(p), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
+    return val_success(root, version, levels, lambda L: np.stack([mv.score(L, w)[mv.name] for w in range(len(L.waypoints))]))
 
 
 def latency(checkpoint: Path, track: tuple[str, str, str], level: int, settings, waypoints: int = 16) -> dict[tuple[int, int], float]:

@@ -40,7 +40,7 @@ class EvalConfig:
     bootstrap_reps: int = 2000  # draws of the scene-then-waypoint bootstrap behind every interval
     seed: int = 0
     tta: tuple[int, int] = (1, 1)  # ActLoc's test-time averaging: landmark subsample draws, yaw turns (benchmarks.tta)
-    count_weight: float = 0.0  # ActLoc's odds times (1 + landmarks in view) ** this (methods.count_weighted; benchmarks.tta)
+    count_weight: float = 0.0  # ActLoc's odds times ((1 + n) / (1 + n_max)) ** this (methods.count_weighted; benchmarks.tta)
     device: str = "cpu"  # where ActLoc runs (the baselines are numpy, or LWL's small MLP one view at a time: CPU)
     methods: tuple[str, ...] | None = None  # registered methods to compare (default: all of model.methods.REGISTRY)
     thresholds: tuple[tuple[float, float], ...] = field(default_factory=lambda: tuple(THRESHOLDS))

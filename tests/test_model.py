@@ -373,9 +373,7 @@ def test_test_time_settings_parse_a_count_weight_and_refuse_nonsense():
     from pipeline.errors import InputError
 
     assert parse_settings("1x1,2x3,1x1w0.5") == [(1, 1, 0.0), (2, 3, 0.0), (1, 1, 0.5)]
-    for bad in ("1x1w-1", "0x1", "1x1wnan", "1x", "1x1w"):
-        if bad == "1x1w":
-            assert parse_settings(bad) == [(1, 1, 0.0)]  # an empty weight is none
-            continue
+    assert parse_settings("1x1w") == [(1, 1, 0.0)]  # an empty weight is none
+    for bad in ("1x1w-1", "0x1", "1x1wnan", "1x"):
         with pytest.raises(InputError, match="--settings"):
             parse_settings(bad)
