@@ -15,11 +15,13 @@ Random is scored exactly as an expectation in model.metrics.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from pipeline.atomic import replacing
 from pipeline.frustum import frustum_counts
 from pipeline.geometry import VIEW_RANGE_M as MAX_RANGE_M
 from pipeline.geometry import Grid, Intrinsics, in_view, pixels, pose_from_view
@@ -178,12 +180,15 @@ def train_lwl(
     batch: int = 256,
     seed: int = 0,
     noise: tuple[float, float] = LWL_NOISE,
+    resume: Path | None = None,
 ) -> tuple[LWL, dict]:
     """As LWL's reference trains it: channels standardised over occupied bins, dropout 0.5, 1 px / 2 cm noise on the
     inputs, positives and negatives balanced in the loss, Adam 1e-4. The epoch kept is the one with the best val
     selection success (``val``: the val views, cell-major per waypoint, and whether each succeeds at the headline
     threshold, (waypoints, cells)), the rule ActLoc's checkpoint is chosen by; training stops ``patience`` epochs
-    after it."""
+    after it. ``resume``: a file the whole training state is written to (atomically) after every epoch and read back
+    from on the next call, so a killed training (an hour at 40 homes) loses one epoch at most and ends with the
+    weights an uninterrupted one ends with."""
     torch.manual_seed(seed)
     X, y = torch.from_numpy(np.asarray(features, np.float32)), torch.from_numpy(np.asarray(labels, np.float32))
     bins = int(round((X.shape[1] / 5) ** 0.5))
@@ -198,27 +203,42 @@ def train_lwl(
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((len(y) - pos) / max(pos, 1.0)))  # positives weigh what negatives do
     opt = torch.optim.Adam(m.parameters(), lr=lr)
     g = torch.Generator().manual_seed(seed)
-    best, best_state, best_epoch, epoch, history = -1.0, None, -1, -1, []
-    for epoch in range(epochs):
+    s = {"best": -1.0, "best_state": None, "best_epoch": -1, "epoch": -1, "history": [], "stopped": False}
+    same = {"views": len(X), "dims": X.shape[1], "positives": pos, "lr": lr, "batch": batch, "seed": seed, "patience": patience, "noise": list(noise)}
+    if resume is not None and Path(resume).is_file():
+        saved = torch.load(resume, weights_only=False)
+        if saved["same"] == same:  # another training's state (other data or settings) is not resumed: it starts afresh
+            m.load_state_dict(saved["model"])
+            opt.load_state_dict(saved["opt"])
+            torch.set_rng_state(saved["torch_rng"])
+            g.set_state(saved["generator"])
+            s = saved["progress"]
+    for epoch in range(s["epoch"] + 1, epochs):
+        if s["stopped"]:
+            break
         m.train()
         for idx in torch.randperm(len(X), generator=g).split(batch):
             loss = loss_fn(m(_noisy(X[idx], noise_std, g)), y[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
-        if val is None or not len(val[1]):
-            continue
-        score = val_selection_success(m, *val)
-        history.append(round(score, 4))
-        if score > best:
-            best, best_epoch, best_state = score, epoch, {k: v.clone() for k, v in m.state_dict().items()}
-        elif epoch - best_epoch >= patience:
-            break
-    if best_state is not None:
-        m.load_state_dict(best_state)
-    has_val = best_state is not None
-    return m.eval(), {"epochs_run": epoch + 1, "best_epoch": best_epoch if has_val else epoch, "val_selection_success": best if has_val else None,
-                      "val_history": history}  # fmt: skip
+        s["epoch"] = epoch
+        if val is not None and len(val[1]):
+            score = val_selection_success(m, *val)
+            s["history"].append(round(score, 4))
+            if score > s["best"]:
+                s["best"], s["best_epoch"], s["best_state"] = score, epoch, {k: v.clone() for k, v in m.state_dict().items()}
+            elif epoch - s["best_epoch"] >= patience:
+                s["stopped"] = True
+        if resume is not None:
+            with replacing(Path(resume)) as tmp:
+                torch.save({"same": same, "model": m.state_dict(), "opt": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+                            "generator": g.get_state(), "progress": s}, tmp)  # fmt: skip
+    if s["best_state"] is not None:
+        m.load_state_dict(s["best_state"])
+    has_val = s["best_state"] is not None
+    return m.eval(), {"epochs_run": s["epoch"] + 1, "best_epoch": s["best_epoch"] if has_val else s["epoch"],
+                      "val_selection_success": s["best"] if has_val else None, "val_history": s["history"]}  # fmt: skip
 
 
 def val_selection_success(m: LWL, features: np.ndarray, ok: np.ndarray, chunk: int = 8192) -> float:

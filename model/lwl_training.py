@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,17 +25,26 @@ LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LW
 
 def lwl_views(data: methods.FitData, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, Intrinsics | None]:
     """LWL's inputs for every view of a split at every evaluated level, cell-major per waypoint, and each view's
-    errors (t, r): one feature pass serves both LWL variants and the val selection that picks their epochs."""
-    feats, t, r, K = [], [], [], None
+    errors (t, r): one feature pass serves both LWL variants and the val selection that picks their epochs. Two reads
+    of the split: the first counts the views, so the second fills one array in place (at 40 homes it is 13 GB, and a
+    list of pieces concatenated at the end held it twice)."""
+    t, r, K = [], [], None
     for L in data.levels_of(split):
         K = L.K
+        t += [e.reshape(-1) for e in L.t_err]
+        r += [e.reshape(-1) for e in L.r_err]
+    X = np.empty((sum(len(e) for e in t), 5 * B.LWL_BINS**2), np.float32)
+    at = 0
+    for L in data.levels_of(split):
         for w in range(len(L.waypoints)):
-            feats.append(B.view_features(L.xyz, L.waypoints[w], L.grid, L.K))
-            t.append(L.t_err[w].reshape(-1))
-            r.append(L.r_err[w].reshape(-1))
-    if not feats:
-        return np.zeros((0, 5 * B.LWL_BINS**2), np.float32), np.zeros((0, 0)), np.zeros((0, 0)), K
-    return np.concatenate(feats), np.stack(t), np.stack(r), K
+            f = B.view_features(L.xyz, L.waypoints[w], L.grid, L.K)
+            X[at : at + len(f)] = f
+            at += len(f)
+    if at != len(X):
+        raise RuntimeError(f"split {split!r} read {at} views the second time, {len(X)} the first: its shards changed while LWL read them")
+    if not t:
+        return X, np.zeros((0, 0)), np.zeros((0, 0)), K
+    return X, np.stack(t), np.stack(r), K
 
 
 def cache_key(data: methods.FitData) -> str:
@@ -50,9 +60,15 @@ def cache_key(data: methods.FitData) -> str:
     return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
 
 
+def partial_path(cache: Path, variant: str) -> Path:
+    """Where a variant's unfinished training keeps its state."""
+    return cache.with_name(f"{cache.stem}.{variant}.partial.pt")
+
+
 def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ by ``cache_key``, so the selection and
-    planning evaluations (and the next night's) train it once."""
+    planning evaluations (and the next night's) train it once; a training killed on the way resumes from its last
+    epoch (``<key>.<variant>.partial.pt`` beside the cache, removed once the cache is written)."""
     from pipeline.atomic import replacing
 
     cache = Path(data.root) / "cache" / "lwl" / f"{cache_key(data)}.pt"
@@ -64,15 +80,18 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
             models[name].load_state_dict(state)
             models[name].eval()
         return models, saved["info"] | {"cached": True}
-    models, info = train(data)
-    info["cache_key"] = cache.stem
     cache.parent.mkdir(parents=True, exist_ok=True)
+    models, info = train(data, partial=lambda name: partial_path(cache, name))
+    info["cache_key"] = cache.stem
     with replacing(cache) as tmp:
         torch.save({"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}, tmp)
+    for name in models:
+        partial_path(cache, name).unlink(missing_ok=True)
     return models, info
 
 
-def train(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
+def train(data: methods.FitData, partial: Callable[[str], Path] | None = None) -> tuple[dict[str, B.LWL], dict]:
+    """Both variants; ``partial(name)``: the file each one's training resumes from (model.baselines.train_lwl)."""
     t0 = time.perf_counter()
     X, t, r, K = lwl_views(data, data.train_split)
     if not len(X):
@@ -90,7 +109,7 @@ def train(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
         for name, th in LWL_LABELS.items():
             t1 = time.perf_counter()
             y = success(t, r, *th).reshape(-1)
-            models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed)
+            models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed, resume=partial and partial(name))
             info["variants"][name] = {
                 "label_threshold": threshold_key(*th),
                 "positives": float(np.mean(y)),

@@ -332,17 +332,22 @@ def test_the_prior_is_the_training_splits_success_per_cell(small_version):
         assert prior[lvl].shape == (3, 6) and 0 < prior[lvl].mean() < 1
 
 
+def _lwl_views(n: int = 1800, bins: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Views laid out as LWL's features (5 channels x bins, channel-major), a third of the bins empty, and a rare label
+    that the depth of bin 0 decides: (per-bin features (n, bins^2, 5), X, y)."""
+    rng = np.random.default_rng(0)
+    f = rng.normal([0.5, 0.5, 0.0, 0.0, 3.0], [0.2, 0.2, 1.0, 1.0, 0.5], (n, bins * bins, 5)).astype(np.float32)
+    f[..., 4] = np.abs(f[..., 4]) + 0.2  # depth > 0 where a bin is occupied
+    f[rng.random((n, bins * bins)) < 0.33] = 0.0  # empty bins
+    X = np.transpose(f, (0, 2, 1)).reshape(n, -1)
+    return f, X, X[:, 4 * bins * bins] > 3.6
+
+
 def test_lwl_trains_as_its_reference_standardised_per_channel_and_picked_by_val_selection():
     """Features laid out as LWL's (5 channels x bins), a third of the bins empty: the standardisation is per channel
     over occupied bins only (the reference's), the kept epoch is the best by val selection success, and the rare
     class is found (balanced loss)."""
-    rng = np.random.default_rng(0)
-    n, bins = 1800, 2
-    f = rng.normal([0.5, 0.5, 0.0, 0.0, 3.0], [0.2, 0.2, 1.0, 1.0, 0.5], (n, bins * bins, 5)).astype(np.float32)
-    f[..., 4] = np.abs(f[..., 4]) + 0.2  # depth > 0 where a bin is occupied
-    f[rng.random((n, bins * bins)) < 0.33] = 0.0  # empty bins
-    X = np.transpose(f, (0, 2, 1)).reshape(n, -1)  # channel-major, as lwl_features lays them out
-    y = X[:, 4 * bins * bins] > 3.6  # depth of bin 0: rare positives
+    f, X, y = _lwl_views()
     val_ok = y[1200:].reshape(-1, 6)  # 100 val waypoints of 6 views each
     m, info = B.train_lwl(X[:1200], y[:1200], (X[1200:], val_ok), epochs=300, patience=5, lr=1e-3)
     occ = f[:1200, :, 4] > 0
@@ -360,6 +365,25 @@ def test_lwl_trains_as_its_reference_standardised_per_channel_and_picked_by_val_
     assert isinstance(m.net[0], torch.nn.Dropout) and m.net[0].p == 0.5  # dropout on the input too
 
 
+def test_a_killed_lwl_training_resumes_to_the_weights_of_an_uninterrupted_one(tmp_path):
+    """The state written after each epoch (model, Adam, both RNGs, the best epoch so far) carries a training over a
+    kill: 3 epochs, then a new call for 6, ends bit for bit where 6 epochs in one go end; another training's state
+    (other settings) is not resumed."""
+    _, X, y = _lwl_views()
+    val = (X[1200:], y[1200:].reshape(-1, 6))
+    kw = dict(epochs=6, patience=50, lr=1e-3)
+    whole, info_whole = B.train_lwl(X[:1200], y[:1200], val, **kw)
+    part = tmp_path / "lwl.partial.pt"
+    B.train_lwl(X[:1200], y[:1200], val, **(kw | {"epochs": 3}), resume=part)
+    assert torch.load(part, weights_only=False)["progress"]["epoch"] == 2  # killed after its third epoch
+    resumed, info = B.train_lwl(X[:1200], y[:1200], val, **kw, resume=part)
+    assert info == info_whole and len(info["val_history"]) == 6
+    assert all(torch.equal(a, b) for a, b in zip(whole.state_dict().values(), resumed.state_dict().values(), strict=True))
+    fresh, _ = B.train_lwl(X[:1200], y[:1200], val, **kw, seed=1)
+    other, _ = B.train_lwl(X[:1200], y[:1200], val, **kw, seed=1, resume=part)  # the seed-0 state is not this one's
+    assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), other.state_dict().values(), strict=True))
+
+
 def test_lwl_is_trained_once_per_version_and_settings(small_version):
     from model.evaluate import EvalConfig
     from model.lwl_training import train_lwl_on
@@ -371,6 +395,7 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version):
     m1, info1 = train_lwl_on(cfg.fit_data(root, manifest))
     m2, info2 = train_lwl_on(cfg.fit_data(root, manifest))
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
+    assert not list((root / "cache" / "lwl").glob("*.partial.pt"))  # the resume files go once the cache is written
     assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
     for k in m1:
         assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
