@@ -98,7 +98,7 @@ planning: setup
 	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
 	  OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model $$1/best.pt \
 	  --lwl-root $(CATALOG_ROOT) --lwl-version $$2 --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
-	  --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE)
+	  --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

@@ -301,10 +301,13 @@ class ActLocMethod(Method):
                 "test_count_weight": self.count_weight}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:
-        """The same architecture at another grid (fresh weights: for timing, which weights do not change)."""
+        """The same architecture and test-time settings at another grid (fresh weights: for timing, which weights do
+        not change)."""
         from .actloc import ActLoc
 
-        return ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
+        m = ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
+        m.draws, m.turns, m.count_weight = self.draws, self.turns, self.count_weight
+        return m
 
     def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds

@@ -206,6 +206,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     actloc = M.ActLocMethod.load(checkpoint, cfg.device) if checkpoint else None
     if actloc is not None:
         M.check_unseen(actloc, checkpoint, manifest, cfg.split)
+        actloc.count_weight = cfg.plan.count_weight
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
     lwl_root, lwl_manifest = fit_source(root, manifest, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
     others, fits = [], {}
@@ -282,7 +283,12 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         "mahalanobis": tuned | {"covariance_deg": [cfg.plan.sigma_pitch_deg, cfg.plan.sigma_yaw_deg]},
         "lwl": lwl_info,
         "fits": {k: v for k, v in fits.items() if v and k != "lwl"},
-        "config": {"max_turn_deg": cfg.plan.max_turn_deg, "greedy_lambda": cfg.plan.lam, "viterbi_lambda": cfg.plan.viterbi_lam},
+        "config": {
+            "max_turn_deg": cfg.plan.max_turn_deg,
+            "greedy_lambda": cfg.plan.lam,
+            "viterbi_lambda": cfg.plan.viterbi_lam,
+            "count_weight": cfg.plan.count_weight,
+        },
         "provenance": provenance.record(root, version, [checkpoint] if checkpoint else [])
         | {"lwl_dataset": provenance.record(lwl_root, lwl_manifest["name"]) | {"cache_key": lwl_info.get("cache_key")}},
     }

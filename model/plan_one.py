@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import trajectories
+from pipeline.atomic import write_json
 from pipeline.errors import InputError
 from pipeline.freespace import FreeSpace
 from pipeline.meshes import load_scene
@@ -45,10 +45,10 @@ def main(
         raise InputError("--to", f"{tuple(goal)} cannot be reached from {tuple(start)} in {cfg.time_s} s ({cfg.planner})", "Check that a door connects them.")
     pts2, tan2 = trajectories.resample(line, cfg.spacing_m)
     xyz = np.column_stack([pts2, np.full(len(pts2), grid.z)])
-    predictor = Predictor(Path(checkpoint), Path(map_dir))
+    predictor = Predictor(Path(checkpoint), Path(map_dir), count_weight=plan.count_weight)
     summary, _ = _plan(predictor, xyz, tan2, out, plan)
     summary["length_m"] = round(float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1))), 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary
 
 
@@ -77,10 +77,10 @@ def follow(
     xyz = to_world(wp, frame)
     step = np.diff(xyz[:, :2], axis=0)
     tangents = np.vstack([step, step[-1:]])
-    summary, t = _plan(Predictor(checkpoint, map_dir), xyz, tangents, out, plan)
+    summary, t = _plan(Predictor(checkpoint, map_dir, count_weight=plan.count_weight), xyz, tangents, out, plan)
     write_estimate(out / ESTIMATE, ids, xyz, t["yaw_deg"].to_numpy(), t["pitch_deg"].to_numpy(), frame)
     summary |= {"length_m": round(float(np.sum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))), 3), "estimate": str(out / ESTIMATE)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary
 
 
@@ -105,6 +105,7 @@ def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path
     return {
         "waypoints": len(xyz), "mean_p_success": float(table.column("p_success").to_numpy().mean()),
         "max_turn_deg": float(turns.max()) if len(turns) else 0.0, "ms_per_waypoint": round(ms, 2), "out": str(out),
+        "count_weight": plan.count_weight,
     }, table  # fmt: skip
 
 

@@ -20,12 +20,13 @@ from .metrics import argmax_cells
 class Predictor:
     """A checkpoint (model.methods.ActLocMethod) plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
-    def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None):
+    def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None, count_weight: float = 0.0):
         from dataclasses import replace
 
         from .methods import ActLocMethod
 
         self.actloc = ActLocMethod.load(Path(checkpoint), device)
+        self.actloc.count_weight = float(count_weight)  # the val-chosen test-time weight (model.methods.count_weighted)
         if max_landmarks is not None:
             self.actloc.sample = replace(self.actloc.sample, max_landmarks=max_landmarks)
         self.model, self.train_cfg, self.sample = self.actloc.model, self.actloc.cfg, self.actloc.sample
@@ -163,16 +164,20 @@ def main(
     colmap: Path | None = None,
     up: str = "auto",
     scale: float = 1.0,
+    count_weight: float = 0.0,
 ) -> dict:
     """Predict and write the LocMaps (of a checkpoint, the pretrained one by default, or of a registered ``method``
     that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
     ``allow_off_map`` (then flagged). ``colmap``: a COLMAP model instead of a map folder, imported into OUT/map.
-    Waypoints (and the estimate's poses) are in the frame of the map's source model."""
+    Waypoints (and the estimate's poses) are in the frame of the map's source model. ``count_weight``: ActLoc's
+    test-time count weight (model.methods.count_weighted)."""
     from pipeline.colmap_import import to_world
 
     out = Path(out)
     if checkpoint is not None and method is not None:
         raise InputError("--model/--method", "give at most one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
+    if method is not None and count_weight:
+        raise InputError("--count-weight", f"weighs ActLoc's answer; --method {method} has none", "Drop --count-weight, or pass --model CKPT.")
     check_source(map_dir, colmap)
     if checkpoint is None and method is None:
         checkpoint = registry.pretrained()
@@ -187,7 +192,7 @@ def main(
         what = f"{len(rows)} of {len(wp)} waypoints lie off the map (more than {MAP_MARGIN_M:g} m outside its landmarks' box): rows {rows[:10]}"
         fix = "Give waypoints inside the mapped space (same frame and units as the map), or pass --allow-off-map to flag them."
         raise InputError(waypoints_file, what, fix)
-    pred = Predictor(checkpoint, map_dir, device) if checkpoint is not None else MethodPredictor(method, map_dir)
+    pred = Predictor(checkpoint, map_dir, device, count_weight=count_weight) if checkpoint is not None else MethodPredictor(method, map_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     prob = pred(wp, batch_size)
@@ -219,6 +224,7 @@ def main(
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),
         "estimate": str(out / ESTIMATE),
         "checkpoint": str(checkpoint) if checkpoint else None,
+        "count_weight": count_weight,
     }
     write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary

@@ -432,6 +432,8 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     assert code == 2 and "learns from a dataset" in err and not (tmp_path / "q").exists()
     code, _, err = cli(["predict", "--model", str(wp), "--method", "fif", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r")])
     assert code == 2 and "--model/--method" in err
+    code, _, err = cli(["predict", "--method", "fif", "--count-weight", "4", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "s")])
+    assert code == 2 and "--count-weight" in err and not (tmp_path / "s").exists()  # the weight is ActLoc's: refused before any work
 
 
 def test_test_time_settings_reach_the_evaluation_and_its_report(small_version, tmp_path):

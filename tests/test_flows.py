@@ -358,8 +358,9 @@ def test_a_registered_method_is_scored_by_both_evaluations(path_build, tmp_path,
     assert res["methods"]["look_up"]["0.25m/2deg"] == pytest.approx(expect) and "look_up" in res["paired"]
     assert "- look_up: nothing: it always looks up." in (Path(res["report"]) / "report.md").read_text()
     code, out, err = cli(["plan", "evaluate", "--root", str(root), "--version", "held-out", "--model", ckpt, "--levels", "0",
-                          "--lwl-epochs", "1", "--lwl-budget-views", "3", "--out", str(tmp_path / "plan"), "--json"])  # fmt: skip
+                          "--lwl-epochs", "1", "--lwl-budget-views", "3", "--count-weight", "16", "--out", str(tmp_path / "plan"), "--json"])  # fmt: skip
     assert code == 0, err[-2000:]
+    assert json.loads(out.strip().splitlines()[-1])["config"]["count_weight"] == 16.0
     plan = json.loads(out.strip().splitlines()[-1])["methods"]
     assert "look_up_local" in plan and plan["look_up_local"]["success"]["5m/10deg"] <= plan["oracle"]["success"]["5m/10deg"]
 

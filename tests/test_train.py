@@ -180,8 +180,10 @@ def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_
     grid = trajectories.free_grid(FreeSpace(load_scene(scene)), trajectories.PathConfig())
     a, b = trajectories.key_locations(grid, 2, seed=0)  # the two rooms' far ends
     ends = [*map(str, a), str(grid.z), *map(str, b), str(grid.z)]
-    out = actloc("plan", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--from", *ends[:3], "--to", *ends[3:], "--out", tmp_path / "p", "--json")
+    out = actloc("plan", "--scene", scene, "--map", small_map[0], "--model", ckpt, "--from", *ends[:3], "--to", *ends[3:], "--out", tmp_path / "p",
+                 "--count-weight", "2", "--json")  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads((tmp_path / "p" / "summary.json").read_text())["count_weight"] == 2.0
     t = pq.read_table(tmp_path / "p" / "viewpoints.parquet")
     xyz = np.column_stack([t.column(c).to_numpy() for c in "xyz"])
     assert np.allclose(np.linalg.norm(np.diff(xyz, axis=0), axis=1)[:-1], 0.2, atol=0.02) and np.allclose(xyz[-1, :2], b, atol=1e-4)
@@ -218,6 +220,19 @@ def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, s
     vis = predict.inputs(wp)["visibility"].numpy()
     assert vis.shape == (2, 3, 6) and vis.max() > 0
     np.testing.assert_allclose(vis[1], visibility_input(predict.xyz, predict.err, wp[1], Grid(3, 6), cam))
+    # the count weight reaches predict: a large one picks a cell that sees the most landmarks, and the answer there stays
+    counted = predict.actloc.visibility(predict.xyz, predict.err, wp).reshape(2, -1)
+    weighed = Predictor(Path(meta["checkpoint"]), small_map[0], count_weight=1e4)(wp).reshape(2, -1)
+    most = counted.max(axis=1)
+    assert all(counted[i, weighed[i].argmax()] == most[i] for i in range(2))
+    assert all(np.isclose(weighed[i].max(), a.reshape(2, -1)[i][counted[i] == most[i]].max(), rtol=1e-3) for i in range(2))
+    wfile = tmp_path / "wp.txt"
+    np.savetxt(wfile, wp)
+    out = actloc("predict", "--model", meta["checkpoint"], "--map", small_map[0], "--waypoints", wfile, "--out", tmp_path / "w", "--count-weight", "1e4",
+                 "--json")  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    np.testing.assert_allclose(np.load(tmp_path / "w" / "locmaps.npy").reshape(2, -1), weighed, rtol=1e-5)
+    assert json.loads((tmp_path / "w" / "summary.json").read_text())["count_weight"] == 1e4
 
 
 def test_redraw_draws_a_new_subsample_each_epoch_and_the_same_one_again_for_the_same_epoch(small_version):

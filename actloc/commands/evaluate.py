@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, nonnegative, percent_list, positive_int
+from actloc.common import add_common, add_count_weight, bar, emit, percent_list, positive_int
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -62,9 +62,7 @@ def register(sub) -> None:
     ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
     ev.add_argument("--tta", nargs=2, type=positive_int, default=(1, 1), metavar=("DRAWS", "TURNS"),
                     help="ActLoc's test-time averaging: landmark subsample draws x yaw turns of the map, rolled back (default 1 1: none)")  # fmt: skip
-    ev.add_argument("--count-weight", type=nonnegative, default=0.0, metavar="W",
-                    help="ActLoc's odds times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view, n_max the most any "
-                         "cell sees; W chosen on val by benchmarks.tta (default 0: none)")  # fmt: skip
+    add_count_weight(ev)
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")

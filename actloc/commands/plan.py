@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, bar, emit, finite, nonnegative, percent_list, positive, positive_int, scene_frame
+from actloc.common import add_common, add_count_weight, bar, emit, finite, nonnegative, percent_list, positive, positive_int, scene_frame
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -19,11 +19,14 @@ def run(args) -> int:
         s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
+    from model.planning import PlanConfig
+
     if args.waypoints is not None:  # follow the given waypoints (a map folder or a COLMAP model, no mesh)
         from model import plan_one
 
         up = args.up or "auto"
-        s = plan_one.follow(args.map, args.model, args.waypoints, args.out or Path("plan"), colmap=args.colmap, up=up, scale=args.scale)
+        s = plan_one.follow(args.map, args.model, args.waypoints, args.out or Path("plan"), colmap=args.colmap, up=up, scale=args.scale,
+                            plan=PlanConfig(count_weight=args.count_weight))  # fmt: skip
         emit(args, s, f"{s['waypoints']} viewpoints in {s['out']}/viewpoints.parquet (picture path.png), poses in {s['estimate']}")
         return 0
     if args.model is None:
@@ -38,7 +41,8 @@ def run(args) -> int:
     from model import plan_one
 
     up, unit_scale = scene_frame(args, args.map)
-    s = plan_one.main(args.scene, args.map, args.model, tuple(args.start), tuple(args.goal), args.out, up=up, unit_scale=unit_scale)
+    plan = PlanConfig(count_weight=args.count_weight)
+    s = plan_one.main(args.scene, args.map, args.model, tuple(args.start), tuple(args.goal), args.out, plan=plan, up=up, unit_scale=unit_scale)
     emit(args, s, f"{s['waypoints']} viewpoints over {s['length_m']} m in {s['out']}/viewpoints.parquet (picture path.png), mean P {s['mean_p_success']:.2f}")
     return 0
 
@@ -63,6 +67,7 @@ def run_evaluate(args) -> int:
         lwl_version=args.lwl_version,
         lwl_budget_views=args.lwl_budget_views,
         device=args.device,
+        count_weight=args.count_weight,
     )
     res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
     out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
@@ -70,7 +75,7 @@ def run_evaluate(args) -> int:
         from model import provenance
 
         provenance.log_scoring(args.log, "planning", args.split, res["provenance"], out, args.recipe)
-    keys = ("methods", "paths", "frames", "ci", "paired", "levels", "version")
+    keys = ("methods", "paths", "frames", "ci", "paired", "levels", "version", "config")
     human = [f"planning report {out / 'plan_report.md'} ({res['paths']} paths, {res['frames']} frames)"]
     for m, v in res["methods"].items():
         s = v["success"]
@@ -92,6 +97,7 @@ def register(sub) -> None:
     pl.add_argument("--waypoints", type=Path, help="instead of --scene/--from/--to: follow these waypoints in order (x y z or id x y z rows)")
     pl.add_argument("--colmap", type=Path, help="with --waypoints, instead of --map: a COLMAP model folder (imported into OUT/map)")
     pl.add_argument("--scale", type=positive, default=1.0, help="with --colmap: model units to metres (default 1)")
+    add_count_weight(pl)
     add_common(pl)
     pl.set_defaults(fn=run, plan_command=None)
     ps = pl.add_subparsers(dest="plan_command")
@@ -109,6 +115,7 @@ def register(sub) -> None:
     ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most (default {d.lwl_epochs})")
     ev.add_argument("--out", help="report folder (default <reports>/<version>/planning)")
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
+    add_count_weight(ev)
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
     add_common(ev, scene=False)
