@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.atomic import TMP_MARK
 from pipeline.contract import HEADLINE_THRESHOLD, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Intrinsics
@@ -23,17 +24,19 @@ from . import methods, provenance
 LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LWL at its reference's threshold, and at ours
 
 
-def lwl_views(data: methods.FitData, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, Intrinsics | None]:
+def lwl_views(data: methods.FitData, split: str, into: Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, Intrinsics | None]:
     """LWL's inputs for every view of a split at every evaluated level, cell-major per waypoint, and each view's
     errors (t, r): one feature pass serves both LWL variants and the val selection that picks their epochs. Two reads
     of the split: the first counts the views, so the second fills one array in place (at 40 homes it is 13 GB, and a
-    list of pieces concatenated at the end held it twice)."""
+    list of pieces concatenated at the end held it twice). ``into``: the array is a file there, mapped (.npy), so the
+    kernel's page cache holds it, not the process: another job's memory pushes pages out instead of killing this."""
     t, r, K = [], [], None
     for L in data.levels_of(split):
         K = L.K
         t += [e.reshape(-1) for e in L.t_err]
         r += [e.reshape(-1) for e in L.r_err]
-    X = np.empty((sum(len(e) for e in t), 5 * B.LWL_BINS**2), np.float32)
+    shape = (sum(len(e) for e in t), 5 * B.LWL_BINS**2)
+    X = np.empty(shape, np.float32) if into is None or not shape[0] else np.lib.format.open_memmap(into, "w+", np.float32, shape)
     at = 0
     for L in data.levels_of(split):
         for w in range(len(L.waypoints)):
@@ -55,7 +58,7 @@ def cache_key(data: methods.FitData) -> str:
     used = set(m["splits"].get(data.train_split, [])) | set(m["splits"].get(data.val_split, []))
     shards = sorted((e["scene_id"], e["shard_id"], e["success_sha256"]) for e in m["shards"] if e["scene_id"] in used)
     splits = {k: sorted(m["splits"].get(k, [])) for k in (data.train_split, data.val_split)}
-    code = provenance.code_sha256(B, lwl_views, train, methods.shared_map)
+    code = provenance.code_sha256(B, lwl_views, train, _train_on, methods.shared_map)
     key = [code, shards, splits, list(data.levels), data.lwl_epochs, data.max_reproj_error_px, data.seed, LWL_LABELS]
     return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
 
@@ -93,7 +96,16 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
 def train(data: methods.FitData, partial: Callable[[str], Path] | None = None) -> tuple[dict[str, B.LWL], dict]:
     """Both variants; ``partial(name)``: the file each one's training resumes from (model.baselines.train_lwl)."""
     t0 = time.perf_counter()
-    X, t, r, K = lwl_views(data, data.train_split)
+    spill = Path(data.root) / "cache" / "lwl" / f"{TMP_MARK}{os.getpid()}-{data.train_split}.npy"  # a temporary name: clean-ups may delete it
+    spill.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        X, t, r, K = lwl_views(data, data.train_split, into=spill)
+        return _train_on(data, X, t, r, K, partial, t0)
+    finally:
+        spill.unlink(missing_ok=True)  # the mapping stays valid until the arrays go; the file's space goes with them
+
+
+def _train_on(data: methods.FitData, X, t, r, K, partial, t0: float) -> tuple[dict[str, B.LWL], dict]:
     if not len(X):
         name = data.manifest["name"]
         raise InputError(f"split {data.train_split}", f"of version {name!r} is empty: LWL has nothing to train on", "Evaluate a version with training scenes.")

@@ -384,9 +384,9 @@ def test_a_killed_lwl_training_resumes_to_the_weights_of_an_uninterrupted_one(tm
     assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), other.state_dict().values(), strict=True))
 
 
-def test_lwl_is_trained_once_per_version_and_settings(small_version):
+def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     from model.evaluate import EvalConfig
-    from model.lwl_training import train_lwl_on
+    from model.lwl_training import lwl_views, train_lwl_on
     from storage.versions import load_version
 
     root, name = small_version
@@ -396,9 +396,13 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version):
     m2, info2 = train_lwl_on(cfg.fit_data(root, manifest))
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
     assert not list((root / "cache" / "lwl").glob("*.partial.pt"))  # the resume files go once the cache is written
+    assert not list((root / "cache" / "lwl").glob(".tmp-*"))  # and the mapped features file once training ends
     assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
     for k in m1:
         assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
+    data = cfg.fit_data(root, manifest)
+    mapped, in_memory = lwl_views(data, "train", into=tmp_path / "x.npy"), lwl_views(data, "train")
+    assert isinstance(mapped[0], np.memmap) and all(np.array_equal(a, b, equal_nan=True) for a, b in zip(mapped[:3], in_memory[:3], strict=True))
     _, info3 = train_lwl_on(EvalConfig(levels=(0,), lwl_epochs=2, seed=7).fit_data(root, manifest))
     assert "cached" not in info3  # other settings train again
     # a shard rebuilt under the same version name (another shard id) trains it again
