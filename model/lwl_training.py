@@ -63,6 +63,29 @@ def cache_key(data: methods.FitData) -> str:
     return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
 
 
+def spill_path(root: Path, pid: int) -> Path:
+    """The mapped features file of the LWL training in process ``pid`` (a temporary name)."""
+    return root / "cache" / "lwl" / f"{TMP_MARK}{pid}-features.npy"
+
+
+def drop_stale_spills(root: Path) -> None:
+    """Remove the features files of trainings whose process is gone (killed: up to 13 GB each)."""
+    for f in (root / "cache" / "lwl").glob(f"{TMP_MARK}*-features.npy"):
+        pid = f.name.removeprefix(TMP_MARK).split("-")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            f.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def partial_path(cache: Path, variant: str) -> Path:
     """Where a variant's unfinished training keeps its state."""
     return cache.with_name(f"{cache.stem}.{variant}.partial.pt")
@@ -84,6 +107,7 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
             models[name].eval()
         return models, saved["info"] | {"cached": True}
     cache.parent.mkdir(parents=True, exist_ok=True)
+    drop_stale_spills(Path(data.root))
     models, info = train(data, partial=lambda name: partial_path(cache, name))
     info["cache_key"] = cache.stem
     with replacing(cache) as tmp:
@@ -96,8 +120,7 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
 def train(data: methods.FitData, partial: Callable[[str], Path] | None = None) -> tuple[dict[str, B.LWL], dict]:
     """Both variants; ``partial(name)``: the file each one's training resumes from (model.baselines.train_lwl)."""
     t0 = time.perf_counter()
-    spill = Path(data.root) / "cache" / "lwl" / f"{TMP_MARK}{os.getpid()}-{data.train_split}.npy"  # a temporary name: clean-ups may delete it
-    spill.parent.mkdir(parents=True, exist_ok=True)
+    spill = spill_path(Path(data.root), os.getpid())
     try:
         X, t, r, K = lwl_views(data, data.train_split, into=spill)
         return _train_on(data, X, t, r, K, partial, t0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -386,7 +387,7 @@ def test_a_killed_lwl_training_resumes_to_the_weights_of_an_uninterrupted_one(tm
 
 def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     from model.evaluate import EvalConfig
-    from model.lwl_training import lwl_views, train_lwl_on
+    from model.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
     from storage.versions import load_version
 
     root, name = small_version
@@ -397,6 +398,11 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
     assert not list((root / "cache" / "lwl").glob("*.partial.pt"))  # the resume files go once the cache is written
     assert not list((root / "cache" / "lwl").glob(".tmp-*"))  # and the mapped features file once training ends
+    stale, live = spill_path(root, 2**22 + 1), spill_path(root, os.getpid())  # a killed training's file, a running one's
+    stale.write_bytes(b"x"), live.write_bytes(b"x")
+    drop_stale_spills(root)
+    assert not stale.exists() and live.exists()
+    live.unlink()
     assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
     for k in m1:
         assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
