@@ -62,7 +62,7 @@ benchmark: setup catalog
 	  last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
 	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
-	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE); \
+	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
 
 # The catalog generator's homes (preset catalog): seeds 101..152, 4-7 rooms each, written once as .sh3d files and built

@@ -94,8 +94,10 @@ def bar(desc: str, unit: str):
     return lambda it, total=None: tqdm(it, total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, disable=None)
 
 
-def add_count_weight(p: argparse.ArgumentParser) -> None:
-    """--count-weight: ActLoc's val-chosen test-time weight, the same flag wherever ActLoc answers."""
-    p.add_argument("--count-weight", type=nonnegative, default=0.0, metavar="W",
+def add_count_weight(p: argparse.ArgumentParser, answers: bool = True) -> None:
+    """--count-weight: ActLoc's val-chosen test-time weight, the same flag wherever ActLoc answers. ``answers``: the
+    command answers a user (predict, plan): by default the model's own weight; else (a scoring) 0 unless given."""
+    default = "the pretrained model's, chosen on val (models/pretrained/meta.json), 0 for any other --model" if answers else "0: none"
+    p.add_argument("--count-weight", type=nonnegative, default=None if answers else 0.0, metavar="W",
                    help="ActLoc's odds times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view, n_max the most any "
-                        "cell sees; W chosen on val by benchmarks.tta (default 0: none; make's COUNT_WEIGHT)")  # fmt: skip
+                        f"cell sees; W chosen on val by benchmarks.tta (default {default}; make's COUNT_WEIGHT)")  # fmt: skip

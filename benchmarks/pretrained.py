@@ -8,12 +8,14 @@ import argparse
 import json
 from pathlib import Path
 
+from actloc.common import nonnegative
 from model.registry import PRETRAINED, read
 from pipeline.atomic import replacing, write_json
 
 
-def publish(run: Path, recipe: Path) -> Path:
-    """Copy ``run``/best.pt over the pretrained model and write its meta (training scenes, val figure, commit)."""
+def publish(run: Path, recipe: Path, count_weight: float = 0.0) -> Path:
+    """Copy ``run``/best.pt over the pretrained model and write its meta (training scenes, val figure, commit, and the
+    test-time count weight val chose, which predict and plan then answer with: model.registry.count_weight_of)."""
     run = Path(run)
     read(run / "best.pt")  # a file that is no checkpoint never becomes the pretrained model
     m = json.loads((run / "meta.json").read_text())
@@ -24,6 +26,7 @@ def publish(run: Path, recipe: Path) -> Path:
         "recipe": json.loads(Path(recipe).read_text()),
         **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
         **{k: m[k] for k in ("train_config", "model_config")},
+        "count_weight": float(count_weight),
     }
     PRETRAINED.parent.mkdir(parents=True, exist_ok=True)
     with replacing(PRETRAINED) as tmp:
@@ -36,8 +39,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--run", type=Path, required=True, help="the registry run folder (holding best.pt and meta.json)")
     ap.add_argument("--recipe", type=Path, required=True)
+    ap.add_argument("--count-weight", type=nonnegative, default=0.0, help="the test-time count weight val chose for it (default 0: none)")
     a = ap.parse_args()
-    print(f"pretrained model: {publish(a.run, a.recipe)}")
+    print(f"pretrained model: {publish(a.run, a.recipe, a.count_weight)}")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from storage.versions import load_version, shard_dirs
 
 from . import methods as M
 from . import planning as P
-from . import provenance
+from . import provenance, registry
 from .evaluate import EvalConfig, fit_source
 from .metrics import interval, paired_difference, scene_bootstrap
 
@@ -206,7 +206,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     actloc = M.ActLocMethod.load(checkpoint, cfg.device) if checkpoint else None
     if actloc is not None:
         M.check_unseen(actloc, checkpoint, manifest, cfg.split)
-        actloc.count_weight = cfg.plan.count_weight
+        actloc.count_weight = registry.count_weight_of(checkpoint) if cfg.plan.count_weight is None else cfg.plan.count_weight
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
     lwl_root, lwl_manifest = fit_source(root, manifest, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
     others, fits = [], {}
@@ -287,7 +287,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
             "max_turn_deg": cfg.plan.max_turn_deg,
             "greedy_lambda": cfg.plan.lam,
             "viterbi_lambda": cfg.plan.viterbi_lam,
-            "count_weight": cfg.plan.count_weight,
+            "count_weight": None if actloc is None else actloc.count_weight,
         },
         "provenance": provenance.record(root, version, [checkpoint] if checkpoint else [])
         | {"lwl_dataset": provenance.record(lwl_root, lwl_manifest["name"]) | {"cache_key": lwl_info.get("cache_key")}},

@@ -105,7 +105,7 @@ def _plan(predictor: Predictor, xyz: np.ndarray, tangents: np.ndarray, out: Path
     return {
         "waypoints": len(xyz), "mean_p_success": float(table.column("p_success").to_numpy().mean()),
         "max_turn_deg": float(turns.max()) if len(turns) else 0.0, "ms_per_waypoint": round(ms, 2), "out": str(out),
-        "count_weight": plan.count_weight,
+        "count_weight": predictor.actloc.count_weight,
     }, table  # fmt: skip
 
 

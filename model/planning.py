@@ -34,7 +34,7 @@ class PlanConfig:
     sigma_yaw_deg: float = 40.0  # yaw turns are cheaper than tilting: a robot turns, its camera rarely tilts
     viterbi_lam: float = 0.0  # smoothness weight inside the hard limit
     max_turn_deg: float = MAX_TURN_DEG
-    count_weight: float = 0.0  # ActLoc's test-time count weight (model.methods.count_weighted), chosen on val
+    count_weight: float | None = None  # ActLoc's test-time count weight (model.methods.count_weighted); None: the checkpoint's own (registry.count_weight_of)
 
 
 def cell_rotations(grid: Grid) -> np.ndarray:

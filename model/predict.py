@@ -20,13 +20,14 @@ from .metrics import argmax_cells
 class Predictor:
     """A checkpoint (model.methods.ActLocMethod) plus one map's arrays; predicts LocMaps for batches of waypoints."""
 
-    def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None, count_weight: float = 0.0):
+    def __init__(self, checkpoint: Path, map_dir: Path, device: str = "cpu", max_landmarks: int | None = None, count_weight: float | None = None):
         from dataclasses import replace
 
         from .methods import ActLocMethod
 
         self.actloc = ActLocMethod.load(Path(checkpoint), device)
-        self.actloc.count_weight = float(count_weight)  # the val-chosen test-time weight (model.methods.count_weighted)
+        # the test-time count weight (model.methods.count_weighted); None: the checkpoint's own (registry.count_weight_of)
+        self.actloc.count_weight = float(registry.count_weight_of(checkpoint) if count_weight is None else count_weight)
         if max_landmarks is not None:
             self.actloc.sample = replace(self.actloc.sample, max_landmarks=max_landmarks)
         self.model, self.train_cfg, self.sample = self.actloc.model, self.actloc.cfg, self.actloc.sample
@@ -164,19 +165,19 @@ def main(
     colmap: Path | None = None,
     up: str = "auto",
     scale: float = 1.0,
-    count_weight: float = 0.0,
+    count_weight: float | None = None,
 ) -> dict:
     """Predict and write the LocMaps (of a checkpoint, the pretrained one by default, or of a registered ``method``
     that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
     ``allow_off_map`` (then flagged). ``colmap``: a COLMAP model instead of a map folder, imported into OUT/map.
     Waypoints (and the estimate's poses) are in the frame of the map's source model. ``count_weight``: ActLoc's
-    test-time count weight (model.methods.count_weighted)."""
+    test-time count weight (model.methods.count_weighted); None: the pretrained model's val-chosen one, 0 for others."""
     from pipeline.colmap_import import to_world
 
     out = Path(out)
     if checkpoint is not None and method is not None:
         raise InputError("--model/--method", "give at most one of them", "Pass --model CKPT (ActLoc) or --method NAME (e.g. max_visibility).")
-    if method is not None and count_weight:
+    if method is not None and count_weight is not None:
         raise InputError("--count-weight", f"weighs ActLoc's answer; --method {method} has none", "Drop --count-weight, or pass --model CKPT.")
     check_source(map_dir, colmap)
     if checkpoint is None and method is None:
@@ -224,7 +225,7 @@ def main(
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),
         "estimate": str(out / ESTIMATE),
         "checkpoint": str(checkpoint) if checkpoint else None,
-        "count_weight": count_weight,
+        "count_weight": pred.actloc.count_weight if checkpoint is not None else None,
     }
     write_json(out / "summary.json", summary, indent=1, allow_nan=False)
     return summary

@@ -6,6 +6,7 @@ and ``latest`` / ``resolve`` are the lookups the CLI and the flows share.
 
 from __future__ import annotations
 
+import json
 import pickle
 import zipfile
 from pathlib import Path
@@ -28,6 +29,15 @@ def pretrained() -> Path:
             "--model", f"not given, and the pretrained model {PRETRAINED} is missing", "Pass --model CKPT, or run `make benchmark` (it refreshes it)."
         )
     return PRETRAINED
+
+
+def count_weight_of(checkpoint: Path) -> float:
+    """The test-time count weight a checkpoint answers with by default: the one val chose for the pretrained model
+    (its meta.json, written by benchmarks.pretrained), none (0) for any other checkpoint: W is chosen per model."""
+    if Path(checkpoint).resolve() != PRETRAINED.resolve():
+        return 0.0
+    meta = PRETRAINED.parent / "meta.json"
+    return float(json.loads(meta.read_text()).get("count_weight", 0.0)) if meta.is_file() else 0.0
 
 
 def save(state: dict, path: Path) -> None:

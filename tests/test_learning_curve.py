@@ -86,8 +86,11 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     with pytest.raises(InputError, match="no trained run"):
         lc.point(root, version, 1, tmp_path / "elsewhere")  # a registry the curve never trained in
     from benchmarks import pretrained
+    from model import registry
 
-    monkeypatch.setattr(pretrained, "PRETRAINED", tmp_path / "pretrained" / "best.pt")  # not the shipped model
-    shipped = pretrained.publish(run_dir, recipe)  # make benchmark's last step: the largest point becomes the pretrained model
+    for module in (pretrained, registry):
+        monkeypatch.setattr(module, "PRETRAINED", tmp_path / "pretrained" / "best.pt")  # not the shipped model
+    shipped = pretrained.publish(run_dir, recipe, count_weight=16)  # make benchmark's last step: the largest point becomes the pretrained model
     meta = json.loads((shipped.parent / "meta.json").read_text())
     assert shipped.read_bytes() == (run_dir / "best.pt").read_bytes() and meta["dataset_version"] == sub and sub in meta["made_by"]
+    assert registry.count_weight_of(shipped) == 16.0 and registry.count_weight_of(run_dir / "best.pt") == 0.0  # predict's default: W is the model's

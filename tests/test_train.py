@@ -214,6 +214,7 @@ def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, s
     cam = VersionDataset(*small_version).camera
     assert scorer.sample.visibility and scorer.model.cfg.camera == (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
     predict = Predictor(Path(meta["checkpoint"]), small_map[0])
+    assert predict.actloc.count_weight == 0.0  # no weight but the pretrained model's unless asked for
     wp = np.array([[1.0, 1.0, 1.2], [2.0, 1.5, 0.8]])
     a = predict(wp)
     assert a.shape == (2, 3, 6) and np.isfinite(a).all()

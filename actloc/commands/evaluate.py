@@ -62,7 +62,7 @@ def register(sub) -> None:
     ev.add_argument("--levels", type=percent_list, help=f"sparsity levels for the robustness table (default {','.join(map(str, d.eval_levels))})")
     ev.add_argument("--tta", nargs=2, type=positive_int, default=(1, 1), metavar=("DRAWS", "TURNS"),
                     help="ActLoc's test-time averaging: landmark subsample draws x yaw turns of the map, rolled back (default 1 1: none)")  # fmt: skip
-    add_count_weight(ev)
+    add_count_weight(ev, answers=False)
     ev.add_argument("--device", default="cpu", help="where ActLoc runs: cpu, cuda (cuda:N) or auto")
     ev.add_argument("--log", type=Path, help="append this scoring to a log file (TSV: when, split, data, commit, recipe, checkpoint)")
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
