@@ -17,6 +17,7 @@ from pipeline.atomic import TMP_MARK
 from pipeline.contract import HEADLINE_THRESHOLD, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Intrinsics
+from pipeline.procs import alive
 
 from . import baselines as B
 from . import methods, provenance
@@ -72,18 +73,8 @@ def drop_stale_spills(root: Path) -> None:
     """Remove the features files of trainings whose process is gone (killed: up to 13 GB each)."""
     for f in (root / "cache" / "lwl").glob(f"{TMP_MARK}*-features.npy"):
         pid = f.name.removeprefix(TMP_MARK).split("-")[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not alive(int(pid)):
             f.unlink(missing_ok=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def partial_path(cache: Path, variant: str) -> Path:
