@@ -122,7 +122,7 @@ class Watch:
                     self.lost[fut] = (
                         f"task could not start on a Dask worker: the worker it was sent to dropped out ({lost}x) and it never started in"
                         f" {waited:.0f} s (a worker that cannot deserialize a task, e.g. a module it cannot import,"
-                        f" does this; see the worker's log; {self.deaths()})"
+                        f" does this; see the worker's log; {self.deaths(wait_s=10.0)})"  # a worker may not have died at all: a short look
                     )
                 else:
                     self.lost[fut] = f"task could not start: no Dask worker left to run it for {waited:.0f} s (see the workers' logs)"
@@ -163,9 +163,11 @@ class Watch:
             return f"{stage} task failed in Dask before Prefect could record it ({type(exc).__name__}: {exc})"
         return None
 
-    def deaths(self, wait_s: float = 10.0) -> str:
+    def deaths(self, wait_s: float = 120.0) -> str:
         """How the cluster's workers died, as their nannies logged it (a signal names a crash in native code). A nanny
-        is reachable only while its worker is registered, so a worker being restarted is waited for a little."""
+        is reachable only while its worker is registered, so workers being restarted are waited for: until a nanny
+        has logged a death, ``wait_s`` at most (a bound, not an expected wait: on a loaded machine a restart takes tens
+        of seconds, and 10 s here read "no nanny logged a worker death" while every worker was restarting)."""
         if self.client is None:
             return "no Dask client to ask how"
         deadline = time.monotonic() + wait_s
