@@ -1,18 +1,21 @@
 """The one visibility rule, timed: ``frustum.frustum_counts`` (per point, the arcs of yaw that see it in closed form,
-one compiled pass) beside the same closed form in numpy (the count before it), the count before that (each cell
-projects the points in its elevation band and azimuth window) and the plain count (every point in range for every
-row), on a dense map, at the paper's three grids, the five (the compiled pass on one and on two threads) alternating
-per waypoint. Prints each, their ratios, and checks that the counts are identical.
+compiled, by blocks of points on vector lanes) beside the compiled pass before it (point by point, row by row), the
+same closed form in numpy (the count before that), the count before that (each cell projects the points in its
+elevation band and azimuth window) and the plain count (every point in range for every row), on a dense map, at the
+paper's three grids, the six (today's on one and on two threads) alternating per waypoint. Prints each, their ratios, and checks that the counts are identical.
 Run: python -m benchmarks.visibility [--points 150000]"""
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
+import numba
 import numpy as np
 
-from pipeline.frustum import frustum_counts
+from pipeline import frustum
+from pipeline.frustum import _ARCS, _EVERY_CELL, _NONE, _every_cell, _grow, acos_approx, atan2_approx, frustum_counts
 from pipeline.geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, half_diagonal_deg, in_view
 
 
@@ -200,6 +203,126 @@ def _row_counts(d, az, se, ce, m, pitch: float, grid: Grid, K: Intrinsics, cells
     return out
 
 
+@numba.njit(cache=True)
+def _row_arcs(se, ce0, m, inv_ce, sp, cp, inv_cp, tests, inv_scale, right, left, inv_step, arc_a, arc_b):
+    """What a point (its elevation's sine and cosine, min depth / range) is to a row of views (pitch sp, cp): in none,
+    to be projected into every cell (``_EVERY_CELL``: the closed form does not hold), or in the arcs of u = azimuth -
+    yaw written to arc_a / arc_b; with how many arcs and their margin in cells."""
+    if cp < 1e-9:  # looking straight up or down: every yaw is the same circle
+        return _EVERY_CELL, 0, 0.0
+    polar = (cp * ce0 - sp * se <= 1e-6) or (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
+    # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
+    # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``)
+    lo, hi, none, degenerate = (m - sp * se) * inv_cp * inv_ce, 2.0, False, False
+    for e in range(2):
+        c, Q = tests[e, 0], tests[e, 1] * se
+        if c == 0.0:  # the edge is level: Q alone decides, unless the point is on it
+            degenerate |= abs(Q) <= 2e-9
+            none |= Q > 2e-9
+            continue
+        t = Q * tests[e, 2] * inv_ce
+        if c > 0:
+            lo = max(lo, t)
+        else:
+            hi = min(hi, t)
+    err = 2.5 * _EPS * inv_scale * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
+    if none or lo > 1 + err or hi < -1 - err or lo > hi + 2 * err:
+        return _NONE, 0, 0.0
+    if polar or degenerate:
+        return _EVERY_CELL, 0, 0.0
+    k = sp * se * inv_ce
+    x1, ex1 = frustum._x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
+    x2, ex2 = (-x1, ex1) if left == -right else frustum._x_root(left, k, cp)  # ... then its left (x/z is odd in u)
+    u1 = acos_approx(max(hi, -1.0)) if hi < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
+    u2 = acos_approx(min(lo, 1.0)) if lo > -1.0 else math.pi
+    eta = frustum._margin(max(err, max(ex1, ex2)))
+    if hi < 1.0:  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
+        arcs = 2
+        arc_a[0], arc_b[0], arc_a[1], arc_b[1] = max(u1, x1), min(u2, x2), max(-u2, x1), min(-u1, x2)
+    else:
+        arcs = 1
+        arc_a[0], arc_b[0] = max(-u2, x1), min(u2, x2)
+    live = 0
+    for j in range(arcs):
+        if arc_b[j] - arc_a[j] >= -2 * eta:  # an arc emptier than its margin: none
+            arc_a[live], arc_b[live], live = arc_a[j], arc_b[j], live + 1
+    ep = eta * inv_step
+    if live and ep > 0.25:  # a margin near a cell's width: project every cell
+        return _EVERY_CELL, 0, 0.0
+    return _ARCS, live, ep
+
+
+@numba.njit(cache=True, nogil=True)
+def _point_by_point(
+    first, step, xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view
+):
+    """``frustum._closed_form`` before it went by blocks of points (kept to time against it): each point's rows one
+    by one, a scalar ``_row_arcs`` each."""
+    n, rows = len(xyz), len(sp_row)
+    diff = np.zeros((rows, 2 * cols + 1), np.int64)  # each run as +1 at its start, -1 past its end (wrapped once)
+    out = np.zeros((rows, cols), np.int64)
+    near, n_near = np.empty(256, np.int64), 0
+    arc_a, arc_b = np.empty(2), np.empty(2)
+    for p in range(first, n, step):
+        if len(mask) and not mask[p]:
+            continue
+        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
+        r2 = dx * dx + dy * dy + dz * dz
+        if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
+            continue
+        r, h = math.sqrt(r2), math.sqrt(dx * dx + dy * dy)
+        se, ce0, m = dz / r, h / r, min_depth / r
+        inv_ce = 1.0 / max(ce0, 1e-9)  # (a point straight up or down is polar)
+        az = atan2_approx(dy, dx) - yaw0
+        for i in range(rows):
+            if not (band_lo[i] <= se <= band_hi[i]):  # outside the elevations the row's images reach
+                continue
+            kind, live, ep = _row_arcs(se, ce0, m, inv_ce, sp_row[i], cp_row[i], inv_cp[i], tests[i], inv_scale[i], right, left, inv_step, arc_a, arc_b)
+            if kind == _EVERY_CELL:
+                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
+            # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units.
+            # A run holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the
+            # cells within the margin of an end are the rule's to decide. The two never share a cell: a point's two
+            # arcs lie on either side of u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera.
+            for j in range(live):
+                p_lo, p_hi = (az - arc_b[j]) * inv_step, (az - arc_a[j]) * inv_step
+                s_lo = int(math.floor(p_lo + ep)) + 1
+                run = min(max(int(math.ceil(p_hi - ep)) - s_lo, 0), cols)  # the cells strictly inside
+                if run:
+                    start = s_lo % cols
+                    diff[i, start] += 1
+                    diff[i, start + run] -= 1
+                for e in (p_lo, p_hi):
+                    col = math.floor(e + 0.5)  # the nearest cell boundary (a tie is 0.5 away: never within ep)
+                    if abs(col - e) <= ep:  # a tiny arc, or an end on a cell: the rule decides that cell
+                        near = _grow(near, n_near)
+                        near[n_near], n_near = (i * n + p) * cols + int(col) % cols, n_near + 1
+    for i in range(rows):
+        run = 0
+        for j in range(2 * cols):
+            run += diff[i, j]
+            out[i, j % cols] += run
+    return out, near[:n_near]
+
+
+def point_by_point(xyz: np.ndarray, position, grid: Grid, K: Intrinsics, max_range: float = VIEW_RANGE_M) -> np.ndarray:
+    """The compiled count before blocks (one thread): the same closed form and the same rule on the same cells."""
+    xyz = np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3))
+    pos = np.asarray(position, np.float64).reshape(3)
+    T, view = frustum._rows(grid, K)
+    tests = np.ascontiguousarray(np.stack([T[[frustum._C0, frustum._Q0, frustum._IC0]].T, T[[frustum._C1, frustum._Q1, frustum._IC1]].T], axis=1))
+    right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
+    f = frustum
+    rows = [T[k].copy() for k in (f._BAND_LO, f._BAND_HI, f._SP, f._CP, f._INV_CP)]
+    yaw = (math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg), grid.cols)
+    R = cam_from_world_rotations(grid)
+    scene = (xyz, np.ones(0, bool), pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M)
+    out, near = _point_by_point(0, 1, *scene, *rows, tests, T[f._INV_SCALE].copy(), *yaw, right, left, R, view)
+    if len(near):
+        frustum._decide(out, xyz, pos, near, grid, K)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--points", type=int, default=150_000)
@@ -210,9 +333,10 @@ def main() -> None:
     wps = rng.uniform([1, 1, 0.8], [19, 11, 2.0], size=(a.waypoints, 3))
     K = Intrinsics()
     ways = {"every row": lambda w, g: every_row(xyz, w, g, K), "bands and azimuth windows": lambda w, g: azimuth_windows(xyz, w, g, K),
-            "numpy closed form": lambda w, g: numpy_closed_form(xyz, w, g, K), "compiled (today)": lambda w, g: frustum_counts(xyz, w, g, K),
+            "numpy closed form": lambda w, g: numpy_closed_form(xyz, w, g, K), "compiled, point by point": lambda w, g: point_by_point(xyz, w, g, K),
+            "compiled (today)": lambda w, g: frustum_counts(xyz, w, g, K),
             "compiled, 2 threads": lambda w, g: frustum_counts(xyz, w, g, K, threads=2)}  # fmt: skip
-    frustum_counts(xyz[:10], wps[0], Grid(), K)  # numba's compile (or its on-disk cache) before the clock
+    frustum_counts(xyz[:10], wps[0], Grid(), K), point_by_point(xyz[:10], wps[0], Grid(), K)  # numba's compile before the clock
     for grid in (Grid(6, 18), Grid(12, 36), Grid(24, 72)):
         secs = dict.fromkeys(ways, 0.0)
         for w in wps:
@@ -224,7 +348,8 @@ def main() -> None:
             assert all(np.array_equal(counts[0], c) for c in counts[1:]), "the counts differ"
         ms = {k: 1000 * v / len(wps) for k, v in secs.items()}
         today = ms["compiled (today)"]
-        ratios = f"today {ms['numpy closed form'] / today:.2f}x faster than the numpy closed form"
+        ratios = f"today {ms['compiled, point by point'] / today:.2f}x faster than point by point"
+        ratios += f", {ms['numpy closed form'] / today:.2f}x than the numpy closed form"
         ratios += f", {ms['bands and azimuth windows'] / today:.2f}x than azimuth windows, {ms['every row'] / today:.2f}x than every row"
         ratios += f"; on 2 threads {today / ms['compiled, 2 threads']:.2f}x faster than on one"
         print(f"{a.points} landmarks, {grid.rows}x{grid.cols}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in ms.items()) + f"; {ratios}; identical counts")

@@ -3,12 +3,14 @@
 For a point at azimuth a and elevation e and a row of views at pitch p, whether the view at yaw y sees it depends
 only on u = a - y, and each of ``in_view``'s five tests (depth, two image columns, two image rows) is a half-plane
 in (cos u, sin u): the yaws that see the point are a union of at most two arcs, found in closed form. Each arc adds
-one to a run of cells, so a row costs O(points) instead of O(points x cells); one compiled pass (numba) walks every
-point once, in the rows whose images reach its elevation. The closed form is exact up to rounding (its angles are
-polynomial approximations whose error the margins carry); every cell within ``_margin`` of an arc's end is tested by
-``in_view`` itself, and every point where the closed form does not hold (its view of the row wraps over a pole, or a
-test is degenerate) is projected into each cell of the row in the pass, a test within rounding of its edge again
-left to ``in_view``: the counts are those of one projection per cell, bit for bit (tests/test_geometry.py)."""
+one to a run of cells, so a row costs O(points) instead of O(points x cells). The compiled pass takes the points in
+range ordered by elevation, in blocks: for each block and each row its images may reach, every point's arcs at once,
+in a loop written without branches so that it runs on the CPU's vector lanes (``_block_arcs``), then their runs
+added to the row. The closed form is exact up to rounding (its angles are polynomial approximations whose error the
+margins carry); every cell within ``_margin`` of an arc's end is tested by ``in_view`` itself, and every point where
+the closed form does not hold (its view of the row wraps over a pole, or a test is degenerate) is projected into each
+cell of the row in the pass, a test within rounding of its edge again left to ``in_view``: the counts are those of
+one projection per cell, bit for bit (tests/test_geometry.py)."""
 
 from __future__ import annotations
 
@@ -43,17 +45,10 @@ def frustum_counts(
     if keep is not None and len(mask) != len(xyz):
         raise ValueError(f"keep has {len(mask)} entries for {len(xyz)} points")
     pos = np.asarray(position, np.float64).reshape(3)
-    pitch = grid.pitches().astype(np.float64)
-    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+    T, view = _rows(grid, K)
     right, left = (K.width - 0.5 - K.cx) / K.fx, (-0.5 - K.cx) / K.fx
-    band_lo, band_hi = _row_elevations(sp, cp, K)
-    tests, inv_scale = _row_tests(sp, cp, K)
-    with np.errstate(divide="ignore"):
-        inv_cp = 1.0 / cp
-    view = np.array([K.fx, K.fy, -0.5 - K.cx, K.width - 0.5 - K.cx, -0.5 - K.cy, K.height - 0.5 - K.cy])
-    args = (xyz, mask, pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M, band_lo, band_hi, sp, cp, inv_cp, tests, inv_scale,
-            math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg), grid.cols, right, left,
-            cam_from_world_rotations(grid), view)  # fmt: skip
+    args = (xyz, mask, pos, float(max_range) ** 2, VIEW_MIN_DEPTH_M, T, math.radians(grid.yaw_start_deg), 1.0 / math.radians(grid.yaw_step_deg),
+            grid.cols, right, left, cam_from_world_rotations(grid), view)  # fmt: skip
     threads = max(1, min(threads, len(xyz) // 20_000))  # a thread per 20k points at most: below, its start-up costs more
     if threads == 1:
         out, near = _closed_form(0, 1, *args)
@@ -63,6 +58,22 @@ def frustum_counts(
     if len(near):
         _decide(out, xyz, pos, near, grid, K)
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _rows(grid: Grid, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """A grid's row constants for ``_block_arcs`` (the fields _SP ... _BAND_HI by row) and the image bounds for
+    ``_every_cell``: the same for every waypoint, so made once."""
+    pitch = grid.pitches().astype(np.float64)
+    sp, cp = np.sin(np.radians(pitch)), np.cos(np.radians(pitch))
+    band_lo, band_hi = _row_elevations(sp, cp, K)
+    tests, inv_scale = _row_tests(sp, cp, K)
+    with np.errstate(divide="ignore"):
+        inv_cp = 1.0 / cp
+    T = np.stack([sp, cp, inv_cp, *tests[:, 0].T, *tests[:, 1].T, inv_scale, band_lo, band_hi])
+    view = np.array([K.fx, K.fy, -0.5 - K.cx, K.width - 0.5 - K.cx, -0.5 - K.cy, K.height - 0.5 - K.cy])
+    T.flags.writeable = view.flags.writeable = False
+    return T, view
 
 
 @functools.lru_cache(maxsize=4)
@@ -138,22 +149,26 @@ def _poly7(x: float, c) -> float:
 def acos_approx(x: float) -> float:
     a = abs(x)
     r = math.sqrt(1.0 - a) * _poly7(a, _ACOS)
-    return math.pi - r if x < 0 else r
+    flipped = math.pi - r
+    return flipped if x < 0 else r  # (written as selects, not branches: the block loop runs on vector lanes)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def atan2_approx(y: float, x: float) -> float:
     ax, ay = abs(x), abs(y)
-    if ax == 0.0 and ay == 0.0:
-        return 0.0
-    t = ay / ax if ay <= ax else ax / ay
+    steep = ay > ax
+    num = ax if steep else ay
+    den = ay if steep else ax
+    t = num / (den if den > 0.0 else 1.0)
     t2 = t * t
     r = t * (1.0 + t2 * _poly7(t2, _ATAN))
-    if ay > ax:
-        r = 0.5 * math.pi - r
-    if x < 0:
-        r = math.pi - r
-    return -r if y < 0 else r
+    r1 = 0.5 * math.pi - r
+    r = r1 if steep else r
+    r2 = math.pi - r
+    r = r2 if x < 0 else r
+    r3 = -r
+    r = r3 if y < 0 else r
+    return 0.0 if den == 0.0 else r
 
 
 @numba.njit(cache=True)
@@ -192,7 +207,7 @@ def _grow(buf: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _x_root(t: float, k: float, cp: float):
     """The u in front of the camera where the image column x/z equals t, and its rounding. There x/z = -sin u / D with
     D = cp cos u + k > 0, which falls monotonically when cos(p + e) > 0: one root. Squared, the test is a quadratic in
@@ -210,69 +225,93 @@ def _margin(err: float) -> float:
     return 1e-7 + 2.0 * APPROX_RAD + 2.0 * math.sqrt(err)
 
 
-_NONE, _EVERY_CELL, _ARCS = 0, 1, 2
+_NONE, _EVERY_CELL, _ARCS = 0, 1, 2  # what a point is to a row: in no view, to be projected into every cell, or arcs
+_NEAR = (4, 8)  # flags: arc 0 / arc 1 has an end within the margin of a cell's edge
+_RUN_BITS = 21  # a run packed with its first cell: start + 2^21 length (both below 2^21: exact in a float)
+_RUN = float(1 << _RUN_BITS)
+_BLOCK = 256  # points per block: their work fits in the first-level cache
+_BINS = 64  # elevation buckets: a block of points whose elevations are close meets few rows
+(_SP, _CP, _INV_CP, _C0, _Q0, _IC0, _C1, _Q1, _IC1, _INV_SCALE, _BAND_LO, _BAND_HI) = range(12)  # a row's constants
 
 
-@numba.njit(cache=True)
-def _row_arcs(se, ce0, m, inv_ce, sp, cp, inv_cp, tests, inv_scale, right, left, inv_step, arc_a, arc_b):
-    """What a point (its elevation's sine and cosine, min depth / range) is to a row of views (pitch sp, cp): in none,
-    to be projected into every cell (``_EVERY_CELL``: the closed form does not hold), or in the arcs of u = azimuth -
-    yaw written to arc_a / arc_b; with how many arcs and their margin in cells."""
-    if cp < 1e-9:  # looking straight up or down: every yaw is the same circle
-        return _EVERY_CELL, 0, 0.0
-    polar = (cp * ce0 - sp * se <= 1e-6) or (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
-    # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
-    # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``)
-    lo, hi, none, degenerate = (m - sp * se) * inv_cp * inv_ce, 2.0, False, False
-    for e in range(2):
-        c, Q = tests[e, 0], tests[e, 1] * se
-        if c == 0.0:  # the edge is level: Q alone decides, unless the point is on it
-            degenerate |= abs(Q) <= 2e-9
-            none |= Q > 2e-9
-            continue
-        t = Q * tests[e, 2] * inv_ce
-        if c > 0:
-            lo = max(lo, t)
-        else:
-            hi = min(hi, t)
-    err = 2.5 * _EPS * inv_scale * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
-    if none or lo > 1 + err or hi < -1 - err or lo > hi + 2 * err:
-        return _NONE, 0, 0.0
-    if polar or degenerate:
-        return _EVERY_CELL, 0, 0.0
-    k = sp * se * inv_ce
-    x1, ex1 = _x_root(right, k, cp)  # the image's right edge (x/z falls as u grows) ...
-    x2, ex2 = (-x1, ex1) if left == -right else _x_root(left, k, cp)  # ... then its left (x/z is odd in u)
-    u1 = acos_approx(max(hi, -1.0)) if hi < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
-    u2 = acos_approx(min(lo, 1.0)) if lo > -1.0 else math.pi
-    eta = _margin(max(err, max(ex1, ex2)))
-    if hi < 1.0:  # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0
-        arcs = 2
-        arc_a[0], arc_b[0], arc_a[1], arc_b[1] = max(u1, x1), min(u2, x2), max(-u2, x1), min(-u1, x2)
-    else:
-        arcs = 1
-        arc_a[0], arc_b[0] = max(-u2, x1), min(u2, x2)
-    live = 0
-    for j in range(arcs):
-        if arc_b[j] - arc_a[j] >= -2 * eta:  # an arc emptier than its margin: none
-            arc_a[live], arc_b[live], live = arc_a[j], arc_b[j], live + 1
-    ep = eta * inv_step
-    if live and ep > 0.25:  # a margin near a cell's width: project every cell
-        return _EVERY_CELL, 0, 0.0
-    return _ARCS, live, ep
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _block_arcs(P, lo, hi, T, i, inv_step, cols, right, left, W):
+    """What the points lo..hi of ``P`` are to row i (``_closed_form``), written to W[:, j]: the two arcs' ends in cell
+    units (0-3), each arc's run of cells strictly inside it packed with its first cell (4, 5; 0 unless the point's
+    kind is arcs), the margin in cells (6), and the kind with the _NEAR flags (7). Written as selects, with no
+    branch, so the compiler runs the loop on vector lanes (the points of a block share the row)."""
+    s, c, inv_cp, inv_scale = T[_SP, i], T[_CP, i], T[_INV_CP, i], T[_INV_SCALE, i]
+    c0, q0, ic0, c1, q1, ic1 = T[_C0, i], T[_Q0, i], T[_IC0, i], T[_C1, i], T[_Q1, i], T[_IC1, i]
+    band_lo, band_hi, symmetric = T[_BAND_LO, i], T[_BAND_HI, i], left == -right
+    for j in range(hi - lo):
+        se, ce0, m, inv_ce, az = P[0, lo + j], P[1, lo + j], P[2, lo + j], P[3, lo + j], P[4, lo + j]
+        inband = (band_lo <= se) & (se <= band_hi)  # within the elevations the row's images reach
+        polar = (c * ce0 - s * se <= 1e-6) | (ce0 < 1e-9)  # cos(p + e) <= 0: the circle of yaws wraps a pole
+        # the depth and image-row tests as bounds on cos u (lo <= cos u <= hi), each row test as c ce cos u >= Q:
+        # y >= ya z and y < yb z (camera frame over r, y down); c and Q / se are the row's (``_row_tests``); a level
+        # edge (c = 0): Q alone decides, unless the point is on it
+        Q0, Q1 = q0 * se, q1 * se
+        degenerate = ((c0 == 0.0) & (abs(Q0) <= 2e-9)) | ((c1 == 0.0) & (abs(Q1) <= 2e-9))
+        none = ((c0 == 0.0) & (Q0 > 2e-9)) | ((c1 == 0.0) & (Q1 > 2e-9))
+        t0, t1 = Q0 * ic0 * inv_ce, Q1 * ic1 * inv_ce
+        lo_c, hi_c = (m - s * se) * inv_cp * inv_ce, 2.0
+        lo_c = max(lo_c, t0) if c0 > 0 else lo_c
+        hi_c = min(hi_c, t0) if c0 < 0 else hi_c
+        lo_c = max(lo_c, t1) if c1 > 0 else lo_c
+        hi_c = min(hi_c, t1) if c1 < 0 else hi_c
+        err = 2.5 * _EPS * inv_scale * inv_ce  # t's rounding where |t| < 1.5 (beyond, the bound clips to +-1 exactly)
+        empty = none | (lo_c > 1 + err) | (hi_c < -1 - err) | (lo_c > hi_c + 2 * err)
+        k = s * se * inv_ce
+        x1, ex1 = _x_root(right, k, c)  # the image's right edge (x/z falls as u grows) ...
+        xl, exl = _x_root(left, k, c)  # ... then its left (x/z is odd in u)
+        x2 = -x1 if symmetric else xl
+        ex2 = ex1 if symmetric else exl
+        acos_hi, acos_lo = acos_approx(min(max(hi_c, -1.0), 1.0)), acos_approx(max(min(lo_c, 1.0), -1.0))
+        u1 = acos_hi if hi_c < 1.0 else 0.0  # lo <= cos u <= hi: u1 <= |u| <= u2
+        u2 = acos_lo if lo_c > -1.0 else math.pi
+        eta = _margin(max(err, max(ex1, ex2)))
+        # an upper bound on cos u: the arcs u1 <= u <= u2 and -u2 <= u <= -u1; else one through u = 0. An arc
+        # emptier than its margin: none
+        two = hi_c < 1.0
+        a0 = max(u1, x1) if two else max(-u2, x1)
+        b0 = min(u2, x2)
+        a1, b1 = max(-u2, x1), min(-u1, x2)
+        v0 = b0 - a0 >= -2 * eta
+        v1 = two & (b1 - a1 >= -2 * eta)
+        ep = eta * inv_step
+        kind = 2.0  # (the kinds as floats: an integer select keeps the loop off the vector lanes)
+        kind = 1.0 if ((v0 | v1) & (ep > 0.25)) else kind  # a margin near a cell's width: project every cell
+        kind = 1.0 if (polar | degenerate) else kind
+        kind = 0.0 if empty else kind
+        kind = 1.0 if c < 1e-9 else kind  # looking straight up or down: every yaw is the same circle
+        kind = 0.0 if not inband else kind
+        # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units. A
+        # run holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the cells
+        # within the margin of an end are the rule's to decide. The two never share a cell: a point's two arcs lie on
+        # either side of u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera.
+        arcs = kind == 2.0
+        pl0, ph0, pl1, ph1 = (az - b0) * inv_step, (az - a0) * inv_step, (az - b1) * inv_step, (az - a1) * inv_step
+        s0, s1 = np.floor(pl0 + ep) + 1.0, np.floor(pl1 + ep) + 1.0
+        r0 = min(max(np.ceil(ph0 - ep) - s0, 0.0), float(cols))
+        r1 = min(max(np.ceil(ph1 - ep) - s1, 0.0), float(cols))
+        n0 = (abs(np.floor(pl0 + 0.5) - pl0) <= ep) | (abs(np.floor(ph0 + 0.5) - ph0) <= ep)  # (a tie is 0.5 away)
+        n1 = (abs(np.floor(pl1 + 0.5) - pl1) <= ep) | (abs(np.floor(ph1 + 0.5) - ph1) <= ep)
+        W[0, j], W[1, j], W[2, j], W[3, j] = pl0, ph0, pl1, ph1
+        W[4, j] = (s0 - cols * np.floor(s0 / cols)) + _RUN * r0 if (arcs & v0) else 0.0
+        W[5, j] = (s1 - cols * np.floor(s1 / cols)) + _RUN * r1 if (arcs & v1) else 0.0
+        W[6, j] = ep
+        W[7, j] = kind + (4.0 if (arcs & v0 & n0) else 0.0) + (8.0 if (arcs & v1 & n1) else 0.0)
 
 
 @numba.njit(cache=True, nogil=True)
-def _closed_form(
-    first, step, xyz, mask, pos, max_r2, min_depth, band_lo, band_hi, sp_row, cp_row, inv_cp, tests, inv_scale, yaw0, inv_step, cols, right, left, R, view
-):
-    """Per row, how many of the points first, first + step, ... the views see, and the (row, point, column) triples
-    the rule must decide: on an arc's end, or too near an image edge when projected."""
-    n, rows = len(xyz), len(sp_row)
-    diff = np.zeros((rows, 2 * cols + 1), np.int64)  # each run as +1 at its start, -1 past its end (wrapped once)
-    out = np.zeros((rows, cols), np.int64)
-    near, n_near = np.empty(256, np.int64), 0
-    arc_a, arc_b = np.empty(2), np.empty(2)
+def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
+    """The points first, first + step, ... in range, ordered by elevation bucket (a counting sort): (8, k) of sine and
+    cosine of elevation, min depth / range, 1 / cosine, azimuth from yaw0, and the offset from ``pos``; their indices."""
+    n = len(xyz)
+    cand, ids = np.empty((8, max((n - first + step - 1) // step, 0))), np.empty(max((n - first + step - 1) // step, 0), np.int64)
+    bucket = np.empty(len(ids), np.int64)
+    starts = np.zeros(_BINS + 1, np.int64)
+    k = 0
     for p in range(first, n, step):
         if len(mask) and not mask[p]:
             continue
@@ -281,35 +320,68 @@ def _closed_form(
         if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
             continue
         r, h = math.sqrt(r2), math.sqrt(dx * dx + dy * dy)
-        se, ce0, m = dz / r, h / r, min_depth / r
-        inv_ce = 1.0 / max(ce0, 1e-9)  # (a point straight up or down is polar)
-        az = atan2_approx(dy, dx) - yaw0
+        se, ce0 = dz / r, h / r
+        cand[0, k], cand[1, k], cand[2, k], cand[3, k] = se, ce0, min_depth / r, 1.0 / max(ce0, 1e-9)  # (straight up or down is polar)
+        cand[4, k], cand[5, k], cand[6, k], cand[7, k] = atan2_approx(dy, dx) - yaw0, dx, dy, dz
+        ids[k], bucket[k] = p, min(max(int((se + 1.0) * 0.5 * _BINS), 0), _BINS - 1)
+        starts[bucket[k] + 1] += 1
+        k += 1
+    for b in range(_BINS):
+        starts[b + 1] += starts[b]
+    P, order = np.empty((8, k)), np.empty(k, np.int64)
+    for q in range(k):
+        t = starts[bucket[q]]
+        starts[bucket[q]] += 1
+        P[:, t] = cand[:, q]
+        order[t] = ids[q]
+    return P, order
+
+
+@numba.njit(cache=True, nogil=True)
+def _closed_form(first, step, xyz, mask, pos, max_r2, min_depth, T, yaw0, inv_step, cols, right, left, R, view):
+    """Per row, how many of the points first, first + step, ... the views see, and the (row, point, column) triples
+    the rule must decide: on an arc's end, or too near an image edge when projected. The points in range, by
+    elevation, in blocks: for each block and each row its images may reach, every point's arcs at once
+    (``_block_arcs``), then their runs added to the row."""
+    n, rows = len(xyz), T.shape[1]
+    diff = np.zeros((rows, 2 * cols + 1), np.int64)  # each run as +1 at its start, -1 past its end (wrapped once)
+    out = np.zeros((rows, cols), np.int64)
+    near, n_near = np.empty(256, np.int64), 0
+    P, order = _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0)
+    W = np.empty((8, _BLOCK))
+    for lo in range(0, P.shape[1], _BLOCK):
+        hi = min(lo + _BLOCK, P.shape[1])
+        se_min, se_max = P[0, lo:hi].min(), P[0, lo:hi].max()
         for i in range(rows):
-            if not (band_lo[i] <= se <= band_hi[i]):  # outside the elevations the row's images reach
+            if T[_BAND_HI, i] < se_min or T[_BAND_LO, i] > se_max:  # no point of the block within the row's elevations
                 continue
-            kind, live, ep = _row_arcs(se, ce0, m, inv_ce, sp_row[i], cp_row[i], inv_cp[i], tests[i], inv_scale[i], right, left, inv_step, arc_a, arc_b)
-            if kind == _EVERY_CELL:
-                near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, dx, dy, dz, min_depth)
-            # yaw y sees the point when u = azimuth - y is in [a, b]: y in [azimuth - b, azimuth - a], in cell units.
-            # A run holds the cells more than the margin inside an arc, where the closed form cannot be wrong; the
-            # cells within the margin of an end are the rule's to decide. The two never share a cell: a point's two
-            # arcs lie on either side of u = 0 at least 2 u1 > 0 apart, and every arc lies in front of the camera.
-            for j in range(live):
-                p_lo, p_hi = (az - arc_b[j]) * inv_step, (az - arc_a[j]) * inv_step
-                s_lo = int(math.floor(p_lo + ep)) + 1
-                run = min(max(int(math.ceil(p_hi - ep)) - s_lo, 0), cols)  # the cells strictly inside
-                if run:
-                    start = s_lo % cols
+            _block_arcs(P, lo, hi, T, i, inv_step, cols, right, left, W)
+            for j in range(hi - lo):
+                for a in range(2):  # (no run: +1 and -1 on one cell)
+                    packed = int(W[4 + a, j])
+                    start = packed & (int(_RUN) - 1)
                     diff[i, start] += 1
-                    diff[i, start + run] -= 1
-                for e in (p_lo, p_hi):
-                    col = math.floor(e + 0.5)  # the nearest cell boundary (a tie is 0.5 away: never within ep)
-                    if abs(col - e) <= ep:  # a tiny arc, or an end on a cell: the rule decides that cell
-                        near = _grow(near, n_near)
-                        near[n_near], n_near = (i * n + p) * cols + int(col) % cols, n_near + 1
+                    diff[i, start + (packed >> _RUN_BITS)] -= 1
+                code = int(W[7, j])
+                if not code & (_EVERY_CELL | _NEAR[0] | _NEAR[1]):  # in no view, or in arcs with no end to decide
+                    continue
+                p, q = order[lo + j], lo + j
+                if code & 3 == _EVERY_CELL:
+                    near, n_near = _every_cell(out, near, n_near, R, view, i, p, n, cols, P[5, q], P[6, q], P[7, q], min_depth)
+                    continue
+                for a in range(2):
+                    if code & _NEAR[a]:
+                        for e in (W[2 * a, j], W[2 * a + 1, j]):
+                            col = math.floor(e + 0.5)  # the nearest cell boundary
+                            if abs(col - e) <= W[6, j]:  # a tiny arc, or an end on a cell: the rule decides that cell
+                                near = _grow(near, n_near)
+                                near[n_near], n_near = (i * n + p) * cols + int(col) % cols, n_near + 1
     for i in range(rows):
         run = 0
-        for j in range(2 * cols):
+        for j in range(cols):
             run += diff[i, j]
-            out[i, j % cols] += run
+            out[i, j] += run
+        for j in range(cols, 2 * cols):
+            run += diff[i, j]
+            out[i, j - cols] += run
     return out, near[:n_near]

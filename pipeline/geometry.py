@@ -133,9 +133,13 @@ def pixels(pc: np.ndarray, K: Intrinsics) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
+@lru_cache(maxsize=16)
 def cam_from_world_rotations(grid: Grid) -> np.ndarray:
-    """(H*W, 3, 3) cam_from_world rotation of every cell, row-major."""
-    return np.stack([pose_from_view((0.0, 0.0, 0.0), y, p)[0] for _, _, y, p in grid.cells()])
+    """(H*W, 3, 3) cam_from_world rotation of every cell, row-major; read-only, made once per grid (8 ms at 24 x 72,
+    more than counting a waypoint's landmarks)."""
+    R = np.stack([pose_from_view((0.0, 0.0, 0.0), y, p)[0] for _, _, y, p in grid.cells()])
+    R.flags.writeable = False
+    return R
 
 
 def half_diagonal_deg(K: Intrinsics) -> float:
