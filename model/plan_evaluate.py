@@ -206,7 +206,7 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
     actloc = M.ActLocMethod.load(checkpoint, cfg.device) if checkpoint else None
     if actloc is not None:
         M.check_unseen(actloc, checkpoint, manifest, cfg.split)
-        actloc.count_weight = registry.count_weight_of(checkpoint) if cfg.plan.count_weight is None else cfg.plan.count_weight
+        actloc.count_weight = registry.count_weight_of(checkpoint, cfg.plan.count_weight)
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
     lwl_root, lwl_manifest = fit_source(root, manifest, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
     others, fits = [], {}

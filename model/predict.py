@@ -27,7 +27,7 @@ class Predictor:
 
         self.actloc = ActLocMethod.load(Path(checkpoint), device)
         # the test-time count weight (model.methods.count_weighted); None: the checkpoint's own (registry.count_weight_of)
-        self.actloc.count_weight = float(registry.count_weight_of(checkpoint) if count_weight is None else count_weight)
+        self.actloc.count_weight = registry.count_weight_of(checkpoint, count_weight)
         if max_landmarks is not None:
             self.actloc.sample = replace(self.actloc.sample, max_landmarks=max_landmarks)
         self.model, self.train_cfg, self.sample = self.actloc.model, self.actloc.cfg, self.actloc.sample

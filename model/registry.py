@@ -31,9 +31,12 @@ def pretrained() -> Path:
     return PRETRAINED
 
 
-def count_weight_of(checkpoint: Path) -> float:
-    """The test-time count weight a checkpoint answers with by default: the one val chose for the pretrained model
-    (its meta.json, written by benchmarks.pretrained), none (0) for any other checkpoint: W is chosen per model."""
+def count_weight_of(checkpoint: Path, given: float | None = None) -> float:
+    """The test-time count weight a checkpoint answers with: ``given`` when the user gave one, else the one val chose
+    for the pretrained model (its meta.json, written by benchmarks.pretrained), none (0) for any other checkpoint: W
+    is chosen per model."""
+    if given is not None:
+        return float(given)
     if Path(checkpoint).resolve() != PRETRAINED.resolve():
         return 0.0
     meta = PRETRAINED.parent / "meta.json"
