@@ -55,7 +55,7 @@ benchmark: setup catalog
 	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
 	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --version heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
 	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
-	  last=$$(ls -d reports/benchmark/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/*.png; \
+	  last=$$(ls -d reports/heldout/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/locmap_*.png; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/; \
 	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model $$1/best.pt --fit-root $(CATALOG_ROOT) --fit-version $$2 \
 	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
