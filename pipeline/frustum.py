@@ -306,10 +306,10 @@ def _block_arcs(P, lo, hi, T, i, inv_step, cols, right, left, W):
 @numba.njit(cache=True, nogil=True)
 def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
     """The points first, first + step, ... in range, ordered by elevation bucket (a counting sort): (8, k) of sine and
-    cosine of elevation, min depth / range, 1 / cosine, azimuth from yaw0, and the offset from ``pos``; their indices."""
+    cosine of elevation, min depth / range, 1 / cosine, azimuth from yaw0, and the offset from ``pos``; their indices.
+    Two passes, so that only the points in range take the eight fields (a large map's far landmarks take none)."""
     n = len(xyz)
-    cand, ids = np.empty((8, max((n - first + step - 1) // step, 0))), np.empty(max((n - first + step - 1) // step, 0), np.int64)
-    bucket = np.empty(len(ids), np.int64)
+    ids, bucket = np.empty(max((n - first + step - 1) // step, 0), np.int64), np.empty(max((n - first + step - 1) // step, 0), np.int32)
     starts = np.zeros(_BINS + 1, np.int64)
     k = 0
     for p in range(first, n, step):
@@ -319,21 +319,21 @@ def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
         r2 = dx * dx + dy * dy + dz * dz
         if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
             continue
-        r, h = math.sqrt(r2), math.sqrt(dx * dx + dy * dy)
-        se, ce0 = dz / r, h / r
-        cand[0, k], cand[1, k], cand[2, k], cand[3, k] = se, ce0, min_depth / r, 1.0 / max(ce0, 1e-9)  # (straight up or down is polar)
-        cand[4, k], cand[5, k], cand[6, k], cand[7, k] = atan2_approx(dy, dx) - yaw0, dx, dy, dz
-        ids[k], bucket[k] = p, min(max(int((se + 1.0) * 0.5 * _BINS), 0), _BINS - 1)
+        ids[k], bucket[k] = p, min(max(int((dz / math.sqrt(r2) + 1.0) * 0.5 * _BINS), 0), _BINS - 1)
         starts[bucket[k] + 1] += 1
         k += 1
     for b in range(_BINS):
         starts[b + 1] += starts[b]
     P, order = np.empty((8, k)), np.empty(k, np.int64)
     for q in range(k):
-        t = starts[bucket[q]]
+        t, p = starts[bucket[q]], ids[q]
         starts[bucket[q]] += 1
-        P[:, t] = cand[:, q]
-        order[t] = ids[q]
+        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        se, ce0 = dz / r, math.sqrt(dx * dx + dy * dy) / r
+        P[0, t], P[1, t], P[2, t], P[3, t] = se, ce0, min_depth / r, 1.0 / max(ce0, 1e-9)  # (straight up or down is polar)
+        P[4, t], P[5, t], P[6, t], P[7, t] = atan2_approx(dy, dx) - yaw0, dx, dy, dz
+        order[t] = p
     return P, order
 
 
