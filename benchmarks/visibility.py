@@ -264,11 +264,8 @@ def _point_by_point(
     near, n_near = np.empty(256, np.int64), 0
     arc_a, arc_b = np.empty(2), np.empty(2)
     for p in range(first, n, step):
-        if len(mask) and not mask[p]:
-            continue
-        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
-        r2 = dx * dx + dy * dy + dz * dz
-        if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
+        seen, dx, dy, dz, r2 = frustum._offset(xyz, mask, p, pos, max_r2, min_depth)
+        if not seen:
             continue
         r, h = math.sqrt(r2), math.sqrt(dx * dx + dy * dy)
         se, ce0, m = dz / r, h / r, min_depth / r

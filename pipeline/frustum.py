@@ -303,6 +303,15 @@ def _block_arcs(P, lo, hi, T, i, inv_step, cols, right, left, W):
         W[7, j] = kind + (4.0 if (arcs & v0 & n0) else 0.0) + (8.0 if (arcs & v1 & n1) else 0.0)
 
 
+@numba.njit(cache=True)
+def _offset(xyz, mask, p, pos, max_r2, min_depth):
+    """Point p's offset from ``pos`` and its squared range, and whether any view may see it: kept by the mask, within
+    range and farther than the minimum depth (nearer, it is in no view)."""
+    dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
+    r2 = dx * dx + dy * dy + dz * dz
+    return (len(mask) == 0 or mask[p]) and r2 <= max_r2 and r2 > min_depth * min_depth, dx, dy, dz, r2
+
+
 @numba.njit(cache=True, nogil=True)
 def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
     """The points first, first + step, ... in range, ordered by elevation bucket (a counting sort): (8, k) of sine and
@@ -313,11 +322,8 @@ def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
     starts = np.zeros(_BINS + 1, np.int64)
     k = 0
     for p in range(first, n, step):
-        if len(mask) and not mask[p]:
-            continue
-        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
-        r2 = dx * dx + dy * dy + dz * dz
-        if not (r2 <= max_r2 and r2 > min_depth * min_depth):  # nearer than the minimum depth: in no view
+        seen, dx, dy, dz, r2 = _offset(xyz, mask, p, pos, max_r2, min_depth)
+        if not seen:
             continue
         ids[k], bucket[k] = p, min(max(int((dz / math.sqrt(r2) + 1.0) * 0.5 * _BINS), 0), _BINS - 1)
         starts[bucket[k] + 1] += 1
