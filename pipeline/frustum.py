@@ -334,8 +334,8 @@ def _in_range(first, step, xyz, mask, pos, max_r2, min_depth, yaw0):
     for q in range(k):
         t, p = starts[bucket[q]], ids[q]
         starts[bucket[q]] += 1
-        dx, dy, dz = np.float64(xyz[p, 0]) - pos[0], np.float64(xyz[p, 1]) - pos[1], np.float64(xyz[p, 2]) - pos[2]
-        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        _, dx, dy, dz, r2 = _offset(xyz, mask, p, pos, max_r2, min_depth)
+        r = math.sqrt(r2)
         se, ce0 = dz / r, math.sqrt(dx * dx + dy * dy) / r
         P[0, t], P[1, t], P[2, t], P[3, t] = se, ce0, min_depth / r, 1.0 / max(ce0, 1e-9)  # (straight up or down is polar)
         P[4, t], P[5, t], P[6, t], P[7, t] = atan2_approx(dy, dx) - yaw0, dx, dy, dz

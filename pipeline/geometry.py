@@ -133,10 +133,9 @@ def pixels(pc: np.ndarray, K: Intrinsics) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-@lru_cache(maxsize=16)
 def cam_from_world_rotations(grid: Grid) -> np.ndarray:
-    """(H*W, 3, 3) cam_from_world rotation of every cell, row-major; read-only, made once per grid (8 ms at 24 x 72,
-    more than counting a waypoint's landmarks)."""
+    """(H*W, 3, 3) cam_from_world rotation of every cell, row-major; made once per grid, so read-only (every caller
+    shares the one array)."""
     R = np.stack([pose_from_view((0.0, 0.0, 0.0), y, p)[0] for _, _, y, p in grid.cells()])
     R.flags.writeable = False
     return R
