@@ -8,6 +8,7 @@ import json
 import os
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,21 @@ def partial_path(cache: Path, variant: str) -> Path:
     return cache.with_name(f"{cache.stem}.{variant}.partial.pt")
 
 
+@contextmanager
+def training_threads():
+    """Torch threads for LWL's training, restored after: every core of this process's affinity for its big matrix
+    products (scoring runs one view at a time, on one), unless OMP_NUM_THREADS says otherwise: on a busy machine two
+    threads on contended cores wait on each other (an epoch at 20 homes: ~13 min on two such threads, 1.3 on one).
+    Outside the code LWL's cache key hashes: the thread count sets none of its training's settings."""
+    threads = torch.get_num_threads()
+    asked = os.environ.get("OMP_NUM_THREADS", "")
+    torch.set_num_threads(int(asked) if asked.isdigit() and int(asked) > 0 else max(threads, len(os.sched_getaffinity(0))))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ by ``cache_key``, so the selection and
     planning evaluations (and the next night's) train it once; a training killed on the way resumes from its last
@@ -99,7 +115,8 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
         return models, saved["info"] | {"cached": True}
     cache.parent.mkdir(parents=True, exist_ok=True)
     drop_stale_spills(Path(data.root))
-    models, info = train(data, partial=lambda name: partial_path(cache, name))
+    with training_threads():
+        models, info = train(data, partial=lambda name: partial_path(cache, name))
     info["cache_key"] = cache.stem
     with replacing(cache) as tmp:
         torch.save({"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}, tmp)
@@ -129,19 +146,14 @@ def _train_on(data: methods.FitData, X, t, r, K, partial, t0: float) -> tuple[di
         val = (Xv, success(tv, rv, *HEADLINE_THRESHOLD)) if len(Xv) else None
     models, info = {}, {"views": len(X), "val_views": 0 if val is None else len(val[0]), "feature_seconds": round(time.perf_counter() - t0, 1)}
     info["variants"] = {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(threads, len(os.sched_getaffinity(0))))  # big matrix products: every core (scoring runs one view at a time, on one)
-    try:
-        for name, th in LWL_LABELS.items():
-            t1 = time.perf_counter()
-            y = success(t, r, *th).reshape(-1)
-            models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed, resume=partial and partial(name))
-            info["variants"][name] = {
-                "label_threshold": threshold_key(*th),
-                "positives": float(np.mean(y)),
-                **fit,
-                "seconds": round(time.perf_counter() - t1, 1),
-            }
-    finally:
-        torch.set_num_threads(threads)
+    for name, th in LWL_LABELS.items():
+        t1 = time.perf_counter()
+        y = success(t, r, *th).reshape(-1)
+        models[name], fit = B.train_lwl(X, y, val, K, epochs=data.lwl_epochs, seed=data.seed, resume=partial and partial(name))
+        info["variants"][name] = {
+            "label_threshold": threshold_key(*th),
+            "positives": float(np.mean(y)),
+            **fit,
+            "seconds": round(time.perf_counter() - t1, 1),
+        }
     return models, info | {"seconds": round(time.perf_counter() - t0, 1)}

@@ -385,6 +385,23 @@ def test_a_killed_lwl_training_resumes_to_the_weights_of_an_uninterrupted_one(tm
     assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), other.state_dict().values(), strict=True))
 
 
+def test_lwl_trains_on_the_threads_omp_num_threads_asks_for_else_every_core(monkeypatch):
+    from model.lwl_training import training_threads
+
+    before = torch.get_num_threads()
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(3)
+    with training_threads():
+        assert torch.get_num_threads() == 1  # make curve's one thread is kept on a busy machine
+    assert torch.get_num_threads() == 3
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    torch.set_num_threads(1)
+    with training_threads():
+        assert torch.get_num_threads() == len(os.sched_getaffinity(0))
+    assert torch.get_num_threads() == 1
+    torch.set_num_threads(before)
+
+
 def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     from model.evaluate import EvalConfig
     from model.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
