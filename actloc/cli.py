@@ -38,6 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _fix_for(errno_: int | None) -> str:
+    import errno
+
+    if errno_ in (errno.ENOSPC, errno.EDQUOT):
+        return "Free space on its disk (or use a folder on another) and run the command again: nothing it wrote before is lost."
+    return "Check that the path exists, is the right kind (file or folder) and is writable."
+
+
 def _bad_input(args, e) -> int:
     print(f"error: {e}", file=sys.stderr)
     if getattr(args, "json", False):
@@ -61,8 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:  # a file or folder named on the command line that cannot be read or written
         if e.filename is None:
             raise
-        fix = "Check that the path exists, is the right kind (file or folder) and is writable."
-        return _bad_input(args, InputError(e.filename, f"cannot be used ({e.strerror or e})", fix))
+        return _bad_input(args, InputError(e.filename, f"cannot be used ({e.strerror or e})", _fix_for(e.errno)))
     except StageFailed as e:
         print(f"error: {e}", file=sys.stderr)
         if getattr(args, "json", False):

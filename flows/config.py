@@ -127,7 +127,10 @@ def check_build(given: dict) -> dict:
 
 
 def check_writable(folder: Path, what: str) -> None:
-    """``folder`` exists as a folder we can write in, or can be made: refused before any work otherwise."""
+    """``folder`` exists as a folder we can write in, or can be made, on a disk with room: refused before any work
+    (and before Prefect starts) otherwise."""
+    import errno
+    import os
     import tempfile
 
     folder = Path(folder)
@@ -137,10 +140,14 @@ def check_writable(folder: Path, what: str) -> None:
     if not probe.is_dir():
         raise InputError(what, f"{folder}: {probe} is not a folder", "Give a folder path.")
     try:
-        with tempfile.TemporaryFile(dir=probe):
-            pass
+        with tempfile.TemporaryFile(dir=probe) as f:
+            f.write(bytes(4096))  # a data block: a full disk takes an empty file, not this
+            f.flush()
+            os.fsync(f.fileno())
     except OSError as e:
-        raise InputError(what, f"{folder} cannot be written ({e.strerror})", "Give a folder you can write to.") from None
+        full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+        fix = "Free space on its disk, or give a folder on another." if full else "Give a folder you can write to."
+        raise InputError(what, f"{folder} cannot be written ({e.strerror})", fix) from None
 
 
 def _strip(d):

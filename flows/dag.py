@@ -72,11 +72,8 @@ def prepare_scene(label: str, source: dict, root: str) -> dict:
         from pipeline import scenegen
 
         path = Path(root) / "sources" / "procedural" / f"rooms{source['rooms']}-seed{source['seed']:04d}.glb"
-        if not path.exists():
-            tmp = path.with_suffix(".tmp.glb")
-            scenegen.main(scenegen.SceneConfig(seed=source["seed"], rooms=source["rooms"]), tmp)
-            tmp.replace(path)
-            tmp.with_suffix(".json").replace(path.with_suffix(".json"))
+        if not path.exists():  # written whole or not at all
+            scenegen.main(scenegen.SceneConfig(seed=source["seed"], rooms=source["rooms"]), path)
     else:
         path = Path(source["path"])
         if not path.is_file():

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline.atomic import replacing
+from pipeline.atomic import write_with
 from pipeline.frustum import frustum_counts
 from pipeline.geometry import VIEW_RANGE_M as MAX_RANGE_M
 from pipeline.geometry import Grid, Intrinsics, in_view, pixels, pose_from_view
@@ -231,9 +231,9 @@ def train_lwl(
             elif epoch - s["best_epoch"] >= patience:
                 s["stopped"] = True
         if resume is not None:
-            with replacing(Path(resume)) as tmp:
-                torch.save({"same": same, "model": m.state_dict(), "opt": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-                            "generator": g.get_state(), "progress": s}, tmp)  # fmt: skip
+            state = {"same": same, "model": m.state_dict(), "opt": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+                     "generator": g.get_state(), "progress": s}  # fmt: skip
+            write_with(Path(resume), lambda f, state=state: torch.save(state, f))
     if s["best_state"] is not None:
         m.load_state_dict(s["best_state"])
     has_val = s["best_state"] is not None

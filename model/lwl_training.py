@@ -102,7 +102,7 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ by ``cache_key``, so the selection and
     planning evaluations (and the next night's) train it once; a training killed on the way resumes from its last
     epoch (``<key>.<variant>.partial.pt`` beside the cache, removed once the cache is written)."""
-    from pipeline.atomic import replacing
+    from pipeline.atomic import write_with
 
     cache = Path(data.root) / "cache" / "lwl" / f"{cache_key(data)}.pt"
     if cache.exists():
@@ -118,8 +118,8 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     with training_threads():
         models, info = train(data, partial=lambda name: partial_path(cache, name))
     info["cache_key"] = cache.stem
-    with replacing(cache) as tmp:
-        torch.save({"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}, tmp)
+    saved = {"models": {k: m.state_dict() for k, m in models.items()}, "bins": B.LWL_BINS, "info": info}
+    write_with(cache, lambda f: torch.save(saved, f))
     for name in models:
         partial_path(cache, name).unlink(missing_ok=True)
     return models, info

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from pipeline.atomic import replacing
+from pipeline.atomic import write_with
 from pipeline.errors import InputError
 
 from .actloc import ActLoc, ActLocConfig
@@ -45,8 +45,7 @@ def count_weight_of(checkpoint: Path, given: float | None = None) -> float:
 
 def save(state: dict, path: Path) -> None:
     """Whole or not at all (temporary file, fsync, rename)."""
-    with replacing(Path(path)) as tmp:
-        torch.save(state, tmp)
+    write_with(Path(path), lambda f: torch.save(state, f))
 
 
 FIX = "Pass best.pt of a run under the model registry (actloc train writes it), or 'latest'."

@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 TMP_MARK = ".tmp-"  # in every temporary name: what a clean-up may delete
 
@@ -37,19 +38,40 @@ def temp_sibling(path: Path) -> Path:
 
 
 @contextmanager
+def naming(path: Path, tmp: Path | None = None) -> Iterator[None]:
+    """An OSError of the block that names no file (a full disk fails a write or a flush so), or names the temporary
+    file ``tmp``, names ``path``: the command line then says which file could not be written and why, instead of a
+    traceback or a hidden name."""
+    try:
+        yield
+    except OSError as e:
+        if not e.errno or (e.filename is not None and str(e.filename) != str(tmp)):
+            raise
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+
+
+@contextmanager
 def replacing(path: Path) -> Iterator[Path]:
     """Yield a temporary path to write ``path``'s new content to; on success it is fsynced and renamed over ``path``,
     on any error removed (``path`` keeps its old content)."""
     path = Path(path)
     tmp = temp_sibling(path)
     try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with naming(path, tmp):
+            yield tmp
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
+
+
+def write_with(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """``write(f)`` into a file object, put in place whole (``replacing``). Given a file object, libraries that take a
+    name too (torch.save, pyarrow) report a full disk as the OSError it is, not as their own error."""
+    with replacing(path) as tmp, open(tmp, "wb") as f:
+        write(f)
 
 
 def write_bytes(path: Path, data: bytes) -> None:
@@ -72,7 +94,7 @@ def create_exclusive(path: Path, data: bytes) -> None:
     path = Path(path)
     tmp = temp_sibling(path)
     try:
-        with open(tmp, "wb") as f:
+        with naming(path, tmp), open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -26,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import features, sparsify
-from .atomic import replacing, write_json
+from .atomic import replacing, write_json, write_with
 from .capture import load_capture
 from .contract import (
     HEADLINE,
@@ -154,9 +153,7 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
                         cols[k].append(val)
     t["total"] = time.perf_counter() - t_start
     path = Path(out_dir) / chunk_name(chunk_id)
-    tmp = path.with_suffix(".tmp")
-    pq.write_table(pa.table(cols, schema=SCHEMA), tmp)
-    os.replace(tmp, path)
+    write_with(path, lambda f: pq.write_table(pa.table(cols, schema=SCHEMA), f))
     write_json(Path(out_dir).parent / TIMING_DIR / chunk_name(chunk_id, ".json"), t)
     return t
 

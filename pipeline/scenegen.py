@@ -484,15 +484,16 @@ def _furnish(b, rng, cfg, kind, sides, occupied, placed, interior, H, plain_side
 
 
 def main(cfg: SceneConfig, out: Path) -> SceneInfo:
-    """Generate a scene and write it as GLB (y-up, as glTF requires)."""
+    """Generate a scene and write it as GLB (y-up, as glTF requires), its description beside it first: the GLB, written
+    whole or not at all, is what says the scene is there."""
+    from .atomic import write_bytes, write_json
+
     scene, info = generate(cfg)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.glb")
-    tmp.write_bytes(scene.export(file_type="glb"))
-    tmp.replace(out)
     info.path = str(out)
-    out.with_suffix(".json").write_text(json.dumps(asdict(info), indent=1))
+    write_json(out.with_suffix(".json"), asdict(info), indent=1)
+    write_bytes(out, scene.export(file_type="glb"))
     return info
 
 

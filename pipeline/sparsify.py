@@ -11,6 +11,7 @@ import numpy as np
 import pycolmap
 
 from . import features
+from .atomic import building, swap_in
 from .capture import load_capture
 from .colmap_import import landmark_arrays
 from .errors import InputError
@@ -44,9 +45,8 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
         rec.deregister_frame(rec.images[image_id].frame_id)
     for pid in [pid for pid, p in rec.points3D.items() if p.track.length() < 2]:
         rec.delete_point3D(pid)
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "colmap").mkdir(parents=True)
+    tmp = building(out)  # swapped in once whole: a stopped run leaves the old map or none
+    (tmp / "colmap").mkdir()
     rec.write(tmp / "colmap")
     _, views = load_capture(capture)
     np.savez(tmp / "landmarks.npz", **landmark_arrays(rec, database))
@@ -66,7 +66,5 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
         "reason": "",
     }
     (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    swap_in(tmp, out)
     return summary

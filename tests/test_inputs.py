@@ -151,6 +151,22 @@ def test_conflicts_and_semantic_mistakes_are_refused_before_any_work(files, tmp_
         assert_bad_input(["dataset", op[0], "--root", str(tmp_path), *op[1:]], "v0.json", "is damaged")
 
 
+def test_a_full_disk_is_refused_before_a_build_and_named_where_a_write_meets_it(tmp_path, monkeypatch):
+    """A full disk takes an empty file but fails the first data written, and its error names no file: the build's
+    probe writes a block before Prefect starts, and an atomic write names the file it could not write."""
+    import errno
+    import os
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    err = assert_bad_input(["build", "--root", str(tmp_path / "root")], "--root", "No space left", "Free space on its disk")
+    assert "Prefect" not in err and not (tmp_path / "root").exists()
+    err = assert_bad_input(["scene", "generate", "--out", str(tmp_path / "s.glb")], str(tmp_path / "s.json"), "Free space")
+    assert list(tmp_path.iterdir()) == [], "a failed write left a file"
+
+
 def test_server_status_says_not_running_with_exit_3(tmp_path):
     code, out, _ = cli(["server", "status", "--home", str(tmp_path), "--json"])
     assert code == 3 and json.loads(out)["running"] is False

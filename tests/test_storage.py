@@ -300,7 +300,7 @@ def test_a_lost_label_chunk_reads_as_a_failure_and_the_reader_refuses_the_shard(
         open_arrays(shard)
 
 
-def test_a_publish_that_fails_midway_leaves_no_manifest_and_can_be_retried(small_map, small_labels, tmp_path, monkeypatch):
+def test_a_publish_that_fails_midway_leaves_no_manifest_and_can_be_retried(small_map, small_labels, tmp_path, monkeypatch, capsys):
     """A full disk (or a kill) while the manifest is written leaves nothing under the version's name."""
     from pipeline import atomic
 
@@ -311,8 +311,16 @@ def test_a_publish_that_fails_midway_leaves_no_manifest_and_can_be_retried(small
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(atomic.os, "fsync", full_disk)
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(OSError, match="No space") as e:
         versions.publish(tmp_path, "v1", [shard])
+    assert e.value.filename == str(tmp_path / "versions" / "v1.json")  # the disk's error names no file: the write does
+    from actloc.cli import main
+
+    capsys.readouterr()
+    assert main(["dataset", "publish", "--root", str(tmp_path), "--name", "v1", "--json"]) == 2  # not a traceback
+    out, err = capsys.readouterr()
+    assert f"error: {tmp_path / 'versions' / 'v1.json'}: cannot be used (No space left on device). Free space" in err
+    assert json.loads(out)["input"] == str(tmp_path / "versions" / "v1.json")
     monkeypatch.setattr(atomic.os, "fsync", real_fsync)
     assert versions.list_versions(tmp_path) == [] and list((tmp_path / "versions").iterdir()) == []
     versions.publish(tmp_path, "v1", [shard])  # not "already published"
