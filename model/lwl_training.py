@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ from pipeline.procs import alive
 from . import baselines as B
 from . import methods, provenance
 
+log = logging.getLogger(__name__)
 LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LWL at its reference's threshold, and at ours
 
 
@@ -65,14 +67,35 @@ def cache_key(data: methods.FitData) -> str:
     return hashlib.sha256(json.dumps(key, default=list).encode()).hexdigest()[:16]
 
 
+def cache_dir(root: Path) -> Path:
+    """Where LWL's weights are cached: under the dataset root, or, where that cannot be written (a dataset shared
+    read-only), under the user's cache folder ($XDG_CACHE_HOME, else ~/.cache, then actloc/lwl). The key names the
+    shards' content and LWL's code, not the root, so one folder serves every root."""
+    d = Path(root) / "cache" / "lwl"
+    if _writable(d):
+        return d
+    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "actloc" / "lwl"
+    log.info("%s cannot be written: LWL's cache is %s", d, home)
+    home.mkdir(parents=True, exist_ok=True)
+    return home
+
+
+def _writable(d: Path) -> bool:
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(d, os.W_OK)  # False on a read-only file system, for root too
+
+
 def spill_path(root: Path, pid: int) -> Path:
     """The mapped features file of the LWL training in process ``pid`` (a temporary name)."""
-    return root / "cache" / "lwl" / f"{TMP_MARK}{pid}-features.npy"
+    return cache_dir(root) / f"{TMP_MARK}{pid}-features.npy"
 
 
 def drop_stale_spills(root: Path) -> None:
     """Remove the features files of trainings whose process is gone (killed: up to 13 GB each)."""
-    for f in (root / "cache" / "lwl").glob(f"{TMP_MARK}*-features.npy"):
+    for f in cache_dir(root).glob(f"{TMP_MARK}*-features.npy"):
         pid = f.name.removeprefix(TMP_MARK).split("-")[0]
         if pid.isdigit() and not alive(int(pid)):
             f.unlink(missing_ok=True)
@@ -99,12 +122,14 @@ def training_threads():
 
 
 def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
-    """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ by ``cache_key``, so the selection and
+    """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ (``cache_dir``) by ``cache_key``, so the selection and
     planning evaluations (and the next night's) train it once; a training killed on the way resumes from its last
     epoch (``<key>.<variant>.partial.pt`` beside the cache, removed once the cache is written)."""
     from pipeline.atomic import write_with
 
-    cache = Path(data.root) / "cache" / "lwl" / f"{cache_key(data)}.pt"
+    key = cache_key(data)
+    shipped = Path(data.root) / "cache" / "lwl" / f"{key}.pt"  # read where it is, even on a read-only root
+    cache = shipped if shipped.exists() else cache_dir(Path(data.root)) / f"{key}.pt"
     if cache.exists():
         saved = torch.load(cache, weights_only=False)
         models = {}

@@ -402,6 +402,30 @@ def test_lwl_trains_on_the_threads_omp_num_threads_asks_for_else_every_core(monk
     torch.set_num_threads(before)
 
 
+def test_lwl_reads_a_cache_a_read_only_root_ships_and_caches_a_new_one_in_the_users_folder(small_version, tmp_path, monkeypatch):
+    """A dataset shared read-only can be evaluated: LWL's weights go to $XDG_CACHE_HOME/actloc/lwl instead."""
+    import shutil
+
+    from model import lwl_training as L
+    from model.evaluate import EvalConfig
+    from storage.versions import load_version
+
+    root, name = small_version
+    manifest = load_version(root, name)
+    cfg = EvalConfig(levels=(0,), lwl_epochs=1, seed=11)
+    users = tmp_path / "xdg" / "actloc" / "lwl"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(L, "_writable", lambda d: not str(d).startswith(str(root)))  # the root as if mounted read-only
+    _, info = L.train_lwl_on(cfg.fit_data(root, manifest))
+    shipped = root / "cache" / "lwl" / f"{info['cache_key']}.pt"
+    assert (users / shipped.name).is_file() and not shipped.exists()
+    shipped.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(users / shipped.name, shipped)  # as if the root came with it
+    _, again = L.train_lwl_on(cfg.fit_data(root, manifest))
+    assert again["cached"] and not (users / shipped.name).exists()
+    shipped.unlink()
+
+
 def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     from model.evaluate import EvalConfig
     from model.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
