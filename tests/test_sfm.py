@@ -223,3 +223,25 @@ def test_a_map_rebuild_killed_midway_leaves_the_old_map_whole(small_map, tmp_pat
     with pytest.raises(InputError, match="not a map folder"):
         mapping.main(scene, tmp_path / "mine", MapConfig())
     assert (tmp_path / "mine" / "notes.txt").exists()
+
+
+def test_our_packages_load_the_system_zlib_before_pycolmap_can_take_it_over():
+    """pycolmap's wheel exports its own zlib: imported before anything else loads the system libz, it takes over
+    libz's calls to itself and every later zlib user corrupts the heap (pipeline/__init__.py). Each of our packages,
+    imported first, must leave zlib, PNG and zip writes sound even when pycolmap comes next, before numpy."""
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    code = (
+        "import {pkg}, pycolmap, zlib, zipfile, io, cv2, numpy as np\n"
+        "zlib.compress(bytes(range(256)) * 64)\n"
+        "img = np.arange(3 * 64 * 64, dtype=np.uint8).reshape(64, 64, 3)\n"
+        "ok, png = cv2.imencode('.png', img)\n"
+        "assert ok and (cv2.imdecode(png, cv2.IMREAD_COLOR) == img).all()\n"
+        "zipfile.ZipFile(io.BytesIO(), 'w', zipfile.ZIP_DEFLATED).writestr('a', bytes(5000))\n"
+    )
+    for pkg in ("pipeline", "storage", "model", "flows", "actloc", "benchmarks"):
+        r = subprocess.run([sys.executable, "-c", code.format(pkg=pkg)], capture_output=True, text=True, cwd=ROOT, timeout=120)  # a corrupt heap can hang
+        assert r.returncode == 0, (pkg, r.returncode, r.stderr[-800:])
