@@ -41,8 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _fix_for(errno_: int | None) -> str:
     import errno
 
+    from pipeline.errors import DISK_FULL_FIX
+
     if errno_ in (errno.ENOSPC, errno.EDQUOT):
-        return "Free space on its disk (or use a folder on another) and run the command again: nothing it wrote before is lost."
+        return DISK_FULL_FIX
     return "Check that the path exists, is the right kind (file or folder) and is writable."
 
 

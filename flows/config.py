@@ -7,7 +7,7 @@ from dataclasses import asdict, fields, is_dataclass, replace
 from pathlib import Path
 
 from pipeline.capture import CaptureConfig
-from pipeline.errors import InputError
+from pipeline.errors import DISK_FULL_FIX, InputError
 from pipeline.geometry import Grid
 from pipeline.labels import LabelConfig
 from pipeline.mapping import MapConfig
@@ -146,7 +146,7 @@ def check_writable(folder: Path, what: str) -> None:
             os.fsync(f.fileno())
     except OSError as e:
         full = e.errno in (errno.ENOSPC, errno.EDQUOT)
-        fix = "Free space on its disk, or give a folder on another." if full else "Give a folder you can write to."
+        fix = DISK_FULL_FIX if full else "Give a folder you can write to."
         raise InputError(what, f"{folder} cannot be written ({e.strerror})", fix) from None
 
 

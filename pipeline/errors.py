@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+DISK_FULL_FIX = "Free space on its disk (or use a folder on another) and run the command again: nothing it wrote before is lost."
+
 
 class InputError(ValueError):
     """Bad user input (a file, a parameter): names the input, the problem and the fix."""
