@@ -37,7 +37,10 @@ START_TIMEOUT_S = 60.0  # a task on a worker that has not started by then never 
 # task that crashes its worker would otherwise take the one queued behind it down too (4 deaths fail a task). Tasks
 # here run for seconds, so the prefetch this gives up is worth nothing. Applies to the LocalCluster a build starts;
 # an existing scheduler needs it in its own config.
-DASK_CONFIG = {"distributed.scheduler.worker-saturation": 1.0}
+# A LocalCluster closes a worker's nanny for good when the worker it restarts after a death has not registered within
+# ``lost-worker-timeout`` (15 s by default): on a loaded machine a worker that imports torch, pycolmap and Mesa takes
+# longer than that, and the build then ran on with fewer workers, or none (seen in CI). The nanny is left to restart it.
+DASK_CONFIG = {"distributed.scheduler.worker-saturation": 1.0, "distributed.deploy.lost-worker-timeout": "1h"}
 
 
 class BuildFailed(RuntimeError):

@@ -170,16 +170,19 @@ class Watch:
         of seconds, and 10 s here read "no nanny logged a worker death" while every worker was restarting)."""
         if self.client is None:
             return "no Dask client to ask how"
-        deadline = time.monotonic() + wait_s
+        deadline, asked = time.monotonic() + wait_s, False
         while True:
             try:
                 logs = self.client.get_worker_logs(n=200, nanny=True)
             except Exception:  # noqa: BLE001 - a cluster without nannies, or gone
                 return "the nannies' logs could not be read"
+            asked = asked or bool(logs)
             lines = [m for entries in logs.values() for _, m in entries if "Worker process" in m and ("signal" in m or "exited" in m)]
             if lines or time.monotonic() > deadline:
                 break
             time.sleep(1.0)
+        if not asked:
+            return f"no worker came back within {wait_s:.0f} s, so no nanny could be asked how they died"
         if not lines:
             return "no nanny logged a worker death"
         sig = {int(m.rsplit(" ", 1)[-1]) for m in lines if "killed by signal" in m and m.rsplit(" ", 1)[-1].isdigit()}

@@ -483,11 +483,19 @@ def test_a_task_no_worker_can_start_fails_its_scene_instead_of_hanging(tmp_path,
 
 CRASH_CHUNKS = """
 import os
+import time
 from pathlib import Path
 
 from pipeline import labels
 
 _real = labels.__dict__.setdefault("_unpatched_label_chunk", labels.label_chunk)  # Dask may run a preload twice
+_deaths = Path(os.environ["ACTLOC_TEST_DEATHS"])
+if any(_deaths.glob("chunk*")) and not (_deaths / "slow").exists() and not labels.__dict__.get("_slept"):
+    # the first workers started after a death register late, as on a loaded machine: past the 15 s after which a
+    # LocalCluster closes a lost worker's nanny by default (the build must keep it, or it runs on with no worker)
+    labels._slept = True
+    time.sleep(20)
+    (_deaths / "slow").touch()
 
 
 def label_chunk(scene_path, map_dirs, out, chunk_id, cfg=labels.LabelConfig()):
@@ -522,6 +530,7 @@ def test_a_worker_death_is_retried_and_a_scene_that_keeps_killing_workers_fails_
     # before the driver read it: Dask recomputes a lost result, so the count is at least 2, not exactly 2)
     assert int((tmp_path / "deaths" / "chunk1").read_text()) >= 2, "the chunk whose first worker died was not run again"
     assert int((tmp_path / "deaths" / "chunk0").read_text()) >= 2
+    assert (tmp_path / "deaths" / "slow").exists(), "no worker came back after the slow restart"
 
 
 def test_stage_timeouts_grow_with_the_work():
@@ -603,6 +612,19 @@ def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue()
     assert all(reason is None for j, reason in settled if j in queued)  # queued 3 s, yet none ran past 2.5 s
     [why] = [reason for j, reason in settled if j is stuck]
     assert why and "ran past its 2 s timeout" in why
+
+
+def test_deaths_say_when_no_nanny_could_be_asked():
+    """A nanny answers only while its worker is registered: with none back, "no nanny logged a death" would be false."""
+    from distributed import Client, LocalCluster
+
+    from flows.watch import Watch
+
+    with LocalCluster(n_workers=0, processes=True, dashboard_address=None) as cluster, Client(cluster) as client:
+        t0 = time.monotonic()
+        why = Watch(type("Runner", (), {"client": client})(), start_timeout_s=60.0).deaths(wait_s=1.0)
+    assert why == "no worker came back within 1 s, so no nanny could be asked how they died", why
+    assert time.monotonic() - t0 >= 1.0  # it waited for a worker to come back before saying so
 
 
 @pytest.mark.slow
