@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -76,23 +77,50 @@ def capture(scene: SceneMesh, out: Path, cfg: CaptureConfig = CaptureConfig(), f
         log.info("%s: %d mapping points for %.0f m2 of floor (one per %g m2; at least %d)", scene.source or "scene", n, area, cfg.area_per_point_m2, cfg.points)
     points = fs.sample(n, fs_cfg, seed=cfg.seed)
     views = plan_views(points, cfg)
-    s = cfg.depth_stride
-    depths = np.zeros((len(views), cfg.intrinsics.height // s, cfg.intrinsics.width // s), np.float16)
     with Renderer(scene, cfg.intrinsics) as r:
-        for k, v in enumerate(views if progress is None else progress(views)):
-            rgb, depth = r.render_view(v.position, v.yaw_deg, v.pitch_deg, depth=True)
-            write_image(out / "images" / v.name, rgb)
-            depths[k] = np.minimum(depth[s // 2 :: s, s // 2 :: s], 6e4)[: depths.shape[1], : depths.shape[2]]
+        depths = render_views(r, views, out / "images", cfg.depth_stride, progress)
     np.save(out / "depths.npy", depths)
     meta = {
         "intrinsics": cfg.intrinsics.to_dict(),
-        "depth_stride": s,
+        "depth_stride": cfg.depth_stride,
         "floor_area_m2": round(area, 2),
         "points": points.tolist(),
         "images": [asdict(v) for v in views],
     }
     (out / "capture.json").write_text(json.dumps(meta))
     return views
+
+
+def render_views(r: Renderer, views: list[CapturedImage], images: Path, depth_stride: int, progress=None) -> np.ndarray:
+    """Write each view's PNG into ``images``; returns the views' depth maps subsampled by ``depth_stride`` (float16).
+
+    Views are rendered ``r.batch`` at a time (the same pixels as one by one, sooner) and their PNGs encoded on a
+    thread while the next batch renders (benchmarks.build_profile)."""
+    s, K = depth_stride, r.K
+    depths = np.zeros((len(views), K.height // s, K.width // s), np.float16)
+    batch: list[tuple[int, CapturedImage]] = []
+    writes: list = []
+    with ThreadPoolExecutor(1) as writer:
+
+        def flush() -> None:
+            frames = r.render_many([pose_from_view(v.position, v.yaw_deg, v.pitch_deg) for _, v in batch], depth=True)
+            for f in writes:  # one batch of PNGs in flight at most
+                f.result()
+            writes.clear()
+            for (k, v), (rgb, depth) in zip(batch, frames, strict=True):
+                writes.append(writer.submit(write_image, images / v.name, rgb))
+                depths[k] = np.minimum(depth[s // 2 :: s, s // 2 :: s], 6e4)[: depths.shape[1], : depths.shape[2]]
+            batch.clear()
+
+        for k, v in enumerate(views if progress is None else progress(views)):
+            batch.append((k, v))
+            if len(batch) == r.batch:
+                flush()
+        if batch:
+            flush()
+        for f in writes:
+            f.result()
+    return depths
 
 
 def load_capture(out: Path) -> tuple[Intrinsics, list[CapturedImage]]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -46,7 +47,7 @@ from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
 from .geometry import Grid, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .malloc import keep_freed_memory
-from .map_files import check_map
+from .map_files import LANDMARKS_FILE, check_map
 from .meshes import load_scene
 
 log = logging.getLogger(__name__)
@@ -91,30 +92,44 @@ class LabelConfig:
 _W: dict = {}
 
 
+def _stamp(path: Path) -> tuple:
+    """A file as a cache key: its path, modification time and size (a map rebuilt in the same folder is another map)."""
+    st = os.stat(path)
+    return str(path), st.st_mtime_ns, st.st_size
+
+
 def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
-    """This process's renderer, SIFT and map indexes; what it already holds for the same scene and config is kept
-    (a pool worker sets up the scene and level 0 while the driver still sparsifies, and adds the levels after)."""
+    """This process's renderer, SIFT and map indexes; what it already holds for the same scene files, map files and
+    config is kept: a pool worker sets up the scene and level 0 while the driver still sparsifies and adds the levels
+    after, and a build's Dask worker labels chunk after chunk of a home without loading the scene, making a GL context
+    and indexing the maps again for each (1.3 s a chunk on a catalog home: benchmarks.build_profile)."""
     import torch
 
     from .render import Renderer
 
-    key = (scene_path, map_dirs[0], repr(cfg))
+    key = (_stamp(Path(scene_path)), _stamp(Path(map_dirs[0]) / LANDMARKS_FILE), repr(cfg))
     if _W.get("key") != key:
         torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
         cv2.setNumThreads(1)
         keep_freed_memory()  # every view's SIFT scale space reuses the last one's pages
-        if "renderer" in _W:  # in-process runs (workers=1) re-initialise: free the previous GL context
-            _W.pop("renderer").release()
-        _W.clear()
+        release_worker()  # another scene, map or config: free the previous GL context
         K, _ = load_capture(Path(map_dirs[0]) / "capture")
         _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
         _W.update(key=key, K=K, cfg=cfg, by_dir={})
         _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
     loc, held = cfg.localize, _W["by_dir"]
     for d in map_dirs.values():
-        if d not in held:
-            held[d] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
-    _W["index"] = {lvl: held[d] for lvl, d in map_dirs.items()}
+        k = _stamp(Path(d) / LANDMARKS_FILE)
+        if k not in held:
+            held[k] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
+    _W["index"] = {lvl: held[_stamp(Path(d) / LANDMARKS_FILE)] for lvl, d in map_dirs.items()}
+
+
+def release_worker() -> None:
+    """Free this process's renderer (its GL context) and map indexes; the next chunk sets them up again."""
+    if "renderer" in _W:
+        _W.pop("renderer").release()
+    _W.clear()
 
 
 def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
@@ -290,7 +305,8 @@ def chunk_ids(out: Path, cfg: LabelConfig, pending_only: bool = False) -> list[i
 
 
 def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id: int, cfg: LabelConfig = LabelConfig()) -> dict:
-    """Label one chunk of a planned folder in this process (its own GL context, released after); skips a finished chunk."""
+    """Label one chunk of a planned folder in this process; skips a finished chunk. The renderer and map indexes are
+    kept for the process's next chunk of the same scene and maps (``release_worker`` frees them)."""
     out = Path(out)
     timing = out / TIMING_DIR / chunk_name(chunk_id, ".json")
     if _chunk_file(out, chunk_id).exists() and timing.exists():
@@ -299,9 +315,9 @@ def label_chunk(scene_path: Path, map_dirs: dict[int, str], out: Path, chunk_id:
     _init_worker(str(scene_path), {int(k): str(v) for k, v in map_dirs.items()}, cfg)
     try:
         return _label_chunk(chunk_id, first, _waypoints(out)[first : first + cfg.chunk], str(out / VIEWPOINTS_DIR))
-    finally:
-        _W.pop("renderer").release()
-        _W.clear()
+    except BaseException:
+        release_worker()  # a failed chunk leaves nothing half-made for the next
+        raise
 
 
 def finish(scene_path: Path, map_dirs: dict[int, str], out: Path, cfg: LabelConfig = LabelConfig()) -> dict:
@@ -346,9 +362,7 @@ def _warm_worker(scene_path: str, map_dir: str, cfg: LabelConfig) -> None:
     try:
         _init_worker(scene_path, {0: map_dir}, cfg)
     except Exception:
-        if "renderer" in _W:
-            _W["renderer"].release()
-        _W.clear()
+        release_worker()
 
 
 def _noop() -> None:
@@ -388,8 +402,11 @@ def main(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelCon
         n_todo = sum(len(points[c * cfg.chunk : (c + 1) * cfg.chunk]) for c in todo)
         if pool is None:
             results = (label_chunk(scene_path, map_dirs, out, c, cfg) for c in todo)
-            for _ in progress(results, len(todo)) if progress else results:
-                pass
+            try:
+                for _ in progress(results, len(todo)) if progress else results:
+                    pass
+            finally:
+                release_worker()
         else:
             vp = str(Path(out) / VIEWPOINTS_DIR)
             futs = [pool.submit(_pool_chunk, str(scene_path), map_dirs, cfg, c, c * cfg.chunk, points[c * cfg.chunk : (c + 1) * cfg.chunk], vp) for c in todo]

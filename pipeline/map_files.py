@@ -11,6 +11,7 @@ import numpy as np
 from .errors import InputError
 from .geometry import camera_center, rotation_from_quat
 
+LANDMARKS_FILE = "landmarks.npz"
 DESCRIPTOR_DIM = 128  # SIFT: the columns of landmarks.npz's descriptor and of every query's
 
 
@@ -18,7 +19,7 @@ def check_map(map_dir: Path) -> dict:
     """The map's summary; InputError when the folder is no map or the map failed its quality gate."""
     map_dir = Path(map_dir)
     summary = map_dir / "summary.json"
-    if not summary.exists() or not (map_dir / "landmarks.npz").exists():
+    if not summary.exists() or not (map_dir / LANDMARKS_FILE).exists():
         raise InputError(map_dir, "is not a map folder (no summary.json / landmarks.npz)", "Build one with `actloc map build --scene SCENE --out DIR`.")
     s = json.loads(summary.read_text())
     if not s.get("passed", False):
@@ -28,7 +29,7 @@ def check_map(map_dir: Path) -> dict:
 
 
 def load_landmarks(map_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(Path(map_dir) / "landmarks.npz") as z:
+    with np.load(Path(map_dir) / LANDMARKS_FILE) as z:
         return {k: z[k] for k in z.files}
 
 
