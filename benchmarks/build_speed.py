@@ -6,8 +6,11 @@ command, Prefect's start included), the flow's own seconds and its stage worker-
 whether the two builds' shards are bit-identical (benchmarks.same_shards: a change that must not move a label).
 
     .venv/bin/python -m benchmarks.build_speed --before REV [--rounds 1] [--homes catalog,procedural] [--waypoints 42]
+        [--catalog-seed 201] [--procedural-seed 0]
 
-The homes (catalog seed 201, procedural seed 0) are development homes: never a sealed split's.
+The default homes (catalog seed 201, procedural seed 0) are development homes: never a sealed split's. Val homes
+(``--catalog-seed 110 --procedural-seed 1007``) check that a change keeps the labels of the homes recipes are chosen
+on; a test home is never built here.
 """
 
 from __future__ import annotations
@@ -28,15 +31,15 @@ REPO = Path(__file__).resolve().parent.parent
 STAGES = ("map", "plan", "render", "extract", "match", "pnp")
 
 
-def _home(kind: str, folder: Path) -> list[str]:
-    """The build arguments of the home (a catalog home is generated once into ``folder``)."""
+def _home(kind: str, seed: int, folder: Path) -> list[str]:
+    """The build arguments of the home (a catalog home is generated once into ``folder``, as `make catalog` does)."""
     if kind == "procedural":
-        return ["--preset", "benchmark", "--seeds", "0"]
-    home = folder / "catalog" / "catalog201.sh3d"
+        return ["--preset", "benchmark", "--seeds", str(seed)]
+    home = folder / "catalog" / f"catalog{seed}.sh3d"
     if not home.exists():
         home.parent.mkdir(parents=True)
-        cmd = [sys.executable, "-m", "actloc", "scene", "generate", "--generator", "catalog", "--seed", "201", "--rooms", "5", "--out", str(home)]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+        cmd = [sys.executable, "-m", "actloc", "scene", "generate", "--generator", "catalog", "--seed", str(seed), "--rooms", str(4 + seed % 4)]
+        subprocess.run([*cmd, "--out", str(home)], check=True, stdout=subprocess.DEVNULL, cwd=REPO)
     return ["--preset", "catalog", "--meshes", str(home.parent)]
 
 
@@ -62,6 +65,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--homes", default="catalog,procedural")
     ap.add_argument("--waypoints", type=int, default=42)
+    ap.add_argument("--catalog-seed", type=int, default=201, help="catalog110 and catalog111 are the catalog's val homes")
+    ap.add_argument("--procedural-seed", type=int, default=0, help="1007, 1012, 1018, 1019 are the benchmark's val homes")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="build-speed-") as tmp:
         tmp = Path(tmp)
@@ -70,7 +75,7 @@ def main() -> None:
         try:
             rows, same = [], []
             for kind in a.homes.split(","):
-                args = _home(kind, tmp)
+                args = _home(kind, a.catalog_seed if kind == "catalog" else a.procedural_seed, tmp)
                 runs: dict[str, list[dict]] = {"before": [], "now": []}
                 for i in range(a.rounds):
                     for k, (name, tree) in enumerate((("before", old), ("now", REPO), ("now", REPO), ("before", old))):

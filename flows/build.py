@@ -157,7 +157,7 @@ class _Progress:
     """The build-progress artifact: units per scene (one per stage that every scene has, one per chunk)."""
 
     def __init__(self, todo: list[SceneRun], waypoints: int):
-        self.todo, self.per_scene = todo, dag.FIXED_UNITS + -(-waypoints // todo[0].label_cfg.chunk)
+        self.todo, self.per_scene = todo, dag.FIXED_UNITS + len(dag.PER_CHUNK) * -(-waypoints // todo[0].label_cfg.chunk)
         self.id = create_progress_artifact(0.0, key="build-progress", description=f"build-dataset: {len(todo)} scenes")
 
     def tick(self, s: SceneRun, last: bool = False) -> None:
@@ -184,6 +184,7 @@ def _run_dag(runner: DaskTaskRunner, todo: list[SceneRun], rootp: Path, progress
     cache = rootp / CACHE_DIR
     jobs: dict = {}
     order = {id(s): i for i, s in enumerate(todo)}
+    rank = {st.name: i for i, st in enumerate(dag.STAGES)}
 
     def submit(s: SceneRun, st: dag.Stage, kw: dict) -> None:
         t = st.task.with_options(result_storage=cache, refresh_cache=dag.refresh(s, st, kw)) if st.cached else st.task
@@ -198,6 +199,8 @@ def _run_dag(runner: DaskTaskRunner, todo: list[SceneRun], rootp: Path, progress
             s.status, s.stage, s.reason = "failed", st.name, reason
             log.error("scene %s failed at %s: %s", s.label, st.name, reason)
             progress.tick(s, last=True)
+        elif rank[st.name] < rank.get(s.stage, len(rank)):  # two stages that run side by side (map, waypoints) failed:
+            s.stage, s.reason = st.name, reason  # the scene's failure is the earlier stage's, whichever ended first
         if "ran past its" in reason and (st.stopped or st.output):  # removed once the cluster is closed
             s.stopped.append((st.stopped or st.output)(kw))
 

@@ -1,7 +1,11 @@
 """A scene's build DAG as data: one Prefect task per stage and the table ``STAGES`` that the build's driver walks.
 
-prepare -> map -> waypoints -> chunk x N ─┐
-                            └> paths -> path-chunk x M ─┴> finish -> shard
+prepare -> map -> levels ───────────────┬─> chunk x N (join) ─┬─> finish (join) -> shard
+        └> waypoints -> describe x N ───┘                      │
+           levels -> paths -> path-chunk x M ──────────────────┘
+
+The waypoints come from the scene alone, so their views are rendered and described (SIFT) while the map is built;
+a chunk then matches and solves against every level.
 
 Each ``Stage`` says what it runs (``task``), after what (``after``: a stage starts once its predecessor's task
 returned; a ``join`` stage once every task of every stage before it has), with which arguments (``args``: one
@@ -28,7 +32,7 @@ from pathlib import Path
 from prefect import get_run_logger, task
 
 from flows.config import jsonable
-from pipeline.contract import PATHS_DIR, VIEWPOINTS_DIR, WAYPOINTS_FILE, chunk_name
+from pipeline.contract import FEATURES_DIR, LEVELS_FILE, MAPS_DIR, PATHS_DIR, VIEWPOINTS_DIR, WAYPOINTS_FILE, chunk_name
 from pipeline.errors import InputError, StageFailed
 
 CACHE_DIR = ".prefect-cache"  # under the root
@@ -94,12 +98,28 @@ def build_map(label: str, scene_path: str, scene_id: str, out: str, cfg) -> dict
 
 
 @task(name="sample-waypoints", task_run_name="waypoints-{label}", **_cached)
-def sample_waypoints(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dict:
+def sample_waypoints(label: str, scene_path: str, out: str, cfg) -> dict:
     from pipeline import labels
 
     t0 = time.perf_counter()
-    map_dirs = labels.sample_and_sparsify(Path(scene_path), Path(map_dir), Path(out), cfg)
-    return {"map_dirs": map_dirs, "chunks": labels.chunk_ids(Path(out), cfg), "seconds": time.perf_counter() - t0}
+    chunks = labels.plan_waypoints(Path(scene_path), Path(out), cfg)
+    return {"chunks": chunks, "seconds": time.perf_counter() - t0}
+
+
+@task(name="describe-views", task_run_name="describe-{label}", **_cached)
+def describe_chunk(label: str, scene_path: str, out: str, chunk_id: int, cfg, features, intrinsics) -> dict:
+    from pipeline import labels
+
+    return labels.describe_chunk(Path(scene_path), Path(out), chunk_id, cfg, features, intrinsics)
+
+
+@task(name="sparsify-map", task_run_name="levels-{label}", **_cached)
+def sparsify_levels(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dict:
+    from pipeline import labels
+
+    t0 = time.perf_counter()
+    map_dirs = labels.sparsify_levels(Path(scene_path), Path(map_dir), Path(out), cfg)
+    return {"map_dirs": map_dirs, "seconds": time.perf_counter() - t0}
 
 
 @task(name="sample-paths", task_run_name="paths-{label}", **_cached)
@@ -166,6 +186,7 @@ class SceneRun:
     pending: dict = field(default_factory=dict)  # stage -> its tasks not yet returned
     stopped: list = field(default_factory=list)  # outputs of tasks stopped at their deadline: removed after the cluster
     ran: set = field(default_factory=set)  # cached stages that ran (not cached): what follows them must not reuse a cache
+    chunks: list = field(default_factory=list)  # the label folder's chunk ids, once its waypoints are sampled
     units: int = 0  # progress units done
     cached: int = 0
     tasks: int = 0
@@ -200,9 +221,14 @@ def _written(s: SceneRun, res: str) -> bool:
     return True
 
 
-def _chunks(s: SceneRun, res: dict, out: str, tag: str) -> list[dict]:
+def _chunks(s: SceneRun, chunks: list[int], out: str, tag: str) -> list[dict]:
     common = dict(scene_path=s.path, map_dirs=s.map_dirs, out=out, cfg=s.label_cfg)
-    return [dict(label=f"{s.label}{tag}-{c}", chunk_id=c, **common) for c in res["chunks"]]
+    return [dict(label=f"{s.label}{tag}-{c}", chunk_id=c, **common) for c in chunks]
+
+
+def _describes(s: SceneRun) -> list[dict]:
+    common = dict(scene_path=s.path, out=s.folder("labels"), cfg=s.label_cfg, features=s.map_cfg.sfm.features, intrinsics=s.map_cfg.capture.intrinsics)
+    return [dict(label=f"{s.label}-{c}", chunk_id=c, **common) for c in s.chunks]
 
 
 def _keep(**what: Callable) -> Callable[[SceneRun, object], bool]:
@@ -250,20 +276,28 @@ STAGES: tuple[Stage, ...] = (
     Stage("map", build_map, after=("prepare",), timeout=lambda m, lab, p: 300.0 + 5.0 * m.capture.points * m.capture.yaw_steps,
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, scene_id=s.scene_id, out=s.folder("map"), cfg=s.map_cfg)],
           output=lambda kw: Path(kw["out"]) / "summary.json", stopped=lambda kw: Path(kw["out"]), timings={"map": "seconds"}),
-    Stage("waypoints", sample_waypoints, after=("map",), timeout=lambda m, lab, p: 300.0 + 120.0 * _levels(lab),
+    # waypoints come from the scene alone: they are sampled, and their views rendered and described, beside the map
+    Stage("waypoints", sample_waypoints, after=("prepare",), timeout=lambda m, lab, p: 300.0,
+          args=lambda s, _: [dict(label=s.label, scene_path=s.path, out=s.folder("labels"), cfg=s.label_cfg)],
+          output=lambda kw: Path(kw["out"]) / WAYPOINTS_FILE, keep=_keep(chunks=lambda r: r["chunks"]), timings={"plan": "seconds"}),
+    # a wide margin over what a label view costs to render and describe (benchmarks.build_profile)
+    Stage("describe", describe_chunk, after=("waypoints",), timeout=lambda m, lab, p: 120.0 + 0.5 * _views(lab),
+          args=lambda s, _: _describes(s), output=lambda kw: Path(kw["out"]) / FEATURES_DIR / chunk_name(kw["chunk_id"], ".npz")),
+    Stage("levels", sparsify_levels, after=("map",), timeout=lambda m, lab, p: 300.0 + 120.0 * _levels(lab),
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, map_dir=s.folder("map"), out=s.folder("labels"), cfg=s.label_cfg)],
-          output=lambda kw: Path(kw["out"]) / WAYPOINTS_FILE, keep=_keep(map_dirs=lambda r: r["map_dirs"]), timings={"plan": "seconds"}),
-    # a wide margin over what a label view costs per map level (render, extract, match, PnP; benchmarks.labels)
-    Stage("chunk", label_chunk, after=("waypoints",), timeout=lambda m, lab, p: 120.0 + 1.0 * _views(lab) * _levels(lab),
-          args=lambda s, res: _chunks(s, res, s.folder("labels"), ""),
+          output=lambda kw: Path(kw["out"]) / MAPS_DIR / LEVELS_FILE, keep=_keep(map_dirs=lambda r: r["map_dirs"]), timings={"plan": "seconds"}),
+    # a wide margin over what a label view costs per map level (render, extract, match, PnP; benchmarks.labels): a chunk
+    # whose described views are gone (a resumed build) renders and describes them itself
+    Stage("chunk", label_chunk, after=("levels", "describe"), join=True, timeout=lambda m, lab, p: 120.0 + 1.0 * _views(lab) * _levels(lab),
+          args=lambda s, _: _chunks(s, s.chunks, s.folder("labels"), ""),
           output=lambda kw: Path(kw["out"]) / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"]), timings=CHUNK_TIMINGS),
-    Stage("paths", sample_paths, after=("waypoints",), when=lambda s: s.has_paths,
+    Stage("paths", sample_paths, after=("levels",), when=lambda s: s.has_paths,
           timeout=lambda m, lab, p: 300.0 + 3.0 * p.time_s * p.paths if p else 300.0,
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, map_dir=s.folder("map"), out=s.folder("labels", PATHS_DIR),
                                   cfg=s.label_cfg, path_cfg=s.path_cfg)],
           output=lambda kw: Path(kw["out"]) / WAYPOINTS_FILE),
     Stage("path-chunk", label_chunk, after=("paths",), when=lambda s: s.has_paths, timeout=lambda m, lab, p: 120.0 + 1.0 * _views(lab) * _levels(lab),
-          args=lambda s, res: _chunks(s, res, s.folder("labels", PATHS_DIR), "-path"),
+          args=lambda s, res: _chunks(s, res["chunks"], s.folder("labels", PATHS_DIR), "-path"),
           output=lambda kw: Path(kw["out"]) / VIEWPOINTS_DIR / chunk_name(kw["chunk_id"]), timings=CHUNK_TIMINGS),
     Stage("finish", finish_labels, after=("chunk", "path-chunk"), join=True, timeout=lambda m, lab, p: 300.0,
           args=lambda s, _: [dict(label=s.label, scene_path=s.path, map_dirs=s.map_dirs, out=s.folder("labels"), cfg=s.label_cfg,
@@ -275,8 +309,10 @@ STAGES: tuple[Stage, ...] = (
 )  # fmt: skip
 BY_NAME = {st.name: st for st in STAGES}
 TIMINGS = tuple(dict.fromkeys(k for st in STAGES for k in st.timings))  # the report's stage_seconds, in DAG order
-# progress units per scene: one per task of every stage that every scene has and that does not fan out, plus its chunks
-FIXED_UNITS = sum(1 for st in STAGES if st.when is None and st.name != "chunk")
+# progress units per scene: one per task of every stage that every scene has and that does not fan out, plus one per
+# chunk of each stage that fans out over the chunks
+PER_CHUNK = ("describe", "chunk")
+FIXED_UNITS = sum(1 for st in STAGES if st.when is None and st.name not in PER_CHUNK)
 
 
 def stage_timeouts(map_cfg, label_cfg, path_cfg=None) -> dict[str, float]:

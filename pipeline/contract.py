@@ -43,11 +43,14 @@ def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> n
 # A label folder (pipeline.labels writes it, storage.shards turns it into a shard):
 #   waypoints.parquet  waypoint, x, y, z
 #   viewpoints/chunk-XXXXX.parquet  one row per (waypoint, roll, cell, sparsity level)
-#   timing/chunk-XXXXX.json  maps/sparsity-XX/  waypoint_success.parquet  summary.json  config.json
+#   timing/chunk-XXXXX.json  maps/sparsity-XX/  maps/levels.json  waypoint_success.parquet  summary.json  config.json
+#   features/chunk-XXXXX.npz  a chunk's views rendered and described before its map existed (gone once it is labelled)
 WAYPOINTS_FILE = "waypoints.parquet"
 VIEWPOINTS_DIR = "viewpoints"
 TIMING_DIR = "timing"
 MAPS_DIR = "maps"
+LEVELS_FILE = "levels.json"  # in maps/: written once every sparsified map of the folder is built
+FEATURES_DIR = "features"
 PATHS_DIR = "paths"  # inside a label folder: the scene's paths, their points labelled as a label folder of their own
 PATHS_FILE = "paths.parquet"  # path, step, x, y, z, tx, ty, tz
 

@@ -100,16 +100,23 @@ class Extractor:
         kp, desc = self._sift.extract(np.ascontiguousarray(gray.astype(np.float32) / 255.0))
         return np.asarray(kp, np.float32), np.asarray(desc, np.float32)  # COLMAP's float RootSIFT
 
-    def extract(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoints (m, 2) in COLMAP's pixel convention and L2-normalised float32 descriptors (m, 128), for localization."""
+    def describe(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints (m, 2) float32 in COLMAP's pixel convention and RootSIFT as the backend stores it (OpenCV: uint8;
+        COLMAP: float): what a query's features are kept as between describing and localizing (``extract`` makes them
+        ready to match)."""
         gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
         if self.cfg.extractor == "opencv":  # positions only: no per-keypoint Python loop over scale and angle
             kps, desc = self._opencv(gray)
             if desc is None:
-                return np.zeros((0, 2)), np.zeros((0, DESCRIPTOR_DIM), np.float32)
-            return _colmap_xy(kps).astype(np.float64), unit(root_sift_u8(desc))
+                return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.uint8)
+            return _colmap_xy(kps), root_sift_u8(desc)
         kp, desc = self.extract_gray(gray)
-        return np.asarray(kp[:, :2], np.float64), unit(desc)
+        return np.ascontiguousarray(kp[:, :2], np.float32), desc
+
+    def extract(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints (m, 2) in COLMAP's pixel convention and L2-normalised float32 descriptors (m, 128), for localization."""
+        xy, desc = self.describe(rgb)
+        return xy.astype(np.float64), unit(desc)
 
 
 def _colmap_xy(kps) -> np.ndarray:

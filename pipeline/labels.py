@@ -26,10 +26,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import features, sparsify
-from .atomic import replacing, write_json, write_with
+from .atomic import replacing, write_json, write_text, write_with
 from .capture import load_capture
 from .contract import (
+    FEATURES_DIR,
     HEADLINE,
+    LEVELS_FILE,
     MAPS_DIR,
     PATHS_FILE,
     THRESHOLDS,
@@ -44,10 +46,10 @@ from .contract import (
 )
 from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace, FreeSpaceConfig
-from .geometry import Grid, pose_from_view
+from .geometry import Grid, Intrinsics, pose_from_view
 from .localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
 from .malloc import keep_freed_memory
-from .map_files import LANDMARKS_FILE, check_map
+from .map_files import DESCRIPTOR_DIM, LANDMARKS_FILE, check_map
 from .meshes import load_scene
 
 log = logging.getLogger(__name__)
@@ -98,30 +100,42 @@ def _stamp(path: Path) -> tuple:
     return str(path), st.st_mtime_ns, st.st_size
 
 
-def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
-    """This process's renderer, SIFT and map indexes; what it already holds for the same scene files, map files and
-    config is kept: a pool worker sets up the scene and level 0 while the driver still sparsifies and adds the levels
-    after, and a build's Dask worker labels chunk after chunk of a home without loading the scene, making a GL context
-    and indexing the maps again for each (1.3 s a chunk on a catalog home: benchmarks.build_profile)."""
+def _scene_state(scene_path: str, K: Intrinsics, cfg: LabelConfig) -> None:
+    """This process's renderer of the scene, kept while the scene file, the intrinsics and the config stay the same: a
+    build's Dask worker describes and labels chunk after chunk of a home without loading the scene and making a GL
+    context again for each (1.3 s a chunk on a catalog home: benchmarks.build_profile)."""
     import torch
 
     from .render import Renderer
 
-    key = (_stamp(Path(scene_path)), _stamp(Path(map_dirs[0]) / LANDMARKS_FILE), repr(cfg))
+    key = (_stamp(Path(scene_path)), K, repr(cfg))
     if _W.get("key") != key:
         torch.set_num_threads(1)  # one core per worker; the pool supplies the parallelism
         cv2.setNumThreads(1)
         keep_freed_memory()  # every view's SIFT scale space reuses the last one's pages
-        release_worker()  # another scene, map or config: free the previous GL context
-        K, _ = load_capture(Path(map_dirs[0]) / "capture")
+        release_worker()  # another scene or config: free the previous GL context
         _W["renderer"] = Renderer(load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale), K, samples=cfg.render_samples)
-        _W.update(key=key, K=K, cfg=cfg, by_dir={})
-        _W["sift"] = features.Extractor(features.load(map_dirs[0]))  # the map's SIFT, its options
+        _W.update(key=key, K=K, cfg=cfg, by_dir={}, sift={})
+
+
+def _extractor(fcfg: features.FeatureConfig) -> features.Extractor:
+    held = _W["sift"]
+    if fcfg not in held:
+        held[fcfg] = features.Extractor(fcfg)
+    return held[fcfg]
+
+
+def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
+    """This process's renderer, the map's SIFT and the maps' indexes (each kept while its files stay the same): a pool
+    worker sets up the scene and level 0 while the driver still sparsifies, and adds the levels after."""
+    K, _ = load_capture(Path(map_dirs[0]) / "capture")
+    _scene_state(scene_path, K, cfg)
+    _W["features"] = features.load(map_dirs[0])  # the map's SIFT, its options
     loc, held = cfg.localize, _W["by_dir"]
     for d in map_dirs.values():
         k = _stamp(Path(d) / LANDMARKS_FILE)
         if k not in held:
-            held[k] = MapIndex.load(Path(d), _W["K"], loc.device, loc.clusters, loc.cluster_scale)
+            held[k] = MapIndex.load(Path(d), K, loc.device, loc.clusters, loc.cluster_scale)
     _W["index"] = {lvl: held[_stamp(Path(d) / LANDMARKS_FILE)] for lvl, d in map_dirs.items()}
 
 
@@ -132,25 +146,90 @@ def release_worker() -> None:
     _W.clear()
 
 
-def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
-    """Label the waypoints of one chunk; writes chunk-XXXXX.parquet and returns its timings."""
+def _describe(points: np.ndarray, fcfg: features.FeatureConfig, t: dict) -> list[tuple[list, list]]:
+    """Each waypoint's views per roll, rendered and described: [(poses, [(xy float32, stored descriptors)])]."""
     cfg: LabelConfig = _W["cfg"]
-    r, sift, indexes = _W["renderer"], _W["sift"], _W["index"]
-    t = dict(render=0.0, extract=0.0, match=0.0, pnp=0.0)
-    cols: dict[str, list] = {f.name: [] for f in SCHEMA}
-    t_start = time.perf_counter()
-    cells = cfg.grid.cells()
-    for w, p in enumerate(points, start=first):
-        for roll in cfg.rolls:  # a waypoint's views in phases (render, describe, match, PnP): each keeps its caches warm
+    r, sift, cells = _W["renderer"], _extractor(fcfg), cfg.grid.cells()
+    out = []
+    for p in points:
+        for roll in cfg.rolls:  # a waypoint's views in phases (render, describe): each keeps its caches warm
             t0 = time.perf_counter()
             poses = [pose_from_view(p, yaw, pitch, roll) for _, _, yaw, pitch in cells]
             frames = r.render_many(poses)
             t1 = time.perf_counter()
-            feats = [sift.extract(rgb) for rgb, _ in frames]
+            out.append((poses, [sift.describe(rgb) for rgb, _ in frames]))
             t["render"] += t1 - t0
             t["extract"] += time.perf_counter() - t1
+    return out
+
+
+def _features_file(out: Path, chunk_id: int) -> Path:
+    return Path(out) / FEATURES_DIR / chunk_name(chunk_id, ".npz")
+
+
+def _features_meta(points: np.ndarray, cfg: LabelConfig, fcfg: features.FeatureConfig, K: Intrinsics) -> dict:
+    """What a chunk's described views depend on: a file whose meta differs is not used."""
+    return {
+        "points": np.asarray(points, np.float64).tolist(),
+        "rolls": list(cfg.rolls),
+        "grid": [cfg.grid.rows, cfg.grid.cols],
+        "features": asdict(fcfg),
+        "K": asdict(K),
+    }
+
+
+def _save_described(path: Path, described: list, meta: dict, t: dict) -> None:
+    views = [v for _, feats in described for v in feats]
+    counts = np.array([len(xy) for xy, _ in views], np.int32)
+    xy = np.concatenate([xy for xy, _ in views]) if views else np.zeros((0, 2), np.float32)
+    desc = np.concatenate([d for _, d in views]) if views else np.zeros((0, DESCRIPTOR_DIM), np.uint8)
+    blob = json.dumps(meta | {"render": t["render"], "extract": t["extract"]})
+    write_with(path, lambda f: np.savez(f, counts=counts, xy=xy, desc=desc, meta=np.array(blob)))
+
+
+def _load_described(path: Path, points: np.ndarray, cfg: LabelConfig, fcfg: features.FeatureConfig, K: Intrinsics, t: dict) -> list | None:
+    """The chunk's views as ``_describe`` gave them, or None when the file is missing or was made for other inputs."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as z:
+            meta, counts, xy, desc = json.loads(str(z["meta"])), z["counts"], z["xy"], z["desc"]
+    except Exception:  # a file cut short by a killed worker was never renamed into place; anything else: describe again
+        log.warning("%s cannot be read; describing its views again", path)
+        return None
+    if {k: meta.get(k) for k in ("points", "rolls", "grid", "features", "K")} != _features_meta(points, cfg, fcfg, K):
+        log.warning("%s was described for other inputs; describing its views again", path)
+        return None
+    t["render"] += meta["render"]
+    t["extract"] += meta["extract"]
+    ends = np.cumsum(counts)
+    views = [(xy[e - n : e], desc[e - n : e]) for n, e in zip(counts, ends, strict=True)]
+    cells, out = cfg.grid.cells(), []
+    for k, p in enumerate(points):
+        for m, roll in enumerate(cfg.rolls):
+            first = (k * len(cfg.rolls) + m) * len(cells)
+            out.append(([pose_from_view(p, yaw, pitch, roll) for _, _, yaw, pitch in cells], views[first : first + len(cells)]))
+    return out
+
+
+def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) -> dict:
+    """Label the waypoints of one chunk; writes chunk-XXXXX.parquet and returns its timings. Views a describe task
+    rendered and described already (``features/``) are read, not made again; that file goes once the chunk is written."""
+    cfg: LabelConfig = _W["cfg"]
+    indexes, fcfg = _W["index"], _W["features"]
+    t = dict(render=0.0, extract=0.0, match=0.0, pnp=0.0)
+    cols: dict[str, list] = {f.name: [] for f in SCHEMA}
+    t_start = time.perf_counter()
+    ready = _features_file(Path(out_dir).parent, chunk_id)
+    described = _load_described(ready, points, cfg, fcfg, _W["K"], t)
+    cells = cfg.grid.cells()
+    n_rolls = len(cfg.rolls)
+    for k, w in enumerate(range(first, first + len(points))):
+        views = described[k * n_rolls : (k + 1) * n_rolls] if described else _describe(points[k : k + 1], fcfg, t)
+        for (poses, stored), roll in zip(views, cfg.rolls, strict=True):
+            feats = [(xy.astype(np.float64), features.unit(d)) for xy, d in stored]
             results = []
-            for index in indexes.values():
+            for index in indexes.values():  # the levels in phases (match, PnP): each keeps its caches warm
                 t3 = time.perf_counter()
                 matches = index.match_many([desc for _, desc in feats], cfg.localize.ratio, cfg.localize.probes)
                 t4 = time.perf_counter()
@@ -160,16 +239,41 @@ def _label_chunk(chunk_id: int, first: int, points: np.ndarray, out_dir: str) ->
             for v, ((i, j, yaw, pitch), (R, tt)) in enumerate(zip(cells, poses, strict=True)):
                 for lvl, res in zip(indexes, (level[v] for level in results), strict=True):
                     dt, dr = pose_errors(res, R, tt)
-                    for k, val in (
+                    for key, val in (
                         ("waypoint", w), ("row", i), ("col", j), ("yaw_deg", yaw), ("pitch_deg", pitch), ("roll_deg", roll), ("sparsity", lvl),
                         ("status", res.status), ("n_features", res.n_features), ("n_matches", res.n_matches), ("n_inliers", res.n_inliers),
                         ("t_err_m", dt), ("r_err_deg", dr),
                     ):  # fmt: skip
-                        cols[k].append(val)
-    t["total"] = time.perf_counter() - t_start
+                        cols[key].append(val)
+    t["total"] = time.perf_counter() - t_start + (t["render"] + t["extract"] if described else 0.0)
     path = Path(out_dir) / chunk_name(chunk_id)
+    for d in (path.parent, path.parent.parent / TIMING_DIR):
+        d.mkdir(parents=True, exist_ok=True)
     write_with(path, lambda f: pq.write_table(pa.table(cols, schema=SCHEMA), f))
-    write_json(Path(out_dir).parent / TIMING_DIR / chunk_name(chunk_id, ".json"), t)
+    write_json(path.parent.parent / TIMING_DIR / chunk_name(chunk_id, ".json"), t)
+    ready.unlink(missing_ok=True)  # labelled: its described views are of no more use
+    return t
+
+
+def describe_chunk(scene_path: Path, out: Path, chunk_id: int, cfg: LabelConfig, fcfg: features.FeatureConfig, K: Intrinsics) -> dict:
+    """Render and describe one chunk's views into ``features/`` (the map's SIFT, ``fcfg``) before the map exists: a
+    build does this beside the map's SfM, and the chunk's labelling then only matches and solves. Skips a chunk that
+    is labelled or described already; returns the seconds it took."""
+    out = Path(out)
+    path = _features_file(out, chunk_id)
+    first = chunk_id * cfg.chunk
+    points = _waypoints(out)[first : first + cfg.chunk]
+    if _chunk_file(out, chunk_id).exists() or _load_described(path, points, cfg, fcfg, K, dict(render=0.0, extract=0.0)) is not None:
+        return {"render": 0.0, "extract": 0.0}
+    t = dict(render=0.0, extract=0.0)
+    _scene_state(str(scene_path), K, cfg)
+    try:
+        described = _describe(points, fcfg, t)
+    except BaseException:
+        release_worker()  # a failed chunk leaves nothing half-made for the next
+        raise
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _save_described(path, described, _features_meta(points, cfg, fcfg, K), t)
     return t
 
 
@@ -209,27 +313,37 @@ def _without_timings(d):
     return d
 
 
-def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig, extra: dict | None = None) -> None:
-    """Resume only over identical inputs: chunks labelled with another scene, map or config are discarded."""
+def _inputs_key(scene_path: Path, cfg: LabelConfig, map_dir: Path | None = None, extra: dict | None = None) -> str:
     h = hashlib.sha256(scene_path.read_bytes())
     if extra:
         h.update(json.dumps(extra, sort_keys=True, default=str).encode())
-    h.update(json.dumps(_without_timings(json.loads((map_dir / "summary.json").read_text())), sort_keys=True).encode())
-    h.update(hashlib.sha256((map_dir / "landmarks.npz").read_bytes()).digest())
+    if map_dir is not None:
+        h.update(json.dumps(_without_timings(json.loads((map_dir / "summary.json").read_text())), sort_keys=True).encode())
+        h.update(hashlib.sha256((map_dir / LANDMARKS_FILE).read_bytes()).digest())
     h.update(json.dumps(asdict(cfg) | {"workers": 0, "chunk": cfg.chunk}, sort_keys=True, default=str).encode())
-    key = h.hexdigest()
-    stamp = out / "inputs.sha256"
+    return h.hexdigest()
+
+
+def _reset_if_changed(out: Path, stamp_name: str, key: str, dirs: tuple[str, ...], files: tuple[str, ...] = ()) -> None:
+    """Resume only over identical inputs: what was made from other inputs (``dirs``, ``files``) is discarded."""
+    stamp = out / stamp_name
     if stamp.exists() and stamp.read_text() != key:
         log.warning("%s holds labels of other inputs; starting afresh", out)
-        for d in (VIEWPOINTS_DIR, TIMING_DIR, MAPS_DIR):
+        for d in dirs:
             shutil.rmtree(out / d, ignore_errors=True)
-        (out / WAYPOINTS_FILE).unlink(missing_ok=True)
-    stamp.write_text(key)
+        for f in files:
+            (out / f).unlink(missing_ok=True)
+    write_text(stamp, key)
 
 
-def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
-    """What labelling needs, checked before any work: a scene file, a map that passed its gate, sane settings."""
-    check_map(map_dir)
+def _reset_if_inputs_changed(out: Path, scene_path: Path, map_dir: Path, cfg: LabelConfig, extra: dict | None = None) -> None:
+    """Chunks labelled with another scene, map or config are discarded (a folder whose waypoints depend on the map)."""
+    key = _inputs_key(scene_path, cfg, map_dir, extra)
+    _reset_if_changed(out, MAP_INPUTS, key, (VIEWPOINTS_DIR, TIMING_DIR, MAPS_DIR, FEATURES_DIR), (WAYPOINTS_FILE,))
+
+
+def check_scene_inputs(scene_path: Path, cfg: LabelConfig) -> None:
+    """What sampling waypoints needs, checked before any work: a scene file, sane settings."""
     if not Path(scene_path).is_file():
         raise InputError(scene_path, "is not a scene file", "Pass the mesh the map was built from (--scene).")
     if cfg.waypoints < 1:
@@ -238,23 +352,44 @@ def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
         raise InputError("--sparsity", f"has levels {bad} outside 0..99 %", "Give percentages of the map to remove, e.g. 0,30,60.")
 
 
-def sample_and_sparsify(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
-    """Sample the waypoints and build the sparsified maps into ``out``; returns {level: map folder}.
+def check_inputs(scene_path: Path, map_dir: Path, cfg: LabelConfig) -> None:
+    """What labelling needs, checked before any work: a scene file, a map that passed its gate, sane settings."""
+    check_map(map_dir)
+    check_scene_inputs(scene_path, cfg)
 
-    Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
+
+SCENE_INPUTS, MAP_INPUTS = "waypoints.sha256", "inputs.sha256"  # what a label folder's parts were made from
+
+
+def plan_waypoints(scene_path: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> list[int]:
+    """Sample the waypoints into ``out`` (from the scene alone: a build does it beside the map); returns the chunk ids.
+
+    Idempotent: over identical inputs finished chunks are kept, over another scene or config the folder starts afresh.
     """
-    scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
-    check_inputs(scene_path, map_dir, cfg)
+    scene_path, out = Path(scene_path), Path(out)
+    check_scene_inputs(scene_path, cfg)
+    scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)  # a broken scene fails before anything is made
     out.mkdir(parents=True, exist_ok=True)
-    _reset_if_inputs_changed(out, scene_path, map_dir, cfg)
-    (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
-    (out / TIMING_DIR).mkdir(exist_ok=True)
-    scene = load_scene(scene_path, up=cfg.up, unit_scale=cfg.unit_scale)
+    _reset_if_changed(out, SCENE_INPUTS, _inputs_key(scene_path, cfg), (FEATURES_DIR, VIEWPOINTS_DIR, TIMING_DIR), (WAYPOINTS_FILE,))
     fs_cfg = FreeSpaceConfig(**{**asdict(cfg.free_space), "min_spacing": cfg.min_spacing})
     points = FreeSpace(scene).sample(cfg.waypoints, fs_cfg, seed=cfg.seed)
     wp = {"waypoint": np.arange(len(points), dtype=np.int32), "x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
     with replacing(out / WAYPOINTS_FILE) as tmp:  # the resume trusts it: whole or not at all
         pq.write_table(pa.table(wp), tmp)
+    return chunk_ids(out, cfg)
+
+
+def sparsify_levels(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
+    """Build the sparsified maps of ``cfg.sparsity`` into ``out``; returns {level: map folder} (level 0: the map).
+
+    Chunks labelled against another map are discarded first; described views (``describe_chunk``) do not depend on
+    the map and are kept."""
+    scene_path, map_dir, out = Path(scene_path), Path(map_dir), Path(out)
+    check_inputs(scene_path, map_dir, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    _reset_if_changed(out, MAP_INPUTS, _inputs_key(scene_path, cfg, map_dir), (VIEWPOINTS_DIR, TIMING_DIR, MAPS_DIR))
+    (out / VIEWPOINTS_DIR).mkdir(exist_ok=True)
+    (out / TIMING_DIR).mkdir(exist_ok=True)
     map_dirs = {0: str(map_dir)}  # level 0, the map itself, is always labelled
     for lvl in cfg.sparsity:
         if lvl:
@@ -262,7 +397,19 @@ def sample_and_sparsify(scene_path: Path, map_dir: Path, out: Path, cfg: LabelCo
             if not (d / "summary.json").exists():
                 sparsify.main(map_dir, lvl, d, seed=cfg.seed)
             map_dirs[lvl] = str(d)
+    (out / MAPS_DIR).mkdir(exist_ok=True)
+    write_json(out / MAPS_DIR / LEVELS_FILE, {str(k): v for k, v in map_dirs.items()})
     return map_dirs
+
+
+def sample_and_sparsify(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig = LabelConfig()) -> dict[int, str]:
+    """Sample the waypoints and build the sparsified maps into ``out``; returns {level: map folder}.
+
+    Idempotent: a rerun over identical inputs keeps finished chunks, over other inputs it starts afresh.
+    """
+    check_inputs(scene_path, map_dir, cfg)
+    plan_waypoints(scene_path, out, cfg)
+    return sparsify_levels(scene_path, map_dir, out, cfg)
 
 
 def sample_path_waypoints(scene_path: Path, map_dir: Path, out: Path, cfg: LabelConfig, path_cfg) -> list[int]:

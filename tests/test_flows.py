@@ -150,6 +150,40 @@ def test_a_build_opens_scenes_in_order_and_a_few_at_a_time():
     assert [s.label for s in scenes_to_open(todo, 1)] == ["003-s3"]
 
 
+def test_a_homes_views_are_described_beside_its_map_and_its_chunks_wait_for_both():
+    """The DAG as the driver walks it: waypoints and their views need the scene alone, so they start with the map;
+    a chunk starts once the levels and every describe task have returned; finish once every chunk has."""
+    from flows import dag
+
+    s = dag.SceneRun("000-s", {})
+    s.map_cfg, s.label_cfg, s.path_cfg = scene_configs(0, 8, 4, [0, 50], [3, 6], "auto", 1.0, None)
+    s.work, s.path = Path("/w"), "/scene.glb"
+
+    def names(batches):
+        return [(st.name, len(kws)) for st, kws in batches]
+
+    def returned(stage: str, res):  # as the driver settles a task: the scene keeps its result, then what follows
+        st = dag.BY_NAME[stage]
+        st.keep(s, res)
+        return dag.following(s, st, res)
+
+    assert names(dag.start(s)) == [("prepare", 1)]
+    assert names(dag.following(s, dag.BY_NAME["prepare"], None)) == [("map", 1), ("waypoints", 1)]  # its keep needs a root
+    describes = returned("waypoints", {"chunks": [0, 1, 2], "seconds": 1.0})
+    assert names(describes) == [("describe", 3)] and s.chunks == [0, 1, 2]
+    kw = describes[0][1][0]
+    assert kw["features"] == s.map_cfg.sfm.features and kw["intrinsics"] == s.map_cfg.capture.intrinsics
+    assert names(returned("describe", {})) == []
+    assert names(returned("map", {})) == [("levels", 1)]
+    assert names(returned("describe", {})) == []  # a describe task still out
+    chunks = returned("levels", {"map_dirs": {0: "/w/map", 50: "/w/labels/maps/sparsity-50"}})
+    assert names(chunks) == []  # the levels are in, the last describe task is not
+    chunks = returned("describe", {})
+    assert names(chunks) == [("chunk", 3)] and chunks[0][1][2]["map_dirs"] == s.map_dirs and chunks[0][1][2]["chunk_id"] == 2
+    assert names(returned("chunk", {})) == [] and names(returned("chunk", {})) == []  # a chunk still out
+    assert names(returned("chunk", {})) == [("finish", 1)]
+
+
 def test_find_meshes(tmp_path):
     (tmp_path / "a").mkdir()
     for name in ("a/x.glb", "a/y.OBJ", "z.ply", "notes.txt"):

@@ -248,3 +248,57 @@ def test_kept_freed_memory_spares_sift_page_faults(small_map):
     assert default[1] > 1000  # pages per view by default (a 640x640 float image is 400 pages)
     assert kept[1] < default[1] / 10
     assert worker[1] < default[1] / 10
+
+
+def test_views_described_before_the_map_give_the_same_labels_and_are_not_trusted_for_other_inputs(small_map, tmp_path):
+    """A build renders and describes a chunk's views beside the map (describe_chunk) and labels them after: the same
+    rows as labelling in one go. A described file made with other SIFT options is not used, and labelling removes it."""
+    out, _ = small_map
+    scene, cfg = out.parent / "scene.glb", SMALL
+    K, _ = load_capture(out / "capture")
+    fcfg = features.load(out)
+    inline = tmp_path / "inline"
+    labels.main(scene, out, inline, cfg)
+    split = tmp_path / "split"
+    chunks = labels.plan_waypoints(scene, split, cfg)
+    assert chunks == [0, 1] and not (split / "viewpoints").exists()  # no map needed so far
+    for c in chunks:
+        t = labels.describe_chunk(scene, split, c, cfg, fcfg, K)
+        assert t["extract"] > 0 and (split / "features" / f"chunk-{c:05d}.npz").is_file()
+    # chunk 1 described with other SIFT options: not trusted, described again as the map's
+    other = features.FeatureConfig(fcfg.extractor, fcfg.max_features, 2 * fcfg.peak_threshold)
+    (split / "features" / "chunk-00001.npz").unlink()
+    labels.describe_chunk(scene, split, 1, cfg, other, K)
+    map_dirs = labels.sparsify_levels(scene, out, split, cfg)
+    for c in chunks:
+        labels.label_chunk(scene, map_dirs, split, c, cfg)
+    assert not list((split / "features").iterdir())
+    a, b = _table(inline), _table(split)
+    assert a.num_rows == b.num_rows == 2 * 18
+    for col in ("status", "n_features", "n_matches", "n_inliers"):
+        assert a.column(col).to_pylist() == b.column(col).to_pylist(), col
+    for col in ("t_err_m", "r_err_deg"):
+        np.testing.assert_array_equal(a.column(col).to_numpy(), b.column(col).to_numpy())
+    labels.release_worker()
+
+
+def test_a_label_worker_keeps_its_renderer_for_the_next_chunk_and_not_across_a_rebuilt_map(small_map, tmp_path):
+    import os
+    import shutil
+
+    src, _ = small_map
+    m = tmp_path / "map"
+    shutil.copytree(src, m, ignore=shutil.ignore_patterns("sfm_work"))
+    scene, out, cfg = src.parent / "scene.glb", tmp_path / "labels", SMALL
+    map_dirs = labels.sample_and_sparsify(scene, m, out, cfg)
+    labels.label_chunk(scene, map_dirs, out, 0, cfg)
+    renderer, index = labels._W["renderer"], labels._W["index"][0]
+    labels.label_chunk(scene, map_dirs, out, 1, cfg)
+    assert labels._W["renderer"] is renderer and labels._W["index"][0] is index
+    st = (m / "landmarks.npz").stat()  # the map rebuilt in place: the same folder, another file
+    os.utime(m / "landmarks.npz", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    (out / "viewpoints" / "chunk-00001.parquet").unlink()
+    labels.label_chunk(scene, map_dirs, out, 1, cfg)
+    assert labels._W["renderer"] is renderer and labels._W["index"][0] is not index
+    labels.release_worker()
+    assert "renderer" not in labels._W
