@@ -6,7 +6,7 @@ command, Prefect's start included), the flow's own seconds and its stage worker-
 whether the two builds' shards are bit-identical (benchmarks.same_shards: a change that must not move a label).
 
     .venv/bin/python -m benchmarks.build_speed --before REV [--rounds 1] [--homes catalog,procedural] [--waypoints 42]
-        [--catalog-seed 201] [--procedural-seed 0]
+        [--catalog-seed 201] [--procedural-seed 0]   (several seeds, comma-separated: one build of several homes)
 
 The default homes (catalog seed 201, procedural seed 0) are development homes: never a sealed split's. Val homes
 (``--catalog-seed 110 --procedural-seed 1007``) check that a change keeps the labels of the homes recipes are chosen
@@ -31,16 +31,17 @@ REPO = Path(__file__).resolve().parent.parent
 STAGES = ("map", "plan", "render", "extract", "match", "pnp")
 
 
-def _home(kind: str, seed: int, folder: Path) -> list[str]:
-    """The build arguments of the home (a catalog home is generated once into ``folder``, as `make catalog` does)."""
+def _homes(kind: str, seeds: str, folder: Path) -> list[str]:
+    """The build arguments of the homes (catalog homes are generated once into ``folder``, as `make catalog` does)."""
     if kind == "procedural":
-        return ["--preset", "benchmark", "--seeds", str(seed)]
-    home = folder / "catalog" / f"catalog{seed}.sh3d"
-    if not home.exists():
-        home.parent.mkdir(parents=True)
-        cmd = [sys.executable, "-m", "actloc", "scene", "generate", "--generator", "catalog", "--seed", str(seed), "--rooms", str(4 + seed % 4)]
-        subprocess.run([*cmd, "--out", str(home)], check=True, stdout=subprocess.DEVNULL, cwd=REPO)
-    return ["--preset", "catalog", "--meshes", str(home.parent)]
+        return ["--preset", "benchmark", "--seeds", seeds]
+    for seed in map(int, seeds.split(",")):
+        home = folder / "catalog" / f"catalog{seed}.sh3d"
+        if not home.exists():
+            home.parent.mkdir(parents=True, exist_ok=True)
+            cmd = [sys.executable, "-m", "actloc", "scene", "generate", "--generator", "catalog", "--seed", str(seed), "--rooms", str(4 + seed % 4)]
+            subprocess.run([*cmd, "--out", str(home)], check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+    return ["--preset", "catalog", "--meshes", str(folder / "catalog")]
 
 
 def _build(tree: Path, args: list[str], root: Path, waypoints: int) -> dict:
@@ -65,8 +66,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--homes", default="catalog,procedural")
     ap.add_argument("--waypoints", type=int, default=42)
-    ap.add_argument("--catalog-seed", type=int, default=201, help="catalog110 and catalog111 are the catalog's val homes")
-    ap.add_argument("--procedural-seed", type=int, default=0, help="1007, 1012, 1018, 1019 are the benchmark's val homes")
+    ap.add_argument("--catalog-seed", default="201", help="seeds, comma-separated (one build of them all); catalog110, 111 are val homes")
+    ap.add_argument("--procedural-seed", default="0", help="seeds, comma-separated; 1007, 1012, 1018, 1019 are the benchmark's val homes")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="build-speed-") as tmp:
         tmp = Path(tmp)
@@ -75,7 +76,7 @@ def main() -> None:
         try:
             rows, same = [], []
             for kind in a.homes.split(","):
-                args = _home(kind, a.catalog_seed if kind == "catalog" else a.procedural_seed, tmp)
+                args = _homes(kind, a.catalog_seed if kind == "catalog" else a.procedural_seed, tmp)
                 runs: dict[str, list[dict]] = {"before": [], "now": []}
                 for i in range(a.rounds):
                     for k, (name, tree) in enumerate((("before", old), ("now", REPO), ("now", REPO), ("before", old))):
