@@ -17,6 +17,7 @@ import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -100,6 +101,12 @@ def _stamp(path: Path) -> tuple:
     return str(path), st.st_mtime_ns, st.st_size
 
 
+@lru_cache(maxsize=8)
+def _intrinsics(capture_file: tuple) -> Intrinsics:
+    """The map's capture intrinsics, read once per capture file (``_stamp``), not once per chunk."""
+    return load_capture(Path(capture_file[0]).parent)[0]
+
+
 def _scene_state(scene_path: str, K: Intrinsics, cfg: LabelConfig) -> None:
     """This process's renderer of the scene, kept while the scene file, the intrinsics and the config stay the same: a
     build's Dask worker describes and labels chunk after chunk of a home without loading the scene and making a GL
@@ -128,7 +135,7 @@ def _extractor(fcfg: features.FeatureConfig) -> features.Extractor:
 def _init_worker(scene_path: str, map_dirs: dict[int, str], cfg: LabelConfig) -> None:
     """This process's renderer, the map's SIFT and the maps' indexes (each kept while its files stay the same): a pool
     worker sets up the scene and level 0 while the driver still sparsifies, and adds the levels after."""
-    K, _ = load_capture(Path(map_dirs[0]) / "capture")
+    K = _intrinsics(_stamp(Path(map_dirs[0]) / "capture" / "capture.json"))
     _scene_state(scene_path, K, cfg)
     _W["features"] = features.load(map_dirs[0])  # the map's SIFT, its options
     loc, held = cfg.localize, _W["by_dir"]
@@ -187,19 +194,30 @@ def _save_described(path: Path, described: list, meta: dict, t: dict) -> None:
     write_with(path, lambda f: np.savez(f, counts=counts, xy=xy, desc=desc, meta=np.array(blob)))
 
 
-def _load_described(path: Path, points: np.ndarray, cfg: LabelConfig, fcfg: features.FeatureConfig, K: Intrinsics, t: dict) -> list | None:
-    """The chunk's views as ``_describe`` gave them, or None when the file is missing or was made for other inputs."""
+def _described_meta(path: Path, want: dict) -> dict | None:
+    """The meta of a chunk's described views, or None when the file is missing, unreadable or made for other inputs
+    than ``want`` (``_features_meta``)."""
     if not path.exists():
         return None
     try:
         with np.load(path) as z:
-            meta, counts, xy, desc = json.loads(str(z["meta"])), z["counts"], z["xy"], z["desc"]
+            meta = json.loads(str(z["meta"]))
     except Exception:  # a file cut short by a killed worker was never renamed into place; anything else: describe again
         log.warning("%s cannot be read; describing its views again", path)
         return None
-    if {k: meta.get(k) for k in ("points", "rolls", "grid", "features", "K")} != _features_meta(points, cfg, fcfg, K):
+    if {k: meta.get(k) for k in want} != want:
         log.warning("%s was described for other inputs; describing its views again", path)
         return None
+    return meta
+
+
+def _load_described(path: Path, points: np.ndarray, cfg: LabelConfig, fcfg: features.FeatureConfig, K: Intrinsics, t: dict) -> list | None:
+    """The chunk's views as ``_describe`` gave them, or None when the file is missing or was made for other inputs."""
+    meta = _described_meta(path, _features_meta(points, cfg, fcfg, K))
+    if meta is None:
+        return None
+    with np.load(path) as z:
+        counts, xy, desc = z["counts"], z["xy"], z["desc"]
     t["render"] += meta["render"]
     t["extract"] += meta["extract"]
     ends = np.cumsum(counts)
@@ -263,7 +281,7 @@ def describe_chunk(scene_path: Path, out: Path, chunk_id: int, cfg: LabelConfig,
     path = _features_file(out, chunk_id)
     first = chunk_id * cfg.chunk
     points = _waypoints(out)[first : first + cfg.chunk]
-    if _chunk_file(out, chunk_id).exists() or _load_described(path, points, cfg, fcfg, K, dict(render=0.0, extract=0.0)) is not None:
+    if _chunk_file(out, chunk_id).exists() or _described_meta(path, _features_meta(points, cfg, fcfg, K)) is not None:
         return {"render": 0.0, "extract": 0.0}
     t = dict(render=0.0, extract=0.0)
     _scene_state(str(scene_path), K, cfg)
