@@ -8,7 +8,7 @@ ARGS ?=
 TRAIN_ARGS ?=
 HOME_DIR ?= .actloc
 
-.PHONY: setup run benchmark catalog curve recipes planning test test-fast lint format bench up down status clean
+.PHONY: setup run benchmark sealed catalog curve recipes planning test test-fast lint format bench up down status clean
 
 setup:
 	@bash scripts/setup.sh
@@ -37,7 +37,7 @@ BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
 CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
 REAL_HOMES := data/sources/sweethome
-HELDOUT_SEEDS := 1004,1006,1007,1008,1009,1010,1011,1012,1018,1019
+HELDOUT_SEEDS := 1004,1006,1007,1008,1009,1010,1011,1012,1018,1019,2000,2001,2002,2003,2004,2005
 CATALOG_ROOT ?= data/catalog
 CURVE_VERSION ?= catalog52
 PROC_TRACK ?= data/benchmark:heldout
@@ -64,6 +64,16 @@ benchmark: setup catalog
 	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
 	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
+
+# The sealed test split (docs/protocol.md), built before anything is tuned beside it: the benchmark's 10 val and 6 sealed
+# procedural test homes (version heldout), and the catalog track's 2 val and 6 sealed test homes (preset
+# catalog-heldout: catalog110, catalog111, catalog301..306). Resumes when rerun.
+HELDOUT_HOMES := data/sources/catalog-heldout
+sealed: setup
+	@mkdir -p $(HELDOUT_HOMES); for s in 110 111 301 302 303 304 305 306; do f=$(HELDOUT_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
+	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
+	$(BIN)/actloc build --preset benchmark --version heldout --seeds $(HELDOUT_SEEDS)
+	$(BIN)/actloc build --preset catalog-heldout --meshes $(HELDOUT_HOMES) --version catalog-heldout
 
 # The catalog generator's homes (preset catalog): seeds 101..152, 4-7 rooms each, written once as .sh3d files and built
 # like the real homes (resumes when rerun; a home that fails the map's gate is named in the version's notes).

@@ -57,8 +57,13 @@ class Preset:
         return self.name
 
 
-BENCHMARK_VAL = (1007, 1012, 1018, 1019)  # the benchmark's held-out homes (procedural seeds); recipes are chosen on these four
-BENCHMARK_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
+BENCHMARK_VAL = (1007, 1012, 1018, 1019)  # the benchmark's first val homes (procedural seeds)
+# The first six test homes: each scored 16 times by 8-9 checkpoints before the sealed split, so val since (docs/protocol.md)
+SPENT_TEST = (1004, 1006, 1008, 1009, 1010, 1011)
+# The sealed test split (docs/protocol.md): seeds no build, test or benchmark had used, built before anything was tuned on
+# the homes beside them; a method is scored on it once, after its recipe is frozen (benchmarks/results/test_log.tsv)
+SEALED_TEST = (2000, 2001, 2002, 2003, 2004, 2005)
+HELDOUT_VAL = BENCHMARK_VAL + SPENT_TEST
 
 PRESETS: dict[str, Preset] = {
     "default": Preset("default"),  # the embedded default: make run, minutes on a laptop
@@ -68,13 +73,13 @@ PRESETS: dict[str, Preset] = {
         "benchmark",
         root="data/benchmark",
         registry="models/benchmark",
-        seeds=tuple(range(1000, 1020)),  # not the default's or the tests' scenes
+        seeds=tuple(range(1000, 1020)) + SEALED_TEST,  # not the default's or the tests' scenes
         waypoints=42,
         sparsity=(0, 30, 60, 90),
-        # 10 train / 4 val / 6 test homes, held out by seed: the test homes were drawn before any test label existed and
-        # never change when homes are added (the protocol compares recipes on >= 4 val homes: docs/protocol.md).
-        val_seeds=BENCHMARK_VAL,
-        test_seeds=BENCHMARK_TEST,
+        # 10 train / 10 val / 6 sealed test homes, held out by seed: the test homes were drawn before any of their labels
+        # existed and never change when homes are added (the protocol compares recipes on >= 4 val homes: docs/protocol.md).
+        val_seeds=HELDOUT_VAL,
+        test_seeds=SEALED_TEST,
         fail_if="any-failed",  # a home lost to a failure stops `make benchmark` before training (a rerun resumes)
         # the recipe chosen on val (benchmarks.recipe; its figures: benchmarks/results/recipes.txt, which compares the
         # candidates at these 15 epochs)
@@ -90,12 +95,14 @@ PRESETS: dict[str, Preset] = {
         "planning",
         root="data/planning",
         registry="models/benchmark",
-        seeds=BENCHMARK_VAL + BENCHMARK_TEST,
+        seeds=BENCHMARK_VAL + SPENT_TEST,
         waypoints=2,
         sparsity=(0, 30, 60, 90),
         paths=1,
-        val_seeds=BENCHMARK_VAL,  # the benchmark model's val scenes (evaluation refuses them as test scenes)
-        test_seeds=BENCHMARK_TEST,
+        val_seeds=BENCHMARK_VAL,  # val scenes of the benchmark (evaluation refuses them as test scenes)
+        # the benchmark's first test homes, with paths: spent for selection, never trained on (planning keeps them until a
+        # sealed planning split is labelled)
+        test_seeds=SPENT_TEST,
         fail_if="any-failed",
         eval_levels=(0, 30, 60, 90),
     ),
@@ -137,6 +144,11 @@ PRESETS["catalog"] = replace(
     fail_if="all-failed",
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}}},
 )
+# The catalog track's held-out homes: catalog110 and catalog111 (val) and six sealed test homes, seeds the catalog
+# generator had never been given (``make sealed`` writes them; a home that fails the map's gate would be replaced by
+# the next seed, named in the version's notes). Mapped and labelled like every catalog home (same shard addresses).
+CATALOG_TEST = tuple(f"catalog{s}" for s in range(301, 307))
+PRESETS["catalog-heldout"] = replace(PRESETS["catalog"], name="catalog-heldout", val_scenes=CATALOG_VAL, test_scenes=CATALOG_TEST, fail_if="any-failed")
 DEFAULT = PRESETS["default"]
 BUILD_FIELDS = ("root", "scenes", "first_seed", "seeds", "rooms", "waypoints", "mapping_points", "sparsity", "grid", "paths", "workers")
 BUILD_FIELDS += ("split", "split_seed", "val_seeds", "test_seeds", "val_scenes", "test_scenes", "fail_if")
