@@ -92,23 +92,23 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
 
 
 def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1),
-                recipe: Path | None = None, count_weight: float = 0.0) -> dict:  # fmt: skip
-    """One subset's model and LWL (trained on the same subset) on one track's test split; cached under ``reports``."""
+                recipe: Path | None = None, count_weight: float = 0.0, split: str = "test") -> dict:  # fmt: skip
+    """One subset's model and LWL (trained on the same subset) on one track's ``split``; cached under ``reports``."""
     from actloc.common import bar
     from model import evaluate, provenance
     from model.methods import test_time_label
 
     name, troot, tversion = track
     suffix = ("" if tuple(tta) == (1, 1) else f"--tta{tta[0]}x{tta[1]}") + (f"--count{count_weight:g}" if count_weight else "")
-    cache = reports / f"{fit[1]}--{name}{suffix}.json"
+    cache = reports / f"{fit[1]}--{name}{suffix}{'' if split == 'test' else '--' + split}.json"
     if cache.exists():
         doc = json.loads(cache.read_text())
         if doc.get("checkpoint_sha256") == sha256_file(checkpoint) and doc.get("levels") == list(levels):
             return doc
-    cfg = evaluate.EvalConfig(split="test", levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
+    cfg = evaluate.EvalConfig(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs, methods=PAIRED, fit_root=str(fit[0]), fit_version=fit[1],
                               latency_grids=(), heatmaps=0, tta=tuple(tta), count_weight=count_weight)  # fmt: skip
     res = evaluate.evaluate(Path(troot), tversion, [checkpoint], cfg, progress=lambda it: bar(f"{fit[1]} on {name}", "scene-level")(it))
-    if log:
+    if log and split == "test":  # the scoring log counts looks at test homes
         what = "learning curve" + test_time_label(tuple(tta), count_weight)  # as actloc evaluate names it
         provenance.log_scoring(log, what, "test", res["provenance"], cache, recipe)
     doc = {"checkpoint": str(checkpoint), "checkpoint_sha256": sha256_file(checkpoint)}
@@ -164,7 +164,7 @@ def _diff(d: dict | None) -> str:
 
 
 def markdown(summary: dict, title: str) -> str:
-    lines = [f"# {title}", "", f"Selection success at {HEADLINE} on each track's test split (95 % interval, bootstrap over scenes then",
+    lines = [f"# {title}", "", f"Selection success at {HEADLINE} on each track's homes named in the title (95 % interval, bootstrap over scenes then",
              "waypoints); paired: ActLoc minus the method on the same waypoints, in points. LWL is trained on the same homes as",
              "ActLoc at each size; max-visibility and the upper bound learn nothing.", ""]  # fmt: skip
     for track, levels in summary.items():
@@ -241,15 +241,16 @@ def point(root: Path, version: str, k: int, registry: Path = Path("models/curve"
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
         out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1), recipe: Path | None = None,
-        count_weight: float = 0.0) -> dict:  # fmt: skip
+        count_weight: float = 0.0, split: str = "val") -> dict:  # fmt: skip
     """The whole curve (see the module docstring); returns the summary it writes. ``recipe``: the file ``settings``
-    came from, named in the scoring log."""
+    came from, named in the scoring log. ``split``: the tracks' split every point is scored on: val, since the sealed
+    test split is scored once per method (docs/protocol.md), never once per point."""
     root = Path(root)
     manifest = load_version(root, version)
     levels = tuple(levels or settings.get("levels") or (0,))
-    for name, troot, tversion in tracks:  # before any training: every track has test homes
-        if not shard_dirs(Path(troot), load_version(troot, tversion), "test"):
-            raise InputError(f"--test-track {name}={troot}:{tversion}", "has no test split", "Give a version with test homes.")
+    for name, troot, tversion in tracks:  # before any training: every track has homes of that split
+        if not shard_dirs(Path(troot), load_version(troot, tversion), split):
+            raise InputError(f"--test-track {name}={troot}:{tversion}", f"has no {split} split", f"Give a version with {split} homes.")
     subsets = nested_subsets(train_names(root, manifest), tuple(sizes))
     reports.mkdir(parents=True, exist_ok=True)
     scored: dict[int, dict[str, dict]] = {}
@@ -258,9 +259,10 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
         print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
         ckpt = train_subset(root, sub, settings, registry)
-        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe, count_weight) for t in tracks}
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe, count_weight, split) for t in tracks}
         summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
         title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
+        title += f", scored on the tracks' {split} split"
         title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
         title += f" (ActLoc's odds times ((1 + n) / (1 + n_max)) ** {count_weight:g})" if count_weight else ""
         doc = {"version": version, "root": str(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
@@ -280,7 +282,8 @@ def main() -> None:
     ap.add_argument("--root", type=Path, required=True, help="dataset root of the training homes")
     ap.add_argument("--version", required=True, help="version whose train split the subsets are drawn from")
     ap.add_argument("--recipe", type=Path, default=Path("benchmarks/results/recipe.json"), help="the chosen recipe (default %(default)s)")
-    ap.add_argument("--test-track", action="append", default=[], help="NAME=ROOT:VERSION: score on its test split (repeatable)")
+    ap.add_argument("--test-track", action="append", default=[], help="NAME=ROOT:VERSION: score on its --split (repeatable)")
+    ap.add_argument("--split", default="val", help="the tracks' split each point is scored on (default val: the sealed test split is scored once)")
     ap.add_argument("--point-of", type=int, metavar="K", help="print the K-home point's run folder and subset version, train nothing")
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="training homes per point (default %(default)s)")
     ap.add_argument("--levels", help="sparsity levels to score (default: the recipe's)")
@@ -309,7 +312,7 @@ def main() -> None:
     tracks = [parse_track(t) for t in args.test_track]
     run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
         reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta), recipe=args.recipe,
-        count_weight=args.count_weight)  # fmt: skip
+        count_weight=args.count_weight, split=args.split)  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
 
 

@@ -127,13 +127,19 @@ def _score_levels(todo: list[M.MapLevel], methods: list[M.Method], cfg: EvalConf
     return per, secs, samples
 
 
-def _uncertainty(acc: dict, t: np.ndarray, r: np.ndarray, rows: dict[str, str], ths, cfg: EvalConfig) -> tuple[dict, dict]:
-    """95 % intervals of every reported method's success (and the upper bound's) and ActLoc's paired advantage over
-    each (ActLoc minus the method on the same waypoints: > 0 where ActLoc is better), per threshold, from one
-    two-level bootstrap over the test scenes and their waypoints."""
+# baseline pairs every report gives (the first minus the second, on the same waypoints): what the map's tracks add to
+# counting (docs/protocol.md)
+BASELINE_PAIRS = (("matchable", "max_visibility"), ("gbdt", "max_visibility"))
+
+
+def _uncertainty(acc: dict, t: np.ndarray, r: np.ndarray, rows: dict[str, str], ths, cfg: EvalConfig) -> tuple[dict, dict, dict]:
+    """95 % intervals of every reported method's success (and the upper bound's), ActLoc's paired advantage over
+    each (ActLoc minus the method on the same waypoints: > 0 where ActLoc is better) and the ``BASELINE_PAIRS``'
+    differences, per threshold, from one two-level bootstrap over the test scenes and their waypoints."""
     draws = scene_bootstrap(np.asarray(acc["scene"]), cfg.bootstrap_reps, cfg.seed)
     ci: dict = {}
     paired: dict = {}
+    between: dict = {}
     for th in ths:
         key = threshold_key(*th)
         hits = {m: selection_hits(np.stack(acc["scores"][k]), t, r, th) for m, k in rows.items()}
@@ -142,7 +148,10 @@ def _uncertainty(acc: dict, t: np.ndarray, r: np.ndarray, rows: dict[str, str], 
             ci.setdefault(m, {})[key] = list(interval(h, draws))
             if "actloc" in hits and m not in ("actloc", "upper_bound"):
                 paired.setdefault(m, {})[key] = paired_difference(hits["actloc"], h, draws)  # ActLoc minus the method
-    return ci, paired
+        for a, b in BASELINE_PAIRS:
+            if a in hits and b in hits:
+                between.setdefault(f"{a}-{b}", {})[key] = paired_difference(hits[a], hits[b], draws)
+    return ci, paired, between
 
 
 def _level_figures(acc: dict, rows: dict[str, str], variant_of: dict[str, str], cfg: EvalConfig) -> dict:
@@ -160,9 +169,9 @@ def _level_figures(acc: dict, rows: dict[str, str], variant_of: dict[str, str], 
         m = np.array([s == sc for s in acc["scene"]])
         per_scene[sc] = {name: selection_success(np.stack(acc["scores"][row])[m], t[m], r[m], ths) for name, row in rows.items()}
         per_scene[sc]["upper_bound"] = upper_bound(t[m], r[m], ths)
-    ci, paired = _uncertainty(acc, t, r, rows, ths, cfg)
+    ci, paired, between = _uncertainty(acc, t, r, rows, ths, cfg)
     return {"waypoints": len(t), "scenes": len(scenes), "methods": figures, "upper_bound": upper_bound(t, r, ths), "per_scene": per_scene,
-            "ci": ci, "paired": paired}  # fmt: skip
+            "ci": ci, "paired": paired, "paired_baselines": between}  # fmt: skip
 
 
 def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
@@ -191,7 +200,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     base = results["levels"].get(str(levels[0])) or next(iter(results["levels"].values()))
     results["methods"] = {k: {kk: vv for kk, vv in base["methods"][k].items() if not kk.startswith("_")} for k in [*rows, "random"]}
     results["upper_bound"] = base["upper_bound"]
-    results["ci"], results["paired"] = base["ci"], base["paired"]
+    results["ci"], results["paired"], results["paired_baselines"] = base["ci"], base["paired"], base["paired_baselines"]
     row_secs = {name: secs[m.name] for m in methods for name in m.reported() if m.name in secs}  # a method's rows share its time
     results["ms_per_waypoint"] = {k: round(1000 * float(np.mean(v)), 2) for k, v in row_secs.items()} | {"random": 0.0}
     results["latency_vs_grid"] = latency_vs_grid(todo[0], methods, cfg.latency_grids) if todo else {}

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model.observations import Observations
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.geometry import Grid, Intrinsics
+from pipeline.observations import restrict
 from storage.reader import ShardArrays
 from storage.versions import shard_dirs
 
@@ -39,9 +41,23 @@ class MapLevel:
     K: Intrinsics
     name: str = ""  # the scene as a person knows it (source file stem), for titles
     track: np.ndarray | None = None  # the landmarks' track lengths (what ActLoc's reliability input reads)
+    # the map's tracks (model.observations.Observations), or a function that reads them on first use: most methods
+    # never do, and reading a model's tracks costs a fraction of a second per map
+    obs: Observations | Callable[[], Observations] | None = None
 
     def with_grid(self, grid: Grid) -> MapLevel:
         return replace(self, grid=grid)
+
+    def observations(self, method: str) -> Observations:
+        """The level's tracks; InputError when the map carries none (a method that reads them names itself)."""
+        if self.obs is None:
+            from pipeline.errors import InputError
+
+            fix = "Give a map with its SfM model (a built map, a shard, or `--colmap MODEL`), or use a method that reads no tracks."
+            raise InputError(self.name or self.scene_id, f"has no tracks (which camera saw which landmark), which {method} reads", fix)
+        if callable(self.obs):
+            self.obs = self.obs()
+        return self.obs
 
 
 def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +68,12 @@ def shared_map(a: ShardArrays, level: int, max_reproj_error_px: float = MAX_REPR
 
 def map_level(a: ShardArrays, level: int, waypoints: np.ndarray, t: np.ndarray, r: np.ndarray, max_reproj_error_px: float) -> MapLevel:
     li, ci = shared_map(a, level, max_reproj_error_px)
-    return MapLevel(a.scene_id, level, a.xyz[li], a.rgb[li], a.err[li], a.center[ci], a.q[ci], waypoints, t, r, a.grid, a.intrinsics, a.name, a.track_len[li])
+
+    def obs() -> Observations:
+        return Observations(*restrict(*a.observations, li, ci, len(a.xyz), len(a.center)))
+
+    lm = a.xyz[li], a.rgb[li], a.err[li]
+    return MapLevel(a.scene_id, level, *lm, a.center[ci], a.q[ci], waypoints, t, r, a.grid, a.intrinsics, a.name, a.track_len[li], obs)
 
 
 def shard_levels(shard: Path, levels: tuple[int, ...], max_reproj_error_px: float = MAX_REPROJ_ERROR_PX) -> Iterator[MapLevel]:
@@ -225,6 +246,127 @@ class MaxVisibility(Method):
         return {self.name: B.max_visibility(L.xyz, L.waypoints[w], L.grid, L.K)}
 
 
+# the parameters chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt)
+MATCHABLE = {"max_angle_deg": 30.0, "max_ratio": 2.0, "occlusion": False}
+
+
+@register("matchable")
+class Matchable(Method):
+    """Max-visibility that counts only what SIFT could match: the in-view landmarks some map camera observed from
+    within ``max_angle_deg`` of the query's ray and ``max_ratio`` of its distance (and, with ``occlusion``, that no
+    nearer landmark of the map hides). Ties go to the plain count. Reads the map's tracks (a COLMAP model's
+    ``points3D``), so it answers on users' models too."""
+
+    sees = "the number of visible landmarks per cell that a map camera observed from a similar ray and distance (the map's tracks)"
+
+    def __init__(self, max_angle_deg: float | None = None, max_ratio: float | None = None, occlusion: bool | None = None):
+        given = {"max_angle_deg": max_angle_deg, "max_ratio": max_ratio, "occlusion": occlusion}
+        self.params = MATCHABLE | {k: v for k, v in given.items() if v is not None}
+        self._footprints: dict[tuple[str, int, int], np.ndarray] = {}
+
+    def fit(self, data: FitData) -> dict:
+        return dict(self.params)  # chosen on val once (benchmarks/matchable.py), not per evaluation
+
+    def keep(self, L: MapLevel, w: int) -> np.ndarray:
+        """(n,) bool: the landmarks this method counts for waypoint ``w``."""
+        from . import observations as O
+
+        x = L.waypoints[w]
+        keep = O.seen_like(L.xyz, L.center, L.observations(self.name), x, self.params["max_angle_deg"], self.params["max_ratio"])
+        if self.params["occlusion"]:
+            key = (L.scene_id, L.level, len(L.xyz))
+            if key not in self._footprints:
+                self._footprints = {key: O.footprints(L.xyz)}  # one map at a time: evaluation walks map by map
+            keep &= O.unoccluded(L.xyz, x, self._footprints[key])
+        return keep
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        from pipeline.frustum import frustum_counts
+
+        x = L.waypoints[w]
+        n = frustum_counts(L.xyz, x, L.grid, L.K, keep=self.keep(L, w)).astype(np.float64)
+        plain = frustum_counts(L.xyz, x, L.grid, L.K).astype(np.float64)
+        return {self.name: (n + plain / (2.0 * (1.0 + plain.max()))).astype(np.float32)}
+
+
+# LightGBM's settings (benchmarks/signal.py compared the feature groups by leave-one-home-out on train + val homes)
+GBDT_PARAMS = {"groups": ("A", "B", "C"), "n_estimators": 400, "learning_rate": 0.05, "num_leaves": 31, "min_child_samples": 40, "early_stopping": 30}
+
+
+def cell_table(levels, groups: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every cell of every waypoint of ``levels`` (MapLevels): features (model.cell_features), success at the
+    headline threshold, and the waypoint each row belongs to (a running index)."""
+    from .cell_features import CellFeatures
+
+    X, y, wp = [], [], []
+    k = 0
+    for L in levels:
+        f = CellFeatures(L, groups)
+        for w in range(len(L.waypoints)):
+            X.append(f(w))
+            y.append(success(L.t_err[w], L.r_err[w], *HEADLINE_THRESHOLD).reshape(-1))
+            wp.append(np.full(L.grid.rows * L.grid.cols, k))
+            k += 1
+    if not X:
+        return np.zeros((0, 0), np.float32), np.zeros(0, bool), np.zeros(0, np.int64)
+    return np.concatenate(X), np.concatenate(y), np.concatenate(wp)
+
+
+def train_gbdt(X: np.ndarray, y: np.ndarray, val: tuple[np.ndarray, np.ndarray] | None = None, params: dict = GBDT_PARAMS, threads: int = 2):
+    """A LightGBM booster of a cell's success (binary log loss); stopped on ``val``'s when given (with both classes)."""
+    import lightgbm
+
+    p = {"objective": "binary", "learning_rate": params["learning_rate"], "num_leaves": params["num_leaves"],
+         "min_child_samples": params["min_child_samples"], "seed": 0, "deterministic": True, "force_col_wise": True,
+         "num_threads": threads, "verbose": -1}  # fmt: skip
+    train = lightgbm.Dataset(X, y.astype(np.float64))
+    if val is not None and len(val[1]) and val[1].any() and not val[1].all():
+        v = lightgbm.Dataset(val[0], val[1].astype(np.float64), reference=train)
+        stop = [lightgbm.early_stopping(params["early_stopping"], verbose=False)]
+        return lightgbm.train(p, train, params["n_estimators"], valid_sets=[v], callbacks=stop)
+    return lightgbm.train(p, train, params["n_estimators"])
+
+
+@register("gbdt")
+class GBDT(Method):
+    """A cheap learned per-cell baseline: LightGBM on the features of model.cell_features (the count, depth and image
+    spread, and what the map's tracks give: matchable counts and map-only occlusion), trained on the train split,
+    stopped on val. Reads a COLMAP model's tracks, like `matchable`."""
+
+    sees = (
+        "per cell: the count, depths, image spread and Fisher information of the visible landmarks, and the map's tracks (matchable "
+        "counts, occlusion by the map's own landmarks); LightGBM"
+    )
+    learns = True
+
+    def __init__(self, params: dict | None = None):
+        self.params = GBDT_PARAMS | (params or {})
+        self._features: tuple[tuple, object] | None = None
+
+    def fit(self, data: FitData) -> dict:
+        groups = tuple(self.params["groups"])
+        X, y, _ = cell_table(data.levels_of(data.train_split), groups)
+        if not len(y):
+            from pipeline.errors import InputError
+
+            raise InputError("gbdt", "has no train split to learn from", "Evaluate with --fit-root/--fit-version naming a version with train homes.")
+        val = cell_table(data.levels_of(data.val_split), groups)[:2] if data.has_val else None
+        self.model = train_gbdt(X, y, val, self.params)
+        from .cell_features import names
+
+        imp = dict(zip(names(groups), self.model.feature_importance("gain").round(1).tolist(), strict=True))
+        return {"groups": list(groups), "train_cells": int(len(y)), "trees": int(self.model.num_trees()), "importance_gain": imp}
+
+    def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
+        from .cell_features import CellFeatures
+
+        key = (L.scene_id, L.level, len(L.xyz), id(L))
+        if self._features is None or self._features[0] != key:
+            self._features = (key, CellFeatures(L, tuple(self.params["groups"])))
+        p = self.model.predict(self._features[1](w), num_threads=1)
+        return {self.name: p.reshape(L.grid.rows, L.grid.cols).astype(np.float32)}
+
+
 @register("prior")
 class Prior(Method):
     """The floor every learned method must clear: the train split's success rate per cell (headline threshold), per
@@ -290,7 +432,8 @@ class ActLocMethod(Method):
         vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
         box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
         tta = f"; its answer averaged over {self.draws} subsample draws x {self.turns} yaw turns of the map" if self.draws * self.turns > 1 else ""
-        tta += f"; its odds times ((1 + landmarks in view) / (1 + the most any cell sees)) ** {self.count_weight:g}" if self.count_weight else ""
+        tta += (f"; beside it, {self.name}_counted: its odds times ((1 + landmarks in view) / (1 + the most any cell sees)) ** "
+                f"{self.count_weight:g}") if self.count_weight else ""  # fmt: skip
         return (f"the landmarks in a {box} m box around the waypoint (xyz and RGB), at most {s.max_landmarks} of them ({s.subsample} "
                 f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}{tta}")  # fmt: skip
 
@@ -373,7 +516,20 @@ class ActLocMethod(Method):
     __call__ = probabilities
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
-        return {self.name: self.probabilities(L, w)}
+        """The network's own answer under its name; with a count weight, the weighted odds beside it as
+        ``<name>_counted`` (a method of its own: never the `actloc` row)."""
+        if not self.count_weight:
+            return {self.name: self.probabilities(L, w)}
+        W, self.count_weight = self.count_weight, 0.0
+        try:
+            p = self.probabilities(L, w)
+        finally:
+            self.count_weight = W
+        vis = self.visibility(L.xyz, L.err, L.waypoints[w : w + 1])[0]
+        return {self.name: p, f"{self.name}_counted": count_weighted(p, vis, W)}
+
+    def reported(self) -> dict[str, str]:
+        return {self.name: self.name} | ({f"{self.name}_counted": f"{self.name}_counted"} if self.count_weight else {})
 
 
 def count_weighted(p: np.ndarray, visibility: np.ndarray, weight: float) -> np.ndarray:

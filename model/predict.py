@@ -109,7 +109,8 @@ class MethodPredictor:
         self.grid, self.camera = grid or Grid(), camera or Intrinsics()
         self.xyz = lm["xyz"]
         self.level = methods.MapLevel("map", 0, lm["xyz"][keep], lm["rgb"][keep], lm["error"][keep], cams["center"], cams["qvec"],
-                                      np.zeros((0, 3)), np.zeros(0), np.zeros(0), self.grid, self.camera)  # fmt: skip
+                                      np.zeros((0, 3)), np.zeros(0), np.zeros(0), self.grid, self.camera, Path(map_dir).name,
+                                      lm["track_len"][keep], lambda: _tracks(Path(map_dir), lm["point3D_id"][keep], cams["name"]))  # fmt: skip
         self.row = next(iter(self.method.reported().values()))
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
@@ -117,6 +118,15 @@ class MethodPredictor:
 
         L = replace(self.level, waypoints=np.asarray(waypoints, np.float64))
         return np.stack([self.method.score(L, w)[self.row] for w in range(len(L.waypoints))]).astype(np.float32)
+
+
+def _tracks(map_dir: Path, point3D_ids: np.ndarray, names: np.ndarray):
+    """The map's tracks (its own colmap/ model or the one it was imported from), for methods that read them."""
+    from pipeline.observations import map_model, read_observations
+
+    from .observations import Observations
+
+    return Observations(*read_observations(map_model(map_dir), point3D_ids, names))
 
 
 ESTIMATE = "estimate.txt"  # the ActLoc challenge's pose file: one chosen pose per waypoint, its inference.py's output
@@ -171,7 +181,8 @@ def main(
     that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
     ``allow_off_map`` (then flagged). ``colmap``: a COLMAP model instead of a map folder, imported into OUT/map.
     Waypoints (and the estimate's poses) are in the frame of the map's source model. ``count_weight``: ActLoc's
-    test-time count weight (model.methods.count_weighted); None: the pretrained model's val-chosen one, 0 for others."""
+    test-time count weight (model.methods.count_weighted); None or 0: the network's own answer (then its LocMaps are
+    probabilities; weighted, they are scores and named ``actloc_counted``)."""
     from pipeline.colmap_import import to_world
 
     out = Path(out)
@@ -198,11 +209,15 @@ def main(
     t0 = time.perf_counter()
     prob = pred(wp, batch_size)
     seconds = time.perf_counter() - t0
-    _write(out, prob, wp, outside, pred.grid, {"checkpoint": str(checkpoint) if checkpoint else None, "method": method or "actloc", "map": str(map_dir)})
+    counted = checkpoint is not None and bool(pred.actloc.count_weight)
+    name = method or ("actloc_counted" if counted else "actloc")
+    _write(out, prob, wp, outside, pred.grid, {"checkpoint": str(checkpoint) if checkpoint else None, "method": name, "map": str(map_dir)})
     if pngs:
-        if checkpoint is not None:
+        if checkpoint is not None and not pred.actloc.count_weight:
             t_m, r_deg = pred.train_cfg.threshold
             label, shown = f"P(within {t_m:g} m and {r_deg:g}°)", prob
+        elif checkpoint is not None:  # weighted odds are a score: never drawn or named as the network's probability
+            label, shown = f"count-weighted score (w {pred.actloc.count_weight:g}), not a probability", prob
         else:
             lo, hi = prob.min(axis=(1, 2), keepdims=True), prob.max(axis=(1, 2), keepdims=True)
             label, shown = f"{method} score (scaled to [0, 1])", (prob - lo) / np.where(hi > lo, hi - lo, 1.0)
@@ -216,10 +231,11 @@ def main(
     summary = {
         "waypoints": len(wp),
         "grid": [pred.grid.rows, pred.grid.cols],
-        "method": method or "actloc",
+        "method": name,
         "out": str(out),
         "best_viewpoint": [
-            {"yaw_deg": float(yaws[c]), "pitch_deg": float(pitches[r]), "p": float(prob[i][r, c]), "off_map": bool(outside[i])} for i, (r, c) in enumerate(best)
+            {"yaw_deg": float(yaws[c]), "pitch_deg": float(pitches[r]), "score" if counted else "p": float(prob[i][r, c]), "off_map": bool(outside[i])}
+            for i, (r, c) in enumerate(best)
         ],
         "off_map": int(outside.sum()),
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),

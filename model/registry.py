@@ -6,7 +6,6 @@ and ``latest`` / ``resolve`` are the lookups the CLI and the flows share.
 
 from __future__ import annotations
 
-import json
 import pickle
 import zipfile
 from pathlib import Path
@@ -32,15 +31,10 @@ def pretrained() -> Path:
 
 
 def count_weight_of(checkpoint: Path, given: float | None = None) -> float:
-    """The test-time count weight a checkpoint answers with: ``given`` when the user gave one, else the one val chose
-    for the pretrained model (its meta.json, written by benchmarks.pretrained), none (0) for any other checkpoint: W
-    is chosen per model."""
-    if given is not None:
-        return float(given)
-    if Path(checkpoint).resolve() != PRETRAINED.resolve():
-        return 0.0
-    meta = PRETRAINED.parent / "meta.json"
-    return float(json.loads(meta.read_text()).get("count_weight", 0.0)) if meta.is_file() else 0.0
+    """The test-time count weight a checkpoint answers with: ``given`` when the user asks for one, else none (0):
+    `actloc` is the network's own answer; a count-weighted one is asked for by name (``--count-weight``) and labelled
+    as such. The pretrained model's meta.json still records the weight val chose for it (benchmarks.pretrained)."""
+    return 0.0 if given is None else float(given)
 
 
 def save(state: dict, path: Path) -> None:

@@ -174,7 +174,7 @@ def _per_level(res: dict, lvls: list[str], key: str) -> list[str]:
 
 def markdown(res: dict) -> str:
     """The report, one function per section."""
-    sections = (_header, _selection, _paired, _baselines, inputs_section, _paper, _sparsity, _latency, _per_scene)
+    sections = (_header, _selection, _paired, _baseline_pairs, _baselines, inputs_section, _paper, _sparsity, _latency, _per_scene)
     lines = [line for section in sections for line in section(res)]
     lines += ["", "Charts: " + ", ".join(f"[{c}]({c})" for c in res.get("charts", [])), ""]
     lines += provenance.markdown(res.get("provenance", {}))
@@ -215,6 +215,18 @@ def _selection(res: dict) -> list[str]:
     lines += ["", f"Brackets: 95 % intervals, bootstrap over the {n_scenes} test scenes, then waypoints within them."]
     if n_scenes < 5:
         lines += [f"With {n_scenes} test scene(s) the intervals cannot show how results vary between scenes: read them as a lower bound."]
+    return lines
+
+
+def _baseline_pairs(res: dict) -> list[str]:
+    """What the map's tracks add to counting: matchable (and gbdt) minus max-visibility, paired, per level."""
+    key = _key(res)
+    rows = [(lv, name, d) for lv in sorted(res["levels"], key=int) for name, v in res["levels"][lv].get("paired_baselines", {}).items() if (d := v.get(key))]
+    if not rows:
+        return []
+    lines = ["", f"### Baselines that read the map's tracks, minus max-visibility, paired on the same waypoints (points at {key}; > 0: better)", ""]
+    lines += ["| level | difference | points [95 % interval] |", "|---|---|---|"]
+    lines += [f"| {lv} % | {name.replace('-', ' minus ')} | {signed_points(d)} |" for lv, name, d in rows]
     return lines
 
 

@@ -197,6 +197,7 @@ def import_colmap(colmap_dir: Path, out: Path, database: Path | None = None, up:
         "reason": "",
         "mapper": "import",
         "mapper_reason": f"imported from {Path(colmap_dir).resolve()}",
+        "source_model": str(find_model(Path(colmap_dir))[0].resolve()),  # its tracks: pipeline.observations reads them
         "images": rec.num_images(),
         "registered": len(ims),
         "landmarks": len(lm["xyz"]),

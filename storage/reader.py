@@ -70,6 +70,18 @@ def check_arrays(shard: Path) -> None:
     _CHECKED.add(key)
 
 
+def check_files(shard: Path, prefix: str) -> None:
+    """Every file under ``prefix`` (e.g. ``colmap/``) as _SUCCESS.json recorded it; InputError naming the damage."""
+    shard = Path(shard)
+    doc = read_success(shard)
+    bad = [rel for rel, sha in doc.get("files", {}).items() if rel.startswith(prefix) and (not (shard / rel).is_file() or sha256_file(shard / rel) != sha)]
+    if not any(rel.startswith(prefix) for rel in doc.get("files", {})):
+        bad = [f"{prefix} (none recorded)"]
+    if bad:
+        fix = "Delete this shard folder and rebuild its scene (`actloc build` builds only what is missing), then publish a new version."
+        raise InputError(shard, f"is damaged: {', '.join(bad[:3])} missing or not as written", fix)
+
+
 def _array_of(rel: str) -> str:
     """arrays.zarr/viewpoints/t_err_m/c/0/0 -> viewpoints/t_err_m (the array a chunk or metadata file belongs to)."""
     parts = rel.split("/")[1:]
@@ -139,6 +151,18 @@ class ShardArrays:
         f = self.path / "scenes.parquet"
         src = pq.read_table(f, columns=["source"]).column("source")[0].as_py() if f.exists() else ""
         return Path(src).stem.removesuffix(".basis") if src else self.scene_id
+
+    @cached_property
+    def observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(landmark, camera) index pairs of the map's tracks, sorted by landmark: which camera observed which
+        landmark, read from the shard's SfM model (``colmap/``, checked against _SUCCESS.json first)."""
+        from pipeline.observations import read_observations
+
+        check_files(self.path, "colmap/")
+        lm, cam = read_observations(self.path / "colmap", self._group["landmarks/point3D_id"][:])
+        if (cam >= len(self.center)).any() or len(np.unique(cam)) > len(self.center):
+            raise InputError(self.path, "has an SfM model whose registered images are not the shard's cameras", "Rebuild the scene.")
+        return lm, cam
 
     def level_index(self, level: int) -> int:
         if level not in self.levels:

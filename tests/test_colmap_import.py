@@ -81,7 +81,7 @@ def test_a_colmap_model_imports_in_binary_and_text_and_predicts_as_its_map(small
         assert abs(R[0] @ [0, 0, 1]) < 1e-6  # no roll: the image's x axis is level
         forward = R[2]
         assert np.degrees(np.arcsin(forward[2])) == pytest.approx(best["pitch_deg"], abs=1e-4)
-        assert np.degrees(np.arctan2(forward[1], forward[0])) == pytest.approx(best["yaw_deg"], abs=1e-4)
+        assert (np.degrees(np.arctan2(forward[1], forward[0])) - best["yaw_deg"] + 180) % 360 - 180 == pytest.approx(0, abs=1e-4)  # -180 is 180
 
 
 def test_a_model_in_another_frame_and_units_is_turned_upright_and_poses_go_back_to_it(small_map, tmp_path):

@@ -159,7 +159,12 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     out = actloc(*args)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    assert set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "prior", "random"}
+    assert set(res["methods"]) >= {"actloc", "lwl", "fif", "max_visibility", "matchable", "gbdt", "prior", "random"}
+    for pair in ("matchable-max_visibility", "gbdt-max_visibility"):  # what the tracks add to counting, paired
+        a, b = pair.split("-")
+        for t, d in res["paired_baselines"][pair].items():
+            diff = res["methods"][a][t] - res["methods"][b][t]
+            assert d["difference"] == pytest.approx(diff) and d["low"] - 1e-9 <= diff <= d["high"] + 1e-9, (pair, t)
     for m, s in res["methods"].items():
         assert set(s) >= {"0.25m/2deg", "0.1m/1deg"} and all(0.0 <= v <= 1.0 for v in s.values()), m
         assert s["0.25m/2deg"] <= res["upper_bound"]["0.25m/2deg"] + 1e-9, m
@@ -506,5 +511,7 @@ def test_test_time_settings_reach_the_evaluation_and_its_report(small_version, t
     heavy = evaluate.evaluate(root, name, [meta["checkpoint"]], evaluate.EvalConfig(**cfg, count_weight=1e4))
     assert heavy["inputs"]["actloc"]["test_count_weight"] == 1e4 and "** 10000" in heavy["sees"]["actloc"]
     assert any(lv["methods"]["actloc"] != lv["methods"]["max_visibility"] for lv in plain["levels"].values())
-    for level in heavy["levels"].values():  # max-visibility's choices, where its count has one best cell
-        assert level["methods"]["actloc"] == level["methods"]["max_visibility"]
+    for level, own in zip(heavy["levels"].values(), plain["levels"].values(), strict=True):  # max-visibility's choices
+        assert level["methods"]["actloc_counted"] == level["methods"]["max_visibility"]
+        assert level["methods"]["actloc"] == own["methods"]["actloc"]  # `actloc` stays the network's own answer
+    assert "actloc_counted" not in plain["methods"] and "actloc_counted" in heavy["ci"]

@@ -50,7 +50,7 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     recipe.write_text(json.dumps({"train": settings}))
     kw = dict(levels=(0, 50), lwl_epochs=2, registry=tmp_path / "models", reports=tmp_path / "reports", out=tmp_path / "out", log=tmp_path / "log.tsv",
               recipe=recipe)  # fmt: skip
-    summary = lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw)
+    summary = lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw, split="test")
     from storage.versions import list_versions
 
     names = {int(v.split("-")[0][5:]): v for v in list_versions(root) if v.startswith("train")}
@@ -72,14 +72,14 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     assert len(log) == 1 + 2 and all(str(recipe) in line for line in log[1:])  # header, one scoring per subset, naming the recipe
     best = tmp_path / "models" / f"curve-{names[1]}" / "best.pt"
     before = best.stat().st_mtime_ns
-    assert lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw) == json.loads(json.dumps(summary))
+    assert lc.run(root, version, settings, [("test", str(root), version)], (1, 2), **kw, split="test") == json.loads(json.dumps(summary))
     assert best.stat().st_mtime_ns == before  # resumed: nothing trained again
     assert len((tmp_path / "log.tsv").read_text().splitlines()) == 3  # nor scored again
     from storage.versions import publish, shard_dirs
 
     base = load_version(root, version)
     publish(root, "v1again", shard_dirs(root, base), splits={k: base["splits"][k] for k in ("train", "val", "test")})
-    lc.run(root, "v1again", settings, [("test", str(root), version)], (1, 2), **kw)  # the same homes from another version
+    lc.run(root, "v1again", settings, [("test", str(root), version)], (1, 2), **kw, split="test")  # the same homes from another version
     assert best.stat().st_mtime_ns == before and len([v for v in list_versions(root) if v.startswith("train")]) == 2
     run_dir, sub = lc.point(root, "v1again", 2, tmp_path / "models")  # make benchmark's model: the largest point's run
     assert sub == names[2] and (run_dir / "best.pt").exists() and json.loads((run_dir / "meta.json").read_text())["dataset_version"] == sub
@@ -93,4 +93,5 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     shipped = pretrained.publish(run_dir, recipe, count_weight=16)  # make benchmark's last step: the largest point becomes the pretrained model
     meta = json.loads((shipped.parent / "meta.json").read_text())
     assert shipped.read_bytes() == (run_dir / "best.pt").read_bytes() and meta["dataset_version"] == sub and sub in meta["made_by"]
-    assert registry.count_weight_of(shipped) == 16.0 and registry.count_weight_of(run_dir / "best.pt") == 0.0  # predict's default: W is the model's
+    assert meta["count_weight"] == 16.0  # recorded; predict answers with the network's own answer unless asked to weigh
+    assert registry.count_weight_of(shipped) == 0.0 and registry.count_weight_of(shipped, 16) == 16.0

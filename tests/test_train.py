@@ -233,7 +233,8 @@ def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, s
                  "--json")  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
     np.testing.assert_allclose(np.load(tmp_path / "w" / "locmaps.npy").reshape(2, -1), weighed, rtol=1e-5)
-    assert json.loads((tmp_path / "w" / "summary.json").read_text())["count_weight"] == 1e4
+    summary = json.loads((tmp_path / "w" / "summary.json").read_text())
+    assert summary["count_weight"] == 1e4 and summary["method"] == "actloc_counted" and "p" not in summary["best_viewpoint"][0]
 
 
 def test_redraw_draws_a_new_subsample_each_epoch_and_the_same_one_again_for_the_same_epoch(small_version):

@@ -38,7 +38,7 @@ def run(args) -> int:
     human += [f"  {'upper bound':<16} {100 * res['upper_bound'][HEADLINE]:5.1f} %"] + [f"  REGRESSION {r}" for r in res["regressions"]]
     if "planning" in res:  # the planning table beside the selection report
         human.append(f"  planning: {out / 'plan_report.md'} ({res['planning']['paths']} paths)")
-    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired")
+    keys = ("version", "methods", "upper_bound", "ms_per_waypoint", "latency_vs_grid", "regressions", "report", "ci", "paired", "paired_baselines")
     emit(
         args,
         {k: res[k] for k in keys}

@@ -1,0 +1,101 @@
+"""What the map's tracks say about a waypoint: which landmarks a map camera observed from about where the query
+stands, and which the map's own landmarks hide from it.
+
+A landmark counts as seen by a candidate view (``pipeline.geometry.in_view``) whatever it looks like from there; SIFT
+matches it only if it was described from a similar ray and distance (SIFT tolerates some 30 degrees of viewpoint
+change and a factor of about 2 in scale), and only if nothing stands between. Both depend on the waypoint and the
+landmark, not on the view's direction: each is a per-landmark mask, then counted per cell by ``frustum_counts``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.geometry import VIEW_RANGE_M
+
+
+@dataclass(frozen=True)
+class Observations:
+    """A map's tracks as index pairs, sorted by landmark: camera ``camera[e]`` observed landmark ``landmark[e]``."""
+
+    landmark: np.ndarray
+    camera: np.ndarray
+
+
+def _rays(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray):
+    """Per observation: the query's ray to the landmark, the observing camera's ray and both lengths."""
+    X = np.asarray(xyz, np.float64)[obs.landmark]
+    q = X - np.asarray(x, np.float64)
+    c = X - np.asarray(centers, np.float64)[obs.camera]
+    return q, c, np.linalg.norm(q, axis=1), np.linalg.norm(c, axis=1)
+
+
+def observer_angles(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_ratio: float = np.inf) -> np.ndarray:
+    """(n,) per landmark the smallest angle (degrees) between the query's ray from ``x`` and a map camera's ray to it,
+    among the cameras that observed it at a distance within ``max_ratio`` of the query's; 180 where none did."""
+    q, c, nq, nc = _rays(xyz, centers, obs, x)
+    cos = np.einsum("ij,ij->i", q, c) / np.maximum(nq * nc, 1e-12)
+    ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    ang[(nq > max_ratio * nc) | (nc > max_ratio * nq)] = 180.0
+    out = np.full(len(xyz), 180.0)
+    np.minimum.at(out, obs.landmark, ang)
+    return out
+
+
+def seen_like(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_angle_deg: float = 30.0, max_ratio: float = 2.0) -> np.ndarray:
+    """(n,) bool: a map camera observed the landmark within ``max_angle_deg`` of the query's ray from ``x`` and at a
+    distance within a factor ``max_ratio`` of the query's (what SIFT can match across)."""
+    return observer_angles(xyz, centers, obs, x, max_ratio) <= max_angle_deg
+
+
+# ------------------------------------------------------------------------------------- occlusion from the map alone
+PANORAMA_BIN_DEG = 1.0
+MAX_SPLAT_DEG = 12.0  # a landmark this near covers at most this radius (a few near ones must not blind a whole view)
+
+
+def footprints(xyz: np.ndarray, k: int = 4, lo: float = 0.02, hi: float = 0.3) -> np.ndarray:
+    """(n,) metres: the surface patch a landmark stands for, its distance to the k-th nearest other landmark."""
+    from scipy.spatial import cKDTree
+
+    if len(xyz) <= k:
+        return np.full(len(xyz), hi)
+    d, _ = cKDTree(xyz).query(xyz, k=k + 1)
+    return np.clip(d[:, -1], lo, hi)
+
+
+def unoccluded(
+    xyz: np.ndarray, x: np.ndarray, footprint: np.ndarray, max_range: float = VIEW_RANGE_M, slack: float = 0.15, bin_deg: float = PANORAMA_BIN_DEG
+) -> np.ndarray:
+    """(n,) bool: no other landmark's patch stands in front of it as seen from ``x`` (a z-buffer of the landmarks,
+    each splatted as a disc of its ``footprint`` on a panorama around ``x``); ``slack``: the relative depth within
+    which a nearer patch is the same surface. Landmarks out of range count as hidden. Map-only: the mesh is never read."""
+    v = np.asarray(xyz, np.float64) - np.asarray(x, np.float64)
+    d = np.linalg.norm(v, axis=1)
+    near = np.flatnonzero((d > 1e-6) & (d <= max_range))
+    out = np.zeros(len(xyz), bool)
+    if not len(near):
+        return out
+    v, d = v[near], d[near]
+    cols, rows = int(round(360 / bin_deg)), int(round(180 / bin_deg))
+    az = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
+    el = np.degrees(np.arcsin(np.clip(v[:, 2] / d, -1.0, 1.0)))
+    r0 = np.minimum(((90.0 - el) / bin_deg).astype(np.int64), rows - 1)
+    c0 = np.minimum((az / bin_deg).astype(np.int64), cols - 1)
+    radius = np.minimum(np.degrees(np.arctan2(np.asarray(footprint, np.float64)[near], d)), MAX_SPLAT_DEG) / bin_deg
+    k = np.floor(radius).astype(np.int64)
+    zbuf = np.full(rows * cols, np.inf)
+    for kk in np.unique(k):
+        sel = np.flatnonzero(k == kk)
+        dr, dc = np.mgrid[-kk : kk + 1, -kk : kk + 1]
+        disc = dr**2 + dc**2 <= max(kk, 0.5) ** 2
+        dr, dc = dr[disc], dc[disc]
+        rr = np.clip(r0[sel, None] + dr[None], 0, rows - 1)
+        # a disc of kk bins in angle spans more columns near the poles
+        widen = 1.0 / np.maximum(np.cos(np.radians(el[sel])), 0.05)
+        cc = (c0[sel, None] + np.round(dc[None] * widen[:, None]).astype(np.int64)) % cols
+        np.minimum.at(zbuf, (rr * cols + cc).ravel(), np.repeat(d[sel], len(dr)))
+    front = zbuf[r0 * cols + c0]
+    out[near] = d <= front * (1.0 + slack) + 0.02
+    return out
