@@ -133,3 +133,32 @@ def test_a_shards_tracks_at_a_sparsity_level_are_the_levels_own_model(small_vers
     f.write_bytes(f.read_bytes()[:-7])
     with pytest.raises(InputError, match="damaged: colmap/points3D"):
         _ = ShardArrays(bad).observations
+
+
+def test_predict_with_matchable_reads_the_tracks_of_a_users_colmap_model(small_map, tmp_path):
+    """`actloc predict --method matchable` on a COLMAP model (imported, its tracks read from the model's folder) equals
+    it on the built map; a map folder whose model is gone is refused by name."""
+    import json
+
+    from pipeline.colmap_import import import_colmap
+
+    from .test_inputs import cli
+
+    wp = tmp_path / "wp.txt"
+    np.savetxt(wp, [[1.0, 1.0, 1.2], [2.0, 1.5, 0.8]])
+    runs = {}
+    for name, src in (("map", ["--map", str(small_map[0])]), ("colmap", ["--colmap", str(small_map[0] / "colmap")])):
+        code, out, err = cli(["predict", "--method", "matchable", *src, "--waypoints", str(wp), "--out", str(tmp_path / name), "--no-png", "--json"])
+        assert code == 0, err[-2000:]
+        runs[name] = np.load(tmp_path / name / "locmaps.npy")
+        assert json.loads(out.strip().splitlines()[-1])["method"] == "matchable"
+    np.testing.assert_allclose(runs["colmap"], runs["map"], atol=1e-5)
+    code, out, _ = cli(
+        ["predict", "--method", "max_visibility", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "mv"), "--no-png", "--json"]
+    )
+    assert (np.floor(runs["map"]) <= np.load(tmp_path / "mv" / "locmaps.npy")).all()
+    shutil.copytree(small_map[0] / "colmap", tmp_path / "model")
+    import_colmap(tmp_path / "model", tmp_path / "imported")
+    shutil.rmtree(tmp_path / "model")  # the user's model moved away after the import
+    code, _, err = cli(["predict", "--method", "matchable", "--map", str(tmp_path / "imported"), "--waypoints", str(wp), "--out", str(tmp_path / "gone")])
+    assert code == 2 and "tracks" in err and "not on this machine" in err and "Traceback" not in err
