@@ -23,16 +23,17 @@ run: setup
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest,pretrained
 
-# The benchmark (the protocol: docs/protocol.md). ActLoc and LWL train on the catalog generator's homes (make catalog,
-# preset catalog) and are scored on two test tracks: the procedural benchmark's 6 test homes (preset benchmark,
-# version heldout: its 4 val and 6 test homes only) and the 4 test homes of Sweet Home 3D's non-reserved examples
-# (preset realhomes). Builds all three (each resumes when rerun), runs the learning curve (make curve: the recipe
-# chosen on both val tracks, $(CATALOG_RECIPE), and LWL on the first 5/10/20/40 catalog homes, each scored on both
-# tracks, ActLoc with the count weight val chose: COUNT_WEIGHT), then scores the curve's largest point against every
-# baseline on each track (LWL trained on the same homes), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/ and
-# $(BENCH_OUT)/realhomes/test/ (committed), writes both tracks side by side ($(BENCH_OUT)/tracks.md) and publishes
-# the model as the pretrained one. One torch thread: on a busy 2-core machine two threads make the per-view
-# baselines' tiny MLP calls ~25x slower.
+# The benchmark (the protocol: docs/protocol.md). ActLoc, LWL and gbdt train on the catalog generator's homes (make
+# catalog, preset catalog) and are scored once on the sealed test split (make sealed): the procedural benchmark's 6
+# sealed homes (preset benchmark, version heldout: its 10 val and 6 test homes) and the catalog track's 6 (preset
+# catalog-heldout), with Sweet Home 3D's 4 non-reserved test homes as a stress track (preset realhomes). Builds them
+# (each resumes when rerun), runs the learning curve on the val homes (make curve: the recipe chosen on the val tracks,
+# $(CATALOG_RECIPE), and LWL on the first 5/10/20/40 catalog homes), then scores the curve's largest point against
+# every baseline on each track (LWL trained on the same homes; `actloc` the network's own answer, `actloc_counted`
+# beside it with COUNT_WEIGHT), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/,
+# $(BENCH_OUT)/catalog/test/ and $(BENCH_OUT)/realhomes/test/ (committed), writes the tracks side by side
+# ($(BENCH_OUT)/tracks.md) and publishes the model as the pretrained one. One torch thread: on a busy 2-core machine two
+# threads make the per-view baselines' tiny MLP calls ~25x slower.
 BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
 CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
@@ -47,8 +48,7 @@ BENCH_SIZE ?= 40
 COUNT_WEIGHT ?= 16
 # the curve's BENCH_SIZE-home point: "RUN_FOLDER SUBSET_VERSION" (its model, and the homes its LWL trains on)
 BENCH_POINT = $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) --point-of $(BENCH_SIZE)
-benchmark: setup catalog
-	$(BIN)/actloc build --preset benchmark --version heldout --seeds $(HELDOUT_SEEDS)
+benchmark: setup catalog sealed
 	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
 	$(BIN)/actloc build --preset realhomes --meshes $(REAL_HOMES) --version realhomes
 	$(MAKE) curve
@@ -61,7 +61,12 @@ benchmark: setup catalog
 	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
 	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
-	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json real=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
+	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset catalog-heldout --version catalog-heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
+	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
+	  last=$$(ls -d reports/catalog-heldout/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/catalog/test; \
+	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/catalog/test/; \
+	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json catalog=$(BENCH_OUT)/catalog/test/results.json \
+	    real-stress=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
 	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
 	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
 
