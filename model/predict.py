@@ -37,16 +37,22 @@ class Predictor:
         self.grid, self.camera = self.actloc.view
 
     def inputs(self, waypoints: np.ndarray) -> dict:
-        """One batch's model inputs (no test-time averaging); waypoint i of the batch is seeded by i."""
-        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, range(len(waypoints)), self.track)
+        """One batch's model inputs (no test-time averaging), each waypoint's landmark subsample seeded by where it is."""
+        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, waypoint_keys(waypoints), self.track)
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
-        """LocMaps of ``waypoints``; waypoint i of each batch is seeded by i."""
+        """LocMaps of ``waypoints``; a waypoint's answer is the same alone, in any row and any batch."""
         a, out = self.actloc, []
         for s in range(0, len(waypoints), batch_size):
             part = waypoints[s : s + batch_size]
-            out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, range(len(part)), self.track))
+            out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, waypoint_keys(part), self.track))
         return np.concatenate(out).astype(np.float32)
+
+
+def waypoint_keys(waypoints: np.ndarray) -> list[tuple[int, ...]]:
+    """A seed per waypoint from its coordinates (their float32 bits), not its row: the subsample a waypoint's answer
+    rests on depends on where it is, never on what else the file holds."""
+    return [tuple(int(v) for v in np.asarray(x, np.float32).view(np.uint32)) for x in np.asarray(waypoints).reshape(-1, 3)]
 
 
 def draw_locmap(

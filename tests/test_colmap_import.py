@@ -320,3 +320,15 @@ def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map
     assert ok["back"].any() and not ok["back"].all()
     level0 = {x: (s.t_err[s.level_index(0), :, s.roll0] <= 0.25) & (s.r_err[s.level_index(0), :, s.roll0] <= 2.0) for x, s in (("ours", a), ("back", b))}
     np.testing.assert_array_equal(level0["back"], level0["ours"])  # level 0 is the challenge's own pose_errors.txt
+
+
+def test_a_waypoints_answer_does_not_depend_on_its_row(small_map):
+    """predict seeds each waypoint's landmark subsample by its coordinates: alone, second in a file or in another batch,
+    the same LocMap."""
+    from model.predict import Predictor
+
+    p = Predictor(PRETRAINED, small_map[0])
+    a, b = np.array([[1.0, 1.0, 1.2]]), np.array([[2.0, 1.5, 0.8]])
+    alone = p(b)
+    np.testing.assert_allclose(p(np.vstack([a, b]))[1], alone[0], atol=1e-6)  # up to a batch's float rounding
+    np.testing.assert_allclose(p(np.vstack([a, a, b]), batch_size=2)[2], alone[0], atol=1e-6)
