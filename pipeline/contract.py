@@ -70,11 +70,29 @@ def read_waypoints(path: Path, dtype=np.float64) -> np.ndarray:
     return read_waypoint_ids(path, dtype)[1]
 
 
+def _number(v: str) -> bool:
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False
+
+
 def _text_rows(path: Path) -> tuple[list[str] | None, np.ndarray]:
-    """Rows of a text file of waypoints, '#' comments and blank lines skipped; four columns: the first is an id."""
-    rows = [line.replace(",", " ").split() for line in Path(path).read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    """Rows of a text file of waypoints: '#' comments (whole lines or after the values), blank lines, a UTF-8 BOM and a
+    header line (``x y z``, ``id,x,y,z``) skipped; four columns: the first is an id (a whole number, each once, as the
+    ActLoc challenge's files number waypoints)."""
+    lines = [line.split("#", 1)[0] for line in Path(path).read_text(encoding="utf-8-sig").splitlines()]
+    rows = [line.replace(",", " ").split() for line in lines if line.strip()]
+    if rows and not any(_number(v) for v in rows[0]):  # a header line
+        rows = rows[1:]
     if rows and all(len(r) == 4 for r in rows):
-        return [r[0] for r in rows], np.array([[float(v) for v in r[1:]] for r in rows])
+        ids = [r[0] for r in rows]
+        if bad := [i for i, v in enumerate(ids) if not v.isdigit()]:
+            raise ValueError(f"ids must be whole numbers (the challenge's estimate.txt numbers waypoints); rows {bad[:10]} have {[ids[i] for i in bad[:3]]}")
+        if len(set(ids)) < len(ids):
+            raise ValueError(f"ids repeat ({sorted({v for v in ids if ids.count(v) > 1})[:5]}): each waypoint needs its own")
+        return ids, np.array([[float(v) for v in r[1:]] for r in rows])
     if rows and not all(len(r) == 3 for r in rows):
         raise ValueError(f"rows have {sorted({len(r) for r in rows})} columns, not 3 (x y z) or 4 (id x y z)")
     return None, np.array([[float(v) for v in r] for r in rows]).reshape(-1, 3)

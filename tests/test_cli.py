@@ -144,3 +144,20 @@ def test_scene_commands_take_the_maps_up_axis_and_units_unless_told(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"up": "z", "unit_scale": 1.0}))
     with pytest.raises(InputError, match="--up"):
         scene_frame(args("y"), tmp_path)
+
+
+def test_waypoint_files_as_people_write_them(tmp_path):
+    """Comments after the values, a header line and a UTF-8 BOM are skipped; ids are whole numbers, each once."""
+    from pipeline.contract import read_waypoint_ids
+    from pipeline.errors import InputError
+
+    f = tmp_path / "w.txt"
+    f.write_text("\ufeffid,x,y,z\n# the kitchen\n3, 5.63, 1.54, 1.0  # first\n7 1 2 0.5\n", encoding="utf-8")
+    ids, w = read_waypoint_ids(f)
+    assert ids == ["3", "7"] and w.tolist() == [[5.63, 1.54, 1.0], [1.0, 2.0, 0.5]]
+    f.write_text("x y z\n5.63 1.54 1.0 # first\n")
+    assert read_waypoint_ids(f)[1].tolist() == [[5.63, 1.54, 1.0]]
+    for bad, what in (("1.5 1 2 3\n", "whole numbers"), ("a 1 2 3\n", "whole numbers"), ("1 1 2 3\n1 4 5 6\n", "repeat")):
+        f.write_text(bad)
+        with pytest.raises(InputError, match=what):
+            read_waypoint_ids(f)
