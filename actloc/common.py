@@ -79,6 +79,8 @@ count = _checked(int, lambda v: v >= 0, "an integer >= 0")
 finite = _checked(float, _finite, "a finite number")
 positive = _checked(float, lambda v: _finite(v) and v > 0, "a number > 0")
 nonnegative = _checked(float, lambda v: _finite(v) and v >= 0, "a number >= 0")
+MAX_COUNT_WEIGHT = 1e4  # beyond it the weighted odds are max-visibility's order to the last digit: a larger W says nothing new
+count_weight = _checked(float, lambda v: _finite(v) and 0 <= v <= MAX_COUNT_WEIGHT, f"a number in [0, {MAX_COUNT_WEIGHT:g}]")
 fraction = _checked(float, lambda v: 0 <= v <= 1, "a fraction in 0..1")
 hfov = _checked(float, lambda v: 0 < v < 180, "a horizontal field of view in degrees, 0 < HFOV < 180")
 port = _checked(int, lambda v: 0 <= v <= 65535, "a port 0..65535 (0: any free one)")
@@ -97,7 +99,7 @@ def bar(desc: str, unit: str):
 def add_count_weight(p: argparse.ArgumentParser, answers: bool = True) -> None:
     """--count-weight: ActLoc's val-chosen test-time weight, the same flag wherever ActLoc answers. ``answers``: the
     command answers a user (predict, plan): by default the model's own weight; else (a scoring) 0 unless given."""
-    default = "the pretrained model's, chosen on val (models/pretrained/meta.json), 0 for any other --model" if answers else "0: none"
-    p.add_argument("--count-weight", type=nonnegative, default=None if answers else 0.0, metavar="W",
+    default = "0: the network's own answer; given, the answer is named actloc_counted, a score" if answers else "0: none"
+    p.add_argument("--count-weight", type=count_weight, default=None if answers else 0.0, metavar="W",
                    help="ActLoc's odds times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view, n_max the most any "
                         f"cell sees; W chosen on val by benchmarks.tta (default {default}; make's COUNT_WEIGHT)")  # fmt: skip

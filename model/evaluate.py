@@ -79,6 +79,18 @@ def fit_source(
     return froot, fman
 
 
+def check_levels(root: Path, manifest: dict, split: str, levels) -> None:
+    """Every asked-for sparsity level is labelled in every shard of the split: refused before any work, naming the
+    levels the version has (a level left out silently would make a table of fewer levels than asked)."""
+    from storage.reader import ShardArrays
+
+    have = [set(ShardArrays(s).levels) for s in shard_dirs(root, manifest, split)]
+    if missing := sorted(set(levels) - set.intersection(*have)) if have else []:
+        common = sorted(set.intersection(*have))
+        raise InputError("--levels", f"asks for sparsity {missing} %, which version {manifest['name']!r} ({split}) is not labelled at",
+                         f"Use levels it has: {','.join(map(str, common))}, or build the dataset with those levels.")  # fmt: skip
+
+
 def fitted_methods(fit: tuple[Path, dict], manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
     """ActLoc (one per checkpoint, leak-checked against the evaluated ``manifest``) and every registered method,
     fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``); and what each fit reports."""
@@ -179,6 +191,7 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     manifest = load_version(root, version)
     if not shard_dirs(root, manifest, cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
+    check_levels(root, manifest, cfg.split, cfg.levels)
     fit = fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
     methods, fits = fitted_methods(fit, manifest, cfg, checkpoints)
     rows = {name: row for m in methods for name, row in m.reported().items()}  # reported name -> score row

@@ -515,3 +515,18 @@ def test_test_time_settings_reach_the_evaluation_and_its_report(small_version, t
         assert level["methods"]["actloc_counted"] == level["methods"]["max_visibility"]
         assert level["methods"]["actloc"] == own["methods"]["actloc"]  # `actloc` stays the network's own answer
     assert "actloc_counted" not in plain["methods"] and "actloc_counted" in heavy["ci"]
+
+
+def test_evaluate_refuses_levels_it_has_not_a_fit_root_alone_and_a_meaningless_count_weight(small_version, tmp_path):
+    from .test_inputs import cli
+
+    root, name = small_version
+    base = ["evaluate", "--model", "pretrained", "--version", name, "--root", str(root), "--out", str(tmp_path / "r")]
+    for levels in ("7", "0,7"):
+        code, _, err = cli([*base, "--levels", levels])
+        assert code == 2 and "[7] %" in err and "not labelled at" in err and "0,50" in err and "Traceback" not in err, err[-1500:]
+    code, _, err = cli([*base, "--fit-root", "/nonexistent"])
+    assert code == 2 and "--fit-root" in err and "--fit-version" in err
+    code, _, err = cli([*base, "--count-weight", "1e9"])
+    assert code == 2 and "--count-weight" in err
+    assert not (tmp_path / "r").exists()

@@ -14,6 +14,10 @@ def run(args) -> int:
     from pipeline.contract import HEADLINE
     from storage import versions
 
+    if args.fit_root and not args.fit_version:
+        from pipeline.errors import InputError
+
+        raise InputError("--fit-root", f"is {args.fit_root} without --fit-version", "Pass --fit-version NAME too (the version the learned baselines train on).")
     p = get(args.preset)
     root, reg, out_dir = Path(args.root or p.root), Path(args.registry or p.registry), Path(args.out or p.reports)
     ckpts, version = registry.resolve(reg, args.model), versions.resolve(root, args.version)
