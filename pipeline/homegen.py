@@ -109,10 +109,9 @@ def catalog(contents: Contents) -> tuple[dict[str, CatalogPiece], dict[str, tupl
     """The jar's default furniture (by id) and textures (id -> image, width and height in cm)."""
     furniture, tex = contents.read(CATALOG), contents.read(TEXTURES)
     if furniture is None or tex is None:
-        raise InputError(
-            "Sweet Home 3D catalog", f"not found in {', '.join(str(z.filename) for z in contents.zips) or 'no catalog'}",
-            "Run `make setup` (it unpacks Debian's sweethome3d package) or set ACTLOC_SWEETHOME3D to its jar.",
-        )  # fmt: skip
+        where = ", ".join(str(z.filename) for z in contents.zips)
+        what = f"is not in {where} (the furniture and texture catalogs of SweetHome3D.jar)" if where else "is not on this machine (no jar or library found)"
+        raise InputError("Sweet Home 3D catalog", what, "Run `make setup` (it unpacks Debian's sweethome3d package) or set ACTLOC_SWEETHOME3D to its jar.")
     pieces = {}
     for e in _properties(furniture.decode("latin-1")).values():
         if "id" in e and "model" in e:

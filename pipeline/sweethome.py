@@ -69,6 +69,16 @@ def catalog_archives() -> list[Path]:
     return found
 
 
+def _catalog_zip(path: Path) -> zipfile.ZipFile:
+    try:
+        return zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        where = f" (named by ${CATALOG_ENV})" if str(path) in os.environ.get(CATALOG_ENV, "").split(":") else ""
+        raise InputError(
+            path, f"is no Sweet Home 3D catalog{where}: not a zip/jar file ({e})", f"Point {CATALOG_ENV} at SweetHome3D.jar or a .sh3f library."
+        ) from None
+
+
 class Contents:
     """Named files of a home: its own zip's entries first, then the catalogs' (``zips`` in that order)."""
 
@@ -78,7 +88,7 @@ class Contents:
 
     @classmethod
     def of(cls, home: zipfile.ZipFile | None, catalogs: list[Path]) -> Contents:
-        return cls(([home] if home is not None else []) + [zipfile.ZipFile(c) for c in catalogs])
+        return cls(([home] if home is not None else []) + [_catalog_zip(c) for c in catalogs])
 
     def find(self, name: str) -> tuple[zipfile.ZipFile, str] | None:
         name = name.split("!/", 1)[-1].lstrip("/")  # jar:file:...!/path, the form a catalog model may be saved in
@@ -126,13 +136,28 @@ def _color(argb: str | None, default: tuple[float, float, float] | None = None) 
     """'AARRGGBB' as 0..1 rgb."""
     if not argb:
         return default
-    v = int(argb, 16)
+    try:
+        v = int(argb, 16)
+    except ValueError:
+        raise _BadValue(f'colour "{argb}" is not AARRGGBB hexadecimal') from None
     return ((v >> 16 & 255) / 255.0, (v >> 8 & 255) / 255.0, (v & 255) / 255.0)
+
+
+class _BadValue(ValueError):
+    """An attribute of Home.xml that is no finite number (load_home names the file)."""
 
 
 def _f(el: ET.Element, name: str, default: float = 0.0) -> float:
     v = el.get(name)
-    return default if v is None else float(v)
+    if v is None:
+        return default
+    try:
+        x = float(v)
+    except ValueError:
+        x = float("nan")
+    if not np.isfinite(x):
+        raise _BadValue(f'<{el.tag} {name}="{v}"> is not a finite number')
+    return x
 
 
 @dataclass
@@ -715,6 +740,10 @@ def load_home(path: str | Path, catalogs: list[Path] | None = None) -> SceneMesh
     contents = Contents.of(z, catalog_archives() if catalogs is None else catalogs)
     try:
         return _build(path, root, contents)
+    except _BadValue as e:
+        raise InputError(
+            path, f"its Home.xml holds a value that is not a number: {e}", "Fix or remove that attribute, or save the home again from Sweet Home 3D."
+        ) from None
     finally:
         contents.close()
 
@@ -794,7 +823,7 @@ def example_names(catalogs: list[Path] | None = None) -> list[str]:
     """The example homes the Sweet Home 3D jar holds, reserved ones included (callers refuse those)."""
     names = set()
     for c in catalog_archives() if catalogs is None else catalogs:
-        with zipfile.ZipFile(c) as z:
+        with _catalog_zip(c) as z:
             names |= {n[len(EXAMPLES) : -4] for n in z.namelist() if n.startswith(EXAMPLES) and n.endswith(".xml")}
     return sorted(names)
 

@@ -142,6 +142,18 @@ def test_bad_homes_get_named_errors(tmp_path):
     write_home(tmp_path / "d.sh3d", home_xml())
     with pytest.raises(InputError, match="own up axis"):
         load_scene(tmp_path / "d.sh3d", up="y")
+    for bad, shown in (("xStart='0'", "xStart='abc'"), ("xStart='0'", "xStart='NaN'"), ("leftSideColor='FF0000FF'", "leftSideColor='zz'")):
+        write_home(tmp_path / "e.sh3d", home_xml().replace(bad, shown, 1))
+        with pytest.raises(InputError, match="not a number") as e:
+            load_scene(tmp_path / "e.sh3d")
+        assert "e.sh3d" in str(e.value) and shown.split("=")[1].strip("'") in str(e.value)
+
+
+def test_a_catalog_that_is_no_zip_is_named(tmp_path, monkeypatch):
+    (tmp_path / "fake.jar").write_bytes(b"not a jar")
+    monkeypatch.setenv(sweethome.CATALOG_ENV, str(tmp_path / "fake.jar"))
+    with pytest.raises(InputError, match="fake.jar.*no Sweet Home 3D catalog.*ACTLOC_SWEETHOME3D"):
+        sweethome.example_names()
 
 
 def test_an_example_home_is_self_contained_and_the_reserved_ones_are_refused(tmp_path):
