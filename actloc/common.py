@@ -79,6 +79,7 @@ count = _checked(int, lambda v: v >= 0, "an integer >= 0")
 finite = _checked(float, _finite, "a finite number")
 positive = _checked(float, lambda v: _finite(v) and v > 0, "a number > 0")
 nonnegative = _checked(float, lambda v: _finite(v) and v >= 0, "a number >= 0")
+pitch_deg = _checked(float, lambda v: _finite(v) and -90.0 <= v <= 90.0, "a pitch in degrees within [-90, 90]")
 MAX_COUNT_WEIGHT = 1e4  # beyond it the weighted odds are max-visibility's order to the last digit: a larger W says nothing new
 count_weight = _checked(float, lambda v: _finite(v) and 0 <= v <= MAX_COUNT_WEIGHT, f"a number in [0, {MAX_COUNT_WEIGHT:g}]")
 fraction = _checked(float, lambda v: 0 <= v <= 1, "a fraction in 0..1")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, emit, finite, hfov, positive_int, scene_frame
+from actloc.common import add_common, emit, finite, hfov, pitch_deg, positive_int, scene_frame
 
 
 def run(args) -> int:
@@ -38,7 +38,7 @@ def register(sub) -> None:
     r.add_argument("--scene", type=Path, required=True)
     r.add_argument("--position", type=finite, nargs=3, required=True, metavar=("X", "Y", "Z"))
     r.add_argument("--yaw", type=finite, default=0.0, help="degrees about +z, 0 looks along +x")
-    r.add_argument("--pitch", type=finite, default=0.0, help="degrees, positive looks up")
+    r.add_argument("--pitch", type=pitch_deg, default=0.0, help="degrees in [-90, 90], positive looks up")
     r.add_argument("--roll", type=finite, default=0.0)
     r.add_argument("--width", type=positive_int, default=320)
     r.add_argument("--height", type=positive_int, default=320)
