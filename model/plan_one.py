@@ -63,7 +63,7 @@ def follow(
     from pipeline.contract import read_waypoint_ids
 
     from . import registry
-    from .predict import ESTIMATE, check_source, source_map, write_estimate
+    from .predict import ESTIMATE, check_source, refuse_off_map, source_map, write_estimate
 
     out = Path(out)
     check_source(map_dir, colmap)
@@ -75,6 +75,7 @@ def follow(
     out.mkdir(parents=True, exist_ok=True)
     map_dir, frame = source_map(map_dir, colmap, out, up, scale)
     xyz = to_world(wp, frame)
+    refuse_off_map(waypoints_file, xyz, map_dir)  # a path through unmapped space plans views of nothing
     step = np.diff(xyz[:, :2], axis=0)
     tangents = np.vstack([step, step[-1:]])
     summary, t = _plan(Predictor(checkpoint, map_dir, count_weight=plan.count_weight), xyz, tangents, out, plan)

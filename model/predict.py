@@ -99,6 +99,17 @@ def off_map(waypoints: np.ndarray, landmarks: np.ndarray, margin_m: float = MAP_
     return ((waypoints < lo) | (waypoints > hi)).any(axis=1)
 
 
+def refuse_off_map(waypoints_file: Path, wp: np.ndarray, map_dir: Path, allow: bool = False) -> np.ndarray:
+    """Which waypoints (world frame) lie off the map; InputError naming their rows unless ``allow``."""
+    outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
+    if outside.any() and not allow:
+        rows = np.flatnonzero(outside).tolist()
+        what = f"{len(rows)} of {len(wp)} waypoints lie off the map (more than {MAP_MARGIN_M:g} m outside its landmarks' box): rows {rows[:10]}"
+        fix = "Give waypoints inside the mapped space (same frame and units as the map), or pass --allow-off-map to flag them."
+        raise InputError(waypoints_file, what, fix)
+    return outside
+
+
 class MethodPredictor:
     """A registered method that needs no training data (model.methods; max_visibility, fif) on one map's arrays: the
     same LocMap files as a checkpoint's, its scores scaled per waypoint to [0, 1] in the pictures only."""
@@ -204,12 +215,7 @@ def main(
         registry.read(Path(checkpoint))  # a file that is no checkpoint is named before the map is looked at
     map_dir, frame = source_map(map_dir, colmap, out, up, scale)
     wp = to_world(wp, frame).astype(np.float32)
-    outside = off_map(wp, load_landmarks(Path(map_dir))["xyz"])
-    if outside.any() and not allow_off_map:
-        rows = np.flatnonzero(outside).tolist()
-        what = f"{len(rows)} of {len(wp)} waypoints lie off the map (more than {MAP_MARGIN_M:g} m outside its landmarks' box): rows {rows[:10]}"
-        fix = "Give waypoints inside the mapped space (same frame and units as the map), or pass --allow-off-map to flag them."
-        raise InputError(waypoints_file, what, fix)
+    outside = refuse_off_map(waypoints_file, wp, map_dir, allow_off_map)
     pred = Predictor(checkpoint, map_dir, device, count_weight=count_weight) if checkpoint is not None else MethodPredictor(method, map_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

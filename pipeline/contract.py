@@ -80,16 +80,16 @@ def _number(v: str) -> bool:
 
 def _text_rows(path: Path) -> tuple[list[str] | None, np.ndarray]:
     """Rows of a text file of waypoints: '#' comments (whole lines or after the values), blank lines, a UTF-8 BOM and a
-    header line (``x y z``, ``id,x,y,z``) skipped; four columns: the first is an id (a whole number, each once, as the
-    ActLoc challenge's files number waypoints)."""
+    header line (``x y z``, ``id,x,y,z``) skipped; four columns: the first is an id (a name or a whole number, each
+    once: it names the waypoint's pose in estimate.txt)."""
     lines = [line.split("#", 1)[0] for line in Path(path).read_text(encoding="utf-8-sig").splitlines()]
     rows = [line.replace(",", " ").split() for line in lines if line.strip()]
     if rows and not any(_number(v) for v in rows[0]):  # a header line
         rows = rows[1:]
     if rows and all(len(r) == 4 for r in rows):
         ids = [r[0] for r in rows]
-        if bad := [i for i, v in enumerate(ids) if not v.isdigit()]:
-            raise ValueError(f"ids must be whole numbers (the challenge's estimate.txt numbers waypoints); rows {bad[:10]} have {[ids[i] for i in bad[:3]]}")
+        if bad := [i for i, v in enumerate(ids) if _number(v) and not v.isdigit()]:  # 1.5 x y z: a coordinate too many, not a name
+            raise ValueError(f"ids must be names or whole numbers, not {[ids[i] for i in bad[:3]]} (rows {bad[:10]}): is a row's first value a coordinate?")
         if len(set(ids)) < len(ids):
             raise ValueError(f"ids repeat ({sorted({v for v in ids if ids.count(v) > 1})[:5]}): each waypoint needs its own")
         return ids, np.array([[float(v) for v in r[1:]] for r in rows])

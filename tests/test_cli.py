@@ -147,7 +147,7 @@ def test_scene_commands_take_the_maps_up_axis_and_units_unless_told(tmp_path):
 
 
 def test_waypoint_files_as_people_write_them(tmp_path):
-    """Comments after the values, a header line and a UTF-8 BOM are skipped; ids are whole numbers, each once."""
+    """Comments after the values, a header line and a UTF-8 BOM are skipped; ids are names or whole numbers, each once."""
     from pipeline.contract import read_waypoint_ids
     from pipeline.errors import InputError
 
@@ -157,7 +157,9 @@ def test_waypoint_files_as_people_write_them(tmp_path):
     assert ids == ["3", "7"] and w.tolist() == [[5.63, 1.54, 1.0], [1.0, 2.0, 0.5]]
     f.write_text("x y z\n5.63 1.54 1.0 # first\n")
     assert read_waypoint_ids(f)[1].tolist() == [[5.63, 1.54, 1.0]]
-    for bad, what in (("1.5 1 2 3\n", "whole numbers"), ("a 1 2 3\n", "whole numbers"), ("1 1 2 3\n1 4 5 6\n", "repeat")):
+    f.write_text("kitchen 1 2 3\nw1 4 5 6\n")
+    assert read_waypoint_ids(f)[0] == ["kitchen", "w1"]
+    for bad, what in (("1.5 1 2 3\n", "names or whole numbers"), ("-2 1 2 3\n", "coordinate"), ("1 1 2 3\n1 4 5 6\n", "repeat")):
         f.write_text(bad)
         with pytest.raises(InputError, match=what):
             read_waypoint_ids(f)

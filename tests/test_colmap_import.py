@@ -169,6 +169,9 @@ def test_plan_follows_given_waypoints_on_a_colmap_model_within_the_turn_limit(sm
     one = waypoints(tmp_path, line[:1].tolist())
     code, _, err = cli(["plan", "--colmap", str(small_map[0] / "colmap"), "--waypoints", str(one), "--out", str(tmp_path / "p1")])
     assert code == 2 and "at least two waypoints" in err
+    far = waypoints(tmp_path, [line[0].tolist(), [500.0, 500.0, 1.0]])
+    code, _, err = cli(["plan", "--colmap", str(small_map[0] / "colmap"), "--waypoints", str(far), "--out", str(tmp_path / "p2")])
+    assert code == 2 and "off the map" in err and "rows [1]" in err
 
 
 def challenge_scene(data, scene):
