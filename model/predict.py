@@ -40,10 +40,12 @@ class Predictor:
         """One batch's model inputs (no test-time averaging), each waypoint's landmark subsample seeded by where it is."""
         return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, waypoint_keys(waypoints), self.track)
 
-    def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
-        """LocMaps of ``waypoints``; a waypoint's answer is the same alone, in any row and any batch."""
+    def __call__(self, waypoints: np.ndarray, batch_size: int = 16, progress=None) -> np.ndarray:
+        """LocMaps of ``waypoints``; a waypoint's answer is the same alone, in any row and any batch. ``progress``:
+        wraps the batches' starts (a bar over waypoints)."""
         a, out = self.actloc, []
-        for s in range(0, len(waypoints), batch_size):
+        starts = range(0, len(waypoints), batch_size)
+        for s in progress(starts, len(starts)) if progress else starts:
             part = waypoints[s : s + batch_size]
             out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, waypoint_keys(part), self.track))
         return np.concatenate(out).astype(np.float32)
@@ -130,11 +132,12 @@ class MethodPredictor:
                                       lm["track_len"][keep], lambda: _tracks(Path(map_dir), lm["point3D_id"][keep], cams["name"]))  # fmt: skip
         self.row = next(iter(self.method.reported().values()))
 
-    def __call__(self, waypoints: np.ndarray, batch_size: int = 16) -> np.ndarray:
+    def __call__(self, waypoints: np.ndarray, batch_size: int = 16, progress=None) -> np.ndarray:
         from dataclasses import replace
 
         L = replace(self.level, waypoints=np.asarray(waypoints, np.float64))
-        return np.stack([self.method.score(L, w)[self.row] for w in range(len(L.waypoints))]).astype(np.float32)
+        ws = range(len(L.waypoints))
+        return np.stack([self.method.score(L, w)[self.row] for w in (progress(ws, len(ws)) if progress else ws)]).astype(np.float32)
 
 
 def _tracks(map_dir: Path, point3D_ids: np.ndarray, names: np.ndarray):
@@ -185,7 +188,7 @@ def main(
     waypoints_file: Path,
     out: Path,
     batch_size: int = 16,
-    pngs: bool = True,
+    pngs: int = 100,
     device: str = "cpu",
     allow_off_map: bool = False,
     method: str | None = None,
@@ -193,6 +196,7 @@ def main(
     up: str = "auto",
     scale: float = 1.0,
     count_weight: float | None = None,
+    progress=None,
 ) -> dict:
     """Predict and write the LocMaps (of a checkpoint, the pretrained one by default, or of a registered ``method``
     that needs no training data) and the challenge's estimate file; waypoints off the map are refused unless
@@ -219,7 +223,7 @@ def main(
     pred = Predictor(checkpoint, map_dir, device, count_weight=count_weight) if checkpoint is not None else MethodPredictor(method, map_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    prob = pred(wp, batch_size)
+    prob = pred(wp, batch_size, progress)
     seconds = time.perf_counter() - t0
     counted = checkpoint is not None and bool(pred.actloc.count_weight)
     name = method or ("actloc_counted" if counted else "actloc")
@@ -234,7 +238,7 @@ def main(
             lo, hi = prob.min(axis=(1, 2), keepdims=True), prob.max(axis=(1, 2), keepdims=True)
             label, shown = f"{method} score (scaled to [0, 1])", (prob - lo) / np.where(hi > lo, hi - lo, 1.0)
         (out / "png").mkdir(exist_ok=True)
-        for i, p in enumerate(shown):
+        for i, p in enumerate(shown[:pngs]):  # the first ``pngs`` waypoints: 10k pictures would take half an hour
             where = f"waypoint {i} at ({wp[i, 0]:.2f}, {wp[i, 1]:.2f}, {wp[i, 2]:.2f})" + (" OFF THE MAP" if outside[i] else "")
             heatmap_png(p, pred.grid, out / "png" / f"waypoint-{i:04d}.png", where, label=label)
     best = [np.unravel_index(int(c), prob.shape[1:]) for c in argmax_cells(prob)]  # ties: one of the tied cells, never a fixed one
@@ -250,6 +254,7 @@ def main(
             for i, (r, c) in enumerate(best)
         ],
         "off_map": int(outside.sum()),
+        "pngs": min(int(pngs), len(wp)),
         "ms_per_waypoint": round(1000 * seconds / len(wp), 2),
         "estimate": str(out / ESTIMATE),
         "checkpoint": str(checkpoint) if checkpoint else None,

@@ -483,7 +483,10 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
     lm = load_landmarks(small_map[0])
     seen = lm["xyz"][lm["error"] < MAX_REPROJ_ERROR_PX]
     np.testing.assert_array_equal(got[1], frustum_counts(seen, np.loadtxt(wp)[1], Grid(), Intrinsics()))
-    assert s["method"] == "max_visibility" and len(list((tmp_path / "p" / "png").glob("*.png"))) == 2
+    assert s["method"] == "max_visibility" and len(list((tmp_path / "p" / "png").glob("*.png"))) == 2 == s["pngs"]
+    code, out, err = cli(["predict", "--method", "max_visibility", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "p1"),
+                          "--pngs", "1", "--json"])  # fmt: skip
+    assert code == 0 and len(list((tmp_path / "p1" / "png").glob("*.png"))) == 1 and np.load(tmp_path / "p1" / "locmaps.npy").shape[0] == 2
     code, _, err = cli(["predict", "--method", "lwl", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "q"), "--json"])
     assert code == 2 and "learns from a dataset" in err and not (tmp_path / "q").exists()
     code, _, err = cli(["predict", "--model", str(wp), "--method", "fif", "--map", str(small_map[0]), "--waypoints", str(wp), "--out", str(tmp_path / "r")])

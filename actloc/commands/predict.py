@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from actloc.common import add_common, add_count_weight, emit, positive, positive_int
+from actloc.common import add_common, add_count_weight, bar, emit, positive, positive_int
 
 
 def run(args) -> int:
     from model import predict
 
-    opts = dict(batch_size=args.batch_size, pngs=not args.no_png, device=args.device, allow_off_map=args.allow_off_map, colmap=args.colmap, up=args.up,
-                scale=args.scale, count_weight=args.count_weight)  # fmt: skip
+    opts = dict(batch_size=args.batch_size, pngs=0 if args.no_png else args.pngs, device=args.device, progress=bar("predict", "waypoint"),
+                allow_off_map=args.allow_off_map, colmap=args.colmap, up=args.up, scale=args.scale, count_weight=args.count_weight)  # fmt: skip
     s = predict.main(args.model, args.map, args.waypoints, args.out, method=args.method, **opts)
     human = f"LocMaps of {s['waypoints']} waypoints ({s['grid'][0]}x{s['grid'][1]}) in {s['out']}, {s['ms_per_waypoint']} ms/waypoint; poses in {s['estimate']}"
     emit(args, s, human)
@@ -30,7 +30,13 @@ def register(sub) -> None:
     pr.add_argument("--out", type=Path, required=True)
     pr.add_argument("--batch-size", type=positive_int, default=16)
     pr.add_argument("--device", default="cpu")
-    pr.add_argument("--no-png", action="store_true")
+    pr.add_argument("--no-png", action="store_true", help="no heatmap PNGs")
+    pr.add_argument(
+        "--pngs",
+        type=positive_int,
+        default=100,
+        help="heatmap PNGs of at most this many waypoints, the first ones (default 100; the LocMaps of all are in locmaps.npy)",
+    )
     add_count_weight(pr)
     pr.add_argument("--allow-off-map", action="store_true", help="predict waypoints off the map too (flagged in summary.json), instead of refusing them")
     add_common(pr, scene=False)
