@@ -36,7 +36,10 @@ def main(map_dir: Path, level: int, out: Path, seed: int = 0) -> dict:
     source = _source(map_dir)
     database, capture = source / "sfm_work" / "database.db", source / "capture"
     if not database.exists():
-        raise InputError(map_dir, "has no SfM database (sfm_work/database.db) to take landmark descriptors from", "Rebuild the map with `actloc map build`.")
+        imported = json.loads((map_dir / "summary.json").read_text()).get("mapper") == "import"
+        fix = ("It was imported from a COLMAP model: sparsify that model with COLMAP and import each level, or build the map from its mesh "
+               "with `actloc map build`." if imported else "Rebuild the map with `actloc map build`.")  # fmt: skip
+        raise InputError(map_dir, "has no SfM database (sfm_work/database.db) to take landmark descriptors from", fix)
     rec = pycolmap.Reconstruction(map_dir / "colmap")
     reg = sorted(rec.reg_image_ids())
     rng = np.random.default_rng([seed, level])

@@ -335,3 +335,12 @@ def test_a_waypoints_answer_does_not_depend_on_its_row(small_map):
     alone = p(b)
     np.testing.assert_allclose(p(np.vstack([a, b]))[1], alone[0], atol=1e-6)  # up to a batch's float rounding
     np.testing.assert_allclose(p(np.vstack([a, a, b]), batch_size=2)[2], alone[0], atol=1e-6)
+
+
+def test_sparsifying_an_imported_map_says_what_to_do_instead(small_map, tmp_path):
+    from pipeline import sparsify
+
+    import_colmap(small_map[0] / "colmap", tmp_path / "imported", write_model=True)
+    with pytest.raises(InputError, match="imported from a COLMAP model") as e:
+        sparsify.main(tmp_path / "imported", 50, tmp_path / "s50")
+    assert "sfm_work/database.db" in str(e.value) and not (tmp_path / "s50").exists()
