@@ -127,7 +127,8 @@ def _picture(landmarks: np.ndarray, xyz: np.ndarray, yaw_deg: np.ndarray, p: np.
     ax.plot(xyz[:, 0], xyz[:, 1], "-", c="0.3", lw=0.8)
     q = ax.quiver(xyz[:, 0], xyz[:, 1], np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg)), p, cmap="viridis", clim=(0, 1), scale=25, width=0.004)
     fig.colorbar(q, ax=ax, label="predicted P(localizes well) of the chosen view")
-    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title="planned view directions (top-down, every 20 cm)")
+    step = float(np.median(np.linalg.norm(np.diff(xyz, axis=0), axis=1))) if len(xyz) > 1 else 0.0
+    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", title=f"planned view directions (top-down, {len(xyz)} waypoints, median step {100 * step:.0f} cm)")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
