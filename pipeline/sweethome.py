@@ -840,9 +840,12 @@ def write_example(name: str, out: Path, catalogs: list[Path] | None = None) -> P
         xml = contents.read(f"{EXAMPLES}{name}.xml")
     finally:
         contents.close()
-    if xml is None:
+    if xml is None and not catalogs:
         hint = "Run `make setup` (it unpacks Debian's sweethome3d package) or set ACTLOC_SWEETHOME3D to its jar."
-        raise InputError(name, f"is not an example home of the Sweet Home 3D jar ({', '.join(map(str, catalogs)) or 'none found'})", hint)
+        raise InputError(name, "cannot be looked up: no Sweet Home 3D jar is on this machine", hint)
+    if xml is None:
+        names = [n for n in example_names(catalogs) if n not in RESERVED]
+        raise InputError(name, f"is not an example home of the Sweet Home 3D jar ({', '.join(map(str, catalogs))})", f"Use one of: {', '.join(names)}.")
     return write_home(xml, out, {}, catalogs, source=Path(name))
 
 

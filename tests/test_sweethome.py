@@ -162,6 +162,8 @@ def test_an_example_home_is_self_contained_and_the_reserved_ones_are_refused(tmp
     assert "1BedroomApartmentWithRoundWall" in names and set(sweethome.RESERVED) <= set(names)
     for reserved in sweethome.RESERVED:
         assert_bad_input(["scene", "sweethome", "--name", reserved, "--out", str(tmp_path)], reserved)
+    code, _, err = cli(["scene", "sweethome", "--name", "Nope", "--out", str(tmp_path)])
+    assert code == 2 and "1BedroomApartmentWithRoundWall" in err and "make setup" not in err and sweethome.RESERVED[0] not in err
     code, out, err = cli(["scene", "sweethome", "--name", "1BedroomApartmentWithRoundWall", "--out", str(tmp_path)])
     assert code == 0, err
     home = tmp_path / "1BedroomApartmentWithRoundWall.sh3d"
