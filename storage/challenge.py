@@ -213,8 +213,10 @@ def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", spli
     levels (see ``plan_scene``)."""
     from .layout import sha256_file
     from .shards import write_shard
-    from .versions import publish
+    from .versions import list_versions, publish
 
+    if version in list_versions(Path(root)):  # before any work: versions are immutable, a clash would orphan the shards
+        raise InputError(f"--name {version}", f"is already a published version of {root}", "Pick a new --name (versions are immutable).")
     plans = [plan_scene(s, sparsity) for s in scene_folders(folder)]
     shards, levels = [], {}
     for p in plans:

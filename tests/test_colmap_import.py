@@ -209,6 +209,10 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     code, out, err = cli(["dataset", "import-actloc", str(tmp_path / "challenge"), "--root", str(tmp_path / "imported"), "--name", "back", "--json"])
     assert code == 0, err[-2000:]
     said = json.loads(out.strip().splitlines()[-1])
+    before = sorted(p.name for p in (tmp_path / "imported" / "scenes").rglob("*") if p.is_dir())
+    code, _, err = cli(["dataset", "import-actloc", str(tmp_path / "challenge"), "--root", str(tmp_path / "imported"), "--name", "back"])
+    assert code == 2 and "already a published version" in err  # refused before any work: no orphan shard
+    assert sorted(p.name for p in (tmp_path / "imported" / "scenes").rglob("*") if p.is_dir()) == before
     assert set(said["level_0_only"]) == {Path(s).name for s in scenes} and all("database.db" in why for why in said["level_0_only"].values())
     orig = {ShardArrays(s).scene_id: ShardArrays(s) for s in shard_dirs(root, load_version(root, name))}
     back = shard_dirs(tmp_path / "imported", load_version(tmp_path / "imported", "back"))
