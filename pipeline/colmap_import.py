@@ -56,6 +56,8 @@ def read_model(path: Path):
         f = folder / f"{n}.{fmt}"
         if f.stat().st_size == 0:
             raise InputError(f, "is empty", "Export the model again (COLMAP: File > Export model).")
+    if fmt == "bin":
+        check_points_file(folder / "points3D.bin")
     try:
         rec = pycolmap.Reconstruction(str(folder))
     except Exception as e:  # pycolmap raises on unknown camera models, truncated or damaged files
@@ -64,6 +66,27 @@ def read_model(path: Path):
         ) from None
     check_model(rec, folder)
     return rec
+
+
+def check_points_file(path: Path) -> None:
+    """Walk a binary points3D.bin's records (id, xyz, rgb, error, track length, track) to its end: a truncated or
+    damaged file is named here, where pycolmap would read a garbage track length and allocate gigabytes for it."""
+    import struct
+
+    data = memoryview(Path(path).read_bytes())
+    size, at = len(data), 8
+    if size < 8:
+        raise InputError(path, f"is {size} bytes: too short for a COLMAP points3D.bin", "Export the model again (COLMAP: File > Export model).")
+    (n,) = struct.unpack_from("<Q", data, 0)
+    k = 0
+    while k < n and at + 51 <= size:
+        (track,) = struct.unpack_from("<Q", data, at + 43)
+        at += 51 + 8 * track
+        k += 1
+    if k == n and at == size:
+        return
+    fix = "Copy or export the model again (COLMAP: File > Export model); the file is cut short or damaged."
+    raise InputError(path, f"is truncated or damaged: its header promises {n} points, and record {min(k, n)} runs past its {size} bytes", fix)
 
 
 def check_model(rec, folder: Path) -> None:

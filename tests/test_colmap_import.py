@@ -147,6 +147,11 @@ def test_bad_models_get_named_errors_before_any_work(small_map, tmp_path):
     assert_bad_input(["map", "import", "--colmap", str(pointless), "--out", str(out)], "no 3D points")
     (txt / "points3D.txt").write_text("")
     assert_bad_input(["map", "import", "--colmap", str(txt), "--out", str(out)], "is empty")
+    cut = tmp_path / "cut"
+    shutil.copytree(small_map[0] / "colmap", cut)
+    f = cut / "points3D.bin"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])  # a copy stopped a third of the way
+    assert_bad_input(["map", "import", "--colmap", str(cut), "--out", str(out)], "points3D.bin", "truncated")
     assert not out.exists()  # nothing written by any of them
 
 
