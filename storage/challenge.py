@@ -155,6 +155,27 @@ def waypoint_folders(scene: Path) -> list[str]:
     return names
 
 
+def check_errors(scene: Path, names: list[str]) -> None:
+    """Every waypoint has its pose_errors.txt and it lists every view of its waypoint: the challenge's
+    match_and_localize.py writes a row for each (``nan nan`` when it fails; ours ``inf inf``), so a half-copied tree or
+    a file cut short is named here, never read as failed views."""
+    missing, short = [], []
+    for n in names:
+        f = _find(scene, f"{n}/{SFM}/{ERRORS}", f"{n}/{ERRORS}")
+        if f is None:
+            missing.append(n)
+            continue
+        listed = {Path(r[0]).stem for r in _rows(f, 3)}  # its script writes names without .png
+        gone = {Path(v).stem for v in _view_names(scene, n)} - listed
+        if gone:
+            short.append(f"{n} ({len(gone)} of {len(gone) + len(listed)} views missing)")
+    fix = "Copy the scene's sfm_and_localization_results/ half whole (every waypoint's pose_errors.txt, a row per view), then import again."
+    if missing:
+        raise InputError(scene, f"has no {ERRORS} for {len(missing)} of its {len(names)} waypoints ({', '.join(missing[:5])}): a half-copied tree?", fix)
+    if short:
+        raise InputError(scene, f"has a {ERRORS} that leaves views out (cut short?): {', '.join(short[:3])}", fix)
+
+
 @dataclass
 class _View:
     waypoint: int  # 0-based, in folder order
@@ -183,6 +204,7 @@ def plan_scene(scene: Path, sparsity: str | tuple[int, ...] = "auto") -> _Plan:
     """The scene's files and the levels it can give: ``auto`` gives RELOCALIZED_LEVELS where the views can be
     localized again, else level 0; levels asked for that cannot be made are an error (before any work)."""
     names = waypoint_folders(scene)  # a scene without views is named, not half imported
+    check_errors(scene, names)
     model, fmt = colmap_import.find_model(scene / SFM)
     database, why = _find(scene, f"{SFM}/{REFERENCE}/{DATABASE}", f"{SFM}/{DATABASE}"), ""
     if database is None:

@@ -242,6 +242,16 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
         TrainConfig(root=str(tmp_path / "imported"), version="back", size="tiny", epochs=1, batch_size=4, levels=(0,), registry=str(tmp_path / "reg"))
     )
     assert Path(meta["checkpoint"]).is_file()  # it trains as one of our own versions does
+    # a half-copied tree (one waypoint's errors missing) or a pose_errors.txt cut short is named, never read as failures
+    scene = Path(scenes[0]).name
+    errors = sorted((tmp_path / "challenge" / "sfm_and_localization_results" / scene).glob("waypoint_*/**/pose_errors.txt"))
+    for damage in ("deleted", "cut"):
+        copy = tmp_path / f"copy-{damage}"
+        shutil.copytree(tmp_path / "challenge", copy)
+        f = copy / errors[-1].relative_to(tmp_path / "challenge")
+        f.unlink() if damage == "deleted" else f.write_text("\n".join(f.read_text().splitlines()[:10]) + "\n")
+        code, _, err = cli(["dataset", "import-actloc", str(copy), "--root", str(tmp_path / f"r-{damage}"), "--name", "x"])
+        assert code == 2 and ("half-copied" if damage == "deleted" else "cut short") in err and errors[-1].parent.parent.name in err, (damage, err[-1500:])
     # a scene without views is named before anything is published
     (tmp_path / "bad" / "s1" / "scene_reconstruction").mkdir(parents=True)
     assert_bad_input(["dataset", "import-actloc", str(tmp_path / "bad"), "--root", str(tmp_path / "r2"), "--name", "x"], "waypoint_")
