@@ -55,14 +55,25 @@ def regressions(previous: dict, current: dict, tolerance: float) -> list[str]:
     return out
 
 
-def previous_report(reports: Path, version: str, before: str | None = None) -> dict | None:
-    """The newest earlier results.json for the same version under the reports folder."""
+def settings(res: dict) -> dict:
+    """What makes two scorings comparable: the split, its levels, the landmark filter and ActLoc's test-time settings."""
+    tt = {m: {k: v for k, v in i.items() if k.startswith("test_")} for m, i in res.get("inputs", {}).items()}
+    return {"split": res.get("split"), "levels": sorted(res.get("levels", {}), key=int), "max_reproj_error_px": res.get("max_reproj_error_px"), "test_time": tt}
+
+
+def previous_report(reports: Path, version: str, before: str | None = None, like: dict | None = None) -> dict | None:
+    """The newest earlier results.json for the same version under the reports folder; with ``like`` (a results dict),
+    the newest whose ``settings`` are its: a regression is a drop between comparable scorings only."""
     found = []
     for f in Path(reports).glob(f"{version}/*/results.json"):
         if before and f.parent.name >= before:
             continue
         found.append(f)
-    return json.loads(max(found, key=lambda f: f.parent.name).read_text()) if found else None
+    for f in sorted(found, key=lambda f: f.parent.name, reverse=True):
+        doc = json.loads(f.read_text())
+        if like is None or settings(doc) == settings(like):
+            return doc
+    return None
 
 
 def _charts(res: dict, out: Path) -> list[str]:
@@ -195,7 +206,7 @@ def _header(res: dict) -> list[str]:
     if res.get("regressions"):
         lines += ["**Regressions against the previous report:**", ""] + [f"- {r}" for r in res["regressions"]] + [""]
     elif res.get("previous"):
-        lines += [f"No regression against the previous report ({res['previous']}).", ""]
+        lines += [f"No regression against the previous report with the same split, levels and settings ({res['previous']}).", ""]
     return lines
 
 
@@ -326,7 +337,7 @@ def write(res: dict, reports: Path, tolerance: float) -> Path:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     out = Path(reports) / res["version"] / stamp
     out.mkdir(parents=True, exist_ok=True)
-    prev = previous_report(reports, res["version"], before=stamp)
+    prev = previous_report(reports, res["version"], before=stamp, like=res)
     res["previous"] = prev.get("report") if prev else None
     res["regressions"] = regressions(prev, res, tolerance) if prev else []
     res["report"] = str(out)

@@ -140,6 +140,16 @@ def test_reports_and_regression_flags(tmp_path):
     assert regressions(_fake(actloc=0.8), _fake(actloc=0.79), 0.02) == []  # within tolerance
     other = write(_fake(version="v2", actloc=0.1), tmp_path, tolerance=0.02)  # another version never compares with v1
     assert json.loads((other / "results.json").read_text())["regressions"] == []
+    time.sleep(1.1)
+    val = write(_fake(actloc=0.1) | {"split": "val"}, tmp_path, tolerance=0.02)  # another split of v1: nothing to compare with
+    res = json.loads((val / "results.json").read_text())
+    assert res["regressions"] == [] and res["previous"] is None
+    time.sleep(1.1)
+    weighed = _fake(actloc=0.75) | {"inputs": {"actloc": {"test_count_weight": 16.0}}}  # other test-time settings: not comparable
+    assert json.loads((write(weighed, tmp_path, tolerance=0.02) / "results.json").read_text())["previous"] is None
+    time.sleep(1.1)
+    again = json.loads((write(_fake(actloc=0.6), tmp_path, tolerance=0.02) / "results.json").read_text())
+    assert again["previous"] == str(second) and again["regressions"][0] == "actloc at 0.25m/2deg: 70.0 % -> 60.0 %"  # the last like it
 
 
 def test_nightly_evaluation_is_scheduled():
