@@ -131,6 +131,10 @@ def main(argv: list[str] | None = None) -> None:
     lines += [f"| {k} | {v} | {100 * v / max(len(rows), 1):.0f} % |" for k, v in counts.most_common()]
     if rows:
         reg = sum(r["status"] == "ok" for r in rows)
+        blank = [r for r in rows if r["n_features"] < FEW_FEATURES]
+        hidden = sum(r["visible"] < MOSTLY_HIDDEN for r in blank)
+        lines += ["", f"Of the {len(blank)} blank views, {hidden} see less than {MOSTLY_HIDDEN:.0%} of the landmarks they counted (a near "
+                  "surface the map holds few landmarks of, with the landmarks behind it counted): the cause under the blank view."]  # fmt: skip
         lines += ["", f"Registered at all: {reg} of {len(rows)}. Median over these picks: {np.median([r['n_features'] for r in rows]):.0f} SIFT features, "
                   f"{np.median([r['n_inliers'] for r in rows]):.0f} inliers, {np.median([r['counted'] for r in rows]):.0f} landmarks counted of which "
                   f"{100 * np.median([r['visible'] for r in rows]):.0f} % truly visible and {100 * np.median([r['seen30'] for r in rows]):.0f} % observed by a "

@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> None:
              "", f"Command: `python -m benchmarks.label_noise --root {args.root} --version {args.version} --homes {args.homes} --waypoints {args.waypoints}`",
              f"Jitter: up to {100 * args.metres:g} cm per axis and {args.degrees:g} degree in yaw, pitch and roll (uniform). "
              f"Cells labelled again: {n // len(LEVELS) * ncell} views x {args.draws + 1} labellings, each at {len(LEVELS)} levels.", "",
-             f"Relabelled at the stored poses (no jitter), {100 * (E == OG).mean():.2f} % of the outcomes equal the stored labels "
-             "(the labelling is deterministic: the study measures the poses, not the code).", "",
+             f"Relabelled at the stored poses (no jitter), {100 * (E == OG).mean():.2f} % of the outcomes equal the stored labels: the "
+             "rest differ when the same pose is labelled again in another process (not bit-reproducible there): a floor under the flips below.", "",
              "## Flip rate: a cell's outcome at a jittered pose differs from its label (%)", "",
              "| cells | " + " | ".join(threshold_key(*t) for t in ths) + " |", "|---" * (len(ths) + 1) + "|"]  # fmt: skip
     flips = J != OG[:, None]

@@ -26,11 +26,11 @@ from storage.versions import load_version
 
 ANGLES = (15.0, 30.0, 45.0, 60.0)
 RATIOS = (1.25, 1.5, 2.0, 3.0)
-OCCLUSION = (False, True)
+OCCLUSION = ((), ("zbuffer",), ("carve",), ("zbuffer", "carve"))
 LEVELS = (0, 30, 60, 90)
 
 
-def candidates() -> list[tuple[float, float, bool]]:
+def candidates() -> list[tuple[float, float, tuple[str, ...]]]:
     return list(itertools.product(ANGLES, RATIOS, OCCLUSION))
 
 
@@ -41,16 +41,19 @@ def track_scores(root: Path, version: str, split: str, levels=LEVELS, progress=N
     for L in M.split_levels(root, man, split, levels):
         acc = out.setdefault(L.level, {"scores": {}, "t": [], "r": [], "scene": []})
         obs, foot = L.observations("matchable"), O.footprints(L.xyz)
+        carved = O.carve(L.xyz, L.center, obs)
         for w in range(len(L.waypoints)):
             x = L.waypoints[w]
             plain = frustum_counts(L.xyz, x, L.grid, L.K).astype(np.float64)
             tie = plain / (2.0 * (1.0 + plain.max()))
             acc["scores"].setdefault("max_visibility", []).append(plain)
-            vis = O.unoccluded(L.xyz, x, foot)
+            tests = {"zbuffer": O.unoccluded(L.xyz, x, foot), "carve": O.unblocked(L.xyz, x, carved)}
             for ratio in RATIOS:
                 ang = O.observer_angles(L.xyz, L.center, obs, x, ratio)
                 for angle, occ in itertools.product(ANGLES, OCCLUSION):
-                    keep = (ang <= angle) & (vis if occ else True)
+                    keep = ang <= angle
+                    for t in occ:
+                        keep = keep & tests[t]
                     acc["scores"].setdefault((angle, ratio, occ), []).append(frustum_counts(L.xyz, x, L.grid, L.K, keep=keep) + tie)
             acc["t"].append(L.t_err[w])
             acc["r"].append(L.r_err[w])
@@ -78,7 +81,7 @@ def figures(per_level: dict, reps: int = 2000) -> dict:
 
 def _name(k) -> str:
     a, r, o = k
-    return f"{a:g} deg, {r:g}x" + (", occlusion" if o else "")
+    return f"{a:g} deg, {r:g}x" + "".join(f", {t}" for t in o)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -98,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     mean = {k: float(np.mean([np.average([f[lv][k]["success"] for lv in f], weights=[f[lv]["n"] for lv in f]) for f in tracks.values()]))
             for k in candidates()}  # fmt: skip
     base = float(np.mean([np.average([f[lv]["max_visibility"]["success"] for lv in f], weights=[f[lv]["n"] for lv in f]) for f in tracks.values()]))
-    best = max(candidates(), key=lambda k: (round(mean[k], 6), -k[0], k[2] is False))
+    best = max(candidates(), key=lambda k: (round(mean[k], 6), -len(k[2]), -k[0]))  # ties: fewer tests, the narrower angle
     lines = [f"# matchable's parameters chosen on the {args.split} homes of {', '.join(f'{n} ({s})' for n, s in zip(tracks, args.track, strict=True))}",
              "# success at 0.25 m / 2 deg, each level's waypoints pooled per track, tracks weighing the same; command:",
              "# python -m benchmarks.matchable " + " ".join(f"--track {s}" for s in args.track), "",
@@ -112,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
             diff = f"{100 * d['difference']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
             mv = 100 * f[lv]["max_visibility"]["success"]
             lines.append(f"level {lv:2d} % ({f[lv]['n']} waypoints): max-visibility {mv:.1f} %, chosen {100 * f[lv][best]['success']:.1f} %, difference {diff}")
-    chosen = {"max_angle_deg": best[0], "max_ratio": best[1], "occlusion": best[2]}
+    chosen = {"max_angle_deg": best[0], "max_ratio": best[1], "occlusion": list(best[2])}
     lines += ["", "chosen: " + json.dumps(chosen)]
     text = "\n".join(lines) + "\n"
     print(text)

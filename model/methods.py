@@ -247,25 +247,42 @@ class MaxVisibility(Method):
 
 
 # the parameters chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt)
-MATCHABLE = {"max_angle_deg": 30.0, "max_ratio": 2.0, "occlusion": False}
+MATCHABLE = {"max_angle_deg": 30.0, "max_ratio": 2.0, "occlusion": ()}
+OCCLUSION_TESTS = ("zbuffer", "carve")  # model.observations.unoccluded, model.observations.unblocked
 
 
 @register("matchable")
 class Matchable(Method):
     """Max-visibility that counts only what SIFT could match: the in-view landmarks some map camera observed from
-    within ``max_angle_deg`` of the query's ray and ``max_ratio`` of its distance (and, with ``occlusion``, that no
-    nearer landmark of the map hides). Ties go to the plain count. Reads the map's tracks (a COLMAP model's
-    ``points3D``), so it answers on users' models too."""
+    within ``max_angle_deg`` of the query's ray and ``max_ratio`` of its distance, and that the ``occlusion`` tests
+    leave (``zbuffer``: no nearer landmark of the map hides it; ``carve``: the query's ray to it crosses only space the
+    map's rays crossed). Ties go to the plain count. Reads the map's tracks (a COLMAP model's ``points3D``), so it
+    answers on users' models too."""
 
     sees = "the number of visible landmarks per cell that a map camera observed from a similar ray and distance (the map's tracks)"
 
-    def __init__(self, max_angle_deg: float | None = None, max_ratio: float | None = None, occlusion: bool | None = None):
-        given = {"max_angle_deg": max_angle_deg, "max_ratio": max_ratio, "occlusion": occlusion}
+    def __init__(self, max_angle_deg: float | None = None, max_ratio: float | None = None, occlusion: tuple[str, ...] | None = None):
+        given = {"max_angle_deg": max_angle_deg, "max_ratio": max_ratio, "occlusion": None if occlusion is None else tuple(occlusion)}
         self.params = MATCHABLE | {k: v for k, v in given.items() if v is not None}
-        self._footprints: dict[tuple[str, int, int], np.ndarray] = {}
+        if unknown := set(self.params["occlusion"]) - set(OCCLUSION_TESTS):
+            raise ValueError(f"unknown occlusion tests {sorted(unknown)}: use {OCCLUSION_TESTS}")
+        self._map: tuple[tuple, dict] | None = None  # one map's footprints / carved space at a time
 
     def fit(self, data: FitData) -> dict:
-        return dict(self.params)  # chosen on val once (benchmarks/matchable.py), not per evaluation
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.params.items()}  # chosen on val once, not per evaluation
+
+    def _per_map(self, L: MapLevel) -> dict:
+        from . import observations as O
+
+        key = (L.scene_id, L.level, len(L.xyz), id(L))
+        if self._map is None or self._map[0] != key:
+            occ, got = self.params["occlusion"], {}
+            if "zbuffer" in occ:
+                got["foot"] = O.footprints(L.xyz)
+            if "carve" in occ:
+                got["carved"] = O.carve(L.xyz, L.center, L.observations(self.name))
+            self._map = (key, got)
+        return self._map[1]
 
     def keep(self, L: MapLevel, w: int) -> np.ndarray:
         """(n,) bool: the landmarks this method counts for waypoint ``w``."""
@@ -273,11 +290,11 @@ class Matchable(Method):
 
         x = L.waypoints[w]
         keep = O.seen_like(L.xyz, L.center, L.observations(self.name), x, self.params["max_angle_deg"], self.params["max_ratio"])
-        if self.params["occlusion"]:
-            key = (L.scene_id, L.level, len(L.xyz))
-            if key not in self._footprints:
-                self._footprints = {key: O.footprints(L.xyz)}  # one map at a time: evaluation walks map by map
-            keep &= O.unoccluded(L.xyz, x, self._footprints[key])
+        m = self._per_map(L)
+        if "foot" in m:
+            keep &= O.unoccluded(L.xyz, x, m["foot"])
+        if "carved" in m:
+            keep &= O.unblocked(L.xyz, x, m["carved"])
         return keep
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:

@@ -99,3 +99,73 @@ def unoccluded(
     front = zbuf[r0 * cols + c0]
     out[near] = d <= front * (1.0 + slack) + 0.02
     return out
+
+
+# ------------------------------------------------------------------------- free space carved by the map's own rays
+CARVE_VOXEL_M = 0.1
+CARVE_SKIP_M = (0.3, 0.2)  # a query ray is tested from this far past the waypoint to this far short of the landmark
+
+
+@dataclass(frozen=True)
+class Carved:
+    """The space the map's rays crossed (each camera to each landmark it observed), on a voxel grid, dilated by one
+    voxel: a plain wall holds no landmark and stops no z-buffer, but no map camera ever saw through it."""
+
+    origin: np.ndarray
+    voxel: float
+    grid: np.ndarray  # bool (nx, ny, nz)
+
+    def free(self, pts: np.ndarray) -> np.ndarray:
+        ijk = np.floor((pts - self.origin) / self.voxel).astype(np.int64)
+        inside = np.all((ijk >= 0) & (ijk < np.array(self.grid.shape)), axis=-1)
+        out = np.zeros(pts.shape[:-1], bool)
+        k = ijk[inside]
+        out[inside] = self.grid[k[:, 0], k[:, 1], k[:, 2]]
+        return out
+
+
+def carve(xyz: np.ndarray, centers: np.ndarray, obs: Observations, voxel: float = CARVE_VOXEL_M, chunk: int = 20000) -> Carved:
+    """The voxels every observation ray crosses (sampled every half voxel, stopping a voxel short of the landmark)."""
+    from scipy.ndimage import binary_dilation
+
+    xyz, centers = np.asarray(xyz, np.float64), np.asarray(centers, np.float64)
+    pts = np.vstack([xyz, centers]) if len(centers) else xyz
+    lo, hi = pts.min(axis=0) - voxel, pts.max(axis=0) + voxel
+    shape = np.maximum(np.ceil((hi - lo) / voxel).astype(np.int64), 1)
+    grid = np.zeros(tuple(shape), bool)
+    step = voxel / 2
+    for s in range(0, len(obs.landmark), chunk):
+        a, b = centers[obs.camera[s : s + chunk]], xyz[obs.landmark[s : s + chunk]]
+        d = b - a
+        n = np.maximum(np.floor((np.linalg.norm(d, axis=1) - voxel) / step).astype(np.int64), 0)
+        if not n.sum():
+            continue
+        ray = np.repeat(np.arange(len(n)), n)
+        t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step / np.maximum(np.linalg.norm(d, axis=1)[ray], 1e-9)
+        ijk = np.floor((a[ray] + t[:, None] * d[ray] - lo) / voxel).astype(np.int64)
+        ijk = np.clip(ijk, 0, shape - 1)
+        grid[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    return Carved(lo, voxel, binary_dilation(grid))
+
+
+def unblocked(xyz: np.ndarray, x: np.ndarray, carved: Carved, max_range: float = VIEW_RANGE_M, skip: tuple[float, float] = CARVE_SKIP_M) -> np.ndarray:
+    """(n,) bool: the query's ray from ``x`` to the landmark runs through carved space all the way (past the first
+    ``skip[0]`` and short of the last ``skip[1]`` metres), so no surface the map never saw through stands between."""
+    v = np.asarray(xyz, np.float64) - np.asarray(x, np.float64)
+    d = np.linalg.norm(v, axis=1)
+    out = np.zeros(len(v), bool)
+    near = np.flatnonzero(d <= max_range)
+    out[near[d[near] <= skip[0] + skip[1]]] = True  # too near to test: nothing fits between
+    test = near[d[near] > skip[0] + skip[1]]
+    if not len(test):
+        return out
+    step = carved.voxel / 2
+    n = np.floor((d[test] - skip[0] - skip[1]) / step).astype(np.int64) + 1
+    ray = np.repeat(np.arange(len(test)), n)
+    along = skip[0] + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) * step
+    pts = np.asarray(x, np.float64) + (v[test] / d[test, None])[ray] * along[:, None]
+    free = carved.free(pts)
+    blocked = np.zeros(len(test), bool)
+    np.logical_or.at(blocked, ray, ~free)
+    out[test] = ~blocked
+    return out

@@ -61,9 +61,28 @@ def test_a_landmark_behind_a_wall_of_the_maps_own_landmarks_is_hidden():
     cams = [[-1.0, 0.0, 1.5]]  # one map camera saw all of it, from behind the query
     L = _level(xyz, cams, [(k, 0) for k in range(len(xyz))], x)
     i, j = _facing_x(L.grid)
-    seen = int(Matchable(occlusion=False).score(L, 0)["matchable"][i, j])
-    hidden = int(Matchable(occlusion=True).score(L, 0)["matchable"][i, j])
+    seen = int(Matchable(occlusion=()).score(L, 0)["matchable"][i, j])
+    hidden = int(Matchable(occlusion=("zbuffer",)).score(L, 0)["matchable"][i, j])
     assert seen - hidden >= 1 and hidden >= 0.98 * len(wall)
+
+
+def test_a_landmark_behind_a_plain_wall_the_map_never_saw_through_is_blocked():
+    """Two rooms split by a wall at x = 3 that holds no landmark (no z-buffer can see it): the map's cameras in each
+    room saw only their own room, so the space they carved stops at the wall."""
+    rng = np.random.default_rng(0)
+    a = np.column_stack([rng.uniform(0.0, 2.8, 400), np.full(400, 2.0), rng.uniform(0.5, 2.5, 400)])  # room A's side wall
+    b = np.column_stack([np.full(400, 6.0), rng.uniform(-1.8, 1.8, 400), rng.uniform(0.5, 2.5, 400)])  # room B's far wall
+    cams_a = [[cx, cy, 1.5] for cx in (0.5, 1.0, 1.5, 2.0, 2.5) for cy in (-1.5, -0.5, 0.5)]
+    cams_b = [[cx, cy, 1.5] for cx in (4.0, 4.5, 5.0) for cy in (-1.0, 0.0, 1.0)]
+    xyz, centers = np.vstack([a, b]), np.array(cams_a + cams_b, np.float64)
+    pairs = [(k, c) for k in range(400) for c in range(len(cams_a))] + [(400 + k, len(cams_a) + c) for k in range(400) for c in range(len(cams_b))]
+    obs = O.Observations(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+    carved = O.carve(xyz, centers, obs)
+    vis = O.unblocked(xyz, np.array([1.0, 0.0, 1.5]), carved)
+    assert vis[:400].mean() > 0.9 and vis[400:].mean() < 0.05
+    vis_b = O.unblocked(xyz, np.array([4.5, 0.5, 1.5]), carved)  # from room B it is the other way round
+    assert vis_b[400:].mean() > 0.9 and vis_b[:400].mean() < 0.05
+    assert O.unoccluded(xyz, np.array([1.0, 0.0, 1.5]), O.footprints(xyz))[400:].mean() > 0.5  # what the z-buffer alone misses
 
 
 def test_a_map_without_tracks_is_refused_by_name():
