@@ -247,7 +247,7 @@ class MaxVisibility(Method):
 
 
 # the parameters chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt)
-MATCHABLE = {"max_angle_deg": 30.0, "max_ratio": 2.0, "occlusion": ()}
+MATCHABLE = {"max_angle_deg": 60.0, "max_ratio": 1.25, "occlusion": ("zbuffer",)}
 OCCLUSION_TESTS = ("zbuffer", "carve")  # model.observations.unoccluded, model.observations.unblocked
 
 
