@@ -118,7 +118,9 @@ def read_waypoint_ids(path: Path, dtype=np.float64) -> tuple[list[str], np.ndarr
         w = np.asarray(w, dtype)
     except (ValueError, KeyError, OSError) as e:
         raise InputError(path, f"cannot be read as waypoints ({e})", "Pass a .npy, .txt/.csv (x y z per row) or .parquet (x, y, z) file.") from None
-    if w.ndim != 2 or w.shape[1] != 3 or not len(w):
+    if w.ndim == 2 and not len(w):
+        raise InputError(path, "holds no waypoints (no row of numbers)", "Waypoints are rows of x y z (metres, z up), or id x y z.")
+    if w.ndim != 2 or w.shape[1] != 3:
         raise InputError(path, f"holds an array of shape {w.shape}", "Waypoints are rows of x y z (metres, z up).")
     if bad := np.flatnonzero(~np.isfinite(w).all(axis=1)).tolist():
         raise InputError(path, f"has non-finite coordinates (NaN or inf) in rows {bad[:10]}", "Give every waypoint finite x y z (metres, z up).")
