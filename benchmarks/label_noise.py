@@ -112,9 +112,14 @@ def main(argv: list[str] | None = None) -> None:
         rows.append((name, OG[np.arange(n), c, hk].mean()))
     lines += ["| selector | success |", "|---|---|"] + [f"| {k} | {100 * v:.1f} |" for k, v in rows]
     mv = rows[2][1]
-    lines += ["", f"Of the {100 * (upper - mv):.1f}-point gap between max-visibility and the upper bound, {100 * (upper - oracle):.1f} points are noise "
-              f"no method can learn (a selector that knew every cell's outcome up to this jitter reaches {100 * oracle:.1f} %); "
-              f"{100 * (oracle - mv):.1f} points are learnable in principle."]  # fmt: skip
+    best = max(rows[2:], key=lambda r: r[1])
+    pick_flips = [100 * flips[np.arange(n), :, np.array([p[name] for p in picked])][..., hk].mean() for name in picked[0]]
+    lines += ["", f"The jitter oracle (a pick at random among one jittered labelling's successes, scored on the original labels) "
+              f"reaches {100 * oracle:.1f} %, {100 * (upper - oracle):.1f} points under the upper bound: what this noise costs a selector "
+              f"blind to which successes are robust. It is no bound on a method: {best[0]} reaches {100 * best[1]:.1f} % on these "
+              f"waypoint-levels by picking cells whose outcome rarely flips (its pick's flip rate above). Label noise thus explains a "
+              f"few points of the {100 * (upper - mv):.1f}-point gap between max-visibility and the upper bound (a pick flips in "
+              f"{min(pick_flips):.0f}-{max(pick_flips):.0f} % of the draws at {HEADLINE}), not most of it."]  # fmt: skip
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.write_text(text)
