@@ -345,7 +345,7 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
     n = len(ShardArrays(Path(shards["room0"]["shard"])).paths["xyz"])
     assert res["paths"] == 1 and res["frames"] == 2 * n  # room0's path at two sparsity levels
     m = res["methods"]
-    local = {f"{r}_local" for r in ("lwl", "lwl_0.25m2deg", "fif", "max_visibility", "prior")}  # every registered method's local planner
+    local = {f"{r}_local" for r in ("lwl", "lwl_0.25m2deg", "fif", "max_visibility", "matchable", "gbdt", "prior")}  # each method's local planner
     assert set(m) == {"actloc_dp", "actloc_greedy", "actloc_mahalanobis", "forward_facing", "oracle"} | local
     for name, v in m.items():
         assert v["success"]["0.25m/2deg/30deg"] <= m["oracle"]["success"]["0.25m/2deg/30deg"] + 1e-9, name
