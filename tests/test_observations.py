@@ -45,8 +45,9 @@ def test_a_landmark_seen_only_from_behind_or_from_far_is_not_matchable():
     assert O.seen_like(L.xyz, L.center, obs, x, max_ratio=30.0).tolist() == [True, False, True]
     i, j = _facing_x(L.grid)
     assert MaxVisibility().score(L, 0)["max_visibility"][i, j] == 3
-    m = Matchable().score(L, 0)["matchable"]
+    m = Matchable(max_angle_deg=30.0, max_ratio=2.0, occlusion=()).score(L, 0)["matchable"]
     assert int(m[i, j]) == 1 and m.max() < 2  # only landmark 0, the plain count only breaking ties
+    assert Matchable(max_ratio=1.25).score(L, 0)["matchable"].max() < 1  # 0 was seen from 4/3 the distance: past 1.25x
 
 
 def test_a_landmark_behind_a_wall_of_the_maps_own_landmarks_is_hidden():
@@ -61,8 +62,8 @@ def test_a_landmark_behind_a_wall_of_the_maps_own_landmarks_is_hidden():
     cams = [[-1.0, 0.0, 1.5]]  # one map camera saw all of it, from behind the query
     L = _level(xyz, cams, [(k, 0) for k in range(len(xyz))], x)
     i, j = _facing_x(L.grid)
-    seen = int(Matchable(occlusion=()).score(L, 0)["matchable"][i, j])
-    hidden = int(Matchable(occlusion=("zbuffer",)).score(L, 0)["matchable"][i, j])
+    seen = int(Matchable(max_ratio=2.0, occlusion=()).score(L, 0)["matchable"][i, j])
+    hidden = int(Matchable(max_ratio=2.0, occlusion=("zbuffer",)).score(L, 0)["matchable"][i, j])
     assert seen - hidden >= 1 and hidden >= 0.98 * len(wall)
 
 
