@@ -74,11 +74,12 @@ benchmark: setup catalog sealed
 # procedural test homes (version heldout), and the catalog track's 2 val and 6 sealed test homes (preset
 # catalog-heldout: catalog110, catalog111, catalog301..306). Resumes when rerun.
 HELDOUT_HOMES := data/sources/catalog-heldout
+SEALED_ARGS ?=  # e.g. --keep-work: the map folders the failure and label-noise studies read (~30 MB a home)
 sealed: setup
 	@mkdir -p $(HELDOUT_HOMES); for s in 110 111 301 302 303 304 305 306; do f=$(HELDOUT_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
 	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
-	$(BIN)/actloc build --preset benchmark --version heldout --seeds $(HELDOUT_SEEDS)
-	$(BIN)/actloc build --preset catalog-heldout --meshes $(HELDOUT_HOMES) --version catalog-heldout
+	$(BIN)/actloc build --preset benchmark --version heldout --seeds $(HELDOUT_SEEDS) $(SEALED_ARGS)
+	$(BIN)/actloc build --preset catalog-heldout --meshes $(HELDOUT_HOMES) --version catalog-heldout $(SEALED_ARGS)
 
 # The catalog generator's homes (preset catalog): seeds 101..152, 4-7 rooms each, written once as .sh3d files and built
 # like the real homes (resumes when rerun; a home that fails the map's gate is named in the version's notes).
