@@ -25,7 +25,7 @@ from pipeline.frustum import frustum_counts
 from storage.versions import load_version
 
 ANGLES = (15.0, 30.0, 45.0, 60.0)
-RATIOS = (1.25, 1.5, 2.0, 3.0)
+RATIOS = (1.1, 1.25, 1.5, 2.0, 3.0)
 OCCLUSION = ((), ("zbuffer",), ("carve",), ("zbuffer", "carve"))
 LEVELS = (0, 30, 60, 90)
 
