@@ -27,6 +27,7 @@ from model.metrics import argmax_cells
 from pipeline.contract import HEADLINE_THRESHOLD, STATUSES, success
 from pipeline.geometry import in_view, pixels, pose_from_view
 
+from .recipe import parse_track
 from .relabel import Relabeller, home_of, val_levels
 
 FEW_FEATURES = 150  # a view this poor in SIFT features sees a blank or near surface
@@ -70,8 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     pics.mkdir(parents=True, exist_ok=True)
     rows, drawn, n_waypoints, drawn_causes = [], 0, 0, Counter()
     for spec in args.track:
-        track, rv = spec.split("=", 1)
-        root, version = rv.rsplit(":", 1)
+        track, root, version = parse_track(spec, "--track")
         for shard, levels in tqdm(val_levels(Path(root), version, args.split, (args.level,)), desc=track):
             [L] = levels
             cols = ("waypoint", "row", "col", "sparsity", "status", "n_features", "n_matches", "n_inliers", "t_err_m", "r_err_deg")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.recipe import parse_track
 from model import methods as M
 from model import observations as O
 from model.metrics import interval, paired_difference, scene_bootstrap, selection_hits
@@ -45,7 +46,6 @@ def track_scores(root: Path, version: str, split: str, levels=LEVELS, progress=N
         for w in range(len(L.waypoints)):
             x = L.waypoints[w]
             plain = frustum_counts(L.xyz, x, L.grid, L.K).astype(np.float64)
-            tie = plain / (2.0 * (1.0 + plain.max()))
             acc["scores"].setdefault("max_visibility", []).append(plain)
             tests = {"zbuffer": O.unoccluded(L.xyz, x, foot), "carve": O.unblocked(L.xyz, x, carved)}
             for ratio in RATIOS:
@@ -54,7 +54,7 @@ def track_scores(root: Path, version: str, split: str, levels=LEVELS, progress=N
                     keep = ang <= angle
                     for t in occ:
                         keep = keep & tests[t]
-                    acc["scores"].setdefault((angle, ratio, occ), []).append(frustum_counts(L.xyz, x, L.grid, L.K, keep=keep) + tie)
+                    acc["scores"].setdefault((angle, ratio, occ), []).append(M.count_ties_broken(frustum_counts(L.xyz, x, L.grid, L.K, keep=keep), plain))
             acc["t"].append(L.t_err[w])
             acc["r"].append(L.r_err[w])
             acc["scene"].append(L.scene_id)
@@ -94,8 +94,7 @@ def main(argv: list[str] | None = None) -> None:
 
     tracks = {}
     for spec in args.track:
-        name, rv = spec.split("=", 1)
-        root, version = rv.rsplit(":", 1)
+        name, root, version = parse_track(spec, "--track")
         with tqdm(desc=f"{name} waypoint-levels", unit="wp") as bar:
             tracks[name] = figures(track_scores(Path(root), version, args.split, progress=bar.update))
     mean = {k: float(np.mean([np.average([f[lv][k]["success"] for lv in f], weights=[f[lv]["n"] for lv in f]) for f in tracks.values()]))

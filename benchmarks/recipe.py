@@ -69,11 +69,11 @@ def prior_on_val(root: str, version: str, levels: tuple[int, ...] = LEVELS) -> f
     return selection_success(np.stack(s), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
 
 
-def parse_track(text: str) -> tuple[str, str, str]:
+def parse_track(text: str, flag: str = "--val-track") -> tuple[str, str, str]:
     name, sep, where = text.partition("=")
     root, sep2, version = where.rpartition(":")
     if not sep or not sep2 or not name or not root or not version:
-        raise InputError("--val-track", f"is {text!r}", "Give NAME=ROOT:VERSION, e.g. real=data/realhomes:realhomes.")
+        raise InputError(flag, f"is {text!r}", "Give NAME=ROOT:VERSION, e.g. real=data/realhomes:realhomes.")
     return name, root, version
 
 

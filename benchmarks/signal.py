@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.recipe import parse_track
 from model import methods as M
 from model.cell_features import GROUPS, names
 from model.metrics import interval, paired_difference, scene_bootstrap, tied_hits
@@ -51,8 +52,7 @@ def load(tracks: list[str], splits: tuple[str, ...], levels=LEVELS):
 
     X, y, rows = [], [], []
     for spec in tracks:
-        name, rv = spec.split("=", 1)
-        root, version = rv.rsplit(":", 1)
+        name, root, version = parse_track(spec, "--track")
         man = load_version(Path(root), version)
         for split in splits:
             for L in tqdm(list(M.split_levels(Path(root), man, split, levels)), desc=f"{name} {split} map levels"):
@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> None:
     homes = np.array([f"{r[0]}/{r[1]}" for r in rows])
     count = X[:, :, allnames.index("log_count")]
     dense = count >= np.log1p(0.5 * np.expm1(count).max(axis=1, keepdims=True))
-    scores = {"count (max-visibility)": count, "matchable count (30 deg, 2x)": X[:, :, allnames.index("seen30")] + count / (2 * (1 + count.max()))}
+    whole = np.rint(np.expm1(X[:, :, [allnames.index("seen30"), allnames.index("log_count")]].astype(np.float64)))  # the counts, from log1p
+    scores = {"count (max-visibility)": count, "matchable count (30 deg, 2x)": M.count_ties_broken(whole[..., 0][:, None], whole[..., 1][:, None])[:, 0]}
     gains = {}
     for s in SETS:
         cols = [allnames.index(n) for g in s for n in GROUPS[g]]

@@ -38,14 +38,14 @@ class CellFeatures:
 
     def __init__(self, L, groups: tuple[str, ...] = ("A", "B", "C")):
         self.L, self.groups = L, tuple(groups)
+        self.xyz, self.rgb, self.err = (np.asarray(a, np.float64) for a in (L.xyz, L.rgb, L.err))  # once per map, not per cell
         self.axes = np.stack([rotation_from_quat(q)[2] for q in L.q]) if len(L.q) else np.zeros((0, 3))
         self.track = np.log2(np.maximum(np.asarray(L.track if L.track is not None else np.ones(len(L.xyz)), np.float64), 1.0))
         self._foot = O.footprints(L.xyz) if "C" in self.groups else None
 
     def __call__(self, w: int) -> np.ndarray:
         """(cells, features) float32 for waypoint ``w``, row-major cells, columns in ``names(groups)`` order."""
-        L, x = self.L, np.asarray(self.L.waypoints[w], np.float64)
-        xyz = np.asarray(L.xyz, np.float64)
+        L, x, xyz = self.L, np.asarray(self.L.waypoints[w], np.float64), self.xyz
         if "C" in self.groups:
             ang = O.observer_angles(L.xyz, L.center, L.observations("gbdt"), x, max_ratio=2.0)
             vis = O.unoccluded(L.xyz, x, self._foot)
@@ -66,7 +66,7 @@ class CellFeatures:
                 uv = pixels(v, L.K) if n else np.zeros((0, 2))
                 q = np.quantile(d, (0.1, 0.5, 0.9)) if n else np.full(3, 10.0)
                 fisher = float(np.linalg.eigvalsh(fisher_information(v))[0]) if n else 0.0
-                rgb = float(np.asarray(L.rgb, np.float64)[m].std(axis=0).mean()) if n > 1 else 0.0
+                rgb = float(self.rgb[m].std(axis=0).mean()) if n > 1 else 0.0
                 axis = R[2]
                 cam = float(np.degrees(np.arccos(np.clip(near_cam @ axis, -1, 1))).min()) if len(near_cam) else 180.0
                 f += [*q, d.min() if n else 10.0, uv[:, 0].std() / L.K.width if n > 1 else 0.0, uv[:, 1].std() / L.K.height if n > 1 else 0.0,
@@ -74,7 +74,7 @@ class CellFeatures:
             if "C" in self.groups:
                 s15, s30, s45 = (int((m & (ang <= a)).sum()) for a in (15.0, 30.0, 45.0))
                 un = m & vis
-                e = np.asarray(L.err, np.float64)[m]
+                e = self.err[m]
                 f += [np.log1p(s15), np.log1p(s30), np.log1p(s45), s30 / max(n, 1), np.log1p(int(un.sum())), np.log1p(int((un & (ang <= 30.0)).sum())),
                       e.mean() if n else 0.0, self.track[m].mean() if n else 0.0]  # fmt: skip
             rows.append(f)

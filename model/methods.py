@@ -301,9 +301,15 @@ class Matchable(Method):
         from pipeline.frustum import frustum_counts
 
         x = L.waypoints[w]
-        n = frustum_counts(L.xyz, x, L.grid, L.K, keep=self.keep(L, w)).astype(np.float64)
-        plain = frustum_counts(L.xyz, x, L.grid, L.K).astype(np.float64)
-        return {self.name: (n + plain / (2.0 * (1.0 + plain.max()))).astype(np.float32)}
+        n = frustum_counts(L.xyz, x, L.grid, L.K, keep=self.keep(L, w))
+        return {self.name: count_ties_broken(n, frustum_counts(L.xyz, x, L.grid, L.K))}
+
+
+def count_ties_broken(counts: np.ndarray, plain: np.ndarray) -> np.ndarray:
+    """``counts`` (whole numbers per cell, last two axes a waypoint's grid) with ties broken by the ``plain`` count:
+    adds less than 1/2, so no order of ``counts`` changes."""
+    plain = np.asarray(plain, np.float64)
+    return (np.asarray(counts, np.float64) + plain / (2.0 * (1.0 + plain.max(axis=(-2, -1), keepdims=True)))).astype(np.float32)
 
 
 # LightGBM's settings (benchmarks/signal.py compared the feature groups by leave-one-home-out on train + val homes)
@@ -503,14 +509,14 @@ class ActLocMethod(Method):
         with torch.inference_mode():
             return p_good(self.model(batch), self.cfg).float().cpu().numpy()
 
-    def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None) -> np.ndarray:
+    def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, weigh: bool = True) -> np.ndarray:
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
         averaging, the mean over ``draws`` landmark subsamples (draw j > 0 seeded by (key, j)) times ``turns`` turns of
         the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw. The visibility
         input is counted once per waypoint and rolled with each turn. With ``count_weight``, the answer's odds are then
-        weighed by the landmarks in each cell's view (``count_weighted``)."""
-        total, vis = None, None
-        if (self.sample.visibility and self.draws * self.turns > 1) or self.count_weight:  # counted once per waypoint
+        weighed by the landmarks in each cell's view (``count_weighted``), unless ``weigh`` is False."""
+        total, vis, W = None, None, self.count_weight if weigh else 0.0
+        if (self.sample.visibility and self.draws * self.turns > 1) or W:  # counted once per waypoint
             vis = self.visibility(xyz, err, waypoints)
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
@@ -519,7 +525,7 @@ class ActLocMethod(Method):
                 p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis)), -shift, axis=2)
                 total = p if total is None else total + p
         p = total / (self.draws * self.turns)
-        return count_weighted(p, vis, self.count_weight) if self.count_weight else p
+        return count_weighted(p, vis, W) if W else p
 
     def visibility(self, xyz, err, waypoints: np.ndarray) -> np.ndarray:
         """(B, H, W) the visibility input of each waypoint (``model.inputs.visibility_input``) on this model's grid."""
@@ -535,15 +541,11 @@ class ActLocMethod(Method):
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         """The network's own answer under its name; with a count weight, the weighted odds beside it as
         ``<name>_counted`` (a method of its own: never the `actloc` row)."""
+        p = self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track, weigh=False)[0]
         if not self.count_weight:
-            return {self.name: self.probabilities(L, w)}
-        W, self.count_weight = self.count_weight, 0.0
-        try:
-            p = self.probabilities(L, w)
-        finally:
-            self.count_weight = W
+            return {self.name: p}
         vis = self.visibility(L.xyz, L.err, L.waypoints[w : w + 1])[0]
-        return {self.name: p, f"{self.name}_counted": count_weighted(p, vis, W)}
+        return {self.name: p, f"{self.name}_counted": count_weighted(p, vis, self.count_weight)}
 
     def reported(self) -> dict[str, str]:
         return {self.name: self.name} | ({f"{self.name}_counted": f"{self.name}_counted"} if self.count_weight else {})

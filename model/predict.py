@@ -229,10 +229,10 @@ def main(
     name = method or ("actloc_counted" if counted else "actloc")
     _write(out, prob, wp, outside, pred.grid, {"checkpoint": str(checkpoint) if checkpoint else None, "method": name, "map": str(map_dir)})
     if pngs:
-        if checkpoint is not None and not pred.actloc.count_weight:
+        if checkpoint is not None and not counted:
             t_m, r_deg = pred.train_cfg.threshold
             label, shown = f"P(within {t_m:g} m and {r_deg:g}°)", prob
-        elif checkpoint is not None:  # weighted odds are a score: never drawn or named as the network's probability
+        elif counted:  # weighted odds are a score: never drawn or named as the network's probability
             label, shown = f"count-weighted score (w {pred.actloc.count_weight:g}), not a probability", prob
         else:
             lo, hi = prob.min(axis=(1, 2), keepdims=True), prob.max(axis=(1, 2), keepdims=True)

@@ -71,18 +71,19 @@ def read_model(path: Path):
 def check_points_file(path: Path) -> None:
     """Walk a binary points3D.bin's records (id, xyz, rgb, error, track length, track) to its end: a truncated or
     damaged file is named here, where pycolmap would read a garbage track length and allocate gigabytes for it."""
+    import mmap
     import struct
 
-    data = memoryview(Path(path).read_bytes())
-    size, at = len(data), 8
+    size, at = Path(path).stat().st_size, 8
     if size < 8:
         raise InputError(path, f"is {size} bytes: too short for a COLMAP points3D.bin", "Export the model again (COLMAP: File > Export model).")
-    (n,) = struct.unpack_from("<Q", data, 0)
-    k = 0
-    while k < n and at + 51 <= size:
-        (track,) = struct.unpack_from("<Q", data, at + 43)
-        at += 51 + 8 * track
-        k += 1
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:  # paged in, never held whole
+        (n,) = struct.unpack_from("<Q", data, 0)
+        k = 0
+        while k < n and at + 51 <= size:
+            (track,) = struct.unpack_from("<Q", data, at + 43)
+            at += 51 + 8 * track
+            k += 1
     if k == n and at == size:
         return
     fix = "Copy or export the model again (COLMAP: File > Export model); the file is cut short or damaged."

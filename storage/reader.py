@@ -50,14 +50,7 @@ def check_arrays(shard: Path) -> None:
     key = (str(shard), st.st_mtime_ns, st.st_size)
     if key in _CHECKED:
         return
-    bad = []
-    for rel, sha in doc.get("files", {}).items():
-        if rel.startswith("arrays.zarr/"):
-            f = shard / rel
-            if not f.is_file():
-                bad.append(f"{rel} is missing")
-            elif sha256_file(f) != sha:
-                bad.append(f"{rel} differs from its checksum")
+    bad = damaged_files(shard, doc, "arrays.zarr/")
     if bad:
         arrays = sorted({_array_of(b.split(" ")[0]) for b in bad})
         more = f" (and {len(bad) - 3} more)" if len(bad) > 3 else ""
@@ -70,16 +63,28 @@ def check_arrays(shard: Path) -> None:
     _CHECKED.add(key)
 
 
+def damaged_files(shard: Path, doc: dict, prefix: str) -> list[str]:
+    """The files under ``prefix`` that are missing or differ from the sha256 ``doc`` (_SUCCESS.json) recorded."""
+    bad = []
+    for rel, sha in doc.get("files", {}).items():
+        if rel.startswith(prefix):
+            f = Path(shard) / rel
+            if not f.is_file():
+                bad.append(f"{rel} is missing")
+            elif sha256_file(f) != sha:
+                bad.append(f"{rel} differs from its checksum")
+    return bad
+
+
 def check_files(shard: Path, prefix: str) -> None:
     """Every file under ``prefix`` (e.g. ``colmap/``) as _SUCCESS.json recorded it; InputError naming the damage."""
-    shard = Path(shard)
     doc = read_success(shard)
-    bad = [rel for rel, sha in doc.get("files", {}).items() if rel.startswith(prefix) and (not (shard / rel).is_file() or sha256_file(shard / rel) != sha)]
+    bad = damaged_files(shard, doc, prefix)
     if not any(rel.startswith(prefix) for rel in doc.get("files", {})):
         bad = [f"{prefix} (none recorded)"]
     if bad:
         fix = "Delete this shard folder and rebuild its scene (`actloc build` builds only what is missing), then publish a new version."
-        raise InputError(shard, f"is damaged: {', '.join(bad[:3])} missing or not as written", fix)
+        raise InputError(shard, f"is damaged: {'; '.join(bad[:3])}", fix)
 
 
 def _array_of(rel: str) -> str:
@@ -160,7 +165,7 @@ class ShardArrays:
 
         check_files(self.path, "colmap/")
         lm, cam = read_observations(self.path / "colmap", self._group["landmarks/point3D_id"][:])
-        if (cam >= len(self.center)).any() or len(np.unique(cam)) > len(self.center):
+        if (cam >= len(self.center)).any():
             raise InputError(self.path, "has an SfM model whose registered images are not the shard's cameras", "Rebuild the scene.")
         return lm, cam
 
