@@ -35,6 +35,8 @@ from storage.versions import load_version
 
 LEVELS = (0, 30, 60, 90)
 BASE = {"levels": LEVELS, "max_cameras": 64, "size": "small"}
+TRACKS = {"rotate": False, "visibility": True, "reliability": True, "tracks": True}
+SEES = TRACKS | {"matchable": True, "readout": "cells", "observation_bias": True}
 RECIPES = {
     "small, rotations, 64 cameras": {"rotate": True},
     "small, no rotations, 64 cameras": {"rotate": False},
@@ -53,6 +55,19 @@ RECIPES = {
     # the plain recipe with other seeds: the members of a seed ensemble, which benchmarks.tta scores (--model a,b,c)
     "small, no rotations, 64 cameras, visibility, seed 1": {"rotate": False, "visibility": True, "seed": 1},
     "small, no rotations, 64 cameras, visibility, seed 2": {"rotate": False, "visibility": True, "seed": 2},
+    # what the map's tracks add (issue "ActLoc that sees it"): per landmark from where the map saw it (with its error and
+    # track length), per cell the `matchable` counts, the cell readout biased by both, a loss for selection
+    "small, no rotations, 64 cameras, visibility, tracks": TRACKS,
+    "small, no rotations, 64 cameras, visibility, matchable grid": {"rotate": False, "visibility": True, "matchable": True},
+    "small, no rotations, 64 cameras, visibility, tracks, matchable grid": TRACKS | {"matchable": True},
+    "small, no rotations, 64 cameras, visibility, tracks, matchable grid, cell readout, observation bias": SEES,
+    "small, no rotations, 64 cameras, visibility, tracks, matchable grid, cell readout, observation bias, selection loss": SEES | {"selection_loss": 1.0},
+    "small, no rotations, 64 cameras, visibility, matchable grid, selection loss": {
+        "rotate": False,
+        "visibility": True,
+        "matchable": True,
+        "selection_loss": 1.0,
+    },
 }
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 
@@ -92,8 +107,7 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
         members.append(m)
 
     def answer(L) -> np.ndarray:
-        keys = range(len(L.waypoints))
-        mean = np.mean([m.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints, keys, L.track) for m in members], axis=0)
+        mean = np.mean([m.on(L, range(len(L.waypoints))) for m in members], axis=0)
         return count_weighted(mean, members[0].visibility(L.xyz, L.err, L.waypoints), count_weight) if count_weight else mean
 
     return val_success(root, version, levels, answer, manifest)

@@ -50,6 +50,11 @@ class ActLocConfig:
     camera: tuple[float, ...] = ()  # the label views' (width, height, fx, fy, cx, cy) the visibility input assumes
     readout: str = "mean"  # mean: pooled streams -> MLP over every cell (the released head); cells: CellReadout
     readout_layers: int = 2
+    matchable: int = 0  # per-cell `matchable` count channels the cell head reads (batch key "matchable", (B, C, H, W))
+    # columns of a landmark token holding the attention bias's per-landmark terms (model.inputs.bias_columns): with the
+    # cell readout, each cell's attention to a landmark is biased by a learned function of them and of the angle
+    # between the cell's axis and the ray to the landmark ("in this view, seen from here before, not hidden")
+    bias_columns: tuple[int, ...] = ()
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -58,6 +63,8 @@ class ActLocConfig:
             raise ValueError(f"readout {self.readout!r}: use one of {READOUTS}")
         if self.dim % self.heads:
             raise ValueError(f"dim {self.dim} is not divisible by heads {self.heads}")
+        if self.bias_columns and self.readout != "cells":
+            raise ValueError("bias_columns need the cell readout (readout='cells')")
 
 
 class Attention(nn.Module):
@@ -66,12 +73,16 @@ class Attention(nn.Module):
         self.heads, self.dropout = heads, dropout
         self.q, self.kv, self.out = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """``bias``: (B, heads, n, m) added to the attention logits (padded tokens stay masked)."""
         b, n, d = x.shape
         h = self.heads
         q = self.q(x).view(b, n, h, d // h).transpose(1, 2)
         k, v = self.kv(ctx).view(b, ctx.shape[1], 2, h, d // h).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=ctx_mask[:, None, None, :], dropout_p=self.dropout if self.training else 0.0)
+        mask = ctx_mask[:, None, None, :]
+        if bias is not None:
+            mask = bias.masked_fill(~mask, float("-inf"))
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.out(y.transpose(1, 2).reshape(b, n, d))
 
 
@@ -85,8 +96,8 @@ class Block(nn.Module):
         self.n1, self.n2 = nn.LayerNorm(cfg.dim), nn.LayerNorm(cfg.dim)
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
-        x = self.n1(x + self.drop(self.attn(x, ctx, ctx_mask)))
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.n1(x + self.drop(self.attn(x, ctx, ctx_mask, bias)))
         return self.n2(x + self.drop(self.ff(x)))
 
 
@@ -129,17 +140,19 @@ class YawConv(nn.Module):
 
 
 class VisibilityHead(nn.Module):
-    """Per-cell logits from the visibility grid and each row's pitch (whether a count helps depends on where one looks)."""
+    """Per-cell logits from the per-cell grids (the visibility count, the `matchable` counts) and each row's pitch
+    (whether a count helps depends on where one looks)."""
 
     def __init__(self, cfg: ActLocConfig):
         super().__init__()
-        c = cfg.visibility_channels
-        self.net = nn.Sequential(YawConv(2, c), nn.ReLU(), YawConv(c, c), nn.ReLU(), nn.Conv2d(c, cfg.classes, 1))
+        c, cin = cfg.visibility_channels, int(cfg.visibility) + cfg.matchable + 1
+        self.net = nn.Sequential(YawConv(cin, c), nn.ReLU(), YawConv(c, c), nn.ReLU(), nn.Conv2d(c, cfg.classes, 1))
 
-    def forward(self, vis: torch.Tensor) -> torch.Tensor:
-        b, h, w = vis.shape
-        pitch = torch.linspace(1.0, -1.0, h, device=vis.device, dtype=vis.dtype)[None, :, None].expand(b, h, w)
-        return self.net(torch.stack([vis, pitch], dim=1))
+    def forward(self, grids: torch.Tensor) -> torch.Tensor:
+        """``grids``: (B, C, H, W)."""
+        b, _, h, w = grids.shape
+        pitch = torch.linspace(1.0, -1.0, h, device=grids.device, dtype=grids.dtype)[None, None, :, None].expand(b, 1, h, w)
+        return self.net(torch.cat([grids, pitch], dim=1))
 
 
 def cell_directions(rows: int, cols: int) -> torch.Tensor:
@@ -155,20 +168,40 @@ def cell_directions(rows: int, cols: int) -> torch.Tensor:
 
 
 class CellReadout(nn.Module):
-    """One query per cell from its viewing direction, cross-attending to the streams' tokens; logits per cell."""
+    """One query per cell from its viewing direction, cross-attending to the streams' tokens; logits per cell. With
+    ``bias_columns``, a small MLP of (cosine between the cell's axis and the ray to the landmark, the landmark's bias
+    terms, their products) biases each head's attention to each landmark token; camera tokens get none."""
 
     def __init__(self, cfg: ActLocConfig):
         super().__init__()
-        self.rows, self.cols, self.classes = cfg.rows, cfg.cols, cfg.classes
-        self.register_buffer("directions", cell_directions(cfg.rows, cfg.cols), persistent=False)
+        self.rows, self.cols, self.classes, self.heads = cfg.rows, cfg.cols, cfg.classes, cfg.heads
+        self.bias_columns = tuple(cfg.bias_columns)
+        d = cell_directions(cfg.rows, cfg.cols)
+        self.register_buffer("directions", d, persistent=False)
+        axes = torch.stack([d[:, 0] * d[:, 2], d[:, 1] * d[:, 2], d[:, 3]], dim=1)  # unit axis (x, y, z) of each cell's view
+        self.register_buffer("axes", axes, persistent=False)
         self.query = nn.Sequential(nn.Linear(4, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
         self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.readout_layers))
         self.out = nn.Sequential(nn.Linear(cfg.dim, cfg.head_hidden), nn.ReLU(), nn.LayerNorm(cfg.head_hidden), nn.Linear(cfg.head_hidden, cfg.classes))
+        if self.bias_columns:
+            n = 1 + 2 * len(self.bias_columns)
+            self.bias = nn.Sequential(nn.Linear(n, 32), nn.ReLU(), nn.Linear(32, cfg.heads))
 
-    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def attention_bias(self, landmarks: torch.Tensor, extra: int) -> torch.Tensor:
+        """(B, heads, cells, N + extra) from the raw landmark features (B, N, F); zero for the ``extra`` tokens."""
+        ray = F.normalize(landmarks[..., :3], dim=-1)
+        cos = torch.einsum("cd,bnd->bcn", self.axes, ray)  # (B, cells, N)
+        terms = landmarks[..., list(self.bias_columns)]  # (B, N, T)
+        t = terms[:, None].expand(-1, cos.shape[1], -1, -1)
+        pair = torch.cat([cos[..., None], t, cos[..., None] * t], dim=-1)  # (B, cells, N, 1 + 2T)
+        b = self.bias(pair).permute(0, 3, 1, 2)
+        return F.pad(b, (0, extra))
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor, landmarks: torch.Tensor | None = None) -> torch.Tensor:
         q = self.query(self.directions).unsqueeze(0).expand(tokens.shape[0], -1, -1)
+        bias = self.attention_bias(landmarks, tokens.shape[1] - landmarks.shape[1]) if self.bias_columns else None
         for layer in self.layers:
-            q = layer(q, tokens, mask)
+            q = layer(q, tokens, mask, bias)
         return self.out(q).transpose(1, 2).reshape(-1, self.classes, self.rows, self.cols)
 
 
@@ -194,13 +227,14 @@ class ActLoc(nn.Module):
                 nn.LayerNorm(cfg.head_hidden),
                 nn.Linear(cfg.head_hidden, cfg.classes * cfg.rows * cfg.cols),
             )
-        self.visibility = VisibilityHead(cfg) if cfg.visibility else None
+        self.visibility = VisibilityHead(cfg) if cfg.visibility or cfg.matchable else None
 
     def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
         """A batch as ``model.inputs.collate`` makes it -> logits (B, classes, rows, cols).
 
         Reads ``landmarks`` (B, N, 6), ``landmark_mask`` (B, N) bool, ``cameras`` (B, M, 7) and ``camera_mask`` (B, M)
-        bool; masks are True on real tokens; with ``cfg.visibility`` also ``visibility`` (B, rows, cols). Other keys
+        bool; masks are True on real tokens; with ``cfg.visibility`` also ``visibility`` (B, rows, cols), with
+        ``cfg.matchable`` ``matchable`` (B, matchable, rows, cols). Other keys
         (labels, ids) are ignored.
         """
         landmarks, landmark_mask, cameras, camera_mask = data["landmarks"], data["landmark_mask"], data["cameras"], data["camera_mask"]
@@ -214,7 +248,7 @@ class ActLoc(nn.Module):
         if self.cfg.readout == "cells":
             streams = [(x, m) for x, m in ((lm, landmark_mask), (cam, camera_mask)) if x is not None]
             tokens, mask = torch.cat([x for x, _ in streams], dim=1), torch.cat([m for _, m in streams], dim=1)
-            logits = self.readout(tokens, _attendable(mask))
+            logits = self.readout(tokens, _attendable(mask), landmarks if self.use_landmarks else None)
         else:
             if lm is not None:
                 pooled.append(masked_mean(lm, landmark_mask))
@@ -222,7 +256,8 @@ class ActLoc(nn.Module):
                 pooled.append(masked_mean(cam, camera_mask))
             logits = self.head(torch.cat(pooled, dim=-1)).view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
         if self.visibility is not None:
-            logits = logits + self.visibility(data["visibility"])
+            grids = ([data["visibility"][:, None]] if self.cfg.visibility else []) + ([data["matchable"]] if self.cfg.matchable else [])
+            logits = logits + self.visibility(torch.cat(grids, dim=1))
         return logits
 
 

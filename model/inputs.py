@@ -26,6 +26,9 @@ from pipeline.geometry import Grid, Intrinsics
 from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
+from . import observations as O
+from .observations import BIAS_TERMS, TRACK_FEATURES
+
 
 @dataclass(frozen=True)
 class SampleConfig:
@@ -43,6 +46,10 @@ class SampleConfig:
     # the map trusts it, which SfM knows and the positions alone do not say
     reliability: bool = False
     redraw: bool = False  # training: a new subsample per sample each epoch (else every epoch sees the same one)
+    # the map's tracks (model.observations): per landmark token TRACK_FEATURES (from where the map saw it, against the
+    # query's ray and distance; hidden or not), and per cell the `matchable` counts (matchable_input) beside the count
+    tracks: bool = False
+    matchable: bool = False
     seed: int = 0
 
 
@@ -146,12 +153,21 @@ def _crop_kernel(xyz, err, x, half, max_err):
 
 def landmark_features(cfg: SampleConfig) -> int:
     """Features per landmark token: offset xyz and RGB, then density, then reliability (error, track length)."""
-    return 6 + int(cfg.density) + 2 * int(cfg.reliability)
+    return 6 + int(cfg.density) + 2 * int(cfg.reliability) + len(TRACK_FEATURES) * int(cfg.tracks)
 
 
-def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None, track=None):
+def bias_columns(cfg: SampleConfig) -> tuple[int, ...]:
+    """Where the attention bias's per-landmark terms (model.observations.BIAS_TERMS) sit among a token's features."""
+    if not cfg.tracks:
+        return ()
+    first = 6 + int(cfg.density) + 2 * int(cfg.reliability)
+    return tuple(first + TRACK_FEATURES.index(t) for t in BIAS_TERMS)
+
+
+def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = SampleConfig(), rng: np.random.Generator | None = None, track=None, tracks_of=None):
     """Landmark (n, ``landmark_features(cfg)``) and camera (m, 7) features for waypoint x, float32; ``track``: the
-    landmarks' track lengths, needed with ``cfg.reliability``."""
+    landmarks' track lengths, needed with ``cfg.reliability``; ``tracks_of``: indices into ``xyz`` -> their
+    ``TRACK_FEATURES`` (``WaypointTracks.features``), needed with ``cfg.tracks``."""
     idx = _crop(xyz, np.asarray(err), x, np.asarray(cfg.crop_half_extent_m, np.float32), cfg.max_reproj_error_px)
     off = np.asarray(xyz)[idx].astype(np.float32) - np.asarray(x, np.float32)
     counts = np.ones(len(idx))
@@ -172,6 +188,10 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
             raise ValueError("reliability features need the landmarks' track lengths")
         rel_err = np.asarray(err, np.float32)[idx] / np.float32(cfg.max_reproj_error_px)
         feats += [rel_err[:, None], (np.log2(np.maximum(np.asarray(track, np.float32)[idx], 1.0)) / 8.0)[:, None]]
+    if cfg.tracks:
+        if tracks_of is None:
+            raise ValueError("track features need the map's tracks")
+        feats.append(tracks_of(idx))
     lm = np.concatenate(feats, axis=1)
     dc, q = np.asarray(cam_center, np.float32) - np.asarray(x, np.float32), np.asarray(cam_q, np.float32)
     if cfg.max_cameras is not None and len(dc) > cfg.max_cameras:
@@ -193,15 +213,60 @@ def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig =
     return (np.log1p(counts) / VISIBILITY_SCALE).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class MapTracks:
+    """A map level's tracks and its landmarks' footprints (the z-buffer's patches): made once per map, read by every
+    waypoint's track inputs. Indices are into the level's landmark and camera arrays."""
+
+    obs: O.Observations
+    foot: np.ndarray
+
+    @classmethod
+    def of(cls, xyz: np.ndarray, obs: O.Observations) -> MapTracks:
+        return cls(obs, O.footprints(np.asarray(xyz, np.float64)))
+
+
+@dataclass(frozen=True)
+class WaypointTracks:
+    """One waypoint's view of a map's tracks: which landmarks no nearer one hides from it (computed once), the token
+    features of any of them, and the per-cell `matchable` counts."""
+
+    xyz: np.ndarray
+    center: np.ndarray
+    tracks: MapTracks
+    x: np.ndarray
+    visible: np.ndarray
+
+    @classmethod
+    def at(cls, xyz, center, tracks: MapTracks, x) -> WaypointTracks:
+        return cls(xyz, center, tracks, np.asarray(x, np.float64), O.unoccluded(xyz, x, tracks.foot))
+
+    def features(self, idx: np.ndarray) -> np.ndarray:
+        return O.track_features(self.xyz, self.center, self.tracks.obs, idx, self.x, self.visible)
+
+    def grids(self, err, grid: Grid, K: Intrinsics, cfg: SampleConfig) -> np.ndarray:
+        """(3, rows, cols) float32, log1p counts / 8 per cell of the landmarks in view (past the error filter) that a map
+        camera observed from a similar ray and distance (`matchable`'s parameters), that no nearer landmark hides, and
+        both: the `matchable` score as a per-cell input, beside the visibility input's plain count."""
+        keep = np.asarray(err) < cfg.max_reproj_error_px
+        like = O.seen_like(self.xyz, self.center, self.tracks.obs, self.x, O.MATCHABLE["max_angle_deg"], O.MATCHABLE["max_ratio"]) & keep
+        vis = self.visible & keep
+        threads = torch.get_num_threads()
+        counts = [frustum_counts(self.xyz, self.x, grid, K, keep=m, threads=threads) for m in (like, vis, like & vis)]
+        return (np.log1p(np.stack(counts)) / VISIBILITY_SCALE).astype(np.float32)
+
+
 def view_camera(mcfg) -> tuple[Grid, Intrinsics]:
     """The grid and camera a model (its ActLocConfig) scores, for the inputs it reads (the visibility input needs both)."""
     cam = Intrinsics(*mcfg.camera) if mcfg.camera else Intrinsics()
     return Grid(mcfg.rows, mcfg.cols), cam
 
 
-def inference_item(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None, track=None) -> dict:
+def inference_item(
+    xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig, rng, grid: Grid | None = None, K: Intrinsics | None = None, track=None, tracks_of=None
+) -> dict:
     """One waypoint's model inputs as tensors, for ``collate``; the grid and camera are needed with ``cfg.visibility``."""
-    lm, cams = model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg, rng, track)
+    lm, cams = model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg, rng, track, tracks_of)
     item = {"landmarks": torch.from_numpy(lm), "cameras": torch.from_numpy(cams)}
     if cfg.visibility:
         item["visibility"] = torch.from_numpy(visibility_input(xyz, err, x, grid, K, cfg))
@@ -228,6 +293,8 @@ class VersionDataset(torch.utils.data.Dataset):
             self.items += [(k, w, lvl) for w in range(a.n_waypoints) for lvl in cfg.levels]
         self._cache: OrderedDict[int, ShardArrays] = OrderedDict()
         self._visibility: dict[tuple[int, int, int], np.ndarray] = {}  # per sample, unturned: the costliest input to make
+        self._matchable: dict[tuple[int, int, int], np.ndarray] = {}  # the same for the per-cell matchable counts
+        self._tracks: OrderedDict[tuple[int, int], MapTracks] = OrderedDict()  # per (shard, level), as many as scenes cached
         self._epoch = 0
 
     @property
@@ -257,11 +324,22 @@ class VersionDataset(torch.utils.data.Dataset):
                 self._cache.popitem(last=False)
         return self._cache[k]
 
+    def _map_tracks(self, k: int, lvl: int, s: ShardArrays, li: np.ndarray, ci: np.ndarray) -> MapTracks:
+        if (k, lvl) not in self._tracks:
+            from pipeline.observations import restrict
+
+            obs = O.Observations(*restrict(*s.observations, li, ci, len(s.xyz), len(s.center)))
+            self._tracks[(k, lvl)] = MapTracks.of(s.xyz[li], obs)
+            while len(self._tracks) > self.cache_scenes * max(len(self.cfg.levels), 1):
+                self._tracks.popitem(last=False)
+        return self._tracks[(k, lvl)]
+
     def __getitem__(self, i: int) -> dict:
         k, w, lvl = self.items[i]
         s = self._scene(k)
         li, ci = s.subsets(lvl)
         x = s.waypoints[w]
+        wt = WaypointTracks.at(s.xyz[li], s.center[ci], self._map_tracks(k, lvl, s, li, ci), x) if self.cfg.tracks or self.cfg.matchable else None
         rng = np.random.default_rng([self.cfg.seed, k, w, lvl, *([self._epoch] if self.cfg.redraw else [])])
         xyz, center, q = s.xyz[li], s.center[ci], s.q[ci]
         t, r, status = s.locmap_errors(lvl, w) + (s.locmap_status(lvl, w),)
@@ -270,8 +348,14 @@ class VersionDataset(torch.utils.data.Dataset):
             shift = int(np.random.default_rng([self.cfg.seed, k, w, lvl, self._epoch]).integers(t.shape[1]))
             xyz, center, q = rotate_map(xyz, center, q, x, shift * 360.0 / t.shape[1])
             t, r, status = (np.roll(a, shift, axis=1) for a in (t, r, status))
-        lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng, s.track_len[li] if self.cfg.reliability else None)
+        # the track features do not change with a turn of the world: read from the unturned map, same landmark order
+        lm, cams = model_inputs(xyz, s.rgb[li], s.err[li], center, q, x, self.cfg, rng, s.track_len[li] if self.cfg.reliability else None,
+                                wt.features if self.cfg.tracks else None)  # fmt: skip
         extra = {}
+        if self.cfg.matchable:
+            if (k, w, lvl) not in self._matchable:
+                self._matchable[(k, w, lvl)] = wt.grids(s.err[li], s.grid, s.intrinsics, self.cfg)
+            extra["matchable"] = torch.from_numpy(np.roll(self._matchable[(k, w, lvl)], shift, axis=2))
         if self.cfg.visibility:
             if (k, w, lvl) not in self._visibility:
                 self._visibility[(k, w, lvl)] = visibility_input(s.xyz[li], s.err[li], x, s.grid, s.intrinsics, self.cfg)
@@ -307,7 +391,7 @@ def collate(batch: list[dict]) -> dict:
     lm, lm_mask = _pad([b["landmarks"] for b in batch])
     cams, cam_mask = _pad([b["cameras"] for b in batch])
     out = {"landmarks": lm, "landmark_mask": lm_mask, "cameras": cams, "camera_mask": cam_mask}
-    for k in ("visibility", "waypoint", "t_err", "r_err", "label", "status"):
+    for k in ("visibility", "matchable", "waypoint", "t_err", "r_err", "label", "status"):
         if k in batch[0]:
             out[k] = torch.stack([b[k] for b in batch])
     for k in ("scene_id", "waypoint_index", "level"):

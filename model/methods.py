@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.observations import Observations
+from model.observations import MATCHABLE, OCCLUSION_TESTS, Observations
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.geometry import Grid, Intrinsics
 from pipeline.observations import restrict
@@ -246,11 +246,6 @@ class MaxVisibility(Method):
         return {self.name: B.max_visibility(L.xyz, L.waypoints[w], L.grid, L.K)}
 
 
-# the parameters chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt)
-MATCHABLE = {"max_angle_deg": 60.0, "max_ratio": 1.25, "occlusion": ("zbuffer",)}
-OCCLUSION_TESTS = ("zbuffer", "carve")  # model.observations.unoccluded, model.observations.unblocked
-
-
 @register("matchable")
 class Matchable(Method):
     """Max-visibility that counts only what SIFT could match: the in-view landmarks some map camera observed from
@@ -438,6 +433,7 @@ class ActLocMethod(Method):
         self.view = view_camera(model.cfg)  # grid and camera of the visibility input
         self.draws, self.turns = 1, 1  # test-time averaging (``predict``): none unless asked for
         self.count_weight = 0.0  # odds times ((1 + landmarks in view) / (1 + the most)) ** weight (``count_weighted``): none unless asked for
+        self._tracks: tuple = (None, None)  # one map level's MapTracks at a time (``map_tracks``)
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
@@ -453,17 +449,21 @@ class ActLocMethod(Method):
     def sees(self) -> str:
         s = self.sample
         vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
+        vis += ", and per cell the `matchable` counts (seen from a similar ray by a map camera, unhidden; the map's tracks)" if s.matchable else ""
+        trk = "; per landmark, what the map's tracks say of it (from where and how far it was seen, hidden or not)" if s.tracks else ""
+        trk += ", the cell readout's attention biased by it" if getattr(self.model.cfg, "bias_columns", ()) else ""
         box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
         tta = f"; its answer averaged over {self.draws} subsample draws x {self.turns} yaw turns of the map" if self.draws * self.turns > 1 else ""
         tta += (f"; beside it, {self.name}_counted: its odds times ((1 + landmarks in view) / (1 + the most any cell sees)) ** "
                 f"{self.count_weight:g}") if self.count_weight else ""  # fmt: skip
         return (f"the landmarks in a {box} m box around the waypoint (xyz and RGB), at most {s.max_landmarks} of them ({s.subsample} "
-                f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}{tta}")  # fmt: skip
+                f"subsample), the {s.max_cameras or 'all'} map cameras nearest the waypoint (centre and orientation){vis}{trk}{tta}")  # fmt: skip
 
     def inputs(self) -> dict:
         s = self.sample
         return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
-                "max_cameras": s.max_cameras, "visibility": s.visibility, "test_draws": self.draws, "test_turns": self.turns,
+                "max_cameras": s.max_cameras, "visibility": s.visibility, "tracks": s.tracks, "matchable": s.matchable,
+                "observation_bias": bool(getattr(self.model.cfg, "bias_columns", ())), "test_draws": self.draws, "test_turns": self.turns,
                 "test_count_weight": self.count_weight}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:
@@ -475,28 +475,37 @@ class ActLocMethod(Method):
         m.draws, m.turns, m.count_weight = self.draws, self.turns, self.count_weight
         return m
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None) -> dict:
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
         waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
         waypoint's world turned about its vertical by that many yaw columns (``rotate_map``); ``visibility``: each
         waypoint's visibility input in the unturned world, when known (a turn rolls it by ``shift`` columns instead of
-        counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge)."""
+        counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge);
+        ``tracks``: the map's ``MapTracks`` (with the track inputs; read from the unturned world, which they do not
+        depend on, and rolled like the visibility input)."""
         import torch
 
-        from .inputs import collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
+        from .inputs import WaypointTracks, collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
 
-        items, plain = [], replace(self.sample, visibility=False)
+        s = self.sample
+        if (s.tracks or s.matchable) and tracks is None:
+            raise ValueError("this model reads the map's tracks: pass tracks=MapTracks (ActLocMethod.map_tracks)")
+        items, plain = [], replace(s, visibility=False, matchable=False)
         for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
-            pts, col, e, tr = xyz, rgb, err, track
-            if shift and (visibility is not None or not self.sample.visibility):  # only the crop's landmarks turn
-                near = turned_crop_candidates(xyz, x, self.sample.crop_half_extent_m)
+            pts, col, e, tr, near = xyz, rgb, err, track, None
+            if shift and (visibility is not None or not s.visibility):  # only the crop's landmarks turn
+                near = np.flatnonzero(turned_crop_candidates(xyz, x, s.crop_half_extent_m))
                 pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
             pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
-            rng = np.random.default_rng([self.sample.seed, *np.atleast_1d(k).tolist()])
-            item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr)
-            if self.sample.visibility:
-                vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, self.sample)
+            rng = np.random.default_rng([s.seed, *np.atleast_1d(k).tolist()])
+            wt = WaypointTracks.at(xyz, center, tracks, x) if tracks is not None and (s.tracks or s.matchable) else None
+            feats = None if wt is None else (wt.features if near is None else lambda j, near=near, wt=wt: wt.features(near[j]))
+            item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr, tracks_of=feats)
+            if s.visibility:
+                vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, s)
                 item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)
+            if s.matchable:
+                item["matchable"] = torch.from_numpy(np.roll(wt.grids(err, *self.view, s), shift, axis=2))
             items.append(item)
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
 
@@ -509,7 +518,7 @@ class ActLocMethod(Method):
         with torch.inference_mode():
             return p_good(self.model(batch), self.cfg).float().cpu().numpy()
 
-    def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, weigh: bool = True) -> np.ndarray:
+    def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, weigh: bool = True, tracks=None) -> np.ndarray:
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
         averaging, the mean over ``draws`` landmark subsamples (draw j > 0 seeded by (key, j)) times ``turns`` turns of
         the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw. The visibility
@@ -522,7 +531,7 @@ class ActLocMethod(Method):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
-                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis)), -shift, axis=2)
+                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, tracks)), -shift, axis=2)
                 total = p if total is None else total + p
         p = total / (self.draws * self.turns)
         return count_weighted(p, vis, W) if W else p
@@ -533,15 +542,36 @@ class ActLocMethod(Method):
 
         return np.stack([visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints])
 
+    @property
+    def reads_tracks(self) -> bool:
+        return self.sample.tracks or self.sample.matchable
+
+    def map_tracks(self, L: MapLevel):
+        """``L``'s MapTracks when the model reads them (None otherwise), made once per map level; InputError naming
+        the map when it carries no tracks."""
+        from .inputs import MapTracks
+
+        if not self.reads_tracks:
+            return None
+        key = (L.scene_id, L.level, len(L.xyz), id(L.xyz))
+        if self._tracks[0] != key:
+            self._tracks = (key, MapTracks.of(L.xyz, L.observations(self.name)))
+        return self._tracks[1]
+
+    def on(self, L: MapLevel, ws, weigh: bool = True) -> np.ndarray:
+        """(len(ws), H, W) P(success) at waypoints ``ws`` of a map level, each seeded by its index."""
+        ws = list(ws)
+        return self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[ws], ws, L.track, weigh, self.map_tracks(L))
+
     def probabilities(self, L: MapLevel, w: int) -> np.ndarray:
-        return self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track)[0]
+        return self.on(L, [w])[0]
 
     __call__ = probabilities
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         """The network's own answer under its name; with a count weight, the weighted odds beside it as
         ``<name>_counted`` (a method of its own: never the `actloc` row)."""
-        p = self.predict(L.xyz, L.rgb, L.err, L.center, L.q, L.waypoints[w : w + 1], [w], L.track, weigh=False)[0]
+        p = self.on(L, [w], weigh=False)[0]
         if not self.count_weight:
             return {self.name: p}
         vis = self.visibility(L.xyz, L.err, L.waypoints[w : w + 1])[0]

@@ -50,6 +50,12 @@ def seen_like(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.nda
     return observer_angles(xyz, centers, obs, x, max_ratio) <= max_angle_deg
 
 
+# `matchable`'s parameters, chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt):
+# the baseline (model.methods.Matchable) and ActLoc's per-cell input (model.inputs.WaypointTracks.grids) count with them
+MATCHABLE = {"max_angle_deg": 60.0, "max_ratio": 1.25, "occlusion": ("zbuffer",)}
+OCCLUSION_TESTS = ("zbuffer", "carve")  # unoccluded, unblocked
+
+
 # ------------------------------------------------------------------------------------- occlusion from the map alone
 PANORAMA_BIN_DEG = 1.0
 MAX_SPLAT_DEG = 12.0  # a landmark this near covers at most this radius (a few near ones must not blind a whole view)
@@ -168,4 +174,63 @@ def unblocked(xyz: np.ndarray, x: np.ndarray, carved: Carved, max_range: float =
     blocked = np.zeros(len(test), bool)
     np.logical_or.at(blocked, ray, ~free)
     out[test] = ~blocked
+    return out
+
+
+# ------------------------------------------------------------------- ActLoc's inputs from the tracks (issue 44)
+TRACK_FEATURES = ("angle_any", "angle_like", "log_near", "log_far", "cos_mean", "resultant", "unoccluded")
+# where an ActLoc readout finds the two per-landmark terms of its attention bias among these
+BIAS_TERMS = ("angle_like", "unoccluded")
+LIKE_RATIO = 2.0  # the distance ratio of ``angle_like`` (SIFT's scale tolerance; matchable's own ratio is chosen on val)
+
+
+def _pairs_of(obs: Observations, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The observations of landmarks ``idx`` (``obs`` sorted by landmark): for each, its row in ``idx`` and the camera."""
+    lo = np.searchsorted(obs.landmark, idx, side="left")
+    hi = np.searchsorted(obs.landmark, idx, side="right")
+    n = hi - lo
+    row = np.repeat(np.arange(len(idx)), n)
+    e = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + np.repeat(lo, n)
+    return row, obs.camera[e]
+
+
+def track_features(xyz: np.ndarray, centers: np.ndarray, obs: Observations, idx: np.ndarray, x: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
+    """(len(idx), 7) float32, per landmark ``idx`` what its track says about the query at ``x`` (``TRACK_FEATURES``):
+    the smallest angle between the query's ray and an observing camera's ray, of any camera and of those within
+    ``LIKE_RATIO`` of the query's distance (/180; 1 where none); log2 of the query's distance over the nearest and the
+    farthest observer's (/4, clipped to +-1); the cosine between the query's ray and the mean observing ray, and that
+    mean's length (1: seen from one direction, 0: from all around); and ``visible`` (``unoccluded``), 1 when not
+    given. All of them are unchanged by a turn of the world about x's vertical (the rotation augmentation)."""
+    idx = np.asarray(idx, np.int64)
+    out = np.zeros((len(idx), len(TRACK_FEATURES)), np.float32)
+    out[:, :2] = 1.0
+    out[:, 6] = 1.0 if visible is None else np.asarray(visible, np.float32)[idx]
+    if not len(idx):
+        return out
+    row, cam = _pairs_of(obs, idx)
+    X = np.asarray(xyz, np.float64)[idx]
+    q = X - np.asarray(x, np.float64)
+    nq = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
+    if not len(row):
+        return out
+    c = X[row] - np.asarray(centers, np.float64)[cam]
+    nc = np.maximum(np.linalg.norm(c, axis=1), 1e-9)
+    cu = c / nc[:, None]
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", q[row], cu) / nq[row], -1.0, 1.0)))
+    like = np.where((nq[row] <= LIKE_RATIO * nc) & (nc <= LIKE_RATIO * nq[row]), ang, 180.0)
+    a_any, a_like, near, far = np.full(len(idx), 180.0), np.full(len(idx), 180.0), np.full(len(idx), np.inf), np.zeros(len(idx))
+    np.minimum.at(a_any, row, ang)
+    np.minimum.at(a_like, row, like)
+    np.minimum.at(near, row, nc)
+    np.maximum.at(far, row, nc)
+    mean = np.zeros((len(idx), 3))
+    np.add.at(mean, row, cu)
+    seen = np.bincount(row, minlength=len(idx)) > 0
+    mean[seen] /= np.bincount(row, minlength=len(idx))[seen, None]
+    res = np.linalg.norm(mean, axis=1)
+    out[:, 0], out[:, 1] = a_any / 180.0, a_like / 180.0
+    out[seen, 2] = np.clip(np.log2(nq[seen] / near[seen]) / 4.0, -1.0, 1.0)
+    out[seen, 3] = np.clip(np.log2(nq[seen] / np.maximum(far[seen], 1e-9)) / 4.0, -1.0, 1.0)
+    out[:, 4] = np.einsum("ij,ij->i", q, mean) / nq / np.maximum(res, 1e-9) * (res > 0)
+    out[:, 5] = res
     return out

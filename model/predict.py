@@ -35,10 +35,15 @@ class Predictor:
         self.xyz, self.rgb, self.err, self.track = lm["xyz"], lm["rgb"], lm["error"], lm["track_len"]
         self.center, self.q = cams["center"], cams["qvec"]
         self.grid, self.camera = self.actloc.view
+        self.tracks = None  # a model that reads the map's tracks gets them from the map's SfM model (InputError without)
+        if self.actloc.reads_tracks:
+            from .inputs import MapTracks
+
+            self.tracks = MapTracks.of(self.xyz, _tracks(Path(map_dir), lm["point3D_id"], cams["name"]))
 
     def inputs(self, waypoints: np.ndarray) -> dict:
         """One batch's model inputs (no test-time averaging), each waypoint's landmark subsample seeded by where it is."""
-        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, waypoint_keys(waypoints), self.track)
+        return self.actloc.batch(self.xyz, self.rgb, self.err, self.center, self.q, waypoints, waypoint_keys(waypoints), self.track, tracks=self.tracks)
 
     def __call__(self, waypoints: np.ndarray, batch_size: int = 16, progress=None) -> np.ndarray:
         """LocMaps of ``waypoints``; a waypoint's answer is the same alone, in any row and any batch. ``progress``:
@@ -47,7 +52,7 @@ class Predictor:
         starts = range(0, len(waypoints), batch_size)
         for s in progress(starts, len(starts)) if progress else starts:
             part = waypoints[s : s + batch_size]
-            out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, waypoint_keys(part), self.track))
+            out.append(a.predict(self.xyz, self.rgb, self.err, self.center, self.q, part, waypoint_keys(part), self.track, tracks=self.tracks))
         return np.concatenate(out).astype(np.float32)
 
 

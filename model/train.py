@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from model.inputs import SampleConfig, VersionDataset, collate, landmark_features
+from model.inputs import SampleConfig, VersionDataset, bias_columns, collate, landmark_features
 from pipeline.atomic import write_json
 from pipeline.contract import DEFAULT_LEVELS, HEADLINE_THRESHOLD, THRESHOLDS
 from pipeline.errors import InputError
@@ -62,6 +62,9 @@ class TrainConfig:
     redraw: bool = False  # a new landmark subsample per training sample each epoch (model.inputs.SampleConfig.redraw)
     readout: str = "mean"  # mean: the released pooled head; cells: per-cell direction queries (model.actloc.CellReadout)
     selection_loss: float = 0.0  # weight of selection_loss beside the per-cell cross-entropy (0: the paper's loss alone)
+    tracks: bool = False  # landmarks carry their TRACK_FEATURES (model.inputs.SampleConfig.tracks)
+    matchable: bool = False  # the per-cell `matchable` counts as inputs (model.inputs.WaypointTracks.grids)
+    observation_bias: bool = False  # the cell readout's attention biased by the track terms (ActLocConfig.bias_columns)
     epochs: int = 10
     batch_size: int = 8
     lr: float = 3e-4
@@ -90,6 +93,7 @@ def train_config(**params) -> TrainConfig:
 
 RECIPE_FIELDS = ("levels", "size", "variant", "classes", "epochs", "batch_size", "lr", "max_landmarks", "max_cameras", "rotate", "density")
 RECIPE_FIELDS += ("visibility", "selection_loss", "subsample", "threshold", "seed", "reliability", "redraw", "readout")
+RECIPE_FIELDS += ("tracks", "matchable", "observation_bias")
 
 
 def read_recipe(path: Path) -> tuple[dict, str | None]:
@@ -117,6 +121,8 @@ def sample_config(cfg: TrainConfig, **overrides) -> SampleConfig:
     base["visibility"] = cfg.visibility
     base["reliability"] = cfg.reliability
     base["redraw"] = cfg.redraw
+    base["tracks"] = cfg.tracks
+    base["matchable"] = cfg.matchable
     return SampleConfig(**(base | overrides))
 
 
@@ -139,11 +145,18 @@ def model_config(cfg: TrainConfig, rows: int, cols: int, camera: Intrinsics | No
     """``camera``: the label views' camera (VersionDataset.camera), which the visibility input needs at inference."""
     if cfg.size not in MODEL_SIZES:
         raise InputError("--size", f"is {cfg.size!r}", f"Use one of {sorted(MODEL_SIZES)}.")
-    n = landmark_features(sample_config(cfg))
+    if cfg.observation_bias and not (cfg.tracks and cfg.readout == "cells"):
+        raise InputError("--observation-bias", "biases the cell readout by the track features", "Pass --tracks and --readout cells with it.")
+    sample = sample_config(cfg)
+    n = landmark_features(sample)
     extra = ({"landmark_features": n} if n != 6 else {}) | ({"readout": cfg.readout} if cfg.readout != "mean" else {})
-    if cfg.visibility:
+    if cfg.visibility or cfg.matchable:
         cam = camera or Intrinsics()
-        extra |= {"visibility": True, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}
+        extra |= {"visibility": cfg.visibility, "camera": (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)}
+    if cfg.matchable:
+        extra["matchable"] = 3
+    if cfg.observation_bias:
+        extra["bias_columns"] = bias_columns(sample)
     return ActLocConfig(rows=rows, cols=cols, classes=cfg.classes, variant=cfg.variant, **{**MODEL_SIZES[cfg.size], **extra, **cfg.model_overrides})
 
 
@@ -319,7 +332,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
         sizes = f"split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}"
         raise InputError(f"version {cfg.version}", f"{sizes}; both must be non-empty", "Pick splits that hold scenes (`actloc dataset show`).")
     rows, cols = train_ds[0]["label"].shape
-    mcfg = model_config(cfg, rows, cols, train_ds.camera if cfg.visibility else None)
+    mcfg = model_config(cfg, rows, cols, train_ds.camera if cfg.visibility or cfg.matchable else None)
     model = ActLoc(mcfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)

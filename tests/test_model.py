@@ -206,7 +206,7 @@ def test_visibility_head_turns_with_the_map_and_changes_the_cells_it_sees():
     with torch.no_grad():
         a = m(base | {"visibility": vis})
         b = m(base | {"visibility": torch.roll(vis, 5, dims=2)})
-        head = a - m.visibility(vis)  # the token streams' part, the same for both
+        head = a - m.visibility(vis[:, None])  # the token streams' part, the same for both
         torch.testing.assert_close(b - head, torch.roll(a - head, 5, dims=3))
         bumped = vis.clone()
         bumped[:, 3, 9] += 1.0

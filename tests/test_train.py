@@ -282,3 +282,36 @@ def test_a_reliability_model_reads_each_landmarks_error_and_track_length_in_trai
     p = scorer.score(L, 0)["actloc"]
     assert p.shape == (L.grid.rows, L.grid.cols) and np.isfinite(p).all()
     assert np.isfinite(Predictor(Path(meta["checkpoint"]), small_map[0])(np.array([[1.0, 1.0, 1.2]]))).all()
+
+
+def test_a_tracks_model_trains_on_a_versions_tracks_and_predicts_from_a_maps_colmap_model(small_version, small_map, tmp_path):
+    """Training reads each shard's tracks (restricted to the sample's sparsity level), evaluation a level's, predict
+    the map folder's own SfM model; a rotated sample's matchable counts are the unturned ones rolled."""
+    import shutil
+
+    from model.inputs import VersionDataset
+    from model.methods import ActLocMethod, split_levels
+    from model.predict import Predictor
+    from storage.versions import load_version
+
+    kw = {"tracks": True, "matchable": True, "readout": "cells", "observation_bias": True, "epochs": 1, "max_landmarks": 32, "levels": (0, 50)}
+    cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, **kw})
+    from model.train import sample_config
+
+    plain, turned = (VersionDataset(*small_version, cfg=sample_config(cfg, rotate=r)) for r in (False, True))
+    a, b = plain[1], turned[1]
+    assert a["landmarks"].shape[1] == 6 + 7 and a["matchable"].shape == (3, *a["label"].shape) and a["matchable"].max() > 0
+    np.testing.assert_array_equal(b["matchable"].numpy(), np.roll(a["matchable"].numpy(), b["yaw_shift"], axis=2))
+    meta = main(cfg)
+    scorer = ActLocMethod.load(Path(meta["checkpoint"]))
+    assert scorer.reads_tracks and scorer.model.cfg.bias_columns and scorer.model.cfg.matchable == 3
+    root, name = small_version
+    L = next(split_levels(root, load_version(root, name), "test", (50,)))
+    p = scorer.score(L, 0)["actloc"]
+    assert p.shape == (L.grid.rows, L.grid.cols) and np.isfinite(p).all()
+    wp = np.array([[1.0, 1.0, 1.2]])
+    assert np.isfinite(Predictor(Path(meta["checkpoint"]), small_map[0])(wp)).all()
+    bare = tmp_path / "bare"
+    shutil.copytree(small_map[0], bare, ignore=shutil.ignore_patterns("colmap"))
+    with pytest.raises(InputError, match="tracks"):
+        Predictor(Path(meta["checkpoint"]), bare)

@@ -30,6 +30,9 @@ SETTINGS = (
     "reliability",
     "redraw",
     "readout",
+    "tracks",
+    "matchable",
+    "observation_bias",
 )
 
 
@@ -82,6 +85,10 @@ def register(sub) -> None:
     tr.add_argument("--reliability", action="store_const", const=True, help="landmarks carry their reprojection error and track length")
     tr.add_argument("--redraw", action="store_const", const=True, help="a new landmark subsample per sample each epoch")
     tr.add_argument("--readout", choices=["mean", "cells"], help="mean: the released pooled head; cells: a query per cell by its direction")
+    tr.add_argument("--tracks", action="store_const", const=True, help="landmarks carry what the map's tracks say (from where each was seen, hidden or not)")
+    tr.add_argument("--matchable", action="store_const", const=True, help="the `matchable` counts of each cell's view as per-cell inputs")
+    tr.add_argument("--observation-bias", action="store_const", const=True,
+                    help="the cell readout's attention biased by the cell's ray and the landmarks' track terms (needs --tracks, --readout cells)")  # fmt: skip
     tr.add_argument("--selection-loss", type=nonnegative, help="weight of a per-waypoint ranking loss over the cells (0: none)")
     tr.add_argument("--epochs", type=positive_int)
     tr.add_argument("--batch-size", type=positive_int)
