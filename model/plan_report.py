@@ -109,7 +109,7 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
 SUMMARY_KEYS = ("methods", "ci", "paired", "paths", "frames")  # what the selection report's results carry of planning
 
 
-def beside_selection(root: Path, version: str, checkpoint: Path, out: Path, split: str = "test", levels=(0,), lwl_epochs: int = 300, progress=None):
+def beside_selection(root: Path, version: str, checkpoint: Path | None, out: Path, split: str = "test", levels=(0,), lwl_epochs: int = 300, progress=None):
     """The planning evaluation written into a selection report's folder when the split's scenes have paths; its
     results, or None without paths (the CLI's `evaluate` and the evaluate flow both call this)."""
     from . import plan_evaluate
@@ -117,7 +117,7 @@ def beside_selection(root: Path, version: str, checkpoint: Path, out: Path, spli
     if not plan_evaluate.has_paths(Path(root), version, split):
         return None
     cfg = plan_evaluate.config(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs)
-    res = plan_evaluate.evaluate(Path(root), version, Path(checkpoint), cfg, progress=progress)
+    res = plan_evaluate.evaluate(Path(root), version, checkpoint and Path(checkpoint), cfg, progress=progress)
     write(res, Path(root), Path(out))
     return res
 

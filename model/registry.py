@@ -82,6 +82,8 @@ def latest(registry: Path) -> Path:
 
 def resolve(registry: Path, model: str) -> list[Path]:
     """Comma-separated checkpoint paths, ``latest`` (the registry's newest) or ``pretrained`` -> checkpoint files
-    (each checked to be a file)."""
+    (each checked to be a file); ``none``: no checkpoint (the baselines alone)."""
+    if model == "none":
+        return []
     named = {"latest": lambda: latest(Path(registry)), "pretrained": pretrained}
     return [named[m]() if m in named else _check_file(m) for m in model.split(",") if m]

@@ -354,7 +354,9 @@ def evaluate_and_write(root: Path, version: str, checkpoints: list[Path], cfg, r
 
     res = evaluate.evaluate(Path(root), version, [Path(c) for c in checkpoints], cfg, progress=progress)
     out = write(res, Path(reports), cfg.regression_tolerance)
-    plan = plan_report.beside_selection(Path(root), version, Path(checkpoints[0]), out, cfg.split, cfg.levels, cfg.lwl_epochs, plan_progress)
+    plan = plan_report.beside_selection(
+        Path(root), version, Path(checkpoints[0]) if checkpoints else None, out, cfg.split, cfg.levels, cfg.lwl_epochs, plan_progress
+    )
     if plan is not None:
         res["planning"] = {k: plan[k] for k in plan_report.SUMMARY_KEYS}
         res["planning_results"] = plan

@@ -165,7 +165,8 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     out = actloc("train", "--root", root, "--version", name, "--size", "tiny", "--epochs", "1", "--registry", tmp_path / "m", "--json")
     assert out.returncode == 0, out.stderr[-2000:]
     ckpt = json.loads(out.stdout.strip().splitlines()[-1])["checkpoint"]
-    args = ["evaluate", "--model", ckpt, "--version", name, "--root", root, "--out", tmp_path / "reports", "--lwl-epochs", "2", "--json"]
+    log = tmp_path / "test_log.tsv"
+    args = ["evaluate", "--model", ckpt, "--version", name, "--root", root, "--out", tmp_path / "reports", "--lwl-epochs", "2", "--json", "--log", log]
     out = actloc(*args)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -192,6 +193,15 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert (json.loads(actloc(*args).stdout.strip().splitlines()[-1])["regressions"]) == []  # the same model again: nothing regressed
     reports = sorted((tmp_path / "reports" / name).glob("*/report.md"))
     assert len(reports) == 2
+    logged = [line.split("\t")[1] for line in log.read_text().splitlines()[1:]]
+    assert len(logged) == 2 and all(w.startswith("selection (actloc, ") and "matchable" in w and w.endswith("upper_bound)") for w in logged), logged
+    # the baselines alone (their one scoring of a sealed split, before a model's recipe is frozen)
+    out = actloc("evaluate", "--model", "none", "--version", name, "--root", root, "--out", tmp_path / "alone", "--lwl-epochs", "2", "--levels", "0",
+                 "--json")  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    alone = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "actloc" not in alone["methods"] and alone["paired"] == {} and set(alone["paired_baselines"]) == {"matchable-max_visibility", "gbdt-max_visibility"}
+    assert alone["methods"]["max_visibility"] == res["by_sparsity"]["0"]["max_visibility"]  # the same waypoints, the same answer
     full = json.loads((reports[0].parent / "results.json").read_text())
     assert full["fif"]["chosen_on"] == "val" and full["fif"]["variant"] in B.FIF_SCORES  # tuned on val, never on test
     assert full["levels"]["0"]["methods"]["fif"]["_variant"] == full["fif"]["variant"]

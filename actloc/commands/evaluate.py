@@ -31,6 +31,7 @@ def run(args) -> int:
         from model import provenance
 
         what = "selection" + test_time_label(tuple(args.tta), args.count_weight)  # a setting of its own
+        what += f" ({', '.join([*res['methods'], 'upper_bound'])})"  # one logged scoring per method and track (docs/protocol.md)
         provenance.log_scoring(args.log, what, args.split, res["provenance"], out, args.recipe)
     human = [f"report {out / 'report.md'}"]
     for m, v in res["methods"].items():
@@ -57,7 +58,8 @@ def register(sub) -> None:
     d = DEFAULT
     ev = sub.add_parser("evaluate", help="ActLoc vs LWL, FIF, max-visibility and random on a version's test split; writes a report")
     ev.add_argument("--preset", default=d.name, help=f"named defaults: {', '.join(PRESETS)} (default {d.name})")
-    ev.add_argument("--model", default="latest", help="checkpoint (best.pt), several comma-separated (ablations), or latest (newest in --registry)")
+    ev.add_argument("--model", default="latest",
+                    help="checkpoint (best.pt), several comma-separated (ablations), latest (newest in --registry) or none (the baselines alone)")  # fmt: skip
     ev.add_argument("--version", default="latest", help="dataset version, or latest")
     ev.add_argument("--root", type=Path, help=f"dataset root (default {d.root})")
     ev.add_argument("--registry", type=Path, help=f"model registry (default {d.registry})")
