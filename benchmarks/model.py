@@ -28,6 +28,16 @@ def _scene(n: int, m: int = 300, seed: int = 0):
     return xyz, rng.integers(0, 255, (n, 3)), rng.uniform(0, 0.6, n), rng.uniform([0, 0, 1.5], [30, 30, 2], (m, 3)), rng.normal(size=(m, 4))
 
 
+def _observations(xyz: np.ndarray, centers: np.ndarray, per: int = 4):
+    """Synthetic tracks: each landmark observed by its ``per`` nearest map cameras (a real map's tracks are ~4-6 long)."""
+    from scipy.spatial import cKDTree
+
+    from model.observations import Observations
+
+    _, cam = cKDTree(centers).query(xyz, k=per)
+    return Observations(np.repeat(np.arange(len(xyz)), per), cam.reshape(-1).astype(np.int64))
+
+
 def _time(fn, repeat: int) -> float:
     fn()  # warm
     t0 = time.perf_counter()
@@ -120,22 +130,31 @@ def cap_effect(ckpt: str, root: str, version: str, caps: list[tuple[int | None, 
 def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150_000, cameras: int = 300, repeat: int = 15) -> list[tuple[str, float, str]]:
     """A recipe's model end to end, as evaluation, planning and predict run it (``ActLocMethod.predict``: the crop and
     cap, the nearest cameras, the visibility input's frustum counts over every landmark, the forward pass, the
-    test-time turns), one waypoint per call, at the paper's three grids, the median of ``repeat`` calls; untrained
-    weights time the same."""
+    test-time turns; with the track inputs, each waypoint's occlusion test and matchable counts over every landmark), one
+    waypoint per call, at the paper's three grids, the median of ``repeat`` calls; untrained weights time the same. A
+    map's one-off work (the tracks' footprints) is timed on a row of its own."""
+    from model.inputs import MapTracks
     from model.methods import ActLocMethod
     from model.train import model_config, train_config
 
     cfg = train_config(**settings)
     xyz, rgb, err, c, q = _scene(n, cameras)
     x = np.array([[15.0, 15.0, 1.2]])
-    rows = []
+    rows, tracks = [], None
+    obs = _observations(xyz, c)
+    track = np.bincount(obs.landmark, minlength=n) if cfg.reliability else None
+    if cfg.tracks or cfg.matchable:
+        t0 = time.perf_counter()
+        tracks = MapTracks.of(xyz, obs)
+        rows.append((f"recipe's per-map work (footprints of {n // 1000}k landmarks), once per map", 1000 * (time.perf_counter() - t0), "ms"))
     for grid in ((6, 18), (12, 36), (24, 72)):
         m = ActLocMethod(ActLoc(model_config(cfg, *grid)).eval(), cfg)
         for k in turns:
             m.turns = k
-            ms = 1000 * _median_time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0]), repeat)
+            ms = 1000 * _median_time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0], track, tracks=tracks), repeat)
             rows.append((f"recipe, 1 waypoint, {grid[0]}x{grid[1]}, {n // 1000}k landmarks, {cameras} cameras, {k} turns", ms,
-                         f"ms ({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility})"))  # fmt: skip
+                         f"ms ({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility}, "
+                         f"tracks {cfg.tracks}, matchable {cfg.matchable})"))  # fmt: skip
     return rows
 
 

@@ -252,7 +252,8 @@ class WaypointTracks:
         like = O.seen_like(self.xyz, self.center, self.tracks.obs, self.x, O.MATCHABLE["max_angle_deg"], O.MATCHABLE["max_ratio"]) & keep
         vis = self.visible & keep
         threads = torch.get_num_threads()
-        counts = [frustum_counts(self.xyz, self.x, grid, K, keep=m, threads=threads) for m in (like, vis, like & vis)]
+        # each mask holds a few thousand of the map's landmarks (those within view range): counting the copy is faster
+        counts = [frustum_counts(self.xyz[m], self.x, grid, K, threads=threads) for m in (like, vis, like & vis)]
         return (np.log1p(np.stack(counts)) / VISIBILITY_SCALE).astype(np.float32)
 
 

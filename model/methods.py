@@ -475,21 +475,33 @@ class ActLocMethod(Method):
         m.draws, m.turns, m.count_weight = self.draws, self.turns, self.count_weight
         return m
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None) -> dict:
+    def waypoint_tracks(self, xyz, err, center, waypoints: np.ndarray, tracks) -> list[tuple]:
+        """Per waypoint its WaypointTracks and matchable grids (None without that input), in the unturned world: made
+        once per waypoint, whatever the number of test-time turns and draws."""
+        from .inputs import WaypointTracks
+
+        s = self.sample
+        if not (s.tracks or s.matchable):
+            return [(None, None)] * len(waypoints)
+        if tracks is None:
+            raise ValueError("this model reads the map's tracks: pass tracks=MapTracks (ActLocMethod.map_tracks)")
+        wts = [WaypointTracks.at(xyz, center, tracks, x) for x in waypoints]
+        return [(wt, wt.grids(err, *self.view, s) if s.matchable else None) for wt in wts]
+
+    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None, per=None) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
         waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
         waypoint's world turned about its vertical by that many yaw columns (``rotate_map``); ``visibility``: each
         waypoint's visibility input in the unturned world, when known (a turn rolls it by ``shift`` columns instead of
         counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge);
         ``tracks``: the map's ``MapTracks`` (with the track inputs; read from the unturned world, which they do not
-        depend on, and rolled like the visibility input)."""
+        depend on, and rolled like the visibility input), or ``per``: ``waypoint_tracks`` of these waypoints."""
         import torch
 
-        from .inputs import WaypointTracks, collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
+        from .inputs import collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
 
         s = self.sample
-        if (s.tracks or s.matchable) and tracks is None:
-            raise ValueError("this model reads the map's tracks: pass tracks=MapTracks (ActLocMethod.map_tracks)")
+        per = per if per is not None else self.waypoint_tracks(xyz, err, center, waypoints, tracks)
         items, plain = [], replace(s, visibility=False, matchable=False)
         for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
             pts, col, e, tr, near = xyz, rgb, err, track, None
@@ -498,14 +510,14 @@ class ActLocMethod(Method):
                 pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
             pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
             rng = np.random.default_rng([s.seed, *np.atleast_1d(k).tolist()])
-            wt = WaypointTracks.at(xyz, center, tracks, x) if tracks is not None and (s.tracks or s.matchable) else None
+            wt, grids = per[i]
             feats = None if wt is None else (wt.features if near is None else lambda j, near=near, wt=wt: wt.features(near[j]))
             item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr, tracks_of=feats)
             if s.visibility:
                 vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, s)
                 item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)
             if s.matchable:
-                item["matchable"] = torch.from_numpy(np.roll(wt.grids(err, *self.view, s), shift, axis=2))
+                item["matchable"] = torch.from_numpy(np.roll(grids, shift, axis=2))
             items.append(item)
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
 
@@ -527,11 +539,12 @@ class ActLocMethod(Method):
         total, vis, W = None, None, self.count_weight if weigh else 0.0
         if (self.sample.visibility and self.draws * self.turns > 1) or W:  # counted once per waypoint
             vis = self.visibility(xyz, err, waypoints)
+        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks)
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
-                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, tracks)), -shift, axis=2)
+                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per)), -shift, axis=2)
                 total = p if total is None else total + p
         p = total / (self.draws * self.turns)
         return count_weighted(p, vis, W) if W else p

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from pipeline.geometry import VIEW_RANGE_M
@@ -35,13 +36,27 @@ def _rays(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray
 def observer_angles(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_ratio: float = np.inf) -> np.ndarray:
     """(n,) per landmark the smallest angle (degrees) between the query's ray from ``x`` and a map camera's ray to it,
     among the cameras that observed it at a distance within ``max_ratio`` of the query's; 180 where none did."""
-    q, c, nq, nc = _rays(xyz, centers, obs, x)
-    cos = np.einsum("ij,ij->i", q, c) / np.maximum(nq * nc, 1e-12)
-    ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    ang[(nq > max_ratio * nc) | (nc > max_ratio * nq)] = 180.0
-    out = np.full(len(xyz), 180.0)
-    np.minimum.at(out, obs.landmark, ang)
-    return out
+    X, C = np.ascontiguousarray(xyz, np.float64), np.ascontiguousarray(centers, np.float64)
+    best = _best_cosines(X, C, np.asarray(obs.landmark, np.int64), np.asarray(obs.camera, np.int64), np.asarray(x, np.float64), float(max_ratio))
+    return np.degrees(np.arccos(np.clip(best, -1.0, 1.0)))
+
+
+@numba.njit(cache=True)
+def _best_cosines(xyz, centers, landmark, camera, x, max_ratio):
+    """Per landmark the largest cosine between the query's ray and an observing ray within the distance ratio (-1:
+    none): one pass over the observations, where numpy's temporaries and ``minimum.at`` cost ~30x as much."""
+    best = np.full(len(xyz), -1.0)
+    for e in range(len(landmark)):
+        i, j = landmark[e], camera[e]
+        q0, q1, q2 = xyz[i, 0] - x[0], xyz[i, 1] - x[1], xyz[i, 2] - x[2]
+        c0, c1, c2 = xyz[i, 0] - centers[j, 0], xyz[i, 1] - centers[j, 1], xyz[i, 2] - centers[j, 2]
+        nq, nc = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2), np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        if nq > max_ratio * nc or nc > max_ratio * nq:
+            continue
+        cs = (q0 * c0 + q1 * c1 + q2 * c2) / max(nq * nc, 1e-12)
+        if cs > best[i]:
+            best[i] = cs
+    return best
 
 
 def seen_like(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_angle_deg: float = 30.0, max_ratio: float = 2.0) -> np.ndarray:
@@ -77,13 +92,10 @@ def unoccluded(
     """(n,) bool: no other landmark's patch stands in front of it as seen from ``x`` (a z-buffer of the landmarks,
     each splatted as a disc of its ``footprint`` on a panorama around ``x``); ``slack``: the relative depth within
     which a nearer patch is the same surface. Landmarks out of range count as hidden. Map-only: the mesh is never read."""
-    v = np.asarray(xyz, np.float64) - np.asarray(x, np.float64)
-    d = np.linalg.norm(v, axis=1)
-    near = np.flatnonzero((d > 1e-6) & (d <= max_range))
+    near, v, d = _within(np.ascontiguousarray(xyz), np.asarray(x, np.float64), float(max_range))
     out = np.zeros(len(xyz), bool)
     if not len(near):
         return out
-    v, d = v[near], d[near]
     cols, rows = int(round(360 / bin_deg)), int(round(180 / bin_deg))
     az = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
     el = np.degrees(np.arcsin(np.clip(v[:, 2] / d, -1.0, 1.0)))
@@ -91,20 +103,44 @@ def unoccluded(
     c0 = np.minimum((az / bin_deg).astype(np.int64), cols - 1)
     radius = np.minimum(np.degrees(np.arctan2(np.asarray(footprint, np.float64)[near], d)), MAX_SPLAT_DEG) / bin_deg
     k = np.floor(radius).astype(np.int64)
-    zbuf = np.full(rows * cols, np.inf)
-    for kk in np.unique(k):
-        sel = np.flatnonzero(k == kk)
-        dr, dc = np.mgrid[-kk : kk + 1, -kk : kk + 1]
-        disc = dr**2 + dc**2 <= max(kk, 0.5) ** 2
-        dr, dc = dr[disc], dc[disc]
-        rr = np.clip(r0[sel, None] + dr[None], 0, rows - 1)
-        # a disc of kk bins in angle spans more columns near the poles
-        widen = 1.0 / np.maximum(np.cos(np.radians(el[sel])), 0.05)
-        cc = (c0[sel, None] + np.round(dc[None] * widen[:, None]).astype(np.int64)) % cols
-        np.minimum.at(zbuf, (rr * cols + cc).ravel(), np.repeat(d[sel], len(dr)))
+    # a disc of k bins in angle spans more columns near the poles
+    widen = 1.0 / np.maximum(np.cos(np.radians(el)), 0.05)
+    zbuf = _splat(r0, c0, k, widen, d, rows, cols)
     front = zbuf[r0 * cols + c0]
     out[near] = d <= front * (1.0 + slack) + 0.02
     return out
+
+
+@numba.njit(cache=True)
+def _within(xyz, x, max_range):
+    """The landmarks within ``max_range`` of x (and not at it): indices, offsets and distances, in float64."""
+    idx, v, d, n = np.empty(len(xyz), np.int64), np.empty((len(xyz), 3)), np.empty(len(xyz)), 0
+    for i in range(len(xyz)):
+        a, b, c = float(xyz[i, 0]) - x[0], float(xyz[i, 1]) - x[1], float(xyz[i, 2]) - x[2]
+        r = np.sqrt(a * a + b * b + c * c)
+        if r > 1e-6 and r <= max_range:
+            idx[n], v[n, 0], v[n, 1], v[n, 2], d[n] = i, a, b, c, r
+            n += 1
+    return idx[:n], v[:n], d[:n]
+
+
+@numba.njit(cache=True)
+def _splat(r0, c0, k, widen, d, rows, cols):
+    """The z-buffer: each landmark's depth written as a disc of radius k[s] bins around its bin (the nearest wins)."""
+    zbuf = np.full(rows * cols, np.inf)
+    for s in range(len(d)):
+        kk = k[s]
+        lim = max(kk, 0.5) ** 2
+        for dr in range(-kk, kk + 1):
+            rr = min(max(r0[s] + dr, 0), rows - 1)
+            for dc in range(-kk, kk + 1):
+                if dr * dr + dc * dc > lim:
+                    continue
+                cc = (c0[s] + int(np.rint(dc * widen[s]))) % cols
+                b = rr * cols + cc
+                if d[s] < zbuf[b]:
+                    zbuf[b] = d[s]
+    return zbuf
 
 
 # ------------------------------------------------------------------------- free space carved by the map's own rays
