@@ -12,6 +12,9 @@ cannot tell how densely each direction is mapped; the count can, from one direct
 Ours too (``readout="cells"``): instead of mean-pooling each stream into one vector for an MLP that must map it to
 every cell at once, one query per cell, its viewing direction embedded, cross-attends to the landmark and camera
 tokens and a per-cell MLP reads its logits: a cell can look at what lies in its direction.
+Ours, from the map's tracks: landmark tokens may carry what the tracks say of them (model.inputs, ``tracks``), the
+per-cell head may read the `matchable` counts beside the visibility count (``matchable``), and with the cell readout
+each cell's attention to a landmark may be biased by its ray and the landmark's track terms (``bias_columns``).
 All attention goes through torch's scaled_dot_product_attention with padding masks, so padded
 tokens change nothing. Variants: full, cameras (cameras only), landmarks (landmarks only).
 """
