@@ -64,17 +64,65 @@ def _waypoint_index(name: str) -> int:
 # --- export -----------------------------------------------------------------------------------------------------
 
 
+EXPORT_RECORD = "actloc_export.json"  # ours, at an export's top: what it holds (version, split, level, scenes)
+
+
+def _check_export_folder(out: Path, record: dict) -> None:
+    """An export folder holds one version's split at one level: writing another into it would mix them silently
+    (the challenge's scripts read every scene there)."""
+    f = Path(out) / EXPORT_RECORD
+    if not f.is_file():
+        return
+    try:
+        old = json.loads(f.read_text())
+    except (OSError, json.JSONDecodeError):
+        old = {}
+    held = {k: old.get(k) for k in ("version", "split", "level")}
+    if held != {k: record[k] for k in held}:
+        what = f"holds an export of version {held['version']!r} (split {held['split'] or 'all'}, sparsity {held['level']} %)"
+        ask = f"version {record['version']!r} (split {record['split'] or 'all'}, sparsity {record['level']} %)"
+        raise InputError(f"--out {out}", f"{what}; writing {ask} into it would mix them", "Pass another --out folder, or remove that one first.")
+
+
+def _level_model(shard: Path, a, level: int, dst: Path) -> None:
+    """The map at one sparsity level as a COLMAP model: the level's landmarks and cameras of the shard's model (the
+    full model at level 0), written to ``dst``."""
+    from pipeline.observations import registered_names
+
+    rec = colmap_import.read_model(shard / "colmap")
+    li, ci = a.subsets(level)
+    names = registered_names(rec)
+    keep_images = {names[i] for i in ci}
+    keep_points = set(a.point3D_id[li].tolist())
+    for pid in list(rec.point3D_ids()):
+        if pid not in keep_points:
+            rec.delete_point3D(pid)
+    for im in list(rec.images.values()):  # pycolmap 4: an image's pose is its frame's (one image per frame here)
+        if im.has_pose and im.name not in keep_images:
+            rec.deregister_frame(im.frame_id)
+    rec.write(str(dst))
+
+
 def export(root: Path, version: str, out: Path, split: str | None = None, level: int = 0) -> list[Path]:
     """Write each scene of ``version`` (or of one split) in the challenge's layout under ``out``: raw_images/ (our
     ground-truth view poses and intrinsics, the waypoints, the mesh where it is a glb still on disk) and
-    sfm_and_localization_results/ (the map's model, errors at one sparsity level; a failed view: ``inf inf``).
-    Returns the scenes' results folders."""
+    sfm_and_localization_results/ (the map's model at that sparsity level, its errors there; a failed view: ``inf
+    inf``). ``out`` records what it holds (``EXPORT_RECORD``): another version, split or level is refused there, before
+    anything is written. Returns the scenes' results folders."""
+    from pipeline.atomic import write_json
+
     from .reader import ShardArrays
     from .versions import load_version, shard_dirs
 
     manifest = load_version(Path(root), version)
+    shards = shard_dirs(Path(root), manifest, split)
+    record = {"version": manifest["name"], "split": split, "level": int(level), "scenes": []}
+    _check_export_folder(Path(out), record)
+    for shard in shards:  # every scene has the level, before any is written
+        if level not in ShardArrays(shard).levels:
+            raise InputError("--level", f"is {level}, which {shard.name} is not labelled at (has {ShardArrays(shard).levels})", "Export a level it has.")
     written = []
-    for shard in shard_dirs(Path(root), manifest, split):
+    for shard in shards:
         a = ShardArrays(shard)
         k = a.level_index(level)
         raw, res = Path(out) / RAW / a.scene_id, Path(out) / RESULTS / a.scene_id
@@ -83,8 +131,11 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
                 shutil.rmtree(d)
         (res / SFM / REFERENCE).mkdir(parents=True)
         raw.mkdir(parents=True)
-        for f in (shard / "colmap").iterdir():
-            shutil.copy(f, res / SFM / REFERENCE / f.name)
+        if level == 0:
+            for f in (shard / "colmap").iterdir():
+                shutil.copy(f, res / SFM / REFERENCE / f.name)
+        else:
+            _level_model(shard, a, level, res / SFM / REFERENCE)
         if (shard / FEATURES).exists():
             shutil.copy(shard / FEATURES, res / SFM / REFERENCE / FEATURES)
         mesh = Path(pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py())
@@ -109,7 +160,9 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
             (views / CAMERAS).write_text("\n".join(cams) + "\n")
             (errors / ERRORS).write_text("\n".join(errs) + "\n")
         written.append(res)
-        log.info("exported %s: %d waypoints x %d views", a.scene_id, len(wp), g.rows * g.cols)
+        record["scenes"].append(a.scene_id)
+        write_json(Path(out) / EXPORT_RECORD, record, indent=1)
+        log.info("exported %s: %d waypoints x %d views at sparsity %d %%", a.scene_id, len(wp), g.rows * g.cols, level)
     return written
 
 

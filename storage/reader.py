@@ -158,13 +158,18 @@ class ShardArrays:
         return Path(src).stem.removesuffix(".basis") if src else self.scene_id
 
     @cached_property
+    def point3D_id(self) -> np.ndarray:
+        """Each landmark's point3D id in the shard's SfM model (``colmap/``)."""
+        return self._group["landmarks/point3D_id"][:]
+
+    @cached_property
     def observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(landmark, camera) index pairs of the map's tracks, sorted by landmark: which camera observed which
         landmark, read from the shard's SfM model (``colmap/``, checked against _SUCCESS.json first)."""
         from pipeline.observations import read_observations
 
         check_files(self.path, "colmap/")
-        lm, cam = read_observations(self.path / "colmap", self._group["landmarks/point3D_id"][:])
+        lm, cam = read_observations(self.path / "colmap", self.point3D_id)
         if (cam >= len(self.center)).any():
             raise InputError(self.path, "has an SfM model whose registered images are not the shard's cameras", "Rebuild the scene.")
         return lm, cam

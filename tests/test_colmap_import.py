@@ -363,3 +363,33 @@ def test_sparsifying_an_imported_map_says_what_to_do_instead(small_map, tmp_path
     with pytest.raises(InputError, match="imported from a COLMAP model") as e:
         sparsify.main(tmp_path / "imported", 50, tmp_path / "s50")
     assert "sfm_work/database.db" in str(e.value) and not (tmp_path / "s50").exists()
+
+
+def test_an_export_at_a_sparsity_level_holds_that_levels_map_and_never_mixes_with_another(small_version, tmp_path):
+    import pycolmap
+
+    from storage.challenge import EXPORT_RECORD
+    from storage.reader import ShardArrays
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    data = tmp_path / "challenge"
+    code, out, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--split", "train", "--level", "50", "--out", str(data), "--json"])
+    assert code == 0, err[-2000:]
+    record = json.loads((data / EXPORT_RECORD).read_text())
+    assert record["level"] == 50 and record["split"] == "train" and record["version"] == name
+    for shard in shard_dirs(root, load_version(root, name), "train"):
+        a = ShardArrays(shard)
+        li, ci = a.subsets(50)
+        rec = pycolmap.Reconstruction(str(data / "sfm_and_localization_results" / a.scene_id / "scene_reconstruction" / "reference_sfm"))
+        full = pycolmap.Reconstruction(str(shard / "colmap"))
+        assert rec.num_reg_images() == len(ci) < full.num_reg_images()
+        assert 0 < rec.num_points3D() <= len(li) < full.num_points3D()
+        assert set(rec.point3D_ids()) <= set(a.point3D_id[li].tolist())  # only the level's landmarks
+    before = sorted(str(p.relative_to(data)) for p in data.rglob("*"))
+    for args, what in ((["--split", "test"], "would mix them"), (["--split", "train", "--level", "0"], "would mix them")):
+        code, _, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--out", str(data), *args])
+        assert code == 2 and what in err and "another --out" in err, err[-1500:]
+    assert sorted(str(p.relative_to(data)) for p in data.rglob("*")) == before  # refused before anything was written
+    code, _, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--level", "7", "--out", str(tmp_path / "seven")])
+    assert code == 2 and "--level" in err and "7" in err and not (tmp_path / "seven" / "raw_images").exists()
