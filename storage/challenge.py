@@ -182,6 +182,14 @@ def scene_folders(folder: Path) -> list[Path]:
         raise InputError(folder, "is not a folder", "Pass the challenge's training_data folder (or one scene folder).")
     if (folder / SFM).is_dir():
         return [folder]
+    if (folder / WAYPOINTS).is_file() or any(folder.glob(f"waypoint_*/{POSES}")):  # the views' half of one scene
+        twin = folder.parent.parent / RESULTS / folder.name
+        if (twin / SFM).is_dir():
+            return [twin]  # its raw_images twin is found again by name
+        raise InputError(
+            folder, f"is the {RAW}/ half of a challenge scene (its views and poses): the SfM model and the errors are in {RESULTS}/{folder.name}/",
+            f"Pass the training_data folder holding both halves, or the scene's {RESULTS}/{folder.name}/ folder beside this one.",
+        )  # fmt: skip
     base = folder / RESULTS if (folder / RESULTS).is_dir() else folder
     found = sorted(p for p in base.iterdir() if (p / SFM).is_dir())
     if not found:

@@ -219,6 +219,14 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     assert code == 2 and "already a published version" in err  # refused before any work: no orphan shard
     assert sorted(p.name for p in (tmp_path / "imported" / "scenes").rglob("*") if p.is_dir()) == before
     assert set(said["level_0_only"]) == {Path(s).name for s in scenes} and all("database.db" in why for why in said["level_0_only"].values())
+    one = Path(scenes[0]).name  # the views' half of one scene: in its tree it finds its twin, alone it says where the model is
+    code, out, err = cli(
+        ["dataset", "import-actloc", str(tmp_path / "challenge" / "raw_images" / one), "--root", str(tmp_path / "half"), "--name", "h", "--json"]
+    )
+    assert code == 0 and json.loads(out.strip().splitlines()[-1])["scenes"] == 1, err[-2000:]
+    shutil.copytree(tmp_path / "challenge" / "raw_images" / one, tmp_path / "alone" / one)
+    code, _, err = cli(["dataset", "import-actloc", str(tmp_path / "alone" / one), "--root", str(tmp_path / "half2"), "--name", "h"])
+    assert code == 2 and "raw_images/ half" in err and f"sfm_and_localization_results/{one}/" in err, err[-2000:]
     orig = {ShardArrays(s).scene_id: ShardArrays(s) for s in shard_dirs(root, load_version(root, name))}
     back = shard_dirs(tmp_path / "imported", load_version(tmp_path / "imported", "back"))
     assert len(back) == len(orig) == len(scenes)
