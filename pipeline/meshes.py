@@ -341,3 +341,23 @@ def load_scene(path: str | Path, up: str = "auto", unit_scale: float = 1.0) -> S
             "If its units are centimetres pass --unit-scale 0.01 (millimetres: 0.001); if it lies on its side pass --up.",
         )
     return scene
+
+
+def scene_glb(scene: SceneMesh) -> bytes:
+    """A SceneMesh as GLB bytes in its own (z-up, metric) frame, textures and colours kept: the mesh in the frame of
+    the poses and SfM model made from it, which a reader that takes a GLB's coordinates as they are (the ActLoc
+    challenge's Open3D capture script) needs. glTF's own convention is y-up, so a glTF viewer shows it lying down."""
+    from PIL import Image
+
+    meshes = []
+    for p in scene.parts:
+        if p.texture is not None and p.uv is not None:
+            mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(p.texture), baseColorFactor=[255, 255, 255, 255])
+            visual = trimesh.visual.TextureVisuals(uv=p.uv, material=mat)
+        elif p.colors is not None:
+            visual = trimesh.visual.ColorVisuals(vertex_colors=np.column_stack([p.colors, np.full(len(p.colors), 255, np.uint8)]))
+        else:
+            mat = trimesh.visual.material.PBRMaterial(baseColorFactor=[int(255 * c) for c in p.base_color] + [255])
+            visual = trimesh.visual.TextureVisuals(material=mat)
+        meshes.append(trimesh.Trimesh(p.vertices, p.faces, visual=visual, process=False))
+    return trimesh.Scene(meshes).export(file_type="glb")

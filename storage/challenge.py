@@ -103,6 +103,23 @@ def _level_model(shard: Path, a, level: int, dst: Path) -> None:
     rec.write(str(dst))
 
 
+def _export_mesh(shard: Path, dst: Path) -> None:
+    """The scene's mesh as a GLB in the frame of the exported poses and model (z-up, metric: loaded as the build loaded
+    it), where the source is still on disk: the challenge's capture script reads a GLB's coordinates as they are,
+    so a y-up GLB beside z-up poses would put its cameras metres off (a waypoint 8 m up in a 2.7 m room)."""
+    from pipeline.meshes import load_scene, scene_glb
+
+    from .reader import read_success
+
+    src = Path(pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py())
+    if not src.is_file():
+        log.warning("%s: its mesh %s is not on this machine; exported without one", shard.name, src)
+        return
+    m = read_success(shard).get("config", {}).get("map", {})
+    kw = {} if src.suffix.lower() == ".sh3d" else {"up": m.get("up", "auto"), "unit_scale": m.get("unit_scale", 1.0)}
+    dst.write_bytes(scene_glb(load_scene(src, **kw)))
+
+
 def export(root: Path, version: str, out: Path, split: str | None = None, level: int = 0) -> list[Path]:
     """Write each scene of ``version`` (or of one split) in the challenge's layout under ``out``: raw_images/ (our
     ground-truth view poses and intrinsics, the waypoints, the mesh where it is a glb still on disk) and
@@ -138,9 +155,7 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
             _level_model(shard, a, level, res / SFM / REFERENCE)
         if (shard / FEATURES).exists():
             shutil.copy(shard / FEATURES, res / SFM / REFERENCE / FEATURES)
-        mesh = Path(pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py())
-        if mesh.suffix.lower() == ".glb" and mesh.is_file():  # its parser finds the mesh as <name after the first dash>.glb
-            shutil.copy(mesh, raw / f"{a.scene_id.split('-', 1)[-1]}.glb")
+        _export_mesh(shard, raw / f"{a.scene_id.split('-', 1)[-1]}.glb")  # its parser finds <name after the first dash>.glb
         wp = a.waypoints
         (raw / WAYPOINTS).write_text("# id x y z\n" + "".join(f"{i + 1} {x:.6f} {y:.6f} {z:.6f}\n" for i, (x, y, z) in enumerate(wp)))
         K, g = a.intrinsics, a.grid

@@ -6,6 +6,7 @@ import sqlite3
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pycolmap
 import pytest
 
@@ -211,6 +212,16 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     first = challenge_scene(tmp_path / "challenge", Path(scenes[0]).name)
     assert first["points3D"] > 0 and first["mesh"].is_file() and len(first["views"]) == len(first["waypoints"])
     assert all(len(v) == g.rows * g.cols for v in first["views"])
+    # the mesh in the poses' frame as the challenge's Open3D script reads it (a GLB's coordinates as they are): z-up
+    import trimesh
+
+    from pipeline.meshes import load_scene
+
+    raw = trimesh.load(first["mesh"], force="mesh", process=False)
+    built = load_scene(pq.read_table(shard_dirs(root, load_version(root, name))[0] / "scenes.parquet").column("source")[0].as_py())
+    np.testing.assert_allclose(raw.bounds, built.geometry.bounds, atol=1e-4)
+    wp = first["waypoints"]
+    assert (wp[:, 2] > raw.bounds[0, 2]).all() and (wp[:, 2] < raw.bounds[1, 2]).all()  # every waypoint between floor and ceiling
     code, out, err = cli(["dataset", "import-actloc", str(tmp_path / "challenge"), "--root", str(tmp_path / "imported"), "--name", "back", "--json"])
     assert code == 0, err[-2000:]
     said = json.loads(out.strip().splitlines()[-1])
