@@ -556,6 +556,12 @@ class ActLocMethod(Method):
         return np.stack([visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints])
 
     @property
+    def paper_inputs(self) -> bool:
+        """Only what the released model reads: landmarks (xyz, RGB) and cameras, pooled by the released head."""
+        s = self.sample
+        return not (s.visibility or s.tracks or s.matchable or s.density or s.reliability) and self.model.cfg.readout == "mean"
+
+    @property
     def reads_tracks(self) -> bool:
         return self.sample.tracks or self.sample.matchable
 
@@ -631,7 +637,8 @@ def check_unseen(method: ActLocMethod, checkpoint: Path, manifest: dict, split: 
 
 def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: str = "cpu", tta: tuple[int, int] = (1, 1),
                    count_weight: float = 0.0) -> list[ActLocMethod]:  # fmt: skip
-    """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations), actloc_<k>; ``tta``: its
+    """One method per checkpoint, leak-checked, named actloc, actloc_<variant> (ablations; actloc_paper for one with only the
+    released model's inputs), actloc_<k>; ``tta``: its
     test-time averaging, (draws, turns); ``count_weight``: see ``count_weighted``."""
     from . import registry
 
@@ -643,6 +650,8 @@ def actloc_methods(checkpoints: list[Path], manifest: dict, split: str, device: 
         check_unseen(m, ck, manifest, split)
         names = [o.name for o in out]
         m.name = "actloc" if not names else f"actloc_{m.variant}" if f"actloc_{m.variant}" not in names else f"actloc_{len(names)}"
+        if names and m.paper_inputs and m.variant == "full" and "actloc_paper" not in names:
+            m.name = "actloc_paper"  # the paper-faithful ablation beside a model that reads more
         if names and Path(ck).resolve() == registry.PRETRAINED.resolve():
             m.name = "pretrained"  # the committed model beside the one just trained
         out.append(m)

@@ -122,3 +122,21 @@ def test_a_model_that_reads_tracks_refuses_a_map_without_them_by_name():
         m.score(L, 0)
     with pytest.raises(InputError, match="observation-bias"):
         model_config(TrainConfig(observation_bias=True, readout="cells"), 6, 18)
+
+
+def test_the_paper_faithful_ablation_is_named_beside_a_model_that_reads_more(tmp_path):
+    from dataclasses import asdict
+
+    from model import registry
+    from model.methods import actloc_methods
+    from model.train import config_dict
+
+    paths = []
+    for k, tcfg in enumerate((TrainConfig(visibility=True, tracks=True, size="tiny"), TrainConfig(size="tiny"), TrainConfig(size="tiny"))):
+        mcfg = model_config(tcfg, 6, 18, K)
+        state = {"model": ActLoc(mcfg).state_dict(), "model_config": asdict(mcfg), "train_config": config_dict(tcfg), "meta": {}}
+        registry.save(state, tmp_path / f"{k}.pt")
+        paths.append(tmp_path / f"{k}.pt")
+    names = [m.name for m in actloc_methods(paths, {"name": "v", "splits": {"test": ["h"]}}, "test")]
+    assert names == ["actloc", "actloc_paper", "actloc_full"]
+    assert [m.name for m in actloc_methods(paths[1:2], {"name": "v", "splits": {"test": ["h"]}}, "test")] == ["actloc"]  # alone it is ActLoc
