@@ -138,6 +138,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--levels", default=",".join(map(str, LEVELS)), help="sparsity levels to train and choose on (default %(default)s)")
     ap.add_argument("--val-track", action="append", default=[], help="NAME=ROOT:VERSION: choose on these versions' val splits (repeatable)")
+    ap.add_argument("--own-val-track", metavar="NAME",
+                    help="count the training version's own val split as a track of this name (its figure is the epoch's: a model is never scored "
+                         "on homes it was validated on elsewhere)")  # fmt: skip
     args = ap.parse_args()
     tracks = [parse_track(t) for t in args.val_track]
     levels = tuple(int(v) for v in args.levels.split(","))
@@ -146,12 +149,14 @@ def main() -> None:
     val_homes = manifest["splits"].get("val", [])
     if tracks:
         val_homes = [h for _, root, version in tracks for h in load_version(root, version)["splits"].get("val", [])]
+        val_homes += manifest["splits"].get("val", []) if args.own_val_track else []
     if len(val_homes) < MIN_VAL_HOMES:
         raise InputError(f"version {args.version}", f"has {len(val_homes)} val homes", f"The protocol compares recipes on >= {MIN_VAL_HOMES}: add val seeds.")
     names = list(RECIPES)
     if args.recipes:
         names = [names[int(i)] for i in args.recipes.split(",")]
-    where = ", ".join(f"{n} ({r}:{v})" for n, r, v in tracks) if tracks else "its val split"
+    where = ", ".join([f"{n} ({r}:{v})" for n, r, v in tracks] + ([f"{args.own_val_track} (its own val split)"] if args.own_val_track else []))
+    where = where if tracks else "its val split"
     title = f"ActLoc recipes trained on {args.version}, chosen on {where} ({len(val_homes)} val homes), {args.epochs} epochs"
     rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version, levels), f"% at {HEADLINE}")]
     scores: dict[str, dict] = {}
@@ -169,7 +174,7 @@ def main() -> None:
         note = f"% (best epoch {meta['best_epoch'] + 1}/{args.epochs}, {minutes:.1f} min, {ref}; {args.registry}/{run})"
         rows.append((f"val selection success, {name}", 100 * meta["best_val_selection_success"], note))
         chosen_by = meta["best_val_selection_success"]
-        per_track = {}
+        per_track = {args.own_val_track: meta["best_val_selection_success"]} if args.own_val_track else {}
         for tname, troot, tversion in tracks:
             per_track[tname] = track_success(Path(meta["checkpoint"]), troot, tversion, levels)
             rows.append((f"  {tname} val selection success, {name}", 100 * per_track[tname], f"% ({troot}:{tversion})"))
@@ -183,7 +188,8 @@ def main() -> None:
     recipe = {
         "recipe": best, "name": scores[best]["run"], "train": scores[best]["train"],
         "chosen_on": {"version": args.version, "split": "val", "homes": sorted(val_homes), "metric": f"selection success at {HEADLINE}",
-                      "tracks": {n: f"{r}:{v}" for n, r, v in tracks}},
+                      "tracks": {n: f"{r}:{v}" for n, r, v in tracks} | ({args.own_val_track: f"{args.root}:{args.version} (own val)"}
+                                                                                if args.own_val_track else {})},
         "candidates": {k: v["val_selection_success"] for k, v in scores.items()},
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
