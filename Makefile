@@ -23,17 +23,16 @@ run: setup
 	$(BIN)/actloc train --preset $(PRESET) --version $(VERSION) --resume $(TRAIN_ARGS)
 	$(BIN)/actloc evaluate --preset $(PRESET) --version $(VERSION) --model latest,pretrained
 
-# The benchmark (the protocol: docs/protocol.md). ActLoc, LWL and gbdt train on the catalog generator's homes (make
-# catalog, preset catalog) and are scored once on the sealed test split (make sealed): the procedural benchmark's 6
-# sealed homes (preset benchmark, version heldout: its 10 val and 6 test homes) and the catalog track's 6 (preset
-# catalog-heldout), with Sweet Home 3D's 4 non-reserved test homes as a stress track (preset realhomes). Builds them
-# (each resumes when rerun), runs the learning curve on the val homes (make curve: the recipe chosen on the val tracks,
-# $(CATALOG_RECIPE), and LWL on the first 5/10/20/40 catalog homes), then scores the curve's largest point against
-# every baseline on each track (LWL trained on the same homes; `actloc` the network's own answer, `actloc_counted`
-# beside it with COUNT_WEIGHT), logs each scoring in $(BENCH_OUT)/test_log.tsv, copies the reports into $(BENCH_OUT)/,
-# $(BENCH_OUT)/catalog/test/ and $(BENCH_OUT)/realhomes/test/ (committed), writes the tracks side by side
-# ($(BENCH_OUT)/tracks.md) and publishes the model as the pretrained one. One torch thread: on a busy 2-core machine two
-# threads make the per-view baselines' tiny MLP calls ~25x slower.
+# The benchmark (the protocol: docs/protocol.md). ActLoc and every learned baseline (LWL, gbdt, the prior, FIF's variant
+# choice) train on the catalog generator's homes 101-114 (version $(TRAIN_VERSION) of preset catalog); the recipe is
+# chosen on val (benchmarks.recipe: candidates $(SEALED_RECIPES), $(EPOCHS) epochs, chosen by the mean over the procedural val
+# homes and the training version's own val split); the chosen run and the paper-faithful ablation (recipe 1) are then
+# scored on each sealed test track (make sealed: the procedural benchmark's 6 sealed homes, the catalog track's 6) and on
+# Sweet Home 3D's 4 non-reserved test homes as a stress track (preset realhomes), each scoring logged in
+# $(BENCH_OUT)/test_log.tsv; the reports go to $(BENCH_OUT)/sealed/<track>/ (committed), side by side in
+# $(BENCH_OUT)/tracks.md, and the chosen run becomes the pretrained model. Every step resumes when rerun; a scoring rerun
+# is a new line in the log. One torch thread per scoring: on a busy 2-core machine two threads make the per-view
+# baselines' tiny MLP calls ~25x slower.
 BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
 CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
@@ -42,33 +41,34 @@ HELDOUT_SEEDS := 1004,1006,1007,1008,1009,1010,1011,1012,1018,1019,2000,2001,200
 CATALOG_ROOT ?= data/catalog
 CURVE_VERSION ?= catalog52
 PROC_TRACK ?= data/benchmark:heldout
-BENCH_SIZE ?= 40
-# ActLoc's count weight (model.methods.count_weighted), chosen on both val tracks for the curve's 5/10/20-home models
-# (benchmarks/results/catalog/count_weight_val.txt); COUNT_WEIGHT=0 scores the network's own answer
-COUNT_WEIGHT ?= 16
-# the curve's BENCH_SIZE-home point: "RUN_FOLDER SUBSET_VERSION" (its model, and the homes its LWL trains on)
-BENCH_POINT = $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) --point-of $(BENCH_SIZE)
-benchmark: setup catalog sealed
+TRAIN_HOMES := data/sources/catalog14
+TRAIN_VERSION ?= catalog14
+SEALED_RECIPES ?= 1,6,16,18,19,20
+EPOCHS ?= 8
+# the test-time count weight of the learning curve's scorings (0: the network's own answer)
+COUNT_WEIGHT ?= 0
+TRAIN_REGISTRY := models/$(TRAIN_VERSION)
+TRAIN_RECIPE := $(BENCH_OUT)/$(TRAIN_VERSION)/recipe.json
+SEALED_TRACKS := "benchmark heldout data/benchmark procedural" "catalog-heldout catalog-heldout $(CATALOG_ROOT) catalog" \
+  "realhomes realhomes data/realhomes real-stress"
+benchmark: setup sealed
+	@mkdir -p $(TRAIN_HOMES); for s in $$(seq 101 114); do f=$(TRAIN_HOMES)/catalog$$s.sh3d; [ -f $$f ] || \
+	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
+	$(BIN)/actloc build --preset catalog --meshes $(TRAIN_HOMES) --version $(TRAIN_VERSION)
 	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
 	$(BIN)/actloc build --preset realhomes --meshes $(REAL_HOMES) --version realhomes
-	$(MAKE) curve
-	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
-	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset benchmark --version heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
-	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
-	  last=$$(ls -d reports/heldout/*/ | sort | tail -1); mkdir -p $(BENCH_OUT); rm -f $(BENCH_OUT)/locmap_*.png; \
-	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/; \
-	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset realhomes --model $$1/best.pt --fit-root $(CATALOG_ROOT) --fit-version $$2 \
-	    --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
-	  last=$$(ls -d reports/realhomes/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/realhomes/test; \
-	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/realhomes/test/; \
-	  OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset catalog-heldout --version catalog-heldout --model $$1/best.pt --fit-root $(CATALOG_ROOT) \
-	    --fit-version $$2 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE); \
-	  last=$$(ls -d reports/catalog-heldout/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/catalog/test; \
-	  cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/catalog/test/; \
-	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/results.json catalog=$(BENCH_OUT)/catalog/test/results.json \
-	    real-stress=$(BENCH_OUT)/realhomes/test/results.json --out $(BENCH_OUT)/tracks.md; \
-	  $(BIN)/python -m benchmarks.pretrained --run $$1 --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT); \
-	  echo "reports: $(BENCH_OUT)/report.md, $(BENCH_OUT)/realhomes/test/report.md, $(BENCH_OUT)/tracks.md"
+	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root $(CATALOG_ROOT) --version $(TRAIN_VERSION) --recipes $(SEALED_RECIPES) --epochs $(EPOCHS) \
+	  --registry $(TRAIN_REGISTRY) --out $(BENCH_OUT)/$(TRAIN_VERSION) --val-track procedural=$(PROC_TRACK) --own-val-track catalog
+	@set -e; run=$(TRAIN_REGISTRY)/$$($(BIN)/python -c "import json; print(json.load(open('$(TRAIN_RECIPE)'))['name'])"); \
+	  for track in $(SEALED_TRACKS); do set -- $$track; \
+	    OMP_NUM_THREADS=1 $(BIN)/actloc evaluate --preset $$1 --version $$2 --root $$3 --model $$run/best.pt,$(TRAIN_REGISTRY)/recipe-1/best.pt \
+	      --fit-root $(CATALOG_ROOT) --fit-version $(TRAIN_VERSION) --levels 0,30,60,90 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(TRAIN_RECIPE); \
+	    last=$$(ls -d reports/$$2/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/sealed/$$4; rm -f $(BENCH_OUT)/sealed/$$4/*.png; \
+	    cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/sealed/$$4/; done; \
+	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/sealed/procedural/results.json catalog=$(BENCH_OUT)/sealed/catalog/results.json \
+	    real-stress=$(BENCH_OUT)/sealed/real-stress/results.json --out $(BENCH_OUT)/tracks.md; \
+	  $(BIN)/python -m benchmarks.pretrained --run $$run --recipe $(TRAIN_RECIPE); \
+	  echo "reports: $(BENCH_OUT)/sealed/*/report.md, $(BENCH_OUT)/tracks.md"
 
 # The sealed test split (docs/protocol.md), built before anything is tuned beside it: the benchmark's 10 val and 6 sealed
 # procedural test homes (version heldout), and the catalog track's 2 val and 6 sealed test homes (preset
@@ -105,16 +105,15 @@ recipes: setup
 	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root data/benchmark --version benchmark --recipes $(RECIPES)
 
 # Planning evaluation (preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
-# every 20 cm waypoint labelled; every planner scored with the benchmark's model (make benchmark first) and LWL trained
-# on the benchmark's train split; the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
+# every 20 cm waypoint labelled; every planner scored with the benchmark's model (the pretrained one: make benchmark
+# first) and LWL trained on the same homes ($(TRAIN_VERSION)); the report goes to benchmarks/results/planning/. LWL-local's 10 views per waypoint is
 # the time budget measured here (ActLoc's ~15 ms per waypoint with its visibility input / LWL's ~1.5 ms per view),
 # fixed so the report repeats. It does not bind on the 6x18 grid: a view has at most 9 cells within 30 degrees.
 planning: setup
 	$(BIN)/actloc build --preset planning --version planning
-	@set -e; point=$$($(BENCH_POINT)); set -- $$point; \
-	  OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model $$1/best.pt \
-	  --lwl-root $(CATALOG_ROOT) --lwl-version $$2 --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
-	  --log $(BENCH_OUT)/test_log.tsv --recipe $(CATALOG_RECIPE) --count-weight $(COUNT_WEIGHT)
+	OMP_NUM_THREADS=1 $(BIN)/actloc plan evaluate --preset planning --version planning --model models/pretrained/actloc.pt \
+	  --lwl-root $(CATALOG_ROOT) --lwl-version $(TRAIN_VERSION) --lwl-budget-views 10 --out $(BENCH_OUT)/planning \
+	  --log $(BENCH_OUT)/test_log.tsv --recipe $(TRAIN_RECIPE)
 
 # A local Prefect server + worker in the background, with the deployments of prefect.yaml; `make down` stops them.
 up: setup

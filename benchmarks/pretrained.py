@@ -21,8 +21,7 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0) -> Path:
     m = json.loads((run / "meta.json").read_text())
     meta = {
         "source": str(run / "best.pt"),
-        "made_by": f"make benchmark: the recipe {recipe} trained on {m['dataset_version']} (the learning curve's largest point), "
-        f"then python -m benchmarks.pretrained --run {run}",
+        "made_by": f"the recipe {recipe} trained on {m['dataset_version']} (the benchmark's chosen run), then python -m benchmarks.pretrained --run {run}",
         "recipe": json.loads(Path(recipe).read_text()),
         **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
         **{k: m[k] for k in ("train_config", "model_config")},
