@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numba
@@ -160,7 +160,7 @@ def bias_columns(cfg: SampleConfig) -> tuple[int, ...]:
     """Where the attention bias's per-landmark terms (model.observations.BIAS_TERMS) sit among a token's features."""
     if not cfg.tracks:
         return ()
-    first = 6 + int(cfg.density) + 2 * int(cfg.reliability)
+    first = landmark_features(replace(cfg, tracks=False))  # the track features come last
     return tuple(first + TRACK_FEATURES.index(t) for t in BIAS_TERMS)
 
 
@@ -340,7 +340,9 @@ class VersionDataset(torch.utils.data.Dataset):
         s = self._scene(k)
         li, ci = s.subsets(lvl)
         x = s.waypoints[w]
-        wt = WaypointTracks.at(s.xyz[li], s.center[ci], self._map_tracks(k, lvl, s, li, ci), x) if self.cfg.tracks or self.cfg.matchable else None
+        # the z-buffer over the level's landmarks, only when something reads it: the matchable grids are cached per sample
+        needs = self.cfg.tracks or (self.cfg.matchable and (k, w, lvl) not in self._matchable)
+        wt = WaypointTracks.at(s.xyz[li], s.center[ci], self._map_tracks(k, lvl, s, li, ci), x) if needs else None
         rng = np.random.default_rng([self.cfg.seed, k, w, lvl, *([self._epoch] if self.cfg.redraw else [])])
         xyz, center, q = s.xyz[li], s.center[ci], s.q[ci]
         t, r, status = s.locmap_errors(lvl, w) + (s.locmap_status(lvl, w),)

@@ -451,7 +451,7 @@ class ActLocMethod(Method):
         vis = ", and the number of visible landmarks per cell (log-scaled) from every landmark of the level" if s.visibility else ""
         vis += ", and per cell the `matchable` counts (seen from a similar ray by a map camera, unhidden; the map's tracks)" if s.matchable else ""
         trk = "; per landmark, what the map's tracks say of it (from where and how far it was seen, hidden or not)" if s.tracks else ""
-        trk += ", the cell readout's attention biased by it" if getattr(self.model.cfg, "bias_columns", ()) else ""
+        trk += ", the cell readout's attention biased by it" if self.model.cfg.bias_columns else ""
         box = " x ".join(f"{2 * h:g}" for h in s.crop_half_extent_m)
         tta = f"; its answer averaged over {self.draws} subsample draws x {self.turns} yaw turns of the map" if self.draws * self.turns > 1 else ""
         tta += (f"; beside it, {self.name}_counted: its odds times ((1 + landmarks in view) / (1 + the most any cell sees)) ** "
@@ -463,7 +463,7 @@ class ActLocMethod(Method):
         s = self.sample
         return {"crop_m": [2 * h for h in s.crop_half_extent_m], "max_landmarks": s.max_landmarks, "subsample": s.subsample,
                 "max_cameras": s.max_cameras, "visibility": s.visibility, "tracks": s.tracks, "matchable": s.matchable,
-                "observation_bias": bool(getattr(self.model.cfg, "bias_columns", ())), "test_draws": self.draws, "test_turns": self.turns,
+                "observation_bias": bool(self.model.cfg.bias_columns), "test_draws": self.draws, "test_turns": self.turns,
                 "test_count_weight": self.count_weight}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:

@@ -261,8 +261,9 @@ def track_features(xyz: np.ndarray, centers: np.ndarray, obs: Observations, idx:
     np.maximum.at(far, row, nc)
     mean = np.zeros((len(idx), 3))
     np.add.at(mean, row, cu)
-    seen = np.bincount(row, minlength=len(idx)) > 0
-    mean[seen] /= np.bincount(row, minlength=len(idx))[seen, None]
+    per = np.bincount(row, minlength=len(idx))
+    seen = per > 0
+    mean[seen] /= per[seen, None]
     res = np.linalg.norm(mean, axis=1)
     out[:, 0], out[:, 1] = a_any / 180.0, a_like / 180.0
     out[seen, 2] = np.clip(np.log2(nq[seen] / near[seen]) / 4.0, -1.0, 1.0)

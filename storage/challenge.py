@@ -136,8 +136,8 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
     record = {"version": manifest["name"], "split": split, "level": int(level), "scenes": []}
     _check_export_folder(Path(out), record)
     for shard in shards:  # every scene has the level, before any is written
-        if level not in ShardArrays(shard).levels:
-            raise InputError("--level", f"is {level}, which {shard.name} is not labelled at (has {ShardArrays(shard).levels})", "Export a level it has.")
+        if level not in (have := ShardArrays(shard).levels):
+            raise InputError("--level", f"is {level}, which {shard.name} is not labelled at (has {have})", "Export a level it has.")
     written = []
     for shard in shards:
         a = ShardArrays(shard)
