@@ -103,29 +103,63 @@ def _level_model(shard: Path, a, level: int, dst: Path) -> None:
     rec.write(str(dst))
 
 
-def _export_mesh(shard: Path, dst: Path) -> None:
-    """The scene's mesh as a GLB in the frame of the exported poses and model (z-up, metric: loaded as the build loaded
-    it), where the source is still on disk: the challenge's capture script reads a GLB's coordinates as they are,
-    so a y-up GLB beside z-up poses would put its cameras metres off (a waypoint 8 m up in a 2.7 m room)."""
-    from pipeline.meshes import load_scene, scene_glb
+def _source_mesh(shard: Path):
+    """The scene's mesh as the build loaded it (z-up, metric, any source), or None where its source is not on this
+    machine."""
+    from pipeline.meshes import load_scene
 
     from .reader import read_success
 
     src = Path(pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py())
     if not src.is_file():
-        log.warning("%s: its mesh %s is not on this machine; exported without one", shard.name, src)
-        return
+        return None
     m = read_success(shard).get("config", {}).get("map", {})
     kw = {} if src.suffix.lower() == ".sh3d" else {"up": m.get("up", "auto"), "unit_scale": m.get("unit_scale", 1.0)}
-    dst.write_bytes(scene_glb(load_scene(src, **kw)))
+    return load_scene(src, **kw)
 
 
-def export(root: Path, version: str, out: Path, split: str | None = None, level: int = 0) -> list[Path]:
+def _export_mesh(mesh, shard: Path, dst: Path) -> None:
+    """The scene's mesh as a GLB in the frame of the exported poses and model, where the source is still on disk: the
+    challenge's capture script reads a GLB's coordinates as they are, so a y-up GLB beside z-up poses would put its
+    cameras metres off (a waypoint 8 m up in a 2.7 m room)."""
+    from pipeline.meshes import scene_glb
+
+    if mesh is None:
+        log.warning("%s: its mesh is not on this machine; exported without one", shard.name)
+        return
+    dst.write_bytes(scene_glb(mesh))
+
+
+def _mapping_views(shard: Path) -> list:
+    """The mapping images at their ground-truth poses (map_images.parquet), in the order the build captured them."""
+    from pipeline.capture import CapturedImage
+    from pipeline.geometry import pose_from_view, quat_from_rotation
+
+    rows = pq.read_table(shard / "map_images.parquet").to_pylist()
+    out = []
+    for r in rows:
+        c = [r["x"], r["y"], r["z"]]
+        R, t = pose_from_view(np.array(c), r["yaw_deg"], r["pitch_deg"])
+        out.append(CapturedImage(r["name"], c, r["yaw_deg"], r["pitch_deg"], list(map(float, quat_from_rotation(R))), list(map(float, t))))
+    return out
+
+
+def _write_pose_files(folder: Path, poses: list[tuple[str, np.ndarray, np.ndarray]], K: Intrinsics) -> None:
+    """A folder's img_name_to_colmap_Tcw.txt (``name`` and cam_from_world) and img_nm_to_colmap_cam.txt (its PINHOLE)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / POSES).write_text("".join(colmap_import.pose_line(n, R, t) + "\n" for n, R, t in poses))
+    cam = f" PINHOLE {K.width} {K.height} " + " ".join(f"{v:.9g}" for v in K.colmap_params())
+    (folder / CAMERAS).write_text("".join(f"{n}{cam}\n" for n, _, _ in poses))
+
+
+def export(root: Path, version: str, out: Path, split: str | None = None, level: int = 0, images: bool = False, progress=None) -> list[Path]:
     """Write each scene of ``version`` (or of one split) in the challenge's layout under ``out``: raw_images/ (our
-    ground-truth view poses and intrinsics, the waypoints, the mesh where it is a glb still on disk) and
-    sfm_and_localization_results/ (the map's model at that sparsity level, its errors there; a failed view: ``inf
-    inf``). ``out`` records what it holds (``EXPORT_RECORD``): another version, split or level is refused there, before
-    anything is written. Returns the scenes' results folders."""
+    ground-truth poses and intrinsics of the mapping images and of every view, the waypoints, the mesh in their frame
+    where its source is still on disk) and sfm_and_localization_results/ (the map's model at that sparsity level, its
+    errors there; a failed view: ``inf inf``). ``images``: also the images themselves, rendered again from the mesh,
+    the model's ``database.db`` and each waypoint's ``results.txt`` (see ``_export_images``). ``out`` records what it
+    holds (``EXPORT_RECORD``): another version, split or level is refused there, before anything is written. Returns
+    the scenes' results folders."""
     from pipeline.atomic import write_json
 
     from .reader import ShardArrays
@@ -133,11 +167,18 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
 
     manifest = load_version(Path(root), version)
     shards = shard_dirs(Path(root), manifest, split)
-    record = {"version": manifest["name"], "split": split, "level": int(level), "scenes": []}
+    record = {"version": manifest["name"], "split": split, "level": int(level), "scenes": [], "images": {}}
     _check_export_folder(Path(out), record)
-    for shard in shards:  # every scene has the level, before any is written
+    for shard in shards:  # every scene has the level (and, for images, its mesh and mapping images), before any is written
         if level not in (have := ShardArrays(shard).levels):
             raise InputError("--level", f"is {level}, which {shard.name} is not labelled at (has {have})", "Export a level it has.")
+        if images:
+            src = pq.read_table(shard / "scenes.parquet", columns=["source"]).column("source")[0].as_py()
+            if not Path(src).is_file() or not (shard / "map_images.parquet").is_file() or _model_intrinsics(shard / "colmap") is None:
+                raise InputError(
+                    "--images", f"needs each scene's mesh to render its images again, and {shard.name}'s ({src}) is not on this machine",
+                    "Export without --images, or put the mesh back where the build read it.",
+                )  # fmt: skip
     written = []
     for shard in shards:
         a = ShardArrays(shard)
@@ -146,44 +187,109 @@ def export(root: Path, version: str, out: Path, split: str | None = None, level:
         for d in (raw, res):
             if d.exists():
                 shutil.rmtree(d)
-        (res / SFM / REFERENCE).mkdir(parents=True)
+        model = res / SFM / REFERENCE
+        model.mkdir(parents=True)
         raw.mkdir(parents=True)
         if level == 0:
             for f in (shard / "colmap").iterdir():
-                shutil.copy(f, res / SFM / REFERENCE / f.name)
+                shutil.copy(f, model / f.name)
         else:
-            _level_model(shard, a, level, res / SFM / REFERENCE)
+            _level_model(shard, a, level, model)
         if (shard / FEATURES).exists():
-            shutil.copy(shard / FEATURES, res / SFM / REFERENCE / FEATURES)
-        _export_mesh(shard, raw / f"{a.scene_id.split('-', 1)[-1]}.glb")  # its parser finds <name after the first dash>.glb
+            shutil.copy(shard / FEATURES, model / FEATURES)
+        mesh = _source_mesh(shard)
+        _export_mesh(mesh, shard, raw / f"{a.scene_id.split('-', 1)[-1]}.glb")  # its parser finds <name after the first dash>.glb
         wp = a.waypoints
         (raw / WAYPOINTS).write_text("# id x y z\n" + "".join(f"{i + 1} {x:.6f} {y:.6f} {z:.6f}\n" for i, (x, y, z) in enumerate(wp)))
+        map_K = _model_intrinsics(shard / "colmap")
+        mapping = _mapping_views(shard) if (shard / "map_images.parquet").is_file() and map_K else []
+        if mapping:  # the mapping images' poses and camera, as the challenge's scene_reconstruction/ holds them
+            _write_pose_files(raw / SFM, [(v.name, rotation_from_quat(np.array(v.qvec)), np.array(v.tvec)) for v in mapping], map_K)
         K, g = a.intrinsics, a.grid
         t_err, r_err = a.t_err[k, :, a.roll0], a.r_err[k, :, a.roll0]
         for i, w in enumerate(wp):
             views, errors = raw / f"waypoint_{i + 1}", res / f"waypoint_{i + 1}" / SFM
-            views.mkdir()
             errors.mkdir(parents=True)
-            poses, cams, errs = [], [], ["# image_name trans_e_m rot_e_deg"]
+            _write_pose_files(views, [(view_name(i + 1, yaw, pitch), *pose_from_view(w, yaw, pitch)) for _, _, yaw, pitch in g.cells()], K)
+            errs = ["# image_name trans_e_m rot_e_deg"]
             for r, c, yaw, pitch in g.cells():
-                name = view_name(i + 1, yaw, pitch)
-                poses.append(colmap_import.pose_line(name, *pose_from_view(w, yaw, pitch)))
-                cams.append(f"{name} PINHOLE {K.width} {K.height} " + " ".join(f"{v:.9g}" for v in K.colmap_params()))
                 te, re_ = float(t_err[i, r, c]), float(r_err[i, r, c])
-                errs.append(f"{name} {te:.9g} {re_:.9g}" if np.isfinite(te) and np.isfinite(re_) else f"{name} inf inf")
-            (views / POSES).write_text("\n".join(poses) + "\n")
-            (views / CAMERAS).write_text("\n".join(cams) + "\n")
+                ok = np.isfinite(te) and np.isfinite(re_)
+                errs.append(f"{view_name(i + 1, yaw, pitch)} " + (f"{te:.9g} {re_:.9g}" if ok else "inf inf"))
             (errors / ERRORS).write_text("\n".join(errs) + "\n")
+        if images:
+            record["images"][a.scene_id] = _export_images(shard, a, mesh, mapping, map_K, raw, res, t_err, r_err, progress)
         written.append(res)
         record["scenes"].append(a.scene_id)
         write_json(Path(out) / EXPORT_RECORD, record, indent=1)
-        log.info("exported %s: %d waypoints x %d views at sparsity %d %%", a.scene_id, len(wp), g.rows * g.cols, level)
+        log.info("exported %s: %d waypoints x %d views at sparsity %d %%%s", a.scene_id, len(wp), g.rows * g.cols, level, " with images" if images else "")
     return written
 
 
+def _model_intrinsics(model: Path) -> Intrinsics | None:
+    """The intrinsics of a built map's one PINHOLE camera (ours: COLMAP's principal point less 0.5); None for a model
+    of other cameras (an imported one: its own files say them)."""
+    cams = list(colmap_import.read_model(model).cameras.values())
+    if len(cams) != 1 or cams[0].model.name != "PINHOLE":
+        return None
+    cam = cams[0]
+    fx, fy, cx, cy = (float(v) for v in cam.params[:4])
+    return Intrinsics(int(cam.width), int(cam.height), fx, fy, cx - 0.5, cy - 0.5)
+
+
+def _export_images(shard: Path, a, mesh, mapping: list, map_K: Intrinsics, raw: Path, res: Path, t_err, r_err, progress=None) -> dict:
+    """The scene's images rendered again from its mesh: the mapping images in raw_images/<scene>/scene_reconstruction/
+    images/, a ``database.db`` of their SIFT beside the model (checked to hold the model's own keypoints; left out,
+    and said, where it does not), and per waypoint its views as ``waypoint_<n>/images/<name>.png`` and, localized by
+    our localizer against the exported model, ``results.txt`` (``name`` and the estimated cam_from_world, the views it
+    localized, as the challenge's match_and_localize.py writes its estimates). Returns what was written and how often
+    the views' successes agree with the labels'."""
+    from pipeline import challenge_images, features
+    from pipeline.contract import HEADLINE_THRESHOLD, success
+    from pipeline.localize import LocalizeConfig, pose_errors
+    from pipeline.render import Renderer
+
+    from .reader import read_success
+
+    model = res / SFM / REFERENCE
+    cfg, fcfg = read_success(shard).get("config", {}).get("labels", {}).get("localize", {}), features.load(shard)
+    lcfg = LocalizeConfig(**cfg)
+    with Renderer(mesh, map_K) as r:
+        challenge_images.render_mapping(r, mapping, raw / SFM / "images")
+    why = challenge_images.write_database(
+        model / DATABASE, raw / SFM / "images", [v.name for v in mapping], map_K, fcfg, colmap_import.read_model(shard / "colmap")
+    )
+    out = {"mapping_images": len(mapping), "views": 0, "database": not why}
+    if why:
+        log.warning("%s: no %s in the export: the mapping images rendered here do not give the model's keypoints (%s)", a.scene_id, DATABASE, why)
+        out["why"] = why
+    index = None if why else challenge_images.map_index(colmap_import.read_model(model), model / DATABASE, a.intrinsics, lcfg)
+    sift, g, agree = features.Extractor(fcfg), a.grid, []
+    cells = list(g.cells())
+    with Renderer(mesh, a.intrinsics) as r:
+        for i, w in enumerate(progress(a.waypoints, len(a.waypoints)) if progress else a.waypoints):
+            names = [view_name(i + 1, yaw, pitch) for _, _, yaw, pitch in cells]
+            poses = [pose_from_view(w, yaw, pitch) for _, _, yaw, pitch in cells]
+            (raw / f"waypoint_{i + 1}" / "images").mkdir()
+            frames = challenge_images.render_to(r, poses, [raw / f"waypoint_{i + 1}" / "images" / f"{n}.png" for n in names])
+            out["views"] += len(frames)
+            if index is None:
+                continue
+            found = challenge_images.localize(index, frames, sift, lcfg)
+            lines = [colmap_import.pose_line(n, f.R, f.t) for n, f in zip(names, found, strict=True) if f.R is not None]
+            (res / f"waypoint_{i + 1}" / SFM / "results.txt").write_text("# id qw qx qy qz tx ty tz\n" + "".join(x + "\n" for x in lines))
+            errs = [pose_errors(f, *p) for f, p in zip(found, poses, strict=True)]
+            ours = success(np.array([e[0] for e in errs]), np.array([e[1] for e in errs]), *HEADLINE_THRESHOLD)
+            labels = success(np.array([t_err[i, r_, c] for r_, c, _, _ in cells]), np.array([r_err[i, r_, c] for r_, c, _, _ in cells]), *HEADLINE_THRESHOLD)
+            agree.append(ours == labels)
+    if agree:
+        out["agree_with_labels"] = float(np.mean(np.concatenate(agree)))
+    return out
+
+
 def view_name(waypoint: int, yaw: float, pitch: float) -> str:
-    """An exported view's image name (the challenge's: its pitch and yaw in the name)."""
-    return f"waypoint_{waypoint:05d}_x{pitch:g}_y{yaw:g}.jpg"
+    """An exported view's name (the challenge's: its pitch and yaw in the name; no suffix, as its scripts add ``.png``)."""
+    return f"waypoint_{waypoint:05d}_x{pitch:g}_y{yaw:g}"
 
 
 # --- import -----------------------------------------------------------------------------------------------------
@@ -195,21 +301,33 @@ def scene_folders(folder: Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "is not a folder", "Pass the challenge's training_data folder (or one scene folder).")
-    if (folder / SFM).is_dir():
+    if _has_model(folder):
         return [folder]
     if (folder / WAYPOINTS).is_file() or any(folder.glob(f"waypoint_*/{POSES}")):  # the views' half of one scene
         twin = folder.parent.parent / RESULTS / folder.name
-        if (twin / SFM).is_dir():
+        if _has_model(twin):
             return [twin]  # its raw_images twin is found again by name
         raise InputError(
             folder, f"is the {RAW}/ half of a challenge scene (its views and poses): the SfM model and the errors are in {RESULTS}/{folder.name}/",
             f"Pass the training_data folder holding both halves, or the scene's {RESULTS}/{folder.name}/ folder beside this one.",
         )  # fmt: skip
+    if (folder / SFM).is_dir():
+        colmap_import.find_model(folder / SFM)  # a scene whose model is incomplete: its files named
     base = folder / RESULTS if (folder / RESULTS).is_dir() else folder
     found = sorted(p for p in base.iterdir() if (p / SFM).is_dir())
     if not found:
         raise InputError(folder, f"holds no scene folder with a {SFM}/", "Pass the challenge's training_data (or formatted_training_data) folder.")
     return found
+
+
+def _has_model(scene: Path) -> bool:
+    """The folder is a scene's results half (or a flat scene): its scene_reconstruction/ holds a COLMAP model (the
+    views' half has one too, holding the mapping images and their poses)."""
+    try:
+        colmap_import.find_model(scene / SFM)
+    except InputError:
+        return False
+    return True
 
 
 def _halves(scene: Path) -> list[Path]:
@@ -241,8 +359,8 @@ def check_errors(scene: Path, names: list[str]) -> None:
         if f is None:
             missing.append(n)
             continue
-        listed = {Path(r[0]).stem for r in _rows(f, 3)}  # its script writes names without .png
-        gone = {Path(v).stem for v in _view_names(scene, n)} - listed
+        listed = {_stem(r[0]) for r in _rows(f, 3)}  # its script writes names without .png
+        gone = {_stem(v) for v in _view_names(scene, n)} - listed
         if gone:
             short.append(f"{n} ({len(gone)} of {len(gone) + len(listed)} views missing)")
     fix = "Copy the scene's sfm_and_localization_results/ half whole (every waypoint's pose_errors.txt, a row per view), then import again."
@@ -291,7 +409,7 @@ def plan_scene(scene: Path, sparsity: str | tuple[int, ...] = "auto") -> _Plan:
         except InputError as e:  # hloc's databases hold keypoints and matches, no descriptors
             database, why = None, f"its {DATABASE} does not hold the model's descriptors ({e.problem})"
     if not why:
-        missing = next((f"{n}/{v}" for n in names for v in _view_names(scene, n) if _find(scene, f"{n}/{v}") is None), None)
+        missing = next((f"{n}/{v}" for n in names for v in _view_names(scene, n) if _view_image(scene, n, v) is None), None)
         why = f"the view image {missing} is not there" if missing else ""
     levels = tuple(sorted(set(RELOCALIZED_LEVELS if sparsity == "auto" else sparsity) | {0}))
     if why and sparsity != "auto" and levels != (0,):
@@ -304,6 +422,22 @@ def plan_scene(scene: Path, sparsity: str | tuple[int, ...] = "auto") -> _Plan:
 
 def _view_names(scene: Path, folder: str) -> list[str]:
     return [r[0] for r in _rows(_find(scene, f"{folder}/{POSES}"), 8)]
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tiff")  # what the challenge's scripts read as images
+
+
+def _stem(name: str) -> str:
+    """A view's name without an image suffix (the challenge's files name a view with or without ``.png``)."""
+    p = Path(name)
+    return p.stem if p.suffix.lower() in IMAGE_SUFFIXES else name
+
+
+def _view_image(scene: Path, folder: str, name: str) -> Path | None:
+    """A view's image: in its waypoint folder or its images/ (the challenge's README), by its name or its name with an
+    image suffix (its pose files name views without one)."""
+    rels = [f"{folder}/{d}{_stem(name)}{x}" for d in ("", "images/") for x in ("", *IMAGE_SUFFIXES)]
+    return _find(scene, *([f"{folder}/{name}", f"{folder}/images/{name}"] + rels))
 
 
 def import_scenes(folder: Path, root: Path, version: str, up: str = "auto", split=(0.8, 0.1, 0.1), seed: int = 0, sparsity="auto") -> dict:
@@ -370,7 +504,7 @@ def _read_views(scene: Path, wp_dirs: list[str], T: np.ndarray) -> tuple[np.ndar
         pose_file = _find(scene, f"{name}/{POSES}")
         poses = {r[0]: (np.array(r[1:5], float), np.array(r[5:8], float)) for r in _rows(pose_file, 8)}
         errs_file = _find(scene, f"{name}/{SFM}/{ERRORS}", f"{name}/{ERRORS}")
-        errs = {r[0]: (float(r[1]), float(r[2])) for r in _rows(errs_file, 3)} if errs_file else {}  # a view not listed failed
+        errs = {_stem(r[0]): (float(r[1]), float(r[2])) for r in _rows(errs_file, 3)} if errs_file else {}  # a view not listed failed
         if K is None and (cams := _find(scene, f"{name}/{CAMERAS}")):
             _, _, width, height, fx, fy, cx, cy = _rows(cams, 8)[0]
             K = Intrinsics(int(width), int(height), float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5)  # COLMAP's centre is ours + 0.5
@@ -378,7 +512,7 @@ def _read_views(scene: Path, wp_dirs: list[str], T: np.ndarray) -> tuple[np.ndar
         for img, (q, t) in poses.items():
             R, tw = colmap_import.from_colmap(rotation_from_quat(q / np.linalg.norm(q)), t, T)  # cam_from_world in our upright frame
             centers.append(camera_center(R, tw))
-            views.append(_View(w, name, img, R, tw, *errs.get(img, (np.nan, np.nan))))
+            views.append(_View(w, name, img, R, tw, *errs.get(_stem(img), (np.nan, np.nan))))
         c = np.array(centers)
         if np.ptp(c, axis=0).max() > 1e-3 * max(1.0, s):
             raise InputError(pose_file, "holds views at different positions", "A waypoint's views share one camera centre.")
@@ -399,8 +533,8 @@ def _relocalize(p: _Plan, views: list[_View], map_dir: Path, K: Intrinsics, maps
     against it as our labels are."""
     import cv2
 
-    from pipeline import features, sparsify
-    from pipeline.localize import LocalizeConfig, MapIndex, pose_errors, solve_pnp
+    from pipeline import challenge_images, features, sparsify
+    from pipeline.localize import LocalizeConfig, MapIndex, pose_errors
 
     (map_dir / "sfm_work").mkdir(exist_ok=True)
     shutil.copy(p.database, map_dir / "sfm_work" / DATABASE)
@@ -416,18 +550,16 @@ def _relocalize(p: _Plan, views: list[_View], map_dir: Path, K: Intrinsics, maps
     cols = {lvl: {k: [] for k in ("status", "t_err_m", "r_err_deg", "n_features", "n_matches", "n_inliers")} for lvl in levels}
     for _, same in groupby(views, key=lambda v: v.waypoint):  # a waypoint's images at a time (views come in waypoint order)
         group = list(same)
-        feats = []
+        frames = []
         for v in group:
-            path = _find(p.scene, f"{v.folder}/{v.name}")
+            path = _view_image(p.scene, v.folder, v.name)
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None or bgr.shape[:2] != (K.height, K.width):
                 got = "unreadable" if bgr is None else f"{bgr.shape[1]} x {bgr.shape[0]}"
                 raise InputError(path, f"is {got}, not a {K.width} x {K.height} image as {CAMERAS} says", "Import the views as the challenge ships them.")
-            feats.append(sift.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         for lvl, index in indexes.items():
-            matches = index.match_many([d for _, d in feats], cfg.ratio, cfg.probes)
-            for v, (kp, _), (qi, li) in zip(group, feats, matches, strict=True):
-                res = solve_pnp(index, kp, qi, li, cfg)
+            for v, res in zip(group, challenge_images.localize(index, frames, sift, cfg), strict=True):
                 dt, dr = pose_errors(res, v.R, v.t)
                 for k, val in (("status", res.status), ("t_err_m", dt), ("r_err_deg", dr), ("n_features", res.n_features),
                                ("n_matches", res.n_matches), ("n_inliers", res.n_inliers)):  # fmt: skip

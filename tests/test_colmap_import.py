@@ -343,7 +343,8 @@ def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map
         for i, wp_views in enumerate(views, start=1):
             for img, (R, t, *_errors) in wp_views.items():
                 rgb, _ = r.render(R, t)
-                cv2.imwrite(str(data / "raw_images" / scene / f"waypoint_{i}" / img), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
+                jpg = data / "raw_images" / scene / f"waypoint_{i}" / f"{img}.jpg"  # the pose files name views without a suffix
+                cv2.imwrite(str(jpg), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 98])
     code, out, err = cli(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "imported"), "--name", "back", "--sparsity", "0,50", "--json"])
     assert code == 0, err[-2000:]
     assert json.loads(out.strip().splitlines()[-1])["levels"] == {scene: [0, 50]}
@@ -361,6 +362,64 @@ def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map
     assert ok["back"].any() and not ok["back"].all()
     level0 = {x: (s.t_err[s.level_index(0), :, s.roll0] <= 0.25) & (s.r_err[s.level_index(0), :, s.roll0] <= 2.0) for x, s in (("ours", a), ("back", b))}
     np.testing.assert_array_equal(level0["back"], level0["ours"])  # level 0 is the challenge's own pose_errors.txt
+
+
+def test_an_export_with_images_is_what_the_challenges_scripts_read_and_comes_back_with_its_sparsity_levels(small_version, tmp_path):
+    """--images renders the views and mapping images again: each waypoint's images/ holds a PNG per pose line (the
+    challenge's match_and_localize.py checks that), the database holds the model's own keypoints and descriptors,
+    results.txt the views our localizer placed, and import-actloc makes level 50 from the export alone."""
+    from storage.challenge import EXPORT_RECORD
+    from storage.reader import ShardArrays, read_success
+    from storage.versions import load_version, shard_dirs
+
+    root, name = small_version
+    data = tmp_path / "challenge"
+    code, out, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--split", "val", "--images", "--out", str(data), "--json"])
+    assert code == 0, err[-2000:]
+    (scene,) = [Path(s).name for s in json.loads(out.strip().splitlines()[-1])["scenes"]]
+    said = json.loads((data / EXPORT_RECORD).read_text())["images"][scene]
+    raw, res = data / "raw_images" / scene, data / "sfm_and_localization_results" / scene
+    model = res / "scene_reconstruction" / "reference_sfm"
+    rec = pycolmap.Reconstruction(str(model))
+    mapping = sorted(p.name for p in (raw / "scene_reconstruction" / "images").iterdir())
+    assert said["database"] and len(mapping) == said["mapping_images"] >= rec.num_reg_images() > 0
+    assert sorted(parse_estimate(raw / "scene_reconstruction" / "img_name_to_colmap_Tcw.txt")) == mapping
+    db = pycolmap.Database.open(str(model / "database.db"))
+    for im in list(rec.images.values())[:20]:  # the database's keypoint i is the model's 2D point i
+        xy = np.array([p.xy for p in im.points2D])
+        np.testing.assert_allclose(np.asarray(db.read_keypoints(im.image_id))[:, :2], xy, atol=0.01)
+        assert db.read_image(im.image_id).name == im.name
+    db.close()
+    a = ShardArrays(next(s for s in shard_dirs(root, load_version(root, name), "val")))
+    agree = []
+    for i in range(1, len(a.waypoints) + 1):
+        poses = parse_estimate(raw / f"waypoint_{i}" / "img_name_to_colmap_Tcw.txt")
+        images = sorted(p.name for p in (raw / f"waypoint_{i}" / "images").iterdir())
+        assert images == sorted(f"{n}.png" for n in poses)  # match_and_localize.py's check_buffers
+        found = parse_estimate(res / f"waypoint_{i}" / "scene_reconstruction" / "results.txt")
+        errs = {ln.split()[0]: float(ln.split()[1]) for ln in (res / f"waypoint_{i}" / "scene_reconstruction" / "pose_errors.txt").read_text().splitlines()[1:]}
+        assert set(found) <= set(poses)
+        for n, (R, t) in found.items():  # an estimate is the pose its error in pose_errors.txt was measured from
+            centre, truth = -R.T @ t, -poses[n][0].T @ poses[n][1]
+            agree.append(np.isfinite(errs[n]) and abs(np.linalg.norm(centre - truth) - errs[n]) < 0.05)
+    assert len(agree) > 0 and np.mean(agree) >= 0.9, np.mean(agree)
+    assert said["agree_with_labels"] >= 0.9
+    code, out, err = cli(["dataset", "import-actloc", str(data), "--root", str(tmp_path / "back"), "--name", "back", "--sparsity", "0,50", "--json"])
+    assert code == 0, err[-2000:]
+    assert json.loads(out.strip().splitlines()[-1])["levels"] == {scene: [0, 50]}
+    (shard,) = shard_dirs(tmp_path / "back", load_version(tmp_path / "back", "back"))
+    b = ShardArrays(shard)
+    assert read_success(shard)["config"]["scene"] == scene
+    ok = {x: (s.t_err[s.level_index(50), :, s.roll0] <= 0.25) & (s.r_err[s.level_index(50), :, s.roll0] <= 2.0) for x, s in (("ours", a), ("back", b))}
+    assert (ok["ours"] == ok["back"]).mean() >= 0.9 and ok["back"].any()
+    moved = tmp_path / "moved.glb"  # without the mesh there is nothing to render: named before anything is written
+    src = pq.read_table(a.path / "scenes.parquet").column("source")[0].as_py()
+    shutil.move(src, moved)
+    try:
+        code, _, err = cli(["dataset", "export", "--root", str(root), "--version", name, "--split", "val", "--images", "--out", str(tmp_path / "none")])
+    finally:
+        shutil.move(moved, src)
+    assert code == 2 and "--images" in err and "mesh" in err and not (tmp_path / "none" / "raw_images").exists()
 
 
 def test_a_waypoints_answer_does_not_depend_on_its_row(small_map):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from actloc.common import add_common, count, emit, fraction, json_object, percent_list
+from actloc.common import add_common, bar, count, emit, fraction, json_object, percent_list
 from flows.presets import DEFAULT, PRESETS, get
 
 
@@ -36,8 +36,16 @@ def run(args) -> int:
     elif op == "export":
         from storage import challenge
 
-        scenes = challenge.export(root, versions.resolve(root, args.version), args.out, args.split, args.level)
-        emit(args, {"scenes": [str(s) for s in scenes], "format": args.format}, f"wrote {len(scenes)} scenes in the ActLoc challenge layout to {args.out}")
+        progress = bar("rendering waypoints", "waypoint") if args.images else None
+        scenes = challenge.export(root, versions.resolve(root, args.version), args.out, args.split, args.level, images=args.images, progress=progress)
+        record = json.loads((Path(args.out) / challenge.EXPORT_RECORD).read_text())
+        d = {"scenes": [str(s) for s in scenes], "format": args.format, "images": record.get("images", {})}
+        lines = [f"wrote {len(scenes)} scenes in the ActLoc challenge layout to {args.out}"]
+        for s, v in d["images"].items():
+            agree = f"{100 * v.get('agree_with_labels', float('nan')):.1f} % of views' successes as labelled"
+            said = f"database.db, results.txt ({agree})" if v["database"] else f"no database.db: {v['why']}"
+            lines.append(f"  {s}: {v['mapping_images']} mapping images, {v['views']} views; {said}")
+        emit(args, d, "\n".join(lines))
     elif op == "import-actloc":
         from storage import challenge
 
@@ -84,6 +92,11 @@ def register(sub) -> None:
     e.add_argument("--out", type=Path, required=True)
     e.add_argument("--split", choices=["train", "val", "test"], help="only this split's scenes (default: all)")
     e.add_argument("--level", type=count, default=0, help="sparsity level whose errors are written (default 0)")
+    e.add_argument(
+        "--images", action="store_true",
+        help="also render every view and mapping image again from the scene's mesh, with the model's database.db and each waypoint's "
+             "results.txt (what the challenge's localization scripts and import-actloc --sparsity read; minutes per home)",
+    )  # fmt: skip
     im = cmd("import-actloc", "the ActLoc challenge's training data (reference SfM, views, pose_errors.txt) as shards and a version")
     im.add_argument("folder", type=Path, help="its training_data folder, or one scene folder")
     im.add_argument("--name", required=True, help="the version to publish")
