@@ -100,15 +100,20 @@ def fitted_methods(fit: tuple[Path, dict], manifest: dict, cfg: EvalConfig, chec
     return [*actlocs, *others], {m.name: m.fit(data) for m in others}
 
 
+LATENCY_WAYPOINTS = 3  # the grid study's median is over this many waypoints of one scene: one call alone is noise
+
+
 def latency_vs_grid(L: M.MapLevel, methods: list[M.Method], grids) -> dict[str, dict[str, float]]:
-    """ms per waypoint of each method at each grid size, on one real scene (ActLoc: same architecture, that grid)."""
+    """ms per waypoint of each method at each grid size, the median over the first ``LATENCY_WAYPOINTS`` waypoints of
+    one real scene after a warm-up call (ActLoc: same architecture, that grid). The selection table's ms/waypoint is
+    another figure: the mean over every waypoint of the first level, at the dataset's grid."""
     out: dict[str, dict[str, float]] = {}
     for rows, cols in grids:
         LG = L.with_grid(Grid(rows, cols))
         local = [m.at_grid(rows, cols) for m in methods]
         M.timed_scores(local, LG, 0)  # warm
-        _, secs = M.timed_scores(local, LG, 0)
-        out[f"{rows}x{cols}"] = {k: round(1000 * v, 2) for k, v in secs.items()}
+        runs = [M.timed_scores(local, LG, w)[1] for w in range(min(LATENCY_WAYPOINTS, len(L.waypoints)))]
+        out[f"{rows}x{cols}"] = {k: round(1000 * float(np.median([r[k] for r in runs])), 2) for k in runs[0]}
     return out
 
 

@@ -122,7 +122,7 @@ def _charts(res: dict, out: Path) -> list[str]:
         grids = list(lat)
         for m in next(iter(lat.values())):
             ax.plot(grids, [lat[g][m] for g in grids], "o-", label=m)
-        ax.set(yscale="log", xlabel="LocMap grid", ylabel="ms per waypoint (this CPU)", title="latency vs grid size")
+        ax.set(yscale="log", xlabel="LocMap grid", ylabel="ms per waypoint (this CPU)", title="latency vs grid size (median of 3 waypoints, one scene)")
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "latency_vs_grid.png", dpi=100)
@@ -287,7 +287,9 @@ def _latency(res: dict) -> list[str]:
         return []
     ms = list(next(iter(lat.values())))
     lines = ["## ms per waypoint vs grid size (this CPU, one scene)", "", "| grid | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
-    return lines + [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat] + [""]
+    lines += [f"| {g} | " + " | ".join(f"{lat[g][m]:.1f}" for m in ms) + " |" for g in lat]
+    note = "The median over the scene's first waypoints (up to 3) after a warm-up call, as the chart draws it; the selection table's"
+    return lines + ["", f"{note} ms/waypoint is the mean over every waypoint of the first level at the dataset's grid.", ""]
 
 
 def _per_scene(res: dict) -> list[str]:

@@ -168,6 +168,6 @@ def test_a_full_disk_is_refused_before_a_build_and_named_where_a_write_meets_it(
     assert list(tmp_path.iterdir()) == [], "a failed write left a file"
 
 
-def test_server_status_says_not_running_with_exit_3(tmp_path):
+def test_server_status_says_not_running_with_exit_1_not_a_quality_gates_3(tmp_path):
     code, out, _ = cli(["server", "status", "--home", str(tmp_path), "--json"])
-    assert code == 3 and json.loads(out)["running"] is False
+    assert code == 1 and json.loads(out)["running"] is False

@@ -22,7 +22,7 @@ def run(args) -> int:
         s = server.status(args.home)
         human = json.dumps(s, indent=1)
     emit(args, s, human)
-    return 0 if args.server_cmd != "status" or s["running"] else 3  # status: 3 when not running (as `systemctl status`)
+    return 0 if args.server_cmd != "status" or s["running"] else 1  # status: 1 when not running (3 is a failed quality gate)
 
 
 def register(sub) -> None:
