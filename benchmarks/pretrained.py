@@ -13,9 +13,13 @@ from model.registry import PRETRAINED, read
 from pipeline.atomic import replacing, write_json
 
 
-def publish(run: Path, recipe: Path, count_weight: float = 0.0) -> Path:
+def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 60, 90)) -> Path:
     """Copy ``run``/best.pt over the pretrained model and write its meta (training scenes, val figure, commit, and the
-    test-time count weight val chose, which predict and plan then answer with: model.registry.count_weight_of)."""
+    test-time count weight val chose, which predict and plan then answer with: model.registry.count_weight_of), and
+    beside it the learned baselines fitted on its training version at ``levels`` (model.fitted: evaluating it on homes
+    without a train split then needs no training data)."""
+    from model import fitted
+
     run = Path(run)
     read(run / "best.pt")  # a file that is no checkpoint never becomes the pretrained model
     m = json.loads((run / "meta.json").read_text())
@@ -30,6 +34,8 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0) -> Path:
     PRETRAINED.parent.mkdir(parents=True, exist_ok=True)
     with replacing(PRETRAINED) as tmp:
         tmp.write_bytes((run / "best.pt").read_bytes())
+    bundle = fitted.fit_and_save(Path(m["root"]), m["dataset_version"], fitted.beside(PRETRAINED), tuple(levels))
+    meta["baselines"] = {"file": bundle.name, "levels": list(levels), "fitted_on": m["dataset_version"]}
     write_json(PRETRAINED.parent / "meta.json", meta, indent=1)
     return PRETRAINED
 

@@ -19,8 +19,8 @@ from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.versions import load_version, shard_dirs
 
+from . import fitted, provenance
 from . import methods as M
-from . import provenance
 from .metrics import interval, oracle_hits, paired_difference, random_expectation, random_hits, scene_bootstrap, selection_hits, selection_success, upper_bound
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,8 @@ class EvalConfig:
     # where learned baselines train (default: the evaluated version): e.g. the procedural benchmark, for real homes
     fit_root: str | None = None
     fit_version: str | None = None
+    baselines: str | None = None  # a file of fitted baselines to use instead of fitting (model.fitted)
+    save_baselines: str | None = None  # write the fitted baselines here
 
     def fit_data(self, root: Path, manifest: dict) -> M.FitData:
         return M.FitData(Path(root), manifest, tuple(self.levels), self.train_split, self.val_split, self.max_reproj_error_px, self.lwl_epochs, self.seed)
@@ -66,9 +68,10 @@ def fit_source(
 
         meta = read(Path(checkpoints[0])).get("meta", {})
         fit_root, fit_version = meta.get("root"), meta.get("dataset_version")
-        if not fit_version or not Path(fit_root or "").is_dir():
+        if not _version_here(fit_root, fit_version):
             what = f"has no {train_split} scenes, and the checkpoint's training version ({fit_version} of {fit_root}) is not on this machine"
-            raise InputError(f"version {manifest['name']!r}", what, "Pass --fit-root and --fit-version of a version with train scenes.")
+            fix = f"Pass --fit-root and --fit-version of a version with train scenes, or --baselines FILE (a {fitted.FILE} beside the model is read itself)."
+            raise InputError(f"version {manifest['name']!r}", what, fix)
         log.info("learned baselines train on the checkpoint's training version %s of %s", fit_version, fit_root)
     if not fit_version:
         return Path(root), manifest
@@ -91,13 +94,41 @@ def check_levels(root: Path, manifest: dict, split: str, levels) -> None:
                          f"Use levels it has: {','.join(map(str, common))}, or build the dataset with those levels.")  # fmt: skip
 
 
-def fitted_methods(fit: tuple[Path, dict], manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
+def fitted_methods(fit: tuple[Path, dict] | dict, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
     """ActLoc (one per checkpoint, leak-checked against the evaluated ``manifest``) and every registered method,
-    fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``); and what each fit reports."""
+    fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``) or given a file's fitted state (a
+    ``model.fitted`` document); and what each fit reports."""
     actlocs = M.actloc_methods(list(checkpoints), manifest, cfg.split, cfg.device, tuple(cfg.tta), cfg.count_weight)
     others = M.baselines(cfg.methods)
+    if isinstance(fit, dict):
+        return [*actlocs, *others], fitted.apply(fit, others, manifest, cfg.split, cfg.levels)
     data = cfg.fit_data(*fit)
-    return [*actlocs, *others], {m.name: m.fit(data) for m in others}
+    fits = {m.name: m.fit(data) for m in others}
+    if cfg.save_baselines:
+        fitted.save(Path(cfg.save_baselines), others, fits, fit[0], fit[1], cfg.levels, provenance.record(fit[0], fit[1]["name"]))
+        log.info("fitted baselines written to %s", cfg.save_baselines)
+    return [*actlocs, *others], fits
+
+
+def baselines_file(root: Path, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> Path | None:
+    """The fitted baselines to read instead of fitting: ``cfg.baselines``; or, on a version with nothing to train on
+    and no --fit-version, the file beside the first checkpoint when the version it was trained on is not on this
+    machine (a pretrained model on a user's homes)."""
+    if cfg.baselines:
+        return Path(cfg.baselines)
+    if cfg.fit_version or manifest["splits"].get(cfg.train_split) or not checkpoints:
+        return None
+    from .registry import read
+
+    meta = read(Path(checkpoints[0])).get("meta", {})
+    f = fitted.beside(checkpoints[0])
+    return f if not _version_here(meta.get("root"), meta.get("dataset_version")) and f.is_file() else None
+
+
+def _version_here(root, version: str | None) -> bool:
+    from storage.versions import list_versions
+
+    return bool(version) and Path(root or "").is_dir() and version in list_versions(Path(root))
 
 
 LATENCY_WAYPOINTS = 3  # the grid study's median is over this many waypoints of one scene: one call alone is noise
@@ -197,7 +228,10 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     if not shard_dirs(root, manifest, cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
     check_levels(root, manifest, cfg.split, cfg.levels)
-    fit = fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
+    if cfg.baselines and (cfg.fit_version or cfg.save_baselines):
+        raise InputError("--baselines", "reads fitted baselines, which --fit-version/--save-baselines would fit", "Pass one or the other.")
+    bundled = baselines_file(root, manifest, cfg, checkpoints)
+    fit = fitted.load(bundled) if bundled else fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
     methods, fits = fitted_methods(fit, manifest, cfg, checkpoints)
     rows = {name: row for m in methods for name, row in m.reported().items()}  # reported name -> score row
     variant_of = {name: fits[m.name]["variant"] for m in methods for name in m.reported() if "variant" in fits.get(m.name, {})}
@@ -210,7 +244,9 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         "sees": {m.name: m.sees for m in methods},
         "provenance": provenance.record(root, version, checkpoints),
     }  # fmt: skip
-    if fit[1] is not manifest:
+    if isinstance(fit, dict):  # a file's fitted baselines: the dataset they were fitted on, and the file
+        results["provenance"]["fit_dataset"] = fit["fit"]["provenance"] | {"baselines_file": fit["path"], "baselines_sha256": fit["sha256"]}
+    elif fit[1] is not manifest:
         results["provenance"]["fit_dataset"] = provenance.record(fit[0], fit[1]["name"])
     for lvl, acc in per.items():
         results["levels"][str(lvl)] = _level_figures(acc, rows, variant_of, cfg)

@@ -122,6 +122,15 @@ class Method:
     def fit(self, data: FitData) -> dict:
         return {}
 
+    def state(self) -> dict | None:
+        """What ``fit`` learned, as tensors and plain values (model.fitted keeps it beside a model); None: nothing
+        (the method scores a map as it is)."""
+        return None
+
+    def load_state(self, state: dict) -> None:
+        """Take back what ``state`` gave, in place of ``fit``."""
+        raise NotImplementedError(f"{self.name} keeps no fitted state")
+
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
@@ -180,6 +189,20 @@ class LearningWhereToLook(Method):
         self.models, info = train_lwl_on(data)
         return info
 
+    def state(self) -> dict:
+        """Each variant's weights in float16 (half the size; its scores move by ~1e-3), its standardisation as it is."""
+        small = lambda t: t if t.numel() <= 64 else t.half()  # noqa: E731
+        return {"bins": next(iter(self.models.values())).bins, "models": {k: {n: small(t) for n, t in m.state_dict().items()} for k, m in self.models.items()}}
+
+    def load_state(self, state: dict) -> None:
+        from . import baselines as B
+
+        self.models = {}
+        for k, sd in state["models"].items():
+            self.models[k] = B.LWL(int(state["bins"]))
+            self.models[k].load_state_dict({n: t.float() for n, t in sd.items()})
+            self.models[k].eval()
+
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         from . import baselines as B
 
@@ -221,6 +244,12 @@ class FisherInformationField(Method):
         got = {k: selection_success(np.stack(v), T, R, (HEADLINE_THRESHOLD,))[HEADLINE] for k, v in scores.items()}
         self.variant = max(got, key=got.get)
         return {"variant": self.variant, "chosen_on": split, "success": got}
+
+    def state(self) -> dict:
+        return {"variant": self.variant}
+
+    def load_state(self, state: dict) -> None:
+        self.variant = str(state["variant"])
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         from . import baselines as B
@@ -375,6 +404,15 @@ class GBDT(Method):
         imp = dict(zip(names(groups), self.model.feature_importance("gain").round(1).tolist(), strict=True))
         return {"groups": list(groups), "train_cells": int(len(y)), "trees": int(self.model.num_trees()), "importance_gain": imp}
 
+    def state(self) -> dict:
+        return {"params": {k: list(v) if isinstance(v, tuple) else v for k, v in self.params.items()}, "model": self.model.model_to_string()}
+
+    def load_state(self, state: dict) -> None:
+        import lightgbm
+
+        self.params = GBDT_PARAMS | {k: tuple(v) if isinstance(v, list) else v for k, v in state["params"].items()}
+        self.model = lightgbm.Booster(model_str=state["model"])
+
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         from .cell_features import CellFeatures
 
@@ -397,6 +435,14 @@ class Prior(Method):
     def fit(self, data: FitData) -> dict:
         self.grids = train_prior(data)
         return {}
+
+    def state(self) -> dict:
+        import torch
+
+        return {"grids": {str(lvl): torch.from_numpy(np.asarray(g, np.float64)) for lvl, g in self.grids.items()}}
+
+    def load_state(self, state: dict) -> None:
+        self.grids = {int(lvl): g.numpy() for lvl, g in state["grids"].items()}
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         g = self.grids.get(L.level, self.grids.get(0))

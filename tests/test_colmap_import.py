@@ -283,6 +283,12 @@ def test_the_pretrained_model_is_committed_with_its_meta_and_scored_beside_a_new
     assert PRETRAINED.stat().st_size < 10e6 and meta["train_scenes"] and 0 < meta["best_val_selection_success"] <= 1
     ck = registry.read(PRETRAINED)
     assert sorted(ck["meta"]["train_scenes"]) == sorted(meta["train_scenes"])  # the meta describes this very file
+    from model import fitted
+
+    doc = fitted.load(fitted.beside(PRETRAINED))  # its learned baselines, fitted on its own training version's homes
+    assert doc["fit"]["version"] == meta["dataset_version"] == meta["baselines"]["fitted_on"] and doc["fit"]["levels"] == meta["baselines"]["levels"]
+    assert set(doc["fit"]["scenes"]) == set(meta["train_scenes"]) | set(meta["val_scenes"]) and {"lwl", "fif", "gbdt", "prior"} <= set(doc["states"])
+    assert fitted.beside(PRETRAINED).stat().st_size < 10e6
     both = registry.resolve(PRETRAINED.parent, "pretrained,pretrained")
     manifest = {"name": "other", "splits": {"test": ["a-held-out-home"]}}
     assert [m.name for m in methods.actloc_methods(both, manifest, "test")] == ["actloc", "pretrained"]

@@ -13,6 +13,7 @@ import yaml
 from model import baselines as B
 from model.metrics import random_expectation, selection_success, upper_bound
 from model.report import regressions, write
+from pipeline.contract import HEADLINE
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
 
@@ -323,6 +324,58 @@ def test_homes_without_a_train_split_train_the_baselines_on_the_checkpoints_vers
     from model import provenance
 
     assert f"learned baselines trained on: version `{name}`" in "\n".join(provenance.markdown(res["provenance"]))
+
+
+def test_a_models_fitted_baselines_let_it_be_scored_against_every_baseline_without_its_training_data(small_version, tmp_path):
+    """--save-baselines keeps what the learned baselines learned; beside the checkpoint, an evaluation of homes without
+    a train split reads it when the checkpoint's training version is not on the machine, and scores every method as
+    the fitted ones did (LWL in float16: within a waypoint's worth). A file fitted on the evaluated scenes, at other
+    levels, or damaged is refused by name."""
+    import shutil
+    from pathlib import Path
+
+    from model import fitted, train
+    from model.evaluate import EvalConfig, evaluate
+    from model.train import TrainConfig
+    from storage import versions
+
+    src, name = small_version
+    root = tmp_path / "root"
+    shutil.copytree(src, root)
+    v1 = versions.load_version(root, name)
+    test_shards = [e["path"] for e in v1["shards"] if e["scene_id"] in v1["splits"]["test"]]
+    versions.publish(root, "hold", [root / p for p in test_shards], splits={"train": [], "val": [], "test": v1["splits"]["test"]})
+    meta = train.main(TrainConfig(root=str(root), version=name, size="tiny", epochs=1, batch_size=4, registry=str(tmp_path / "reg")))
+    ck, saved = Path(meta["checkpoint"]), tmp_path / "fits" / "baselines.pt"
+    cfg = dict(levels=(0, 50), lwl_epochs=1, latency_grids=(), heatmaps=0)
+    fit = evaluate(root, "hold", [ck], EvalConfig(**cfg, save_baselines=str(saved)))
+    doc = fitted.load(saved)
+    assert {"lwl", "fif", "gbdt", "prior"} <= set(doc["states"]) and doc["fit"]["version"] == name and doc["fit"]["levels"] == [0, 50]
+    (root / "versions" / f"{name}.json").rename(tmp_path / "away.json")  # the training version is not on this machine
+    with pytest.raises(InputError, match="not on this machine") as e:
+        evaluate(root, "hold", [ck], EvalConfig(**cfg))
+    assert "--baselines" in e.value.fix
+    shutil.copy(saved, fitted.beside(ck))
+    res = evaluate(root, "hold", [ck], EvalConfig(**cfg))
+    assert res["provenance"]["fit_dataset"]["baselines_file"] == str(fitted.beside(ck)) and res["provenance"]["fit_dataset"]["version"] == name
+    assert set(res["methods"]) == set(fit["methods"]) and res["lwl"]["from"] == str(fitted.beside(ck))
+    for lvl, got in res["levels"].items():
+        want = fit["levels"][lvl]["methods"]
+        for m, v in got["methods"].items():
+            if m.startswith("lwl"):
+                assert abs(v[HEADLINE] - want[m][HEADLINE]) <= 1 / got["waypoints"] + 1e-9, (m, lvl)
+            else:
+                assert v == want[m], (m, lvl)  # the same state, the same answers
+    bad = dict(doc, fit=dict(doc["fit"], levels=[0]))
+    torch.save({k: v for k, v in bad.items() if k not in ("path", "sha256")}, tmp_path / "level0.pt")
+    with pytest.raises(InputError, match=r"fitted at sparsity 0 %, not \[50\]"):
+        evaluate(root, "hold", [ck], EvalConfig(**cfg, baselines=str(tmp_path / "level0.pt")))
+    (tmp_path / "away.json").rename(root / "versions" / f"{name}.json")
+    with pytest.raises(InputError, match="was fitted on 2 train scenes"):
+        evaluate(root, name, [], EvalConfig(**cfg, split="train", baselines=str(saved)))
+    (tmp_path / "junk.pt").write_bytes(b"not torch")
+    with pytest.raises(InputError, match="cannot be read as fitted baselines"):
+        evaluate(root, "hold", [ck], EvalConfig(**cfg, baselines=str(tmp_path / "junk.pt")))
 
 
 def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():

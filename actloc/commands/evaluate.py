@@ -25,6 +25,7 @@ def run(args) -> int:
     cfg = evaluate.EvalConfig(
         split=args.split, levels=args.levels or p.eval_levels, lwl_epochs=args.lwl_epochs or p.lwl_epochs, device=args.device,
         fit_root=args.fit_root, fit_version=fit_version, tta=tuple(args.tta), count_weight=args.count_weight,
+        baselines=args.baselines and str(args.baselines), save_baselines=args.save_baselines and str(args.save_baselines),
     )  # fmt: skip
     res, out = report.evaluate_and_write(root, version, ckpts, cfg, out_dir, lambda it: bar("evaluate", "scene-level")(it), lambda it: bar("plan", "path")(it))
     if args.log:
@@ -74,6 +75,10 @@ def register(sub) -> None:
     ev.add_argument("--recipe", type=Path, help="the recipe file the model was trained from, named in the --log line")
     ev.add_argument("--fit-root", help="dataset root of --fit-version (default --root)")
     ev.add_argument("--fit-version", help="train the learned baselines on this version's train/val splits (default: the evaluated one's)")
+    ev.add_argument("--baselines", type=Path,
+                    help="read the learned baselines fitted in this file (--save-baselines wrote it) instead of fitting them; a checkpoint's "
+                         "baselines.pt is read by itself where the version has no train split and the checkpoint's training version is not here")  # fmt: skip
+    ev.add_argument("--save-baselines", type=Path, help="write the learned baselines this evaluation fits to this file (e.g. beside a model as baselines.pt)")
     ev.add_argument("--lwl-epochs", type=positive_int, help=f"LWL training epochs at most, early-stopped on val (default {d.lwl_epochs})")
     add_common(ev, scene=False)
     ev.set_defaults(fn=run)
