@@ -365,7 +365,7 @@ def check_errors(scene: Path, names: list[str]) -> None:
             short.append(f"{n} ({len(gone)} of {len(gone) + len(listed)} views missing)")
     fix = "Copy the scene's sfm_and_localization_results/ half whole (every waypoint's pose_errors.txt, a row per view), then import again."
     if missing:
-        raise InputError(scene, f"has no {ERRORS} for {len(missing)} of its {len(names)} waypoints ({', '.join(missing[:5])}): a half-copied tree?", fix)
+        raise InputError(scene, f"has no {ERRORS} for {len(missing)} of its {len(names)} waypoints ({', '.join(missing[:5])}), as a half-copied tree has", fix)
     if short:
         raise InputError(scene, f"has a {ERRORS} that leaves views out (cut short?): {', '.join(short[:3])}", fix)
 

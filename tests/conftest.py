@@ -158,3 +158,14 @@ def harness():
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+# The test tiers (README "Tests"): `make test-fast` runs what needs no built map, label run, dataset version or Prefect
+# server; a test that asks for one of these fixtures is an integration test, marked here so no test file has to say it.
+INTEGRATION_FIXTURES = {"small_map", "small_labels", "small_version", "held_out", "harness", "server", "clean_build", "path_build", "located"}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.integration)

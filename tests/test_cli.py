@@ -46,12 +46,13 @@ def test_a_file_that_is_no_checkpoint_is_named_in_a_clear_error(tmp_path):
     notes.write_text("not a model\n")
     wp = tmp_path / "wp.txt"
     wp.write_text("0 0 1\n")
+    from .test_inputs import cli  # in this process: the same main as the console script, without a Python start each
+
     for model in (notes, tmp_path / "missing.pt"):
-        r = run("predict", "--model", str(model), "--map", str(tmp_path), "--waypoints", str(wp), "--out", str(tmp_path / "o"))
-        assert r.returncode == 2 and str(model) in r.stderr and "checkpoint" in r.stderr, r.stderr
-        assert "Traceback" not in r.stderr
-    r = run("predict", "--model", str(notes), "--map", str(tmp_path), "--waypoints", str(notes), "--out", str(tmp_path / "o"))
-    assert r.returncode == 2 and str(notes) in r.stderr and "waypoints" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        code, _, err = cli(["predict", "--model", str(model), "--map", str(tmp_path), "--waypoints", str(wp), "--out", str(tmp_path / "o")])
+        assert code == 2 and str(model) in err and "checkpoint" in err and "Traceback" not in err, err
+    code, _, err = cli(["predict", "--model", str(notes), "--map", str(tmp_path), "--waypoints", str(notes), "--out", str(tmp_path / "o")])
+    assert code == 2 and str(notes) in err and "waypoints" in err and "Traceback" not in err, err
 
 
 def test_python_dash_m_actloc_and_help_prints_the_preset_defaults():

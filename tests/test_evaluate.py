@@ -123,13 +123,16 @@ def _fake(version="v1", actloc=0.8):
     }  # fmt: skip
 
 
-def test_reports_and_regression_flags(tmp_path):
+def test_reports_and_regression_flags(tmp_path, monkeypatch):
     import time
+
+    from model import report
 
     first = write(_fake(actloc=0.8), tmp_path, tolerance=0.02)
     assert {"report.md", "results.json", "success_per_threshold.png", "success_vs_sparsity.png", "latency_vs_grid.png", "locmap_0.png"} <= {
         p.name for p in first.iterdir()
     }
+    monkeypatch.setattr(report, "_charts", lambda res, out: [])  # the later reports are read for their figures only
     md = (first / "report.md").read_text()
     assert "the paper's numbers (HM3D, SuperPoint" in md and "actloc (paper)" in md and "92.5" in md
     assert "Over all levels together (20 waypoint-levels) at 0.25m/2deg: upper bound 95.0 %, random 50.0 %" in md

@@ -624,6 +624,7 @@ def test_killing_actloc_build_leaves_no_process_behind(tmp_path, mesh_dir, sig):
     assert not left, f"left behind: {[(Path('/proc') / str(q) / 'cmdline').read_text().replace(chr(0), ' ')[:120] for q in left]}"
 
 
+@pytest.mark.integration  # a real Dask cluster, 12 s of sleeping tasks
 def test_a_timeout_counts_from_when_a_worker_takes_the_task_not_from_the_queue():
     from distributed import Client, LocalCluster
 
