@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.recipe import parse_track
-from model.report import signed_points
+from model.formatting import signed_points
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE
 from pipeline.errors import InputError

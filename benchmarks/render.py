@@ -20,7 +20,7 @@ import numpy as np
 def subdivided(scene, triangles: int):
     import trimesh
 
-    from pipeline.meshes import Part, SceneMesh
+    from pipeline.mesh_model import Part, SceneMesh
 
     parts = []
     for q in scene.parts:

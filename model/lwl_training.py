@@ -22,7 +22,8 @@ from pipeline.geometry import Intrinsics
 from pipeline.procs import alive
 
 from . import baselines as B
-from . import methods, provenance
+from . import levels as methods  # FitData, shared_map: the name kept, as LWL's cache key hashes these functions' source
+from . import provenance
 
 log = logging.getLogger(__name__)
 LWL_LABELS = {"lwl": B.LWL_THRESHOLD, "lwl_0.25m2deg": HEADLINE_THRESHOLD}  # LWL at its reference's threshold, and at ours

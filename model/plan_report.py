@@ -15,8 +15,8 @@ from storage.reader import ShardArrays
 from storage.versions import load_version, shard_dirs
 
 from . import provenance
+from .formatting import pct, signed_points
 from .plan_evaluate import COARSE_KEY, RULE, RULE_KEY
-from .report import pct, signed_points
 
 
 def markdown(res: dict) -> str:

@@ -13,6 +13,7 @@ from pipeline import atomic
 from pipeline.contract import HEADLINE, MAX_REPROJ_ERROR_PX, PAPER_THRESHOLDS, threshold_key
 
 from . import provenance
+from .formatting import pct, signed_points
 
 # The paper's HM3D test results (SuperPoint features, RTX 4090): reference only.
 
@@ -30,16 +31,6 @@ PAPER = {
     },
     "ms_per_waypoint": {"actloc": {"6x18": 108, "12x36": 108, "24x72": 108}, "lwl": {"6x18": 8300, "12x36": 27500, "24x72": 104000}},
 }
-
-
-def signed_points(d: dict, unit: str = "") -> str:
-    """A paired difference {difference, low, high} (fractions) as signed points with its interval: ``+16.7 [+0.0, +50.0]``."""
-    return f"{100 * d['difference']:+.1f}{unit} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
-
-
-def pct(x, unit: str = "") -> str:
-    """A fraction as a percentage with one decimal; a dash for a missing value (None or NaN)."""
-    return "–" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}{unit}"
 
 
 def regressions(previous: dict, current: dict, tolerance: float) -> list[str]:

@@ -14,7 +14,7 @@ from pathlib import Path
 from pipeline import atomic
 from pipeline.contract import HEADLINE
 
-from .report import pct, signed_points
+from .formatting import pct, signed_points
 
 SKIP = ("fif_",)  # FIF's variants: FIF stands for the one chosen on val
 

@@ -14,7 +14,7 @@ from .geometry import Intrinsics
 from .pairs import covisibility_pairs, spatial_pairs
 
 if TYPE_CHECKING:
-    from .sfm import SfMConfig
+    from .sfm_config import SfMConfig
 
 
 def match(

@@ -15,7 +15,7 @@ from .capture import CapturedImage
 from .geometry import Intrinsics, rotation_from_quat
 
 if TYPE_CHECKING:
-    from .sfm import SfMConfig
+    from .sfm_config import SfMConfig
 
 
 def spatial_pairs(views: list[CapturedImage], cfg: SfMConfig) -> list[tuple[str, str]]:

@@ -35,7 +35,7 @@ import trimesh
 
 from .atomic import replacing
 from .errors import InputError
-from .meshes import Part, SceneMesh, _apply_uv_maps, _image_rgb, _part_from_trimesh, mtl_texture
+from .mesh_model import Part, SceneMesh, apply_uv_maps, image_rgb, mtl_texture, part_from_trimesh
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +246,7 @@ def _image(contents: Contents, name: str) -> np.ndarray | None:
     from PIL import Image
 
     try:
-        return _image_rgb(Image.open(io.BytesIO(data)))
+        return image_rgb(Image.open(io.BytesIO(data)))
     except Exception as e:  # a damaged image fails its surface, not the home
         log.warning("texture %s cannot be read (%s); drawn in its colour", name, e)
         return None
@@ -592,7 +592,7 @@ def _load_model(contents: Contents, name: str, defaults: str) -> Model | None:
         mat = getattr(g.visual, "material", None)
         if mat is not None and _alpha(mat) < GLASS_ALPHA:
             continue
-        _apply_uv_maps(g, uv_maps)
+        apply_uv_maps(g, uv_maps)
         meshes.append(g)
         mats.append(getattr(mat, "name", "") or "")
     return Model(meshes, mats, np.array([np.min(all_bounds, axis=0)[0], np.max(all_bounds, axis=0)[1]]).T) if meshes else None
@@ -664,7 +664,7 @@ def _piece_parts(el: ET.Element, model: Model, level: Level, contents: Contents)
     for mesh, name in zip(model.meshes, model.materials, strict=True):
         m = mesh.copy()
         m.apply_transform(M)
-        p = _part_from_trimesh(m)
+        p = part_from_trimesh(m)
         mat = overrides.get(name)
         img = piece_tex if piece_tex is not None else (_texture_image(mat, contents) if mat is not None else None)
         if img is not None:

@@ -212,7 +212,7 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
 
     # the tracks report: two evaluations side by side, each column its own report's figures and paired differences
     from model import tracks
-    from model.report import pct, signed_points
+    from model.formatting import pct, signed_points
 
     a, b = (r.parent / "results.json" for r in reports)
     md = tracks.main([f"one={a}", f"two={b}", "--out", str(tmp_path / "tracks.md")]).read_text()
