@@ -30,9 +30,9 @@ run: setup
 # scored on each sealed test track (make sealed: the procedural benchmark's 6 sealed homes, the catalog track's 6) and on
 # Sweet Home 3D's 4 non-reserved test homes as a stress track (preset realhomes), each scoring logged in
 # $(BENCH_OUT)/test_log.tsv; the reports go to $(BENCH_OUT)/sealed/<track>/ (committed), side by side in
-# $(BENCH_OUT)/tracks.md, and the chosen run becomes the pretrained model. Every step resumes when rerun; a scoring rerun
-# is a new line in the log. One torch thread per scoring: on a busy 2-core machine two threads make the per-view
-# baselines' tiny MLP calls ~25x slower.
+# $(BENCH_OUT)/tracks.md, and the chosen run becomes the pretrained model, its learned baselines fitted beside it
+# (baselines.pt). Every step resumes when rerun; a scoring rerun is a new line in the log. One torch thread per scoring:
+# on a busy 2-core machine two threads make the per-view baselines' tiny MLP calls ~25x slower.
 BENCH_OUT := benchmarks/results
 RECIPE := $(BENCH_OUT)/recipe.json
 CATALOG_RECIPE := $(BENCH_OUT)/catalog/recipe.json
