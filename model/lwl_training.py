@@ -122,6 +122,16 @@ def training_threads():
         torch.set_num_threads(threads)
 
 
+def lwl_models(bins: int, states: dict[str, dict]) -> dict[str, B.LWL]:
+    """Each variant's MLP from its state dict (a cache's, or a fitted-baselines file's), ready to score."""
+    models = {}
+    for name, state in states.items():
+        models[name] = B.LWL(int(bins))
+        models[name].load_state_dict(state)  # copies into the float32 parameters whatever the stored dtype
+        models[name].eval()
+    return models
+
+
 def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     """LWL at each threshold of LWL_LABELS; kept under <root>/cache/lwl/ (``cache_dir``) by ``cache_key``, so the selection and
     planning evaluations (and the next night's) train it once; a training killed on the way resumes from its last
@@ -133,12 +143,7 @@ def train_lwl_on(data: methods.FitData) -> tuple[dict[str, B.LWL], dict]:
     cache = shipped if shipped.exists() else cache_dir(Path(data.root)) / f"{key}.pt"
     if cache.exists():
         saved = torch.load(cache, weights_only=False)
-        models = {}
-        for name, state in saved["models"].items():
-            models[name] = B.LWL(saved["bins"])
-            models[name].load_state_dict(state)
-            models[name].eval()
-        return models, saved["info"] | {"cached": True}
+        return lwl_models(saved["bins"], saved["models"]), saved["info"] | {"cached": True}
     cache.parent.mkdir(parents=True, exist_ok=True)
     drop_stale_spills(Path(data.root))
     with training_threads():

@@ -105,13 +105,9 @@ class LearningWhereToLook(Method):
         return {"bins": next(iter(self.models.values())).bins, "models": {k: {n: small(t) for n, t in m.state_dict().items()} for k, m in self.models.items()}}
 
     def load_state(self, state: dict) -> None:
-        from . import baselines as B
+        from .lwl_training import lwl_models
 
-        self.models = {}
-        for k, sd in state["models"].items():
-            self.models[k] = B.LWL(int(state["bins"]))
-            self.models[k].load_state_dict({n: t.float() for n, t in sd.items()})
-            self.models[k].eval()
+        self.models = lwl_models(state["bins"], state["models"])
 
     def score(self, L: MapLevel, w: int) -> dict[str, np.ndarray]:
         from . import baselines as B

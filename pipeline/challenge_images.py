@@ -81,8 +81,8 @@ def map_index(rec, database: Path, K: Intrinsics, cfg: LocalizeConfig) -> MapInd
     return MapIndex(lm["xyz"], lm["descriptor"], K, cfg.device, cfg.clusters, cluster_scale=cfg.cluster_scale)  # as labels load a level's
 
 
-def localize(index: MapIndex, frames: list[np.ndarray], sift: features.Extractor, cfg: LocalizeConfig) -> list[Result]:
-    """Each frame localized against ``index`` as our labels localize a view (its SIFT matched in one batch, then PnP)."""
-    feats = [sift.extract(rgb) for rgb in frames]
+def localize(index: MapIndex, feats: list[tuple[np.ndarray, np.ndarray]], cfg: LocalizeConfig) -> list[Result]:
+    """Each view's SIFT (``features.Extractor.extract``: described once, matched against every level's index)
+    localized against ``index`` as our labels localize a view: matched in one batch, then PnP."""
     matches = index.match_many([d for _, d in feats], cfg.ratio, cfg.probes)
     return [solve_pnp(index, kp, qi, li, cfg) for (kp, _), (qi, li) in zip(feats, matches, strict=True)]

@@ -275,7 +275,7 @@ def _export_images(shard: Path, a, mesh, mapping: list, map_K: Intrinsics, raw: 
             out["views"] += len(frames)
             if index is None:
                 continue
-            found = challenge_images.localize(index, frames, sift, lcfg)
+            found = challenge_images.localize(index, [sift.extract(rgb) for rgb in frames], lcfg)
             lines = [colmap_import.pose_line(n, f.R, f.t) for n, f in zip(names, found, strict=True) if f.R is not None]
             (res / f"waypoint_{i + 1}" / SFM / "results.txt").write_text("# id qw qx qy qz tx ty tz\n" + "".join(x + "\n" for x in lines))
             errs = [pose_errors(f, *p) for f, p in zip(found, poses, strict=True)]
@@ -550,16 +550,16 @@ def _relocalize(p: _Plan, views: list[_View], map_dir: Path, K: Intrinsics, maps
     cols = {lvl: {k: [] for k in ("status", "t_err_m", "r_err_deg", "n_features", "n_matches", "n_inliers")} for lvl in levels}
     for _, same in groupby(views, key=lambda v: v.waypoint):  # a waypoint's images at a time (views come in waypoint order)
         group = list(same)
-        frames = []
+        feats = []
         for v in group:
             path = _view_image(p.scene, v.folder, v.name)
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None or bgr.shape[:2] != (K.height, K.width):
                 got = "unreadable" if bgr is None else f"{bgr.shape[1]} x {bgr.shape[0]}"
                 raise InputError(path, f"is {got}, not a {K.width} x {K.height} image as {CAMERAS} says", "Import the views as the challenge ships them.")
-            frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            feats.append(sift.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))  # once per view, matched at every level
         for lvl, index in indexes.items():
-            for v, res in zip(group, challenge_images.localize(index, frames, sift, cfg), strict=True):
+            for v, res in zip(group, challenge_images.localize(index, feats, cfg), strict=True):
                 dt, dr = pose_errors(res, v.R, v.t)
                 for k, val in (("status", res.status), ("t_err_m", dt), ("r_err_deg", dr), ("n_features", res.n_features),
                                ("n_matches", res.n_matches), ("n_inliers", res.n_inliers)):  # fmt: skip
