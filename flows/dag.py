@@ -21,6 +21,7 @@ by content: a rebuilt map makes what was computed from the old one stale).
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import shutil
@@ -37,17 +38,49 @@ from pipeline.errors import InputError, StageFailed
 
 CACHE_DIR = ".prefect-cache"  # under the root
 _CODE: list[str] = []
+OWN_PACKAGES = {"pipeline", "storage"}  # the packages the hash covers, whose import paths it ignores
+
+
+def _code_of(source: str) -> str:
+    """A module's code as the interpreter runs it, less what does not change what it computes: comments, docstrings,
+    layout, and where the project's own modules it imports live (``from pipeline.x.y import f as g`` keeps ``f as g``,
+    drops ``pipeline.x.y``; every such module is hashed itself). So moving a stage into a subpackage, or rewording its
+    docs, keeps the cache; changing a line of code drops it."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body:
+            if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+                node.body = body[1:]  # a dump, not code: an empty body is fine
+        if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] in OWN_PACKAGES):
+            node.module, node.level = "", 0
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] in OWN_PACKAGES:
+                    alias.name = alias.name.rsplit(".", 1)[-1]
+    return ast.dump(tree)
+
+
+_EMPTY = _code_of("")
+
+
+def code_hash(top: Path) -> str:
+    """The code under ``top`` a cached result depends on: every module of pipeline/ (its subpackages too) and the
+    shard writer, each by its file name and its code (``_code_of``)."""
+    files = sorted((top / "pipeline").rglob("*.py"), key=lambda f: f.name) + [top / "storage" / "layout.py", top / "storage" / "shards.py"]
+    h = hashlib.sha256()
+    for f in files:
+        code = _code_of(f.read_text())
+        if f.name != "__init__.py" or code != _EMPTY:  # a room's empty (or docstring-only) __init__ adds nothing
+            h.update(f.name.encode() + code.encode())
+    return h.hexdigest()[:16]
 
 
 def stage_code_hash() -> str:
-    """The code a cached result depends on: the stages' sources, pipeline/ and the shard writer (a commit that
-    touches only docs, tests, flows, the model or the readers keeps the cache)."""
+    """This checkout's ``code_hash``: a commit that touches only docs, tests, flows, the model or the readers keeps the
+    cache, and so does moving a stage between pipeline's rooms."""
     if not _CODE:
-        h = hashlib.sha256()
-        top = Path(__file__).resolve().parent.parent
-        for f in [*sorted((top / "pipeline").glob("*.py")), top / "storage" / "layout.py", top / "storage" / "shards.py"]:
-            h.update(f.name.encode() + f.read_bytes())
-        _CODE.append(h.hexdigest()[:16])
+        _CODE.append(code_hash(Path(__file__).resolve().parent.parent))
     return _CODE[0]
 
 

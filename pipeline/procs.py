@@ -1,9 +1,13 @@
-"""Whether a process still runs, by pid: what a lease holder or a recorded server is judged by."""
+"""Whether a process still runs, by pid (what a lease holder or a recorded server is judged by), and where the checkout is."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+
+# The project's checkout (the folder pipeline/ is in): named here, in the core that does not move, so that a stage
+# module's place inside pipeline/ is not written into its code
+REPO = Path(__file__).resolve().parents[1]
 
 
 def alive(pid: int) -> bool:

@@ -36,6 +36,7 @@ import trimesh
 from .atomic import replacing
 from .errors import InputError
 from .mesh_model import Part, SceneMesh, apply_uv_maps, image_rgb, mtl_texture, part_from_trimesh
+from .procs import REPO
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ LIGHTS = (((1.5, 1.0, -0.8), 1.0), ((-1.5, 1.0, -0.8), 1.0), ((0.0, -1.0, -0.8),
 AMBIENT = 0.2
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # the date written homes' entries carry
 CATALOG_ENV = "ACTLOC_SWEETHOME3D"  # extra catalog files or folders, separated by ':'
-CATALOG_DIRS = (Path(__file__).resolve().parents[1] / ".venv/share/sweethome3d/usr/share/sweethome3d", Path("/usr/share/sweethome3d"))
+CATALOG_DIRS = (REPO / ".venv/share/sweethome3d/usr/share/sweethome3d", Path("/usr/share/sweethome3d"))
 
 
 def catalog_archives() -> list[Path]:

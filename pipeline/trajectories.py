@@ -28,6 +28,7 @@ from .contract import PATHS_FILE
 from .errors import InputError
 from .freespace import WAYPOINTS, FreeSpace
 from .meshes import SceneMesh, load_scene
+from .procs import REPO
 
 log = logging.getLogger(__name__)
 PLANNERS = ("RRTConnect", "RRTstar")
@@ -139,12 +140,12 @@ def plan_lines(grid: FreeGrid, pairs: list[tuple[np.ndarray, np.ndarray]], cfg: 
 
     if cfg.planner not in PLANNERS:
         raise InputError("paths.planner", f"is {cfg.planner!r}", f"Use one of {', '.join(PLANNERS)}.")
-    top = str(Path(__file__).resolve().parent.parent)
+    top = str(REPO)
     env = os.environ | {"PYTHONPATH": os.pathsep.join([top, *filter(None, [os.environ.get("PYTHONPATH")])])}
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "in.pkl", Path(tmp) / "out.pkl"
         src.write_bytes(pickle.dumps((grid, pairs, cfg)))
-        cmd = [sys.executable, "-m", "pipeline.trajectories", str(src), str(dst)]
+        cmd = [sys.executable, "-m", __name__, str(src), str(dst)]
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60 + 3 * cfg.time_s * len(pairs))
         if r.returncode or not dst.exists():
             raise RuntimeError(f"OMPL planning process failed ({r.returncode}): {r.stderr[-2000:]}")
