@@ -65,7 +65,7 @@ benchmark: setup sealed
 	      --fit-root $(CATALOG_ROOT) --fit-version $(TRAIN_VERSION) --levels 0,30,60,90 --out reports --log $(BENCH_OUT)/test_log.tsv --recipe $(TRAIN_RECIPE); \
 	    last=$$(ls -d reports/$$2/*/ | sort | tail -1); mkdir -p $(BENCH_OUT)/sealed/$$4; rm -f $(BENCH_OUT)/sealed/$$4/*.png; \
 	    cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/sealed/$$4/; done; \
-	  $(BIN)/python -m model.tracks procedural=$(BENCH_OUT)/sealed/procedural/results.json catalog=$(BENCH_OUT)/sealed/catalog/results.json \
+	  $(BIN)/python -m model.reports.tracks procedural=$(BENCH_OUT)/sealed/procedural/results.json catalog=$(BENCH_OUT)/sealed/catalog/results.json \
 	    real-stress=$(BENCH_OUT)/sealed/real-stress/results.json --out $(BENCH_OUT)/tracks.md; \
 	  $(BIN)/python -m benchmarks.pretrained --run $$run --recipe $(TRAIN_RECIPE); \
 	  echo "reports: $(BENCH_OUT)/sealed/*/report.md, $(BENCH_OUT)/tracks.md"

@@ -50,7 +50,7 @@ def _scene(kind: str, seed: int, folder: Path) -> Path:
         cmd = [sys.executable, "-m", "actloc", "scene", "generate", "--generator", "catalog", "--seed", str(seed), "--rooms", str(4 + seed % 4)]
         subprocess.run([*cmd, "--out", str(path)], check=True, stdout=subprocess.DEVNULL)
         return path
-    from pipeline import scenegen
+    from pipeline.scenes import scenegen
 
     path = folder / f"procedural{seed}.glb"
     scenegen.main(scenegen.SceneConfig(seed=seed, rooms=4), path)
@@ -59,7 +59,7 @@ def _scene(kind: str, seed: int, folder: Path) -> Path:
 
 def _old_capture(r, views, images: Path) -> None:
     """The capture's loop before: one view rendered, its PNG written, then the next."""
-    from pipeline.render import write_image
+    from pipeline.rendering.render import write_image
 
     for v in views:
         rgb, _ = r.render_view(v.position, v.yaw_deg, v.pitch_deg, depth=True)
@@ -79,10 +79,11 @@ def _abba(a, b, rounds: int) -> tuple[float, float]:
 
 def profile_home(kind: str, seed: int, waypoints: int, rounds: int, work: Path) -> tuple[list[tuple], list[tuple], list]:
     """(stage rows, before/now rows, the gray label views) of one home."""
-    from pipeline import labels, mapping
-    from pipeline.capture import load_capture, render_views
-    from pipeline.meshes import load_scene
-    from pipeline.render import Renderer
+    from pipeline.labelling import labels
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import load_capture, render_views
+    from pipeline.rendering.render import Renderer
+    from pipeline.scenes.meshes import load_scene
 
     t0 = time.perf_counter()
     scene_path = _scene(kind, seed, work)
@@ -159,7 +160,7 @@ def sift_limits(gray: list[np.ndarray], peak_threshold: float, max_features: int
     import cv2
     import pycolmap
 
-    from pipeline import features
+    from pipeline.maps import features
 
     cv2.setNumThreads(1)
     cfg = features.FeatureConfig(max_features=max_features, peak_threshold=peak_threshold)
@@ -191,7 +192,7 @@ def pnp_limit(ns=(30, 100, 300, 1000), reps: int = 40) -> list[tuple]:
     import pycolmap
 
     from pipeline.geometry import Intrinsics, pose_from_view
-    from pipeline.localize import LocalizeConfig
+    from pipeline.labelling.localize import LocalizeConfig
 
     K, cfg = Intrinsics(), LocalizeConfig()
     cam = pycolmap.Camera(model="PINHOLE", width=K.width, height=K.height, params=K.colmap_params())
@@ -238,7 +239,7 @@ def main() -> None:
     print_grid([(k, st, sec, unit, note) for k, st, sec, unit, note in stages], ("home", "stage", "seconds", "per unit", "note"))
     print("\nBefore / now, side by side in this run")
     print_grid(before, ("home", "what", "before", "now", "ratio", "unit"), digits=3)
-    from pipeline.features import FeatureConfig
+    from pipeline.maps.features import FeatureConfig
 
     fc = FeatureConfig()
     print(f"\nLimits on this CPU, one thread ({len(gray)} label views of both homes; renders: the stages above)")

@@ -45,7 +45,7 @@ def _homes(kind: str, seeds: str, folder: Path) -> list[str]:
 
 
 def _build(tree: Path, args: list[str], root: Path, waypoints: int) -> dict:
-    from pipeline.sweethome import CATALOG_DIRS, CATALOG_ENV
+    from pipeline.scenes.sweethome import CATALOG_DIRS, CATALOG_ENV
 
     # a worktree has no virtualenv of its own: both read Sweet Home 3D's catalog where this one's set-up put it
     env = os.environ | {"PYTHONPATH": str(tree), CATALOG_ENV: ":".join(str(p) for p in CATALOG_DIRS if p.exists())}

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from model import methods as M
 from model import observations as O
-from model.metrics import argmax_cells
+from model.methods import methods as M
+from model.methods.metrics import argmax_cells
 from pipeline.contract import HEADLINE_THRESHOLD, STATUSES, success
 from pipeline.geometry import in_view, pixels, pose_from_view
 

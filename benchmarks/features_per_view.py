@@ -16,11 +16,11 @@ import numpy as np
 def features_per_view(scene_path: Path, points: int = 16, seed: int = 0) -> np.ndarray:
     import cv2
 
-    from pipeline.capture import CaptureConfig
-    from pipeline.freespace import FreeSpace
     from pipeline.geometry import Intrinsics
-    from pipeline.meshes import load_scene
-    from pipeline.render import Renderer
+    from pipeline.maps.capture import CaptureConfig
+    from pipeline.rendering.render import Renderer
+    from pipeline.scenes.freespace import FreeSpace
+    from pipeline.scenes.meshes import load_scene
 
     scene = load_scene(scene_path)
     pts = FreeSpace(scene).sample(points, CaptureConfig().free_space, seed=seed)

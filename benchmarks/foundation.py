@@ -16,15 +16,15 @@ import numpy as np
 import pycolmap
 
 from benchmarks.table import print_table
-from pipeline import scenegen
-from pipeline.capture import CaptureConfig, capture, load_depths
-from pipeline.features import Extractor, FeatureConfig
-from pipeline.freespace import WAYPOINTS, FreeSpace
 from pipeline.geometry import Intrinsics
-from pipeline.meshes import load_scene
-from pipeline.render import Renderer
-from pipeline.scenegen import SceneConfig
-from pipeline.sfm import SfMConfig, build_map
+from pipeline.maps.capture import CaptureConfig, capture, load_depths
+from pipeline.maps.features import Extractor, FeatureConfig
+from pipeline.maps.sfm import SfMConfig, build_map
+from pipeline.rendering.render import Renderer
+from pipeline.scenes import scenegen
+from pipeline.scenes.freespace import WAYPOINTS, FreeSpace
+from pipeline.scenes.meshes import load_scene
+from pipeline.scenes.scenegen import SceneConfig
 
 
 def _time_frames(scene, K, views, depth: bool) -> tuple[float, list[np.ndarray]]:

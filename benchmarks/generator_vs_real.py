@@ -5,8 +5,8 @@ over views) and the upper bound (a waypoint with any good view), at 0.25 m / 2 d
 Each home is mapped and labelled as a build does (the same map and label settings for every home), side by side:
 
   real       Sweet Home 3D homes given as files (the val homes of the real track; never the reserved ones)
-  procedural our first generator (pipeline.scenegen), by seed
-  catalog    procedural Sweet Home 3D homes furnished from the program's catalog (pipeline.homegen), by seed
+  procedural our first generator (pipeline.scenes.scenegen), by seed
+  catalog    procedural Sweet Home 3D homes furnished from the program's catalog (pipeline.scenes.homegen), by seed
 
     .venv/bin/python -m benchmarks.generator_vs_real --real data/sources/sweethome/1BedroomApartmentWithRoundWall.sh3d \\
         data/sources/sweethome/3BedroomHouseWithAttic.sh3d --procedural 1000 1001 --catalog 0 1 [--waypoints 42] \\
@@ -28,11 +28,12 @@ THRESHOLD = "0.25m/2deg"
 
 def home_figures(scene: Path, work: Path, waypoints: int, area_per_point: float) -> dict:
     """Map and label one home (or reuse what ``work`` holds); its figures, or why it has none."""
-    from pipeline import labels, mapping
-    from pipeline.capture import CaptureConfig
     from pipeline.errors import StageFailed
-    from pipeline.labels import LabelConfig
-    from pipeline.mapping import MapConfig
+    from pipeline.labelling import labels
+    from pipeline.labelling.labels import LabelConfig
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import CaptureConfig
+    from pipeline.maps.mapping import MapConfig
 
     map_dir, label_dir = work / "map", work / "labels"
     if not (map_dir / "summary.json").exists():
@@ -56,7 +57,7 @@ def home_figures(scene: Path, work: Path, waypoints: int, area_per_point: float)
 
 def scenes(args, work: Path) -> list[tuple[str, Path]]:
     """(group, scene file) for every home asked for; generated ones are written into ``work`` once."""
-    from pipeline import homegen, scenegen
+    from pipeline.scenes import homegen, scenegen
 
     out = [("real", Path(p)) for p in args.real]
     for seed in args.procedural:
@@ -82,7 +83,7 @@ def main() -> None:
     ap.add_argument("--area-per-point", type=float, default=5.0, help="m2 of floor per mapping point (the build's default 5)")
     ap.add_argument("--work", type=Path, default=Path("data/generator_vs_real"))
     a = ap.parse_args()
-    from pipeline.sweethome import RESERVED
+    from pipeline.scenes.sweethome import RESERVED
 
     if reserved := [p for p in a.real if Path(p).stem in RESERVED]:
         raise SystemExit(f"{', '.join(reserved)}: reserved as the project's external check; never score on them")

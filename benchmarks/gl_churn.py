@@ -44,7 +44,7 @@ def _lifecycle(scene, cycle: int, views: int, sift) -> int:
     import cv2
 
     from pipeline.geometry import Intrinsics, pose_from_view
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     lo = np.min([p.vertices.min(axis=0) for p in scene.parts], axis=0)
     hi = np.max([p.vertices.max(axis=0) for p in scene.parts], axis=0)
@@ -59,8 +59,8 @@ def _lifecycle(scene, cycle: int, views: int, sift) -> int:
 
 
 def _scenes(paths: list[Path], tmp: Path) -> list:
-    from pipeline import scenegen
-    from pipeline.meshes import load_scene
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.meshes import load_scene
 
     if not paths:
         paths = [tmp / f"seed{s}.glb" for s in (1000, 1001)]

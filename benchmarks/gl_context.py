@@ -19,12 +19,12 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> None:
-    from pipeline import scenegen
-    from pipeline.capture import CaptureConfig
-    from pipeline.freespace import FreeSpace
     from pipeline.geometry import Grid, pose_from_view
-    from pipeline.meshes import load_scene
-    from pipeline.render import Renderer
+    from pipeline.maps.capture import CaptureConfig
+    from pipeline.rendering.render import Renderer
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.freespace import FreeSpace
+    from pipeline.scenes.meshes import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seed", type=int, default=1000)

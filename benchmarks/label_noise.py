@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model import methods as M
-from model.metrics import argmax_cells, tied_hits
+from model.methods import methods as M
+from model.methods.metrics import argmax_cells, tied_hits
 from pipeline.contract import HEADLINE, THRESHOLDS, success, threshold_key
 from pipeline.geometry import pose_from_view
 

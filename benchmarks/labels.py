@@ -43,7 +43,7 @@ MAPPER_CHECK = {"mapper": "incremental"}  # today's settings but the mapper: lab
 RUN = """
 import json, sys
 from dataclasses import replace
-from pipeline.labels import LabelConfig, main
+from pipeline.labelling.labels import LabelConfig, main
 a = json.loads(sys.argv[1])
 cfg = LabelConfig(waypoints=a["n"], workers=a["workers"], chunk=1, seed=7, sparsity=(0, 50))
 cfg = replace(cfg, localize=replace(cfg.localize, **a["localize"]))
@@ -54,8 +54,8 @@ print(json.dumps(main(a["scene"], a["map"], a["out"], cfg)))
 def build_map(capture: Path, out: Path, sfm_settings: dict) -> dict:
     import pycolmap
 
-    from pipeline import sfm
-    from pipeline.capture import load_capture, load_depths
+    from pipeline.maps import sfm
+    from pipeline.maps.capture import load_capture, load_depths
 
     pycolmap.logging.minloglevel = 2
     shutil.copytree(capture, out / "capture")
@@ -86,10 +86,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=2, help="label runs per setting, in ABBA order (1: one run each)")
     a = ap.parse_args()
-    from pipeline import scenegen
-    from pipeline.capture import CaptureConfig, capture
-    from pipeline.meshes import load_scene
-    from pipeline.scenegen import SceneConfig
+    from pipeline.maps.capture import CaptureConfig, capture
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.meshes import load_scene
+    from pipeline.scenes.scenegen import SceneConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.recipe import parse_track
-from model.formatting import signed_points
+from model.reports.formatting import signed_points
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE
 from pipeline.errors import InputError
@@ -95,8 +95,9 @@ def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, 
                 recipe: Path | None = None, count_weight: float = 0.0, split: str = "test") -> dict:  # fmt: skip
     """One subset's model and LWL (trained on the same subset) on one track's ``split``; cached under ``reports``."""
     from actloc.common import bar
-    from model import evaluate, provenance
-    from model.methods import test_time_label
+    from model import provenance
+    from model.evaluation import evaluate
+    from model.methods.methods import test_time_label
 
     name, troot, tversion = track
     suffix = ("" if tuple(tta) == (1, 1) else f"--tta{tta[0]}x{tta[1]}") + (f"--count{count_weight:g}" if count_weight else "")

@@ -24,12 +24,13 @@ PREVIOUS = {"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.
 def map_one(seed: int, rooms: int, points: int, sfm: dict, tmp: str) -> dict:
     import pycolmap
 
-    from pipeline import mapping, scenegen
-    from pipeline.capture import CaptureConfig
     from pipeline.errors import StageFailed
-    from pipeline.mapping import MapConfig
-    from pipeline.scenegen import SceneConfig
-    from pipeline.sfm import SfMConfig
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import CaptureConfig
+    from pipeline.maps.mapping import MapConfig
+    from pipeline.maps.sfm import SfMConfig
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.scenegen import SceneConfig
 
     pycolmap.logging.minloglevel = 2
     d = Path(tmp) / f"seed{seed}-{'-'.join(f'{v}' for v in sfm.values()) or 'default'}"

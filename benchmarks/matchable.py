@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.recipe import parse_track
-from model import methods as M
 from model import observations as O
-from model.metrics import interval, paired_difference, scene_bootstrap, selection_hits
+from model.methods import methods as M
+from model.methods.metrics import interval, paired_difference, scene_bootstrap, selection_hits
 from pipeline.contract import HEADLINE_THRESHOLD
 from pipeline.frustum import frustum_counts
 from storage.versions import load_version

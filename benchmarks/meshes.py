@@ -59,10 +59,10 @@ def variants(seed: int, triangles: int, out: Path) -> dict[str, tuple[Path, dict
     import trimesh
 
     from benchmarks.render import subdivided
-    from pipeline import scenegen
     from pipeline.geometry import up_axis_to_z
-    from pipeline.meshes import load_scene
-    from pipeline.scenegen import SceneConfig
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.meshes import load_scene
+    from pipeline.scenes.scenegen import SceneConfig
 
     ref = out / "reference.glb"
     scenegen.main(SceneConfig(seed=seed), ref)
@@ -114,13 +114,13 @@ def _vertex_coloured(scene):
 def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: str) -> dict:
     import pycolmap
 
-    from pipeline import mapping
-    from pipeline.capture import CaptureConfig, mapping_points
     from pipeline.errors import InputError, StageFailed
-    from pipeline.freespace import FreeSpace
-    from pipeline.mapping import MapConfig
-    from pipeline.meshes import load_scene
-    from pipeline.sfm import SfMConfig
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import CaptureConfig, mapping_points
+    from pipeline.maps.mapping import MapConfig
+    from pipeline.maps.sfm import SfMConfig
+    from pipeline.scenes.freespace import FreeSpace
+    from pipeline.scenes.meshes import load_scene
 
     pycolmap.logging.minloglevel = 2
     t = time.perf_counter()

@@ -134,7 +134,7 @@ def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150
     waypoint per call, at the paper's three grids, the median of ``repeat`` calls; untrained weights time the same. A
     map's one-off work (the tracks' footprints) is timed on a row of its own."""
     from model.inputs import MapTracks
-    from model.methods import ActLocMethod
+    from model.methods.methods import ActLocMethod
     from model.train import model_config, train_config
 
     cfg = train_config(**settings)

@@ -50,8 +50,8 @@ def main() -> None:
     a = ap.parse_args()
     import pycolmap
 
-    from model import predict
-    from pipeline.colmap_import import import_colmap
+    from model.methods import predict
+    from pipeline.maps.colmap_import import import_colmap
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)

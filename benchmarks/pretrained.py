@@ -16,9 +16,9 @@ from pipeline.atomic import replacing, write_json
 def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 60, 90)) -> Path:
     """Copy ``run``/best.pt over the pretrained model and write its meta (training scenes, val figure, commit, and the
     test-time count weight val chose, which predict and plan then answer with: model.registry.count_weight_of), and
-    beside it the learned baselines fitted on its training version at ``levels`` (model.fitted: evaluating it on homes
+    beside it the learned baselines fitted on its training version at ``levels`` (model.methods.fitted: evaluating it on homes
     without a train split then needs no training data)."""
-    from model import fitted
+    from model.methods import fitted
 
     run = Path(run)
     read(run / "best.pt")  # a file that is no checkpoint never becomes the pretrained model

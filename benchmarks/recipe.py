@@ -26,8 +26,8 @@ import torch
 from benchmarks.table import print_table
 from model import train
 from model.inputs import SampleConfig, VersionDataset
-from model.methods import FitData, train_prior
-from model.metrics import selection_success
+from model.methods.methods import FitData, train_prior
+from model.methods.metrics import selection_success
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
 from pipeline.errors import InputError
@@ -96,7 +96,7 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
     """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
     ``draws`` x ``turns`` test-time averaging and ``count_weight`` (``ActLocMethod.predict``); several checkpoints (a
     list: a seed ensemble) are scored by the mean of their answers (weighed by the count once, after the mean)."""
-    from model.methods import ActLocMethod, check_unseen, count_weighted
+    from model.methods.methods import ActLocMethod, check_unseen, count_weighted
 
     manifest = load_version(root, version)
     members = []
@@ -116,7 +116,7 @@ def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], 
 def val_success(root: str, version: str, levels: tuple[int, ...], answer, manifest: dict | None = None) -> float:
     """Selection success at the headline threshold on a version's val split over ``levels``, of ``answer``: a
     MapLevel -> (waypoints, H, W) scores (an ActLoc, max-visibility, ...)."""
-    from model.methods import split_levels
+    from model.methods.methods import split_levels
 
     p, t, r = [], [], []
     for L in split_levels(Path(root), manifest or load_version(root, version), "val", levels):

@@ -1,5 +1,5 @@
 """Views of a built home labelled again, as its build labelled them: the same renderer, SIFT, map indexes and PnP
-(pipeline.labels' worker state), at the stored poses or at others. For the label-noise and failure studies, on val
+(pipeline.labelling.labels' worker state), at the stored poses or at others. For the label-noise and failure studies, on val
 homes built with ``--keep-work`` (their map and level folders kept beside the shard); never on a test home.
 """
 
@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from model.methods import MapLevel
-from pipeline import features
+from model.methods.methods import MapLevel
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
-from pipeline.localize import LocalizeConfig, Result, pose_errors, solve_pnp
+from pipeline.labelling.localize import LocalizeConfig, Result, pose_errors, solve_pnp
+from pipeline.maps import features
 from storage.reader import ShardArrays
 
 
@@ -26,12 +26,12 @@ class Home:
     shard: Path
     scene: Path
     map_dirs: dict[int, str]
-    cfg: object  # pipeline.labels.LabelConfig
+    cfg: object  # pipeline.labelling.labels.LabelConfig
 
 
 def home_of(root: Path, shard: Path) -> Home:
     """The kept work of a shard (``<root>/work/<scene_id>-<shard_id>``); InputError when the build removed it."""
-    from pipeline.labels import LabelConfig
+    from pipeline.labelling.labels import LabelConfig
 
     a = ShardArrays(shard)
     work = Path(root) / "work" / f"{a.scene_id}-{Path(shard).name}"
@@ -46,10 +46,10 @@ def home_of(root: Path, shard: Path) -> Home:
 
 
 class Relabeller:
-    """One home's label machinery in this process (pipeline.labels' worker state)."""
+    """One home's label machinery in this process (pipeline.labelling.labels' worker state)."""
 
     def __init__(self, home: Home):
-        from pipeline import labels
+        from pipeline.labelling import labels
 
         self.home, self._labels = home, labels
         labels._init_worker(str(home.scene), home.map_dirs, home.cfg)
@@ -81,7 +81,7 @@ class Relabeller:
 
 def val_levels(root: Path, version: str, split: str, levels) -> list[tuple[Path, list[MapLevel]]]:
     """The split's shards, each with its MapLevels (refuses a test split: these studies never look at one)."""
-    from model.methods import shard_levels
+    from model.methods.methods import shard_levels
     from storage.versions import load_version, shard_dirs
 
     if split == "test":

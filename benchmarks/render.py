@@ -20,7 +20,7 @@ import numpy as np
 def subdivided(scene, triangles: int):
     import trimesh
 
-    from pipeline.mesh_model import Part, SceneMesh
+    from pipeline.scenes.mesh_model import Part, SceneMesh
 
     parts = []
     for q in scene.parts:
@@ -37,7 +37,7 @@ def subdivided(scene, triangles: int):
 
 
 def frames(scene, views: list, cull: bool, depth: bool) -> tuple[float, list]:
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     with Renderer(scene, cull=cull) as r:
         r.render_view(*views[0])
@@ -47,10 +47,10 @@ def frames(scene, views: list, cull: bool, depth: bool) -> tuple[float, list]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from pipeline import scenegen
-    from pipeline.freespace import WAYPOINTS, FreeSpace
-    from pipeline.meshes import load_scene
-    from pipeline.scenegen import SceneConfig
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.freespace import WAYPOINTS, FreeSpace
+    from pipeline.scenes.meshes import load_scene
+    from pipeline.scenes.scenegen import SceneConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--triangles", type=int, default=2_000_000)

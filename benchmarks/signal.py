@@ -1,4 +1,4 @@
-"""The signal study: which per-cell features tell a cell that localizes from one that does not (model.cell_features'
+"""The signal study: which per-cell features tell a cell that localizes from one that does not (model.methods.cell_features'
 groups A, the count and pitch; B, what ActLoc's inputs can give; C, what the map's tracks give), measured by a
 LightGBM model per group set under leave-one-home-out cross-validation over the given homes (train and val only:
 never a test split).
@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.recipe import parse_track
-from model import methods as M
-from model.cell_features import GROUPS, names
-from model.metrics import interval, paired_difference, scene_bootstrap, tied_hits
+from model.methods import methods as M
+from model.methods.cell_features import GROUPS, names
+from model.methods.metrics import interval, paired_difference, scene_bootstrap, tied_hits
 from storage.versions import load_version
 
 SETS = (("A",), ("A", "B"), ("A", "C"), ("A", "B", "C"))
@@ -73,7 +73,7 @@ def cross_validate(X: np.ndarray, y: np.ndarray, homes: np.ndarray, cols: list[i
     for h in np.unique(homes):
         tr, te = homes != h, homes == h
         model = M.train_gbdt(F[tr].reshape(-1, len(cols)), y[tr].reshape(-1), None, CV_PARAMS, threads)
-        pred[te] = model.predict(F[te].reshape(-1, len(cols)), num_threads=threads).reshape(int(te.sum()), -1)
+        pred[te] = model.methods.predict(F[te].reshape(-1, len(cols)), num_threads=threads).reshape(int(te.sum()), -1)
         gain += model.feature_importance("gain")
     return pred, gain
 

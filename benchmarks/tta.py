@@ -1,7 +1,7 @@
 """Test-time settings, chosen on val: one checkpoint's (or a seed ensemble's) val selection success on each val track with ``draws``
 landmark subsamples x ``turns`` yaw turns of the world averaged (``ActLocMethod.predict``), and what it costs per
 waypoint as a ratio to a single pass, measured side by side in this run; with a count weight ``wW``, the answer's odds
-times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view (``model.methods.count_weighted``), max-visibility's val figures
+times ((1 + n) / (1 + n_max)) ** W, n the landmarks in a cell's view (``model.methods.methods.count_weighted``), max-visibility's val figures
 beside as the reference it tends to. The test split is never read.
 
     .venv/bin/python -m benchmarks.tta --model models/catalog/recipe-6/best.pt --settings 1x1,4x1,1x3,1x1w0.5 \\
@@ -24,7 +24,7 @@ from pipeline.errors import InputError
 
 
 def parse_settings(text: str) -> list[tuple[int, int, float]]:
-    """DRAWSxTURNS, optionally with wWEIGHT (the count weight, ``model.methods.count_weighted``): 1x1,1x3,1x1w0.5."""
+    """DRAWSxTURNS, optionally with wWEIGHT (the count weight, ``model.methods.methods.count_weighted``): 1x1,1x3,1x1w0.5."""
     out = []
     try:
         for s in text.split(","):
@@ -40,7 +40,7 @@ def parse_settings(text: str) -> list[tuple[int, int, float]]:
 
 def max_visibility_success(root: str, version: str, levels: tuple[int, ...]) -> float:
     """Max-visibility's selection success on a version's val split: the reference a large count weight tends to."""
-    from model.methods import baselines
+    from model.methods.methods import baselines
 
     (mv,) = baselines(("max_visibility",))
     return val_success(root, version, levels, lambda L: np.stack([mv.score(L, w)[mv.name] for w in range(len(L.waypoints))]))
@@ -49,7 +49,7 @@ def max_visibility_success(root: str, version: str, levels: tuple[int, ...]) -> 
 def latency(checkpoint: Path, track: tuple[str, str, str], level: int, settings, waypoints: int = 16) -> dict[tuple[int, int], float]:
     """ms per waypoint of ``predict`` (one waypoint per call, as evaluation runs it) for each setting, side by side on
     the same waypoints of one val home, after a warm-up."""
-    from model.methods import ActLocMethod, split_levels
+    from model.methods.methods import ActLocMethod, split_levels
     from storage.versions import load_version
 
     _, root, version = track

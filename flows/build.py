@@ -27,7 +27,7 @@ from flows.presets import get as get_preset
 from flows.report import build_markdown
 from flows.watch import Watch
 from pipeline.errors import InputError
-from pipeline.mesh_sources import find_meshes, mesh_labels
+from pipeline.scenes.mesh_sources import find_meshes, mesh_labels
 from storage import leases
 from storage.layout import code_version
 
@@ -337,7 +337,7 @@ def build_dataset(
 
     Unset parameters (None) come from the named `preset` (flows/presets.py).
     `paths`: OMPL paths per scene whose every waypoint is labelled too (planning evaluation; 0 = none).
-    `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.trajectories.PathConfig.
+    `overrides` = {"map": {...}, "labels": {...}, "paths": {...}} over MapConfig / LabelConfig / pipeline.labelling.trajectories.PathConfig.
     `val_seeds`/`test_seeds`: procedural seeds held out as val / test, every other scene train (instead of `split`);
     `val_scenes`/`test_scenes` the same by scene name (a mesh's file stem).
     `fail_if`: all-failed (the default preset's: Failed only if no scene succeeded), any-failed (and then nothing is

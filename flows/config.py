@@ -6,13 +6,13 @@ import logging
 from dataclasses import asdict, fields, is_dataclass, replace
 from pathlib import Path
 
-from pipeline.capture import CaptureConfig
 from pipeline.errors import DISK_FULL_FIX, InputError
 from pipeline.geometry import Grid
-from pipeline.labels import LabelConfig
-from pipeline.mapping import MapConfig
-from pipeline.sfm import SfMConfig
-from pipeline.trajectories import PathConfig
+from pipeline.labelling.labels import LabelConfig
+from pipeline.labelling.trajectories import PathConfig
+from pipeline.maps.capture import CaptureConfig
+from pipeline.maps.mapping import MapConfig
+from pipeline.maps.sfm import SfMConfig
 
 FAIL_POLICIES = ("all-failed", "any-failed", "never")
 log = logging.getLogger(__name__)

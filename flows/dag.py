@@ -43,22 +43,36 @@ OWN_PACKAGES = {"pipeline", "storage"}  # the packages the hash covers, whose im
 
 def _code_of(source: str) -> str:
     """A module's code as the interpreter runs it, less what does not change what it computes: comments, docstrings,
-    layout, and where the project's own modules it imports live (``from pipeline.x.y import f as g`` keeps ``f as g``,
-    drops ``pipeline.x.y``; every such module is hashed itself). So moving a stage into a subpackage, or rewording its
+    layout, and where and in which order it imports the project's own modules (``from pipeline.x.y import f as g``
+    counts as ``f as g``; every such module is hashed itself). So moving a stage into a subpackage, or rewording its
     docs, keeps the cache; changing a line of code drops it."""
-    tree = ast.parse(source)
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body:
-            if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
-                node.body = body[1:]  # a dump, not code: an empty body is fine
-        if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").split(".")[0] in OWN_PACKAGES):
-            node.module, node.level = "", 0
-        if isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name.split(".")[0] in OWN_PACKAGES:
-                    alias.name = alias.name.rsplit(".", 1)[-1]
-    return ast.dump(tree)
+
+    class Strip(ast.NodeTransformer):
+        def __init__(self):
+            self.own: set[str] = set()
+
+        def visit_ImportFrom(self, node):
+            if node.level or (node.module or "").split(".")[0] in OWN_PACKAGES:
+                self.own.update(f"{a.name} as {a.asname}" for a in node.names)
+                return None
+            return node
+
+        def visit_Import(self, node):
+            own = [a for a in node.names if a.name.split(".")[0] in OWN_PACKAGES]
+            self.own.update(f"{a.name.rsplit('.', 1)[-1]} as {a.asname}" for a in own)
+            node.names = [a for a in node.names if a not in own]
+            return node if node.names else None
+
+        def generic_visit(self, node):
+            body = getattr(node, "body", None)
+            if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body:
+                if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+                    node.body = body[1:]  # a dump, not code: an empty body is fine
+            return super().generic_visit(node)
+
+    strip = Strip()
+    tree = strip.visit(ast.parse(source))
+    return ast.dump(tree) + repr(sorted(strip.own))
 
 
 _EMPTY = _code_of("")
@@ -106,7 +120,7 @@ def prepare_scene(label: str, source: dict, root: str) -> dict:
     from storage.shards import scene_id_of
 
     if source["kind"] == "procedural":
-        from pipeline import scenegen
+        from pipeline.scenes import scenegen
 
         path = Path(root) / "sources" / "procedural" / f"rooms{source['rooms']}-seed{source['seed']:04d}.glb"
         if not path.exists():  # written whole or not at all
@@ -122,7 +136,7 @@ def prepare_scene(label: str, source: dict, root: str) -> dict:
 def build_map(label: str, scene_path: str, scene_id: str, out: str, cfg) -> dict:
     import pycolmap
 
-    from pipeline import mapping
+    from pipeline.maps import mapping
 
     pycolmap.logging.minloglevel = 2
     s = mapping.main(Path(scene_path), Path(out), cfg)
@@ -132,7 +146,7 @@ def build_map(label: str, scene_path: str, scene_id: str, out: str, cfg) -> dict
 
 @task(name="sample-waypoints", task_run_name="waypoints-{label}", **_cached)
 def sample_waypoints(label: str, scene_path: str, out: str, cfg) -> dict:
-    from pipeline import labels
+    from pipeline.labelling import labels
 
     t0 = time.perf_counter()
     chunks = labels.plan_waypoints(Path(scene_path), Path(out), cfg)
@@ -141,14 +155,14 @@ def sample_waypoints(label: str, scene_path: str, out: str, cfg) -> dict:
 
 @task(name="describe-views", task_run_name="describe-{label}", **_cached)
 def describe_chunk(label: str, scene_path: str, out: str, chunk_id: int, cfg, features, intrinsics) -> dict:
-    from pipeline import labels
+    from pipeline.labelling import labels
 
     return labels.describe_chunk(Path(scene_path), Path(out), chunk_id, cfg, features, intrinsics)
 
 
 @task(name="sparsify-map", task_run_name="levels-{label}", **_cached)
 def sparsify_levels(label: str, scene_path: str, map_dir: str, out: str, cfg) -> dict:
-    from pipeline import labels
+    from pipeline.labelling import labels
 
     t0 = time.perf_counter()
     map_dirs = labels.sparsify_levels(Path(scene_path), Path(map_dir), Path(out), cfg)
@@ -157,7 +171,7 @@ def sparsify_levels(label: str, scene_path: str, map_dir: str, out: str, cfg) ->
 
 @task(name="sample-paths", task_run_name="paths-{label}", **_cached)
 def sample_paths(label: str, scene_path: str, map_dir: str, out: str, cfg, path_cfg) -> dict:
-    from pipeline import labels
+    from pipeline.labelling import labels
 
     chunks = labels.sample_path_waypoints(Path(scene_path), Path(map_dir), Path(out), cfg, path_cfg)
     report = json.loads((Path(out) / "paths.json").read_text())
@@ -167,15 +181,15 @@ def sample_paths(label: str, scene_path: str, map_dir: str, out: str, cfg, path_
 
 @task(name="label-chunk", task_run_name="label-{label}", **_cached)
 def label_chunk(label: str, scene_path: str, map_dirs: dict, out: str, chunk_id: int, cfg) -> dict:
-    from pipeline import labels
+    from pipeline.labelling import labels
 
     return labels.label_chunk(Path(scene_path), map_dirs, Path(out), chunk_id, cfg)
 
 
 @task(name="finish-labels", task_run_name="finish-{label}", **_cached)
 def finish_labels(label: str, scene_path: str, map_dirs: dict, out: str, cfg, paths_out: str = "") -> dict:
-    from pipeline import labels
     from pipeline.contract import HEADLINE
+    from pipeline.labelling import labels
 
     if paths_out:
         labels.finish(Path(scene_path), map_dirs, Path(paths_out), cfg)

@@ -15,11 +15,11 @@ from storage import versions
 
 @task(name="evaluate-and-report")
 def evaluate_task(root: str, version: str, checkpoints: list[str], cfg, reports: str) -> tuple[dict, str, dict | None]:
-    """Every method, the report folder and the planning table (when the split has paths): model.report's one way.
+    """Every method, the report folder and the planning table (when the split has paths): model.reports.report's one way.
     The results as their results.json holds them (plain JSON for Prefect), with the planning summary."""
     import json
 
-    from model.report import evaluate_and_write
+    from model.reports.report import evaluate_and_write
 
     res, out = evaluate_and_write(Path(root), version, [Path(c) for c in checkpoints], cfg, Path(reports))
     plain = json.loads((out / "results.json").read_text())
@@ -43,8 +43,8 @@ def evaluate_model(
 ) -> dict:
     """Evaluate `model` (a checkpoint, several comma-separated for ablations, or "latest") on `version` ("latest");
     unset parameters come from the named preset (flows/presets.py)."""
-    from model.evaluate import EvalConfig
-    from model.report import markdown
+    from model.evaluation.evaluate import EvalConfig
+    from model.reports.report import markdown
 
     p = presets.get(preset)
     root, registry, reports = root or p.root, registry or p.registry, reports or p.reports
@@ -61,7 +61,7 @@ def evaluate_model(
         key="evaluation-success",
     )
     if plan is not None:
-        from model.plan_report import markdown as plan_markdown
+        from model.reports.plan_report import markdown as plan_markdown
 
         create_markdown_artifact(plan_markdown(plan), key="planning-report", description=f"planning evaluation of {name}")
     for r in res["regressions"]:

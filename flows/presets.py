@@ -128,7 +128,7 @@ PRESETS["realhomes"] = Preset(
     # a real home hard, not a reason to leave it out. A gate, so the shards keep their addresses.
     overrides={"map": {"capture": {"area_per_point_m2": 1.0}, "sfm": {"min_landmarks": 300}}},
 )
-# Homes of the catalog generator (`actloc scene generate --generator catalog`, pipeline/homegen.py: furnished from Sweet
+# Homes of the catalog generator (`actloc scene generate --generator catalog`, pipeline/scenes/homegen.py: furnished from Sweet
 # Home 3D's catalog, plain paint, rooms of varied size), labelled like the real homes: the training homes for both
 # tracks (`make catalog` writes seeds 101..152 and builds them). catalog110 and catalog111 pick a run's epoch; the recipe
 # is chosen on the procedural and real val tracks (docs/protocol.md). A home that fails the map's gate is left out and

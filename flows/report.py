@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from model.formatting import pct
+from model.reports.formatting import pct
 from pipeline.contract import HEADLINE
 
 

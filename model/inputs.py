@@ -327,7 +327,7 @@ class VersionDataset(torch.utils.data.Dataset):
 
     def _map_tracks(self, k: int, lvl: int, s: ShardArrays, li: np.ndarray, ci: np.ndarray) -> MapTracks:
         if (k, lvl) not in self._tracks:
-            from pipeline.observations import restrict
+            from pipeline.maps.observations import restrict
 
             obs = O.Observations(*restrict(*s.observations, li, ci, len(s.xyz), len(s.center)))
             self._tracks[(k, lvl)] = MapTracks.of(s.xyz[li], obs)

@@ -66,7 +66,7 @@ def seen_like(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.nda
 
 
 # `matchable`'s parameters, chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt):
-# the baseline (model.methods.Matchable) and ActLoc's per-cell input (model.inputs.WaypointTracks.grids) count with them
+# the baseline (model.methods.methods.Matchable) and ActLoc's per-cell input (model.inputs.WaypointTracks.grids) count with them
 MATCHABLE = {"max_angle_deg": 60.0, "max_ratio": 1.25, "occlusion": ("zbuffer",)}
 OCCLUSION_TESTS = ("zbuffer", "carve")  # unoccluded, unblocked
 

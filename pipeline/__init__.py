@@ -1,4 +1,7 @@
-"""Pure pipeline stages (no Prefect): scenes, sampling, rendering, SfM.
+"""Pure pipeline stages (no Prefect), one room each: ``scenes/`` (meshes, Sweet Home 3D, generators, free space),
+``rendering/``, ``maps/`` (the SfM map), ``labelling/`` (waypoints, localization, sparsification, paths); the modules
+here are the core every room and package shares (errors, the label contract, geometry, atomic writes, the frustum
+counts, process helpers). Rooms import the core and rooms before them, in that order (tests/test_imports.py).
 
 Importing this package loads the system zlib before pycolmap can. pycolmap's wheel (4.2.1) links its own zlib and
 exports its symbols; when pycolmap is what first brings the system libz.so.1 into a process, libz's calls to its own

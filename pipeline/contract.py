@@ -40,7 +40,7 @@ def success(t_err: np.ndarray, r_err: np.ndarray, t_m: float, r_deg: float) -> n
         return (t_err <= t_m) & (r_err <= r_deg)
 
 
-# A label folder (pipeline.labels writes it, storage.shards turns it into a shard):
+# A label folder (pipeline.labelling.labels writes it, storage.shards turns it into a shard):
 #   waypoints.parquet  waypoint, x, y, z
 #   viewpoints/chunk-XXXXX.parquet  one row per (waypoint, roll, cell, sparsity level)
 #   timing/chunk-XXXXX.json  maps/sparsity-XX/  maps/levels.json  waypoint_success.parquet  summary.json  config.json

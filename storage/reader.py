@@ -166,7 +166,7 @@ class ShardArrays:
     def observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(landmark, camera) index pairs of the map's tracks, sorted by landmark: which camera observed which
         landmark, read from the shard's SfM model (``colmap/``, checked against _SUCCESS.json first)."""
-        from pipeline.observations import read_observations
+        from pipeline.maps.observations import read_observations
 
         check_files(self.path, "colmap/")
         lm, cam = read_observations(self.path / "colmap", self.point3D_id)

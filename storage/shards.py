@@ -28,10 +28,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
 
-from pipeline.capture import load_capture
 from pipeline.contract import PATHS_DIR, PATHS_FILE, STATUSES, THRESHOLDS, WAYPOINTS_FILE, success, threshold_key, viewpoint_files
 from pipeline.errors import InputError
-from pipeline.map_files import check_map, load_cameras, load_landmarks
+from pipeline.maps.capture import load_capture
+from pipeline.maps.map_files import check_map, load_cameras, load_landmarks
 
 from .layout import SCHEMA_VERSION, SUCCESS, TMP_PREFIX, code_version, content_id, scenes_dir, sha256_file
 

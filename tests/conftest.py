@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline import scenegen
 from pipeline.geometry import up_axis_to_z
-from pipeline.scenegen import SceneConfig
+from pipeline.scenes import scenegen
+from pipeline.scenes.scenegen import SceneConfig
 
 ACTLOC = [sys.executable, "-m", "actloc"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,9 +100,9 @@ def small_map(tmp_path_factory):
 @pytest.fixture(scope="session")
 def small_labels(small_map, tmp_path_factory):
     """Labels of 2 waypoints on a 3x6 grid at sparsity 0 and 50 against the session's small map."""
-    from pipeline import labels
     from pipeline.geometry import Grid
-    from pipeline.labels import LabelConfig
+    from pipeline.labelling import labels
+    from pipeline.labelling.labels import LabelConfig
 
     out = tmp_path_factory.mktemp("labels") / "labels"
     labels.main(small_map[0].parent / "scene.glb", small_map[0], out, LabelConfig(waypoints=2, grid=Grid(3, 6), workers=1, chunk=1, sparsity=(0, 50)))
@@ -119,10 +119,11 @@ def other_scene(scene: Path, folder: Path, k: int) -> Path:
 @pytest.fixture(scope="session")
 def held_out(tmp_path_factory):
     """Another scene (3 rooms, seed 12, 20 mapping points) with its own map and labels like small_labels: the held-out test scene."""
-    from pipeline import labels, mapping
-    from pipeline.capture import CaptureConfig
     from pipeline.geometry import Grid
-    from pipeline.labels import LabelConfig
+    from pipeline.labelling import labels
+    from pipeline.labelling.labels import LabelConfig
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import CaptureConfig
 
     d = tmp_path_factory.mktemp("held_out")
     scenegen.main(SceneConfig(seed=12, rooms=3), d / "scene.glb")

@@ -11,10 +11,10 @@ import pycolmap
 import pytest
 
 from model.registry import PRETRAINED
-from pipeline.colmap_import import import_colmap
 from pipeline.errors import InputError
 from pipeline.geometry import rotation_from_quat
-from pipeline.map_files import load_cameras, load_landmarks
+from pipeline.maps.colmap_import import import_colmap
+from pipeline.maps.map_files import load_cameras, load_landmarks
 from tests.test_inputs import assert_bad_input, cli
 
 
@@ -157,7 +157,7 @@ def test_bad_models_get_named_errors_before_any_work(small_map, tmp_path):
 
 
 def test_plan_follows_given_waypoints_on_a_colmap_model_within_the_turn_limit(small_map, tmp_path):
-    from model.planning import MAX_TURN_DEG
+    from model.planning.planning import MAX_TURN_DEG
 
     line = np.column_stack([np.linspace(1.0, 3.5, 8), np.linspace(1.0, 2.0, 8), np.full(8, 1.2)])
     wp = waypoints(tmp_path, line.tolist(), ids=[f"w{i}" for i in range(8)])
@@ -215,7 +215,7 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
     # the mesh in the poses' frame as the challenge's Open3D script reads it (a GLB's coordinates as they are): z-up
     import trimesh
 
-    from pipeline.meshes import load_scene
+    from pipeline.scenes.meshes import load_scene
 
     raw = trimesh.load(first["mesh"], force="mesh", process=False)
     built = load_scene(pq.read_table(shard_dirs(root, load_version(root, name))[0] / "scenes.parquet").column("source")[0].as_py())
@@ -277,13 +277,14 @@ def test_our_labels_go_out_in_the_challenge_layout_and_come_back_the_same(small_
 
 
 def test_the_pretrained_model_is_committed_with_its_meta_and_scored_beside_a_new_one():
-    from model import methods, registry
+    from model import registry
+    from model.methods import methods
 
     meta = json.loads((PRETRAINED.parent / "meta.json").read_text())
     assert PRETRAINED.stat().st_size < 10e6 and meta["train_scenes"] and 0 < meta["best_val_selection_success"] <= 1
     ck = registry.read(PRETRAINED)
     assert sorted(ck["meta"]["train_scenes"]) == sorted(meta["train_scenes"])  # the meta describes this very file
-    from model import fitted
+    from model.methods import fitted
 
     doc = fitted.load(fitted.beside(PRETRAINED))  # its learned baselines, fitted on its own training version's homes
     assert doc["fit"]["version"] == meta["dataset_version"] == meta["baselines"]["fitted_on"] and doc["fit"]["levels"] == meta["baselines"]["levels"]
@@ -317,8 +318,8 @@ def test_sparsity_levels_come_in_where_the_database_and_the_images_are(small_map
     import cv2
 
     from pipeline.geometry import Intrinsics
-    from pipeline.meshes import load_scene
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
+    from pipeline.scenes.meshes import load_scene
     from storage.reader import ShardArrays, open_arrays, read_success
     from storage.versions import load_version, shard_dirs
 
@@ -374,7 +375,7 @@ def test_an_export_with_images_is_what_the_challenges_scripts_read_and_comes_bac
     """--images renders the views and mapping images again: each waypoint's images/ holds a PNG per pose line (the
     challenge's match_and_localize.py checks that), the database holds the model's own keypoints and descriptors,
     results.txt the views our localizer placed, and import-actloc makes level 50 from the export alone."""
-    from storage.challenge import EXPORT_RECORD
+    from flows.challenge import EXPORT_RECORD
     from storage.reader import ShardArrays, read_success
     from storage.versions import load_version, shard_dirs
 
@@ -431,7 +432,7 @@ def test_an_export_with_images_is_what_the_challenges_scripts_read_and_comes_bac
 def test_a_waypoints_answer_does_not_depend_on_its_row(small_map):
     """predict seeds each waypoint's landmark subsample by its coordinates: alone, second in a file or in another batch,
     the same LocMap."""
-    from model.predict import Predictor
+    from model.methods.predict import Predictor
 
     p = Predictor(PRETRAINED, small_map[0])
     a, b = np.array([[1.0, 1.0, 1.2]]), np.array([[2.0, 1.5, 0.8]])
@@ -441,7 +442,7 @@ def test_a_waypoints_answer_does_not_depend_on_its_row(small_map):
 
 
 def test_sparsifying_an_imported_map_says_what_to_do_instead(small_map, tmp_path):
-    from pipeline import sparsify
+    from pipeline.labelling import sparsify
 
     import_colmap(small_map[0] / "colmap", tmp_path / "imported", write_model=True)
     with pytest.raises(InputError, match="imported from a COLMAP model") as e:
@@ -452,7 +453,7 @@ def test_sparsifying_an_imported_map_says_what_to_do_instead(small_map, tmp_path
 def test_an_export_at_a_sparsity_level_holds_that_levels_map_and_never_mixes_with_another(small_version, tmp_path):
     import pycolmap
 
-    from storage.challenge import EXPORT_RECORD
+    from flows.challenge import EXPORT_RECORD
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
 

@@ -10,9 +10,9 @@ import pytest
 import torch
 import yaml
 
-from model import baselines as B
-from model.metrics import random_expectation, selection_success, upper_bound
-from model.report import regressions, write
+from model.methods import baselines as B
+from model.methods.metrics import random_expectation, selection_success, upper_bound
+from model.reports.report import regressions, write
 from pipeline.contract import HEADLINE
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
@@ -44,7 +44,7 @@ def test_oracle_reaches_the_upper_bound_and_random_is_the_mean():
 
 
 def test_ties_are_split_evenly_and_favour_no_fixed_cell():
-    from model.metrics import argmax_cells, selection_hits
+    from model.methods.metrics import argmax_cells, selection_hits
 
     t = np.full((2, 2, 3), 9.0)
     r = np.full((2, 2, 3), 9.0)
@@ -126,7 +126,7 @@ def _fake(version="v1", actloc=0.8):
 def test_reports_and_regression_flags(tmp_path, monkeypatch):
     import time
 
-    from model import report
+    from model.reports import report
 
     first = write(_fake(actloc=0.8), tmp_path, tolerance=0.02)
     assert {"report.md", "results.json", "success_per_threshold.png", "success_vs_sparsity.png", "latency_vs_grid.png", "locmap_0.png"} <= {
@@ -211,8 +211,8 @@ def test_evaluate_cli_on_a_real_version(small_version, tmp_path):
     assert full["levels"]["0"]["methods"]["fif"]["_variant"] == full["fif"]["variant"]
 
     # the tracks report: two evaluations side by side, each column its own report's figures and paired differences
-    from model import tracks
-    from model.formatting import pct, signed_points
+    from model.reports import tracks
+    from model.reports.formatting import pct, signed_points
 
     a, b = (r.parent / "results.json" for r in reports)
     md = tracks.main([f"one={a}", f"two={b}", "--out", str(tmp_path / "tracks.md")]).read_text()
@@ -268,7 +268,7 @@ def test_evaluate_flow_resolves_latest_and_publishes_artifacts(small_version, tm
 
 
 def test_every_method_sees_the_same_filtered_landmarks(small_version):
-    from model.methods import shard_levels as _levels
+    from model.methods.methods import shard_levels as _levels
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
 
@@ -285,7 +285,7 @@ def test_evaluation_refuses_a_model_trained_on_its_test_scenes(small_version, tm
     import shutil
 
     from model import train
-    from model.evaluate import EvalConfig, evaluate
+    from model.evaluation.evaluate import EvalConfig, evaluate
     from model.train import TrainConfig
     from storage import versions
 
@@ -307,7 +307,7 @@ def test_homes_without_a_train_split_train_the_baselines_on_the_checkpoints_vers
     import shutil
 
     from model import train
-    from model.evaluate import EvalConfig, evaluate
+    from model.evaluation.evaluate import EvalConfig, evaluate
     from model.train import TrainConfig
     from storage import versions
 
@@ -337,8 +337,9 @@ def test_a_models_fitted_baselines_let_it_be_scored_against_every_baseline_witho
     import shutil
     from pathlib import Path
 
-    from model import fitted, train
-    from model.evaluate import EvalConfig, evaluate
+    from model import train
+    from model.evaluation.evaluate import EvalConfig, evaluate
+    from model.methods import fitted
     from model.train import TrainConfig
     from storage import versions
 
@@ -382,7 +383,7 @@ def test_a_models_fitted_baselines_let_it_be_scored_against_every_baseline_witho
 
 
 def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
-    from model.metrics import interval, paired_difference, scene_bootstrap
+    from model.methods.metrics import interval, paired_difference, scene_bootstrap
 
     scenes = np.repeat(["a", "b"], 200)
     hits = np.r_[np.ones(200), np.zeros(200)]  # one scene always succeeds, the other never: 400 waypoints, but 2 scenes
@@ -398,8 +399,8 @@ def test_intervals_treat_scenes_as_the_unit_and_differences_as_paired():
 
 
 def test_the_prior_is_the_training_splits_success_per_cell(small_version):
-    from model.evaluate import EvalConfig
-    from model.methods import train_prior
+    from model.evaluation.evaluate import EvalConfig
+    from model.methods.methods import train_prior
     from pipeline.contract import success
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
@@ -467,7 +468,7 @@ def test_a_killed_lwl_training_resumes_to_the_weights_of_an_uninterrupted_one(tm
 
 
 def test_lwl_trains_on_the_threads_omp_num_threads_asks_for_else_every_core(monkeypatch):
-    from model.lwl_training import training_threads
+    from model.methods.lwl_training import training_threads
 
     before = torch.get_num_threads()
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
@@ -487,8 +488,8 @@ def test_lwl_reads_a_cache_a_read_only_root_ships_and_caches_a_new_one_in_the_us
     """A dataset shared read-only can be evaluated: LWL's weights go to $XDG_CACHE_HOME/actloc/lwl instead."""
     import shutil
 
-    from model import lwl_training as L
-    from model.evaluate import EvalConfig
+    from model.evaluation.evaluate import EvalConfig
+    from model.methods import lwl_training as L
     from storage.versions import load_version
 
     root, name = small_version
@@ -508,8 +509,8 @@ def test_lwl_reads_a_cache_a_read_only_root_ships_and_caches_a_new_one_in_the_us
 
 
 def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
-    from model.evaluate import EvalConfig
-    from model.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
+    from model.evaluation.evaluate import EvalConfig
+    from model.methods.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
     from storage.versions import load_version
 
     root, name = small_version
@@ -543,10 +544,10 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
 def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_map, tmp_path):
     """`actloc predict --method max_visibility`: the registry's method on a map folder, the same files as a
     checkpoint's; a method that learns from a dataset is refused before any work."""
-    from model.methods import MAX_REPROJ_ERROR_PX
+    from model.methods.methods import MAX_REPROJ_ERROR_PX
     from pipeline.frustum import frustum_counts
     from pipeline.geometry import Grid, Intrinsics
-    from pipeline.map_files import load_landmarks
+    from pipeline.maps.map_files import load_landmarks
 
     from .test_inputs import cli
 
@@ -573,7 +574,7 @@ def test_predict_scores_a_map_with_a_registered_method_that_needs_no_data(small_
 
 def test_test_time_settings_reach_the_evaluation_and_its_report(small_version, tmp_path):
     """Averaging over draws and turns, and the count weight: a large one selects as max-visibility does."""
-    from model import evaluate
+    from model.evaluation import evaluate
     from model.train import TrainConfig, main
 
     root, name = small_version

@@ -19,8 +19,8 @@ import yaml
 
 from flows.config import apply_overrides, scene_configs, shard_config
 from pipeline.errors import InputError
-from pipeline.mapping import MapConfig
-from pipeline.mesh_sources import find_meshes
+from pipeline.maps.mapping import MapConfig
+from pipeline.scenes.mesh_sources import find_meshes
 from storage.reader import ShardArrays, open_arrays
 from storage.versions import load_version, show
 
@@ -33,8 +33,8 @@ TINY_ARGS = ["--waypoints", "4", "--mapping-points", "8", "--grid", "3", "6", "-
 @pytest.fixture(scope="session")
 def mesh_dir(tmp_path_factory) -> Path:
     """Two good 1-room scenes and one corrupt mesh."""
-    from pipeline import scenegen
-    from pipeline.scenegen import SceneConfig
+    from pipeline.scenes import scenegen
+    from pipeline.scenes.scenegen import SceneConfig
 
     d = tmp_path_factory.mktemp("meshes")
     for seed in (0, 1):
@@ -195,7 +195,7 @@ def test_find_meshes(tmp_path):
 
 
 def test_find_meshes_skips_semantic_and_basis_duplicates_and_names_scenes_apart(tmp_path):
-    from pipeline.mesh_sources import mesh_labels
+    from pipeline.scenes.mesh_sources import mesh_labels
 
     names = [
         "hm3d/00800-TEEsavR23oF/TEEsavR23oF.glb",
@@ -364,8 +364,8 @@ def test_plan_evaluate_scores_every_planner_by_lookup(path_build, tmp_path):
 def test_a_registered_method_is_scored_by_both_evaluations(path_build, tmp_path, monkeypatch):
     """Adding a method is one registry entry: a toy that always looks up (the top row, tied) shows in `actloc evaluate`
     with the success its tied cells earn, and in `actloc plan evaluate` as a local planner."""
-    from model import methods as M
     from model import train
+    from model.methods import methods as M
     from pipeline.contract import success
 
     from .test_inputs import cli

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.freespace import MAPPING, WAYPOINTS, FreeSpace, FreeSpaceConfig
-from pipeline.meshes import load_scene
+from pipeline.scenes.freespace import MAPPING, WAYPOINTS, FreeSpace, FreeSpaceConfig
+from pipeline.scenes.meshes import load_scene
 
 from .conftest import box_room, export_z_up
 
@@ -158,7 +158,7 @@ def _room_with_scanned_floor(size, uneven_m: float) -> trimesh.Trimesh:
 
 
 def test_floor_area_counts_every_storey_and_a_floor_flat_only_to_centimetres(tmp_path):
-    from pipeline.capture import CaptureConfig, mapping_points
+    from pipeline.maps.capture import CaptureConfig, mapping_points
 
     lower, upper = box_room(size=(6, 6, 3)), box_room(size=(4, 5, 2.6))
     upper.apply_translation((0.5, 0, 3.2))

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import homegen
-from pipeline.freespace import WAYPOINTS, FreeSpace
+from pipeline.scenes import homegen
+from pipeline.scenes.freespace import WAYPOINTS, FreeSpace
 from tests.test_inputs import assert_bad_input
 
 
@@ -40,7 +40,7 @@ def test_a_home_is_self_contained_furnished_and_every_room_has_free_space(tmp_pa
 
 def load_home_without_catalogs(path):
     """The home as the loader reads it from its own zip alone (no jar needed to open it elsewhere)."""
-    from pipeline import sweethome
+    from pipeline.scenes import sweethome
 
     return sweethome.load_home(path, catalogs=[])
 

@@ -95,7 +95,7 @@ def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_module_imports_round_a_circle_or_another_ones_private_name():
     graph, private = _graph()
-    assert len(graph) > 80 and graph["model.evaluate"] >= {"model.methods", "model.fitted"}  # it reads the real tree
+    assert len(graph) > 80 and graph["model.evaluation.evaluate"] >= {"model.methods.methods", "model.methods.fitted"}  # it reads the real tree
     assert _circles(graph) == [] and private == []
 
 
@@ -109,3 +109,40 @@ def test_no_package_imports_a_package_above_it():
     rank = {p: k for k, p in enumerate(LAYERS)}
     upward = [f"{m} -> {t}" for m, ts in graph.items() for t in ts if rank[t.split(".")[0]] > rank[m.split(".")[0]]]
     assert upward == []
+
+
+# Each package's rooms in the order they may import one another: a room imports its package's core (the modules at
+# its top) and the rooms before it, never one after it (docs/architecture.md)
+ROOMS = {
+    "pipeline": ("", "scenes", "rendering", "maps", "labelling"),
+    "model": ("", "methods", "planning", "evaluation", "reports"),
+}
+# What storage may read of the pipeline beyond its core: the map and label folders the shard writer packs, and the tracks
+STORAGE_READS = {"pipeline.maps.capture", "pipeline.maps.map_files", "pipeline.maps.observations"}
+
+
+def _room(module: str) -> tuple[str, int] | None:
+    pkg, _, rest = module.partition(".")
+    if pkg not in ROOMS:
+        return None
+    head = rest.split(".")[0] if "." in rest else ""
+    return pkg, ROOMS[pkg].index(head) if head in ROOMS[pkg] else 0
+
+
+def test_each_room_imports_only_its_packages_core_and_the_rooms_before_it():
+    graph, _ = _graph()
+    rooms = {m for m in graph if m.count(".") == 1 and m.split(".")[1] in ROOMS.get(m.split(".")[0], ())}
+    assert rooms == {f"{p}.{r}" for p, rs in ROOMS.items() for r in rs if r}  # every room exists as a package
+    later = []
+    for m, ts in graph.items():
+        if (here := _room(m)) is None:
+            continue
+        later += [f"{m} -> {t}" for t in ts if (there := _room(t)) and there[0] == here[0] and there[1] > here[1]]
+    assert later == []
+
+
+def test_storage_reads_the_pipeline_core_and_the_map_and_label_files_only():
+    graph, _ = _graph()
+    rooms = {t for ts in graph.values() for t in ts if t.startswith("pipeline.") and t.count(".") > 1}  # a room's module
+    stages = sorted(f"{m} -> {t}" for m, ts in graph.items() if m.startswith("storage") for t in ts & rooms if t not in STORAGE_READS)
+    assert stages == []

@@ -10,16 +10,17 @@ import pyarrow.parquet as pq
 import pycolmap
 import pytest
 
-from pipeline import features, labels, sparsify
-from pipeline.capture import load_capture
 from pipeline.contract import STATUS_FEW_MATCHES, STATUS_OK, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, pose_from_view, rotation_from_quat
-from pipeline.labels import SCHEMA, LabelConfig, summarize
-from pipeline.localize import LocalizeConfig, MapIndex, localize, pose_errors
-from pipeline.map_files import check_map
-from pipeline.meshes import load_scene
-from pipeline.render import Renderer
+from pipeline.labelling import labels, sparsify
+from pipeline.labelling.labels import SCHEMA, LabelConfig, summarize
+from pipeline.labelling.localize import LocalizeConfig, MapIndex, localize, pose_errors
+from pipeline.maps import features
+from pipeline.maps.capture import load_capture
+from pipeline.maps.map_files import check_map
+from pipeline.rendering.render import Renderer
+from pipeline.scenes.meshes import load_scene
 
 from .conftest import ROOT, actloc
 
@@ -104,7 +105,7 @@ def test_same_seed_same_labels_across_workers_and_resume(small_map, tmp_path):
     a = labels.main(scene, out, tmp_path / "a", SMALL)
     # two workers from a fresh process (forked: it has no GL context yet) give the in-process labels
     run = (
-        "import sys; from pathlib import Path; from pipeline.geometry import Grid; from pipeline.labels import LabelConfig, main; "
+        "import sys; from pathlib import Path; from pipeline.geometry import Grid; from pipeline.labelling.labels import LabelConfig, main; "
         "main(*map(Path, sys.argv[1:]), LabelConfig(waypoints=2, grid=Grid(3, 6), workers=2, chunk=1))"
     )
     subprocess.run([sys.executable, "-c", run, str(scene), str(out), str(tmp_path / "b")], check=True, cwd=ROOT)

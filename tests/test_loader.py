@@ -8,8 +8,8 @@ import pytest
 import trimesh
 
 from pipeline.errors import InputError
-from pipeline.freespace import MAPPING, FreeSpace
-from pipeline.meshes import load_scene
+from pipeline.scenes.freespace import MAPPING, FreeSpace
+from pipeline.scenes.meshes import load_scene
 
 from .conftest import box_room, colored, export_z_up
 
@@ -172,7 +172,7 @@ def test_draco_compressed_glb_loads_the_same_geometry(tmp_path):
 
 
 def test_draco_without_its_decoder_fails_naming_the_fix(tmp_path, monkeypatch):
-    from pipeline import gltf
+    from pipeline.scenes import gltf
 
     monkeypatch.setattr(gltf, "_draco_available", lambda: False)
     with pytest.raises(InputError, match="KHR_draco_mesh_compression.*DracoPy"):
@@ -265,7 +265,7 @@ def _textured_wall(uv_gltf: np.ndarray, tex: np.ndarray, path: Path) -> Path:
 
 def test_khr_texture_transform_tiles_the_texture_as_if_the_uvs_were_baked(tmp_path):
     # exporters write tiling as KHR_texture_transform (three.js texture.repeat, Blender's mapping node); trimesh ignores it
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     tex = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
     uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0.0]])  # glTF uvs: v down, one tile over the wall
@@ -297,7 +297,7 @@ def test_obj_texture_options_scale_and_offset_the_uvs_and_the_texture_still_load
     # `map_Kd -s 3 2 1 -o 0.25 0.5 0 wall.png`: trimesh reads the options as part of the file name and drops the texture
     from PIL import Image
 
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     tex = np.random.default_rng(1).integers(0, 256, (16, 16, 3), dtype=np.uint8)
     v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
@@ -331,7 +331,7 @@ def test_obj_texture_options_scale_and_offset_the_uvs_and_the_texture_still_load
 
 def test_vertex_colours_beside_a_material_are_kept_and_tinted_by_its_factor(tmp_path):
     # scans exported as glTF (Blender, phone scanners) carry COLOR_0 and a material: trimesh keeps the colours aside
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     v = np.array([[2, 1.0, 0.5], [2, -1.0, 0.5], [2, -1.0, 2.5], [2, 1.0, 2.5]])
     wall = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)

@@ -223,7 +223,7 @@ def test_visibility_input_counts_the_frustum_and_turns_with_the_map():
     rng = np.random.default_rng(3)
     K, grid = Intrinsics(), Grid()
     xyz, x = rng.uniform(-5, 5, (3000, 3)), np.array([0.3, -0.2, 1.1])
-    from model.baselines import project
+    from model.methods.baselines import project
 
     wide = Intrinsics.from_fov(400, 240, 100.0)
     for g, cam in ((grid, K), (Grid(12, 36), K), (Grid(4, 7), K), (grid, wide)):
@@ -268,7 +268,7 @@ def test_test_time_turns_are_rolled_back_to_the_worlds_own_yaw(monkeypatch):
     import torch
 
     from model.actloc import ActLocConfig
-    from model.methods import ActLocMethod
+    from model.methods.methods import ActLocMethod
     from model.train import TrainConfig
 
     class VisibilityEcho(torch.nn.Module):
@@ -338,8 +338,8 @@ def test_the_recipe_latency_check_times_the_chosen_model_end_to_end_at_every_gri
 
 def test_a_count_weight_multiplies_the_odds_by_the_count_and_a_large_one_picks_max_visibilitys_cell():
     """predict with a count weight is the model's answer, odds times ((1 + n) / (1 + n_max)) ** W; large W, max-vis's argmax."""
-    from model.baselines import max_visibility
-    from model.methods import ActLocMethod, count_weighted
+    from model.methods.baselines import max_visibility
+    from model.methods.methods import ActLocMethod, count_weighted
     from model.train import TrainConfig
 
     torch.manual_seed(0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from model import observations as O
-from model.methods import MapLevel, Matchable, MaxVisibility
+from model.methods.methods import MapLevel, Matchable, MaxVisibility
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics, in_view
 
@@ -94,8 +94,8 @@ def test_a_map_without_tracks_is_refused_by_name():
 
 
 def test_tracks_of_a_built_map_name_cameras_that_see_their_landmarks(small_map):
-    from pipeline.map_files import load_cameras, load_landmarks
-    from pipeline.observations import read_observations
+    from pipeline.maps.map_files import load_cameras, load_landmarks
+    from pipeline.maps.observations import read_observations
 
     map_dir = small_map[0]
     lm, cams = load_landmarks(map_dir), load_cameras(map_dir)
@@ -118,9 +118,9 @@ def test_tracks_of_a_built_map_name_cameras_that_see_their_landmarks(small_map):
 def test_a_shards_tracks_at_a_sparsity_level_are_the_levels_own_model(small_version, small_labels, tmp_path):
     import pycolmap
 
-    from model.methods import shared_map, split_levels
-    from pipeline.map_files import load_cameras, load_landmarks
-    from pipeline.observations import read_observations, registered_names
+    from model.methods.methods import shared_map, split_levels
+    from pipeline.maps.map_files import load_cameras, load_landmarks
+    from pipeline.maps.observations import read_observations, registered_names
     from storage.reader import ShardArrays
     from storage.versions import load_version, shard_dirs
 
@@ -160,7 +160,7 @@ def test_predict_with_matchable_reads_the_tracks_of_a_users_colmap_model(small_m
     it on the built map; a map folder whose model is gone is refused by name."""
     import json
 
-    from pipeline.colmap_import import import_colmap
+    from pipeline.maps.colmap_import import import_colmap
 
     from .test_inputs import cli
 

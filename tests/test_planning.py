@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from model import planning
+from model.planning import planning
 from pipeline.geometry import Grid
 
 G = Grid(6, 18)  # pitch 60..-40 by 20, yaw -180..160 by 20

@@ -6,8 +6,8 @@ import trimesh
 from PIL import Image
 
 from pipeline.geometry import Intrinsics, pose_from_view
-from pipeline.meshes import load_scene
-from pipeline.render import EGL_APT_PACKAGES, EGLUnavailable, Renderer
+from pipeline.rendering.render import EGL_APT_PACKAGES, EGLUnavailable, Renderer
+from pipeline.scenes.meshes import load_scene
 
 from .conftest import export_z_up
 

@@ -4,10 +4,10 @@ import hashlib
 
 import numpy as np
 
-from pipeline import scenegen
-from pipeline.freespace import WAYPOINTS, FreeSpace
-from pipeline.meshes import load_scene
-from pipeline.scenegen import SceneConfig, generate
+from pipeline.scenes import scenegen
+from pipeline.scenes.freespace import WAYPOINTS, FreeSpace
+from pipeline.scenes.meshes import load_scene
+from pipeline.scenes.scenegen import SceneConfig, generate
 
 
 def _sha(p):

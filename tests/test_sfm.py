@@ -9,16 +9,16 @@ import pycolmap
 import pytest
 import trimesh
 
-from pipeline import features, mapping
-from pipeline.capture import CapturedImage, load_capture
 from pipeline.errors import InputError, StageFailed
 from pipeline.geometry import Intrinsics, pose_from_view, quat_from_rotation
-from pipeline.map_files import load_cameras, load_landmarks
-from pipeline.mapping import MapConfig
-from pipeline.meshes import load_scene
-from pipeline.pairs import covisibility_pairs, spatial_pairs
-from pipeline.render import Renderer
-from pipeline.sfm import SfMConfig, drop_misplaced, incremental_gate, triangulate, triangulated_gate
+from pipeline.maps import features, mapping
+from pipeline.maps.capture import CapturedImage, load_capture
+from pipeline.maps.map_files import load_cameras, load_landmarks
+from pipeline.maps.mapping import MapConfig
+from pipeline.maps.pairs import covisibility_pairs, spatial_pairs
+from pipeline.maps.sfm import SfMConfig, drop_misplaced, incremental_gate, triangulate, triangulated_gate
+from pipeline.rendering.render import Renderer
+from pipeline.scenes.meshes import load_scene
 
 from .conftest import actloc, box_room, colored, export_z_up
 
@@ -144,7 +144,7 @@ def test_gates_name_what_failed():
 
 
 def test_opencv_and_colmap_sift_share_colmaps_pixel_convention(procedural_scene):
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     with Renderer(load_scene(procedural_scene), Intrinsics()) as r:
         rgb, _ = r.render_view((2.0, 2.0, 1.5), 30.0, -10.0)
@@ -161,7 +161,7 @@ def test_localization_features_are_the_databases_features(procedural_scene):
     identically, or queries would be matched against landmarks described another way."""
     import cv2
 
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     with Renderer(load_scene(procedural_scene), Intrinsics()) as r:
         rgb, _ = r.render_view((2.0, 2.0, 1.5), 30.0, -10.0)

@@ -14,7 +14,7 @@ import torch
 from model.inputs import SampleConfig, VersionDataset, collate, model_inputs
 from pipeline.contract import success
 from pipeline.errors import InputError
-from pipeline.map_files import load_landmarks
+from pipeline.maps.map_files import load_landmarks
 from storage import versions
 from storage.layout import SUCCESS, TMP_PREFIX
 from storage.reader import list_shards, open_arrays, read_success
@@ -196,7 +196,7 @@ def test_dataset_cli(small_map, small_labels, tmp_path):
 
 def test_reading_a_dataset_or_a_map_imports_no_pipeline_stage():
     heavy = {"pycolmap", "trimesh", "cv2", "moderngl"}
-    for mod in ("model.inputs, storage.versions", "model.methods, model.evaluate", "model.predict"):
+    for mod in ("model.inputs, storage.versions", "model.methods.methods, model.evaluation.evaluate", "model.methods.predict"):
         code = f"import sys, {mod}; print(','.join(sorted({heavy!r} & set(sys.modules))))"
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
         assert r.stdout.strip() == "", f"{mod} pulls in {r.stdout.strip()}"
@@ -204,10 +204,10 @@ def test_reading_a_dataset_or_a_map_imports_no_pipeline_stage():
 
 def test_the_locmap_is_roll_zero_chosen_by_value(small_map, tmp_path):
     """Rolls are stored sorted: with (0, -90) the first stored roll is -90 degrees, and readers must not take it for roll 0."""
-    from model.methods import shard_levels as _levels
-    from pipeline import labels
+    from model.methods.methods import shard_levels as _levels
     from pipeline.geometry import Grid
-    from pipeline.labels import LabelConfig
+    from pipeline.labelling import labels
+    from pipeline.labelling.labels import LabelConfig
     from storage.reader import ShardArrays
 
     map_dir = small_map[0]

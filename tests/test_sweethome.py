@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline import sweethome
 from pipeline.errors import InputError
-from pipeline.freespace import FreeSpace
-from pipeline.meshes import SceneMesh, load_scene
+from pipeline.scenes import sweethome
+from pipeline.scenes.freespace import FreeSpace
+from pipeline.scenes.meshes import SceneMesh, load_scene
 from tests.test_inputs import assert_bad_input, cli
 
 # a 1 x 1 x 1 box in the program's model frame (y up), with a red top and a glass pane that must not be drawn
@@ -207,7 +207,7 @@ def test_a_tilted_piece_spans_its_height_in_plan_from_its_elevation():
 
 def test_a_home_is_lit_by_lights_fixed_to_it_as_the_program_draws_it(tmp_path):
     from pipeline.geometry import Intrinsics
-    from pipeline.render import Renderer
+    from pipeline.rendering.render import Renderer
 
     write_home(tmp_path / "h.sh3d", home_xml())
     scene = load_scene(tmp_path / "h.sh3d")

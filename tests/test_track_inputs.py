@@ -10,7 +10,7 @@ import torch
 from model import observations as O
 from model.actloc import ActLoc, ActLocConfig
 from model.inputs import MapTracks, SampleConfig, WaypointTracks, bias_columns, landmark_features, model_inputs, rotate_map
-from model.methods import ActLocMethod, MapLevel, Matchable
+from model.methods.methods import ActLocMethod, MapLevel, Matchable
 from model.train import TrainConfig, model_config
 from pipeline.errors import InputError
 from pipeline.geometry import Grid, Intrinsics
@@ -128,7 +128,7 @@ def test_the_paper_faithful_ablation_is_named_beside_a_model_that_reads_more(tmp
     from dataclasses import asdict
 
     from model import registry
-    from model.methods import actloc_methods
+    from model.methods.methods import actloc_methods
     from model.train import config_dict
 
     paths = []

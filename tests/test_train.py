@@ -149,7 +149,7 @@ def test_train_flow_logs_and_publishes_artifacts(small_version, tmp_path, harnes
 
 
 def test_a_density_model_trains_saves_and_scores_with_its_seventh_feature(small_version, tmp_path):
-    from model.methods import ActLocMethod
+    from model.methods.methods import ActLocMethod
 
     cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "density": True, "epochs": 1, "max_landmarks": 32})
     meta = main(cfg)
@@ -169,11 +169,11 @@ def test_train_config_keeps_an_explicit_no_cap():
 def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_path):
     import pyarrow.parquet as pq
 
-    from model import planning
-    from pipeline import trajectories
-    from pipeline.freespace import FreeSpace
+    from model.planning import planning
     from pipeline.geometry import Grid
-    from pipeline.meshes import load_scene
+    from pipeline.labelling import trajectories
+    from pipeline.scenes.freespace import FreeSpace
+    from pipeline.scenes.meshes import load_scene
 
     ckpt = main(_cfg(small_version, tmp_path, epochs=1))["checkpoint"]
     scene = small_map[0].parent / "scene.glb"
@@ -204,8 +204,8 @@ def test_plan_one_path_and_the_global_heatmap_cli(small_version, small_map, tmp_
 def test_a_visibility_model_trains_and_predicts_with_its_camera(small_version, small_map, tmp_path):
     """The checkpoint records the label views' camera, which inference needs to count landmarks per cell."""
     from model.inputs import VersionDataset, visibility_input
-    from model.methods import ActLocMethod
-    from model.predict import Predictor
+    from model.methods.methods import ActLocMethod
+    from model.methods.predict import Predictor
     from pipeline.geometry import Grid
 
     cfg = TrainConfig(**{**_cfg(small_version, tmp_path).__dict__, "visibility": True, "epochs": 1, "max_landmarks": 32})
@@ -256,9 +256,9 @@ def test_redraw_draws_a_new_subsample_each_epoch_and_the_same_one_again_for_the_
 
 def test_a_reliability_model_reads_each_landmarks_error_and_track_length_in_training_evaluation_and_predict(small_version, small_map, tmp_path):
     from model.inputs import SampleConfig, model_inputs
-    from model.methods import ActLocMethod, split_levels
-    from model.predict import Predictor
-    from pipeline.map_files import load_landmarks
+    from model.methods.methods import ActLocMethod, split_levels
+    from model.methods.predict import Predictor
+    from pipeline.maps.map_files import load_landmarks
     from storage.versions import load_version
 
     lm = load_landmarks(small_map[0])
@@ -290,8 +290,8 @@ def test_a_tracks_model_trains_on_a_versions_tracks_and_predicts_from_a_maps_col
     import shutil
 
     from model.inputs import VersionDataset
-    from model.methods import ActLocMethod, split_levels
-    from model.predict import Predictor
+    from model.methods.methods import ActLocMethod, split_levels
+    from model.methods.predict import Predictor
     from storage.versions import load_version
 
     kw = {"tracks": True, "matchable": True, "readout": "cells", "observation_bias": True, "epochs": 1, "max_landmarks": 32, "levels": (0, 50)}

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from pipeline import trajectories
-from pipeline.freespace import FreeSpace
-from pipeline.meshes import load_scene
+from pipeline.labelling import trajectories
+from pipeline.scenes.freespace import FreeSpace
+from pipeline.scenes.meshes import load_scene
 
 
 @pytest.fixture(scope="module")

@@ -34,7 +34,7 @@ def run(args) -> int:
         emit(args, {"name": args.name, "ok": not problems, "problems": problems}, "\n".join(problems) or f"{args.name}: all checksums match")
         return 2 if problems else 0  # damaged input, as a reader of the damaged shard would say
     elif op == "export":
-        from storage import challenge
+        from flows import challenge
 
         progress = bar("rendering waypoints", "waypoint") if args.images else None
         scenes = challenge.export(root, versions.resolve(root, args.version), args.out, args.split, args.level, images=args.images, progress=progress)
@@ -47,7 +47,7 @@ def run(args) -> int:
             lines.append(f"  {s}: {v['mapping_images']} mapping images, {v['views']} views; {said}")
         emit(args, d, "\n".join(lines))
     elif op == "import-actloc":
-        from storage import challenge
+        from flows import challenge
 
         d = challenge.import_scenes(args.folder, root, args.name, up=args.up, split=tuple(args.split), seed=args.seed, sparsity=args.sparsity)
         lines = [f"published {d['version']}: {d['scenes']} scenes ({d['splits']})"]

@@ -9,8 +9,10 @@ from flows.presets import DEFAULT, PRESETS, get
 
 
 def run(args) -> int:
-    from model import evaluate, registry, report
-    from model.methods import test_time_label
+    from model import registry
+    from model.evaluation import evaluate
+    from model.methods.methods import test_time_label
+    from model.reports import report
     from pipeline.contract import HEADLINE
     from storage import versions
 

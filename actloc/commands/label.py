@@ -9,9 +9,9 @@ from flows.presets import DEFAULT
 
 
 def run(args) -> int:
-    from pipeline import labels
     from pipeline.contract import HEADLINE
     from pipeline.geometry import Grid
+    from pipeline.labelling import labels
 
     up, unit_scale = scene_frame(args, args.map)
     cfg = labels.LabelConfig(

@@ -13,10 +13,10 @@ from flows.presets import DEFAULT
 def run_build(args) -> int:
     import pycolmap
 
-    from pipeline import mapping
-    from pipeline.capture import CaptureConfig
-    from pipeline.freespace import MAPPING
-    from pipeline.sfm import SfMConfig
+    from pipeline.maps import mapping
+    from pipeline.maps.capture import CaptureConfig
+    from pipeline.maps.sfm import SfMConfig
+    from pipeline.scenes.freespace import MAPPING
 
     pycolmap.logging.minloglevel = 1 if args.verbose else 2
     fs = MAPPING if args.clearance is None else replace(MAPPING, clearance=args.clearance)
@@ -41,7 +41,7 @@ def run_build(args) -> int:
 
 
 def run_sparsify(args) -> int:
-    from pipeline import sparsify
+    from pipeline.labelling import sparsify
 
     if args.level is not None:
         s = sparsify.main(args.map, args.level, args.out, seed=args.seed)
@@ -57,7 +57,7 @@ def run_sparsify(args) -> int:
 
 
 def run_import(args) -> int:
-    from pipeline.colmap_import import import_colmap
+    from pipeline.maps.colmap_import import import_colmap
 
     s = import_colmap(args.colmap, args.out, args.database, args.up, args.scale)
     desc = "with descriptors" if s["descriptors"] else "no descriptors (give --database to localize against it)"

@@ -13,16 +13,16 @@ def run(args) -> int:
     if args.plan_command == "evaluate":
         return run_evaluate(args)
     if args.plan_command == "heatmap":
-        from model import global_heatmap
+        from model.planning import global_heatmap
 
         up, unit_scale = scene_frame(args, args.map)
         s = global_heatmap.main(args.scene, args.map, args.model, args.out, height_m=args.height, spacing_m=args.spacing, up=up, unit_scale=unit_scale)
         emit(args, s, f"global heatmap of {s['places']} places in {s['out']}/global_heatmap.png")
         return 0
-    from model.planning import PlanConfig
+    from model.planning.planning import PlanConfig
 
     if args.waypoints is not None:  # follow the given waypoints (a map folder or a COLMAP model, no mesh)
-        from model import plan_one
+        from model.planning import plan_one
 
         up = args.up or "auto"
         s = plan_one.follow(args.map, args.model, args.waypoints, args.out or Path("plan"), colmap=args.colmap, up=up, scale=args.scale,
@@ -38,7 +38,7 @@ def run(args) -> int:
         from pipeline.errors import InputError
 
         raise InputError("actloc plan", f"needs {', '.join(missing)}", "Give them all (or run `actloc plan evaluate ...`).")
-    from model import plan_one
+    from model.planning import plan_one
 
     up, unit_scale = scene_frame(args, args.map)
     plan = PlanConfig(count_weight=args.count_weight)
@@ -48,7 +48,8 @@ def run(args) -> int:
 
 
 def run_evaluate(args) -> int:
-    from model import plan_evaluate, plan_report
+    from model.evaluation import plan_evaluate
+    from model.reports import plan_report
     from storage import versions
 
     p = get(args.preset)

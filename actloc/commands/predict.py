@@ -8,7 +8,7 @@ from actloc.common import add_common, add_count_weight, bar, emit, positive, pos
 
 
 def run(args) -> int:
-    from model import predict
+    from model.methods import predict
 
     opts = dict(batch_size=args.batch_size, pngs=0 if args.no_png else args.pngs, device=args.device, progress=bar("predict", "waypoint"),
                 allow_off_map=args.allow_off_map, colmap=args.colmap, up=args.up, scale=args.scale, count_weight=args.count_weight)  # fmt: skip

@@ -9,8 +9,8 @@ from actloc.common import add_common, emit, finite, hfov, pitch_deg, positive_in
 
 def run(args) -> int:
     from pipeline.geometry import Intrinsics
-    from pipeline.meshes import load_scene
-    from pipeline.render import Renderer, check_image_path, write_image
+    from pipeline.rendering.render import Renderer, check_image_path, write_image
+    from pipeline.scenes.meshes import load_scene
 
     check_image_path(args.out)
     if args.depth is not None and args.depth.suffix != ".npy":

@@ -10,8 +10,8 @@ from actloc.common import add_common, count, emit, positive_int
 
 
 def run_generate(args) -> int:
-    from pipeline import homegen, scenegen
     from pipeline.errors import InputError
+    from pipeline.scenes import homegen, scenegen
 
     if args.generator == "catalog":
         if args.tiled_walls:
@@ -27,8 +27,8 @@ def run_generate(args) -> int:
 
 
 def run_sweethome(args) -> int:
-    from pipeline import sweethome
     from pipeline.errors import InputError
+    from pipeline.scenes import sweethome
 
     names = args.name or [n for n in sweethome.example_names() if n not in sweethome.RESERVED]
     if not names:

@@ -1,0 +1,1 @@
+"""Offscreen rendering of a scene's mesh (moderngl, EGL): colour and depth at given poses."""
