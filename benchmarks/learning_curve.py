@@ -11,7 +11,7 @@ subset version, a trained run (``--registry``/curve-train{K}-{digest}) and a sco
 are reused, also when the subset is drawn again from a bigger version (homes added: the curve grows while a build runs).
 Every test scoring is appended to ``--log``.
 
-    .venv/bin/python -m benchmarks.learning_curve --root /work/datasets/catalog --version catalog52 \
+    .venv/bin/python -m benchmarks.learning_curve --root data/catalog --version catalog52 \
         --recipe benchmarks/results/catalog/recipe.json \
         --test-track procedural=data/benchmark:heldout --test-track real=data/realhomes:realhomes
 """
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.recipe import parse_track
+from model.provenance import portable
 from model.reports.formatting import signed_points
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE
@@ -266,7 +267,7 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
         title += f", scored on the tracks' {split} split"
         title += "" if tuple(tta) == (1, 1) else f" (ActLoc averaged over {tta[0]} draws x {tta[1]} turns)"
         title += f" (ActLoc's odds times ((1 + n) / (1 + n_max)) ** {count_weight:g})" if count_weight else ""
-        doc = {"version": version, "root": str(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
+        doc = {"version": version, "root": portable(root), "settings": settings, "subsets": {n: subsets[n] for n in scored}, "summary": summary}
         write_json(out / "learning_curve.json", doc, indent=1)
         write_text(out / "learning_curve.md", markdown(summary, title))
         plot(summary, out / "learning_curve.png", title)

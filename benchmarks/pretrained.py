@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 from actloc.common import nonnegative
+from model.provenance import portable
 from model.registry import PRETRAINED, read
 from pipeline.atomic import replacing, write_json
 
@@ -24,8 +25,9 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 6
     read(run / "best.pt")  # a file that is no checkpoint never becomes the pretrained model
     m = json.loads((run / "meta.json").read_text())
     meta = {
-        "source": str(run / "best.pt"),
-        "made_by": f"the recipe {recipe} trained on {m['dataset_version']} (the benchmark's chosen run), then python -m benchmarks.pretrained --run {run}",
+        "source": portable(run / "best.pt"),
+        "made_by": f"the recipe {portable(recipe)} trained on {m['dataset_version']} (the benchmark's chosen run),"
+        f" then python -m benchmarks.pretrained --run {portable(run)}",
         "recipe": json.loads(Path(recipe).read_text()),
         **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
         **{k: m[k] for k in ("train_config", "model_config")},
@@ -35,6 +37,7 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 6
     with replacing(PRETRAINED) as tmp:
         tmp.write_bytes((run / "best.pt").read_bytes())
     bundle = fitted.fit_and_save(Path(m["root"]), m["dataset_version"], fitted.beside(PRETRAINED), tuple(levels))
+    meta["root"] = portable(m["root"])
     meta["baselines"] = {"file": bundle.name, "levels": list(levels), "fitted_on": m["dataset_version"]}
     write_json(PRETRAINED.parent / "meta.json", meta, indent=1)
     return PRETRAINED

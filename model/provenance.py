@@ -30,6 +30,15 @@ def git_state(repo: Path = REPO) -> dict:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
+def portable(path: str | Path) -> str:
+    """A path as a record others read should hold it: relative to the checkout when it lies inside it (so a committed
+    result names the same file on every machine), else as given (a user's own data, wherever it is)."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except (ValueError, OSError):
+        return str(path)
+
+
 def code_sha256(*objects) -> str:
     """sha256 of the source of modules, classes or functions: a cache keyed by it is dropped when that code changes."""
     h = hashlib.sha256()
@@ -43,9 +52,9 @@ def record(root: Path, version: str, checkpoints: list[Path] = (), argv: list[st
     manifest = versions_dir(Path(root)) / f"{version}.json"
     return git_state() | {
         "version": version,
-        "root": str(root),
+        "root": portable(root),
         "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
-        "checkpoints": {str(c): sha256_file(Path(c)) for c in checkpoints if c and Path(c).is_file()},
+        "checkpoints": {portable(c): sha256_file(Path(c)) for c in checkpoints if c and Path(c).is_file()},
         "command": shlex.join(sys.argv if argv is None else argv),
     }
 
@@ -78,7 +87,7 @@ def log_scoring(log: Path, what: str, split: str, p: dict, report: Path, recipe:
     row = {
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "what": what, "split": split, "version": p.get("version"),
         "manifest_sha256": (p.get("manifest_sha256") or "")[:12], "commit": (p.get("commit") or "")[:12], "dirty": p.get("dirty"),
-        "recipe": recipe_id, "checkpoint_sha256": " ".join(s[:12] for s in p.get("checkpoints", {}).values()), "report": str(report),
+        "recipe": recipe_id, "checkpoint_sha256": " ".join(s[:12] for s in p.get("checkpoints", {}).values()), "report": portable(report),
     }  # fmt: skip
     log.parent.mkdir(parents=True, exist_ok=True)
     write_text(log, old + "\t".join(str(row[k]) for k in LOG_FIELDS) + "\n")

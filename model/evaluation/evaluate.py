@@ -248,7 +248,8 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
     todo = list(M.split_levels(root, manifest, cfg.split, tuple(cfg.levels), cfg.max_reproj_error_px))
     per, secs, samples = _score_levels(todo, methods, cfg, progress)
     results: dict = {
-        "version": version, "split": cfg.split, "checkpoints": [str(c) for c in checkpoints], "levels": {}, **{k: v for k, v in fits.items() if v},
+        "version": version, "split": cfg.split, "checkpoints": [provenance.portable(c) for c in checkpoints], "levels": {},
+        **{k: v for k, v in fits.items() if v},
         "max_reproj_error_px": cfg.max_reproj_error_px,
         "inputs": {m.name: m.inputs() for m in methods if isinstance(m, M.ActLocMethod)},
         "sees": {m.name: m.sees for m in methods},

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from model.provenance import portable
 from pipeline.errors import InputError
 from storage.layout import sha256_file
 
@@ -42,7 +43,7 @@ def save(path: Path, fitted: list[M.Method], fits: dict, root: Path, manifest: d
     doc = {
         "format": FORMAT,
         "fit": {
-            "root": str(root), "version": manifest["name"], "levels": [int(x) for x in levels], "provenance": _plain(provenance),
+            "root": portable(root), "version": manifest["name"], "levels": [int(x) for x in levels], "provenance": _plain(provenance),
             "scenes": sorted({s for k in ("train", "val") for s in manifest["splits"].get(k, [])}),
         },
         "states": states,

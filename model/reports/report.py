@@ -332,7 +332,7 @@ def write(res: dict, reports: Path, tolerance: float) -> Path:
     prev = previous_report(reports, res["version"], before=stamp, like=res)
     res["previous"] = prev.get("report") if prev else None
     res["regressions"] = regressions(prev, res, tolerance) if prev else []
-    res["report"] = str(out)
+    res["report"] = provenance.portable(out)
     res["charts"] = _charts(res, out)
     atomic.write_json(out / "results.json", res, indent=1, default=float)
     atomic.write_text(out / "report.md", markdown(res))

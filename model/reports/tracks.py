@@ -19,7 +19,7 @@ from .formatting import pct, signed_points
 SKIP = ("fif_",)  # FIF's variants: FIF stands for the one chosen on val
 
 
-def _methods(tracks: dict[str, dict], level: str) -> list[str]:
+def methods_in(tracks: dict[str, dict], level: str) -> list[str]:
     names: list[str] = []
     for res in tracks.values():
         for m in res["levels"].get(level, {}).get("methods", {}):
@@ -28,7 +28,7 @@ def _methods(tracks: dict[str, dict], level: str) -> list[str]:
     return names
 
 
-def _cell(lv: dict | None, m: str, key: str) -> str:
+def cell(lv: dict | None, m: str, key: str) -> str:
     if not lv or m not in lv["methods"]:
         return "–"
     v, ci = lv["methods"][m][key], lv.get("ci", {}).get(m, {}).get(key)
@@ -57,8 +57,8 @@ def markdown(tracks: dict[str, dict], key: str = HEADLINE) -> str:
         head = [*names, *(f"ActLoc − method, {n}" for n in names)]
         lines += [f"## Sparsity {level} %", "", "| method | " + " | ".join(head) + " |"]
         lines.append("|---" * (1 + 2 * len(names)) + "|")
-        for m in _methods(tracks, level):
-            lines.append(f"| {m} | " + " | ".join(_cell(per[n], m, key) for n in names) + " | " + " | ".join(_paired(per[n], m, key) for n in names) + " |")
+        for m in methods_in(tracks, level):
+            lines.append(f"| {m} | " + " | ".join(cell(per[n], m, key) for n in names) + " | " + " | ".join(_paired(per[n], m, key) for n in names) + " |")
         ub = " | ".join(pct(per[n]["upper_bound"][key]) if per[n] else "–" for n in names)
         lines += [f"| upper bound | {ub} |" + " |" * len(names), ""]
     return "\n".join(lines)
