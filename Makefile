@@ -129,7 +129,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow and not integration"
+	$(BIN)/python -m pytest -q -m "not slow and not integration" --timeout 60
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -66,3 +66,18 @@ def test_a_record_names_a_file_in_the_checkout_relative_to_it_and_another_as_giv
 
     assert portable(ROOT / "models" / "pretrained" / "actloc.pt") == "models/pretrained/actloc.pt"
     assert portable(tmp_path / "x.pt") == str(tmp_path / "x.pt")
+
+
+def test_the_readmes_results_table_is_the_committed_results_and_a_changed_figure_shows():
+    from model.reports import readme
+
+    assert readme.main(["--check"]) == 0, "run: python -m model.reports.readme"
+    results = readme.tracks()
+    assert list(results)[:3] == ["procedural", "catalog", "real-stress"]
+    before = readme.table(results)
+    from pipeline.contract import HEADLINE
+
+    next(iter(results.values()))["levels"]["0"]["methods"]["actloc"][HEADLINE] = 0.123  # one figure of one track
+    assert readme.table(results) != before
+    with pytest.raises(ValueError, match="marker"):
+        readme.replaced("a README without the markers", before)

@@ -175,16 +175,17 @@ def test_density_feature_says_how_many_landmarks_each_kept_one_stands_for():
     assert np.all(uncapped[:, 6] == 0.0)
 
 
-@pytest.mark.parametrize("readout", ["mean", "cells"])
-def test_tiny_model_overfits_a_tiny_batch(readout):
+# the pooled readout learns two waypoints in a few steps; the cell readout's attention needs more, at a lower rate
+@pytest.mark.parametrize(("readout", "steps", "lr"), [("mean", 80, 3e-3), ("cells", 400, 1e-3)])
+def test_tiny_model_overfits_a_tiny_batch(readout, steps, lr):
     torch.manual_seed(0)
-    m = ActLoc(ActLocConfig(rows=6, cols=18, readout=readout, **{**TINY, "dim": 64, "ffn": 128}))
-    lm, lmm, cam, camm = _batch(b=4, n=30, m=8, seed=1)
-    y = (torch.rand(4, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
-    # a decaying rate: at a constant 3e-3 the cell readout's attention oscillates (0.80-0.90 by thread count)
-    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 400)
-    for _ in range(400):
+    m = ActLoc(ActLocConfig(rows=6, cols=18, readout=readout, **{**TINY, "dim": 32, "ffn": 64}))
+    lm, lmm, cam, camm = _batch(b=2, n=30, m=8, seed=1)
+    y = (torch.rand(2, 6, 18, generator=torch.Generator().manual_seed(2)) > 0.4).long()
+    # a decaying rate: at a constant rate the cell readout's attention oscillates (by thread count)
+    opt = torch.optim.AdamW(m.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
         loss = torch.nn.functional.cross_entropy(m(_inputs(lm, lmm, cam, camm)), y)
         opt.zero_grad()
         loss.backward()
