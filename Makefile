@@ -25,7 +25,7 @@ run: setup
 
 # The benchmark (the protocol: docs/protocol.md). ActLoc and every learned baseline (LWL, gbdt, the prior, FIF's variant
 # choice) train on the catalog generator's homes 101-114 (version $(TRAIN_VERSION) of preset catalog); the recipe is
-# chosen on val (benchmarks.recipe: candidates $(SEALED_RECIPES), $(EPOCHS) epochs, chosen by the mean over the procedural val
+# chosen on val (model.protocol.recipes: candidates $(SEALED_RECIPES), $(EPOCHS) epochs, chosen by the mean over the procedural val
 # homes and the training version's own val split); the chosen run and the paper-faithful ablation (recipe 1) are then
 # scored on each sealed test track (make sealed: the procedural benchmark's 6 sealed homes, the catalog track's 6) and on
 # Sweet Home 3D's 4 non-reserved test homes as a stress track (preset realhomes), each scoring logged in
@@ -57,7 +57,7 @@ benchmark: setup sealed
 	$(BIN)/actloc build --preset catalog --meshes $(TRAIN_HOMES) --version $(TRAIN_VERSION)
 	$(BIN)/actloc scene sweethome --out $(REAL_HOMES)
 	$(BIN)/actloc build --preset realhomes --meshes $(REAL_HOMES) --version realhomes
-	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root $(CATALOG_ROOT) --version $(TRAIN_VERSION) --recipes $(SEALED_RECIPES) --epochs $(EPOCHS) \
+	OMP_NUM_THREADS=2 $(BIN)/actloc protocol recipe --root $(CATALOG_ROOT) --version $(TRAIN_VERSION) --recipes $(SEALED_RECIPES) --epochs $(EPOCHS) \
 	  --registry $(TRAIN_REGISTRY) --out $(BENCH_OUT)/$(TRAIN_VERSION) --val-track procedural=$(PROC_TRACK) --own-val-track catalog
 	@set -e; run=$(TRAIN_REGISTRY)/$$($(BIN)/python -c "import json; print(json.load(open('$(TRAIN_RECIPE)'))['name'])"); \
 	  for track in $(SEALED_TRACKS); do set -- $$track; \
@@ -67,7 +67,7 @@ benchmark: setup sealed
 	    cp "$$last"report.md "$$last"results.json "$$last"*.png $(BENCH_OUT)/sealed/$$4/; done; \
 	  $(BIN)/python -m model.reports.tracks procedural=$(BENCH_OUT)/sealed/procedural/results.json catalog=$(BENCH_OUT)/sealed/catalog/results.json \
 	    real-stress=$(BENCH_OUT)/sealed/real-stress/results.json --out $(BENCH_OUT)/tracks.md; \
-	  $(BIN)/python -m benchmarks.pretrained --run $$run --recipe $(TRAIN_RECIPE); \
+	  $(BIN)/actloc protocol release --run $$run --recipe $(TRAIN_RECIPE); \
 	  echo "reports: $(BENCH_OUT)/sealed/*/report.md, $(BENCH_OUT)/tracks.md"
 
 # The sealed test split (docs/protocol.md), built before anything is tuned beside it: the benchmark's 10 val and 6 sealed
@@ -89,11 +89,11 @@ catalog: setup
 	  $(BIN)/actloc scene generate --generator catalog --seed $$s --rooms $$((4 + s % 4)) --out $$f > /dev/null || exit 1; done
 	$(BIN)/actloc build --preset catalog --meshes $(CATALOG_HOMES) --version catalog52
 
-# The learning curve (benchmarks/learning_curve.py): the catalog recipe and LWL trained on the first 5, 10, 20, 40 catalog
+# The learning curve (model/protocol/learning_curve.py): the catalog recipe and LWL trained on the first 5, 10, 20, 40 catalog
 # homes, each scored on the procedural and real test tracks; resumes. CATALOG_ROOT/CURVE_VERSION/PROC_TRACK override
 # where the data is (make benchmark builds all three first).
 curve: setup
-	OMP_NUM_THREADS=1 $(BIN)/python -m benchmarks.learning_curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) \
+	OMP_NUM_THREADS=1 $(BIN)/actloc protocol curve --root $(CATALOG_ROOT) --version $(CURVE_VERSION) \
 	  --recipe $(CATALOG_RECIPE) --test-track procedural=$(PROC_TRACK) --test-track real=data/realhomes:realhomes \
 	  --out $(BENCH_OUT) --log $(BENCH_OUT)/test_log.tsv --count-weight $(COUNT_WEIGHT)
 
@@ -102,7 +102,7 @@ curve: setup
 RECIPES ?= 1,6
 recipes: setup
 	$(BIN)/actloc build --preset benchmark --version benchmark
-	OMP_NUM_THREADS=2 $(BIN)/python -m benchmarks.recipe --root data/benchmark --version benchmark --recipes $(RECIPES)
+	OMP_NUM_THREADS=2 $(BIN)/actloc protocol recipe --root data/benchmark --version benchmark --recipes $(RECIPES)
 
 # Planning evaluation (preset "planning"): the benchmark's val homes and six test homes, one OMPL path each,
 # every 20 cm waypoint labelled; every planner scored with the benchmark's model (the pretrained one: make benchmark

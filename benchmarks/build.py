@@ -11,7 +11,7 @@ import os
 import tempfile
 import time
 
-from benchmarks.table import print_table
+from model.reports.tables import print_table
 
 
 def _noop_latency(n: int) -> float:

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.table import print_grid
+from model.reports.tables import print_grid
 
 
 def _configs(preset: str, seed: int, waypoints: int):

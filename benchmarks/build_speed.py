@@ -3,7 +3,7 @@
 with the code of a git revision (before: a worktree of it, on PYTHONPATH) and with the working tree's (now), in
 rounds ordered A B B A (this machine's speed drifts by 10-20 % within minutes). Prints each build's wall seconds (the
 command, Prefect's start included), the flow's own seconds and its stage worker-seconds, the ratios before / now, and
-whether the two builds' shards are bit-identical (benchmarks.same_shards: a change that must not move a label).
+whether the two builds' shards are bit-identical (storage.compare, `actloc dataset diff --builds`: a change that must not move a label).
 
     .venv/bin/python -m benchmarks.build_speed --before REV [--rounds 1] [--homes catalog,procedural] [--waypoints 42]
         [--catalog-seed 201] [--procedural-seed 0]   (several seeds, comma-separated: one build of several homes)
@@ -24,8 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.same_shards import compare
-from benchmarks.table import print_grid
+from model.reports.tables import print_grid
+from storage.compare import compare
 
 REPO = Path(__file__).resolve().parent.parent
 STAGES = ("map", "plan", "render", "extract", "match", "pnp")

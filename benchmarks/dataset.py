@@ -13,8 +13,8 @@ import time
 
 import torch
 
-from benchmarks.table import print_table
 from model.inputs import SampleConfig, VersionDataset, collate
+from model.reports.tables import print_table
 
 
 def _rate(ds: VersionDataset, workers: int, batch: int, epochs: int = 2) -> list[float]:

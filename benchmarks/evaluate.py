@@ -14,10 +14,10 @@ import numpy as np
 import torch
 
 from benchmarks.model import _scene
-from benchmarks.table import print_table
 from model.actloc import ActLoc, ActLocConfig
 from model.methods import baselines as B
 from model.methods.methods import ActLocMethod, LearningWhereToLook, MapLevel, baselines, timed_scores
+from model.reports.tables import print_table
 from model.train import MODEL_SIZES, TrainConfig
 from pipeline.geometry import Grid, Intrinsics
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from benchmarks.table import print_table
+from model.reports.tables import print_table
 from pipeline.geometry import Intrinsics
 from pipeline.maps.capture import CaptureConfig, capture, load_depths
 from pipeline.maps.features import Extractor, FeatureConfig

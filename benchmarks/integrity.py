@@ -12,7 +12,7 @@ import time
 
 import zarr
 
-from benchmarks.table import print_table
+from model.reports.tables import print_table
 from storage import reader
 from storage.versions import load_version, shard_dirs
 

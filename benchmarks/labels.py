@@ -30,7 +30,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks.mapping import PREVIOUS
-from benchmarks.table import print_grid
+from model.reports.tables import print_grid
 from pipeline.contract import HEADLINE
 from pipeline.errors import StageFailed
 

@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-from benchmarks.table import print_grid
+from model.reports.tables import print_grid
 
 PREVIOUS = {"extractor": "colmap", "mapper": "incremental", "peak_threshold": 0.004}  # the map settings compared against
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.recipe import parse_track
 from model import observations as O
 from model.methods import methods as M
 from model.methods.metrics import interval, paired_difference, scene_bootstrap, selection_hits
+from model.protocol.recipes import parse_track
 from pipeline.contract import HEADLINE_THRESHOLD
 from pipeline.frustum import frustum_counts
 from storage.versions import load_version

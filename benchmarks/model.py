@@ -16,9 +16,9 @@ import time
 import numpy as np
 import torch
 
-from benchmarks.table import print_table
 from model.actloc import ActLoc, ActLocConfig, parameter_count
 from model.inputs import SampleConfig, collate, model_inputs
+from model.reports.tables import print_table
 from model.train import MODEL_SIZES
 
 

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.recipe import parse_track
 from model.methods import methods as M
 from model.methods.cell_features import GROUPS, names
 from model.methods.metrics import interval, paired_difference, scene_bootstrap, tied_hits
+from model.protocol.recipes import parse_track
 from storage.versions import load_version
 
 SETS = (("A",), ("A", "B"), ("A", "C"), ("A", "B", "C"))

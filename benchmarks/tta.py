@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.recipe import LEVELS, parse_track, track_success, val_success
-from benchmarks.table import print_table
+from model.protocol.recipes import LEVELS, parse_track, track_success, val_success
+from model.reports.tables import print_table
 from pipeline.contract import HEADLINE
 from pipeline.errors import InputError
 

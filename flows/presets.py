@@ -81,7 +81,7 @@ PRESETS: dict[str, Preset] = {
         val_seeds=HELDOUT_VAL,
         test_seeds=SEALED_TEST,
         fail_if="any-failed",  # a home lost to a failure stops `make benchmark` before training (a rerun resumes)
-        # the recipe chosen on val (benchmarks.recipe; its figures: benchmarks/results/recipes.txt, which compares the
+        # the recipe chosen on val (model.protocol.recipes; its figures: benchmarks/results/recipes.txt, which compares the
         # candidates at these 15 epochs)
         train={"epochs": 15, "size": "small", "levels": (0, 30, 60, 90), "rotate": False, "max_cameras": 64, "visibility": True},
         eval_levels=(0, 30, 60, 90),

@@ -24,7 +24,7 @@ from pipeline.errors import InputError
 from pipeline.frustum import frustum_counts
 from pipeline.geometry import Grid, Intrinsics
 from storage.reader import ShardArrays
-from storage.versions import load_version, shard_dirs
+from storage.versions import Version, open_version
 
 from . import observations as O
 from .observations import BIAS_TERMS, TRACK_FEATURES
@@ -277,12 +277,13 @@ def inference_item(
 class VersionDataset(torch.utils.data.Dataset):
     """Samples of one split of a published version: (scene, waypoint, level) triples."""
 
-    def __init__(self, root: Path, version: str, split: str = "train", cfg: SampleConfig = SampleConfig(), cache_scenes: int = 8):
-        self.root, self.cfg, self.cache_scenes = Path(root), cfg, cache_scenes
-        manifest = load_version(root, version)
-        if split not in manifest["splits"]:
-            raise InputError(f"split {split}", f"is not in version {version!r} (has {sorted(manifest['splits'])})", "Use train, val or test.")
-        self.shards = shard_dirs(root, manifest, split)
+    def __init__(self, root: Path, version: str | Version, split: str = "train", cfg: SampleConfig = SampleConfig(), cache_scenes: int = 8):
+        """``version``: a name under ``root``, or a ``Version`` already open (the training's train and val sets share one)."""
+        v = version if isinstance(version, Version) else open_version(Path(root), version)
+        self.root, self.cfg, self.cache_scenes = v.root, cfg, cache_scenes
+        if split not in v.splits:
+            raise InputError(f"split {split}", f"is not in version {v.name!r} (has {sorted(v.splits)})", "Use train, val or test.")
+        self.shards = v.shards(split)
         self.items: list[tuple[int, int, int]] = []
         for k, d in enumerate(self.shards):
             a = ShardArrays(d)

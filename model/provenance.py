@@ -11,7 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from storage.layout import sha256_file, versions_dir
+from storage.layout import sha256_file
+from storage.versions import Version
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -47,13 +48,12 @@ def code_sha256(*objects) -> str:
     return h.hexdigest()
 
 
-def record(root: Path, version: str, checkpoints: list[Path] = (), argv: list[str] | None = None) -> dict:
-    """The provenance block of a results.json."""
-    manifest = versions_dir(Path(root)) / f"{version}.json"
+def record(v: Version, checkpoints: list[Path] = (), argv: list[str] | None = None) -> dict:
+    """The provenance block of a results.json: of the version as it was opened (its manifest's sha256 then)."""
     return git_state() | {
-        "version": version,
-        "root": portable(root),
-        "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None,
+        "version": v.name,
+        "root": portable(v.root),
+        "manifest_sha256": v.manifest_sha256,
         "checkpoints": {portable(c): sha256_file(Path(c)) for c in checkpoints if c and Path(c).is_file()},
         "command": shlex.join(sys.argv if argv is None else argv),
     }

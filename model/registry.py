@@ -33,7 +33,7 @@ def pretrained() -> Path:
 def count_weight_of(checkpoint: Path, given: float | None = None) -> float:
     """The test-time count weight a checkpoint answers with: ``given`` when the user asks for one, else none (0):
     `actloc` is the network's own answer; a count-weighted one is asked for by name (``--count-weight``) and labelled
-    as such. The pretrained model's meta.json still records the weight val chose for it (benchmarks.pretrained)."""
+    as such. The pretrained model's meta.json still records the weight val chose for it (model.protocol.release)."""
     return 0.0 if given is None else float(given)
 
 

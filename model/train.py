@@ -27,7 +27,7 @@ from pipeline.contract import DEFAULT_LEVELS, HEADLINE_THRESHOLD, THRESHOLDS
 from pipeline.errors import InputError
 from pipeline.geometry import Intrinsics
 from storage.layout import code_version
-from storage.versions import load_version
+from storage.versions import Version, open_version
 
 from . import registry
 from .actloc import ActLoc, ActLocConfig, parameter_count
@@ -104,9 +104,11 @@ def read_recipe(path: Path) -> tuple[dict, str | None]:
         doc = json.loads(Path(path).read_text())
         settings = dict(doc["train"])
     except FileNotFoundError:
-        raise InputError("--recipe", f"{path} does not exist", "Give a recipe file (benchmarks/results/recipe.json, written by benchmarks.recipe).") from None
+        raise InputError(
+            "--recipe", f"{path} does not exist", "Give a recipe file (benchmarks/results/recipe.json, written by actloc protocol recipe)."
+        ) from None
     except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-        raise InputError("--recipe", f"{path} is not a recipe (JSON with a 'train' object)", "Rewrite it with python -m benchmarks.recipe.") from None
+        raise InputError("--recipe", f"{path} is not a recipe (JSON with a 'train' object)", "Rewrite it with actloc protocol recipe.") from None
     if bad := sorted(set(settings) - set(RECIPE_FIELDS)):
         raise InputError("--recipe", f"{path} sets {bad}, which a recipe may not", f"Use only {', '.join(RECIPE_FIELDS)}.")
     return settings, doc.get("name")
@@ -277,8 +279,8 @@ def _restore(ck: dict, model, opt, sched, gen: torch.Generator, device: torch.de
     return ck["epoch"] + 1, ck["best"], ck["history"], best_key, ck["meta"].get("best_epoch")
 
 
-def _run_meta(cfg: TrainConfig, mcfg: ActLocConfig, model: ActLoc, weights: torch.Tensor, device: torch.device) -> dict:
-    splits = load_version(cfg.root, cfg.version)["splits"]
+def _run_meta(cfg: TrainConfig, v: Version, mcfg: ActLocConfig, model: ActLoc, weights: torch.Tensor, device: torch.device) -> dict:
+    splits = v.splits
     return {
         "dataset_version": cfg.version,
         "train_scenes": list(splits.get(cfg.split, [])),  # evaluation refuses a test split that overlaps these
@@ -326,8 +328,9 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     out = run_dir(cfg)
     ck = _existing_run(out, cfg, resume, device)
     sample = sample_config(cfg)
-    train_ds = VersionDataset(cfg.root, cfg.version, cfg.split, sample)
-    val_ds = VersionDataset(cfg.root, cfg.version, cfg.val_split, replace(sample, rotate=False))  # every trained level: the test's mix
+    v = open_version(Path(cfg.root), cfg.version)  # once, for both sets and the run's meta
+    train_ds = VersionDataset(v.root, v, cfg.split, sample)
+    val_ds = VersionDataset(v.root, v, cfg.val_split, replace(sample, rotate=False))  # every trained level: the test's mix
     if not len(train_ds) or not len(val_ds):
         sizes = f"split {cfg.split!r} has {len(train_ds)} samples, {cfg.val_split!r} {len(val_ds)}"
         raise InputError(f"version {cfg.version}", f"{sizes}; both must be non-empty", "Pick splits that hold scenes (`actloc dataset show`).")
@@ -346,7 +349,7 @@ def main(cfg: TrainConfig = TrainConfig(), resume: bool = False, progress=None, 
     out.mkdir(parents=True, exist_ok=True)
     if ck is not None:
         start, best, history, best_key, prev_best_epoch = _restore(ck, model, opt, sched, gen, device)
-    meta = _run_meta(cfg, mcfg, model, weights, device)
+    meta = _run_meta(cfg, v, mcfg, model, weights, device)
     if prev_best_epoch is not None:
         meta["best_epoch"] = prev_best_epoch
     if start:  # resumed (a finished run resumes to nothing and reports what it has)

@@ -9,6 +9,7 @@ import json
 import re
 import shutil
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -140,6 +141,43 @@ def shard_dirs(root: Path, manifest: dict, split: str | None = None) -> list[Pat
             raise InputError(d, f"does not match version {manifest['name']!r} (its _SUCCESS.json changed)", "Run `actloc dataset verify`.")
         out.append(d)
     return out
+
+
+@dataclass(frozen=True)
+class Version:
+    """A published version opened once (``open_version``): its manifest read and checked, its shards' _SUCCESS.json
+    checked against it, and what every reader asks of it (shards by split, scene ids, the manifest's sha256), so that
+    evaluation, training, fitting and provenance take this object instead of a root each opens again. A shard's
+    arrays are checked by their reader on first read (``storage.reader.check_arrays``), as before."""
+
+    root: Path
+    name: str
+    manifest: dict = field(repr=False)
+    manifest_sha256: str
+    _shards: dict[str, Path] = field(repr=False)  # scene id -> shard folder, each checked once
+
+    @property
+    def splits(self) -> dict[str, list[str]]:
+        return self.manifest["splits"]
+
+    def scene_ids(self, split: str | None = None) -> list[str]:
+        return list(self._shards) if split is None else [i for i in self.splits.get(split, []) if i in self._shards]
+
+    def shards(self, split: str | None = None) -> list[Path]:
+        """The shard folders of the version (of one split: in the manifest's order, as ``shard_dirs``)."""
+        keep = None if split is None else set(self.splits.get(split, []))
+        return [d for i, d in self._shards.items() if keep is None or i in keep]
+
+
+def open_version(root: Path, name: str = "latest") -> Version:
+    """``name`` (``latest``: the newest) of ``root``, opened once; an InputError names a missing version, a damaged
+    manifest or a shard that no longer matches it, before any work."""
+    root = Path(root)
+    name = resolve(root, name)
+    manifest = load_version(root, name)
+    dirs = shard_dirs(root, manifest)
+    shards = {e["scene_id"]: d for e, d in zip(manifest["shards"], dirs, strict=True)}
+    return Version(root, name, manifest, sha256_file(versions_dir(root) / f"{name}.json"), shards)
 
 
 def _stats(root: Path, manifest: dict) -> dict:

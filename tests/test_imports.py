@@ -115,7 +115,7 @@ def test_no_package_imports_a_package_above_it():
 # its top) and the rooms before it, never one after it (docs/architecture.md)
 ROOMS = {
     "pipeline": ("", "scenes", "rendering", "maps", "labelling"),
-    "model": ("", "methods", "planning", "evaluation", "reports"),
+    "model": ("", "methods", "planning", "evaluation", "reports", "protocol"),
 }
 # What storage may read of the pipeline beyond its core: the map and label folders the shard writer packs, and the tracks
 STORAGE_READS = {"pipeline.maps.capture", "pipeline.maps.map_files", "pipeline.maps.observations"}

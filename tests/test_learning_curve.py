@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from benchmarks import learning_curve as lc
+from model.protocol import learning_curve as lc
 from pipeline.errors import InputError
 from storage.versions import load_version
 
@@ -85,8 +85,8 @@ def test_curve_trains_each_subset_once_and_scores_the_test_track(small_version, 
     assert sub == names[2] and (run_dir / "best.pt").exists() and json.loads((run_dir / "meta.json").read_text())["dataset_version"] == sub
     with pytest.raises(InputError, match="no trained run"):
         lc.point(root, version, 1, tmp_path / "elsewhere")  # a registry the curve never trained in
-    from benchmarks import pretrained
     from model import registry
+    from model.protocol import release as pretrained
 
     for module in (pretrained, registry):
         monkeypatch.setattr(module, "PRETRAINED", tmp_path / "pretrained" / "best.pt")  # not the shipped model

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import pytest
 
@@ -18,7 +17,9 @@ def test_provenance_names_the_commit_the_data_and_the_checkpoint(small_version, 
     root, name = small_version
     ck = tmp_path / "best.pt"
     ck.write_bytes(b"weights")
-    p = provenance.record(root, name, [ck], argv=["actloc", "evaluate", "--root", "a b"])
+    from storage.versions import open_version
+
+    p = provenance.record(open_version(root, name), [ck], argv=["actloc", "evaluate", "--root", "a b"])
     commit = subprocess.run(["git", "-C", str(provenance.REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert p["commit"] == commit and isinstance(p["dirty"], bool)
     manifest = (root / "versions" / f"{name}.json").read_bytes()
@@ -65,18 +66,18 @@ def test_a_recipe_file_sets_training_settings_only(tmp_path):
         read_recipe(tmp_path / "missing.json")
 
 
-def test_recipes_are_not_compared_on_fewer_than_four_val_homes(small_version, monkeypatch, tmp_path):
-    from benchmarks import recipe
+def test_recipes_are_not_compared_on_fewer_than_four_val_homes(small_version, tmp_path, capsys):
+    from actloc.cli import main
 
     root, name = small_version
-    monkeypatch.setattr(sys, "argv", ["recipe", "--root", str(root), "--version", name, "--out", str(tmp_path)])
-    with pytest.raises(InputError, match="val homes"):
-        recipe.main()
+    assert main(["protocol", "recipe", "--root", str(root), "--version", name, "--out", str(tmp_path)]) == 2  # bad input, before any training
+    assert "val homes" in capsys.readouterr().err
     assert not (tmp_path / "recipe.json").exists()
 
 
 def test_a_recipe_is_chosen_by_the_mean_over_its_val_tracks(small_version, monkeypatch, tmp_path):
-    from benchmarks import recipe
+    from actloc.cli import main
+    from model.protocol import recipes as recipe
     from storage.reader import read_success
     from storage.versions import load_version, publish, shard_dirs
 
@@ -86,10 +87,9 @@ def test_a_recipe_is_chosen_by_the_mean_over_its_val_tracks(small_version, monke
     publish(root, track, [test_shard], splits={"train": [], "val": [read_success(test_shard)["scene_id"]], "test": []})
     monkeypatch.setattr(recipe, "MIN_VAL_HOMES", 2)
     which = list(recipe.RECIPES).index("small, no rotations, 64 cameras, visibility, reliability")
-    argv = ["recipe", "--root", str(root), "--version", name, "--recipes", str(which), "--epochs", "1", "--levels", "0,50",
+    argv = ["protocol", "recipe", "--root", str(root), "--version", name, "--recipes", str(which), "--epochs", "1", "--levels", "0,50",
             "--registry", str(tmp_path / "m"), "--out", str(tmp_path), "--val-track", f"a={root}:{track}", "--val-track", f"b={root}:{track}"]  # fmt: skip
-    monkeypatch.setattr(sys, "argv", argv)
-    recipe.main()
+    assert main([*argv, "--json"]) == 0
     chosen = json.loads((tmp_path / "recipe.json").read_text())
     [(cand, score)] = chosen["candidates"].items()
     ckpt = tmp_path / "m" / chosen["name"] / "best.pt"

@@ -349,11 +349,11 @@ def test_gc_deletes_nothing_while_a_build_holds_the_root(small_map, small_labels
     assert not (tmp_path / "leases" / "dead.json").exists()
 
 
-def test_same_shards_tells_a_second_build_of_some_homes_from_a_changed_one(small_version, tmp_path, capsys):
+def test_dataset_diff_builds_tells_a_second_build_of_some_homes_from_a_changed_one(small_version, tmp_path, capsys):
     import json
     import shutil
 
-    from benchmarks.same_shards import compare
+    from storage.compare import compare
 
     root, _ = small_version
     a, b = tmp_path / "a", tmp_path / "b"
@@ -370,3 +370,14 @@ def test_same_shards_tells_a_second_build_of_some_homes_from_a_changed_one(small
     two.write_text(json.dumps(doc))
     assert not compare(a, b, common=True)
     assert "DIFFER" in capsys.readouterr().out
+    # the command answers as diff and cmp do: 0 the same, 1 different, 2 not a build's root
+    import subprocess
+    import sys
+
+    def diff(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "actloc", "dataset", "diff", "--builds", *args, "--json"], capture_output=True, text=True)
+
+    same, changed, empty = diff(str(root), str(a)), diff(str(a), str(b), "--common"), diff(str(a), str(tmp_path / "none"))
+    assert same.returncode == 0 and json.loads(same.stdout)["same"] is True
+    assert changed.returncode == 1 and any("DIFFER" in line for line in json.loads(changed.stdout)["lines"])
+    assert empty.returncode == 2 and "holds no shard" in empty.stderr

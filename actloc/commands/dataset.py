@@ -9,6 +9,20 @@ from actloc.common import add_common, bar, count, emit, fraction, json_object, p
 from flows.presets import DEFAULT, PRESETS, get
 
 
+def _diff_builds(args) -> int:
+    """Two roots' shards bit for bit: exit 0 when the same, 1 when not (as ``diff`` and ``cmp`` answer)."""
+    from pipeline.errors import InputError
+    from storage.compare import compare, shards
+
+    for flag, r in (("a", args.a), ("b", args.b)):
+        if not shards(Path(r)):
+            raise InputError(f"--builds {flag.upper()}", f"{r} holds no shard (scenes/*/*/_SUCCESS.json)", "Give two dataset roots a build wrote.")
+    lines: list[str] = []
+    same = compare(Path(args.a), Path(args.b), common=args.common, say=lines.append)
+    emit(args, {"a": args.a, "b": args.b, "same": same, "lines": lines}, "\n".join(lines))
+    return 0 if same else 1
+
+
 def run(args) -> int:
     from storage import reader, shards, versions
 
@@ -26,6 +40,8 @@ def run(args) -> int:
     elif op == "show":
         d = versions.show(root, args.name)
         emit(args, d, json.dumps(d, indent=1))
+    elif op == "diff" and args.builds:
+        return _diff_builds(args)
     elif op == "diff":
         d = versions.diff(root, args.a, args.b)
         emit(args, d, json.dumps(d, indent=1))
@@ -82,9 +98,14 @@ def register(sub) -> None:
     p.add_argument("--notes", default="")
     cmd("ls", "list versions")
     cmd("show", "summary of a version").add_argument("name")
-    d = cmd("diff", "scenes added/removed/changed between two versions, label statistics side by side")
-    d.add_argument("a")
-    d.add_argument("b")
+    d = cmd("diff", "scenes added/removed/changed between two versions, label statistics side by side; with --builds, two roots' shards bit for bit")
+    d.add_argument("a", help="a version (with --builds: a dataset root)")
+    d.add_argument("b", help="another version (with --builds: another dataset root)")
+    d.add_argument(
+        "--builds", action="store_true",
+        help="compare two roots' shards: their addresses and every file's sha256 (timings and source paths aside); exit 1 when they differ",
+    )  # fmt: skip
+    d.add_argument("--common", action="store_true", help="with --builds: only the shard addresses both roots hold")
     cmd("verify", "check every checksum of a version (exit 2 on problems)").add_argument("name")
     e = cmd("export", "write a version's labels in the ActLoc challenge's layout (its evaluation scripts read our errors)")
     e.add_argument("--format", choices=["actloc"], default="actloc")

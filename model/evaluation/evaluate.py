@@ -17,6 +17,7 @@ import numpy as np
 from model import provenance
 from model.methods import fitted
 from model.methods import methods as M
+from model.methods.levels import shard_levels
 from model.methods.metrics import (
     interval,
     oracle_hits,
@@ -31,7 +32,7 @@ from model.methods.metrics import (
 from pipeline.contract import DEFAULT_LEVELS, GRID_SHAPE, HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
-from storage.versions import load_version, shard_dirs
+from storage.versions import Version, open_version
 
 log = logging.getLogger(__name__)
 
@@ -60,16 +61,15 @@ class EvalConfig:
     baselines: str | None = None  # a file of fitted baselines to use instead of fitting (model.methods.fitted)
     save_baselines: str | None = None  # write the fitted baselines here
 
-    def fit_data(self, root: Path, manifest: dict) -> M.FitData:
-        return M.FitData(Path(root), manifest, tuple(self.levels), self.train_split, self.val_split, self.max_reproj_error_px, self.lwl_epochs, self.seed)
+    def fit_data(self, fit: Version) -> M.FitData:
+        return M.FitData(fit.root, fit.manifest, tuple(self.levels), self.train_split, self.val_split, self.max_reproj_error_px, self.lwl_epochs, self.seed)
 
 
-def fit_source(
-    root: Path, manifest: dict, fit_root, fit_version: str | None, split: str, train_split: str = "train", checkpoints: list[Path] = ()
-) -> tuple[Path, dict]:
+def fit_source(v: Version, fit_root, fit_version: str | None, split: str, train_split: str = "train", checkpoints: list[Path] = ()) -> Version:
     """The dataset learned baselines train on: the evaluated one; another version when given; when the evaluated one
     has nothing to train on (real homes, all test), the version the first checkpoint was trained on. Refused when its
     train split holds a scene this evaluation scores."""
+    manifest = v.manifest
     if not fit_version and not manifest["splits"].get(train_split):
         if not checkpoints:
             what = f"has no {train_split} scenes for the learned baselines (LWL, the prior, FIF's choice) to train on"
@@ -84,49 +84,48 @@ def fit_source(
             raise InputError(f"version {manifest['name']!r}", what, fix)
         log.info("learned baselines train on the checkpoint's training version %s of %s", fit_version, fit_root)
     if not fit_version:
-        return Path(root), manifest
-    froot = Path(fit_root or root)
-    fman = load_version(froot, fit_version)
-    if clash := set(fman["splits"].get(train_split, [])) & set(manifest["splits"].get(split, [])):
-        raise InputError("--fit-version", f"{fman['name']!r} trains on {len(clash)} {split} scenes of {manifest['name']!r}", "Train on a version without them.")
-    return froot, fman
+        return v
+    fit = open_version(Path(fit_root or v.root), fit_version)
+    if clash := set(fit.splits.get(train_split, [])) & set(v.splits.get(split, [])):
+        raise InputError("--fit-version", f"{fit.name!r} trains on {len(clash)} {split} scenes of {v.name!r}", "Train on a version without them.")
+    return fit
 
 
-def check_levels(root: Path, manifest: dict, split: str, levels) -> None:
+def check_levels(v: Version, split: str, levels) -> None:
     """Every asked-for sparsity level is labelled in every shard of the split: refused before any work, naming the
     levels the version has (a level left out silently would make a table of fewer levels than asked)."""
     from storage.reader import ShardArrays
 
-    have = [set(ShardArrays(s).levels) for s in shard_dirs(root, manifest, split)]
+    have = [set(ShardArrays(s).levels) for s in v.shards(split)]
     if missing := sorted(set(levels) - set.intersection(*have)) if have else []:
         common = sorted(set.intersection(*have))
-        raise InputError("--levels", f"asks for sparsity {missing} %, which version {manifest['name']!r} ({split}) is not labelled at",
+        raise InputError("--levels", f"asks for sparsity {missing} %, which version {v.name!r} ({split}) is not labelled at",
                          f"Use levels it has: {','.join(map(str, common))}, or build the dataset with those levels.")  # fmt: skip
 
 
-def fitted_methods(fit: tuple[Path, dict] | dict, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
+def fitted_methods(fit: Version | dict, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> tuple[list[M.Method], dict]:
     """ActLoc (one per checkpoint, leak-checked against the evaluated ``manifest``) and every registered method,
-    fitted on the train/val splits of ``fit`` (root, manifest: ``fit_source``) or given a file's fitted state (a
+    fitted on the train/val splits of ``fit`` (``fit_source``) or given a file's fitted state (a
     ``model.methods.fitted`` document); and what each fit reports."""
     actlocs = M.actloc_methods(list(checkpoints), manifest, cfg.split, cfg.device, tuple(cfg.tta), cfg.count_weight)
     others = M.baselines(cfg.methods)
     if isinstance(fit, dict):
         return [*actlocs, *others], fitted.apply(fit, others, manifest, cfg.split, cfg.levels)
-    data = cfg.fit_data(*fit)
+    data = cfg.fit_data(fit)
     fits = {m.name: m.fit(data) for m in others}
     if cfg.save_baselines:
-        fitted.save(Path(cfg.save_baselines), others, fits, fit[0], fit[1], cfg.levels, provenance.record(fit[0], fit[1]["name"]))
+        fitted.save(Path(cfg.save_baselines), others, fits, fit.root, fit.manifest, cfg.levels, provenance.record(fit))
         log.info("fitted baselines written to %s", cfg.save_baselines)
     return [*actlocs, *others], fits
 
 
-def baselines_file(root: Path, manifest: dict, cfg: EvalConfig, checkpoints: list[Path]) -> Path | None:
+def baselines_file(v: Version, cfg: EvalConfig, checkpoints: list[Path]) -> Path | None:
     """The fitted baselines to read instead of fitting: ``cfg.baselines``; or, on a version with nothing to train on
     and no --fit-version, the file beside the first checkpoint when the version it was trained on is not on this
     machine (a pretrained model on a user's homes)."""
     if cfg.baselines:
         return Path(cfg.baselines)
-    if cfg.fit_version or manifest["splits"].get(cfg.train_split) or not checkpoints:
+    if cfg.fit_version or v.splits.get(cfg.train_split) or not checkpoints:
         return None
     from model.registry import read
 
@@ -232,20 +231,21 @@ def _level_figures(acc: dict, rows: dict[str, str], variant_of: dict[str, str], 
             "ci": ci, "paired": paired, "paired_baselines": between}  # fmt: skip
 
 
-def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
-    root = Path(root)
-    manifest = load_version(root, version)
-    if not shard_dirs(root, manifest, cfg.split):
+def evaluate(root: Path | Version, version: str | None, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
+    """Every method on ``cfg.split`` of the version (a ``Version`` already open, or ``root`` and ``version`` to open)."""
+    v = root if isinstance(root, Version) else open_version(Path(root), version)
+    version, manifest = v.name, v.manifest
+    if not v.shards(cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")
-    check_levels(root, manifest, cfg.split, cfg.levels)
+    check_levels(v, cfg.split, cfg.levels)
     if cfg.baselines and (cfg.fit_version or cfg.save_baselines):
         raise InputError("--baselines", "reads fitted baselines, which --fit-version/--save-baselines would fit", "Pass one or the other.")
-    bundled = baselines_file(root, manifest, cfg, checkpoints)
-    fit = fitted.load(bundled) if bundled else fit_source(root, manifest, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
+    bundled = baselines_file(v, cfg, checkpoints)
+    fit = fitted.load(bundled) if bundled else fit_source(v, cfg.fit_root, cfg.fit_version, cfg.split, cfg.train_split, checkpoints)
     methods, fits = fitted_methods(fit, manifest, cfg, checkpoints)
     rows = {name: row for m in methods for name, row in m.reported().items()}  # reported name -> score row
     variant_of = {name: fits[m.name]["variant"] for m in methods for name in m.reported() if "variant" in fits.get(m.name, {})}
-    todo = list(M.split_levels(root, manifest, cfg.split, tuple(cfg.levels), cfg.max_reproj_error_px))
+    todo = [L for shard in v.shards(cfg.split) for L in shard_levels(shard, tuple(cfg.levels), cfg.max_reproj_error_px)]
     per, secs, samples = _score_levels(todo, methods, cfg, progress)
     results: dict = {
         "version": version, "split": cfg.split, "checkpoints": [provenance.portable(c) for c in checkpoints], "levels": {},
@@ -253,12 +253,12 @@ def evaluate(root: Path, version: str, checkpoints: list[Path], cfg: EvalConfig 
         "max_reproj_error_px": cfg.max_reproj_error_px,
         "inputs": {m.name: m.inputs() for m in methods if isinstance(m, M.ActLocMethod)},
         "sees": {m.name: m.sees for m in methods},
-        "provenance": provenance.record(root, version, checkpoints),
+        "provenance": provenance.record(v, checkpoints),
     }  # fmt: skip
     if isinstance(fit, dict):  # a file's fitted baselines: the dataset they were fitted on, and the file
         results["provenance"]["fit_dataset"] = fit["fit"]["provenance"] | {"baselines_file": fit["path"], "baselines_sha256": fit["sha256"]}
-    elif fit[1] is not manifest:
-        results["provenance"]["fit_dataset"] = provenance.record(fit[0], fit[1]["name"])
+    elif fit is not v:
+        results["provenance"]["fit_dataset"] = provenance.record(fit)
     for lvl, acc in per.items():
         results["levels"][str(lvl)] = _level_figures(acc, rows, variant_of, cfg)
     levels = list(cfg.levels)

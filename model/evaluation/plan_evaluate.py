@@ -33,7 +33,7 @@ from pipeline.contract import COARSE_THRESHOLD, HEADLINE_THRESHOLD, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
-from storage.versions import load_version, shard_dirs
+from storage.versions import Version, open_version
 
 from .evaluate import EvalConfig, fit_source
 
@@ -67,9 +67,9 @@ class _Path:
     tangents: np.ndarray
 
 
-def split_paths(root: Path, manifest: dict, split: str, cfg: PlanEvalConfig):
+def split_paths(v: Version, split: str, cfg: PlanEvalConfig):
     """Every path of every shard of a split at each evaluated level (shards without paths are skipped)."""
-    for shard in shard_dirs(root, manifest, split):
+    for shard in v.shards(split):
         a = ShardArrays(shard)
         if not a.has_paths:
             continue
@@ -198,9 +198,9 @@ def tune_lambda(paths: list[_Path], actloc: M.ActLocMethod, cfg: PlanEvalConfig)
 
 def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalConfig = PlanEvalConfig(), progress=None) -> dict:
     """Plan every test path with every planner; success, errors, violations and ms per waypoint, with intervals."""
-    root = Path(root)
-    manifest = load_version(root, version)
-    test = list(split_paths(root, manifest, cfg.split, cfg))
+    v = open_version(Path(root), version)
+    manifest = v.manifest
+    test = list(split_paths(v, cfg.split, cfg))
     if not test:
         raise InputError(f"version {version}", f"has no paths in split {cfg.split!r}", "Build it with paths (actloc build --paths N).")
     actloc = M.ActLocMethod.load(checkpoint, cfg.device) if checkpoint else None
@@ -208,14 +208,15 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
         M.check_unseen(actloc, checkpoint, manifest, cfg.split)
         actloc.count_weight = registry.count_weight_of(checkpoint, cfg.plan.count_weight)
     ev = EvalConfig(levels=cfg.levels, lwl_epochs=cfg.lwl_epochs, max_reproj_error_px=cfg.max_reproj_error_px, seed=cfg.seed)
-    lwl_root, lwl_manifest = fit_source(root, manifest, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
+    lwl = fit_source(v, cfg.lwl_root, cfg.lwl_version, cfg.split, ev.train_split)
+    lwl_manifest = lwl.manifest
     others, fits = [], {}
     if lwl_manifest["splits"].get(ev.train_split):  # the registered methods, fitted on the LWL version's train/val splits
         others = M.baselines(cfg.methods)
-        data = ev.fit_data(lwl_root, lwl_manifest)
+        data = ev.fit_data(lwl)
         fits = {m.name: m.fit(data) for m in others}
     lwl_info = fits.get("lwl", {})
-    tuned = tune_lambda(list(split_paths(root, manifest, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
+    tuned = tune_lambda(list(split_paths(v, cfg.val_split, cfg)), actloc, cfg) if actloc is not None else {"lambda": None}
     lam = tuned["lambda"] if tuned["lambda"] is not None else cfg.plan.mahalanobis_lam
     frames: dict[str, dict[str, list]] = {}
     secs: dict[str, list] = {}
@@ -289,13 +290,13 @@ def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalCon
             "viterbi_lambda": cfg.plan.viterbi_lam,
             "count_weight": None if actloc is None else actloc.count_weight,
         },
-        "provenance": provenance.record(root, version, [checkpoint] if checkpoint else [])
-        | {"lwl_dataset": provenance.record(lwl_root, lwl_manifest["name"]) | {"cache_key": lwl_info.get("cache_key")}},
+        "provenance": provenance.record(v, [checkpoint] if checkpoint else [])
+        | {"lwl_dataset": provenance.record(lwl) | {"cache_key": lwl_info.get("cache_key")}},
     }
 
 
 def has_paths(root: Path, version: str, split: str = "test") -> bool:
-    return any(ShardArrays(d).has_paths for d in shard_dirs(Path(root), load_version(Path(root), version), split))
+    return any(ShardArrays(d).has_paths for d in open_version(Path(root), version).shards(split))
 
 
 def config(**kw) -> PlanEvalConfig:

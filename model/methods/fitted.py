@@ -98,16 +98,21 @@ def apply(doc: dict, others: list[M.Method], manifest: dict, split: str, levels)
 
 
 def fit_and_save(root: Path, version: str, out: Path, levels=(0,), lwl_epochs: int = 300, names: tuple[str, ...] | None = None) -> Path:
+    """``fit_and_save_version`` of ``version`` of ``root``, opened here."""
+    from storage.versions import open_version
+
+    return fit_and_save_version(open_version(Path(root), version), out, levels, lwl_epochs, names)
+
+
+def fit_and_save_version(v, out: Path, levels=(0,), lwl_epochs: int = 300, names: tuple[str, ...] | None = None) -> Path:
     """Fit every registered method (or ``names``) on ``version``'s train/val splits at ``levels``, as an evaluation
     fits them, and write the file (a model's release step: ``models/pretrained/baselines.pt``)."""
     from model import provenance
-    from storage.versions import load_version
 
-    manifest = load_version(Path(root), version)
-    data = M.FitData(Path(root), manifest, tuple(levels), lwl_epochs=lwl_epochs)
+    data = M.FitData(v.root, v.manifest, tuple(levels), lwl_epochs=lwl_epochs)
     others = M.baselines(names)
     fits = {m.name: m.fit(data) for m in others}
-    return save(Path(out), others, fits, Path(root), manifest, levels, provenance.record(Path(root), version))
+    return save(Path(out), others, fits, v.root, v.manifest, levels, provenance.record(v))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,14 +1,13 @@
 """Publish the benchmark's chosen model as the pretrained one (models/pretrained/): its best.pt and what made it.
 
-`make benchmark` runs this on the learning curve's largest point; predict and plan use the result when given no --model."""
+`make benchmark` runs it (`actloc protocol release`) on the run its recipe choice chose; predict and plan answer with
+the result when given no --model."""
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
-from actloc.common import nonnegative
 from model.provenance import portable
 from model.registry import PRETRAINED, read
 from pipeline.atomic import replacing, write_json
@@ -27,7 +26,7 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 6
     meta = {
         "source": portable(run / "best.pt"),
         "made_by": f"the recipe {portable(recipe)} trained on {m['dataset_version']} (the benchmark's chosen run),"
-        f" then python -m benchmarks.pretrained --run {portable(run)}",
+        f" then actloc protocol release --run {portable(run)}",
         "recipe": json.loads(Path(recipe).read_text()),
         **{k: m[k] for k in ("dataset_version", "root", "train_scenes", "val_scenes", "best_epoch", "best_val_selection_success", "code_version")},
         **{k: m[k] for k in ("train_config", "model_config")},
@@ -41,16 +40,3 @@ def publish(run: Path, recipe: Path, count_weight: float = 0.0, levels=(0, 30, 6
     meta["baselines"] = {"file": bundle.name, "levels": list(levels), "fitted_on": m["dataset_version"]}
     write_json(PRETRAINED.parent / "meta.json", meta, indent=1)
     return PRETRAINED
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--run", type=Path, required=True, help="the registry run folder (holding best.pt and meta.json)")
-    ap.add_argument("--recipe", type=Path, required=True)
-    ap.add_argument("--count-weight", type=nonnegative, default=0.0, help="the test-time count weight val chose for it (default 0: none)")
-    a = ap.parse_args()
-    print(f"pretrained model: {publish(a.run, a.recipe, a.count_weight)}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """Meshes as people have them: one procedural home written the ways third-party exports come, each mapped with
 the defaults as `actloc map build` would (free space, capture, SfM and its gate), side by side with the home as
-generated. A row that fails says why; none should.
+generated, and every one must pass the map gate (a row that fails says why). Marked slow: six SfM maps.
 
   reference      the generated glb
   obj-cm-y-up    OBJ + MTL + PNGs, y up, centimetres (read with --unit-scale 0.01; the up axis is told by geometry)
@@ -10,22 +10,22 @@ generated. A row that fails says why; none should.
   replica-like   that mesh as one z-up PLY with colours per vertex only, sampled from the textures (Replica's
                  mesh.ply; coarser than Replica's ~1 cm vertices, so less texture survives)
 
-    .venv/bin/python -m benchmarks.meshes [--seed 3] [--points 24] [--triangles 1000000] [--workers 2]
+The dense variants are subdivided to 300k triangles here (x4 per step), enough for the loaders' and free space's
+paths that a large mesh takes; the full-size check is ``variants(seed, 2_000_000, out)`` with ``map_one`` by hand.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from benchmarks.table import print_grid
+from model.reports.tables import print_grid
 
 
 def _trimesh(part, faces=None, dz: float = 0.0):
@@ -154,27 +154,21 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
     return row
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--points", type=int, default=24, help="at least; one per 5 m2 of floor in larger variants (the default)")
-    ap.add_argument("--triangles", type=int, default=1_000_000)
-    ap.add_argument("--workers", type=int, default=2)
-    a = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        found = variants(a.seed, a.triangles, Path(tmp))
-        names = list(found)
-        args = [names, [str(found[n][0]) for n in names], [found[n][1] for n in names], [a.points] * len(names), [a.seed] * len(names)]
-        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn")) as ex:
-            rows = list(ex.map(map_one, *args, [tmp] * len(names)))
+@pytest.mark.slow
+def test_a_home_written_the_ways_third_party_exports_come_maps_with_the_defaults_every_way(tmp_path, capsys):
+    found = variants(3, 300_000, tmp_path)
+    names = list(found)
+    args = [names, [str(found[n][0]) for n in names], [found[n][1] for n in names], [24] * len(names), [3] * len(names)]
+    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as ex:
+        rows = list(ex.map(map_one, *args, [str(tmp_path)] * len(names)))
     grid = []
     for r in rows:
         top = "yes" if r["open_top"] else "no"
         cells = (r["variant"], r["triangles"], r["storeys"], r["floor_m2"], r["points"], top, f"{100 * r['turned']:.0f} %", r["landmarks"], r["seconds"])
         grid.append((*cells, r["reason"] or "pass"))
     print_grid(grid, ("variant", "triangles", "storeys", "floor m2", "points", "open-top", "turned", "landmarks", "s", "gate"), digits=1)
-    print(f"{sum(r['passed'] for r in rows)}/{len(rows)} variants pass the map gate")
-
-
-if __name__ == "__main__":
-    main()
+    by = {r["variant"]: r for r in rows}
+    assert names == ["reference", "obj-cm-y-up", "careless", "two-storeys", "dense", "replica-like"]
+    assert [n for n, r in by.items() if not r["passed"]] == [], capsys.readouterr().out
+    assert by["two-storeys"]["storeys"] == 2 and by["careless"]["open_top"] and by["careless"]["turned"] > 0.05
+    assert by["dense"]["triangles"] >= 300_000 and by["reference"]["storeys"] == 1

@@ -8,8 +8,8 @@ best checkpoint is also scored on each track's val split, and the recipe is chos
 (each track weighs the same, whatever its number of homes); the training version's own val split then only picks
 each candidate's epoch.
 
-    .venv/bin/python -m benchmarks.recipe --root data/benchmark --version benchmark [--recipes 1,6] [--epochs 15]
-    .venv/bin/python -m benchmarks.recipe --root R --version V --val-track procedural=data/benchmark:heldout \
+    actloc protocol recipe --root data/benchmark --version benchmark [--recipes 1,6] [--epochs 15]
+    actloc protocol recipe --root R --version V --val-track procedural=data/benchmark:heldout \
         --val-track real=data/realhomes:realhomes
 """
 
@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.table import print_table
 from model import train
 from model.inputs import SampleConfig, VersionDataset
 from model.methods.methods import FitData, train_prior
 from model.methods.metrics import selection_success
+from model.reports.tables import print_table
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
 from pipeline.errors import InputError
@@ -128,20 +128,8 @@ def val_success(root: str, version: str, levels: tuple[int, ...], answer, manife
     return selection_success(np.concatenate(p), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--root", default="data/benchmark")
-    ap.add_argument("--version", default="benchmark")
-    ap.add_argument("--recipes", help="comma-separated indices into RECIPES (default: all)")
-    ap.add_argument("--epochs", type=int, default=15)
-    ap.add_argument("--registry", default="models/benchmark")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    ap.add_argument("--levels", default=",".join(map(str, LEVELS)), help="sparsity levels to train and choose on (default %(default)s)")
-    ap.add_argument("--val-track", action="append", default=[], help="NAME=ROOT:VERSION: choose on these versions' val splits (repeatable)")
-    ap.add_argument("--own-val-track", metavar="NAME",
-                    help="count the training version's own val split as a track of this name (its figure is the epoch's: a model is never scored "
-                         "on homes it was validated on elsewhere)")  # fmt: skip
-    args = ap.parse_args()
+def main(args: argparse.Namespace) -> dict:
+    """Train each candidate, score it on val, write the winner (``actloc protocol recipe``'s flags are ``args``)."""
     tracks = [parse_track(t) for t in args.val_track]
     levels = tuple(int(v) for v in args.levels.split(","))
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -202,7 +190,4 @@ def main() -> None:
         print_table(rows, title, digits=1)
     write_text(args.out / "recipes.txt", buf.getvalue() + f"chosen: {best} -> {args.out / 'recipe.json'}\n")
     print(f"chosen on val: {best} -> {args.out / 'recipe.json'}")
-
-
-if __name__ == "__main__":
-    main()
+    return recipe

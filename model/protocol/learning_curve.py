@@ -11,7 +11,7 @@ subset version, a trained run (``--registry``/curve-train{K}-{digest}) and a sco
 are reused, also when the subset is drawn again from a bigger version (homes added: the curve grows while a build runs).
 Every test scoring is appended to ``--log``.
 
-    .venv/bin/python -m benchmarks.learning_curve --root data/catalog --version catalog52 \
+    actloc protocol curve --root data/catalog --version catalog52 \
         --recipe benchmarks/results/catalog/recipe.json \
         --test-track procedural=data/benchmark:heldout --test-track real=data/realhomes:realhomes
 """
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.recipe import parse_track
+from model.protocol.recipes import parse_track
 from model.provenance import portable
 from model.reports.formatting import signed_points
 from pipeline.atomic import write_json, write_text
@@ -81,9 +81,13 @@ def subset_version(root: Path, version: str, train: list[str]) -> str:
     return name
 
 
-def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Path:
+def no_bar(desc: str, unit: str):
+    """The progress bar ``bar(desc, unit)(iterable, total)`` where none is shown (the command passes a real one)."""
+    return lambda it, total=None: it
+
+
+def train_subset(root: Path, version: str, settings: dict, registry: Path, bar=no_bar) -> Path:
     """The recipe trained on one subset version (a run trained before with the same settings is reused)."""
-    from actloc.common import bar
     from model import train
 
     k = load_version(root, version)["splits"]["train"]
@@ -93,9 +97,8 @@ def train_subset(root: Path, version: str, settings: dict, registry: Path) -> Pa
 
 
 def score_track(checkpoint: Path, track: tuple[str, str, str], fit: tuple[Path, str], levels, lwl_epochs: int, reports: Path, log, tta=(1, 1),
-                recipe: Path | None = None, count_weight: float = 0.0, split: str = "test") -> dict:  # fmt: skip
+                recipe: Path | None = None, count_weight: float = 0.0, split: str = "test", bar=no_bar) -> dict:  # fmt: skip
     """One subset's model and LWL (trained on the same subset) on one track's ``split``; cached under ``reports``."""
-    from actloc.common import bar
     from model import provenance
     from model.evaluation import evaluate
     from model.methods.methods import test_time_label
@@ -243,7 +246,7 @@ def point(root: Path, version: str, k: int, registry: Path = Path("models/curve"
 def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, str]], sizes=SIZES, *, levels=None,
         lwl_epochs: int = 300, registry: Path = Path("models/curve"), reports: Path = Path("reports/learning_curve"),
         out: Path = Path("benchmarks/results"), log: Path | None = None, predict_at: float = 90, tta=(1, 1), recipe: Path | None = None,
-        count_weight: float = 0.0, split: str = "val") -> dict:  # fmt: skip
+        count_weight: float = 0.0, split: str = "val", bar=no_bar) -> dict:  # fmt: skip
     """The whole curve (see the module docstring); returns the summary it writes. ``recipe``: the file ``settings``
     came from, named in the scoring log. ``split``: the tracks' split every point is scored on: val, since the sealed
     test split is scored once per method (docs/protocol.md), never once per point."""
@@ -260,8 +263,8 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     for k, ids in subsets.items():
         print(f"learning curve: {k} training homes", file=sys.stderr, flush=True)
         sub = subset_version(root, version, ids)
-        ckpt = train_subset(root, sub, settings, registry)
-        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe, count_weight, split) for t in tracks}
+        ckpt = train_subset(root, sub, settings, registry, bar)
+        scored[k] = {t[0]: score_track(ckpt, t, (root, sub), levels, lwl_epochs, reports, log, tta, recipe, count_weight, split, bar) for t in tracks}
         summary = summarize(scored, predict_at)  # written after every point: a curve stopped midway shows what it has
         title = f"Learning curve: ActLoc and LWL trained on {', '.join(map(str, scored))} homes of {version}"
         title += f", scored on the tracks' {split} split"
@@ -274,39 +277,17 @@ def run(root: Path, version: str, settings: dict, tracks: list[tuple[str, str, s
     return summary
 
 
-def main() -> None:
+def main(args: argparse.Namespace, bar=no_bar) -> int:
+    """The curve, or with ``args.point_of`` one point's run folder (``actloc protocol curve``'s flags are ``args``)."""
     import torch
 
-    from actloc.common import nonnegative
     from model.train import read_recipe
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--root", type=Path, required=True, help="dataset root of the training homes")
-    ap.add_argument("--version", required=True, help="version whose train split the subsets are drawn from")
-    ap.add_argument("--recipe", type=Path, default=Path("benchmarks/results/recipe.json"), help="the chosen recipe (default %(default)s)")
-    ap.add_argument("--test-track", action="append", default=[], help="NAME=ROOT:VERSION: score on its --split (repeatable)")
-    ap.add_argument("--split", default="val", help="the tracks' split each point is scored on (default val: the sealed test split is scored once)")
-    ap.add_argument("--point-of", type=int, metavar="K", help="print the K-home point's run folder and subset version, train nothing")
-    ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="training homes per point (default %(default)s)")
-    ap.add_argument("--levels", help="sparsity levels to score (default: the recipe's)")
-    ap.add_argument("--lwl-epochs", type=int, default=300)
-    ap.add_argument("--registry", type=Path, default=Path("models/curve"))
-    ap.add_argument("--reports", type=Path, default=Path("reports/learning_curve"))
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    ap.add_argument("--log", type=Path, default=Path("benchmarks/results/test_log.tsv"))
-    ap.add_argument("--predict-at", type=float, default=90)
-    ap.add_argument("--tta", type=int, nargs=2, default=(1, 1), metavar=("DRAWS", "TURNS"), help="ActLoc's test-time averaging (benchmarks.tta)")
-    ap.add_argument("--count-weight", type=nonnegative, default=0.0, help="ActLoc's count weight, chosen on val (benchmarks.tta; default 0: none)")
-    args = ap.parse_args()
     if args.point_of is not None:
-        try:
-            print(*point(args.root, args.version, args.point_of, args.registry))
-        except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
-        return
+        print(*point(args.root, args.version, args.point_of, args.registry))
+        return 0
     if not args.test_track:
-        ap.error("--test-track is required (NAME=ROOT:VERSION)")
+        raise InputError("--test-track", "is missing", "Name at least one track to score the curve on: --test-track NAME=ROOT:VERSION.")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     settings, _ = read_recipe(args.recipe)
     sizes = tuple(int(s) for s in args.sizes.split(","))
@@ -314,9 +295,6 @@ def main() -> None:
     tracks = [parse_track(t) for t in args.test_track]
     run(args.root, args.version, settings, tracks, sizes, levels=levels, lwl_epochs=args.lwl_epochs, registry=args.registry,
         reports=args.reports, out=args.out, log=args.log, predict_at=args.predict_at, tta=tuple(args.tta), recipe=args.recipe,
-        count_weight=args.count_weight, split=args.split)  # fmt: skip
+        count_weight=args.count_weight, split=args.split, bar=bar)  # fmt: skip
     print((args.out / "learning_curve.md").read_text())
-
-
-if __name__ == "__main__":
-    main()
+    return 0
