@@ -52,7 +52,7 @@ class TrainConfig:
     size: str = "small"
     variant: str = "full"
     classes: int = 2
-    max_landmarks: int | None = 128  # full model: 66 ms per waypoint here at 128 (112 ms at 256); see benchmarks.model
+    max_landmarks: int | None = 128  # the latency it costs per cap: python -m benchmarks.model (benchmarks/results/model_latency.txt)
     subsample: str = "voxel"  # how the cap picks landmarks: voxel | random
     max_cameras: int | None = None  # cap on map cameras (the nearest to the waypoint); None: all, as the released model
     rotate: bool = False  # exact augmentation: each training sample's map turned about the waypoint by k yaw columns (labels rolled by k)

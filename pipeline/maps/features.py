@@ -5,7 +5,7 @@ with the same options, so the map folder records them (``features.json``) and lo
 them from there instead of taking its own.
 
 Two backends, both RootSIFT on the 2x-upsampled image (COLMAP's and OpenCV's defaults):
-  opencv   OpenCV's SIFT, ~4x faster than COLMAP's on a CPU (21 vs 84 ms per 320x320 view here);
+  opencv   OpenCV's SIFT, several times faster than COLMAP's on a CPU (`python -m benchmarks.build_profile` times both);
   colmap   COLMAP's SIFT (pycolmap), the extractor of maps built before features.json existed.
 Keypoints are returned in COLMAP's pixel convention (the top-left pixel's centre is (0.5, 0.5)).
 """

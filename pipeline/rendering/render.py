@@ -166,7 +166,7 @@ class Renderer:
         """``anisotropy`` > 1 sharpens grazing textures but costs ~4x per frame on llvmpipe; worth it on a GPU.
 
         ``cull`` draws only the pieces (parts, and ``chunk_m`` cubes of parts over ``chunk_triangles``) whose bounding
-        sphere reaches into the view: the same image, 1.3x faster on a 2M-triangle home, no change on small scenes.
+        sphere reaches into the view: the same image, faster on large homes (`python -m benchmarks.render` times both).
 
         ``batch``: how many frames ``render_many`` draws, each into its own framebuffer, before reading any back.
         """
