@@ -13,9 +13,9 @@ import json
 import logging
 import sys
 
-from actloc.commands import build, dataset, evaluate, label, maps, plan, predict, protocol, render, scene, server, train
+from actloc.commands import benchmark, build, dataset, evaluate, label, maps, plan, predict, protocol, render, scene, server, train
 
-COMMANDS = (scene, render, maps, label, build, server, train, predict, evaluate, plan, dataset, protocol)
+COMMANDS = (scene, render, maps, label, build, server, train, predict, evaluate, plan, dataset, protocol, benchmark)
 
 
 class Parser(argparse.ArgumentParser):
