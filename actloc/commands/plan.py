@@ -70,8 +70,9 @@ def run_evaluate(args) -> int:
         device=args.device,
         count_weight=args.count_weight,
     )
-    res = plan_evaluate.evaluate(root, version, model, cfg, progress=lambda it: bar("plan", "path")(it))
-    out = plan_report.write(res, root, Path(args.out or Path(p.reports) / version / "planning"))
+    v = versions.open_version(Path(root), version)
+    res = plan_evaluate.evaluate(v, None, model, cfg, progress=lambda it: bar("plan", "path")(it))
+    out = plan_report.write(res, v, Path(args.out or Path(p.reports) / version / "planning"))
     if args.log:
         from model import provenance
 

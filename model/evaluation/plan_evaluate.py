@@ -196,9 +196,11 @@ def tune_lambda(paths: list[_Path], actloc: M.ActLocMethod, cfg: PlanEvalConfig)
     return {"lambda": max(rate, key=lambda k: (rate[k], -k)), "tuned_on": cfg.val_split, "success": {str(k): v for k, v in rate.items()}}
 
 
-def evaluate(root: Path, version: str, checkpoint: Path | None, cfg: PlanEvalConfig = PlanEvalConfig(), progress=None) -> dict:
-    """Plan every test path with every planner; success, errors, violations and ms per waypoint, with intervals."""
-    v = open_version(Path(root), version)
+def evaluate(root: Path | Version, version: str | None, checkpoint: Path | None, cfg: PlanEvalConfig = PlanEvalConfig(), progress=None) -> dict:
+    """Plan every test path with every planner; success, errors, violations and ms per waypoint, with intervals (of a
+    ``Version`` already open, or ``root`` and ``version`` to open)."""
+    v = root if isinstance(root, Version) else open_version(Path(root), version)
+    version = v.name
     manifest = v.manifest
     test = list(split_paths(v, cfg.split, cfg))
     if not test:

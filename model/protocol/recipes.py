@@ -31,7 +31,7 @@ from model.reports.tables import print_table
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
 from pipeline.errors import InputError
-from storage.versions import load_version
+from storage.versions import Version, open_version
 
 LEVELS = (0, 30, 60, 90)
 BASE = {"levels": LEVELS, "max_cameras": 64, "size": "small"}
@@ -72,9 +72,15 @@ RECIPES = {
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
 
 
-def prior_on_val(root: str, version: str, levels: tuple[int, ...] = LEVELS) -> float:
+def opened(root: str | Version, version: str | None = None) -> Version:
+    """A version already open, or ``version`` of ``root`` opened now (the functions below take either)."""
+    return root if isinstance(root, Version) else open_version(Path(root), version)
+
+
+def prior_on_val(root: str | Version, version: str | None = None, levels: tuple[int, ...] = LEVELS) -> float:
     """The floor: the train split's per-cell success map, scored on the val split."""
-    data = FitData(Path(root), load_version(root, version), levels)
+    v = opened(root, version)
+    data = FitData(v.root, v.manifest, levels)
     prior = train_prior(data)
     s, t, r = [], [], []
     for L in data.levels_of("val"):
@@ -92,39 +98,42 @@ def parse_track(text: str, flag: str = "--val-track") -> tuple[str, str, str]:
     return name, root, version
 
 
-def track_success(checkpoint, root: str, version: str, levels: tuple[int, ...], draws: int = 1, turns: int = 1, count_weight: float = 0.0) -> float:
+def track_success(
+    checkpoint, root: str | Version, version: str | None, levels: tuple[int, ...], draws: int = 1, turns: int = 1, count_weight: float = 0.0
+) -> float:
     """A checkpoint's selection success at the headline threshold on a version's val split, over ``levels``, with
     ``draws`` x ``turns`` test-time averaging and ``count_weight`` (``ActLocMethod.predict``); several checkpoints (a
     list: a seed ensemble) are scored by the mean of their answers (weighed by the count once, after the mean)."""
     from model.methods.methods import ActLocMethod, check_unseen, count_weighted
 
-    manifest = load_version(root, version)
+    v = opened(root, version)
     members = []
     for ck in checkpoint if isinstance(checkpoint, list | tuple) else [checkpoint]:
         m = ActLocMethod.load(ck)
         m.draws, m.turns = draws, turns
-        check_unseen(m, ck, manifest, "val")
+        check_unseen(m, ck, v.manifest, "val")
         members.append(m)
 
     def answer(L) -> np.ndarray:
         mean = np.mean([m.on(L, range(len(L.waypoints))) for m in members], axis=0)
         return count_weighted(mean, members[0].visibility(L.xyz, L.err, L.waypoints), count_weight) if count_weight else mean
 
-    return val_success(root, version, levels, answer, manifest)
+    return val_success(v, None, levels, answer)
 
 
-def val_success(root: str, version: str, levels: tuple[int, ...], answer, manifest: dict | None = None) -> float:
+def val_success(root: str | Version, version: str | None, levels: tuple[int, ...], answer) -> float:
     """Selection success at the headline threshold on a version's val split over ``levels``, of ``answer``: a
     MapLevel -> (waypoints, H, W) scores (an ActLoc, max-visibility, ...)."""
-    from model.methods.methods import split_levels
+    from model.methods.levels import shard_levels
 
+    v = opened(root, version)
     p, t, r = [], [], []
-    for L in split_levels(Path(root), manifest or load_version(root, version), "val", levels):
+    for L in (L for shard in v.shards("val") for L in shard_levels(shard, tuple(levels))):
         p.append(answer(L))
         t.append(L.t_err)
         r.append(L.r_err)
     if not p:
-        raise InputError(f"--val-track {root}:{version}", f"has no val waypoints at levels {list(levels)}", "Give a version with a val split at those levels.")
+        raise InputError(f"--val-track {v.root}:{v.name}", f"has no val waypoints at levels {list(levels)}", "Give a version with a val split at those levels.")
     return selection_success(np.concatenate(p), np.concatenate(t), np.concatenate(r), (HEADLINE_THRESHOLD,))[HEADLINE]
 
 
@@ -133,11 +142,12 @@ def main(args: argparse.Namespace) -> dict:
     tracks = [parse_track(t) for t in args.val_track]
     levels = tuple(int(v) for v in args.levels.split(","))
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
-    manifest = load_version(args.root, args.version)
-    val_homes = manifest["splits"].get("val", [])
+    own = open_version(Path(args.root), args.version)
+    track_versions = {name: open_version(Path(root), version) for name, root, version in tracks}  # each opened once
+    val_homes = own.splits.get("val", [])
     if tracks:
-        val_homes = [h for _, root, version in tracks for h in load_version(root, version)["splits"].get("val", [])]
-        val_homes += manifest["splits"].get("val", []) if args.own_val_track else []
+        val_homes = [h for v in track_versions.values() for h in v.splits.get("val", [])]
+        val_homes += own.splits.get("val", []) if args.own_val_track else []
     if len(val_homes) < MIN_VAL_HOMES:
         raise InputError(f"version {args.version}", f"has {len(val_homes)} val homes", f"The protocol compares recipes on >= {MIN_VAL_HOMES}: add val seeds.")
     names = list(RECIPES)
@@ -146,9 +156,9 @@ def main(args: argparse.Namespace) -> dict:
     where = ", ".join([f"{n} ({r}:{v})" for n, r, v in tracks] + ([f"{args.own_val_track} (its own val split)"] if args.own_val_track else []))
     where = where if tracks else "its val split"
     title = f"ActLoc recipes trained on {args.version}, chosen on {where} ({len(val_homes)} val homes), {args.epochs} epochs"
-    rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(args.root, args.version, levels), f"% at {HEADLINE}")]
+    rows = [("val selection success, prior (train split's cell map)", 100 * prior_on_val(own, None, levels), f"% at {HEADLINE}")]
     scores: dict[str, dict] = {}
-    samples = len(VersionDataset(args.root, args.version, "train", SampleConfig(levels=levels)))  # per epoch, every candidate
+    samples = len(VersionDataset(own.root, own, "train", SampleConfig(levels=levels)))  # per epoch, every candidate
     for name in names:
         settings = BASE | RECIPES[name] | {"epochs": args.epochs, "levels": levels}
         run = f"recipe-{list(RECIPES).index(name)}"
@@ -164,7 +174,7 @@ def main(args: argparse.Namespace) -> dict:
         chosen_by = meta["best_val_selection_success"]
         per_track = {args.own_val_track: meta["best_val_selection_success"]} if args.own_val_track else {}
         for tname, troot, tversion in tracks:
-            per_track[tname] = track_success(Path(meta["checkpoint"]), troot, tversion, levels)
+            per_track[tname] = track_success(Path(meta["checkpoint"]), track_versions[tname], None, levels)
             rows.append((f"  {tname} val selection success, {name}", 100 * per_track[tname], f"% ({troot}:{tversion})"))
         if tracks:
             chosen_by = float(np.mean(list(per_track.values())))

@@ -14,7 +14,7 @@ from pipeline import atomic
 from pipeline.contract import success
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
-from storage.versions import load_version, shard_dirs
+from storage.versions import Version
 
 from .formatting import pct, signed_points
 
@@ -54,7 +54,7 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_facing"), max_scenes: int = 2) -> list[str]:
+def topdown(res: dict, v: Version, out: Path, methods=("actloc_dp", "forward_facing"), max_scenes: int = 2) -> list[str]:
     """One picture per scene (its first evaluated level): landmarks from above, each path, an arrow per step in the
     chosen yaw, green where the frame succeeds at the released rule, red where not; one panel per planner."""
     import matplotlib
@@ -62,8 +62,7 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    manifest = load_version(Path(root), res["version"])
-    shards = {ShardArrays(d).scene_id: d for d in shard_dirs(Path(root), manifest, res["split"])}
+    shards = {ShardArrays(d).scene_id: d for d in v.shards(res["split"])}
     methods = [m for m in methods if m in res["methods"]]
     made = []
     for sc in list(res["per_scene"])[:max_scenes]:
@@ -109,23 +108,24 @@ def topdown(res: dict, root: Path, out: Path, methods=("actloc_dp", "forward_fac
 SUMMARY_KEYS = ("methods", "ci", "paired", "paths", "frames")  # what the selection report's results carry of planning
 
 
-def beside_selection(root: Path, version: str, checkpoint: Path | None, out: Path, split: str = "test", levels=(0,), lwl_epochs: int = 300, progress=None):
+def beside_selection(v: Version, checkpoint: Path | None, out: Path, split: str = "test", levels=(0,), lwl_epochs: int = 300, progress=None):
     """The planning evaluation written into a selection report's folder when the split's scenes have paths; its
     results, or None without paths (the CLI's `evaluate` and the evaluate flow both call this)."""
     from model.evaluation import plan_evaluate
 
-    if not plan_evaluate.has_paths(Path(root), version, split):
+    if not any(ShardArrays(d).has_paths for d in v.shards(split)):
         return None
     cfg = plan_evaluate.config(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs)
-    res = plan_evaluate.evaluate(Path(root), version, checkpoint and Path(checkpoint), cfg, progress=progress)
-    write(res, Path(root), Path(out))
+    res = plan_evaluate.evaluate(v, None, checkpoint and Path(checkpoint), cfg, progress=progress)
+    write(res, v, Path(out))
     return res
 
 
-def write(res: dict, root: Path, out: Path) -> Path:
+def write(res: dict, v: Version, out: Path) -> Path:
+    """plan_report.md, plan_results.json and the pictures of ``res``, an evaluation of ``v``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pictures = topdown(res, root, out)
+    pictures = topdown(res, v, out)
     md = markdown(res) + "".join(f"\n![{p}]({p})\n" for p in pictures)
     atomic.write_json(out / "plan_results.json", res, indent=1, default=float)
     atomic.write_text(out / "plan_report.md", md)

@@ -344,12 +344,12 @@ def evaluate_and_write(root: Path, version: str, checkpoints: list[Path], cfg, r
     report folder, and the planning table beside it when the split's scenes have paths (``res["planning"]``)."""
     from model.evaluation import evaluate
     from model.reports import plan_report
+    from storage.versions import open_version
 
-    res = evaluate.evaluate(Path(root), version, [Path(c) for c in checkpoints], cfg, progress=progress)
+    v = open_version(Path(root), version)  # once, for the selection and the planning evaluation
+    res = evaluate.evaluate(v, None, [Path(c) for c in checkpoints], cfg, progress=progress)
     out = write(res, Path(reports), cfg.regression_tolerance)
-    plan = plan_report.beside_selection(
-        Path(root), version, Path(checkpoints[0]) if checkpoints else None, out, cfg.split, cfg.levels, cfg.lwl_epochs, plan_progress
-    )
+    plan = plan_report.beside_selection(v, Path(checkpoints[0]) if checkpoints else None, out, cfg.split, cfg.levels, cfg.lwl_epochs, plan_progress)
     if plan is not None:
         res["planning"] = {k: plan[k] for k in plan_report.SUMMARY_KEYS}
         res["planning_results"] = plan
