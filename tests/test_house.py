@@ -81,3 +81,13 @@ def test_the_readmes_results_table_is_the_committed_results_and_a_changed_figure
     assert readme.table(results) != before
     with pytest.raises(ValueError, match="marker"):
         readme.replaced("a README without the markers", before)
+
+
+def test_the_readmes_layout_names_every_module_and_docs_architecture_every_room():
+    readme = (ROOT / "README.md").read_text()
+    layout = set(re.findall(r"\w+", readme[readme.index("## Layout") : readme.index("## Tests")]))
+    modules = [f for pkg in ("pipeline", "model", "storage", "flows") for f in (ROOT / pkg).rglob("*.py") if f.stem != "__init__"]
+    assert len(modules) > 60 and [str(f.relative_to(ROOT)) for f in modules if f.stem not in layout] == []
+    arch = (ROOT / "docs" / "architecture.md").read_text()
+    rooms = [d for pkg in ("pipeline", "model") for d in (ROOT / pkg).iterdir() if (d / "__init__.py").is_file()]
+    assert len(rooms) >= 9 and [d.name for d in rooms if f"{d.name}/" not in arch] == []
