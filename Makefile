@@ -119,5 +119,6 @@ bench: setup
 	$(BIN)/python -m benchmarks.model
 	$(BIN)/python -m benchmarks.evaluate
 
-clean:
-	rm -rf data/default data/dataset models reports
+clean:  # training runs and reports; the committed models/pretrained/ stays
+	rm -rf data/default data/dataset reports
+	find models -mindepth 1 -maxdepth 1 ! -name pretrained -exec rm -rf {} + 2>/dev/null || true

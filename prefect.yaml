@@ -21,8 +21,9 @@ deployments:
 
   - name: benchmark
     description: >-
-      Build the benchmark dataset (flows/presets.py "benchmark": 18 four-room homes x 42 waypoints, sparsity 0/30/60/90,
-      10 train / 2 val / 6 test homes) into data/benchmark; about 1 hour on 2 cores, resumes when rerun.
+      Build the benchmark dataset (flows/presets.py "benchmark": 26 procedural four-room homes x 42 waypoints, sparsity
+      0/30/60/90, 10 train / 10 val / 6 sealed test homes, held out by seed) into data/benchmark; resumes when rerun.
+      The sealed split alone is `actloc benchmark --only build-heldout` (version heldout).
     entrypoint: flows.build.build_dataset
     tags: [dataset, benchmark]
     parameters:
