@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -403,11 +404,11 @@ def test_the_prior_is_the_training_splits_success_per_cell(small_version):
     from model.methods.methods import train_prior
     from pipeline.contract import success
     from storage.reader import ShardArrays
-    from storage.versions import load_version, shard_dirs
+    from storage.versions import load_version, open_version, shard_dirs
 
     root, name = small_version
     manifest = load_version(root, name)
-    prior = train_prior(EvalConfig(levels=(0, 50)).fit_data(root, manifest))
+    prior = train_prior(EvalConfig(levels=(0, 50)).fit_data(open_version(root, name)))
     for lvl in (0, 50):
         grids = [success(*ShardArrays(d).locmap_errors(lvl), 0.25, 2.0) for d in shard_dirs(root, manifest, "train")]
         expect = np.concatenate(grids).mean(axis=0)
@@ -490,20 +491,20 @@ def test_lwl_reads_a_cache_a_read_only_root_ships_and_caches_a_new_one_in_the_us
 
     from model.evaluation.evaluate import EvalConfig
     from model.methods import lwl_training as L
-    from storage.versions import load_version
+    from storage.versions import open_version
 
     root, name = small_version
-    manifest = load_version(root, name)
+    v = open_version(root, name)
     cfg = EvalConfig(levels=(0,), lwl_epochs=1, seed=11)
     users = tmp_path / "xdg" / "actloc" / "lwl"
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     monkeypatch.setattr(L, "_writable", lambda d: not str(d).startswith(str(root)))  # the root as if mounted read-only
-    _, info = L.train_lwl_on(cfg.fit_data(root, manifest))
+    _, info = L.train_lwl_on(cfg.fit_data(v))
     shipped = root / "cache" / "lwl" / f"{info['cache_key']}.pt"
     assert (users / shipped.name).is_file() and not shipped.exists()
     shipped.parent.mkdir(parents=True, exist_ok=True)
     shutil.move(users / shipped.name, shipped)  # as if the root came with it
-    _, again = L.train_lwl_on(cfg.fit_data(root, manifest))
+    _, again = L.train_lwl_on(cfg.fit_data(v))
     assert again["cached"] and not (users / shipped.name).exists()
     shipped.unlink()
 
@@ -511,13 +512,14 @@ def test_lwl_reads_a_cache_a_read_only_root_ships_and_caches_a_new_one_in_the_us
 def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     from model.evaluation.evaluate import EvalConfig
     from model.methods.lwl_training import drop_stale_spills, lwl_views, spill_path, train_lwl_on
-    from storage.versions import load_version
+    from storage.versions import open_version
 
     root, name = small_version
-    manifest = load_version(root, name)
+    v = open_version(root, name)
+    manifest = v.manifest
     cfg = EvalConfig(levels=(0,), lwl_epochs=1, seed=7)
-    m1, info1 = train_lwl_on(cfg.fit_data(root, manifest))
-    m2, info2 = train_lwl_on(cfg.fit_data(root, manifest))
+    m1, info1 = train_lwl_on(cfg.fit_data(v))
+    m2, info2 = train_lwl_on(cfg.fit_data(v))
     assert "cached" not in info1 and info2["cached"] and info2["views"] == info1["views"]
     assert not list((root / "cache" / "lwl").glob("*.partial.pt"))  # the resume files go once the cache is written
     assert not list((root / "cache" / "lwl").glob(".tmp-*"))  # and the mapped features file once training ends
@@ -529,15 +531,15 @@ def test_lwl_is_trained_once_per_version_and_settings(small_version, tmp_path):
     assert set(m1) == {"lwl", "lwl_0.25m2deg"}  # at the reference's threshold and at ours
     for k in m1:
         assert all(torch.equal(a, b) for a, b in zip(m1[k].state_dict().values(), m2[k].state_dict().values(), strict=True))
-    data = cfg.fit_data(root, manifest)
+    data = cfg.fit_data(v)
     mapped, in_memory = lwl_views(data, "train", into=tmp_path / "x.npy"), lwl_views(data, "train")
     assert isinstance(mapped[0], np.memmap) and all(np.array_equal(a, b, equal_nan=True) for a, b in zip(mapped[:3], in_memory[:3], strict=True))
-    _, info3 = train_lwl_on(EvalConfig(levels=(0,), lwl_epochs=2, seed=7).fit_data(root, manifest))
+    _, info3 = train_lwl_on(EvalConfig(levels=(0,), lwl_epochs=2, seed=7).fit_data(v))
     assert "cached" not in info3  # other settings train again
     # a shard rebuilt under the same version name (another shard id) trains it again
     first = manifest["splits"]["train"][0]
     changed = dict(manifest, shards=[dict(e, shard_id="f" * 16) if e["scene_id"] == first else e for e in manifest["shards"]])
-    _, info4 = train_lwl_on(cfg.fit_data(root, changed))
+    _, info4 = train_lwl_on(cfg.fit_data(replace(v, manifest=changed)))
     assert "cached" not in info4
 
 
