@@ -238,8 +238,8 @@ def evaluate(root: Path | Version, version: str | None, checkpoint: Path | None,
             if name == "oracle":  # each rule's oracle on its own (errors: of the 5 m / 10 deg one, as they are averaged there)
                 oc = frame_outcomes(coarse_oracle, L.t_err, L.r_err, tb["turn"], cfg.plan.max_turn_deg)
                 o |= {k: oc[k] for k in ("coarse", "t", "r")}
-            for k, v in o.items():
-                frames.setdefault(name, {}).setdefault(k, []).append(v)
+            for k, outcome in o.items():
+                frames.setdefault(name, {}).setdefault(k, []).append(outcome)
             secs.setdefault(name, []).append(s[name])
             row["methods"][name] = {COARSE_KEY: float(o["coarse"].mean()), RULE_KEY: float(o["rule"].mean()), "cells": c.tolist()}
         per_path.append(row)
