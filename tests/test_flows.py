@@ -520,7 +520,7 @@ import os
 import time
 from pathlib import Path
 
-from pipeline import labels
+from pipeline.labelling import labels
 
 _real = labels.__dict__.setdefault("_unpatched_label_chunk", labels.label_chunk)  # Dask may run a preload twice
 _deaths = Path(os.environ["ACTLOC_TEST_DEATHS"])

@@ -185,7 +185,7 @@ def test_cli_label_and_sparsify_json(small_map, tmp_path):
 def test_the_pool_forks_only_a_process_without_a_gl_context():
     """A fork of a process that made a GL context would inherit the driver's state: such a process spawns instead."""
     code = (
-        "from pipeline import labels, render; a = labels._pool_context().get_start_method(); "
+        "from pipeline.labelling import labels; from pipeline.rendering import render; a = labels._pool_context().get_start_method(); "
         "render.create_context().release(); print(a, labels._pool_context().get_start_method())"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
@@ -218,7 +218,7 @@ import resource, sys
 import numpy as np
 from pipeline.malloc import keep_freed_memory
 if sys.argv[1] == "worker":  # a label worker's set-up (renderer, SIFT, map index) must keep it on its own
-    from pipeline import labels
+    from pipeline.labelling import labels
     labels._init_worker(sys.argv[2], {0: sys.argv[3]}, labels.LabelConfig())
 kept = keep_freed_memory() if sys.argv[1] == "keep" else sys.argv[1]
 def scale_space():  # what SIFT allocates per 2x-upsampled 320x320 view: a dozen 640x640 float images, freed after
