@@ -102,8 +102,9 @@ status:
 test: setup
 	$(BIN)/python -m pytest -q
 
+# the unit tier on both cores (pytest-xdist): no server, build, SfM run or session fixture to share
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow and not integration" --timeout 60
+	$(BIN)/python -m pytest -q -n 2 -m "not slow and not integration" --timeout 60
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

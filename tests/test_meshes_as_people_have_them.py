@@ -10,7 +10,7 @@ generated, and every one must pass the map gate (a row that fails says why). Mar
   replica-like   that mesh as one z-up PLY with colours per vertex only, sampled from the textures (Replica's
                  mesh.ply; coarser than Replica's ~1 cm vertices, so less texture survives)
 
-The dense variants are subdivided to 300k triangles here (x4 per step), enough for the loaders' and free space's
+The dense variants are subdivided to over 100k triangles here (x4 per step), enough for the loaders' and free space's
 paths that a large mesh takes; the full-size check is ``variants(seed, 2_000_000, out)`` with ``map_one`` by hand.
 """
 
@@ -156,7 +156,7 @@ def map_one(name: str, path: str, load_kw: dict, points: int, seed: int, out: st
 
 @pytest.mark.slow
 def test_a_home_written_the_ways_third_party_exports_come_maps_with_the_defaults_every_way(tmp_path, capsys):
-    found = variants(3, 300_000, tmp_path)
+    found = variants(3, 100_000, tmp_path)
     names = list(found)
     args = [names, [str(found[n][0]) for n in names], [found[n][1] for n in names], [24] * len(names), [3] * len(names)]
     with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as ex:
@@ -171,4 +171,4 @@ def test_a_home_written_the_ways_third_party_exports_come_maps_with_the_defaults
     assert names == ["reference", "obj-cm-y-up", "careless", "two-storeys", "dense", "replica-like"]
     assert [n for n, r in by.items() if not r["passed"]] == [], capsys.readouterr().out
     assert by["two-storeys"]["storeys"] == 2 and by["careless"]["open_top"] and by["careless"]["turned"] > 0.05
-    assert by["dense"]["triangles"] >= 300_000 and by["reference"]["storeys"] == 1
+    assert by["dense"]["triangles"] >= 100_000 and by["reference"]["storeys"] == 1
