@@ -22,6 +22,7 @@ by content: a rebuilt map makes what was computed from the old one stale).
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import json
 import shutil
@@ -37,7 +38,6 @@ from pipeline.contract import FEATURES_DIR, LEVELS_FILE, MAPS_DIR, PATHS_DIR, VI
 from pipeline.errors import InputError, StageFailed
 
 CACHE_DIR = ".prefect-cache"  # under the root
-_CODE: list[str] = []
 OWN_PACKAGES = {"pipeline", "storage"}  # the packages the hash covers, whose import paths it ignores
 
 
@@ -81,21 +81,22 @@ _EMPTY = _code_of("")
 def code_hash(top: Path) -> str:
     """The code under ``top`` a cached result depends on: every module of pipeline/ (its subpackages too) and the
     shard writer, each by its file name and its code (``_code_of``)."""
-    files = sorted((top / "pipeline").rglob("*.py"), key=lambda f: f.name) + [top / "storage" / "layout.py", top / "storage" / "shards.py"]
+    # pipeline's modules by name and code, not by path or the file system's listing order (two modules of one name sort
+    # the same anywhere), then the shard writer's
+    codes = sorted((f.name, _code_of(f.read_text())) for f in (top / "pipeline").rglob("*.py"))
+    codes += [(f.name, _code_of(f.read_text())) for f in (top / "storage" / "layout.py", top / "storage" / "shards.py")]
     h = hashlib.sha256()
-    for f in files:
-        code = _code_of(f.read_text())
-        if f.name != "__init__.py" or code != _EMPTY:  # a room's empty (or docstring-only) __init__ adds nothing
-            h.update(f.name.encode() + code.encode())
+    for name, code in codes:
+        if name != "__init__.py" or code != _EMPTY:  # a room's empty (or docstring-only) __init__ adds nothing
+            h.update(name.encode() + code.encode())
     return h.hexdigest()[:16]
 
 
+@functools.cache
 def stage_code_hash() -> str:
-    """This checkout's ``code_hash``: a commit that touches only docs, tests, flows, the model or the readers keeps the
-    cache, and so does moving a stage between pipeline's rooms."""
-    if not _CODE:
-        _CODE.append(code_hash(Path(__file__).resolve().parent.parent))
-    return _CODE[0]
+    """This checkout's ``code_hash``, once per process: a commit that touches only docs, tests, flows, the model or the
+    readers keeps the cache, and so does moving a stage between pipeline's rooms."""
+    return code_hash(Path(__file__).resolve().parent.parent)
 
 
 def cache_key(context, parameters: dict) -> str:

@@ -160,9 +160,6 @@ class Version:
     def splits(self) -> dict[str, list[str]]:
         return self.manifest["splits"]
 
-    def scene_ids(self, split: str | None = None) -> list[str]:
-        return list(self._shards) if split is None else [i for i in self.splits.get(split, []) if i in self._shards]
-
     def shards(self, split: str | None = None) -> list[Path]:
         """The shard folders of the version (of one split: in the manifest's order, as ``shard_dirs``)."""
         keep = None if split is None else set(self.splits.get(split, []))
@@ -178,6 +175,11 @@ def open_version(root: Path, name: str = "latest") -> Version:
     dirs = shard_dirs(root, manifest)
     shards = {e["scene_id"]: d for e, d in zip(manifest["shards"], dirs, strict=True)}
     return Version(root, name, manifest, sha256_file(versions_dir(root) / f"{name}.json"), shards)
+
+
+def opened(root: Path | Version, name: str | None = "latest") -> Version:
+    """``root`` when it is a ``Version`` already open (a caller passing one down), else ``open_version(root, name)``."""
+    return root if isinstance(root, Version) else open_version(Path(root), name)
 
 
 def _stats(root: Path, manifest: dict) -> dict:

@@ -3,24 +3,16 @@ the recipe chosen on val, the learning curve, the chosen run released as the pre
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from actloc.common import add_common, bar, emit, nonnegative
-
-
-def _threads() -> None:
-    import torch
-
-    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
 
 
 def run(args) -> int:
     if args.protocol_cmd == "recipe":
         from model.protocol import recipes
 
-        _threads()
-        chosen = recipes.main(args)
+        chosen = recipes.main(args)  # it sets torch's threads from OMP_NUM_THREADS, as the curve does
         emit(args, {"recipe": chosen["recipe"], "name": chosen["name"], "out": str(args.out / "recipe.json")}, f"chosen: {chosen['recipe']}")
         return 0
     if args.protocol_cmd == "curve":

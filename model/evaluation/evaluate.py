@@ -32,7 +32,7 @@ from model.methods.metrics import (
 from pipeline.contract import DEFAULT_LEVELS, GRID_SHAPE, HEADLINE, HEADLINE_THRESHOLD, THRESHOLDS, success, threshold_key
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
-from storage.versions import Version, open_version
+from storage.versions import Version, open_version, opened
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +233,7 @@ def _level_figures(acc: dict, rows: dict[str, str], variant_of: dict[str, str], 
 
 def evaluate(root: Path | Version, version: str | None, checkpoints: list[Path], cfg: EvalConfig = EvalConfig(), progress=None) -> dict:
     """Every method on ``cfg.split`` of the version (a ``Version`` already open, or ``root`` and ``version`` to open)."""
-    v = root if isinstance(root, Version) else open_version(Path(root), version)
+    v = opened(root, version)
     version, manifest = v.name, v.manifest
     if not v.shards(cfg.split):
         raise InputError(f"--split {cfg.split}", f"of version {version!r} holds no scenes", "Pick a split that holds scenes (`actloc dataset show`).")

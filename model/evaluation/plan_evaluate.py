@@ -33,7 +33,7 @@ from pipeline.contract import COARSE_THRESHOLD, HEADLINE_THRESHOLD, success
 from pipeline.errors import InputError
 from pipeline.geometry import Grid
 from storage.reader import ShardArrays
-from storage.versions import Version, open_version
+from storage.versions import Version, opened
 
 from .evaluate import EvalConfig, fit_source
 
@@ -199,7 +199,7 @@ def tune_lambda(paths: list[_Path], actloc: M.ActLocMethod, cfg: PlanEvalConfig)
 def evaluate(root: Path | Version, version: str | None, checkpoint: Path | None, cfg: PlanEvalConfig = PlanEvalConfig(), progress=None) -> dict:
     """Plan every test path with every planner; success, errors, violations and ms per waypoint, with intervals (of a
     ``Version`` already open, or ``root`` and ``version`` to open)."""
-    v = root if isinstance(root, Version) else open_version(Path(root), version)
+    v = opened(root, version)
     version = v.name
     manifest = v.manifest
     test = list(split_paths(v, cfg.split, cfg))
@@ -297,8 +297,8 @@ def evaluate(root: Path | Version, version: str | None, checkpoint: Path | None,
     }
 
 
-def has_paths(root: Path, version: str, split: str = "test") -> bool:
-    return any(ShardArrays(d).has_paths for d in open_version(Path(root), version).shards(split))
+def has_paths(v: Version, split: str = "test") -> bool:
+    return any(ShardArrays(d).has_paths for d in v.shards(split))
 
 
 def config(**kw) -> PlanEvalConfig:

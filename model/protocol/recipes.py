@@ -31,7 +31,7 @@ from model.reports.tables import print_table
 from pipeline.atomic import write_json, write_text
 from pipeline.contract import HEADLINE, HEADLINE_THRESHOLD
 from pipeline.errors import InputError
-from storage.versions import Version, open_version
+from storage.versions import Version, open_version, opened
 
 LEVELS = (0, 30, 60, 90)
 BASE = {"levels": LEVELS, "max_cameras": 64, "size": "small"}
@@ -70,11 +70,6 @@ RECIPES = {
     },
 }
 MIN_VAL_HOMES = 4  # fewer: a recipe's lead is a handful of waypoints of one or two homes
-
-
-def opened(root: str | Version, version: str | None = None) -> Version:
-    """A version already open, or ``version`` of ``root`` opened now (the functions below take either)."""
-    return root if isinstance(root, Version) else open_version(Path(root), version)
 
 
 def prior_on_val(root: str | Version, version: str | None = None, levels: tuple[int, ...] = LEVELS) -> float:

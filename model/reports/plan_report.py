@@ -113,7 +113,7 @@ def beside_selection(v: Version, checkpoint: Path | None, out: Path, split: str 
     results, or None without paths (the CLI's `evaluate` and the evaluate flow both call this)."""
     from model.evaluation import plan_evaluate
 
-    if not any(ShardArrays(d).has_paths for d in v.shards(split)):
+    if not plan_evaluate.has_paths(v, split):
         return None
     cfg = plan_evaluate.config(split=split, levels=tuple(levels), lwl_epochs=lwl_epochs)
     res = plan_evaluate.evaluate(v, None, checkpoint and Path(checkpoint), cfg, progress=progress)
