@@ -132,7 +132,9 @@ def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150
     cap, the nearest cameras, the visibility input's frustum counts over every landmark, the forward pass, the
     test-time turns; with the track inputs, each waypoint's occlusion test and matchable counts over every landmark), one
     waypoint per call, at the paper's three grids, the median of ``repeat`` calls; untrained weights time the same. A
-    map's one-off work (the tracks' footprints) is timed on a row of its own."""
+    map's one-off work (the tracks' footprints) is timed on a row of its own. Beside each grid's one-turn row, the same
+    answer made the plain way in the same run (every input from the whole map, the eager network): the ratio is what
+    the waypoint's reach and the traced network buy."""
     from model.inputs import MapTracks
     from model.methods.methods import ActLocMethod
     from model.train import model_config, train_config
@@ -147,14 +149,21 @@ def recipe_latency(settings: dict, turns: tuple[int, ...] = (1, 3), n: int = 150
         t0 = time.perf_counter()
         tracks = MapTracks.of(xyz, obs)
         rows.append((f"recipe's per-map work (footprints of {n // 1000}k landmarks), once per map", 1000 * (time.perf_counter() - t0), "ms"))
+    note = (f"({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility}, "
+            f"tracks {cfg.tracks}, matchable {cfg.matchable})")  # fmt: skip
     for grid in ((6, 18), (12, 36), (24, 72)):
         m = ActLocMethod(ActLoc(model_config(cfg, *grid)).eval(), cfg)
+        name = f"recipe, 1 waypoint, {grid[0]}x{grid[1]}, {n // 1000}k landmarks, {cameras} cameras"
         for k in turns:
             m.turns = k
             ms = 1000 * _median_time(lambda m=m: m.predict(xyz, rgb, err, c, q, x, [0], track, tracks=tracks), repeat)
-            rows.append((f"recipe, 1 waypoint, {grid[0]}x{grid[1]}, {n // 1000}k landmarks, {cameras} cameras, {k} turns", ms,
-                         f"ms ({cfg.size}, cap {cfg.max_landmarks}, {cfg.max_cameras or 'all'} cameras, visibility {cfg.visibility}, "
-                         f"tracks {cfg.tracks}, matchable {cfg.matchable})"))  # fmt: skip
+            rows.append((f"{name}, {k} turns", ms, f"ms {note}"))
+            if k == 1:
+                fast = ms
+                plain = ActLocMethod(m.model, cfg)
+                plain.trace, plain.reaches = False, lambda xyz, ws: [np.arange(len(xyz))] * len(ws)
+                ms = 1000 * _median_time(lambda p=plain: p.predict(xyz, rgb, err, c, q, x, [0], track, tracks=tracks), max(repeat // 3, 1))
+                rows.append((f"{name}, 1 turns, the plain way", ms, f"ms: inputs from the whole map, eager network ({ms / fast:.2f}x the row above)"))
     return rows
 
 
@@ -176,7 +185,7 @@ def main() -> None:
         from model.train import read_recipe
 
         rows = []
-        for threads in dict.fromkeys((args.threads, 1)):
+        for threads in dict.fromkeys((1, args.threads)):  # one thread first: torch's idle workers would spin beside it
             torch.set_num_threads(threads)
             rows += [(f"{name}, {threads} torch thread{'s' * (threads > 1)}", ms, note) for name, ms, note in recipe_latency(read_recipe(args.recipe)[0])]
         print_table(rows, f"ActLoc's recipe {args.recipe} on this CPU", digits=1)

@@ -21,6 +21,7 @@ tokens change nothing. Variants: full, cameras (cameras only), landmarks (landma
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,7 @@ from torch import nn
 
 VARIANTS = ("full", "cameras", "landmarks")
 READOUTS = ("mean", "cells")
+QUERY_CELLS = 108  # the cell readout's queries: one per cell up to the paper's 6 x 18; a finer grid shares them (CellReadout)
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,9 @@ class ActLocConfig:
     # cell readout, each cell's attention to a landmark is biased by a learned function of them and of the angle
     # between the cell's axis and the ray to the landmark ("in this view, seen from here before, not hidden")
     bias_columns: tuple[int, ...] = ()
+    # the cell readout's queries at most (0: one per cell at any grid): a finer grid's cells each read the nearest query
+    # of a coarser one (query_grid) with their own direction, so the readout's cost stops growing with the grid
+    query_cells: int = QUERY_CELLS
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -68,6 +73,8 @@ class ActLocConfig:
             raise ValueError(f"dim {self.dim} is not divisible by heads {self.heads}")
         if self.bias_columns and self.readout != "cells":
             raise ValueError("bias_columns need the cell readout (readout='cells')")
+        if self.query_cells < 0:
+            raise ValueError(f"query_cells {self.query_cells}: use 0 (one query per cell) or a positive cap")
 
 
 class Attention(nn.Module):
@@ -158,6 +165,17 @@ class VisibilityHead(nn.Module):
         return self.net(torch.cat([grids, pitch], dim=1))
 
 
+def query_grid(rows: int, cols: int, cells: int) -> tuple[int, int]:
+    """The cell readout's query grid for a rows x cols LocMap: the grid itself when it has at most ``cells`` cells (or
+    ``cells`` is 0), else the grid divided by the smallest whole factor that brings it within (24 x 72 -> 6 x 18)."""
+    if not cells or rows * cols <= cells:
+        return rows, cols
+    f = max(1, math.ceil(math.sqrt(rows * cols / cells)))
+    while math.ceil(rows / f) * math.ceil(cols / f) > cells:
+        f += 1
+    return math.ceil(rows / f), math.ceil(cols / f)
+
+
 def cell_directions(rows: int, cols: int) -> torch.Tensor:
     """(rows * cols, 4): each LocMap cell's viewing direction as (cos yaw, sin yaw, cos pitch, sin pitch), the grid of
     pipeline.geometry.Grid (row i at pitch 60 - i * step, column j at yaw -180 + j * 360 / cols)."""
@@ -170,25 +188,39 @@ def cell_directions(rows: int, cols: int) -> torch.Tensor:
     return torch.from_numpy(d.astype(np.float32))
 
 
+def _axes(d: torch.Tensor) -> torch.Tensor:
+    """(cells, 3) the unit axis (x, y, z) of each cell's view from its ``cell_directions``."""
+    return torch.stack([d[:, 0] * d[:, 2], d[:, 1] * d[:, 2], d[:, 3]], dim=1)
+
+
 class CellReadout(nn.Module):
     """One query per cell from its viewing direction, cross-attending to the streams' tokens; logits per cell. With
     ``bias_columns``, a small MLP of (cosine between the cell's axis and the ray to the landmark, the landmark's bias
-    terms, their products) biases each head's attention to each landmark token; camera tokens get none."""
+    terms, their products) biases each head's attention to each landmark token; camera tokens get none. On a grid of
+    more than ``query_cells`` cells the queries sit on a coarser grid (``query_grid``): each cell takes the answer of
+    the query nearest its direction plus an embedding of its own direction, and the per-cell head reads the sum (the
+    visibility head still counts every cell of the fine grid)."""
 
     def __init__(self, cfg: ActLocConfig):
         super().__init__()
         self.rows, self.cols, self.classes, self.heads = cfg.rows, cfg.cols, cfg.classes, cfg.heads
         self.bias_columns = tuple(cfg.bias_columns)
-        d = cell_directions(cfg.rows, cfg.cols)
+        qr, qc = query_grid(cfg.rows, cfg.cols, cfg.query_cells)
+        d = cell_directions(qr, qc)
         self.register_buffer("directions", d, persistent=False)
-        axes = torch.stack([d[:, 0] * d[:, 2], d[:, 1] * d[:, 2], d[:, 3]], dim=1)  # unit axis (x, y, z) of each cell's view
-        self.register_buffer("axes", axes, persistent=False)
+        self.register_buffer("axes", _axes(d), persistent=False)
         self.query = nn.Sequential(nn.Linear(4, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
         self.layers = nn.ModuleList(Block(cfg) for _ in range(cfg.readout_layers))
         self.out = nn.Sequential(nn.Linear(cfg.dim, cfg.head_hidden), nn.ReLU(), nn.LayerNorm(cfg.head_hidden), nn.Linear(cfg.head_hidden, cfg.classes))
         if self.bias_columns:
             n = 1 + 2 * len(self.bias_columns)
             self.bias = nn.Sequential(nn.Linear(n, 32), nn.ReLU(), nn.Linear(32, cfg.heads))
+        self.shared = (qr, qc) != (cfg.rows, cfg.cols)
+        if self.shared:
+            fine = cell_directions(cfg.rows, cfg.cols)
+            self.register_buffer("fine_directions", fine, persistent=False)
+            self.register_buffer("parent", (_axes(fine) @ self.axes.T).argmax(dim=1), persistent=False)  # the nearest query
+            self.fine = nn.Sequential(nn.Linear(4, cfg.dim), nn.ReLU(), nn.Linear(cfg.dim, cfg.dim))
 
     def attention_bias(self, landmarks: torch.Tensor, extra: int) -> torch.Tensor:
         """(B, heads, cells, N + extra) from the raw landmark features (B, N, F); zero for the ``extra`` tokens."""
@@ -205,6 +237,8 @@ class CellReadout(nn.Module):
         bias = self.attention_bias(landmarks, tokens.shape[1] - landmarks.shape[1]) if self.bias_columns else None
         for layer in self.layers:
             q = layer(q, tokens, mask, bias)
+        if self.shared:
+            q = q[:, self.parent] + self.fine(self.fine_directions)
         return self.out(q).transpose(1, 2).reshape(-1, self.classes, self.rows, self.cols)
 
 

@@ -22,7 +22,7 @@ import torch
 from pipeline.contract import HEADLINE_THRESHOLD, MAX_REPROJ_ERROR_PX, success
 from pipeline.errors import InputError
 from pipeline.frustum import frustum_counts
-from pipeline.geometry import Grid, Intrinsics
+from pipeline.geometry import VIEW_RANGE_M, Grid, Intrinsics
 from storage.reader import ShardArrays
 from storage.versions import Version, open_version
 
@@ -100,7 +100,7 @@ def voxel_subsample_counts(xyz: np.ndarray, cap: int, rng: np.random.Generator, 
         size *= grow
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _voxels(p: np.ndarray, size, cap: int):
     """The first point (in p's order) of each occupied voxel of edge ``size`` and how many points it holds; stops at
     cap + 1 voxels (the size is too fine: only the count matters). The voxels seen so far sit in an open-addressing
@@ -135,7 +135,7 @@ def _crop(xyz: np.ndarray, err: np.ndarray, x: np.ndarray, half: np.ndarray, max
     return _crop_kernel(xyz, err, np.asarray(x, np.float32), half, err.dtype.type(max_err))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _crop_kernel(xyz, err, x, half, max_err):
     out, n = np.empty(len(xyz), np.int64), 0
     for i in range(len(xyz)):
@@ -204,13 +204,25 @@ def model_inputs(xyz, rgb, err, cam_center, cam_q, x, cfg: SampleConfig = Sample
 VISIBILITY_SCALE = 8.0  # log1p(count) / 8: ~1 at 3000 landmarks in view
 
 
-def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig = SampleConfig()) -> np.ndarray:
+def visibility_input(xyz, err, x, grid: Grid, K: Intrinsics, cfg: SampleConfig = SampleConfig(), threads: int | None = None) -> np.ndarray:
     """(rows, cols) float32, log1p(landmarks in each cell's image within 8 m) / 8, over every landmark that passes the
     reprojection filter (not only the capped tokens): the density in each direction that the 128-landmark cap hides
-    from the token streams, and exactly what the max-visibility baseline scores from the same landmarks."""
+    from the token streams, and exactly what the max-visibility baseline scores from the same landmarks. ``threads``:
+    to count on (default: the cores torch may use)."""
     keep = np.asarray(err) < cfg.max_reproj_error_px
-    counts = frustum_counts(xyz, x, grid, K, keep=keep, threads=torch.get_num_threads())  # the cores torch may use
+    counts = frustum_counts(xyz, x, grid, K, keep=keep, threads=threads or torch.get_num_threads())
     return (np.log1p(counts) / VISIBILITY_SCALE).astype(np.float32)
+
+
+REACH_SLACK_M = 0.01  # past the farthest a waypoint's input reads: rounding never drops a landmark on the edge
+
+
+def reach(xyz: np.ndarray, x: np.ndarray, cfg: SampleConfig = SampleConfig()) -> np.ndarray:
+    """Ascending indices of the landmarks any of a waypoint's inputs can read: within the view range (the visibility
+    and `matchable` counts, the z-buffer) or the crop's corners (the tokens, turned or not). Each input computed from
+    these alone is the one computed from the whole map, bit for bit; on a large map it costs a fraction."""
+    radius = max(VIEW_RANGE_M, math.hypot(*cfg.crop_half_extent_m)) + REACH_SLACK_M
+    return O.in_range(xyz, x, radius)
 
 
 @dataclass(frozen=True)
@@ -236,10 +248,16 @@ class WaypointTracks:
     tracks: MapTracks
     x: np.ndarray
     visible: np.ndarray
+    reach: np.ndarray  # the landmarks within the view range (``reach``): no other is visible or counted
 
     @classmethod
-    def at(cls, xyz, center, tracks: MapTracks, x) -> WaypointTracks:
-        return cls(xyz, center, tracks, np.asarray(x, np.float64), O.unoccluded(xyz, x, tracks.foot))
+    def at(cls, xyz, center, tracks: MapTracks, x, near: np.ndarray | None = None) -> WaypointTracks:
+        """``near``: the waypoint's ``reach`` when known (any superset of the landmarks in view range does)."""
+        x = np.asarray(x, np.float64)
+        near = O.in_range(xyz, x, VIEW_RANGE_M + REACH_SLACK_M) if near is None else np.asarray(near, np.int64)
+        visible = np.zeros(len(xyz), bool)
+        visible[near] = O.unoccluded(np.asarray(xyz)[near], x, tracks.foot[near])
+        return cls(xyz, center, tracks, x, visible, near)
 
     def features(self, idx: np.ndarray) -> np.ndarray:
         return O.track_features(self.xyz, self.center, self.tracks.obs, idx, self.x, self.visible)
@@ -248,12 +266,13 @@ class WaypointTracks:
         """(3, rows, cols) float32, log1p counts / 8 per cell of the landmarks in view (past the error filter) that a map
         camera observed from a similar ray and distance (`matchable`'s parameters), that no nearer landmark hides, and
         both: the `matchable` score as a per-cell input, beside the visibility input's plain count."""
-        keep = np.asarray(err) < cfg.max_reproj_error_px
-        like = O.seen_like(self.xyz, self.center, self.tracks.obs, self.x, O.MATCHABLE["max_angle_deg"], O.MATCHABLE["max_ratio"]) & keep
-        vis = self.visible & keep
+        r = self.reach
+        keep = np.asarray(err)[r] < cfg.max_reproj_error_px
+        like = O.seen_like(self.xyz, self.center, self.tracks.obs, self.x, O.MATCHABLE["max_angle_deg"], O.MATCHABLE["max_ratio"], among=r) & keep
+        vis, near = self.visible[r] & keep, np.asarray(self.xyz)[r]
         threads = torch.get_num_threads()
         # each mask holds a few thousand of the map's landmarks (those within view range): counting the copy is faster
-        counts = [frustum_counts(self.xyz[m], self.x, grid, K, threads=threads) for m in (like, vis, like & vis)]
+        counts = [frustum_counts(near[m], self.x, grid, K, threads=threads) for m in (like, vis, like & vis)]
         return (np.log1p(np.stack(counts)) / VISIBILITY_SCALE).astype(np.float32)
 
 

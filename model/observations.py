@@ -9,6 +9,7 @@ landmark, not on the view's direction: each is a per-landmark mask, then counted
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -24,6 +25,20 @@ class Observations:
     landmark: np.ndarray
     camera: np.ndarray
 
+    def __post_init__(self):
+        lm, cam = np.asarray(self.landmark, np.int64), np.asarray(self.camera, np.int64)
+        if len(lm) > 1 and np.any(lm[1:] < lm[:-1]):  # pairs in any order: sorted (stably) by landmark, as readers assume
+            order = np.argsort(lm, kind="stable")
+            lm, cam = lm[order], cam[order]
+        object.__setattr__(self, "landmark", lm)
+        object.__setattr__(self, "camera", cam)
+
+    @functools.cached_property
+    def starts(self) -> np.ndarray:
+        """(max landmark + 2,) landmark i's observations are ``starts[i]:starts[i + 1]`` (made once per map)."""
+        lm = np.asarray(self.landmark, np.int64)
+        return np.searchsorted(lm, np.arange((int(lm[-1]) + 2) if len(lm) else 1)).astype(np.int64)
+
 
 def _rays(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray):
     """Per observation: the query's ray to the landmark, the observing camera's ray and both lengths."""
@@ -33,36 +48,47 @@ def _rays(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray
     return q, c, np.linalg.norm(q, axis=1), np.linalg.norm(c, axis=1)
 
 
-def observer_angles(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_ratio: float = np.inf) -> np.ndarray:
+def observer_angles(
+    xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_ratio: float = np.inf, among: np.ndarray | None = None
+) -> np.ndarray:
     """(n,) per landmark the smallest angle (degrees) between the query's ray from ``x`` and a map camera's ray to it,
-    among the cameras that observed it at a distance within ``max_ratio`` of the query's; 180 where none did."""
+    among the cameras that observed it at a distance within ``max_ratio`` of the query's; 180 where none did.
+    ``among``: only these landmarks (indices, in their order): a waypoint's inputs read those in its reach."""
     X, C = np.ascontiguousarray(xyz, np.float64), np.ascontiguousarray(centers, np.float64)
-    best = _best_cosines(X, C, np.asarray(obs.landmark, np.int64), np.asarray(obs.camera, np.int64), np.asarray(x, np.float64), float(max_ratio))
+    idx = np.arange(len(X)) if among is None else np.asarray(among, np.int64)
+    best = _best_cosines(X, C, obs.starts, np.asarray(obs.camera, np.int64), idx, np.asarray(x, np.float64), float(max_ratio))
     return np.degrees(np.arccos(np.clip(best, -1.0, 1.0)))
 
 
-@numba.njit(cache=True)
-def _best_cosines(xyz, centers, landmark, camera, x, max_ratio):
-    """Per landmark the largest cosine between the query's ray and an observing ray within the distance ratio (-1:
-    none): one pass over the observations, where numpy's temporaries and ``minimum.at`` cost ~30x as much."""
-    best = np.full(len(xyz), -1.0)
-    for e in range(len(landmark)):
-        i, j = landmark[e], camera[e]
-        q0, q1, q2 = xyz[i, 0] - x[0], xyz[i, 1] - x[1], xyz[i, 2] - x[2]
-        c0, c1, c2 = xyz[i, 0] - centers[j, 0], xyz[i, 1] - centers[j, 1], xyz[i, 2] - centers[j, 2]
-        nq, nc = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2), np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        if nq > max_ratio * nc or nc > max_ratio * nq:
+@numba.njit(cache=True, nogil=True)
+def _best_cosines(xyz, centers, starts, camera, idx, x, max_ratio):
+    """Per landmark ``idx[k]`` the largest cosine between the query's ray and an observing ray within the distance
+    ratio (-1: none): one pass over its observations, where numpy's temporaries and ``minimum.at`` cost ~30x as much."""
+    best = np.full(len(idx), -1.0)
+    for k in range(len(idx)):
+        i = idx[k]
+        if i + 1 >= len(starts):  # observed by no camera
             continue
-        cs = (q0 * c0 + q1 * c1 + q2 * c2) / max(nq * nc, 1e-12)
-        if cs > best[i]:
-            best[i] = cs
+        q0, q1, q2 = xyz[i, 0] - x[0], xyz[i, 1] - x[1], xyz[i, 2] - x[2]
+        nq = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        for e in range(starts[i], starts[i + 1]):
+            j = camera[e]
+            c0, c1, c2 = xyz[i, 0] - centers[j, 0], xyz[i, 1] - centers[j, 1], xyz[i, 2] - centers[j, 2]
+            nc = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            if nq > max_ratio * nc or nc > max_ratio * nq:
+                continue
+            cs = (q0 * c0 + q1 * c1 + q2 * c2) / max(nq * nc, 1e-12)
+            if cs > best[k]:
+                best[k] = cs
     return best
 
 
-def seen_like(xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_angle_deg: float = 30.0, max_ratio: float = 2.0) -> np.ndarray:
+def seen_like(
+    xyz: np.ndarray, centers: np.ndarray, obs: Observations, x: np.ndarray, max_angle_deg: float = 30.0, max_ratio: float = 2.0, among: np.ndarray | None = None
+) -> np.ndarray:
     """(n,) bool: a map camera observed the landmark within ``max_angle_deg`` of the query's ray from ``x`` and at a
-    distance within a factor ``max_ratio`` of the query's (what SIFT can match across)."""
-    return observer_angles(xyz, centers, obs, x, max_ratio) <= max_angle_deg
+    distance within a factor ``max_ratio`` of the query's (what SIFT can match across); ``among``: of these only."""
+    return observer_angles(xyz, centers, obs, x, max_ratio, among) <= max_angle_deg
 
 
 # `matchable`'s parameters, chosen on the benchmark's val homes (benchmarks/matchable.py, benchmarks/results/matchable.txt):
@@ -111,7 +137,23 @@ def unoccluded(
     return out
 
 
-@numba.njit(cache=True)
+def in_range(xyz: np.ndarray, x: np.ndarray, radius: float) -> np.ndarray:
+    """Ascending indices of the landmarks within ``radius`` of ``x``: a waypoint's inputs (each counting only what
+    lies within the view range or the crop) read these instead of the whole map, with the same answer."""
+    return _in_range(np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3)), np.asarray(x, np.float64).reshape(3), float(radius) ** 2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_range(xyz, x, r2):
+    out, n = np.empty(len(xyz), np.int64), 0
+    for i in range(len(xyz)):
+        a, b, c = float(xyz[i, 0]) - x[0], float(xyz[i, 1]) - x[1], float(xyz[i, 2]) - x[2]
+        if a * a + b * b + c * c <= r2:
+            out[n], n = i, n + 1
+    return out[:n]
+
+
+@numba.njit(cache=True, nogil=True)
 def _within(xyz, x, max_range):
     """The landmarks within ``max_range`` of x (and not at it): indices, offsets and distances, in float64."""
     idx, v, d, n = np.empty(len(xyz), np.int64), np.empty((len(xyz), 3)), np.empty(len(xyz)), 0
@@ -124,22 +166,37 @@ def _within(xyz, x, max_range):
     return idx[:n], v[:n], d[:n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _splat(r0, c0, k, widen, d, rows, cols):
-    """The z-buffer: each landmark's depth written as a disc of radius k[s] bins around its bin (the nearest wins)."""
+    """The z-buffer: each landmark's depth written as a disc of radius k[s] bins around its bin (the nearest wins).
+    A disc's columns are rounded and wrapped once per landmark and each of its rows spans only the columns inside it: the
+    same bins as testing every (row, column) offset of its square, at a fraction of the cost."""
     zbuf = np.full(rows * cols, np.inf)
+    off = np.empty(2 * max(k.max(), 0) + 1 if len(k) else 1, np.int64)
     for s in range(len(d)):
-        kk = k[s]
+        kk, ds = k[s], d[s]
         lim = max(kk, 0.5) ** 2
-        for dr in range(-kk, kk + 1):
-            rr = min(max(r0[s] + dr, 0), rows - 1)
-            for dc in range(-kk, kk + 1):
-                if dr * dr + dc * dc > lim:
+        for dc in range(-kk, kk + 1):  # the disc's columns, wrapped once
+            cc = c0[s] + int(np.rint(dc * widen[s]))
+            while cc < 0:
+                cc += cols
+            while cc >= cols:
+                cc -= cols
+            off[dc + kk] = cc
+        w = kk
+        for dr in range(0, kk + 1):  # w: the widest |dc| with dr^2 + dc^2 <= lim, shrinking as |dr| grows
+            while w >= 0 and dr * dr + w * w > lim:
+                w -= 1
+            if w < 0:
+                break
+            for sign in (-1, 1):
+                if dr == 0 and sign == 1:
                     continue
-                cc = (c0[s] + int(np.rint(dc * widen[s]))) % cols
-                b = rr * cols + cc
-                if d[s] < zbuf[b]:
-                    zbuf[b] = d[s]
+                rr = min(max(r0[s] + sign * dr, 0), rows - 1)
+                base = rr * cols
+                for dc in range(kk - w, kk + w + 1):
+                    b = base + off[dc]
+                    zbuf[b] = min(zbuf[b], ds)  # (branch-free: the same as writing only when nearer)
     return zbuf
 
 

@@ -66,7 +66,8 @@ def read(path: Path, device: str = "cpu") -> dict:
 def load(path: Path, device: str = "cpu") -> tuple[ActLoc, dict]:
     """The model of a checkpoint, in eval mode, and the checkpoint's dict."""
     ck = read(path, device)
-    model = ActLoc(ActLocConfig(**ck["model_config"])).to(device)
+    # a checkpoint from before query_cells had one query per cell at any grid
+    model = ActLoc(ActLocConfig(**{"query_cells": 0, **ck["model_config"]})).to(device)
     model.load_state_dict(ck["model"])
     model.eval()
     return model, ck

@@ -333,8 +333,10 @@ def test_the_recipe_latency_check_times_the_chosen_model_end_to_end_at_every_gri
     from benchmarks.model import recipe_latency
 
     rows = recipe_latency({"size": "tiny", "visibility": True, "max_cameras": 8}, turns=(1, 2), n=2000, cameras=20, repeat=1)
-    assert [r[0].split(", ")[2] for r in rows] == ["6x18", "6x18", "12x36", "12x36", "24x72", "24x72"]
+    assert [r[0].split(", ")[2] for r in rows] == ["6x18"] * 3 + ["12x36"] * 3 + ["24x72"] * 3
     assert all(ms > 0 for _, ms, _ in rows) and "visibility True" in rows[0][2]
+    plain = [(r, rows[i - 1]) for i, r in enumerate(rows) if r[0].endswith("the plain way")]  # each beside its one-turn row
+    assert len(plain) == 3 and all(f"({p[1] / f[1]:.2f}x the row above)" in p[2] for p, f in plain)
 
 
 def test_a_count_weight_multiplies_the_odds_by_the_count_and_a_large_one_picks_max_visibilitys_cell():

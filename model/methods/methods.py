@@ -8,6 +8,7 @@ train and val splits (never the evaluated split) and say what it learnt (the dic
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -367,6 +368,14 @@ def train_prior(data: FitData) -> dict[int, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------------- ActLoc
+@functools.cache
+def _pool():
+    """One worker thread: a waypoint's visibility count runs there beside its track inputs (both release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(1, thread_name_prefix="actloc-inputs")
+
+
 class ActLocMethod(Method):
     """A trained checkpoint with the reader settings it was trained with, on a device. Not in the registry: one
     instance per checkpoint evaluated (``actloc``, ablations as ``actloc_<variant>``)."""
@@ -386,6 +395,8 @@ class ActLocMethod(Method):
         self.draws, self.turns = 1, 1  # test-time averaging (``predict``): none unless asked for
         self.count_weight = 0.0  # odds times ((1 + landmarks in view) / (1 + the most)) ** weight (``count_weighted``): none unless asked for
         self._tracks: tuple = (None, None)  # one map level's MapTracks at a time (``map_tracks``)
+        self.trace = True  # run a TorchScript trace of the model (``run``): the same kernels, without Python's per-module cost
+        self._traced: dict = {}  # by the batch's keys
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
@@ -419,15 +430,23 @@ class ActLocMethod(Method):
                 "test_count_weight": self.count_weight}  # fmt: skip
 
     def at_grid(self, rows: int, cols: int) -> ActLocMethod:
-        """The same architecture and test-time settings at another grid (fresh weights: for timing, which weights do
-        not change)."""
-        from model.actloc import ActLoc
+        """The same architecture and test-time settings at another grid, its readout's queries as a model made for
+        that grid has them (``ActLocConfig.query_cells``; fresh weights: for timing, which weights do not change)."""
+        from model.actloc import QUERY_CELLS, ActLoc
 
-        m = ActLocMethod(ActLoc(replace(self.model.cfg, rows=rows, cols=cols)).to(self.device), self.cfg, self.seen_scenes, self.name)
+        cfg = replace(self.model.cfg, rows=rows, cols=cols, query_cells=QUERY_CELLS)
+        m = ActLocMethod(ActLoc(cfg).to(self.device), self.cfg, self.seen_scenes, self.name)
         m.draws, m.turns, m.count_weight = self.draws, self.turns, self.count_weight
         return m
 
-    def waypoint_tracks(self, xyz, err, center, waypoints: np.ndarray, tracks) -> list[tuple]:
+    def reaches(self, xyz, waypoints: np.ndarray) -> list[np.ndarray]:
+        """Per waypoint the landmarks its inputs can read (``model.inputs.reach``): found once, then every input is
+        made from those alone (the same answer as from the whole map, at a fraction of the cost on a large one)."""
+        from model.inputs import reach
+
+        return [reach(xyz, x, self.sample) for x in waypoints]
+
+    def waypoint_tracks(self, xyz, err, center, waypoints: np.ndarray, tracks, reaches=None) -> list[tuple]:
         """Per waypoint its WaypointTracks and matchable grids (None without that input), in the unturned world: made
         once per waypoint, whatever the number of test-time turns and draws."""
         from model.inputs import WaypointTracks
@@ -437,36 +456,41 @@ class ActLocMethod(Method):
             return [(None, None)] * len(waypoints)
         if tracks is None:
             raise ValueError("this model reads the map's tracks: pass tracks=MapTracks (ActLocMethod.map_tracks)")
-        wts = [WaypointTracks.at(xyz, center, tracks, x) for x in waypoints]
+        reaches = reaches if reaches is not None else self.reaches(xyz, waypoints)
+        wts = [WaypointTracks.at(xyz, center, tracks, x, r) for x, r in zip(waypoints, reaches, strict=True)]
         return [(wt, wt.grids(err, *self.view, s) if s.matchable else None) for wt in wts]
 
-    def batch(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None, per=None) -> dict:
+    def batch(
+        self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None, per=None, reaches=None
+    ) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
         waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
         waypoint's world turned about its vertical by that many yaw columns (``rotate_map``); ``visibility``: each
         waypoint's visibility input in the unturned world, when known (a turn rolls it by ``shift`` columns instead of
         counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge);
         ``tracks``: the map's ``MapTracks`` (with the track inputs; read from the unturned world, which they do not
-        depend on, and rolled like the visibility input), or ``per``: ``waypoint_tracks`` of these waypoints."""
+        depend on, and rolled like the visibility input), or ``per``: ``waypoint_tracks`` of these waypoints;
+        ``reaches``: ``reaches`` of these waypoints, when known."""
         import torch
 
         from model.inputs import collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
 
         s = self.sample
-        per = per if per is not None else self.waypoint_tracks(xyz, err, center, waypoints, tracks)
+        reaches = reaches if reaches is not None else self.reaches(xyz, waypoints)
+        per = per if per is not None else self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches)
         items, plain = [], replace(s, visibility=False, matchable=False)
         for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
-            pts, col, e, tr, near = xyz, rgb, err, track, None
-            if shift and (visibility is not None or not s.visibility):  # only the crop's landmarks turn
-                near = np.flatnonzero(turned_crop_candidates(xyz, x, s.crop_half_extent_m))
-                pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
+            near = reaches[i]  # every input below reads only these landmarks
+            if visibility is not None or not s.visibility:  # the tokens read only the crop (or what turns into it)
+                near = near[turned_crop_candidates(xyz[near], x, s.crop_half_extent_m)]
+            pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
             pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
             rng = np.random.default_rng([s.seed, *np.atleast_1d(k).tolist()])
             wt, grids = per[i]
-            feats = None if wt is None else (wt.features if near is None else lambda j, near=near, wt=wt: wt.features(near[j]))
+            feats = None if wt is None else (lambda j, near=near, wt=wt: wt.features(near[j]))
             item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr, tracks_of=feats)
             if s.visibility:
-                vis = visibility[i] if visibility is not None else visibility_input(pts, err, x, *self.view, s)
+                vis = visibility[i] if visibility is not None else visibility_input(pts, e, x, *self.view, s)
                 item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)
             if s.matchable:
                 item["matchable"] = torch.from_numpy(np.roll(grids, shift, axis=2))
@@ -480,7 +504,27 @@ class ActLocMethod(Method):
         from model.train import p_good
 
         with torch.inference_mode():
-            return p_good(self.model(batch), self.cfg).float().cpu().numpy()
+            return p_good(self._forward(batch), self.cfg).float().cpu().numpy()
+
+    def _forward(self, batch: dict):
+        """The model's logits; traced once per set of batch keys (the trace takes any batch size and token counts and
+        gives the eager model's logits bit for bit, tests/test_model.py). A sample with no landmark or no camera takes
+        the eager model: the trace keeps only the branch it saw, where every sample has both."""
+        import torch
+
+        tensors = {k: v for k, v in batch.items() if torch.is_tensor(v)}
+        empty = any(not bool(tensors[k].any(dim=1).all()) for k in ("landmark_mask", "camera_mask") if k in tensors)
+        if not self.trace or empty or self.model.training:
+            return self.model(batch)
+        key = tuple(sorted(tensors))
+        if key not in self._traced:
+            import warnings
+
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the branches above, which the guard covers
+                warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript's; torch is pinned (docs/known-issues.md)
+                self._traced[key] = torch.jit.trace(self.model, (tensors,), strict=False, check_trace=False)
+        return self._traced[key](tensors)
 
     def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, weigh: bool = True, tracks=None) -> np.ndarray:
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
@@ -488,24 +532,32 @@ class ActLocMethod(Method):
         the world by ``cols / turns`` yaw columns, each turned answer rolled back to the world's own yaw. The visibility
         input is counted once per waypoint and rolled with each turn. With ``count_weight``, the answer's odds are then
         weighed by the landmarks in each cell's view (``count_weighted``), unless ``weigh`` is False."""
+        import torch
+
         total, vis, W = None, None, self.count_weight if weigh else 0.0
-        if (self.sample.visibility and self.draws * self.turns > 1) or W:  # counted once per waypoint
-            vis = self.visibility(xyz, err, waypoints)
-        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks)
+        reaches = self.reaches(xyz, waypoints)
+        counts = self.sample.visibility or W  # counted once per waypoint, whatever the turns and draws
+        beside = counts and self.reads_tracks and torch.get_num_threads() > 1  # on a second core while this one makes the track inputs
+        counting = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
+        vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else None
+        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches)
+        vis = counting.result() if beside else vis
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
-                p = np.roll(self.run(self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per)), -shift, axis=2)
+                b = self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per, reaches=reaches)
+                p = np.roll(self.run(b), -shift, axis=2)
                 total = p if total is None else total + p
         p = total / (self.draws * self.turns)
         return count_weighted(p, vis, W) if W else p
 
-    def visibility(self, xyz, err, waypoints: np.ndarray) -> np.ndarray:
+    def visibility(self, xyz, err, waypoints: np.ndarray, reaches=None, threads: int | None = None) -> np.ndarray:
         """(B, H, W) the visibility input of each waypoint (``model.inputs.visibility_input``) on this model's grid."""
         from model.inputs import visibility_input
 
-        return np.stack([visibility_input(xyz, err, x, *self.view, self.sample) for x in waypoints])
+        reaches = reaches if reaches is not None else self.reaches(xyz, waypoints)
+        return np.stack([visibility_input(xyz[r], err[r], x, *self.view, self.sample, threads) for x, r in zip(waypoints, reaches, strict=True)])
 
     @property
     def paper_inputs(self) -> bool:
