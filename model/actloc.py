@@ -274,6 +274,17 @@ class ActLoc(nn.Module):
         ``cfg.matchable`` ``matchable`` (B, matchable, rows, cols). Other keys
         (labels, ids) are ignored.
         """
+        logits = self.token_logits(data)
+        return logits if self.visibility is None else logits + self.grid_logits(data)
+
+    def grid_logits(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The per-cell head's logits from the per-cell grids alone (``visibility``, ``matchable``): added to
+        ``token_logits``, they are ``forward``'s; apart, inference can read the tokens before the grids are counted."""
+        grids = ([data["visibility"][:, None]] if self.cfg.visibility else []) + ([data["matchable"]] if self.cfg.matchable else [])
+        return self.visibility(torch.cat(grids, dim=1))
+
+    def token_logits(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The token streams' logits (``forward`` without the per-cell grids' head)."""
         landmarks, landmark_mask, cameras, camera_mask = data["landmarks"], data["landmark_mask"], data["cameras"], data["camera_mask"]
         pooled = []
         lm_mask, cam_mask = _attendable(landmark_mask), _attendable(camera_mask)
@@ -292,10 +303,18 @@ class ActLoc(nn.Module):
             if cam is not None:
                 pooled.append(masked_mean(cam, camera_mask))
             logits = self.head(torch.cat(pooled, dim=-1)).view(-1, self.cfg.classes, self.cfg.rows, self.cfg.cols)
-        if self.visibility is not None:
-            grids = ([data["visibility"][:, None]] if self.cfg.visibility else []) + ([data["matchable"]] if self.cfg.matchable else [])
-            logits = logits + self.visibility(torch.cat(grids, dim=1))
         return logits
+
+
+class TokenLogits(nn.Module):
+    """An ActLoc's ``token_logits`` as a module's forward (what inference traces: model.methods.methods)."""
+
+    def __init__(self, model: ActLoc):
+        super().__init__()
+        self.model = model
+
+    def forward(self, data: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.model.token_logits(data)
 
 
 def parameter_count(m: nn.Module) -> int:

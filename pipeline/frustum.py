@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numba
@@ -76,8 +77,13 @@ def _rows(grid: Grid, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return T, view
 
 
-@functools.lru_cache(maxsize=4)
 def _pool(threads: int) -> ThreadPoolExecutor:
+    """One pool per process and size: a forked worker inherits its parent's pools without their threads."""
+    return _pool_of(threads, os.getpid())
+
+
+@functools.lru_cache(maxsize=8)
+def _pool_of(threads: int, pid: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(threads, thread_name_prefix="frustum")
 
 

@@ -68,8 +68,14 @@ def test_predict_makes_the_same_inputs_on_one_core_and_two():
 
     m = ActLocMethod(ActLoc(model_config(cfg, 6, 18)), cfg)
     tracks, track = MapTracks.of(xyz, obs), np.bincount(obs.landmark, minlength=len(xyz))
-    seen, run = [], m.run
-    m.run = lambda b: seen.append(b) or run(b)
+    seen, answer = [], m._answer
+
+    def recording(tokens, grids=None):
+        made = {**tokens, **(grids() if grids else {})}
+        seen.append(made)
+        return answer(made)
+
+    m._answer = recording
     threads = torch.get_num_threads()
     try:
         out = []
@@ -136,13 +142,38 @@ def test_the_traced_network_gives_the_eager_logits_and_an_empty_sample_takes_the
         m.trace = False
         np.testing.assert_array_equal(traced, m.run(b))
         m.trace = True
-    assert len(m._traced) == 1
+    assert m._traced is not None  # traced once, on the first batch
     b = m.batch(xyz, rgb, err, center, q, WAYPOINTS[:2], [0, 1], track, tracks=tracks)
     b["landmark_mask"][1] = False  # a waypoint that sees no landmark
     out = m.run(b)
     assert np.isfinite(out).all()
     m.trace = False
     np.testing.assert_array_equal(out, m.run(b))
+
+
+def test_the_token_streams_and_the_per_cell_head_apart_are_the_forward_pass():
+    """Inference runs the token streams before the per-cell counts are done and adds the per-cell head's logits after:
+    the sum is the model's forward pass, bit for bit."""
+    from model.actloc import ActLoc
+
+    cfg = TrainConfig(**RECIPE_LIKE)
+    net = ActLoc(model_config(cfg, 6, 18)).eval()
+    m = ActLocMethod(net, cfg)
+    xyz, rgb, err, center, q, obs = _map(seed=4)
+    tracks, track = MapTracks.of(xyz, obs), np.bincount(obs.landmark, minlength=len(xyz))
+    vis = m.visibility(xyz, err, WAYPOINTS[:3])
+    b = m.batch(xyz, rgb, err, center, q, WAYPOINTS[:3], [0, 1, 2], track, 6, vis, tracks=tracks)
+    with torch.no_grad():
+        assert torch.equal(net(b), net.token_logits(b) + net.grid_logits(b))
+    tokens = m.batch(xyz, rgb, err, center, q, WAYPOINTS[:3], [0, 1, 2], track, 6, vis, tracks=tracks, grids=False)
+    assert "visibility" not in tokens and "matchable" not in tokens
+    per = m.waypoint_tracks(xyz, err, center, WAYPOINTS[:3], tracks)
+    m.trace = False
+    with torch.no_grad():
+        eager = m.run(b)
+    np.testing.assert_array_equal(m._answer(tokens, lambda: m.grid_inputs(6, vis, per)), eager)
+    m.trace = True
+    np.testing.assert_array_equal(m._answer(tokens, lambda: m.grid_inputs(6, vis, per)), eager)
 
 
 def test_a_fine_grid_shares_the_readouts_queries_and_an_old_checkpoint_keeps_one_per_cell(tmp_path):
@@ -172,3 +203,26 @@ def test_a_fine_grid_shares_the_readouts_queries_and_an_old_checkpoint_keeps_one
     torch.save({"model": per_cell.state_dict(), "model_config": mc, "train_config": {"size": "tiny", "readout": "cells"}}, tmp_path / "old.pt")
     loaded, _ = registry.load(tmp_path / "old.pt")
     assert loaded.readout.directions.shape[0] == 12 * 36 and not loaded.readout.shared
+
+
+def test_a_forked_process_counts_on_its_own_threads():
+    """A process forked after its parent used the worker pools (a Dask or Prefect process worker) gets pools of its
+    own: the parent's, copied without their threads, would never run what it is given."""
+    import multiprocessing as mp
+
+    from model.methods import methods
+    from pipeline import frustum
+
+    methods._pool().submit(int).result()
+    frustum._pool(2).submit(int).result()
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(_count_in_child).get(timeout=60)
+    assert got == (0, 0)
+
+
+def _count_in_child():
+    from model.methods import methods
+    from pipeline import frustum
+
+    return methods._pool().submit(int).result(timeout=30), frustum._pool(2).submit(int).result(timeout=30)

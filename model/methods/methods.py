@@ -368,9 +368,16 @@ def train_prior(data: FitData) -> dict[int, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------------- ActLoc
-@functools.cache
 def _pool():
-    """One worker thread: a waypoint's visibility count runs there beside its track inputs (both release the GIL)."""
+    """One worker thread: a waypoint's visibility count runs there beside its track inputs (both release the GIL).
+    One per process: a forked worker inherits its parent's pool without its thread."""
+    import os
+
+    return _pool_of(os.getpid())
+
+
+@functools.cache
+def _pool_of(pid: int):
     from concurrent.futures import ThreadPoolExecutor
 
     return ThreadPoolExecutor(1, thread_name_prefix="actloc-inputs")
@@ -396,7 +403,7 @@ class ActLocMethod(Method):
         self.count_weight = 0.0  # odds times ((1 + landmarks in view) / (1 + the most)) ** weight (``count_weighted``): none unless asked for
         self._tracks: tuple = (None, None)  # one map level's MapTracks at a time (``map_tracks``)
         self.trace = True  # run a TorchScript trace of the model (``run``): the same kernels, without Python's per-module cost
-        self._traced: dict = {}  # by the batch's keys
+        self._traced = None  # the trace of the model's token streams (``_token_logits``)
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", name: str = "actloc") -> ActLocMethod:
@@ -461,7 +468,21 @@ class ActLocMethod(Method):
         return [(wt, wt.grids(err, *self.view, s) if s.matchable else None) for wt in wts]
 
     def batch(
-        self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, shift: int = 0, visibility=None, tracks=None, per=None, reaches=None
+        self,
+        xyz,
+        rgb,
+        err,
+        center,
+        q,
+        waypoints: np.ndarray,
+        keys,
+        track=None,
+        shift: int = 0,
+        visibility=None,
+        tracks=None,
+        per=None,
+        reaches=None,
+        grids: bool = True,
     ) -> dict:
         """Model inputs of ``waypoints`` on one map, on the model's device; ``keys[i]`` (an int or a tuple of ints) seeds
         waypoint i's subsample; ``track``: the landmarks' track lengths (with the reliability input); ``shift``: each
@@ -470,7 +491,8 @@ class ActLocMethod(Method):
         counting every landmark again: the count turns with the world, up to landmarks on a frustum's edge);
         ``tracks``: the map's ``MapTracks`` (with the track inputs; read from the unturned world, which they do not
         depend on, and rolled like the visibility input), or ``per``: ``waypoint_tracks`` of these waypoints;
-        ``reaches``: ``reaches`` of these waypoints, when known."""
+        ``reaches``: ``reaches`` of these waypoints, when known. ``grids=False``: the tokens only, without the per-cell
+        grids that are known (``grid_inputs`` makes them)."""
         import torch
 
         from model.inputs import collate, inference_item, rotate_map, turned_crop_candidates, visibility_input
@@ -486,45 +508,74 @@ class ActLocMethod(Method):
             pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
             pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
             rng = np.random.default_rng([s.seed, *np.atleast_1d(k).tolist()])
-            wt, grids = per[i]
+            wt = per[i][0]
             feats = None if wt is None else (lambda j, near=near, wt=wt: wt.features(near[j]))
             item = inference_item(pts, col, e, cen, quat, x, plain, rng, track=tr, tracks_of=feats)
-            if s.visibility:
-                vis = visibility[i] if visibility is not None else visibility_input(pts, e, x, *self.view, s)
-                item["visibility"] = torch.from_numpy(np.roll(vis, shift, axis=1) if visibility is not None else vis)
-            if s.matchable:
-                item["matchable"] = torch.from_numpy(np.roll(grids, shift, axis=2))
+            if s.visibility and visibility is None:  # counted in the turned world
+                item["visibility"] = torch.from_numpy(visibility_input(pts, e, x, *self.view, s))
             items.append(item)
-        return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in collate(items).items()}
+        out = collate(items)
+        if grids:
+            out |= self.grid_inputs(shift, visibility, per)
+        return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in out.items()}
+
+    def grid_inputs(self, shift: int, visibility, per) -> dict:
+        """The per-cell grids the model reads, rolled by ``shift``: the visibility input when given (``visibility``, or a
+        Future of it) and the `matchable` counts of ``per`` (each a grid or a Future of one), on the model's device."""
+        from concurrent.futures import Future
+
+        import torch
+
+        def done(x):
+            return x.result() if isinstance(x, Future) else x
+
+        out = {}
+        if self.sample.visibility and visibility is not None:
+            out["visibility"] = torch.from_numpy(np.stack([np.roll(v, shift, axis=1) for v in done(visibility)]))
+        if self.sample.matchable:
+            out["matchable"] = torch.from_numpy(np.stack([np.roll(done(g), shift, axis=2) for _, g in per]))
+        return {k: v.to(self.device) for k, v in out.items()}
 
     def run(self, batch: dict) -> np.ndarray:
         """(B, H, W) P(success) of a ``batch``: the one place a checkpoint is run."""
+        return self._answer(batch)
+
+    def _answer(self, tokens: dict, grids=None) -> np.ndarray:
+        """P(success) from a batch's tokens and, when the model reads them, its per-cell grids (in ``tokens``, or a
+        function that makes them, called after the token streams ran: inference counts them meanwhile on another
+        core); the logits are ``model(batch)``'s."""
         import torch
 
         from model.train import p_good
 
         with torch.inference_mode():
-            return p_good(self._forward(batch), self.cfg).float().cpu().numpy()
+            if not hasattr(self.model, "token_logits"):  # a plain module (a test's stand-in)
+                return p_good(self.model(tokens if grids is None else {**tokens, **grids()}), self.cfg).float().cpu().numpy()
+            logits = self._token_logits(tokens)
+            if self.model.visibility is not None:
+                logits = logits + self.model.grid_logits(tokens if grids is None else {**tokens, **grids()})
+            return p_good(logits, self.cfg).float().cpu().numpy()
 
-    def _forward(self, batch: dict):
-        """The model's logits; traced once per set of batch keys (the trace takes any batch size and token counts and
-        gives the eager model's logits bit for bit, tests/test_model.py). A sample with no landmark or no camera takes
-        the eager model: the trace keeps only the branch it saw, where every sample has both."""
+    def _token_logits(self, batch: dict):
+        """The token streams' logits (``ActLoc.token_logits``); traced once (the trace takes any batch size and token
+        count and gives the eager model's logits bit for bit, tests/test_inference_exact.py). A sample with no landmark
+        or no camera takes the eager model: the trace keeps only the branch it saw, where every sample has both."""
         import torch
 
-        tensors = {k: v for k, v in batch.items() if torch.is_tensor(v)}
-        empty = any(not bool(tensors[k].any(dim=1).all()) for k in ("landmark_mask", "camera_mask") if k in tensors)
+        from model.actloc import TokenLogits
+
+        tensors = {k: batch[k] for k in ("landmarks", "landmark_mask", "cameras", "camera_mask")}
+        empty = not bool(tensors["landmark_mask"].any(dim=1).all()) or not bool(tensors["camera_mask"].any(dim=1).all())
         if not self.trace or empty or self.model.training:
-            return self.model(batch)
-        key = tuple(sorted(tensors))
-        if key not in self._traced:
+            return self.model.token_logits(tensors)
+        if self._traced is None:
             import warnings
 
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the branches above, which the guard covers
                 warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript's; torch is pinned (docs/known-issues.md)
-                self._traced[key] = torch.jit.trace(self.model, (tensors,), strict=False, check_trace=False)
-        return self._traced[key](tensors)
+                self._traced = torch.jit.trace(TokenLogits(self.model), (tensors,), strict=False, check_trace=False)
+        return self._traced(tensors)
 
     def predict(self, xyz, rgb, err, center, q, waypoints: np.ndarray, keys, track=None, weigh: bool = True, tracks=None) -> np.ndarray:
         """(B, H, W) P(success) of ``waypoints`` (evaluation, planning and predict all come here). With test-time
@@ -537,20 +588,21 @@ class ActLocMethod(Method):
         total, vis, W = None, None, self.count_weight if weigh else 0.0
         reaches = self.reaches(xyz, waypoints)
         counts = self.sample.visibility or W  # counted once per waypoint, whatever the turns and draws
-        beside = counts and self.reads_tracks and torch.get_num_threads() > 1  # on a second core while this one makes the track inputs
-        counting = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
-        vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else None
+        # with a second core the visibility count runs there, while this one makes the track inputs, the tokens and
+        # the token streams' logits: only the per-cell head waits for it
+        beside = counts and torch.get_num_threads() > 1
+        vis = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
+        vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else vis
         per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches)
-        vis = counting.result() if beside else vis
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
                 shift = s * self.model.cfg.cols // self.turns
-                b = self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per, reaches=reaches)
-                p = np.roll(self.run(b), -shift, axis=2)
+                b = self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per, reaches=reaches, grids=False)
+                p = np.roll(self._answer(b, lambda shift=shift: self.grid_inputs(shift, vis, per)), -shift, axis=2)
                 total = p if total is None else total + p
         p = total / (self.draws * self.turns)
-        return count_weighted(p, vis, W) if W else p
+        return count_weighted(p, vis.result() if beside else vis, W) if W else p
 
     def visibility(self, xyz, err, waypoints: np.ndarray, reaches=None, threads: int | None = None) -> np.ndarray:
         """(B, H, W) the visibility input of each waypoint (``model.inputs.visibility_input``) on this model's grid."""
