@@ -69,13 +69,30 @@ def rotate_map(xyz: np.ndarray, center: np.ndarray, q_wxyz: np.ndarray, x: np.nd
     return xyz2.astype(np.asarray(xyz).dtype), c2.astype(np.asarray(center).dtype), q2.astype(np.asarray(q_wxyz).dtype)
 
 
-def turned_crop_candidates(xyz: np.ndarray, x: np.ndarray, half: tuple[float, float, float]) -> np.ndarray:
+def turned_crop_candidates(xyz: np.ndarray, x: np.ndarray, half: tuple[float, float, float], among: np.ndarray | None = None) -> np.ndarray:
     """Mask of the landmarks that can fall in the crop around x once the map turns about x's vertical (within the
     box's circumscribed cylinder, with a millimetre for rounding): turning only these gives the crop of turning all,
-    in the same order, at a fraction of the cost."""
-    d = np.asarray(xyz, np.float64) - np.asarray(x, np.float64)
+    in the same order, at a fraction of the cost. ``among``: indices to test; then those of them that can, in order."""
     r = float(np.hypot(half[0], half[1])) + 1e-3
-    return (d[:, 0] ** 2 + d[:, 1] ** 2 <= r * r) & (np.abs(d[:, 2]) <= half[2] + 1e-3)
+    pts = np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3))
+    idx = np.arange(len(pts)) if among is None else np.asarray(among, np.int64)
+    kept = _in_cylinder(pts, idx, np.asarray(x, np.float64).reshape(3), r * r, float(half[2]) + 1e-3)
+    if among is not None:
+        return kept
+    mask = np.zeros(len(pts), bool)
+    mask[kept] = True
+    return mask
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_cylinder(xyz, idx, x, r2, hz):
+    out, n = np.empty(len(idx), np.int64), 0
+    for k in range(len(idx)):
+        i = idx[k]
+        a, b, c = float(xyz[i, 0]) - x[0], float(xyz[i, 1]) - x[1], float(xyz[i, 2]) - x[2]
+        if a * a + b * b <= r2 and abs(c) <= hz:
+            out[n], n = i, n + 1
+    return out[:n]
 
 
 def voxel_subsample(xyz: np.ndarray, cap: int, rng: np.random.Generator, start_m: float = 0.05, grow: float = 1.25) -> np.ndarray:

@@ -504,7 +504,7 @@ class ActLocMethod(Method):
         for i, (x, k) in enumerate(zip(waypoints, keys, strict=True)):
             near = reaches[i]  # every input below reads only these landmarks
             if visibility is not None or not s.visibility:  # the tokens read only the crop (or what turns into it)
-                near = near[turned_crop_candidates(xyz[near], x, s.crop_half_extent_m)]
+                near = turned_crop_candidates(xyz, x, s.crop_half_extent_m, among=near)
             pts, col, e, tr = xyz[near], rgb[near], err[near], None if track is None else track[near]
             pts, cen, quat = rotate_map(pts, center, q, x, shift * 360.0 / self.model.cfg.cols) if shift else (pts, center, q)
             rng = np.random.default_rng([s.seed, *np.atleast_1d(k).tolist()])
