@@ -140,17 +140,17 @@ def unoccluded(
 def in_range(xyz: np.ndarray, x: np.ndarray, radius: float) -> np.ndarray:
     """Ascending indices of the landmarks within ``radius`` of ``x``: a waypoint's inputs (each counting only what
     lies within the view range or the crop) read these instead of the whole map, with the same answer."""
-    return _in_range(np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3)), np.asarray(x, np.float64).reshape(3), float(radius) ** 2)
+    return np.flatnonzero(_in_range(np.ascontiguousarray(np.asarray(xyz).reshape(-1, 3)), np.asarray(x, np.float64).reshape(3), float(radius) ** 2))
 
 
 @numba.njit(cache=True, nogil=True)
 def _in_range(xyz, x, r2):
-    out, n = np.empty(len(xyz), np.int64), 0
+    """The mask (a branch-free loop, on the vector lanes; its indices are numpy's to gather)."""
+    inside = np.empty(len(xyz), np.bool_)
     for i in range(len(xyz)):
         a, b, c = float(xyz[i, 0]) - x[0], float(xyz[i, 1]) - x[1], float(xyz[i, 2]) - x[2]
-        if a * a + b * b + c * c <= r2:
-            out[n], n = i, n + 1
-    return out[:n]
+        inside[i] = a * a + b * b + c * c <= r2
+    return inside
 
 
 @numba.njit(cache=True, nogil=True)
