@@ -63,7 +63,8 @@ def compare(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> list[tuple[st
             continue
         same = np.array_equal(a[k], b[k])
         pick = (a[k].reshape(len(a[k]), -1).argmax(1) == b[k].reshape(len(b[k]), -1).argmax(1)).mean()
-        rows.append((k, float(np.abs(a[k] - b[k]).max()), f"max |difference| ({'identical' if same else 'differ'}; same chosen cell {100 * pick:.0f} %)"))
+        d = float(np.abs(a[k] - b[k]).max())
+        rows.append((k, d, f"max |difference| {d:.1e} ({'identical' if same else 'differ'}; same chosen cell {100 * pick:.0f} %)"))
     return rows
 
 

@@ -59,9 +59,9 @@ def test_a_waypoints_inputs_from_its_reach_are_those_from_the_whole_map():
     assert len(off) < 2000  # only the map's corner is within reach of a waypoint off it
 
 
-def test_predict_makes_the_same_inputs_on_one_core_and_two():
-    """On two cores the visibility count runs beside the track inputs: the batch the network reads is the same bit for
-    bit (the network's own sums may round differently on two threads, as torch's do)."""
+def test_predict_makes_the_same_inputs_and_answer_on_one_core_and_two():
+    """On two cores the visibility count runs beside the track inputs, and torch keeps to one thread meanwhile: the
+    batch the network reads and its answer are those of one core, bit for bit, and torch's threads are given back."""
     xyz, rgb, err, center, q, obs = _map(seed=1)
     cfg = TrainConfig(**RECIPE_LIKE)
     from model.actloc import ActLoc
@@ -82,11 +82,12 @@ def test_predict_makes_the_same_inputs_on_one_core_and_two():
         for t in (1, 2):
             torch.set_num_threads(t)
             out.append(m.predict(xyz, rgb, err, center, q, WAYPOINTS, range(len(WAYPOINTS)), track, tracks=tracks))
+            assert torch.get_num_threads() == t
     finally:
         torch.set_num_threads(threads)
     for key in ("landmarks", "landmark_mask", "cameras", "visibility", "matchable"):
         assert torch.equal(seen[0][key], seen[1][key]), key
-    np.testing.assert_allclose(out[0], out[1], atol=1e-6)
+    np.testing.assert_array_equal(out[0], out[1])
 
 
 def _plain_splat(r0, c0, k, widen, d, rows, cols):

@@ -8,6 +8,7 @@ train and val splits (never the evaluated split) and say what it learnt (the dic
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 from collections.abc import Callable
@@ -368,6 +369,21 @@ def train_prior(data: FitData) -> dict[int, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------------- ActLoc
+@contextlib.contextmanager
+def _one_torch_thread(on: bool):
+    """Torch on one thread inside (when ``on``), its own count restored after."""
+    import torch
+
+    threads = torch.get_num_threads()
+    if on:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if on:
+            torch.set_num_threads(threads)
+
+
 def _pool():
     """One worker thread: a waypoint's visibility count runs there beside its track inputs (both release the GIL).
     One per process: a forked worker inherits its parent's pool without its thread."""
@@ -585,14 +601,20 @@ class ActLocMethod(Method):
         weighed by the landmarks in each cell's view (``count_weighted``), unless ``weigh`` is False."""
         import torch
 
-        total, vis, W = None, None, self.count_weight if weigh else 0.0
+        W = self.count_weight if weigh else 0.0
         reaches = self.reaches(xyz, waypoints)
         counts = self.sample.visibility or W  # counted once per waypoint, whatever the turns and draws
         # with a second core the visibility count runs there, while this one makes the track inputs, the tokens and
-        # the token streams' logits: only the per-cell head waits for it
+        # the token streams' logits (torch on this core alone: its second thread would slow the count by half); only
+        # the per-cell head waits for it
         beside = counts and torch.get_num_threads() > 1
-        vis = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
-        vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else vis
+        with _one_torch_thread(beside):
+            vis = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
+            vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else vis
+            return self._predict(xyz, rgb, err, center, q, waypoints, keys, track, W, reaches, vis, beside, tracks)
+
+    def _predict(self, xyz, rgb, err, center, q, waypoints, keys, track, W, reaches, vis, beside, tracks) -> np.ndarray:
+        total = None
         per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches)
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
