@@ -469,9 +469,10 @@ class ActLocMethod(Method):
 
         return [reach(xyz, x, self.sample) for x in waypoints]
 
-    def waypoint_tracks(self, xyz, err, center, waypoints: np.ndarray, tracks, reaches=None) -> list[tuple]:
+    def waypoint_tracks(self, xyz, err, center, waypoints: np.ndarray, tracks, reaches=None, later: bool = False) -> list[tuple]:
         """Per waypoint its WaypointTracks and matchable grids (None without that input), in the unturned world: made
-        once per waypoint, whatever the number of test-time turns and draws."""
+        once per waypoint, whatever the number of test-time turns and draws; ``later``: each grid a Future, counted
+        on the second core after what it was given before."""
         from model.inputs import WaypointTracks
 
         s = self.sample
@@ -481,7 +482,9 @@ class ActLocMethod(Method):
             raise ValueError("this model reads the map's tracks: pass tracks=MapTracks (ActLocMethod.map_tracks)")
         reaches = reaches if reaches is not None else self.reaches(xyz, waypoints)
         wts = [WaypointTracks.at(xyz, center, tracks, x, r) for x, r in zip(waypoints, reaches, strict=True)]
-        return [(wt, wt.grids(err, *self.view, s) if s.matchable else None) for wt in wts]
+        if not s.matchable:
+            return [(wt, None) for wt in wts]
+        return [(wt, _pool().submit(wt.grids, err, *self.view, s) if later else wt.grids(err, *self.view, s)) for wt in wts]
 
     def batch(
         self,
@@ -604,9 +607,9 @@ class ActLocMethod(Method):
         W = self.count_weight if weigh else 0.0
         reaches = self.reaches(xyz, waypoints)
         counts = self.sample.visibility or W  # counted once per waypoint, whatever the turns and draws
-        # with a second core the visibility count runs there, while this one makes the track inputs, the tokens and
-        # the token streams' logits (torch on this core alone: its second thread would slow the count by half); only
-        # the per-cell head waits for it
+        # with a second core the visibility count and then the `matchable` counts run there, while this one makes the
+        # occlusion test, the tokens and the token streams' logits (torch on this core alone: its second thread would
+        # slow the counts by half); only the per-cell head waits for them
         beside = counts and torch.get_num_threads() > 1
         with _one_torch_thread(beside):
             vis = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
@@ -615,7 +618,7 @@ class ActLocMethod(Method):
 
     def _predict(self, xyz, rgb, err, center, q, waypoints, keys, track, W, reaches, vis, beside, tracks) -> np.ndarray:
         total = None
-        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches)
+        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches, later=beside)  # the matchable counts after it
         for j in range(self.draws):
             ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
             for s in range(self.turns):
