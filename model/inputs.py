@@ -271,7 +271,7 @@ class WaypointTracks:
     def at(cls, xyz, center, tracks: MapTracks, x, near: np.ndarray | None = None) -> WaypointTracks:
         """``near``: the waypoint's ``reach`` when known (any superset of the landmarks in view range does)."""
         x = np.asarray(x, np.float64)
-        near = O.in_range(xyz, x, VIEW_RANGE_M + REACH_SLACK_M) if near is None else np.asarray(near, np.int64)
+        near = reach(xyz, x) if near is None else np.asarray(near, np.int64)
         visible = np.zeros(len(xyz), bool)
         visible[near] = O.unoccluded(np.asarray(xyz)[near], x, tracks.foot[near])
         return cls(xyz, center, tracks, x, visible, near)

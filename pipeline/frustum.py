@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 
 from .geometry import VIEW_MIN_DEPTH_M, VIEW_RANGE_M, Grid, Intrinsics, cam_from_world_rotations, in_view
+from .procs import thread_pool
 
 _EPS = 1e-14  # a bound on the rounding of the closed form's O(1) inputs
 # Abramowitz & Stegun 4.4.46 (arccos on [0, 1] as sqrt(1 - x) times a polynomial) and 4.4.49 (arctan on [-1, 1]):
@@ -54,7 +53,7 @@ def frustum_counts(
     if threads == 1:
         out, near = _closed_form(0, 1, *args)
     else:  # every threads-th point in each (the pass holds no lock: numba releases the GIL)
-        parts = list(_pool(threads).map(lambda t: _closed_form(t, threads, *args), range(threads)))
+        parts = list(thread_pool(threads, "frustum").map(lambda t: _closed_form(t, threads, *args), range(threads)))
         out, near = sum(o for o, _ in parts), np.concatenate([nr for _, nr in parts])
     if len(near):
         _decide(out, xyz, pos, near, grid, K)
@@ -75,16 +74,6 @@ def _rows(grid: Grid, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     view = np.array([K.fx, K.fy, -0.5 - K.cx, K.width - 0.5 - K.cx, -0.5 - K.cy, K.height - 0.5 - K.cy])
     T.flags.writeable = view.flags.writeable = False
     return T, view
-
-
-def _pool(threads: int) -> ThreadPoolExecutor:
-    """One pool per process and size: a forked worker inherits its parent's pools without their threads."""
-    return _pool_of(threads, os.getpid())
-
-
-@functools.lru_cache(maxsize=8)
-def _pool_of(threads: int, pid: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(threads, thread_name_prefix="frustum")
 
 
 def _row_elevations(sp: np.ndarray, cp: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

@@ -212,10 +212,10 @@ def test_a_forked_process_counts_on_its_own_threads():
     import multiprocessing as mp
 
     from model.methods import methods
-    from pipeline import frustum
+    from pipeline.procs import thread_pool
 
     methods._pool().submit(int).result()
-    frustum._pool(2).submit(int).result()
+    thread_pool(2, "frustum").submit(int).result()  # the frustum counts' pool
     ctx = mp.get_context("fork")
     with ctx.Pool(1) as pool:
         got = pool.apply_async(_count_in_child).get(timeout=60)
@@ -224,6 +224,6 @@ def test_a_forked_process_counts_on_its_own_threads():
 
 def _count_in_child():
     from model.methods import methods
-    from pipeline import frustum
+    from pipeline.procs import thread_pool
 
-    return methods._pool().submit(int).result(timeout=30), frustum._pool(2).submit(int).result(timeout=30)
+    return methods._pool().submit(int).result(timeout=30), thread_pool(2, "frustum").submit(int).result(timeout=30)

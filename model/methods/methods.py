@@ -9,7 +9,6 @@ train and val splits (never the evaluated split) and say what it learnt (the dic
 from __future__ import annotations
 
 import contextlib
-import functools
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -385,18 +384,10 @@ def _one_torch_thread(on: bool):
 
 
 def _pool():
-    """One worker thread: a waypoint's visibility count runs there beside its track inputs (both release the GIL).
-    One per process: a forked worker inherits its parent's pool without its thread."""
-    import os
+    """One worker thread: a waypoint's per-cell counts run there beside its other inputs (both release the GIL)."""
+    from pipeline.procs import thread_pool
 
-    return _pool_of(os.getpid())
-
-
-@functools.cache
-def _pool_of(pid: int):
-    from concurrent.futures import ThreadPoolExecutor
-
-    return ThreadPoolExecutor(1, thread_name_prefix="actloc-inputs")
+    return thread_pool(1, "actloc-inputs")
 
 
 class ActLocMethod(Method):
@@ -418,7 +409,7 @@ class ActLocMethod(Method):
         self.draws, self.turns = 1, 1  # test-time averaging (``predict``): none unless asked for
         self.count_weight = 0.0  # odds times ((1 + landmarks in view) / (1 + the most)) ** weight (``count_weighted``): none unless asked for
         self._tracks: tuple = (None, None)  # one map level's MapTracks at a time (``map_tracks``)
-        self.trace = True  # run a TorchScript trace of the model (``run``): the same kernels, without Python's per-module cost
+        self.trace = True  # run the token streams as a TorchScript trace (``_token_logits``): the same kernels, without Python's per-module cost
         self._traced = None  # the trace of the model's token streams (``_token_logits``)
 
     @classmethod
@@ -611,23 +602,20 @@ class ActLocMethod(Method):
         # occlusion test, the tokens and the token streams' logits (torch on this core alone: its second thread would
         # slow the counts by half); only the per-cell head waits for them
         beside = counts and torch.get_num_threads() > 1
+        total = None
         with _one_torch_thread(beside):
             vis = _pool().submit(self.visibility, xyz, err, waypoints, reaches, 1) if beside else None
             vis = self.visibility(xyz, err, waypoints, reaches) if counts and not beside else vis
-            return self._predict(xyz, rgb, err, center, q, waypoints, keys, track, W, reaches, vis, beside, tracks)
-
-    def _predict(self, xyz, rgb, err, center, q, waypoints, keys, track, W, reaches, vis, beside, tracks) -> np.ndarray:
-        total = None
-        per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches, later=beside)  # the matchable counts after it
-        for j in range(self.draws):
-            ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
-            for s in range(self.turns):
-                shift = s * self.model.cfg.cols // self.turns
-                b = self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per, reaches=reaches, grids=False)
-                p = np.roll(self._answer(b, lambda shift=shift: self.grid_inputs(shift, vis, per)), -shift, axis=2)
-                total = p if total is None else total + p
-        p = total / (self.draws * self.turns)
-        return count_weighted(p, vis.result() if beside else vis, W) if W else p
+            per = self.waypoint_tracks(xyz, err, center, waypoints, tracks, reaches, later=beside)  # the matchable counts after it
+            for j in range(self.draws):
+                ks = list(keys) if j == 0 else [(*np.atleast_1d(k).tolist(), j) for k in keys]
+                for s in range(self.turns):
+                    shift = s * self.model.cfg.cols // self.turns
+                    b = self.batch(xyz, rgb, err, center, q, waypoints, ks, track, shift, vis, per=per, reaches=reaches, grids=False)
+                    p = np.roll(self._answer(b, lambda shift=shift: self.grid_inputs(shift, vis, per)), -shift, axis=2)
+                    total = p if total is None else total + p
+            p = total / (self.draws * self.turns)
+            return count_weighted(p, vis.result() if beside else vis, W) if W else p
 
     def visibility(self, xyz, err, waypoints: np.ndarray, reaches=None, threads: int | None = None) -> np.ndarray:
         """(B, H, W) the visibility input of each waypoint (``model.inputs.visibility_input``) on this model's grid."""
